@@ -1,0 +1,79 @@
+"""Per-tick metrics of a run, recomputed from q(t) with the kinematics, and the run summary.
+
+Every error figure is computed from the quantity it names: the tracking error is
+``|f1(q_k) - X_d(t_k)|`` and the RCM error the distance from the trocar point to the shaft
+line at q_k, both from the stored q, never from a method's internal estimate.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from toolkit.kinematics import Kinematics
+
+
+def state_metrics(kin: Kinematics, q: np.ndarray, r_rcm: np.ndarray, tip_des: np.ndarray) -> dict[str, np.ndarray]:
+    """Tip, tracking error, RCM distance and manipulability at each row of ``q`` (K, 7).
+
+    One batched CasADi call (``map``) over all K states.
+    """
+    K = q.shape[0]
+    f = kin.fused("tangent").map(K)
+    out = f(q=q.T, r_rcm=np.tile(np.asarray(r_rcm, dtype=float).reshape(3, 1), (1, K)))
+    tip = np.asarray(out["tip"]).T
+    rcm = np.asarray(out["shaft_distance"]).ravel()
+    mu = np.asarray(out["mu"]).ravel()
+    err = np.linalg.norm(tip - tip_des, axis=1)
+    return {"tip": tip, "tracking_error": err, "rcm_error": rcm, "manipulability": mu}
+
+
+def limit_margins(q: np.ndarray, qdot: np.ndarray, q_min: np.ndarray, q_max: np.ndarray,
+                  qd_max: np.ndarray) -> dict[str, np.ndarray]:
+    """Smallest distance to a position limit per state [rad] (< 0: violated), and the
+    smallest velocity margin ``qd_max - |q_dot|`` per tick [rad/s] (< 0: violated)."""
+    pos = np.minimum(q - q_min, q_max - q).min(axis=1)
+    vel = (qd_max - np.abs(qdot)).min(axis=1) if len(qdot) else np.zeros(0)
+    return {"position_margin": pos, "velocity_margin": vel}
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x)))) if x.size else float("nan")
+
+
+def summarize(series: dict[str, Any], problem_name: str, method: str, dt: float) -> dict[str, Any]:
+    """The run summary of DESIGN §5 from a run's time series (a dict of arrays)."""
+    t = series["t"]
+    err = series["tracking_error"]
+    rcm = series["rcm_error"]
+    mu = series["manipulability"]
+    status = [str(s) for s in series["status"]]
+    kkt = np.asarray(series["kkt_residual"], dtype=float)
+    tick_us = np.asarray(series["tick_us"], dtype=float)
+    after = t >= 1.0
+    counts: dict[str, int] = {}
+    for s in status:
+        counts[s] = counts.get(s, 0) + 1
+    kkt_f = kkt[np.isfinite(kkt)]
+    return {
+        "problem": problem_name,
+        "method": method,
+        "ticks": int(len(status)),
+        "dt": dt,
+        "tracking_error_max_m": float(np.max(err)),
+        "tracking_error_rms_m": _rms(err),
+        "tracking_error_max_after_1s_m": float(np.max(err[after])) if after.any() else None,
+        "rcm_error_max_m": float(np.max(rcm)),
+        "rcm_error_rms_m": _rms(rcm),
+        "rcm_error_max_after_1s_m": float(np.max(rcm[after])) if after.any() else None,
+        "manipulability_mean": float(np.mean(mu)),
+        "manipulability_min": float(np.min(mu)),
+        "joint_limit_violation_max_rad": float(max(0.0, -np.min(series["position_margin"]))),
+        "velocity_limit_violation_max_rad_s": float(max(0.0, -np.min(series["velocity_margin"])))
+        if len(series["velocity_margin"]) else 0.0,
+        "kkt_residual_max": float(np.max(kkt_f)) if kkt_f.size else None,
+        "tick_us_median": float(np.median(tick_us)) if tick_us.size else None,
+        "tick_us_p99": float(np.percentile(tick_us, 99)) if tick_us.size else None,
+        "status_counts": counts,
+    }

@@ -1,0 +1,358 @@
+"""The tick QP (22) built exactly in CasADi: the paper form W z = l and the reduced convex QP.
+
+At a state (q, t) of a problem, with the feedback (20)
+``v_d = -k1 (f1(q) - X_d(t)) + dX_d/dt`` and ``v_rcm = -k2 E_rcm(q)`` (the desired RCM error
+is zero), and the joint-limit box of the paper's Omega set with its signs corrected
+(DESIGN §2.4): ``lb = max(-qd_max, alpha (q_min - q))``, ``ub = min(qd_max, alpha (q_max - q))``.
+
+**Reduced convex form** (psi eliminated; what conventional solvers get), in qpsolvers'
+notation::
+
+    min 1/2 x^T P x + c^T x   s.t.  A x = b,  lb <= x <= ub,     x = q_dot (7,)
+    P = h1 I + h2 J^T J + h3 J_rcm^T J_rcm
+    c = -(h0 grad log mu + h2 J^T v_d + h3 J_rcm^T v_rcm)
+    A = [J; J_rcm],  b = [v_d; v_rcm]
+
+**Paper form** (eq. 25): ``z = [q_dot (7), psi (9), lambda1 (3), lambda2 (n_rcm), lambda3 (9)]``
+and ``W z = l`` (no box: the paper's dynamics do not enforce Omega). With the ``paper`` RCM
+form W is singular on the shaft (DESIGN §2.2).
+
+Both are one CasADi Function of ``(q, t, qdot, p)`` where ``p`` is the parameter vector of
+:func:`param_vector` (trocar, path centre, weights, alpha, limits), so one compiled Function
+serves every problem with the same robot, path shape and RCM form. ``qdot`` is only used by
+the total time derivatives ``W_dot = dW/dq qdot`` and ``l_dot = dl/dq qdot + dl/dt``
+(forward-mode AD; l_dot needs the path's acceleration).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NamedTuple
+
+import casadi as ca
+import numpy as np
+import qpsolvers
+
+from toolkit.kinematics import Kinematics, _check_form
+from toolkit.problem import Problem
+from toolkit.trajectories import Trajectory
+
+WEIGHT_KEYS = ("h0", "h1", "h2", "h3", "h4", "k1", "k2")
+NQ = 7
+
+
+class ParamLayout(NamedTuple):
+    """Slices of the parameter vector ``p`` (see :func:`param_vector`)."""
+
+    r_rcm: slice = slice(0, 3)
+    center: slice = slice(3, 6)
+    weights: slice = slice(6, 13)  # h0, h1, h2, h3, h4, k1, k2
+    alpha: slice = slice(13, 14)
+    q_min: slice = slice(14, 21)
+    q_max: slice = slice(21, 28)
+    qd_max: slice = slice(28, 35)
+    size: int = 35
+
+
+LAYOUT = ParamLayout()
+
+
+def param_vector(problem: Problem, weights: dict | None = None, r_rcm: np.ndarray | None = None) -> np.ndarray:
+    """The parameter vector p (35,) of a problem for the tick Function.
+
+    Args:
+        problem: the problem (trocar, path centre, limits, alpha).
+        weights: QP weights h0..h4, k1, k2; defaults to ``problem.qp_params``.
+        r_rcm: trocar point override (3,).
+    """
+    w = problem.qp_params if weights is None else weights
+    p = np.zeros(LAYOUT.size)
+    p[LAYOUT.r_rcm] = problem.r_rcm if r_rcm is None else r_rcm
+    p[LAYOUT.center] = problem.trajectory.center
+    p[LAYOUT.weights] = [float(w.get(k, 0.0)) for k in WEIGHT_KEYS]
+    p[LAYOUT.alpha] = problem.alpha
+    p[LAYOUT.q_min] = problem.q_min
+    p[LAYOUT.q_max] = problem.q_max
+    p[LAYOUT.qd_max] = problem.qd_max
+    return p
+
+
+class TickSymbols:
+    """Symbolic tick quantities for one robot, path shape and RCM form (CasADi SX).
+
+    Attributes are SX expressions of ``q`` (7,), ``t`` (), ``qdot`` (7,), ``p`` (35,):
+    ``X_d, Xd_dot, Xd_ddot`` (3,), ``v_d`` (3,), ``v_rcm`` (n_rcm,), ``P`` (7, 7), ``c`` (7,),
+    ``A`` (3 + n_rcm, 7), ``b`` (3 + n_rcm,), ``lb, ub`` (7,), ``W`` (N, N), ``l`` (N,),
+    ``W_dot`` (N, N), ``l_dot`` (N,), ``H_paper`` (16, 16) the (q_dot, psi) Hessian of (21),
+    with N = 28 + n_rcm.
+    """
+
+    def __init__(self, kin: Kinematics, trajectory: Trajectory, rcm_form: str = "tangent"):
+        _check_form(rcm_form)
+        self.kin = kin
+        self.rcm_form = rcm_form
+        self.q = kin.q
+        self.t = ca.SX.sym("t")
+        self.qdot = ca.SX.sym("qdot", NQ)
+        self.p = ca.SX.sym("p", LAYOUT.size)
+        p = self.p
+        r_rcm = p[LAYOUT.r_rcm]
+        center = p[LAYOUT.center]
+        h0, h1, h2, h3, h4, k1, k2 = (p[LAYOUT.weights][i] for i in range(7))
+        alpha = p[LAYOUT.alpha]
+        q_min, q_max, qd_max = p[LAYOUT.q_min], p[LAYOUT.q_max], p[LAYOUT.qd_max]
+
+        # The path shape is fixed; its centre is a parameter.
+        shape = Trajectory(trajectory.kind, np.zeros(3), trajectory.params)
+        X_rel = shape.expr(self.t)
+        self.X_d = center + X_rel
+        self.Xd_dot = ca.jacobian(X_rel, self.t)
+        self.Xd_ddot = ca.jacobian(self.Xd_dot, self.t)
+
+        def subst(e: ca.SX) -> ca.SX:
+            return ca.substitute(e, kin.r_rcm, r_rcm)
+
+        self.tip = kin.tip
+        self.p_flange = kin.p_flange
+        J = kin.J
+        self.J = J
+        self.e_rcm = subst(kin.e_rcm[rcm_form])
+        J_rcm = subst(kin.J_rcm[rcm_form])
+        self.J_rcm = J_rcm
+        self.n_rcm = int(self.e_rcm.shape[0])
+        self.mu = kin.mu
+        self.grad_logmu = kin.grad_logmu
+        self.shaft_distance = subst(kin.shaft_distance)
+        self.shaft_abscissa = subst(kin.shaft_abscissa)
+        self.diamond = kin.diamond  # (7, 9)
+        self.psi_star = kin.psi
+
+        # Feedback (20)
+        self.v_d = -k1 * (self.tip - self.X_d) + self.Xd_dot
+        self.v_rcm = -k2 * self.e_rcm
+
+        # Reduced convex QP
+        I7 = ca.SX.eye(NQ)
+        self.P = h1 * I7 + h2 * (J.T @ J) + h3 * (J_rcm.T @ J_rcm)
+        self.c = -(h0 * self.grad_logmu + h2 * (J.T @ self.v_d) + h3 * (J_rcm.T @ self.v_rcm))
+        self.A = ca.vertcat(J, J_rcm)
+        self.b = ca.vertcat(self.v_d, self.v_rcm)
+        self.lb = ca.fmax(-qd_max, alpha * (q_min - self.q))
+        self.ub = ca.fmin(qd_max, alpha * (q_max - self.q))
+
+        # Paper form (25)
+        n = 3
+        nr = self.n_rcm
+        K = ca.kron(ca.SX.eye(n), kin.JJt)  # (9, 9): I_n kron J J^T
+        vecI = ca.vec(ca.SX.eye(n))
+        w11 = self.P
+        w12 = -h0 * self.diamond
+        w22 = h4 * (K @ K)
+        Z = ca.SX.zeros
+        N = NQ + n * n + n + nr + n * n
+        self.N = N
+        rows = [
+            ca.horzcat(w11, w12, -J.T, -J_rcm.T, Z(NQ, n * n)),
+            ca.horzcat(w12.T, w22, Z(n * n, n), Z(n * n, nr), -K),
+            ca.horzcat(J, Z(n, n * n), Z(n, n), Z(n, nr), Z(n, n * n)),
+            ca.horzcat(J_rcm, Z(nr, n * n), Z(nr, n), Z(nr, nr), Z(nr, n * n)),
+            ca.horzcat(Z(n * n, NQ), K, Z(n * n, n), Z(n * n, nr), Z(n * n, n * n)),
+        ]
+        self.W = ca.vertcat(*rows)
+        l11 = h2 * (J.T @ self.v_d) + h3 * (J_rcm.T @ self.v_rcm)
+        l12 = h4 * (K @ vecI)
+        self.l = ca.vertcat(l11, l12, self.v_d, self.v_rcm, vecI)
+        self.H_paper = ca.vertcat(ca.horzcat(w11, w12), ca.horzcat(w12.T, w22))
+        self.K = K
+
+        # Exact total time derivatives by forward-mode AD.
+        vecW = ca.vec(self.W)
+        self.W_dot = ca.reshape(ca.jtimes(vecW, self.q, self.qdot), N, N)
+        self.l_dot = ca.jtimes(self.l, self.q, self.qdot) + ca.jacobian(self.l, self.t)
+
+        # Index slices of z.
+        self.z_slices = {
+            "qdot": slice(0, NQ),
+            "psi": slice(NQ, NQ + 9),
+            "lambda1": slice(NQ + 9, NQ + 12),
+            "lambda2": slice(NQ + 12, NQ + 12 + nr),
+            "lambda3": slice(NQ + 12 + nr, N),
+        }
+
+    @property
+    def inputs(self) -> list[ca.SX]:
+        """The Function inputs ``[q, t, qdot, p]``."""
+        return [self.q, self.t, self.qdot, self.p]
+
+    def function(self, name: str, outputs: dict[str, ca.SX]) -> ca.Function:
+        """A CasADi Function of ``(q, t, qdot, p)`` with the given named outputs."""
+        return ca.Function(name, self.inputs, list(outputs.values()),
+                           ["q", "t", "qdot", "p"], list(outputs))
+
+    def outputs_qp(self) -> dict[str, ca.SX]:
+        """Reduced QP and per-tick metrics."""
+        return {
+            "P": self.P, "c": self.c, "A": self.A, "b": self.b, "lb": self.lb, "ub": self.ub,
+            "tip": self.tip, "X_d": self.X_d, "Xd_dot": self.Xd_dot, "Xd_ddot": self.Xd_ddot,
+            "e_rcm": self.e_rcm, "mu": self.mu, "grad_logmu": self.grad_logmu,
+            "shaft_distance": self.shaft_distance, "J": self.J, "J_rcm": self.J_rcm,
+            "v_d": self.v_d, "v_rcm": self.v_rcm,
+        }
+
+    def outputs_paper(self) -> dict[str, ca.SX]:
+        """Paper form W z = l with its exact time derivatives."""
+        return {"W": self.W, "l": self.l, "W_dot": self.W_dot, "l_dot": self.l_dot,
+                "H_paper": self.H_paper, "psi_star": self.psi_star}
+
+
+_SYMBOL_CACHE: dict[tuple, TickSymbols] = {}
+
+
+def tick_symbols(problem: Problem, rcm_form: str | None = None) -> TickSymbols:
+    """Cached :class:`TickSymbols` for a problem's robot, path shape and RCM form."""
+    form = rcm_form or problem.rcm_form
+    tr = problem.trajectory
+    key = (problem.robot.urdf_path, problem.robot.flange_frame, problem.robot.tool_length,
+           tr.kind, repr(sorted(tr.params.items())), form)
+    if key not in _SYMBOL_CACHE:
+        from toolkit.kinematics import Kinematics
+
+        _SYMBOL_CACHE[key] = TickSymbols(Kinematics(problem.robot), tr, form)
+    return _SYMBOL_CACHE[key]
+
+
+# ---------------------------------------------------------------------------- numeric QP
+@dataclass
+class TickQP:
+    """The numeric tick QP at one state: reduced form (qpsolvers notation) and paper form.
+
+    Attributes:
+        P (7, 7), c (7,), A (m_eq, 7), b (m_eq,), lb, ub (7,): the reduced convex QP.
+        W (N, N), l (N,): the paper form (25); ``None`` when not built.
+        q (7,), t: the state; rcm_form: ``tangent`` or ``paper``.
+        info: per-tick quantities (tip, X_d, e_rcm, mu, grad_logmu, ...), numpy arrays.
+    """
+
+    P: np.ndarray
+    c: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+    q: np.ndarray
+    t: float
+    rcm_form: str = "tangent"
+    W: np.ndarray | None = None
+    l: np.ndarray | None = None
+    info: dict = field(default_factory=dict)
+
+    def problem(self) -> qpsolvers.Problem:
+        """The reduced QP as a ``qpsolvers.Problem`` with the explicit joint-limit box."""
+        return qpsolvers.Problem(self.P, self.c, None, None, self.A, self.b, self.lb, self.ub)
+
+    def objective(self, x: np.ndarray) -> float:
+        """Reduced objective 1/2 x^T P x + c^T x."""
+        return float(0.5 * x @ self.P @ x + self.c @ x)
+
+    def paper_hessian_min_eig(self) -> float:
+        """Smallest eigenvalue of the paper form's (q_dot, psi) Hessian (< 0: not convex)."""
+        H = self.info.get("H_paper")
+        if H is None:
+            raise ValueError("paper form not built; use build_tick_qp(..., paper=True)")
+        return float(np.linalg.eigvalsh(0.5 * (H + H.T))[0])
+
+    def is_paper_hessian_convex(self, tol: float = 0.0) -> bool:
+        """Whether the paper form's (q_dot, psi) Hessian is positive semidefinite (to ``tol``)."""
+        return self.paper_hessian_min_eig() >= -tol
+
+    def solve_paper_equations(self) -> tuple[np.ndarray, dict]:
+        """Solve W z = l; a singular W (paper RCM form) gets the minimum-norm least-squares z.
+
+        Returns:
+            z (N,) and a report: ``rank``, ``cond``, ``method`` (``solve`` or ``lstsq-min-norm``),
+            ``residual`` ``|W z - l|``.
+        """
+        assert self.W is not None and self.l is not None
+        s = np.linalg.svd(self.W, compute_uv=False)
+        tol = s[0] * max(self.W.shape) * np.finfo(float).eps
+        rank = int(np.sum(s > tol))
+        if rank == self.W.shape[0]:
+            z = np.linalg.solve(self.W, self.l)
+            method = "solve"
+        else:
+            z = np.linalg.lstsq(self.W, self.l, rcond=None)[0]
+            method = "lstsq-min-norm"
+        return z, {"rank": rank, "cond": float(s[0] / s[-1]) if s[-1] > 0 else float("inf"),
+                   "method": method, "residual": float(np.linalg.norm(self.W @ z - self.l))}
+
+    def save(self, path: str | Path) -> None:
+        """Save to ``.npz``: the reduced QP under qpsolvers' names (P, q, G, h, A, b, lb, ub),
+        so ``qpsolvers.Problem.load`` reads it, plus the state and the paper form."""
+        extra = {}
+        if self.W is not None:
+            extra["W"] = self.W
+            extra["l"] = self.l
+        info = {f"info_{k}": np.asarray(v) for k, v in self.info.items()}
+        np.savez(path, P=self.P, q=self.c, G=np.empty((0, self.P.shape[0])), h=np.empty(0),
+                 A=self.A, b=self.b, lb=self.lb, ub=self.ub, state_q=self.q, state_t=self.t,
+                 rcm_form=self.rcm_form, **extra, **info)
+
+    @classmethod
+    def load(cls, path: str | Path) -> TickQP:
+        """Load a file written by :meth:`save`."""
+        with np.load(path, allow_pickle=False) as d:
+            info = {k[5:]: d[k] for k in d.files if k.startswith("info_")}
+            return cls(P=d["P"], c=d["q"], A=d["A"], b=d["b"], lb=d["lb"], ub=d["ub"],
+                       q=d["state_q"], t=float(d["state_t"]), rcm_form=str(d["rcm_form"]),
+                       W=d["W"] if "W" in d.files else None, l=d["l"] if "l" in d.files else None,
+                       info=info)
+
+
+class TickQPBuilder:
+    """Builds numeric :class:`TickQP` objects for a problem (clear, slow path: one call each).
+
+    Args:
+        problem: the scenario.
+        rcm_form: override the problem's RCM form.
+        weights: override the QP weights (default ``problem.qp_params``).
+    """
+
+    def __init__(self, problem: Problem, rcm_form: str | None = None, weights: dict | None = None):
+        self.problem = problem
+        self.sym = tick_symbols(problem, rcm_form)
+        self.rcm_form = self.sym.rcm_form
+        self.p = param_vector(problem, weights)
+        self.f_qp = self.sym.function("tick_qp", self.sym.outputs_qp())
+        self.f_paper = self.sym.function("tick_paper", self.sym.outputs_paper())
+
+    def build(self, q: np.ndarray, t: float, paper: bool = False,
+              qdot: np.ndarray | None = None) -> TickQP:
+        """The tick QP at state (q, t); with ``paper=True`` also W, l, W_dot, l_dot, H_paper."""
+        q = np.asarray(q, dtype=float)
+        qd = np.zeros(NQ) if qdot is None else np.asarray(qdot, dtype=float)
+        out = {k: _np(v) for k, v in self.f_qp(q=q, t=t, qdot=qd, p=self.p).items()}
+        qp = TickQP(P=out.pop("P"), c=out.pop("c"), A=np.atleast_2d(out.pop("A")), b=out.pop("b"),
+                    lb=out.pop("lb"), ub=out.pop("ub"), q=q, t=float(t), rcm_form=self.rcm_form,
+                    info=out)
+        if paper:
+            po = {k: _np(v) for k, v in self.f_paper(q=q, t=t, qdot=qd, p=self.p).items()}
+            qp.W = po.pop("W")
+            qp.l = po.pop("l")
+            qp.info.update(po)
+        return qp
+
+
+def build_tick_qp(problem: Problem, q: np.ndarray, t: float, rcm_form: str | None = None,
+                  paper: bool = False) -> TickQP:
+    """Convenience: the tick QP of ``problem`` at (q, t)."""
+    return TickQPBuilder(problem, rcm_form).build(q, t, paper=paper)
+
+
+def _np(v: ca.DM) -> np.ndarray:
+    a = np.array(v.full())
+    if a.shape == (1, 1):
+        return a.reshape(())
+    if a.shape[1] == 1:
+        return a[:, 0]
+    return a

@@ -1,0 +1,213 @@
+"""Kinematic closed-loop simulator: each tick a method returns q_dot and q integrates.
+
+``q_{k+1} = q_k + dt * q_dot_k`` at the problem's tick dt (default 1 ms = the 1 kHz FRI
+rate). A run stores the states q_0..q_N (N = ticks), the commands q_dot_0..q_dot_{N-1},
+the desired tip, the trocar point, the per-state metrics recomputed from q with the
+kinematics (tip, tracking error, RCM distance, manipulability, limit margins) and the
+per-tick solver status, KKT residual and tick time. The time series is written as an
+``.npz`` file (atomic write) with a ``meta`` JSON string.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import tempfile
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from toolkit.kinematics import Kinematics
+from toolkit.metrics import limit_margins, state_metrics, summarize
+from toolkit.problem import Problem
+from toolkit.solvers.base import Method, Status, TickSolution
+
+SERIES_KEYS = (
+    "t", "q", "qdot", "tip", "tip_des", "rcm_point", "tracking_error", "rcm_error",
+    "manipulability", "position_margin", "velocity_margin", "status", "kkt_residual", "tick_us",
+)
+
+
+@dataclass
+class RunResult:
+    """A finished closed-loop run.
+
+    Attributes:
+        series: the time series (see :data:`SERIES_KEYS`); state arrays have N + 1 rows,
+            per-tick arrays (qdot, status, kkt_residual, tick_us) have N.
+        summary: the DESIGN §5 summary.
+        meta: robot, tool length, RCM form, method parameters, versions.
+    """
+
+    series: dict[str, np.ndarray]
+    summary: dict[str, Any]
+    meta: dict[str, Any]
+
+    def save(self, path: str | Path) -> None:
+        """Write the time series and meta to ``path`` (.npz), atomically."""
+        save_series(path, self.series, self.meta, self.summary)
+
+
+def versions() -> dict[str, str]:
+    """Versions of rcmkit and the numerical libraries it uses."""
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version()}
+    for pkg in ("rcmkit", "casadi", "numpy", "pin", "qpsolvers", "proxsuite", "clarabel", "osqp",
+                "daqp", "piqp", "quadprog", "highspy", "cvxpy", "scipy"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def machine() -> dict[str, Any]:
+    """CPU and platform of this machine."""
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform()}
+
+
+def run(problem: Problem, method: Method | str, progress: bool = False,
+        on_tick: Callable[[int, TickSolution], None] | None = None, **method_options: Any) -> RunResult:
+    """Run ``method`` in closed loop on ``problem`` for ``problem.n_ticks`` ticks.
+
+    Args:
+        problem: the scenario.
+        method: a :class:`Method` or a registered method name.
+        progress: show a progress bar.
+        on_tick: optional callback ``(k, solution)`` after each tick.
+        **method_options: passed to the method factory when ``method`` is a name.
+
+    Returns:
+        The :class:`RunResult`. A method that raises inside a tick gets status ``failed`` for
+        that tick (q_dot = 0) and the run goes on; a non-finite q_dot gets status ``nan``.
+    """
+    from toolkit.solvers import make_method
+
+    m = make_method(method, problem, **method_options) if isinstance(method, str) else method
+    N = problem.n_ticks
+    dt = problem.dt
+    times = problem.times()
+    q = np.empty((N + 1, problem.robot.nq))
+    qdot = np.zeros((N, problem.robot.nq))
+    status = np.empty(N, dtype=object)
+    kkt = np.full(N, np.nan)
+    tick_us = np.zeros(N)
+    errors: dict[str, int] = {}
+    q[0] = problem.q0
+    m.reset(problem.q0.copy())
+    it = range(N)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc=f"{m.name} on {problem.name}", unit="tick", mininterval=0.5)
+    clock = time.perf_counter
+    for k in it:
+        qk = q[k]
+        t0 = clock()
+        try:
+            sol = m.step(k, float(times[k]), qk)
+        except Exception as e:  # a method fault is a tick status, never a crash of the run
+            sol = TickSolution(x=np.zeros(problem.robot.nq), status=Status.FAILED,
+                               extras={"error": f"{type(e).__name__}: {e}"})
+            key = f"{type(e).__name__}: {e}"[:200]
+            if key not in errors:
+                errors[key] = k
+                sol.extras["traceback"] = traceback.format_exc(limit=3)
+        t1 = clock()
+        x = sol.x
+        if x is None or x.shape != (problem.robot.nq,) or not np.all(np.isfinite(x)):
+            sol.status = Status.NAN
+            x = np.zeros(problem.robot.nq)
+        qdot[k] = x
+        status[k] = str(sol.status)
+        r = sol.kkt_residual
+        if r is not None:
+            kkt[k] = r
+        tick_us[k] = (t1 - t0) * 1e6
+        q[k + 1] = qk + dt * x
+        if on_tick is not None:
+            on_tick(k, sol)
+    kin = Kinematics(problem.robot) if not hasattr(m, "kin") else m.kin
+    tip_des = problem.trajectory.sample(times)
+    met = state_metrics(kin, q, problem.r_rcm, tip_des)
+    marg = limit_margins(q, qdot, problem.q_min, problem.q_max, problem.qd_max)
+    series = {
+        "t": times, "q": q, "qdot": qdot, "tip": met["tip"], "tip_des": tip_des,
+        "rcm_point": np.asarray(problem.r_rcm, dtype=float),
+        "tracking_error": met["tracking_error"], "rcm_error": met["rcm_error"],
+        "manipulability": met["manipulability"], **marg,
+        "status": status.astype(str), "kkt_residual": kkt, "tick_us": tick_us,
+    }
+    meta = {
+        "problem": problem.meta(),
+        "method": m.meta(),
+        "rcm_form": getattr(m, "rcm_form", problem.rcm_form),
+        "robot": problem.robot.name,
+        "tool_length": problem.robot.tool_length,
+        "versions": versions(),
+        "machine": machine(),
+        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "tick_errors": errors,
+    }
+    summary = summarize(series, problem.name, m.name, dt)
+    return RunResult(series=series, summary=summary, meta=meta)
+
+
+def atomic_write_bytes(path: str | Path, write: Callable[[Any], None], suffix: str = "") -> None:
+    """Write a file atomically: ``write(fileobj)`` into a temporary file, then rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix + ".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def save_series(path: str | Path, series: dict[str, Any], meta: dict, summary: dict | None = None) -> None:
+    """Save a time series (dict of arrays) with ``meta`` (and ``summary``) as JSON strings."""
+    arrays = {k: np.asarray(v) for k, v in series.items()}
+    arrays["meta"] = np.asarray(json.dumps(meta, default=_default))
+    if summary is not None:
+        arrays["summary"] = np.asarray(json.dumps(summary, default=_default))
+    atomic_write_bytes(path, lambda f: np.savez(f, **arrays))
+
+
+def load_series(path: str | Path) -> tuple[dict[str, np.ndarray], dict, dict | None]:
+    """Load a run (or reference) file: (series, meta, summary or None)."""
+    with np.load(path, allow_pickle=False) as d:
+        series = {k: d[k] for k in d.files if k not in ("meta", "summary")}
+        meta = json.loads(str(d["meta"])) if "meta" in d.files else {}
+        summary = json.loads(str(d["summary"])) if "summary" in d.files else None
+    return series, meta, summary
+
+
+def _default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    return str(o)

@@ -1,0 +1,152 @@
+"""The one interface every online method answers: QP solvers, neural dynamics, null-space.
+
+A method is built for a problem, reset to the start state, then asked once per control
+tick for a joint velocity::
+
+    method = make_method("vprnn", problem)
+    method.reset(problem.q0)
+    sol = method.step(k, t, q)      # -> TickSolution; sol.x is q_dot (7,)
+
+``step`` never raises for a numerical failure and never returns a bare array or None: a
+failing tick is a :class:`TickSolution` with a non-success ``status`` and the evidence in
+``extras``; ``x`` is then always a finite fallback (zeros unless the method says otherwise),
+so no NaN enters the integration.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any, ClassVar
+
+import numpy as np
+
+from toolkit.problem import Problem
+
+
+class Status(str, Enum):
+    """Per-tick outcome of a method."""
+
+    OPTIMAL = "optimal"  # converged, residuals within the requested tolerance
+    INACCURATE = "inaccurate"  # returned a point whose residuals exceed the tolerance
+    INFEASIBLE = "infeasible"  # the tick's constraints cannot all hold (box vs equalities)
+    FAILED = "failed"  # solver raised or returned no point / garbage
+    NAN = "nan"  # non-finite input or output detected
+    TIMEOUT = "timeout"  # exceeded the per-tick time budget
+    NOT_INSTALLED = "not_installed"  # backend missing
+    OK = "ok"  # methods without an optimality certificate (neural dynamics, null-space)
+
+    def __str__(self) -> str:
+        return self.value
+
+
+SUCCESS_STATUSES = frozenset({Status.OPTIMAL, Status.OK})
+
+
+@dataclass
+class TickSolution:
+    """Result of one tick of any method (shape of qpsolvers' ``Solution``).
+
+    Attributes:
+        x: (7,) joint velocity q_dot [rad/s] the method commands (always finite).
+        status: the tick's :class:`Status`.
+        y: (m_eq,) equality duals, when the method has them.
+        z_box: (7,) box duals (qpsolvers sign convention: > 0 at the upper bound,
+            < 0 at the lower bound), when available.
+        build_time: [s] spent building the tick's problem data.
+        solve_time: [s] spent in the solver proper.
+        primal_residual, dual_residual, duality_gap: KKT residuals of the reduced QP as
+            qpsolvers/qpbenchmark define them (infinity norms), or None.
+        extras: method-specific evidence (iterations, solver messages, delta, ...).
+    """
+
+    x: np.ndarray
+    status: Status = Status.OK
+    y: np.ndarray | None = None
+    z_box: np.ndarray | None = None
+    build_time: float = 0.0
+    solve_time: float = 0.0
+    primal_residual: float | None = None
+    dual_residual: float | None = None
+    duality_gap: float | None = None
+    extras: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def found(self) -> bool:
+        """Whether the tick succeeded."""
+        return self.status in SUCCESS_STATUSES
+
+    @property
+    def kkt_residual(self) -> float | None:
+        """max(primal, dual, gap) when all three are known, else None."""
+        vals = (self.primal_residual, self.dual_residual, self.duality_gap)
+        if any(v is None for v in vals):
+            return None
+        return float(max(abs(v) for v in vals))  # type: ignore[arg-type]
+
+    def is_optimal(self, eps: float) -> bool:
+        """Whether all three KKT residuals are at most ``eps``."""
+        r = self.kkt_residual
+        return r is not None and math.isfinite(r) and r <= eps
+
+
+class Method:
+    """Base class of every online method.
+
+    Subclasses set ``name`` and implement :meth:`reset` and :meth:`step`. ``meta()`` says
+    what the method did (parameters, how singular W was handled, limits policy, ...), and
+    goes into every run file.
+    """
+
+    name: ClassVar[str] = "method"
+    has_kkt: ClassVar[bool] = False  # whether step() fills the KKT residuals
+
+    def __init__(self, problem: Problem, **options: Any):
+        self.problem = problem
+        self.options = options
+
+    def reset(self, q0: np.ndarray) -> None:
+        """Start a run at q0 (clears any warm start / network state)."""
+
+    def step(self, k: int, t: float, q: np.ndarray) -> TickSolution:  # pragma: no cover
+        """Joint velocity for tick ``k`` at time ``t`` [s] and configuration ``q`` (7,)."""
+        raise NotImplementedError
+
+    def meta(self) -> dict[str, Any]:
+        """JSON-serialisable description of the method and its parameters."""
+        return {"method": self.name, "options": {k: _json(v) for k, v in self.options.items()}}
+
+
+def _json(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    return v
+
+
+def kkt_residuals(P: np.ndarray, c: np.ndarray, A: np.ndarray, b: np.ndarray,
+                  lb: np.ndarray, ub: np.ndarray, x: np.ndarray, y: np.ndarray | None,
+                  z_box: np.ndarray | None) -> tuple[float, float, float]:
+    """Primal residual, dual residual and duality gap of the reduced QP, as in qpsolvers.
+
+    For ``min 1/2 x'Px + c'x  s.t. Ax = b, lb <= x <= ub`` with duals y (equalities) and
+    z_box (box, > 0 at the upper bound), following ``qpsolvers.Solution``:
+
+    * primal: ``max(|Ax - b|_inf, |max(x - ub, 0)|_inf, |max(lb - x, 0)|_inf)``
+    * dual: ``|P x + c + A'y + z_box|_inf``
+    * gap: ``|x'Px + c'x + b'y + ub'max(z_box,0) + lb'min(z_box,0)|``
+
+    Missing duals are taken as zero.
+    """
+    y = np.zeros(A.shape[0]) if y is None else y
+    z = np.zeros_like(x) if z_box is None else z_box
+    primal = max(
+        float(np.max(np.abs(A @ x - b))) if A.size else 0.0,
+        float(np.max(np.maximum(x - ub, 0.0))),
+        float(np.max(np.maximum(lb - x, 0.0))),
+    )
+    dual = float(np.max(np.abs(P @ x + c + A.T @ y + z)))
+    gap = float(abs(x @ P @ x + c @ x + b @ y + ub @ np.maximum(z, 0.0) + lb @ np.minimum(z, 0.0)))
+    return primal, dual, gap
