@@ -1,0 +1,143 @@
+"""Exact CasADi kinematics against Pinocchio, finite differences and the paper's identities."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from toolkit.kinematics import Kinematics
+from toolkit.robot import lwr4p, panda
+
+
+@pytest.fixture(scope="module", params=["lwr4p", "panda"])
+def kin(request):
+    robot = lwr4p() if request.param == "lwr4p" else panda()
+    return Kinematics(robot)
+
+
+@pytest.fixture(scope="module")
+def lwr():
+    return Kinematics(lwr4p())
+
+
+def random_qs(robot, n, seed=0, margin=0.0):
+    rng = np.random.default_rng(seed)
+    return [robot.random_configuration(rng, margin) for _ in range(n)]
+
+
+def test_tip_and_jacobian_match_pinocchio(kin):
+    for q in random_qs(kin.robot, 100, seed=3):
+        out = kin.evaluate(q)
+        tip, J = kin.robot.pin_tip(q)
+        assert np.max(np.abs(out["tip"] - tip)) <= 1e-12
+        assert np.max(np.abs(out["J"] - J)) <= 1e-12
+
+
+def test_flange_pose_matches_pinocchio(kin):
+    f = kin.function("T", {"T": kin.T_flange})
+    for q in random_qs(kin.robot, 20, seed=4):
+        np.testing.assert_allclose(np.array(f(q, np.zeros(3))), kin.robot.pin_flange(q), atol=1e-12)
+
+
+def central_diff(fun, q, eps=1e-6):
+    cols = []
+    for i in range(len(q)):
+        dq = np.zeros_like(q)
+        dq[i] = eps
+        cols.append((fun(q + dq) - fun(q - dq)) / (2 * eps))
+    return np.stack(cols, axis=-1)
+
+
+def test_jacobians_against_finite_differences(lwr):
+    r = np.array([0.5, -0.2, 0.4])
+    deriv = lwr.derivatives()
+    for q in random_qs(lwr.robot, 10, seed=5, margin=0.2):
+        out = lwr.evaluate(q, r)
+        J_fd = central_diff(lambda x: lwr.evaluate(x, r)["tip"], q)
+        np.testing.assert_allclose(out["J"], J_fd, atol=1e-8)
+        d = deriv(q=q, r_rcm=r)
+        h = np.array(d["h"])  # (21, 7), column i = vec(h_i)
+        vecJ_fd = central_diff(lambda x: lwr.evaluate(x, r)["J"].ravel(order="F"), q)
+        np.testing.assert_allclose(h, vecJ_fd, atol=1e-7)
+        g_fd = central_diff(lambda x: np.log(float(lwr.evaluate(x, r)["mu"])), q)
+        np.testing.assert_allclose(out["grad_logmu"], g_fd, atol=1e-7)
+        for form in ("paper", "tangent"):
+            e = lambda x, f=form: lwr.evaluate(x, r, f)["e_rcm"]  # noqa: E731
+            np.testing.assert_allclose(np.array(d[f"J_rcm_{form}"]), central_diff(e, q), atol=1e-8)
+
+
+def test_diamond_formula_equals_ad_gradient_of_log_mu(kin):
+    deriv = kin.derivatives()
+    for q in random_qs(kin.robot, 50, seed=6, margin=0.1):
+        d = deriv(q=q, r_rcm=np.zeros(3))
+        g_ad = np.array(d["grad_logmu"]).ravel()
+        g_paper = np.array(d["grad_logmu_diamond"]).ravel()
+        assert np.max(np.abs(g_ad - g_paper)) <= 1e-10 * max(1.0, np.max(np.abs(g_ad)))
+
+
+def test_mu_is_sqrt_det_and_mu_dot_identity(lwr):
+    rng = np.random.default_rng(7)
+    for q in random_qs(lwr.robot, 10, seed=8, margin=0.2):
+        out = lwr.evaluate(q)
+        J = out["J"]
+        assert float(out["mu"]) == pytest.approx(np.sqrt(np.linalg.det(J @ J.T)), rel=1e-12)
+        # mu_dot = mu qdot^T grad log mu (DESIGN §2.3), checked along a random direction.
+        qd = rng.normal(size=7)
+        eps = 1e-6
+        mu_p = float(lwr.evaluate(q + eps * qd)["mu"])
+        mu_m = float(lwr.evaluate(q - eps * qd)["mu"])
+        assert (mu_p - mu_m) / (2 * eps) == pytest.approx(float(out["mu"]) * qd @ out["grad_logmu"], rel=1e-6)
+
+
+def test_rcm_rank_on_the_shaft(lwr):
+    deriv = lwr.derivatives()
+    for q in random_qs(lwr.robot, 10, seed=9, margin=0.3):
+        out = lwr.evaluate(q)
+        # Trocar on the shaft, 0.1 m above the tip.
+        axis = (out["tip"] - out["p_flange"]) / np.linalg.norm(out["tip"] - out["p_flange"])
+        r = out["tip"] - 0.1 * axis
+        d = deriv(q=q, r_rcm=r)
+        Jp = np.array(d["J_rcm_paper"])
+        Jt = np.array(d["J_rcm_tangent"])
+        assert np.linalg.matrix_rank(Jp, tol=1e-9) == 2
+        assert np.linalg.matrix_rank(np.vstack([out["J"], Jp]), tol=1e-9) == 5
+        assert np.linalg.matrix_rank(Jt, tol=1e-9) == 2  # full row rank (2 rows)
+        assert np.linalg.matrix_rank(np.vstack([out["J"], Jt]), tol=1e-9) == 5  # 5 rows, full
+
+
+def test_both_rcm_forms_give_the_shaft_distance(lwr):
+    rng = np.random.default_rng(10)
+    for q in random_qs(lwr.robot, 30, seed=11, margin=0.1):
+        r = rng.uniform(-0.8, 0.8, 3)
+        out_p = lwr.evaluate(q, r, "paper")
+        out_t = lwr.evaluate(q, r, "tangent")
+        # Independent geometry: distance from r to the line through flange and tip.
+        a, b = out_p["p_flange"], out_p["tip"]
+        u = (b - a) / np.linalg.norm(b - a)
+        w = r - a
+        dist = np.linalg.norm(w - (w @ u) * u)
+        assert np.linalg.norm(out_p["e_rcm"]) == pytest.approx(dist, rel=1e-12, abs=1e-14)
+        assert np.linalg.norm(out_t["e_rcm"]) == pytest.approx(dist, rel=1e-12, abs=1e-14)
+        assert float(out_t["shaft_distance"]) == pytest.approx(dist, rel=1e-12, abs=1e-14)
+
+
+def test_fused_function_is_one_call_with_documented_shapes(lwr):
+    f = lwr.fused("tangent")
+    assert isinstance(f, ca.Function)
+    assert f.n_in() == 2
+    shapes = {f.name_out(i): f.size_out(i) for i in range(f.n_out())}
+    assert shapes["J"] == (3, 7) and shapes["diamond"] == (7, 9) and shapes["J_rcm"] == (2, 7)
+    assert lwr.fused("paper").size_out(f.index_out("J_rcm")) == (3, 7)
+    sp = lwr.sparsity()
+    assert sp["J"].shape == (3, 7)
+    # On the LWR4+ the tool lies on joint 7's axis, so the tip does not depend on q7.
+    for q in random_qs(lwr.robot, 5, seed=12):
+        assert np.max(np.abs(lwr.evaluate(q)["J"][:, 6])) <= 1e-15
+    out = lwr.evaluate(np.zeros(7))
+    assert out["tip"].shape == (3,) and out["mu"].shape == ()
+
+
+def test_unknown_rcm_form(lwr):
+    with pytest.raises(ValueError, match="unknown RCM form"):
+        lwr.fused("cross")
