@@ -1,0 +1,169 @@
+"""Fast per-tick evaluation of CasADi Functions: compiled once, cached, called through buffers.
+
+The clear path calls a CasADi Function in its virtual machine with numpy conversions on
+every call (~150-300 us for a whole tick). The fast path:
+
+1. generates C code for the Function (``casadi.CodeGenerator``), compiles it with the
+   system C compiler into a shared library, and caches the library on disk keyed by a
+   hash of the Function's serialisation and the CasADi version (built once per machine);
+   where no compiler exists, or compilation fails, it falls back to the VM Function;
+2. calls it through CasADi's buffer API (``Function.buffer``) with preallocated,
+   contiguous numpy input and output arrays, so a call allocates nothing and converts
+   nothing; outputs are views reshaped (column-major, as CasADi stores them) once.
+
+``RCMKIT_COMPILE=0`` disables compilation (VM fallback, still buffered);
+``RCMKIT_CACHE`` sets the cache folder (default ``~/.cache/rcmkit``).
+Tests hold the fast and clear paths to the same numbers (<= 1e-12).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+_COMPILED: dict[str, ca.Function] = {}
+
+
+def cache_dir() -> Path:
+    """Folder of the compiled-Function cache."""
+    d = os.environ.get("RCMKIT_CACHE")
+    return Path(d) if d else Path.home() / ".cache" / "rcmkit"
+
+
+def compiler() -> str | None:
+    """The C compiler used for code generation, or None if none is found."""
+    for cc in (os.environ.get("CC"), "gcc", "cc", "clang"):
+        if cc and shutil.which(cc):
+            return cc
+    return None
+
+
+def compile_enabled() -> bool:
+    """Whether compilation is enabled (``RCMKIT_COMPILE`` not set to 0) and a compiler exists."""
+    return os.environ.get("RCMKIT_COMPILE", "1") != "0" and compiler() is not None
+
+
+def function_key(f: ca.Function, flags: str) -> str:
+    """Stable hash of a Function (its serialisation), the CasADi version and compiler flags."""
+    h = hashlib.sha256()
+    h.update(f.serialize().encode() if isinstance(f.serialize(), str) else f.serialize())
+    h.update(ca.__version__.encode())
+    h.update(flags.encode())
+    return h.hexdigest()[:24]
+
+
+def compiled(f: ca.Function, flags: str = "-O1") -> ca.Function:
+    """A compiled equivalent of ``f`` (cached), or ``f`` itself if compilation is unavailable.
+
+    Args:
+        f: the CasADi Function (SX or MX).
+        flags: compiler optimisation flags (-O1 compiles ~2x faster than -O2 and runs
+            within ~5% of it on the tick Functions).
+    """
+    if not compile_enabled():
+        return f
+    key = function_key(f, flags)
+    if key in _COMPILED:
+        return _COMPILED[key]
+    d = cache_dir()
+    so = d / f"{f.name()}_{key}.so"
+    if not so.is_file():
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=d) as tmp:
+                cname = f"{f.name()}_{key}.c"
+                cg = ca.CodeGenerator(cname, {"with_header": False})
+                cg.add(f)
+                cg.generate(tmp + os.sep)
+                tmp_so = Path(tmp) / (so.name + ".part")
+                cmd = [compiler() or "gcc", *flags.split(), "-fPIC", "-shared",
+                       str(Path(tmp) / cname), "-o", str(tmp_so), "-lm"]
+                subprocess.run(cmd, check=True, capture_output=True)
+                os.replace(tmp_so, so)  # atomic: concurrent builders never see a partial file
+        except (OSError, subprocess.CalledProcessError) as e:
+            log.warning("compilation of %s failed (%s); using the CasADi VM", f.name(), e)
+            return f
+    try:
+        fc = ca.external(f.name(), str(so))
+    except RuntimeError as e:
+        log.warning("loading %s failed (%s); using the CasADi VM", so, e)
+        return f
+    _COMPILED[key] = fc
+    return fc
+
+
+class FastFunction:
+    """A CasADi Function called through preallocated buffers (no per-call allocation).
+
+    Outputs must be dense (wrap expressions in ``casadi.densify``). ``__call__`` copies the
+    inputs into the input buffers, runs the Function and returns the dict of output views
+    (vectors 1-D, matrices 2-D column-major views, scalars 0-D), *overwritten by the next
+    call*: copy what you keep.
+
+    Args:
+        f: the Function.
+        compile: compile it (cached) when possible; otherwise use the VM.
+    """
+
+    def __init__(self, f: ca.Function, compile: bool = True):
+        for i in range(f.n_in()):
+            if f.size2_in(i) != 1:
+                raise ValueError(f"input {f.name_in(i)} of {f.name()} must be a column vector")
+        for i in range(f.n_out()):
+            if not f.sparsity_out(i).is_dense():
+                raise ValueError(f"output {f.name_out(i)} of {f.name()} is sparse; densify it")
+        self.clear = f
+        self.f = compiled(f) if compile else f
+        self.is_compiled = self.f is not f
+        self._buf, self._eval = self.f.buffer()
+        self.inputs = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
+        self.raw = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
+        for i, a in enumerate(self.inputs):
+            self._buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self.raw):
+            self._buf.set_res(i, memoryview(r))
+        self.names_in = [f.name_in(i) for i in range(f.n_in())]
+        self.out: dict[str, np.ndarray] = {}
+        for i, r in enumerate(self.raw):
+            n1, n2 = f.size_out(i)
+            if n1 * n2 == 1:
+                view = r.reshape(())
+            elif n2 == 1:
+                view = r
+            else:
+                view = r.reshape((n1, n2), order="F")
+            self.out[f.name_out(i)] = view
+
+    def __call__(self, *args: Any) -> dict[str, np.ndarray]:
+        """Evaluate at positional inputs; returns the output views."""
+        # Inputs are vectors or scalars (slice assignment broadcasts a scalar).
+        for buf, a in zip(self.inputs, args):
+            buf[:] = a
+        self._eval()
+        return self.out
+
+    def call_clear(self, *args: Any) -> dict[str, np.ndarray]:
+        """Evaluate the clear (VM, unbuffered) Function: the reference the fast path must match."""
+        res = self.clear(*args)
+        out = {}
+        for i in range(self.clear.n_out()):
+            a = np.array(res[i] if isinstance(res, (list, tuple)) else res).astype(float)
+            n1, n2 = self.clear.size_out(i)
+            out[self.clear.name_out(i)] = a.reshape(()) if n1 * n2 == 1 else (a.ravel() if n2 == 1 else a)
+        return out
+
+
+def dense_function(name: str, inputs: list, outputs: dict[str, ca.SX], names_in: list[str]) -> ca.Function:
+    """A Function with every output densified (as :class:`FastFunction` requires)."""
+    return ca.Function(name, inputs, [ca.densify(v) for v in outputs.values()], names_in, list(outputs))
