@@ -7,7 +7,18 @@ velocity bound, the controller parameters (Table I presets by name, with overrid
 the RCM error form, and an optional seeded random perturbation of the start.
 
 Every validation failure raises :class:`toolkit.exceptions.ProblemError` with one line
-naming the file, the field and what is allowed.
+naming the file, the field and what is allowed. Checked, in order:
+
+1. the file: exists, is UTF-8 TOML, is not empty;
+2. the structure: every section and key known (a typo gets the nearest valid name), every
+   required key present, every value of the right type (numbers are TOML ints or floats,
+   never booleans or strings; NaN and inf are rejected), every array of the right length;
+3. the values: positive dt <= duration, positive tool length, limits ordered, q0 inside the
+   limits, known robot, trajectory kind and preset, the kind's own parameters only;
+4. the geometry: the desired tip path stays inside the arm's reach sphere (centre: the
+   first point fixed in the world, e.g. the LWR shoulder; radius: the remaining link
+   lengths plus the tool), the trocar too, and the tip stays between 1 mm and the tool
+   length from the trocar over the whole horizon (the tool must pass through the trocar).
 """
 
 from __future__ import annotations
@@ -17,121 +28,216 @@ import math
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
 from toolkit.exceptions import ProblemError, RobotError
 from toolkit.presets import NUMERIC_KEYS, PRESETS, preset
-from toolkit.robot import Robot, load_robot, robot_by_name
+from toolkit.robot import ROBOTS, Robot, load_robot, robot_by_name
 from toolkit.trajectories import KINDS, Trajectory
 
 PROBLEMS_DIR = Path(__file__).resolve().parent.parent / "problems"
 
+#: Parameters each trajectory kind accepts (besides ``kind``, ``center``, ``offset``).
+KIND_PARAMS: dict[str, tuple[str, ...]] = {
+    "hold": (),
+    "sinusoid": ("amplitude", "period", "phase"),
+    "circle": ("radius", "period", "u", "v"),
+    "figure_eight": ("amplitude", "period", "u", "v"),
+    "butterfly": ("scale", "period", "u", "v"),
+}
 
-# ---------------------------------------------------------------------------- schema
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=False, allow_inf_nan=False)
+#: Smallest allowed tip-to-trocar distance along the path [m].
+MIN_TROCAR_TIP_DISTANCE = 1.0e-3
 
 
-def _finite(v: Any) -> Any:
-    arr = np.asarray(v, dtype=float)
-    if not np.all(np.isfinite(arr)):
-        raise ValueError("must be finite (no NaN or inf)")
+# ---------------------------------------------------------------------------- value checks
+def _show(v: Any) -> str:
+    """A short one-line rendering of an offending value."""
+    if isinstance(v, dict):
+        return "a table"
+    s = repr(v)
+    s = s.replace("\n", " ")
+    return s if len(s) <= 40 else s[:37] + "..."
+
+
+def _type_name(v: Any) -> str:
+    if isinstance(v, bool):
+        return "a boolean"
+    if isinstance(v, str):
+        return "a string"
+    if isinstance(v, dict):
+        return "a table"
+    if isinstance(v, list):
+        return "an array"
+    return type(v).__name__
+
+
+def _number(v: Any, what: str = "a number") -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError(f"must be {what}, got {_type_name(v)} {_show(v)}")
+    x = float(v)
+    if not math.isfinite(x):
+        raise ValueError(f"must be finite (no nan or inf), got {_show(v)}")
+    return x
+
+
+def _num(v: Any) -> float:
+    return _number(v)
+
+
+def _numbers(v: Any) -> list[float]:
+    if not isinstance(v, list):
+        raise ValueError(f"must be an array of numbers, got {_type_name(v)} {_show(v)}")
+    out = []
+    for i, x in enumerate(v):
+        try:
+            out.append(_number(x))
+        except ValueError as e:
+            raise ValueError(f"element {i} {e}") from None
+    return out
+
+
+def _vec3(v: Any) -> list[float]:
+    out = _numbers(v)
+    if len(out) != 3:
+        raise ValueError(f"must be an array of 3 numbers [x, y, z], got {len(out)}")
+    return out
+
+
+def _num_or_vec3(v: Any) -> float | list[float]:
+    if isinstance(v, list):
+        return _vec3(v)
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError(
+            f"must be a number or an array of 3 numbers, got {_type_name(v)} {_show(v)}")
+    return _number(v)
+
+
+def _string(v: Any) -> str:
+    if not isinstance(v, str):
+        raise ValueError(f"must be a string, got {_type_name(v)} {_show(v)}")
     return v
 
 
-class ProblemSection(_Strict):
-    name: str
-    description: str = ""
-    duration: float = 20.0
-    dt: float = 1.0e-3
+def _integer(v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ValueError(f"must be an integer, got {_type_name(v)} {_show(v)}")
+    return v
 
-    @field_validator("duration", "dt")
-    @classmethod
-    def _positive(cls, v: float) -> float:
-        if not (math.isfinite(v) and v > 0):
-            raise ValueError("must be a positive finite number of seconds")
-        return v
+
+Num = Annotated[float, BeforeValidator(_num)]
+Vec = Annotated[list[float], BeforeValidator(_numbers)]
+Vec3 = Annotated[list[float], BeforeValidator(_vec3)]
+NumOrVec3 = Annotated[Any, BeforeValidator(_num_or_vec3)]
+Str = Annotated[str, BeforeValidator(_string)]
+Int = Annotated[int, BeforeValidator(_integer)]
+
+
+# ---------------------------------------------------------------------------- schema
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, populate_by_name=False)
+
+
+class ProblemSection(_Strict):
+    """``[problem]``: name, description, duration [s], dt [s]."""
+
+    name: Str
+    description: Str = ""
+    duration: Num = 20.0
+    dt: Num = 1.0e-3
 
 
 class RobotSection(_Strict):
-    name: str | None = "lwr4p"
-    urdf: str | None = None
-    flange_frame: str | None = None
-    tool_length: float = 0.30
+    """``[robot]``: a named robot, or a URDF with its flange frame; tool length [m]."""
 
-    @field_validator("tool_length")
-    @classmethod
-    def _len(cls, v: float) -> float:
-        if not (math.isfinite(v) and v > 0):
-            raise ValueError("must be a positive length in metres")
-        return v
+    name: Str | None = None
+    urdf: Str | None = None
+    flange_frame: Str | None = None
+    tool_length: Num = 0.30
 
 
 class StartSection(_Strict):
-    q0: list[float]
-    _fin = field_validator("q0")(classmethod(lambda cls, v: _finite(v)))
+    """``[start]``: initial joint angles q0 [rad]."""
+
+    q0: Vec
 
 
 class TrocarSection(_Strict):
-    point: list[float] | None = None
-    distance_from_tip: float | None = None
-    offset: list[float] = [0.0, 0.0, 0.0]
+    """``[trocar]``: absolute point [m] or distance from the tip along the shaft at q0."""
+
+    point: Vec3 | None = None
+    distance_from_tip: Num | None = None
+    offset: Vec3 = [0.0, 0.0, 0.0]
 
 
 class TrajectorySection(_Strict):
-    kind: str
-    center: list[float] | None = None
-    offset: list[float] = [0.0, 0.0, 0.0]
-    amplitude: float | list[float] | None = None
-    period: float | list[float] | None = None
-    phase: list[float] | None = None
-    radius: float | None = None
-    scale: float | None = None
-    u: list[float] | None = None
-    v: list[float] | None = None
+    """``[trajectory]``: kind, centre (default: tip at q0), offset and the kind's parameters."""
+
+    kind: Str
+    center: Vec3 | None = None
+    offset: Vec3 = [0.0, 0.0, 0.0]
+    amplitude: NumOrVec3 | None = None
+    period: NumOrVec3 | None = None
+    phase: Vec3 | None = None
+    radius: Num | None = None
+    scale: Num | None = None
+    u: Vec3 | None = None
+    v: Vec3 | None = None
 
 
 class LimitsSection(_Strict):
-    alpha: float = 10.0
-    velocity_scale: float = 1.0
-    q_min: list[float] | None = None
-    q_max: list[float] | None = None
-    qd_max: list[float] | None = None
+    """``[limits]``: alpha [1/s], velocity scale, position [rad] and velocity [rad/s] limits."""
+
+    alpha: Num = 10.0
+    velocity_scale: Num = 1.0
+    q_min: Vec | None = None
+    q_max: Vec | None = None
+    qd_max: Vec | None = None
 
 
 class ParamsBlock(_Strict):
-    preset: str
-    h0: float | None = None
-    h1: float | None = None
-    h2: float | None = None
-    h3: float | None = None
-    h4: float | None = None
-    k1: float | None = None
-    k2: float | None = None
-    beta: float | None = None
+    """Preset name (default: ``vprnn`` for qp, ``rnn`` for rnn) and numeric overrides."""
+
+    preset: Str | None = None
+    h0: Num | None = None
+    h1: Num | None = None
+    h2: Num | None = None
+    h3: Num | None = None
+    h4: Num | None = None
+    k1: Num | None = None
+    k2: Num | None = None
+    beta: Num | None = None
     # "lambda" is a Python keyword; the TOML key is spelled lambda.
-    model_config = ConfigDict(extra="allow", allow_inf_nan=False)
+    lambda_: Num | None = Field(default=None, alias="lambda")
 
 
 class ParamsSection(_Strict):
-    qp: ParamsBlock = ParamsBlock(preset="vprnn")
-    rnn: ParamsBlock = ParamsBlock(preset="rnn")
+    """``[params.qp]`` and ``[params.rnn]`` blocks."""
+
+    qp: ParamsBlock = ParamsBlock()
+    rnn: ParamsBlock = ParamsBlock()
 
 
 class MethodSection(_Strict):
+    """``[method]``: the RCM error form."""
+
     rcm_form: Literal["tangent", "paper"] = "tangent"
 
 
 class PerturbationSection(_Strict):
-    seed: int = 0
-    q0_noise: float = 0.0
-    trocar_noise: float = 0.0
+    """``[perturbation]``: seed and standard deviations of the start noise (rad, m)."""
+
+    seed: Int = 0
+    q0_noise: Num = 0.0
+    trocar_noise: Num = 0.0
 
 
 class ProblemFile(_Strict):
+    """A whole problem file."""
+
     problem: ProblemSection
     robot: RobotSection = RobotSection()
     start: StartSection
@@ -143,6 +249,16 @@ class ProblemFile(_Strict):
     perturbation: PerturbationSection = PerturbationSection()
 
 
+#: What a required key must hold, for "missing" messages.
+_REQUIRED_HELP = {
+    "problem": "a [problem] table with at least name",
+    "problem.name": "a string",
+    "start": "a [start] table with q0",
+    "start.q0": "an array of joint angles [rad], one per joint",
+    "trocar": "a [trocar] table with point = [x, y, z] or distance_from_tip",
+    "trajectory": "a [trajectory] table with at least kind",
+    "trajectory.kind": f"one of {', '.join(KINDS)}",
+}
 # ---------------------------------------------------------------------------- problem
 @dataclass
 class Problem:
@@ -216,8 +332,10 @@ class Problem:
             "tool_length": self.robot.tool_length,
             "q0": self.q0.tolist(),
             "r_rcm": self.r_rcm.tolist(),
-            "trajectory": {"kind": self.trajectory.kind, "center": self.trajectory.center.tolist(),
-                           **{k: (np.asarray(v).tolist()) for k, v in self.trajectory.params.items()}},
+            "trajectory": {
+                "kind": self.trajectory.kind, "center": self.trajectory.center.tolist(),
+                **{k: np.asarray(v).tolist() for k, v in self.trajectory.params.items()},
+            },
             "duration": self.duration,
             "dt": self.dt,
             "alpha": self.alpha,
@@ -236,33 +354,79 @@ def _jsonable(d: dict) -> dict:
 
 
 # ---------------------------------------------------------------------------- loading
+def _fail(message: str, path: str | None, fld: str | None = None) -> ProblemError:
+    """A one-line :class:`ProblemError` (newlines in the message are flattened)."""
+    return ProblemError(" ".join(str(message).split()), path=path, field=fld)
+
+
 def _fmt_loc(loc: tuple) -> str:
-    return ".".join(str(p) for p in loc)
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out
 
 
-def _unknown_key_message(raw: dict, loc: tuple) -> str:
-    """Message for an unknown key, with the nearest valid name suggested."""
-    key = str(loc[-1])
+def _model_at(loc: tuple) -> Any:
+    """The schema model holding the last key of ``loc`` (None if not a model)."""
     model: Any = ProblemFile
-    for part in loc[:-1]:
+    for part in loc:
         if isinstance(part, int):
             continue
-        fld = model.model_fields.get(part)
+        fields = getattr(model, "model_fields", {})
+        fld = fields.get(part)
         if fld is None:
-            break
+            fld = next((f for f in fields.values() if f.alias == part), None)
+        if fld is None:
+            return None
         model = fld.annotation
-    valid = list(getattr(model, "model_fields", {}))
-    close = difflib.get_close_matches(key, valid, n=1)
-    hint = f"did you mean '{close[0]}'? " if close else ""
-    return f"unknown key; {hint}allowed: {', '.join(valid)}"
+    return model
 
 
-def _vec(v: Any, n: int, path: str, fld: str) -> np.ndarray:
+def _valid_keys(model: Any) -> list[str]:
+    return [f.alias or name for name, f in getattr(model, "model_fields", {}).items()]
+
+
+def _suggest(key: str, valid: list[str] | tuple[str, ...]) -> str:
+    close = difflib.get_close_matches(key, list(valid), n=1, cutoff=0.5)
+    return f"did you mean '{close[0]}'? " if close else ""
+
+
+def _unknown_key_message(loc: tuple) -> str:
+    """Message for an unknown key, with the nearest valid name suggested."""
+    key = str(loc[-1])
+    valid = _valid_keys(_model_at(loc[:-1]))
+    where = "section" if len(loc) == 1 else "key"
+    return f"unknown {where}; {_suggest(key, valid)}allowed: {', '.join(valid)}"
+
+
+def _validation_message(err: dict) -> str:
+    loc = tuple(err["loc"])
+    kind = err["type"]
+    if kind == "extra_forbidden":
+        return _unknown_key_message(loc)
+    if kind == "missing":
+        what = _REQUIRED_HELP.get(_fmt_loc(loc))
+        return "required key is missing" + (f"; expected {what}" if what else "")
+    if kind in ("model_type", "model_attributes_type", "dict_type"):
+        return f"must be a table ([{_fmt_loc(loc)}] section), got {_type_name(err.get('input'))}"
+    if kind == "literal_error":
+        allowed = err.get("ctx", {}).get("expected", "")
+        return f"must be one of {allowed}, got {_show(err.get('input'))}"
+    msg = str(err["msg"])
+    if msg.startswith("Value error, "):
+        return msg[len("Value error, "):]
+    return msg.replace("Input should be", "must be") + f", got {_show(err.get('input'))}"
+
+
+def _vec(v: Any, n: int, path: str | None, fld: str) -> np.ndarray:
     a = np.asarray(v, dtype=float)
     if a.shape != (n,):
-        raise ProblemError(f"must be a list of {n} numbers, got {len(a.ravel())}", path=path, field=fld)
+        raise _fail(f"must be an array of {n} numbers (one per joint), got {a.size}", path, fld)
     if not np.all(np.isfinite(a)):
-        raise ProblemError("must be finite (no NaN or inf)", path=path, field=fld)
+        raise _fail("must be finite (no nan or inf)", path, fld)
     return a
 
 
@@ -286,15 +450,45 @@ def load_problem(name_or_path: str | Path) -> Problem:
     path = problem_path(name_or_path)
     spath = str(path)
     if not path.is_file():
-        avail = ", ".join(sorted(p.stem for p in PROBLEMS_DIR.glob("*.toml")))
-        raise ProblemError(f"no such problem file or name; problems: {avail}", path=spath)
+        avail = list_problems()
+        hint = _suggest(str(name_or_path), avail)
+        raise _fail(f"no such problem file or name; {hint}problems: {', '.join(avail)}", spath)
     try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ProblemError(f"not valid TOML ({e})", path=spath) from e
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise _fail(f"not a UTF-8 text file (byte {e.start}); a problem file is TOML",
+                    spath) from None
+    except OSError as e:
+        raise _fail(f"cannot read the file ({e.strerror})", spath) from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise _fail(f"not valid TOML ({e})", spath) from None
     if not raw:
-        raise ProblemError("file is empty; a problem needs [problem], [start], [trocar], [trajectory]", path=spath)
+        raise _fail("file is empty; a problem needs [problem], [start], [trocar], [trajectory] "
+                    "(copy problems/paper_sinusoid.toml)", spath)
     return problem_from_dict(raw, path=spath)
+
+
+def arm_reach(robot: Robot) -> tuple[np.ndarray, float]:
+    """A sphere that contains every reachable tool point: centre (3,) [m] and radius [m].
+
+    The centre is the first point of the chain fixed in the world: the first joint's
+    origin, moved to the second joint's origin when that offset lies along the first
+    axis (the LWR4+ and Panda shoulders). The radius is the sum of the remaining link
+    offsets, the flange offset and the tool length (an upper bound, exact for a
+    straight arm).
+    """
+    chain = robot.chain
+    T0 = chain[0].placement
+    center = T0[:3, 3].copy()
+    lengths = [float(np.linalg.norm(c.placement[:3, 3])) for c in chain[1:]]
+    t1 = chain[1].placement[:3, 3]
+    if np.linalg.norm(np.cross(t1, chain[0].axis)) < 1e-12:
+        center = center + T0[:3, :3] @ t1
+        lengths = lengths[1:]
+    radius = sum(lengths) + float(np.linalg.norm(robot.flange_placement[:3, 3])) + robot.tool_length
+    return center, float(radius)
 
 
 def problem_from_dict(raw: dict, path: str | None = None) -> Problem:
@@ -303,145 +497,134 @@ def problem_from_dict(raw: dict, path: str | None = None) -> Problem:
     Raises:
         ProblemError: one line naming the file, the field and what is allowed.
     """
+    if not isinstance(raw, dict):
+        raise _fail(f"a problem must be a table of sections, got {_type_name(raw)}", path)
     try:
         pf = ProblemFile.model_validate(raw)
     except ValidationError as e:
         err = e.errors()[0]
-        loc = tuple(err["loc"])
-        if err["type"] == "extra_forbidden":
-            msg = _unknown_key_message(raw, loc)
-        elif err["type"] == "missing":
-            msg = "required field is missing"
-        else:
-            msg = err["msg"].replace("Input should be", "must be").replace("Value error, ", "")
-        raise ProblemError(msg, path=path, field=_fmt_loc(loc)) from None
+        raise _fail(_validation_message(err), path, _fmt_loc(tuple(err["loc"]))) from None
 
-    # robot
-    try:
-        if pf.robot.urdf is not None:
-            if pf.robot.flange_frame is None:
-                raise ProblemError("a URDF robot needs flange_frame", path=path, field="robot.flange_frame")
-            urdf = Path(pf.robot.urdf)
-            if not urdf.is_absolute() and path is not None:
-                urdf = Path(path).parent / urdf
-            robot = load_robot(urdf, pf.robot.flange_frame, pf.robot.tool_length)
-        else:
-            robot = robot_by_name(pf.robot.name or "lwr4p", pf.robot.tool_length)
-    except RobotError as e:
-        raise ProblemError(str(e), path=path, field="robot") from None
+    # -- time
+    pr = pf.problem
+    if not pr.name.strip():
+        raise _fail("must be a non-empty string", path, "problem.name")
+    if pr.duration <= 0:
+        raise _fail(f"must be a positive number of seconds, got {pr.duration}", path,
+                    "problem.duration")
+    if pr.dt <= 0:
+        raise _fail(f"must be a positive number of seconds, got {pr.dt}", path, "problem.dt")
+    if pr.dt > pr.duration:
+        raise _fail(f"must not exceed duration = {pr.duration} s, got {pr.dt} s", path,
+                    "problem.dt")
 
+    # -- robot
+    rs = pf.robot
+    if not rs.tool_length > 0:
+        raise _fail(f"must be a positive length in metres, got {rs.tool_length}", path,
+                    "robot.tool_length")
+    if rs.urdf is not None:
+        if rs.flange_frame is None:
+            raise _fail("a URDF robot needs flange_frame (the link the tool is mounted on)", path,
+                        "robot.flange_frame")
+        urdf = Path(rs.urdf)
+        if not urdf.is_absolute() and path is not None:
+            urdf = Path(path).parent / urdf
+        try:
+            robot = load_robot(urdf, rs.flange_frame, rs.tool_length, name=rs.name)
+        except RobotError as e:
+            raise _fail(str(e), path, "robot.urdf") from None
+    else:
+        if rs.flange_frame is not None:
+            raise _fail("only used with urdf; a named robot has its own flange", path,
+                        "robot.flange_frame")
+        name = rs.name or "lwr4p"
+        if name not in ROBOTS:
+            raise _fail(f"unknown robot '{name}'; {_suggest(name, list(ROBOTS))}"
+                        f"allowed: {', '.join(ROBOTS)} (or give urdf and flange_frame)",
+                        path, "robot.name")
+        try:
+            robot = robot_by_name(name, rs.tool_length)
+        except RobotError as e:
+            raise _fail(str(e), path, "robot.name") from None
     nq = robot.nq
-    q_min = _vec(pf.limits.q_min, nq, path, "limits.q_min") if pf.limits.q_min else robot.q_min.copy()
-    q_max = _vec(pf.limits.q_max, nq, path, "limits.q_max") if pf.limits.q_max else robot.q_max.copy()
-    if np.any(q_max <= q_min):
-        raise ProblemError("q_max must exceed q_min on every joint", path=path, field="limits")
-    qd_max = _vec(pf.limits.qd_max, nq, path, "limits.qd_max") if pf.limits.qd_max else robot.qd_max.copy()
-    if not (pf.limits.velocity_scale > 0):
-        raise ProblemError("must be positive", path=path, field="limits.velocity_scale")
-    qd_max = qd_max * pf.limits.velocity_scale
-    if np.any(qd_max <= 0):
-        raise ProblemError("velocity limits must be positive", path=path, field="limits.qd_max")
-    if not (pf.limits.alpha > 0):
-        raise ProblemError("must be a positive gain in 1/s", path=path, field="limits.alpha")
 
+    # -- limits
+    lim = pf.limits
+    q_min = robot.q_min.copy() if lim.q_min is None else _vec(lim.q_min, nq, path, "limits.q_min")
+    q_max = robot.q_max.copy() if lim.q_max is None else _vec(lim.q_max, nq, path, "limits.q_max")
+    if np.any(q_max <= q_min):
+        j = int(np.argmax(q_max <= q_min))
+        raise _fail(f"q_max must exceed q_min on every joint; joint {j + 1}: "
+                    f"q_min = {q_min[j]:.4f}, q_max = {q_max[j]:.4f} rad", path,
+                    "limits.q_max" if lim.q_max is not None else "limits.q_min")
+    qd_max = (robot.qd_max.copy() if lim.qd_max is None
+              else _vec(lim.qd_max, nq, path, "limits.qd_max"))
+    if np.any(qd_max <= 0):
+        raise _fail("velocity limits must be positive rad/s", path, "limits.qd_max")
+    if not lim.velocity_scale > 0:
+        raise _fail(f"must be a positive factor, got {lim.velocity_scale}", path,
+                    "limits.velocity_scale")
+    qd_max = qd_max * lim.velocity_scale
+    if not lim.alpha > 0:
+        raise _fail(f"must be a positive gain in 1/s, got {lim.alpha}", path, "limits.alpha")
+
+    # -- start
     q0 = _vec(pf.start.q0, nq, path, "start.q0")
-    rng = np.random.default_rng(pf.perturbation.seed)
-    if pf.perturbation.q0_noise < 0 or pf.perturbation.trocar_noise < 0:
-        raise ProblemError("noise levels must be >= 0", path=path, field="perturbation")
-    # The trocar and the path are placed from the unperturbed q0: the perturbation moves the
-    # start off its targets (tip and trocar), which is what random-start scenarios study.
     if np.any(q0 < q_min) or np.any(q0 > q_max):
         bad = int(np.argmax((q0 < q_min) | (q0 > q_max)))
-        raise ProblemError(
-            f"joint {bad + 1} = {q0[bad]:.4f} rad is outside its limits "
-            f"[{q_min[bad]:.4f}, {q_max[bad]:.4f}]",
-            path=path, field="start.q0",
-        )
+        raise _fail(f"joint {bad + 1} = {q0[bad]:.4f} rad is outside its limits "
+                    f"[{q_min[bad]:.4f}, {q_max[bad]:.4f}]", path, "start.q0")
+    pert = pf.perturbation
+    for key in ("q0_noise", "trocar_noise"):
+        if getattr(pert, key) < 0:
+            raise _fail(f"must be >= 0 (a standard deviation), got {getattr(pert, key)}", path,
+                        f"perturbation.{key}")
+
     from toolkit.kinematics import Kinematics
 
-    kin = Kinematics(robot)
-    k0 = kin.evaluate(q0)
+    k0 = Kinematics(robot).evaluate(q0)
     tip0 = k0["tip"]
     flange0 = k0["p_flange"]
 
+    # -- trocar (placed from the unperturbed q0)
     tr = pf.trocar
     if (tr.point is None) == (tr.distance_from_tip is None):
-        raise ProblemError("give exactly one of point or distance_from_tip", path=path, field="trocar")
+        raise _fail("give exactly one of point = [x, y, z] or distance_from_tip", path, "trocar")
     if tr.point is not None:
-        r_rcm = _vec(tr.point, 3, path, "trocar.point")
+        r_rcm = np.asarray(tr.point, dtype=float)
     else:
         s = float(tr.distance_from_tip)  # type: ignore[arg-type]
         if not (0 < s < robot.tool_length):
-            raise ProblemError(
-                f"must lie on the tool, strictly between 0 and tool_length = {robot.tool_length} m",
-                path=path, field="trocar.distance_from_tip",
-            )
+            raise _fail(f"must lie on the tool, strictly between 0 and tool_length = "
+                        f"{robot.tool_length} m, got {s}", path, "trocar.distance_from_tip")
         axis = (tip0 - flange0) / np.linalg.norm(tip0 - flange0)
         r_rcm = tip0 - s * axis
-    r_rcm = r_rcm + _vec(tr.offset, 3, path, "trocar.offset")
+    r_rcm = r_rcm + np.asarray(tr.offset, dtype=float)
 
-    tj = pf.trajectory
-    if tj.kind not in KINDS:
-        close = difflib.get_close_matches(tj.kind, KINDS, n=1)
-        hint = f"did you mean '{close[0]}'? " if close else ""
-        raise ProblemError(f"unknown kind '{tj.kind}'; {hint}allowed: {', '.join(KINDS)}",
-                           path=path, field="trajectory.kind")
-    center = _vec(tj.center, 3, path, "trajectory.center") if tj.center is not None else tip0.copy()
-    center = center + _vec(tj.offset, 3, path, "trajectory.offset")
-    tparams: dict[str, Any] = {}
-    for key in ("amplitude", "period", "phase", "radius", "scale", "u", "v"):
-        val = getattr(tj, key)
-        if val is None:
-            continue
-        arr = np.asarray(val, dtype=float)
-        if not np.all(np.isfinite(arr)):
-            raise ProblemError("must be finite", path=path, field=f"trajectory.{key}")
-        if key in ("phase", "u", "v") or (key == "amplitude" and arr.ndim == 1) or (key == "period" and arr.ndim == 1):
-            if arr.shape != (3,):
-                raise ProblemError("must be a number or a list of 3 numbers", path=path, field=f"trajectory.{key}")
-        if key == "period" and np.any(arr <= 0):
-            raise ProblemError("must be positive seconds", path=path, field="trajectory.period")
-        tparams[key] = arr.tolist() if arr.ndim else float(arr)
-    trajectory = Trajectory(tj.kind, center, tparams)
+    # -- trajectory (centred on the unperturbed tip unless given)
+    trajectory = _trajectory(pf.trajectory, tip0, path)
 
-    def _params(block: ParamsBlock, fld: str) -> dict:
-        if block.preset not in PRESETS:
-            close = difflib.get_close_matches(block.preset, list(PRESETS), n=1)
-            hint = f"did you mean '{close[0]}'? " if close else ""
-            raise ProblemError(f"unknown preset '{block.preset}'; {hint}allowed: {', '.join(PRESETS)}",
-                               path=path, field=f"{fld}.preset")
-        over = {k: v for k, v in block.model_dump(exclude={"preset"}).items() if v is not None}
-        extra = block.model_extra or {}
-        for k, v in extra.items():
-            if k not in NUMERIC_KEYS:
-                close = difflib.get_close_matches(k, list(NUMERIC_KEYS), n=1)
-                hint = f"did you mean '{close[0]}'? " if close else ""
-                raise ProblemError(f"unknown key; {hint}allowed: preset, {', '.join(NUMERIC_KEYS)}",
-                                   path=path, field=f"{fld}.{k}")
-            over[k] = v
-        for k, v in over.items():
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ProblemError("must be a finite non-negative number", path=path, field=f"{fld}.{k}")
-        return preset(block.preset, **over)
+    # -- parameters
+    qp_params = _params(pf.params.qp, "vprnn", "params.qp", path)
+    rnn_params = _params(pf.params.rnn, "rnn", "params.rnn", path)
 
-    qp_params = _params(pf.params.qp, "params.qp")
-    rnn_params = _params(pf.params.rnn, "params.rnn")
-
-    pert = pf.perturbation
+    # -- perturbation: moves the start off its targets (tip and trocar)
+    rng = np.random.default_rng(pert.seed)
     if pert.q0_noise > 0:
         q0 = np.clip(q0 + rng.normal(0.0, pert.q0_noise, nq), q_min, q_max)
     if pert.trocar_noise > 0:
         r_rcm = r_rcm + rng.normal(0.0, pert.trocar_noise, 3)
 
-    return Problem(
-        name=pf.problem.name,
+    problem = Problem(
+        name=pr.name,
         robot=robot,
         q0=q0,
         r_rcm=r_rcm,
         trajectory=trajectory,
-        duration=pf.problem.duration,
-        dt=pf.problem.dt,
-        alpha=pf.limits.alpha,
+        duration=pr.duration,
+        dt=pr.dt,
+        alpha=lim.alpha,
         q_min=q_min,
         q_max=q_max,
         qd_max=qd_max,
@@ -449,10 +632,110 @@ def problem_from_dict(raw: dict, path: str | None = None) -> Problem:
         rnn_params=rnn_params,
         rcm_form=pf.method.rcm_form,
         seed=pert.seed,
-        description=pf.problem.description,
+        description=pr.description,
         path=path,
         source=raw,
     )
+    check_reachable(problem, path)
+    return problem
+
+
+def _trajectory(tj: TrajectorySection, tip0: np.ndarray, path: str | None) -> Trajectory:
+    if tj.kind not in KINDS:
+        raise _fail(f"unknown kind '{tj.kind}'; {_suggest(tj.kind, KINDS)}"
+                    f"allowed: {', '.join(KINDS)}", path, "trajectory.kind")
+    allowed = KIND_PARAMS[tj.kind]
+    center = np.asarray(tj.center, dtype=float) if tj.center is not None else tip0.copy()
+    center = center + np.asarray(tj.offset, dtype=float)
+    params: dict[str, Any] = {}
+    for key in ("amplitude", "period", "phase", "radius", "scale", "u", "v"):
+        val = getattr(tj, key)
+        if val is None:
+            continue
+        fld = f"trajectory.{key}"
+        if key not in allowed:
+            ok = ", ".join(allowed) if allowed else "none"
+            raise _fail(f"not a parameter of kind '{tj.kind}'; its parameters: {ok}", path, fld)
+        arr = np.asarray(val, dtype=float)
+        if key == "amplitude" and tj.kind == "sinusoid" and arr.shape != (3,):
+            raise _fail("must be an array of 3 amplitudes [m] (x, y, z)", path, fld)
+        if key == "amplitude" and tj.kind == "figure_eight" and arr.ndim != 0:
+            raise _fail("must be one number [m] (the half-width of the figure eight)", path, fld)
+        if key == "period":
+            if tj.kind != "sinusoid" and arr.ndim != 0:
+                raise _fail(f"must be one number of seconds for kind '{tj.kind}'", path, fld)
+            if np.any(arr <= 0):
+                raise _fail(f"must be positive seconds, got {_show(val)}", path, fld)
+        if key in ("radius", "scale") and not arr > 0:
+            raise _fail(f"must be a positive length in metres, got {val}", path, fld)
+        params[key] = arr.tolist() if arr.ndim else float(arr)
+    if "u" in params or "v" in params:
+        u = np.asarray(params.get("u", [1.0, 0.0, 0.0]))
+        v = np.asarray(params.get("v", [0.0, 1.0, 0.0]))
+        unit = abs(np.linalg.norm(u) - 1) <= 1e-3 and abs(np.linalg.norm(v) - 1) <= 1e-3
+        if not unit or abs(u @ v) > 1e-3:
+            raise _fail("u and v must be orthonormal (unit length, u . v = 0) to within 1e-3",
+                        path, "trajectory.u" if "u" in params else "trajectory.v")
+    return Trajectory(tj.kind, center, params)
+
+
+def _params(block: ParamsBlock, default: str, fld: str, path: str | None) -> dict:
+    name = block.preset if block.preset is not None else default
+    if name not in PRESETS:
+        raise _fail(f"unknown preset '{name}'; {_suggest(name, list(PRESETS))}"
+                    f"allowed: {', '.join(PRESETS)}", path, f"{fld}.preset")
+    over = {}
+    for k in NUMERIC_KEYS:
+        v = getattr(block, "lambda_" if k == "lambda" else k)
+        if v is None:
+            continue
+        if k == "beta" and not v > 0:
+            raise _fail(f"must be a positive gain, got {v}", path, f"{fld}.{k}")
+        if v < 0:
+            raise _fail(f"must be a non-negative number, got {v}", path, f"{fld}.{k}")
+        over[k] = v
+    return preset(name, **over)
+
+
+def check_reachable(problem: Problem, path: str | None = None, n_samples: int = 2001) -> None:
+    """Check that the desired tip path and the trocar are geometrically possible.
+
+    Over a uniform grid of ``n_samples`` times on [0, duration] (plus every tick when
+    fewer): the desired tip stays inside the arm's reach sphere (:func:`arm_reach`), the
+    trocar is inside it too, and the tip stays between ``MIN_TROCAR_TIP_DISTANCE`` and the
+    tool length from the trocar (a straight tool through the trocar reaches no farther).
+
+    Raises:
+        ProblemError: naming the violated field, the time and the distances.
+    """
+    center, radius = arm_reach(problem.robot)
+    L = problem.robot.tool_length
+    n = min(n_samples, problem.n_ticks + 1)
+    times = np.linspace(0.0, problem.duration, max(n, 2))
+    X = problem.trajectory.sample(times)  # (n, 3)
+    if not np.all(np.isfinite(X)):
+        raise _fail("the desired path is not finite", path, "trajectory")
+    d_base = np.linalg.norm(X - center, axis=1)
+    k = int(np.argmax(d_base))
+    if d_base[k] > radius:
+        raise _fail(f"desired tip at t = {times[k]:.3f} s is {d_base[k]:.3f} m from the arm's base "
+                    f"{np.round(center, 4).tolist()}, beyond its reach of {radius:.3f} m "
+                    "(links + tool); move center or shrink the path", path, "trajectory")
+    d_rcm_base = float(np.linalg.norm(problem.r_rcm - center))
+    if d_rcm_base > radius:
+        raise _fail(f"trocar is {d_rcm_base:.3f} m from the arm's base, beyond its reach of "
+                    f"{radius:.3f} m", path, "trocar")
+    d_tip = np.linalg.norm(X - problem.r_rcm, axis=1)
+    k = int(np.argmax(d_tip))
+    if d_tip[k] > L:
+        raise _fail(f"desired tip at t = {times[k]:.3f} s is {d_tip[k]:.3f} m from the trocar, "
+                    f"farther than tool_length = {L} m: a tool through the trocar cannot reach it",
+                    path, "trocar")
+    k = int(np.argmin(d_tip))
+    if d_tip[k] < MIN_TROCAR_TIP_DISTANCE:
+        raise _fail(f"desired tip at t = {times[k]:.3f} s is {d_tip[k] * 1e3:.2f} mm from the "
+                    f"trocar; it must stay at least {MIN_TROCAR_TIP_DISTANCE * 1e3:.0f} mm inside "
+                    "the body", path, "trocar")
 
 
 def list_problems() -> list[str]:
