@@ -1,0 +1,212 @@
+"""``rcmkit bench``: per-method tick times on the default problem, in one process and one run.
+
+Reports, from a single run on this machine: per method the median and p99 tick time [us]
+over ``--ticks`` ticks (>= 5000 by default) of ``problems/paper_sinusoid.toml``; the bare
+floor (one fused kinematics call and one empty CasADi call, compiled and buffered, and the
+same through the CasADi VM with numpy conversion); ratios between methods; the throughput of
+batched VPRNN runs advanced together through CasADi ``map``; and each issue-7 target with
+how far the measurement is from it. Timed assertions never appear in tests: this is where
+speed is measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from toolkit.fastpath import FastFunction, dense_function
+from toolkit.kinematics import Kinematics
+from toolkit.problem import load_problem
+from toolkit.simulate import machine, run, versions
+
+TARGETS = [
+    # (description, kind, key(s), bound)
+    ("proxqp-warm full tick median <= 30 us", "median", "proxqp-warm", 30.0),
+    ("proxqp-warm p99 <= 100 us", "p99", "proxqp-warm", 100.0),
+    ("vprnn full tick median <= 30 us", "median", "vprnn", 30.0),
+    ("vprnn p99 <= 100 us", "p99", "vprnn", 100.0),
+    ("cvxpy-proxqp / proxqp-warm >= 40", "ratio_ge", ("cvxpy-proxqp", "proxqp-warm"), 40.0),
+    ("qp-proxqp / proxqp-warm >= 3", "ratio_ge", ("qp-proxqp", "proxqp-warm"), 3.0),
+    ("batched vprnn at N = 1000 <= 3 us per run-tick", "batched", 1000, 3.0),
+]
+
+
+def _time_calls(fn: Any, n: int) -> np.ndarray:
+    ts = np.empty(n)
+    clock = time.perf_counter
+    for i in range(n):
+        t0 = clock()
+        fn()
+        ts[i] = clock() - t0
+    return ts * 1e6
+
+
+def floor(problem: Any, n: int = 5000) -> dict[str, float]:
+    """Bare per-call costs [us]: fused kinematics and an empty Function, fast and VM paths."""
+    kin = Kinematics(problem.robot)
+    fused = kin.fused(problem.rcm_form)
+    outs = {fused.name_out(i): fused.call([kin.q, kin.r_rcm])[i] for i in range(fused.n_out())}
+    fk = FastFunction(dense_function("bench_fused", [kin.q, kin.r_rcm], outs, ["q", "r_rcm"]))
+    x = ca.SX.sym("x")
+    fe = FastFunction(dense_function("bench_empty", [x], {"y": x}, ["x"]))
+    q = problem.q0.copy()
+    r = problem.r_rcm.copy()
+    res = {
+        "fused_kinematics_fast_us": float(np.median(_time_calls(lambda: fk(q, r), n))),
+        "empty_call_fast_us": float(np.median(_time_calls(lambda: fe(0.0), n))),
+        "fused_kinematics_vm_us": float(np.median(_time_calls(lambda: fused(q, r), min(n, 2000)))),
+        "empty_call_vm_us": float(np.median(_time_calls(lambda: fe.clear(0.0), n))),
+        "fused_kinematics_compiled": bool(fk.is_compiled),
+    }
+    return res
+
+
+def bench_methods(problem: Any, ticks: int, methods: list[str], progress: bool = True) -> dict[str, Any]:
+    """Tick-time median/p99 [us] of each method over ``ticks`` closed-loop ticks."""
+    from toolkit.solvers import make_method
+
+    prob = problem.with_(duration=ticks * problem.dt)
+    out: dict[str, Any] = {}
+    it = methods
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(methods, desc="bench", unit="method")
+    for name in it:
+        try:
+            m = make_method(name, prob)
+            # Warm-up (compilation, first-call allocations) is outside the measurement.
+            run(prob.with_(duration=20 * prob.dt), m)
+            res = run(prob, m)
+        except Exception as e:  # a method that cannot run is reported, not fatal
+            out[name] = {"error": f"{type(e).__name__}: {e}"}
+            continue
+        tu = res.series["tick_us"]
+        out[name] = {
+            "median_us": float(np.median(tu)),
+            "p99_us": float(np.percentile(tu, 99)),
+            "ticks": int(len(tu)),
+            "status_counts": res.summary["status_counts"],
+            "tracking_error_max_m": res.summary["tracking_error_max_m"],
+        }
+    return out
+
+
+def ratios(methods: dict[str, Any], base: str = "proxqp-warm") -> dict[str, float]:
+    """Median tick time of every method divided by ``base``'s."""
+    if base not in methods or "median_us" not in methods[base]:
+        return {}
+    b = methods[base]["median_us"]
+    return {f"{k}/{base}": v["median_us"] / b for k, v in methods.items() if "median_us" in v}
+
+
+def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
+    """Each target with the measured value, met or not, and by how much."""
+    out = []
+    meth = report["methods"]
+    for desc, kind, key, bound in TARGETS:
+        val = None
+        if kind in ("median", "p99") and key in meth and f"{kind}_us" in meth[key]:
+            val = meth[key][f"{kind}_us"]
+            met = val <= bound
+        elif kind == "ratio_ge":
+            a, b = key
+            if a in meth and b in meth and "median_us" in meth[a] and "median_us" in meth[b]:
+                val = meth[a]["median_us"] / meth[b]["median_us"]
+                met = val >= bound
+        elif kind == "batched":
+            bt = report.get("batched", {}).get("vprnn", {})
+            if str(key) in bt:
+                val = bt[str(key)]["us_per_run_tick"]
+                met = val <= bound
+        if val is None:
+            out.append({"target": desc, "measured": None, "met": False, "note": "not measured"})
+            continue
+        note = "met" if met else (
+            f"missed by {val - bound:.1f} us ({val / bound:.2f}x)" if kind != "ratio_ge"
+            else f"missed: ratio {val:.1f} < {bound:g}")
+        out.append({"target": desc, "measured": val, "met": bool(met), "note": note})
+    return out
+
+
+def bench_batched(problem: Any, sizes: tuple[int, ...] = (1, 100, 1000), steps: int = 50) -> dict[str, Any]:
+    """Throughput of N independent VPRNN runs advanced together by CasADi ``map``."""
+    try:
+        from toolkit.solvers.vprnn import batched_step_function
+    except ImportError as e:
+        return {"error": f"batched VPRNN not available: {e}"}
+    res: dict[str, Any] = {}
+    for n in sizes:
+        step, init = batched_step_function(problem, n)
+        state = init()
+        for _ in range(3):
+            state = step(state)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            state = step(state)
+        dt = time.perf_counter() - t0
+        res[str(n)] = {"us_per_run_tick": dt / (steps * n) * 1e6, "runs": n, "steps": steps}
+    return {"vprnn": res}
+
+
+def bench(ticks: int = 5000, methods: list[str] | None = None, progress: bool = True,
+          batched: bool = True) -> dict[str, Any]:
+    """The whole benchmark as one JSON-serialisable dict."""
+    from toolkit.solvers import available_methods
+
+    problem = load_problem("paper_sinusoid")
+    names = methods or available_methods()
+    report: dict[str, Any] = {
+        "machine": {**machine(), "versions": versions(),
+                    "date": time.strftime("%Y-%m-%dT%H:%M:%S%z")},
+        "problem": problem.name,
+        "ticks": ticks,
+        "floor": floor(problem),
+        "methods": bench_methods(problem, ticks, names, progress),
+    }
+    report["ratios"] = ratios(report["methods"])
+    if batched:
+        report["batched"] = bench_batched(problem)
+    report["targets"] = check_targets(report)
+    return report
+
+
+def bench_command(args: argparse.Namespace) -> int:
+    """``rcmkit bench [--json] [--ticks N] [--methods a,b] [--out FILE]``."""
+    from toolkit.solvers import available_methods
+
+    methods = None
+    if args.methods:
+        methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+        avail = available_methods()
+        from toolkit.exceptions import UnknownMethodError
+
+        for m in methods:
+            if m not in avail:
+                raise UnknownMethodError(m, avail)
+    report = bench(ticks=args.ticks, methods=methods, progress=not args.json)
+    text = json.dumps(report, indent=2)
+    if args.out:
+        from toolkit.simulate import atomic_write_bytes
+
+        atomic_write_bytes(args.out, lambda f: f.write(text.encode()))
+    if args.json:
+        print(text)
+    else:
+        print(f"machine: {report['machine']['cpu']} ({report['machine']['cores']} cores)")
+        print("floor [us]: " + ", ".join(f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}"
+                                         for k, v in report["floor"].items()))
+        print(f"{'method':<22}{'median us':>12}{'p99 us':>12}")
+        for k, v in report["methods"].items():
+            if "median_us" in v:
+                print(f"{k:<22}{v['median_us']:>12.1f}{v['p99_us']:>12.1f}")
+            else:
+                print(f"{k:<22}  {v.get('error')}")
+        for t in report["targets"]:
+            print(f"[{'x' if t['met'] else ' '}] {t['target']}: {t['note']}")
+    return 0
