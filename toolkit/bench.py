@@ -137,7 +137,7 @@ def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
 def bench_batched(problem: Any, sizes: tuple[int, ...] = (1, 100, 1000), steps: int = 50) -> dict[str, Any]:
     """Throughput of N independent VPRNN runs advanced together by CasADi ``map``."""
     try:
-        from toolkit.solvers.vprnn import batched_step_function
+        from toolkit.batch import batched_step_function
     except ImportError as e:
         return {"error": f"batched VPRNN not available: {e}"}
     res: dict[str, Any] = {}

@@ -118,8 +118,8 @@ class FastFunction:
 
     def __init__(self, f: ca.Function, compile: bool = True):
         for i in range(f.n_in()):
-            if f.size2_in(i) != 1:
-                raise ValueError(f"input {f.name_in(i)} of {f.name()} must be a column vector")
+            if not f.sparsity_in(i).is_dense():
+                raise ValueError(f"input {f.name_in(i)} of {f.name()} is sparse")
         for i in range(f.n_out()):
             if not f.sparsity_out(i).is_dense():
                 raise ValueError(f"output {f.name_out(i)} of {f.name()} is sparse; densify it")
@@ -147,7 +147,8 @@ class FastFunction:
 
     def __call__(self, *args: Any) -> dict[str, np.ndarray]:
         """Evaluate at positional inputs; returns the output views."""
-        # Inputs are vectors or scalars (slice assignment broadcasts a scalar).
+        # Inputs are scalars, vectors, or matrices given as their flat column-major vector
+        # (an (N, 7) C-ordered array's ravel() is the column-major vector of a (7, N) input).
         for buf, a in zip(self.inputs, args):
             buf[:] = a
         self._eval()

@@ -1,0 +1,154 @@
+"""Many independent VPRNN runs advanced together through one compiled CasADi ``map``.
+
+For sweeps (random starts, trocar offsets) the per-tick Python overhead dominates a single
+run; here N runs of the same robot, path shape and RCM form are stepped by one call of a
+mapped, compiled Function. One run-tick is the VPRNN exact discrete scheme:
+
+1. ``z_k`` solves ``W_k z = l_k + delta_k`` — by the structure of (25): the last block row
+   gives ``psi = (I_3 kron (J J^T)^-1)(vec I + delta_5)``, then q_dot and the task
+   multipliers solve the (7 + m_eq) KKT system of the first, third and fourth block rows
+   (the second block row only fixes lambda_3, which q_dot does not need);
+2. ``q_{k+1} = q_k + dt q_dot_k``;
+3. ``delta_{k+1}`` is the closed-form solution of (27) over the tick
+   (:func:`delta_propagate`), with the paper's clock (t since the run's start).
+
+Only the ``tangent`` RCM form is batched (W is regular); the per-run results equal those
+of the ``vprnn`` method with the same options (a test holds them together).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import casadi as ca
+import numpy as np
+
+from toolkit.fastpath import FastFunction, dense_function
+from toolkit.problem import Problem
+from toolkit.qp import param_vector, tick_symbols
+
+
+def delta_propagate(delta: Any, E: Any, lo: Any, hi: Any) -> Any:
+    """Closed form of ``d delta/dt = -beta e^t phi(delta)`` per component over one interval.
+
+    With ``E = beta (e^{t2} - e^{t1})`` the integral of the gain over [t1, t2] and the
+    saturation phi of (28) with bounds ``lo < 0 < hi``:
+
+    * inside the bounds: ``delta_2 = delta_1 exp(-E)``;
+    * above ``hi``: ``delta`` decreases linearly in s = int gain, ``delta_1 - hi s``, until it
+      reaches ``hi`` at ``s_c = (delta_1 - hi) / hi``, then decays as ``hi exp(-(E - s_c))``;
+    * below ``lo``: the mirror image.
+
+    Works on numpy arrays and on CasADi SX (``if_else``).
+    """
+    if isinstance(delta, (ca.SX, ca.MX)):
+        s_hi = (delta - hi) / hi
+        s_lo = (delta - lo) / lo
+        above = ca.if_else(E <= s_hi, delta - hi * E, hi * ca.exp(-(E - s_hi)))
+        below = ca.if_else(E <= s_lo, delta - lo * E, lo * ca.exp(-(E - s_lo)))
+        inside = delta * ca.exp(-E)
+        return ca.if_else(delta > hi, above, ca.if_else(delta < lo, below, inside))
+    delta = np.asarray(delta, dtype=float)
+    lo = np.broadcast_to(lo, delta.shape)
+    hi = np.broadcast_to(hi, delta.shape)
+    out = delta * np.exp(-E)
+    up = delta > hi
+    if np.any(up):
+        s = (delta[up] - hi[up]) / hi[up]
+        out[up] = np.where(E <= s, delta[up] - hi[up] * E, hi[up] * np.exp(-(E - s)))
+    dn = delta < lo
+    if np.any(dn):
+        s = (delta[dn] - lo[dn]) / lo[dn]
+        out[dn] = np.where(E <= s, delta[dn] - lo[dn] * E, lo[dn] * np.exp(-(E - s)))
+    return out
+
+
+def structured_qdot(S: Any, rhs: ca.SX) -> ca.SX:
+    """q_dot (7,) of ``W z = rhs`` by the block structure of (25) (tangent form, W regular).
+
+    The product ``w12 psi = -h0 (J <> h) psi`` is formed without the (7, 9) matrix: row i of
+    ``(J <> h) psi`` is ``<dJ/dq_i, Psi^T J>`` with ``Psi = mat(psi)``, i.e. the vector-Jacobian
+    product ``(d vec J / dq)^T vec(Psi^T J)`` (reverse-mode AD, exact).
+    """
+    n_eq = S.A.shape[0]
+    sl = S.z_slices
+    h0 = S.p[6]
+    Kinv = ca.kron(ca.SX.eye(3), ca.inv(S.kin.JJt))
+    # Row blocks of W: [0:7] q_dot, [7:16] psi, [16:16+n_eq] tasks, last 9: K psi = vec I.
+    psi = Kinv @ rhs[sl["lambda3"]]
+    Psi = ca.reshape(psi, 3, 3)
+    diamond_psi = ca.jtimes(ca.vec(S.J), S.q, ca.vec(Psi.T @ S.J), True)
+    r1 = rhs[0:7] + h0 * diamond_psi
+    KKT = ca.vertcat(ca.horzcat(S.P, -S.A.T), ca.horzcat(S.A, ca.SX.zeros(n_eq, n_eq)))
+    sol = ca.solve(KKT, ca.vertcat(r1, rhs[16:16 + n_eq]))
+    return sol[:7]
+
+
+def step_function(problem: Problem) -> ca.Function:
+    """One VPRNN exact-scheme run-tick: ``(q, delta, t, p, lo, hi) -> (q_next, delta_next, qdot)``."""
+    S = tick_symbols(problem, "tangent")
+    if S.rcm_form != "tangent":
+        raise ValueError("batched VPRNN supports the tangent RCM form only")
+    delta = ca.SX.sym("delta", S.N)
+    lo = ca.SX.sym("lo", S.N)
+    hi = ca.SX.sym("hi", S.N)
+    beta = float(problem.qp_params["beta"])
+    dt = problem.dt
+    qdot = structured_qdot(S, S.l + delta)
+    q_next = S.q + dt * qdot
+    E = beta * (ca.exp(S.t + dt) - ca.exp(S.t))
+    delta_next = delta_propagate(delta, E, lo, hi)
+    return ca.Function("vprnn_run_tick", [S.q, delta, S.t, S.p, lo, hi],
+                       [q_next, delta_next, qdot], ["q", "delta", "t", "p", "lo", "hi"],
+                       ["q_next", "delta_next", "qdot"])
+
+
+def initial_delta_function(problem: Problem) -> ca.Function:
+    """``delta_0 = W_0 z_0 - l_0`` for a given z_0: ``(q, t, p, z0) -> delta0``."""
+    S = tick_symbols(problem, "tangent")
+    z0 = ca.SX.sym("z0", S.N)
+    return ca.Function("vprnn_delta0", [S.q, S.t, S.p, z0], [S.W @ z0 - S.l],
+                       ["q", "t", "p", "z0"], ["delta0"])
+
+
+def batched_step_function(problem: Problem, n: int, bound: float = np.inf,
+                          compile: bool = True) -> tuple[Callable[[dict], dict], Callable[[], dict]]:
+    """Step and init callables for ``n`` runs of ``problem`` advanced together.
+
+    Args:
+        problem: the scenario (its q0 and trocar for every run; perturb ``state['q']`` for sweeps).
+        n: number of runs.
+        bound: symmetric saturation bound |delta_i| <= bound of (28) (inf: linear).
+        compile: compile the mapped Function (cached).
+
+    Returns:
+        ``step(state) -> state`` advancing all runs one tick, and ``init() -> state`` with
+        ``state = {'q': (n, 7), 'delta': (n, N), 'k': int}`` (z_0 = 0).
+    """
+    f = step_function(problem)
+    fm = f.map(n, "serial")
+    sym = fm.mx_in()
+    outs = fm(*sym)
+    g = dense_function(f"vprnn_batched_{n}", sym, dict(zip(["q_next", "delta_next", "qdot"], outs)),
+                       ["q", "delta", "t", "p", "lo", "hi"])
+    ff = FastFunction(g, compile=compile)
+    Nz = f.size1_in(1)
+    p = np.tile(param_vector(problem), n)
+    lo = np.full(Nz * n, -bound)
+    hi = np.full(Nz * n, bound)
+    d0 = initial_delta_function(problem)
+    dt = problem.dt
+
+    def init() -> dict:
+        q = np.tile(problem.q0, (n, 1))
+        delta = np.asarray(d0(problem.q0, 0.0, param_vector(problem), np.zeros(Nz))).ravel()
+        return {"q": q, "delta": np.tile(delta, (n, 1)), "k": 0}
+
+    def step(state: dict) -> dict:
+        out = ff(state["q"].ravel(), state["delta"].ravel(), state["k"] * dt, p, lo, hi)
+        state["q"] = out["q_next"].reshape((7, n), order="F").T.copy()
+        state["delta"] = out["delta_next"].reshape((Nz, n), order="F").T.copy()
+        state["k"] += 1
+        return state
+
+    return step, init
