@@ -502,7 +502,9 @@ def problem_from_dict(raw: dict, path: str | None = None) -> Problem:
     try:
         pf = ProblemFile.model_validate(raw)
     except ValidationError as e:
-        err = e.errors()[0]
+        errs = e.errors()
+        # An unknown key first: a typo in a key name also makes the real key "missing".
+        err = next((x for x in errs if x["type"] == "extra_forbidden"), errs[0])
         raise _fail(_validation_message(err), path, _fmt_loc(tuple(err["loc"]))) from None
 
     # -- time
