@@ -1,0 +1,151 @@
+"""Task-priority (null-space) controller: tracking, then RCM, then manipulability.
+
+The classical two-task priority law (Nakamura; Siciliano & Slotine) with the feedback (20)::
+
+    q_dot = J1# v1 + N1 (J2 N1)# (v2 - J2 J1# v1) + N12 k0 grad mu
+
+* task 1 tracking: ``J1 = J_T`` (3, 7), ``v1 = v_d = -k1 (f1(q) - X_d) + dX_d/dt``;
+* task 2 RCM: ``J2 = J_rcm`` (tangent form by default, (2, 7)), ``v2 = v_rcm = -k2 E_rcm``;
+* ``N1 = I - J1+ J1`` and ``N12 = N1 - (J2 N1)+ (J2 N1)``, the projectors onto null(J1) and
+  null(J1) ∩ null(J2) (exact Moore-Penrose pseudo-inverses);
+* ``grad mu = mu grad log mu`` (exact AD), gain ``k0`` (default 1.0; the paper gives none).
+
+**Damping near singularities:** the inverses ``J1#`` and ``(J2 N1)#`` are damped least-squares
+inverses ``J^T (J J^T + rho^2 I)^-1`` with the variable damping of Maciejewski & Klein:
+``rho^2 = (1 - (s_min / eps)^2) rho_max^2`` when the smallest singular value s_min < eps,
+else 0 (defaults eps = 0.02, rho_max = 0.05). Away from singularities the law is the exact
+task-priority solution (both tasks held exactly when compatible).
+
+**Limits: uniform scaling.** If q_dot leaves the joint-limit box Omega
+``max(-qd_max, alpha (q_min - q)) <= q_dot <= min(qd_max, alpha (q_max - q))``, the whole
+vector is scaled by the largest ``s in (0, 1]`` that brings it inside, which keeps its
+direction (the tasks are then executed more slowly, not distorted). If 0 is itself outside
+the box (q already beyond a position limit) scaling cannot help and q_dot is clipped; the
+extras say so. Weights k1, k2 come from ``problem.qp_params``.
+
+No KKT residuals: this law does not solve the tick QP (has_kkt = False).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from toolkit.problem import Problem
+from toolkit.qp import NQ
+from toolkit.solvers.base import Method, Status, TickSolution
+from toolkit.solvers.rnn_jin import QPTick
+from toolkit.solvers.vprnn import MethodOptionError, check_options
+
+_DEFAULTS = {"k0": 1.0, "rcm_form": "tangent", "damping_eps": 0.02, "damping_max": 0.05,
+             "limits": "scale", "compile": True}
+
+
+def damped_pinv(J: np.ndarray, eps: float, rho_max: float) -> tuple[np.ndarray, float, float]:
+    """Damped least-squares inverse with variable damping; returns (J#, s_min, rho^2)."""
+    U, s, Vt = np.linalg.svd(J, full_matrices=False)
+    smin = float(s[-1]) if s.size else 0.0
+    rho2 = (1.0 - (smin / eps) ** 2) * rho_max**2 if smin < eps else 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(s**2 + rho2 > 0, s / (s**2 + rho2), 0.0)
+    return (Vt.T * inv) @ U.T, smin, rho2
+
+
+def scale_into_box(x: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, float, bool]:
+    """Scale x uniformly into [lb, ub]; returns (x', scale, clipped)."""
+    if np.all(x <= ub) and np.all(x >= lb):
+        return x, 1.0, False
+    if np.any(lb > 0) or np.any(ub < 0):  # 0 outside the box: scaling cannot reach it
+        return np.minimum(np.maximum(x, lb), ub), float("nan"), True
+    s = 1.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        up = x > ub
+        if np.any(up):
+            s = min(s, float(np.min(ub[up] / x[up])))
+        dn = x < lb
+        if np.any(dn):
+            s = min(s, float(np.min(lb[dn] / x[dn])))
+    s = max(s, 0.0)
+    return np.minimum(np.maximum(s * x, lb), ub), s, False
+
+
+class NullSpace(Method):
+    """Task-priority controller (see the module docstring).
+
+    Options: ``k0`` manipulability gain (1.0), ``rcm_form`` (``tangent``), ``damping_eps``
+    (0.02), ``damping_max`` (0.05), ``limits`` (``scale`` or ``none``), ``compile``.
+    Extras: ``scale``, ``clipped``, ``s_min_1``, ``s_min_2`` (smallest singular values of J1
+    and J2 N1), ``task1_residual``, ``task2_residual``.
+    """
+
+    name = "nullspace"
+    has_kkt = False
+
+    def __init__(self, problem: Problem, **options: Any):
+        opts = check_options(self.name, options, _DEFAULTS)
+        super().__init__(problem, **options)
+        if opts["limits"] not in ("scale", "none"):
+            raise MethodOptionError("limits must be 'scale' or 'none'")
+        self.opts = opts
+        self.rcm_form = opts["rcm_form"]
+        self.tick = QPTick(problem, self.rcm_form, problem.qp_params, compile=opts["compile"])
+
+    def step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
+        """One tick; never raises."""
+        try:
+            return self._step(k, t, q)
+        except Exception as e:  # noqa: BLE001 - a tick fault is a status, not a crash
+            return TickSolution(x=np.zeros(NQ), status=Status.FAILED,
+                                extras={"error": f"{type(e).__name__}: {e}"})
+
+    def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
+        t0 = time.perf_counter()
+        d = self.tick(q, t)
+        J1, J2, v1, v2 = d["J"], d["J_rcm"], d["v_d"], d["v_rcm"]
+        grad_mu = float(d["mu"]) * d["grad_logmu"]
+        lb, ub = d["lb"], d["ub"]
+        t1 = time.perf_counter()
+        eps, rmax = float(self.opts["damping_eps"]), float(self.opts["damping_max"])
+        I7 = np.eye(NQ)
+        J1d, s1, _ = damped_pinv(J1, eps, rmax)
+        N1 = I7 - np.linalg.pinv(J1) @ J1
+        J2N1 = J2 @ N1
+        J2d, s2, _ = damped_pinv(J2N1, eps, rmax)
+        N12 = N1 - np.linalg.pinv(J2N1) @ J2N1
+        x1 = J1d @ v1
+        x = x1 + N1 @ (J2d @ (v2 - J2 @ x1)) + N12 @ (float(self.opts["k0"]) * grad_mu)
+        scale, clipped = 1.0, False
+        if self.opts["limits"] == "scale":
+            x, scale, clipped = scale_into_box(x, lb, ub)
+        t2 = time.perf_counter()
+        extras = {"scale": scale, "clipped": clipped, "s_min_1": s1, "s_min_2": s2,
+                  "task1_residual": float(np.max(np.abs(J1 @ x - v1))),
+                  "task2_residual": float(np.max(np.abs(J2 @ x - v2)))}
+        if not np.all(np.isfinite(x)):
+            return TickSolution(x=np.zeros(NQ), status=Status.NAN, extras=extras)
+        return TickSolution(x=x.copy(), status=Status.OK, build_time=t1 - t0, solve_time=t2 - t1,
+                            extras=extras)
+
+    def meta(self) -> dict[str, Any]:
+        """Gains, damping and the limits policy."""
+        m = super().meta()
+        m.update({
+            "rcm_form": self.rcm_form,
+            "k0": self.opts["k0"], "k1": self.problem.qp_params.get("k1"),
+            "k2": self.problem.qp_params.get("k2"),
+            "damping": {"eps": self.opts["damping_eps"], "rho_max": self.opts["damping_max"],
+                        "law": "rho^2 = (1 - (s_min/eps)^2) rho_max^2 if s_min < eps (J1#, (J2 N1)#)"},
+            "limits_policy": "uniform scaling of the whole q_dot into Omega (keeps direction); "
+                             "clip only if 0 is outside Omega" if self.opts["limits"] == "scale"
+            else "none (limits not enforced)",
+            "enforces_limits": self.opts["limits"] == "scale",
+        })
+        return m
+
+
+def methods() -> dict[str, Callable[..., Method]]:
+    """The task-priority controller."""
+    return {"nullspace": NullSpace}

@@ -1,0 +1,682 @@
+"""VPRNN of the paper (eqs. 26-29) in three integrations, and its bound-aware variant.
+
+The network drives the error ``delta = W z - l`` of the paper-form system (25) with the
+varying-parameter law (27) ``d delta / dt = -beta exp(tau(t)) phi(delta)``, ``phi`` the
+per-component saturation (28) with bounds ``delta_lo < 0 < delta_hi``. ``tau`` is the
+network clock (option ``clock``): ``run`` (tau = t, the run's time, as in the paper),
+``cap`` (tau = min(t, t_cap)) or ``reset`` (tau = t mod reset_period).
+
+Methods registered here:
+
+* ``vprnn`` (:class:`VPRNN`), the **exact discrete scheme**. Because phi does not depend on
+  time, the law (27) is a time-reparametrised autonomous ODE: with the integrated gain
+  ``G(t1, t2) = beta * int_{t1}^{t2} exp(tau(s)) ds`` every component follows
+  ``d delta / dG = -phi(delta)``, whose solution is closed form (:func:`delta_closed_form`):
+  linear region ``delta(G) = delta_1 exp(-G)``; above ``delta_hi`` a linear decrease
+  ``delta_1 - delta_hi G`` until the bound is reached at ``G* = (delta_1 - delta_hi) /
+  delta_hi``, then ``delta_hi exp(-(G - G*))`` (mirror image below ``delta_lo``). Each tick
+  the scheme advances delta exactly and solves ``W_k z_k = l_k + delta_k``; q_dot = z[:7].
+  This is exact for (27) at the tick instants whatever W(t) does in between: no step-size
+  restriction, however large ``beta exp(t)`` grows.
+* ``vprnn-ode`` (:class:`VPRNNOde`), the **continuous reference**: (29) coupled with
+  ``dq/dt = z[:7]`` (state ``[q, z]``), integrated over each tick by CVODES (BDF, exact
+  Jacobians by CasADi AD). The simulator integrates q by explicit Euler with the q_dot a
+  method returns, so this method returns the **tick-average** velocity
+  ``(q(t_{k+1}) - q(t_k)) / dt`` of the integrated trajectory: the simulator's q then
+  reproduces the integrator's q at every tick (to rounding).
+* ``vprnn-euler`` (:class:`VPRNNEuler`), **naive explicit Euler** of (29) at the tick dt:
+  ``z_{k+1} = z_k + dt W^{-1} (-W_dot z_k + l_dot - beta exp(tau) phi(W z_k - l))``. The error
+  then obeys ``delta_{k+1} ~ delta_k - g_k phi(delta_k)`` with ``g_k = beta exp(tau_k) dt``,
+  unstable once g_k > 2, i.e. after ``t = ln(2 / (beta dt))`` (0.69 s for beta = 1e3,
+  dt = 1 ms). Kept to show that failure; nothing is capped: ticks whose error ``|W z - l|``
+  exceeds ``ok_tol`` get status ``inaccurate``, non-finite ones ``nan`` (q_dot = 0).
+* ``vprnn-bounded`` (:class:`VPRNNBounded`): the exact VPRNN, then, when its q_dot leaves
+  the joint-limit box Omega, the **saturation-in-the-null-space** correction of Flacco,
+  De Luca & Khatib (2012): the most violating joint is clamped to its bound and the
+  equality tasks (tracking, RCM) with the QP objective re-solved exactly (KKT system of the
+  reduced QP restricted to the free joints), repeated until q_dot is inside Omega (at most
+  7 clamps). Inside Omega it returns exactly the VPRNN's q_dot. Clamps are never released,
+  so the result can differ from the box-constrained QP optimum when a clamped joint's box
+  multiplier has the wrong sign; the KKT residuals (with the implied box duals) show it.
+
+W_dot and l_dot are the exact total derivatives of :class:`toolkit.qp.TickSymbols`
+(forward-mode AD; l_dot contains the path acceleration). With the ``paper`` RCM form W is
+singular on the shaft (DESIGN §2.2): the linear solves are then done in the minimum-norm
+least-squares sense (``singular="lstsq"``, numpy/LAPACK gelsd) or Tikhonov-regularised
+(``singular="tikhonov"``, ``(W^T W + eps I) z = W^T r``); the metadata says which.
+
+Shared helpers (:class:`PaperTick`, :class:`Clock`, :func:`delta_closed_form`,
+:func:`implied_box_duals`, :func:`check_options`) are used by the other neural methods.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from toolkit.exceptions import RcmkitError
+from toolkit.fastpath import FastFunction, dense_function
+from toolkit.problem import Problem
+from toolkit.qp import NQ, param_vector, tick_symbols
+from toolkit.solvers.base import Method, Status, TickSolution, kkt_residuals
+
+CLOCKS = ("run", "cap", "reset")
+SINGULAR_MODES = ("lstsq", "tikhonov")
+
+
+class MethodOptionError(RcmkitError, TypeError):
+    """A method was given an unknown or invalid option."""
+
+
+def check_options(name: str, options: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    """Merge ``options`` into ``defaults``; unknown keys are rejected.
+
+    Raises:
+        MethodOptionError: an option name that ``defaults`` does not have.
+    """
+    bad = sorted(set(options) - set(defaults))
+    if bad:
+        raise MethodOptionError(
+            f"method '{name}' has no option(s) {', '.join(bad)}; allowed: {', '.join(sorted(defaults))}"
+        )
+    out = dict(defaults)
+    out.update(options)
+    return out
+
+
+# ---------------------------------------------------------------------------- clock
+class Clock:
+    """The network clock tau(t) of the gain ``beta exp(tau)`` and its exact integral.
+
+    Args:
+        policy: ``run`` (tau = t), ``cap`` (tau = min(t, t_cap)), ``reset``
+            (tau = t mod period).
+        t_cap: [s] cap of the ``cap`` policy.
+        period: [s] period of the ``reset`` policy.
+
+    Raises:
+        MethodOptionError: unknown policy or non-positive t_cap / period.
+    """
+
+    def __init__(self, policy: str = "run", t_cap: float = 5.0, period: float = 1.0):
+        if policy not in CLOCKS:
+            raise MethodOptionError(f"unknown clock '{policy}'; allowed: {', '.join(CLOCKS)}")
+        if not (t_cap > 0 and period > 0):
+            raise MethodOptionError("clock t_cap and reset_period must be positive [s]")
+        self.policy = policy
+        self.t_cap = float(t_cap)
+        self.period = float(period)
+
+    def tau(self, t: float) -> float:
+        """The clock value tau(t) [s]."""
+        if self.policy == "run":
+            return t
+        if self.policy == "cap":
+            return min(t, self.t_cap)
+        return t - self.period * math.floor(t / self.period + 1e-12)
+
+    def integral(self, t1: float, t2: float) -> float:
+        """``int_{t1}^{t2} exp(tau(s)) ds`` exactly (t2 >= t1)."""
+        if t2 <= t1:
+            return 0.0
+        if self.policy == "run":
+            return math.exp(t1) * math.expm1(t2 - t1)
+        if self.policy == "cap":
+            a = min(t1, self.t_cap)
+            b = min(t2, self.t_cap)
+            part = math.exp(a) * math.expm1(b - a) if b > a else 0.0
+            return part + math.exp(self.t_cap) * max(0.0, t2 - max(t1, self.t_cap))
+        # reset: split at the period boundaries
+        total = 0.0
+        s = t1
+        while s < t2 - 1e-15:
+            k = math.floor(s / self.period + 1e-12)
+            end = min(t2, (k + 1) * self.period)
+            ts = s - k * self.period
+            total += math.exp(ts) * math.expm1(end - s)
+            s = end
+        return total
+
+    def max_tau(self, duration: float) -> float:
+        """Largest clock value over a run of ``duration`` [s]."""
+        if self.policy == "run":
+            return duration
+        if self.policy == "cap":
+            return min(duration, self.t_cap)
+        return min(duration, self.period)
+
+    def meta(self, beta: float, dt: float, duration: float) -> dict[str, Any]:
+        """What the policy changes: the largest gain of the run and Euler's stability time."""
+        tm = self.max_tau(duration)
+        euler_t = math.log(2.0 / (beta * dt)) if beta * dt < 2.0 else 0.0
+        return {
+            "clock": self.policy,
+            "t_cap": self.t_cap if self.policy == "cap" else None,
+            "reset_period": self.period if self.policy == "reset" else None,
+            "tau_max": tm,
+            "gain_max": beta * math.exp(tm),
+            "gain_max_per_tick": beta * math.exp(tm) * dt,
+            "euler_unstable_after_tau": euler_t,
+            "euler_ever_unstable": beta * math.exp(tm) * dt > 2.0,
+            "note": "tau = t since the run start (paper)" if self.policy == "run" else
+            ("tau = min(t, t_cap): the gain stops growing at beta exp(t_cap)" if self.policy == "cap"
+             else "tau = t mod reset_period: the gain restarts at beta every period"),
+        }
+
+
+# ---------------------------------------------------------------------------- delta
+def delta_closed_form(d: np.ndarray, G: float, lo: np.ndarray | float, hi: np.ndarray | float) -> np.ndarray:
+    """Exact solution of ``d delta / dG = -phi(delta)`` after an integrated gain ``G`` >= 0.
+
+    phi is the saturation (28) with bounds ``lo < 0 < hi`` (may be infinite). Per component:
+    inside [lo, hi] ``delta exp(-G)``; above hi a linear decrease at unit rate times hi until
+    hi is reached at ``G* = (delta - hi) / hi``, then ``hi exp(-(G - G*))``; below lo the mirror.
+
+    Args:
+        d: (N,) error at the start.
+        G: integrated gain ``beta int exp(tau) ds`` (or ``beta dt`` for a constant gain).
+        lo, hi: saturation bounds (scalars or (N,)).
+    """
+    d = np.asarray(d, dtype=float)
+    out = d * math.exp(-G)
+    up = d > hi
+    dn = d < lo
+    if not (up.any() or dn.any()):
+        return out
+    lo = np.broadcast_to(np.asarray(lo, dtype=float), d.shape)
+    hi = np.broadcast_to(np.asarray(hi, dtype=float), d.shape)
+    if np.any(up):
+        du, hu = d[up], hi[up]
+        gs = (du - hu) / hu
+        out[up] = np.where(G <= gs, du - hu * G, hu * np.exp(-(G - gs)))
+    if np.any(dn):
+        dd, ld = d[dn], lo[dn]
+        gs = (dd - ld) / ld
+        out[dn] = np.where(G <= gs, dd - ld * G, ld * np.exp(-(G - gs)))
+    return out
+
+
+def phi(d: np.ndarray, lo: np.ndarray | float, hi: np.ndarray | float) -> np.ndarray:
+    """The saturation activation (28)."""
+    return np.minimum(np.maximum(d, lo), hi)
+
+
+def implied_box_duals(x: np.ndarray, r: np.ndarray, lb: np.ndarray, ub: np.ndarray,
+                      tol: float = 1e-9) -> np.ndarray:
+    """Box duals implied by a point: ``z = -r`` on joints at a bound with the right sign, else 0.
+
+    ``r = P x + c + A^T y`` is the stationarity residual without the box term (qpsolvers
+    convention ``P x + c + A^T y + z_box = 0``, z_box > 0 at the upper bound). A joint not at a
+    bound, or at a bound with a multiplier of the wrong sign, gets 0, so the dual residual
+    shows what is not satisfied.
+    """
+    zu = -r
+    at_ub = (x >= ub - tol * np.maximum(1.0, np.abs(ub))) & (zu > 0)
+    at_lb = (x <= lb + tol * np.maximum(1.0, np.abs(lb))) & (zu < 0)
+    return np.where(at_ub | at_lb, zu, 0.0)
+
+
+# ---------------------------------------------------------------------------- tick data
+class PaperTick:
+    """One fused CasADi Function per tick: paper form W, l (optionally W_dot, l_dot) and the
+    reduced QP P, c, A, b, lb, ub, all of ``(q, t, qdot, p)``.
+
+    Called through :class:`toolkit.fastpath.FastFunction` (compiled and cached when a C
+    compiler is available; ``RCMKIT_COMPILE=0`` disables that). Returned arrays are views
+    overwritten by the next call.
+
+    Args:
+        problem: the scenario.
+        rcm_form: ``tangent`` or ``paper``.
+        weights: QP weights (default ``problem.qp_params``).
+        derivatives: include ``W_dot`` and ``l_dot``.
+        extra: further named SX outputs of the tick symbols.
+        compile: compile the Function.
+    """
+
+    def __init__(self, problem: Problem, rcm_form: str, weights: dict | None = None,
+                 derivatives: bool = False, extra: dict[str, Callable] | None = None,
+                 compile: bool = True):
+        self.sym = sym = tick_symbols(problem, rcm_form)
+        self.N = sym.N
+        self.n_eq = 3 + sym.n_rcm
+        self.p = param_vector(problem, weights)
+        outs: dict[str, ca.SX] = {"W": sym.W, "l": sym.l, "P": sym.P, "c": sym.c, "A": sym.A,
+                                  "b": sym.b, "lb": sym.lb, "ub": sym.ub}
+        if derivatives:
+            outs["W_dot"] = sym.W_dot
+            outs["l_dot"] = sym.l_dot
+        for k, fn in (extra or {}).items():
+            outs[k] = fn(sym)
+        name = f"paper_tick_{rcm_form}{'_d' if derivatives else ''}"
+        f = dense_function(name, sym.inputs, outs, ["q", "t", "qdot", "p"])
+        self.fast = FastFunction(f, compile=compile)
+        self._zero = np.zeros(NQ)
+
+    def __call__(self, q: np.ndarray, t: float, qdot: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Evaluate at (q, t, qdot) (qdot only enters W_dot, l_dot)."""
+        return self.fast(q, t, self._zero if qdot is None else qdot, self.p)
+
+
+def solve_w(W: np.ndarray, r: np.ndarray, form: str, singular: str, eps: float) -> np.ndarray:
+    """Solve ``W z = r``: LU for the full-rank tangent form; for the paper form minimum-norm
+    least squares (``lstsq``) or Tikhonov ``(W^T W + eps I) z = W^T r`` (``tikhonov``).
+    """
+    if form == "tangent":
+        return np.linalg.solve(W, r)
+    if singular == "lstsq":
+        return np.linalg.lstsq(W, r, rcond=None)[0]
+    return np.linalg.solve(W.T @ W + eps * np.eye(W.shape[0]), W.T @ r)
+
+
+def qp_kkt(d: dict[str, np.ndarray], x: np.ndarray, y: np.ndarray, n_eq: int | None = None
+           ) -> tuple[float, float, float, np.ndarray]:
+    """KKT residuals of the reduced QP at x with equality duals y (qpsolvers sign) and the
+    implied box duals; returns (primal, dual, gap, z_box).
+
+    Same definitions as :func:`toolkit.solvers.base.kkt_residuals` (a test holds them equal),
+    written with fewer temporaries because it runs every tick.
+    """
+    P, c, A, b, lb, ub = d["P"], d["c"], d["A"], d["b"], d["lb"], d["ub"]
+    if n_eq is not None:
+        A, b = A[:n_eq], b[:n_eq]
+    Px = P @ x
+    r = Px + c + A.T @ y
+    z = implied_box_duals(x, r, lb, ub)
+    with np.errstate(all="ignore"):
+        primal = max(float(np.max(np.abs(A @ x - b))), float(np.max(x - ub)),
+                     float(np.max(lb - x)), 0.0)
+        dual = float(np.max(np.abs(r + z)))
+        gap = abs(float(x @ Px + c @ x + b @ y + ub @ np.maximum(z, 0.0) + lb @ np.minimum(z, 0.0)))
+    return primal, dual, gap, z
+
+
+# ---------------------------------------------------------------------------- methods
+_COMMON = {
+    "rcm_form": None, "beta": None, "delta_lo": -1.0, "delta_hi": 1.0, "clock": "run",
+    "t_cap": 5.0, "reset_period": 1.0, "z0": None, "singular": "lstsq", "tikhonov_eps": 1e-9,
+    "kkt": True, "compile": True,
+}
+
+
+class _PaperNetwork(Method):
+    """Common set-up of the networks on the paper form W z = l."""
+
+    has_kkt = True
+    extra_defaults: dict[str, Any] = {}
+    derivatives = False
+
+    def __init__(self, problem: Problem, **options: Any):
+        opts = check_options(self.name, options, {**_COMMON, **self.extra_defaults})
+        super().__init__(problem, **options)
+        self.opts = opts
+        self.rcm_form = opts["rcm_form"] or problem.rcm_form
+        if self.rcm_form not in ("tangent", "paper"):
+            raise MethodOptionError(f"rcm_form must be tangent or paper, got '{self.rcm_form}'")
+        if opts["singular"] not in SINGULAR_MODES:
+            raise MethodOptionError(f"singular must be one of {', '.join(SINGULAR_MODES)}")
+        self.beta = float(problem.qp_params.get("beta", 1e3) if opts["beta"] is None else opts["beta"])
+        self.lo = float(opts["delta_lo"])
+        self.hi = float(opts["delta_hi"])
+        if not (self.lo < 0.0 < self.hi):
+            raise MethodOptionError("saturation bounds need delta_lo < 0 < delta_hi")
+        self.clock = Clock(opts["clock"], opts["t_cap"], opts["reset_period"])
+        self.tick = PaperTick(problem, self.rcm_form, derivatives=self.derivatives,
+                              compile=opts["compile"])
+        self.N = self.tick.N
+        self.sl = self.tick.sym.z_slices
+        self.dt = problem.dt
+        self.reset(problem.q0)
+
+    def _z0(self) -> np.ndarray:
+        z0 = self.opts["z0"]
+        if z0 is None:
+            return np.zeros(self.N)
+        z0 = np.asarray(z0, dtype=float).ravel()
+        if z0.shape != (self.N,):
+            raise MethodOptionError(f"z0 must have {self.N} entries for the {self.rcm_form} form")
+        return z0.copy()
+
+    def reset(self, q0: np.ndarray) -> None:
+        """Clear the network state (z = z0)."""
+        self.z = self._z0()
+        self.delta: np.ndarray | None = None
+        self.t_prev: float | None = None
+
+    def _solve(self, W: np.ndarray, r: np.ndarray) -> np.ndarray:
+        return solve_w(W, r, self.rcm_form, self.opts["singular"], self.opts["tikhonov_eps"])
+
+    def _finish(self, d: dict[str, np.ndarray], z: np.ndarray, extras: dict[str, Any],
+                t_build: float, t_solve: float, status: Status = Status.OK) -> TickSolution:
+        x = z[:NQ].copy()
+        if not np.all(np.isfinite(z)):
+            return TickSolution(x=np.zeros(NQ), status=Status.NAN, build_time=t_build,
+                                solve_time=t_solve, extras={**extras, "error": "non-finite z"})
+        sol = TickSolution(x=x, status=status, build_time=t_build, solve_time=t_solve, extras=extras)
+        if self.opts["kkt"]:
+            # The paper form's lambda1, lambda2 are the equality multipliers with
+            # L = f - lambda^T (A x - b): qpsolvers' y = -[lambda1; lambda2].
+            y = -np.concatenate([z[self.sl["lambda1"]], z[self.sl["lambda2"]]])
+            pr, du, gap, zb = qp_kkt(d, x, y)
+            sol.y, sol.z_box = y, zb
+            sol.primal_residual, sol.dual_residual, sol.duality_gap = pr, du, gap
+        return sol
+
+    def meta(self) -> dict[str, Any]:
+        """Parameters, RCM form, singular-W handling and clock policy."""
+        m = super().meta()
+        sing = ("none: W is full rank (LU solve)" if self.rcm_form == "tangent" else
+                ("W singular on the shaft: minimum-norm least squares (LAPACK gelsd)"
+                 if self.opts["singular"] == "lstsq" else
+                 f"W singular on the shaft: Tikhonov (W^T W + {self.opts['tikhonov_eps']:g} I)"))
+        m.update({
+            "rcm_form": self.rcm_form,
+            "weights": {k: self.problem.qp_params.get(k) for k in ("h0", "h1", "h2", "h3", "h4", "k1", "k2")},
+            "beta": self.beta, "delta_lo": self.lo, "delta_hi": self.hi,
+            "singular_W": sing,
+            "clock_policy": self.clock.meta(self.beta, self.dt, self.problem.duration),
+            "z0": "zeros" if self.opts["z0"] is None else "given",
+            "kkt": "reduced-QP residuals at q_dot with y = -[lambda1; lambda2] and implied box duals"
+            if self.opts["kkt"] else None,
+            "enforces_limits": False,
+        })
+        return m
+
+    def step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
+        """One tick; never raises (a fault is a ``failed`` tick with q_dot = 0)."""
+        try:
+            return self._step(k, t, q)
+        except Exception as e:  # noqa: BLE001 - a tick fault is a status, not a crash
+            return TickSolution(x=np.zeros(NQ), status=Status.FAILED,
+                                extras={"error": f"{type(e).__name__}: {e}"})
+
+    def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:  # pragma: no cover
+        raise NotImplementedError
+
+
+class VPRNN(_PaperNetwork):
+    """VPRNN, exact discrete scheme (see the module docstring).
+
+    Options: ``rcm_form`` (default the problem's), ``beta`` (default Table I 1e3),
+    ``delta_lo``/``delta_hi`` saturation bounds of (28) (default -1, +1: the paper gives no
+    values; +-1 makes the saturation act during the start transient), ``clock`` (``run``,
+    ``cap``, ``reset``) with ``t_cap`` (5 s) and ``reset_period`` (1 s), ``z0`` initial
+    network state (default zeros; defines delta_0 = W_0 z0 - l_0), ``singular``
+    (``lstsq``/``tikhonov``) and ``tikhonov_eps`` for the paper form, ``kkt`` (fill the
+    reduced QP's KKT residuals), ``compile``.
+
+    Per-tick extras: ``delta`` (N,), ``delta_norm``, ``V`` = 1/2 delta^T delta, ``gain``
+    (integrated gain G of the tick), ``solve_residual`` ``|W z - l - delta|``.
+    """
+
+    name = "vprnn"
+
+    def _gain(self, t1: float, t2: float) -> float:
+        return self.beta * self.clock.integral(t1, t2)
+
+    def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
+        t0 = time.perf_counter()
+        d = self.tick(q, t)
+        W, l = d["W"], d["l"]
+        t1 = time.perf_counter()
+        if self.delta is None or self.t_prev is None:
+            delta = W @ self.z - l
+            G = 0.0
+        else:
+            G = self._gain(self.t_prev, t)
+            delta = delta_closed_form(self.delta, G, self.lo, self.hi)
+        z = self._solve(W, l + delta)
+        t2 = time.perf_counter()
+        self.delta, self.t_prev, self.z = delta, t, z
+        V = 0.5 * float(delta @ delta)
+        extras = {"delta": delta.copy(), "delta_norm": math.sqrt(2.0 * V), "V": V, "gain": G,
+                  "solve_residual": float(np.linalg.norm(W @ z - l - delta))}
+        return self._finish(d, z, extras, t1 - t0, t2 - t1)
+
+
+class VPRNNEuler(_PaperNetwork):
+    """VPRNN (29) by naive explicit Euler at the tick dt, kept to show its failure.
+
+    Options as :class:`VPRNN` plus ``ok_tol``: ticks whose error ``|W z - l|_inf`` exceeds it
+    get status ``inaccurate`` (default 1e-6). Extras: ``delta`` (actual ``W z - l``),
+    ``delta_norm``, ``V``, ``stability_factor`` ``g = beta exp(tau) dt`` (unstable above 2).
+    """
+
+    name = "vprnn-euler"
+    derivatives = True
+    extra_defaults = {"ok_tol": 1e-6}
+
+    def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
+        t0 = time.perf_counter()
+        z = self.z
+        if not np.all(np.isfinite(z)):
+            return TickSolution(x=np.zeros(NQ), status=Status.NAN,
+                                extras={"error": "network state diverged to non-finite values"})
+        d = self.tick(q, t, z[:NQ])
+        W, l, Wd, ld = d["W"], d["l"], d["W_dot"], d["l_dot"]
+        t1 = time.perf_counter()
+        delta = W @ z - l
+        gain = self.beta * math.exp(self.clock.tau(t))
+        with np.errstate(all="ignore"):
+            zdot = self._solve(W, -Wd @ z + ld - gain * phi(delta, self.lo, self.hi))
+            self.z = z + self.dt * zdot
+        t2 = time.perf_counter()
+        with np.errstate(all="ignore"):
+            V = 0.5 * float(delta @ delta)
+        extras = {"delta": delta.copy(), "delta_norm": math.sqrt(2.0 * V) if math.isfinite(V) else V,
+                  "V": V, "stability_factor": gain * self.dt}
+        err = float(np.max(np.abs(delta))) if np.all(np.isfinite(delta)) else float("inf")
+        status = Status.OK if err <= self.opts["ok_tol"] else Status.INACCURATE
+        return self._finish(d, z, extras, t1 - t0, t2 - t1, status)
+
+    def meta(self) -> dict[str, Any]:
+        """As VPRNN, plus the stability condition of explicit Euler."""
+        m = super().meta()
+        m["integration"] = ("explicit Euler of (29) at the tick dt; unstable when beta exp(tau) dt > 2; "
+                            "status inaccurate when |W z - l|_inf > ok_tol")
+        return m
+
+
+class VPRNNBounded(VPRNN):
+    """Exact VPRNN followed by the saturation-in-the-null-space correction (see module doc).
+
+    Extras as :class:`VPRNN` plus ``n_clamped`` and ``eq_residual`` (``|A x - b|_inf`` of the
+    corrected q_dot). Status ``inaccurate`` when the clamped joints leave the equality tasks
+    unsatisfiable (``eq_residual`` > 1e-8).
+    """
+
+    name = "vprnn-bounded"
+    extra_defaults = {"max_clamps": 7}
+
+    def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
+        sol = super()._step(k, t, q)
+        if sol.status is not Status.OK:
+            return sol
+        d = self.tick(q, t)  # cheap; the views were overwritten by nothing since, but be safe
+        P, c, A, b, lb, ub = (np.array(d[key]) for key in ("P", "c", "A", "b", "lb", "ub"))
+        x = sol.x
+        tol = 1e-12
+        viol = np.maximum(x - ub, lb - x)
+        if np.all(viol <= tol):
+            sol.extras.update(n_clamped=0, eq_residual=float(np.max(np.abs(A @ x - b))))
+            return sol
+        t0 = time.perf_counter()
+        clamped = np.zeros(NQ, dtype=bool)
+        xc = x.copy()
+        y = np.zeros(A.shape[0])
+        for _ in range(int(self.opts["max_clamps"])):
+            viol = np.maximum(xc - ub, lb - xc)
+            viol[clamped] = -np.inf
+            j = int(np.argmax(viol))
+            if viol[j] <= tol:
+                break
+            clamped[j] = True
+            xc[j] = ub[j] if xc[j] > ub[j] else lb[j]
+            free = ~clamped
+            nf = int(free.sum())
+            if nf == 0:
+                break
+            Af = A[:, free]
+            rhs_b = b - A[:, clamped] @ xc[clamped]
+            rhs_c = -(c[free] + P[np.ix_(free, clamped)] @ xc[clamped])
+            K = np.block([[P[np.ix_(free, free)], Af.T], [Af, np.zeros((A.shape[0], A.shape[0]))]])
+            sol_f = np.linalg.lstsq(K, np.concatenate([rhs_c, rhs_b]), rcond=None)[0]
+            xc[free] = sol_f[:nf]
+            y = sol_f[nf:]
+        xc = np.minimum(np.maximum(xc, lb), ub)
+        eq_res = float(np.max(np.abs(A @ xc - b)))
+        sol.x = xc
+        sol.solve_time += time.perf_counter() - t0
+        sol.extras.update(n_clamped=int(clamped.sum()), eq_residual=eq_res)
+        if eq_res > 1e-8:
+            sol.status = Status.INACCURATE
+        if self.opts["kkt"]:
+            r = P @ xc + c + A.T @ y
+            zb = implied_box_duals(xc, r, lb, ub)
+            sol.y, sol.z_box = y, zb
+            sol.primal_residual, sol.dual_residual, sol.duality_gap = kkt_residuals(
+                P, c, A, b, lb, ub, xc, y, zb)
+        return sol
+
+    def meta(self) -> dict[str, Any]:
+        """As VPRNN, plus the limit policy."""
+        m = super().meta()
+        m["enforces_limits"] = True
+        m["limits_policy"] = ("exact VPRNN q_dot; if outside Omega: clamp the most violating joint "
+                              "to its bound and re-solve the equality tasks + QP objective over the "
+                              "free joints (saturation in the null space, Flacco et al. 2012), "
+                              "repeated until inside Omega")
+        return m
+
+
+class VPRNNOde(_PaperNetwork):
+    """VPRNN (29) with dq/dt = z[:7], integrated by CVODES (stiff BDF, exact AD Jacobians).
+
+    The state ``[q, z]`` is integrated continuously over ``chunk`` ticks at a time (output at
+    every tick instant, no solver restart at tick boundaries); the method then returns, tick
+    by tick, the tick-average velocity ``(q(t_{k+1}) - q(t_k)) / dt`` of the integrated
+    trajectory, so the simulator's Euler update reproduces the integrator's q. If the q the
+    simulator passes differs from the integrated one (by more than 1e-9 rad), the chunk is
+    recomputed from the given q. Consequently the tick time is amortised: one tick in every
+    ``chunk`` carries the integration of the whole chunk (tick_us p99 >> median).
+
+    Options as :class:`VPRNN` (for the ``paper`` form the ODE uses the Tikhonov-regularised
+    normal equations ``(W^T W + eps I) z_dot = W^T rhs``: the ODE needs z_dot as a function)
+    plus ``abstol`` (1e-10), ``reltol`` (1e-8), ``max_num_steps`` (100000), ``chunk`` (100).
+    Extras: ``delta`` (W z - l at the tick), ``delta_norm``, ``V``, ``q_end`` (integrator's q
+    at the tick end), ``integrated`` (whether this tick ran the integrator).
+    """
+
+    name = "vprnn-ode"
+    extra_defaults = {"abstol": 1e-10, "reltol": 1e-8, "max_num_steps": 100000, "chunk": 100}
+
+    def __init__(self, problem: Problem, **options: Any):
+        super().__init__(problem, **options)
+        sym = self.tick.sym
+        s = ca.SX.sym("s")  # time since the chunk start [s]
+        tk = ca.SX.sym("tk")
+        tau_k = ca.SX.sym("tau_k")
+        tau_cap = ca.SX.sym("tau_cap")
+        qv = ca.SX.sym("qv", NQ)
+        zv = ca.SX.sym("zv", self.N)
+        W, l, Wd, ld = ca.substitute([sym.W, sym.l, sym.W_dot, sym.l_dot],
+                                     [sym.q, sym.t, sym.qdot], [qv, tk + s, zv[:NQ]])
+        tau = ca.fmin(tau_k + s, tau_cap)
+        ph = ca.fmin(ca.fmax(W @ zv - l, self.lo), self.hi)
+        rhs = -Wd @ zv + ld - self.beta * ca.exp(tau) * ph
+        if self.rcm_form == "tangent":
+            zdot = ca.solve(W, rhs)
+        else:
+            eps = float(self.opts["tikhonov_eps"])
+            zdot = ca.solve(W.T @ W + eps * ca.SX.eye(self.N), W.T @ rhs)
+        x = ca.vertcat(qv, zv)
+        par = ca.vertcat(tk, tau_k, tau_cap, sym.p)
+        dae = {"x": x, "p": par, "t": s, "ode": ca.vertcat(zv[:NQ], zdot)}
+        iopts = {"abstol": float(self.opts["abstol"]), "reltol": float(self.opts["reltol"]),
+                 "max_num_steps": int(self.opts["max_num_steps"])}
+        self.chunk = int(self.opts["chunk"])
+        if self.chunk < 1:
+            raise MethodOptionError("chunk must be a positive number of ticks")
+        grid = self.dt * np.arange(1, self.chunk + 1)
+        self.integrator = ca.integrator("vprnn_ode", "cvodes", dae, 0.0, grid, iopts)
+
+    def reset(self, q0: np.ndarray) -> None:
+        """Clear the network state and the integrated chunk."""
+        super().reset(q0)
+        self._cache: tuple[int, np.ndarray, np.ndarray] | None = None  # (k0, Q, Z)
+
+    def _integrate(self, k: int, t: float, q: np.ndarray, z: np.ndarray) -> None:
+        n = self.chunk
+        if self.clock.policy == "cap":
+            tau_k, tau_cap = min(t, self.clock.t_cap), self.clock.t_cap
+        else:
+            tau_k, tau_cap = self.clock.tau(t), 1e300
+        if self.clock.policy == "reset":  # never integrate across a reset of the clock
+            left = self.clock.period - tau_k
+            n = max(1, min(n, int(round(left / self.dt))))
+        par = np.concatenate([[t, tau_k, tau_cap], self.tick.p])
+        res = self.integrator(x0=np.concatenate([q, z]), p=par)
+        xf = np.asarray(res["xf"])[:, :n]
+        Q = np.vstack([q, xf[:NQ].T])
+        Z = np.vstack([z, xf[NQ:].T])
+        self._cache = (k, Q, Z)
+
+    def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
+        t0 = time.perf_counter()
+        d = self.tick(q, t)
+        c = self._cache
+        i = -1
+        if c is not None:
+            i = k - c[0]
+            if not (0 <= i < len(c[1]) - 1) or np.max(np.abs(c[1][i] - q)) > 1e-9:
+                i = -1
+        if i >= 0 and c is not None:
+            z = c[2][i]
+        else:
+            z = self.z if c is None or not (0 <= k - c[0] < len(c[2])) else c[2][k - c[0]]
+        delta = d["W"] @ z - d["l"]
+        t1 = time.perf_counter()
+        integrated = i < 0
+        if integrated:
+            self._integrate(k, t, q, z)
+            i = 0
+        assert self._cache is not None
+        _, Q, Z = self._cache
+        t2 = time.perf_counter()
+        q_end, z_end = Q[i + 1], Z[i + 1]
+        xavg = (q_end - q) / self.dt
+        V = 0.5 * float(delta @ delta)
+        extras = {"delta": delta.copy(), "delta_norm": math.sqrt(2.0 * V), "V": V,
+                  "q_end": q_end.copy(), "qdot_start": z[:NQ].copy(), "integrated": integrated}
+        if not (np.all(np.isfinite(z_end)) and np.all(np.isfinite(q_end))):
+            self._cache = None
+            return TickSolution(x=np.zeros(NQ), status=Status.NAN, extras=extras)
+        self.z = z_end
+        return self._finish(d, np.concatenate([xavg, z[NQ:]]), extras, t1 - t0, t2 - t1)
+
+    def meta(self) -> dict[str, Any]:
+        """As VPRNN, plus the integrator settings and the returned-velocity convention."""
+        m = super().meta()
+        if self.rcm_form == "paper":
+            m["singular_W"] = f"W singular: Tikhonov normal equations, eps = {self.opts['tikhonov_eps']:g}"
+        m["integration"] = {
+            "integrator": "CVODES (BDF, Newton, exact AD Jacobian) on [q, z], continuous over "
+                          f"chunks of {self.chunk} ticks with output at every tick",
+            "abstol": self.opts["abstol"], "reltol": self.opts["reltol"],
+            "returned_qdot": "tick average (q(t_k+1) - q(t_k)) / dt of the integrated q, so the "
+                             "simulator's Euler update reproduces the integrator's q",
+            "tick_time": "amortised: one tick per chunk carries the whole chunk's integration",
+            "kkt": "at the tick-average q_dot with the multipliers z(t_k)",
+        }
+        return m
+
+
+def methods() -> dict[str, Callable[..., Method]]:
+    """The VPRNN family."""
+    return {"vprnn": VPRNN, "vprnn-ode": VPRNNOde, "vprnn-euler": VPRNNEuler,
+            "vprnn-bounded": VPRNNBounded}
