@@ -18,6 +18,10 @@ perturbed start) the equality constraints at k = 0 are simply not imposed (q_0 i
 decision variable), and the first state that must be on target is q_1 -- if it cannot be
 reached within one grid step the NLP is infeasible and IPOPT says so.
 
+The RCM constraint always uses the ``tangent`` form (2 components, full rank): the paper's
+3-D form has the same zero set (the trocar on the shaft line) but a rank-2 Jacobian there
+(DESIGN §2.2), which breaks the constraint qualification IPOPT relies on.
+
 The NLP is built with MX decision variables calling per-stage SX Functions (tip, tangent
 RCM error, mu) mapped over the horizon, so CasADi's AD gives the exact gradient, Jacobian
 and Lagrangian Hessian with their block sparsity; IPOPT uses its exact Hessian and MUMPS.
@@ -162,6 +166,8 @@ class ReferenceResult:
             "rcm_error_max_m": float(np.max(self.rcm_error)),
             "constraint_violation": self.violation,
             "timings": self.timings,
+            **({"status_counts": self.info.get("status_counts", {})}
+               if self.kind == "pointwise" else {}),
         }
 
 
@@ -820,7 +826,9 @@ def reference_command(args: argparse.Namespace) -> int:
               f"{res.timings['t_wall_total']:.2f} s wall; {len(res.t)} points at "
               f"{res.grid_dt:g} s; mu mean {summary['manipulability_mean']:.5f}, "
               f"min {summary['manipulability_min']:.5f}; constraint violation "
-              f"{res.violation['max']:.2e}; wrote {args.out}")
+              f"{res.violation['max']:.2e}; wrote {args.out}"
+              + (f"; per-tick status {res.info['status_counts']}" if res.kind == "pointwise"
+                 else ""))
     if not res.success:
         import sys
 
