@@ -4,6 +4,7 @@ first-order optimality checked without IPOPT, optimality gap, and the CLI."""
 
 from __future__ import annotations
 
+import functools
 import json
 from types import SimpleNamespace
 
@@ -150,9 +151,14 @@ def test_trajectory_reference_beats_inline_qp_method(problem, ref, h0):
     assert np.isclose(mu_run[0], ref.manipulability[0])
 
 
-def _check_registered(method, duration):
+@functools.lru_cache(maxsize=2)
+def _reference_for(duration):
     prob = load_problem("paper_sinusoid").with_(duration=duration)
-    r = nlp.trajectory_reference(prob)
+    return prob, nlp.trajectory_reference(prob)
+
+
+def _check_registered(method, duration):
+    prob, r = _reference_for(duration)
     assert r.success
     res = run(prob, method)
     if not _feasible(res):

@@ -594,9 +594,13 @@ def pointwise_reference(problem: Problem, grid_dt: float | None = DEFAULT_GRID_D
     first projected onto the equality constraints (:func:`project_to_constraints`).
 
     A solution is feasible when its equality residual is at most ``feas_tol`` (inf-norm,
-    [m]) and it lies inside the position limits. The best feasible one (largest phi) is kept
-    with its IPOPT status; a tick with no feasible solution keeps the least-violating
-    iterate and its status is reported as ``infeasible:<IPOPT status>``.
+    [m]) and it lies inside the position limits. The best (largest phi) feasible solution
+    that IPOPT reports as converged is kept, with its status; only if no start converged is
+    the best feasible unconverged iterate kept (its status, e.g.
+    ``Maximum_Iterations_Exceeded``, marks the tick as failed). Ticks where an unconverged
+    feasible iterate was higher than the converged optimum are counted in
+    ``info["unconverged_higher_ticks"]``. A tick with no feasible solution keeps the
+    least-violating iterate with status ``infeasible:<IPOPT status>``.
 
     Args:
         problem: the scenario.
@@ -636,6 +640,7 @@ def pointwise_reference(problem: Problem, grid_dt: float | None = DEFAULT_GRID_D
     n_feas = np.zeros(n, dtype=int)
     iters = 0
     prev: np.ndarray | None = None
+    unconverged_higher = 0
     for k in range(n):
         cands = [base_q[k]]
         if prev is not None and starts > 1:
@@ -644,6 +649,7 @@ def pointwise_reference(problem: Problem, grid_dt: float | None = DEFAULT_GRID_D
             pert = base_q[k] + rng.normal(0.0, sigma, NQ)
             cands.append(np.clip(pert, problem.q_min, problem.q_max))
         best: tuple[float, np.ndarray, str] | None = None
+        loose: tuple[float, np.ndarray, str] | None = None  # feasible, not converged
         least: tuple[float, np.ndarray, str] | None = None
         for qs in cands:
             # Gauss-Newton projection first: IPOPT then starts (nearly) feasible.
@@ -661,12 +667,18 @@ def pointwise_reference(problem: Problem, grid_dt: float | None = DEFAULT_GRID_D
             val = float(st.phi(qk))
             if viol <= feas_tol and np.isfinite(val):
                 n_feas[k] += 1
-                if best is None or val > best[0]:
+                if stat in SUCCESS and (best is None or val > best[0]):
                     best = (val, qk, stat)
+                if stat not in SUCCESS and (loose is None or val > loose[0]):
+                    loose = (val, qk, stat)
             if least is None or viol < least[0]:
                 least = (viol, qk, stat)
         if best is not None:
             q[k], tick_status[k] = best[1], best[2]
+            if loose is not None and loose[0] > best[0]:
+                unconverged_higher += 1
+        elif loose is not None:
+            q[k], tick_status[k] = loose[1], loose[2]
         elif least is not None:
             q[k], tick_status[k] = least[1], f"infeasible:{least[2]}"
         else:
@@ -691,6 +703,7 @@ def pointwise_reference(problem: Problem, grid_dt: float | None = DEFAULT_GRID_D
         tick_feasible_starts=n_feas,
         info={"base": source, "starts": starts, "seed": seed, "sigma": sigma,
               "feas_tol": feas_tol, "status_counts": counts,
+              "unconverged_higher_ticks": unconverged_higher,
               "ipopt": _jsonable_opts(nlp.ipopt_options)},
     )
 
