@@ -35,7 +35,9 @@ Methods registered here:
   De Luca & Khatib (2012): the most violating joint is clamped to its bound and the
   equality tasks (tracking, RCM) with the QP objective re-solved exactly (KKT system of the
   reduced QP restricted to the free joints), repeated until q_dot is inside Omega (at most
-  7 clamps). Inside Omega it returns exactly the VPRNN's q_dot. Clamps are never released,
+  7 clamps). The re-solve uses the network's *current* system: the reduced QP with the data
+  ``c_eff = -(P x_v + A^T y_v)``, ``b_eff = A x_v`` for which the VPRNN's (x_v, y_v) is exact;
+  these equal c, b once delta has decayed, and keep the start transient the network's. Inside Omega it returns exactly the VPRNN's q_dot. Clamps are never released,
   so the result can differ from the box-constrained QP optimum when a clamped joint's box
   multiplier has the wrong sign; the KKT residuals (with the implied box duals) show it.
 
@@ -485,8 +487,8 @@ class VPRNNEuler(_PaperNetwork):
 class VPRNNBounded(VPRNN):
     """Exact VPRNN followed by the saturation-in-the-null-space correction (see module doc).
 
-    Extras as :class:`VPRNN` plus ``n_clamped`` and ``eq_residual`` (``|A x - b|_inf`` of the
-    corrected q_dot). Status ``inaccurate`` when the clamped joints leave the equality tasks
+    Extras as :class:`VPRNN` plus ``n_clamped`` and ``eq_residual`` (``|A x - b_eff|_inf`` of
+    the corrected q_dot). Status ``inaccurate`` when the clamped joints leave the equality tasks
     unsatisfiable (``eq_residual`` > 1e-8).
     """
 
@@ -506,9 +508,15 @@ class VPRNNBounded(VPRNN):
             sol.extras.update(n_clamped=0, eq_residual=float(np.max(np.abs(A @ x - b))))
             return sol
         t0 = time.perf_counter()
+        # The network's current linear system is the KKT system of the reduced QP with the
+        # shifted data c_eff, b_eff for which (x_v, y_v) is exact (= c, b once delta = 0).
+        y_v = -np.concatenate([self.z[self.sl["lambda1"]], self.z[self.sl["lambda2"]]])
+        c_eff = -(P @ x + A.T @ y_v)
+        b_eff = A @ x
         clamped = np.zeros(NQ, dtype=bool)
         xc = x.copy()
-        y = np.zeros(A.shape[0])
+        y = y_v.copy()
+        m_eq = A.shape[0]
         for _ in range(int(self.opts["max_clamps"])):
             viol = np.maximum(xc - ub, lb - xc)
             viol[clamped] = -np.inf
@@ -522,14 +530,14 @@ class VPRNNBounded(VPRNN):
             if nf == 0:
                 break
             Af = A[:, free]
-            rhs_b = b - A[:, clamped] @ xc[clamped]
-            rhs_c = -(c[free] + P[np.ix_(free, clamped)] @ xc[clamped])
-            K = np.block([[P[np.ix_(free, free)], Af.T], [Af, np.zeros((A.shape[0], A.shape[0]))]])
+            rhs_b = b_eff - A[:, clamped] @ xc[clamped]
+            rhs_c = -(c_eff[free] + P[np.ix_(free, clamped)] @ xc[clamped])
+            K = np.block([[P[np.ix_(free, free)], Af.T], [Af, np.zeros((m_eq, m_eq))]])
             sol_f = np.linalg.lstsq(K, np.concatenate([rhs_c, rhs_b]), rcond=None)[0]
             xc[free] = sol_f[:nf]
             y = sol_f[nf:]
         xc = np.minimum(np.maximum(xc, lb), ub)
-        eq_res = float(np.max(np.abs(A @ xc - b)))
+        eq_res = float(np.max(np.abs(A @ xc - b_eff)))
         sol.x = xc
         sol.solve_time += time.perf_counter() - t0
         sol.extras.update(n_clamped=int(clamped.sum()), eq_residual=eq_res)
