@@ -62,3 +62,90 @@ def study_command(args: argparse.Namespace) -> int:
     """``rcmkit study NAME [--rerun] [--quick] [--out DIR] [--jobs N] [--scheduler ADDR]``."""
     mod = load_study(args.name)
     return int(mod.main(study_argv(args)) or 0)
+
+
+# ---------------------------------------------------------------------------- shared study code
+CACHE_ROOT = Path(__file__).resolve().parent.parent / ".rcmkit_cache" / "studies"
+
+
+def study_parser(name: str, description: str) -> argparse.ArgumentParser:
+    """The common command line of every study program."""
+    p = argparse.ArgumentParser(prog=f"rcmkit study {name}", description=description)
+    p.add_argument("--rerun", action="store_true", help="recompute finished rows")
+    p.add_argument("--quick", action="store_true", help="tiny sizes (tests, smoke runs)")
+    p.add_argument("--out", help=f"report folder (default reports/{name})")
+    p.add_argument("--jobs", type=int, default=-1, help="local processes (joblib; -1: all cores)")
+    p.add_argument("--scheduler", help="Dask scheduler address tcp://host:port")
+    return p
+
+
+def study_dirs(name: str, args: argparse.Namespace) -> tuple[Path, Path]:
+    """(report folder, cache folder) of a study; quick runs get their own cache."""
+    out = Path(args.out) if args.out else REPORTS_DIR / name
+    cache = CACHE_ROOT / (f"{name}-quick" if args.quick else name)
+    if args.out:
+        cache = Path(args.out) / ".cache"
+    out.mkdir(parents=True, exist_ok=True)
+    cache.mkdir(parents=True, exist_ok=True)
+    return out, cache
+
+
+def settle_time(t, err, threshold: float) -> float | None:  # noqa: ANN001 - arrays
+    """First time after which ``err`` stays <= ``threshold`` (None if it never settles)."""
+    import numpy as np
+
+    err = np.asarray(err)
+    above = np.nonzero(err > threshold)[0]
+    if above.size == 0:
+        return float(t[0])
+    last = int(above[-1])
+    if last + 1 >= len(t):
+        return None
+    return float(t[last + 1])
+
+
+def run_task(params: dict) -> dict:
+    """One closed-loop run for a sweep: load, adjust, run, save the series, summarise.
+
+    Params: ``problem`` (name or path), ``method``, optional ``duration`` [s], ``rcm_form``,
+    ``options`` (method options), ``problem_changes`` (``Problem.with_`` keyword arguments:
+    lists become arrays), ``series_path`` (where to save the time series; optional),
+    ``settle_threshold`` [m] (default 1e-4).
+
+    Returns:
+        The run summary plus ``settle_time_tracking_s``, ``settle_time_rcm_s`` (None when
+        the error never settles below the threshold) and ``wall_s``.
+    """
+    import time
+
+    import numpy as np
+
+    from toolkit.problem import load_problem
+    from toolkit.simulate import run
+
+    t0 = time.perf_counter()
+    problem = load_problem(params["problem"])
+    changes = dict(params.get("problem_changes") or {})
+    for k, v in list(changes.items()):
+        if isinstance(v, list):
+            changes[k] = np.asarray(v, dtype=float)
+    if params.get("duration"):
+        changes["duration"] = float(params["duration"])
+    if params.get("rcm_form"):
+        changes["rcm_form"] = params["rcm_form"]
+    if changes:
+        problem = problem.with_(**changes)
+    res = run(problem, params["method"], **(params.get("options") or {}))
+    if params.get("series_path"):
+        res.save(params["series_path"])
+    s = dict(res.summary)
+    thr = float(params.get("settle_threshold", 1e-4))
+    s["settle_time_tracking_s"] = settle_time(res.series["t"], res.series["tracking_error"], thr)
+    s["settle_time_rcm_s"] = settle_time(res.series["t"], res.series["rcm_error"], thr)
+    s["wall_s"] = time.perf_counter() - t0
+    # JSON-safe: drop non-finite floats (the sweep rejects them) but say so.
+    for k, v in list(s.items()):
+        if isinstance(v, float) and not np.isfinite(v):
+            s[k] = None
+            s.setdefault("nonfinite_fields", []).append(k)
+    return s

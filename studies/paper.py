@@ -1,0 +1,284 @@
+"""Study `paper`: the paper's Figs. 4-8 on rcmkit's problems, and its claims checked.
+
+For VPRNN, the RNN of Jin et al. (with and without the RCM task), the null-space
+controller and the best QP solver (``proxqp-warm``: the persistent warm-started ProxSuite
+QP, which reaches the same optimum as every high-accuracy QP solver and is the fastest of
+them), on the same problems: tip path vs desired (Fig. 4), tracking error |E_end|(t)
+(Fig. 5), RCM error |E_rcm|(t) (Fig. 6), manipulability mu(t) (Fig. 7), VPRNN joint angles
+(Fig. 8), an animation, and a table of the paper's claims marked reproduced, refuted or
+conditional with the evidence.
+
+Run: ``rcmkit study paper`` (or ``python studies/paper.py``); ``--rerun`` recomputes.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from toolkit.report import COLORS, new_figure, provenance, save_figure, style_axes, write_report
+from toolkit.simulate import load_series
+from toolkit.study import run_task, study_dirs, study_parser
+from toolkit.sweep import run_sweep
+
+METHODS = ["vprnn", "rnn-jin", "rnn-jin-rcm", "nullspace", "proxqp-warm"]
+LABELS = {
+    "vprnn": "VPRNN (exact scheme)",
+    "rnn-jin": "RNN, Jin et al. (no RCM task)",
+    "rnn-jin-rcm": "RNN, Jin et al. + RCM",
+    "nullspace": "null-space (task priority)",
+    "proxqp-warm": "QP: ProxQP warm-started",
+}
+PROBLEMS = ["paper_sinusoid", "circle", "figure_eight", "butterfly", "random_start"]
+MAIN = "paper_sinusoid"
+TRACK_OK_M = 5e-3  # the paper: tracking errors within 5 mm
+RCM_OK_M = 15e-3  # the paper: RCM errors within 15 mm
+SETTLE_M = 1e-4  # convergence: error stays below 0.1 mm
+FLOORS: dict[str, float] = {}  # problem -> tracking floor 1/2 dt |X_dd|_max / k1 [m]
+
+
+def tasks(quick: bool, cache: Path) -> list[tuple[str, dict]]:
+    out = []
+    probs = PROBLEMS[:1] + ["random_start"] if quick else PROBLEMS
+    for prob in probs:
+        for m in METHODS:
+            key = f"{prob}__{m}"
+            params = {"problem": prob, "method": m, "settle_threshold": SETTLE_M,
+                      "series_path": str(cache / "series" / f"{key}.npz")}
+            if quick:
+                params["duration"] = 0.3
+            out.append((key, params))
+    return out
+
+
+def _series(rows: dict, prob: str, m: str) -> dict | None:
+    r = rows.get(f"{prob}__{m}")
+    if r is None or not r.ok:
+        return None
+    return load_series(r.params["series_path"])[0]
+
+
+def figures(rows: dict, out: Path, prob: str) -> dict[str, Path]:
+    figs: dict[str, Path] = {}
+    data = {m: _series(rows, prob, m) for m in METHODS}
+    data = {m: s for m, s in data.items() if s is not None}
+    if not data:
+        return figs
+    any_s = next(iter(data.values()))
+    # Fig. 4: tip path vs desired (x-y and x-z projections).
+    fig, axes = new_figure(1, 2, width=10, height=4.2)
+    des = any_s["tip_des"] * 1e3
+    for ax, (i, j, lab) in zip(axes, [(0, 1, ("x [mm]", "y [mm]")), (0, 2, ("x [mm]", "z [mm]"))]):
+        ax.plot(des[:, i], des[:, j], "k--", lw=2.2, label="desired X_d")
+        for c, (m, s) in zip(COLORS, data.items()):
+            ax.plot(s["tip"][:, i] * 1e3, s["tip"][:, j] * 1e3, color=c, lw=1.0, label=LABELS[m])
+        style_axes(ax, lab[0], lab[1], legend=False)
+        ax.set_aspect("equal", adjustable="datalim")
+    axes[0].legend(fontsize=7, loc="best")
+    fig.suptitle(f"Fig. 4 - tool-tip path vs desired ({prob})")
+    figs["Fig. 4: tool-tip path vs desired"] = save_figure(fig, out / f"fig4_path_{prob}.png")
+    # Figs. 5-7: errors and manipulability over time.
+    for num, key, ylabel, fname, logy in [
+        (5, "tracking_error", "tracking error |E_end| [m]", "fig5_tracking", True),
+        (6, "rcm_error", "RCM error |E_rcm| [m]", "fig6_rcm", True),
+        (7, "manipulability", "manipulability mu [m^3]", "fig7_manipulability", False),
+    ]:
+        fig, ax = new_figure(width=8, height=4.2)
+        for c, (m, s) in zip(COLORS, data.items()):
+            y = np.maximum(s[key], 1e-12) if logy else s[key]
+            ax.plot(s["t"], y, color=c, label=LABELS[m])
+        if key == "tracking_error":
+            ax.axhline(TRACK_OK_M, color="grey", ls=":", label="paper's 5 mm bound")
+        if key == "rcm_error":
+            ax.axhline(RCM_OK_M, color="grey", ls=":", label="paper's 15 mm bound")
+        style_axes(ax, "time t [s]", ylabel, title=f"Fig. {num} - {prob}", logy=logy)
+        figs[f"Fig. {num}: {ylabel}"] = save_figure(fig, out / f"{fname}_{prob}.png")
+    # Fig. 8: VPRNN joint angles.
+    if "vprnn" in data:
+        s = data["vprnn"]
+        fig, ax = new_figure(width=8, height=4.2)
+        for j in range(s["q"].shape[1]):
+            ax.plot(s["t"], s["q"][:, j], color=COLORS[j % len(COLORS)], label=f"q{j + 1}")
+        style_axes(ax, "time t [s]", "joint angle [rad]", title=f"Fig. 8 - VPRNN joint angles ({prob})")
+        figs["Fig. 8: VPRNN joint angles"] = save_figure(fig, out / f"fig8_joints_{prob}.png")
+    return figs
+
+
+def _rank(values: dict[str, float], higher_better: bool) -> list[str]:
+    return sorted(values, key=lambda m: -values[m] if higher_better else values[m])
+
+
+def claims(rows: dict, probs: list[str]) -> list[dict]:
+    """The paper's claims, each marked reproduced / refuted / conditional with evidence."""
+    def res(prob: str, m: str) -> dict | None:
+        r = rows.get(f"{prob}__{m}")
+        return r.result if r is not None and r.ok else None
+
+    out = []
+    tracked = [p for p in probs if p != "random_start"]
+    # 1. VPRNN best on all three tasks. Ties: within 1 % of the best, or (errors) within the
+    # closed loop's discretisation floor 1/2 dt |X_dd|_max / k, which no method can beat.
+    wins, losses = [], []
+    for p in tracked:
+        rs = {m: res(p, m) for m in METHODS}
+        rs = {m: r for m, r in rs.items() if r is not None}
+        if "vprnn" not in rs:
+            continue
+        floor = FLOORS.get(p, 0.0)
+        for task, key, hb in [("tracking", "tracking_error_rms_m", False),
+                              ("RCM", "rcm_error_rms_m", False),
+                              ("manipulability", "manipulability_mean", True)]:
+            vals = {m: r[key] for m, r in rs.items() if r.get(key) is not None}
+            best = _rank(vals, hb)[0]
+            gap = abs(vals["vprnn"] - vals[best])
+            tie = gap <= 0.01 * abs(vals[best]) or (not hb and gap <= floor)
+            line = (f"{p}/{task}: best {best} ({vals[best]:.3g}), VPRNN {vals['vprnn']:.3g}")
+            (wins if best == "vprnn" or tie else losses).append(
+                line + ("" if best == "vprnn" else " (tie)" if tie else ""))
+    verdict = "reproduced" if wins and not losses else ("refuted" if not wins else "conditional")
+    out.append({"claim": "VPRNN is best on tracking, RCM and manipulability (all three tasks)",
+                "verdict": verdict,
+                "evidence": f"VPRNN best or tied (within 1 % or the discretisation floor) in "
+                            f"{len(wins)} of {len(wins) + len(losses)} (problem, task) pairs. "
+                            "Not best: " + ("; ".join(losses) if losses else "none")})
+    # 2. Fastest convergence (random start).
+    rs = {m: res("random_start", m) for m in METHODS}
+    st = {m: max(r["settle_time_tracking_s"] or np.inf, r["settle_time_rcm_s"] or np.inf)
+          for m, r in rs.items() if r is not None}
+    if st:
+        order = _rank(st, False)
+        fastest = [m for m in order if st[m] == st[order[0]]]
+        ev = ", ".join(f"{m} {st[m]:.3f} s" if np.isfinite(st[m]) else f"{m} never" for m in order)
+        if not np.isfinite(st[order[0]]):
+            verdict = "not shown"  # no method settles within the horizon
+        else:
+            verdict = ("reproduced" if fastest == ["vprnn"] else
+                       "conditional" if "vprnn" in fastest else "refuted")
+        out.append({"claim": "VPRNN has the fastest convergence (random initial position)",
+                    "verdict": verdict,
+                    "evidence": f"time until tracking and RCM errors stay below {SETTLE_M * 1e3:g} mm: {ev}"})
+    # 3. Errors within 5 mm / 15 mm.
+    for label, key, bound in [("tracking errors within 5 mm", "tracking_error_max_m", TRACK_OK_M),
+                              ("RCM errors within 15 mm", "rcm_error_max_m", RCM_OK_M)]:
+        bad, worst = [], 0.0
+        for p in tracked:
+            for m in METHODS:
+                r = res(p, m)
+                if r is None:
+                    continue
+                worst = max(worst, r[key])
+                if r[key] > bound:
+                    bad.append(f"{m} on {p}: {r[key] * 1e3:.2f} mm")
+        out.append({"claim": f"All methods keep {label}", "verdict": "reproduced" if not bad else "refuted",
+                    "evidence": (f"worst {worst * 1e3:.3g} mm" if not bad else "exceeded by " + "; ".join(bad))})
+    # 4. RNN (Jin) better than null-space on all three.
+    better, worse = 0, []
+    for p in tracked:
+        a, b = res(p, "rnn-jin"), res(p, "nullspace")
+        if a is None or b is None:
+            continue
+        for task, key, hb in [("tracking", "tracking_error_rms_m", False),
+                              ("RCM", "rcm_error_rms_m", False),
+                              ("manipulability", "manipulability_mean", True)]:
+            ok = a[key] > b[key] if hb else a[key] < b[key]
+            if ok:
+                better += 1
+            else:
+                worse.append(f"{p}/{task}: RNN {a[key]:.3g} vs null-space {b[key]:.3g}")
+    out.append({"claim": "The RNN of [11] beats the null-space method on all three tasks",
+                "verdict": "reproduced" if not worse and better else ("refuted" if not better else "conditional"),
+                "evidence": f"RNN better in {better} of {better + len(worse)}; not better: "
+                            + ("; ".join(worse) if worse else "none")})
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = study_parser("paper", __doc__.splitlines()[0])
+    args = ap.parse_args(argv)
+    out, cache = study_dirs("paper", args)
+    t0 = time.perf_counter()
+    tl = tasks(args.quick, cache)
+    # A cached row whose time series file is gone is recomputed (the figures need it).
+    for key, params in tl:
+        if not Path(params["series_path"]).is_file():
+            stale = cache / f"{key}.json"
+            if stale.exists():
+                stale.unlink()
+    rows_list = run_sweep(tl, run_task, cache_dir=cache, jobs=args.jobs, scheduler=args.scheduler,
+                          rerun=args.rerun, desc="paper study")
+    rows = {r.key: r for r in rows_list}
+    from toolkit.problem import load_problem
+
+    for prob in {p["problem"] for _, p in tl}:
+        pr = load_problem(prob)
+        FLOORS[prob] = 0.5 * pr.dt * pr.trajectory.max_acceleration(pr.duration) / pr.qp_params["k1"]
+    probs = sorted({p["problem"] for _, p in tl}, key=PROBLEMS.index)
+    table = []
+    for r in rows_list:
+        rec = {"problem": r.params["problem"], "method": r.params["method"], "status": r.status}
+        if r.ok:
+            s = r.result
+            rec.update({k: s[k] for k in (
+                "tracking_error_max_m", "tracking_error_rms_m", "tracking_error_max_after_1s_m",
+                "rcm_error_max_m", "rcm_error_rms_m", "rcm_error_max_after_1s_m",
+                "manipulability_mean", "manipulability_min", "joint_limit_violation_max_rad",
+                "velocity_limit_violation_max_rad_s", "settle_time_tracking_s", "settle_time_rcm_s",
+                "tick_us_median", "tick_us_p99")})
+            rec["statuses"] = ", ".join(f"{k}: {v}" for k, v in s["status_counts"].items())
+        else:
+            rec["error"] = r.error
+        table.append(rec)
+    figs: dict[str, Path] = {}
+    for prob in probs:
+        if prob == "random_start" and not args.quick:
+            continue
+        for cap, path in figures(rows, out, prob).items():
+            figs[f"{cap} ({prob})"] = path
+        if args.quick:
+            break
+    # Convergence from the random start (Fig. 5/6 analogue).
+    for cap, path in figures(rows, out, "random_start").items():
+        if "Fig. 5" in cap or "Fig. 6" in cap:
+            figs[f"{cap} (random_start)"] = path
+    anim = None
+    vs = rows.get(f"{MAIN}__vprnn")
+    if vs is not None and vs.ok:
+        from toolkit.animate import animate
+
+        series, meta, _ = load_series(vs.params["series_path"])
+        anim = animate(series, meta, out / f"animation_{MAIN}_vprnn.gif", fps=15,
+                       frames=20 if args.quick else 80)
+    cl = claims(rows, probs)
+    elapsed = time.perf_counter() - t0
+    tab_claims = "\n".join(f"| {c['claim']} | **{c['verdict']}** | {c['evidence']} |" for c in cl)
+    short = [rec for rec in table if rec["problem"] == MAIN]
+    sections = [
+        ("What this study does", __doc__.split("\n\n", 1)[1].strip()),
+        ("The paper's claims", "| claim | verdict | evidence |\n|---|---|---|\n" + tab_claims),
+        ("How to read it",
+         "Errors are recomputed from the stored q(t) with the kinematics (tracking: |f1(q) - X_d|; "
+         "RCM: distance from the trocar point to the shaft line). The kinematic closed loop at "
+         "dt = 1 ms with the feedback (20), k = 5, leaves a tracking floor of about "
+         "1/2 dt |X_dd| / k (micrometres) whatever the solver: differences below it are not "
+         "differences between methods. `rnn-jin` has no RCM task (as in [11]), so its RCM error "
+         "grows; `rnn-jin-rcm` adds the task. `random_start` starts off the path and off the "
+         "trocar, which is where convergence rates differ."),
+        ("Animation", f"![VPRNN on {MAIN}]({anim.name})" if anim else "not generated"),
+        ("Timing", f"Study wall time {elapsed:.1f} s on this machine (cached rows are reused; "
+                   f"`--rerun` recomputes)."),
+    ]
+    write_report(out, "Study: the paper's figures and claims", sections,
+                 tables={"results": table, "claims": cl, "results_main": short},
+                 figures={cap: p for cap, p in figs.items()},
+                 params={"methods": METHODS, "problems": probs, "settle_threshold_m": SETTLE_M,
+                         "quick": args.quick},
+                 prov=provenance(elapsed_s=round(elapsed, 1)))
+    print(f"paper study: {len(rows_list)} runs, report {out / 'REPORT.md'} ({elapsed:.1f} s)")
+    return 0 if all(r.ok for r in rows_list) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
