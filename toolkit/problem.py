@@ -329,6 +329,7 @@ class Problem:
             "path": self.path,
             "robot": self.robot.name,
             "urdf": self.robot.urdf_path,
+            "flange_frame": self.robot.flange_frame,
             "tool_length": self.robot.tool_length,
             "q0": self.q0.tolist(),
             "r_rcm": self.r_rcm.tolist(),

@@ -1,0 +1,269 @@
+"""GIF animation of a run: the arm, the tool, the trocar and the desired vs achieved tip path.
+
+``rcmkit animate RUN_FILE [--out GIF] [--fps N] [--frames N]`` reads a run file written by
+``rcmkit run --out`` (:func:`toolkit.simulate.save_series`), rebuilds the robot from the
+file's meta (named robot, or URDF + flange frame, with its tool length), computes the joint
+origins of every shown state with the robot's own joint placements (numpy, the same
+composition as :mod:`toolkit.kinematics`), and draws in 3-D with matplotlib (Agg):
+
+* the arm as a polyline through the joint origins to the flange, the tool from the flange
+  to the tip, the trocar point;
+* the whole desired tip path (dashed) and the achieved tip path up to the current time;
+* the time, the tracking error and the RCM error (shaft-to-trocar distance) in the title.
+
+The GIF is written with :class:`matplotlib.animation.PillowWriter` into a temporary file
+that is renamed at the end, so a failure leaves no partial output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from toolkit.exceptions import RcmkitError, RobotError
+from toolkit.robot import ROBOTS, Robot, load_robot, robot_by_name
+
+REQUIRED_KEYS = ("t", "q", "tip", "tip_des", "rcm_point")
+
+
+class AnimateError(RcmkitError):
+    """A run file cannot be animated (missing, not a run file, unknown robot, bad output)."""
+
+
+# ---------------------------------------------------------------------------- input
+def load_run(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
+    """Load and check a run file: (series, meta).
+
+    Raises:
+        AnimateError: missing file, not a run file, missing or inconsistent arrays.
+    """
+    from toolkit.simulate import load_series
+
+    p = Path(path)
+    if not p.is_file():
+        raise AnimateError(f"{p}: no such run file")
+    try:
+        series, meta, _ = load_series(p)
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as e:
+        first = " ".join(str(e).split())[:120]
+        raise AnimateError(f"{p}: not a run file (.npz written by rcmkit run --out): "
+                           f"{first}") from None
+    check_series(series, meta, str(p))
+    return series, meta
+
+
+def check_series(series: dict[str, np.ndarray], meta: dict, name: str = "run") -> None:
+    """Check the arrays an animation needs.
+
+    Raises:
+        AnimateError: a key is missing, a shape is wrong or a value is not finite.
+    """
+    missing = [k for k in REQUIRED_KEYS if k not in series]
+    if missing:
+        raise AnimateError(f"{name}: not a run file, it lacks {', '.join(missing)} "
+                           f"(has {', '.join(sorted(series)) or 'nothing'})")
+    if not isinstance(meta, dict) or "tool_length" not in meta or "robot" not in meta:
+        raise AnimateError(f"{name}: not a run file, its meta lacks robot and tool_length")
+    q = np.asarray(series["q"])
+    n = q.shape[0] if q.ndim == 2 else -1
+    shapes = {"t": (n,), "tip": (n, 3), "tip_des": (n, 3), "rcm_point": (3,)}
+    if q.ndim != 2 or n < 1:
+        raise AnimateError(f"{name}: q must be a (states, joints) array, got shape {q.shape}")
+    for k, shape in shapes.items():
+        if np.shape(series[k]) != shape:
+            raise AnimateError(f"{name}: {k} has shape {np.shape(series[k])}, expected {shape}")
+    for k in REQUIRED_KEYS:
+        if not np.all(np.isfinite(np.asarray(series[k], dtype=float))):
+            raise AnimateError(f"{name}: {k} contains NaN or inf")
+
+
+def robot_from_meta(meta: dict) -> Robot:
+    """Rebuild the run's robot: a named robot, or the URDF with its flange frame.
+
+    Raises:
+        AnimateError: the robot cannot be rebuilt.
+    """
+    name = meta.get("robot")
+    tool = float(meta["tool_length"])
+    prob = meta.get("problem") or {}
+    try:
+        if name in ROBOTS:
+            return robot_by_name(name, tool)
+        urdf, flange = prob.get("urdf"), prob.get("flange_frame")
+        if urdf and flange:
+            return load_robot(urdf, flange, tool, name=name)
+    except RobotError as e:
+        raise AnimateError(f"cannot rebuild the run's robot '{name}': {e}") from None
+    raise AnimateError(f"cannot rebuild the run's robot '{name}': not one of "
+                       f"{', '.join(ROBOTS)} and the meta has no urdf + flange_frame")
+
+
+# ---------------------------------------------------------------------------- geometry
+def _rot(axis: np.ndarray, a: float) -> np.ndarray:
+    x, y, z = axis
+    c, s = np.cos(a), np.sin(a)
+    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return np.eye(3) + s * K + (1 - c) * (K @ K)
+
+
+def arm_points(robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Joint origins, flange (rows of the first array, (9, 3)) and tool tip (3,) at ``q``."""
+    T = np.eye(4)
+    pts = [np.zeros(3)]
+    for link, qi in zip(robot.chain, q, strict=True):
+        T = T @ link.placement
+        R = np.eye(4)
+        R[:3, :3] = _rot(link.axis, float(qi))
+        T = T @ R
+        pts.append(T[:3, 3].copy())
+    F = T @ robot.flange_placement
+    pts.append(F[:3, 3].copy())
+    tip = F[:3, 3] + robot.tool_length * F[:3, 2]
+    return np.array(pts), tip
+
+
+def _shaft_distance(flange: np.ndarray, tip: np.ndarray, r: np.ndarray) -> float:
+    s = tip - flange
+    return float(np.linalg.norm(np.cross(r - flange, s)) / np.linalg.norm(s))
+
+
+# ---------------------------------------------------------------------------- drawing
+def _cube(ax: object, pts: np.ndarray, min_half: float) -> None:
+    """Equal-scale 3-D limits around ``pts`` (half-width at least ``min_half`` [m])."""
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    mid, half = (lo + hi) / 2, max(float(np.max(hi - lo)) / 2, min_half) * 1.1
+    ax.set_xlim(mid[0] - half, mid[0] + half)  # type: ignore[attr-defined]
+    ax.set_ylim(mid[1] - half, mid[1] + half)  # type: ignore[attr-defined]
+    ax.set_zlim(mid[2] - half, mid[2] + half)  # type: ignore[attr-defined]
+    ax.set_box_aspect((1, 1, 1))  # type: ignore[attr-defined]
+    ax.set_xlabel("x [m]")  # type: ignore[attr-defined]
+    ax.set_ylabel("y [m]")  # type: ignore[attr-defined]
+    ax.set_zlabel("z [m]")  # type: ignore[attr-defined]
+
+
+def animate(series: dict[str, np.ndarray], meta: dict, out: str | Path, fps: int = 20,
+            frames: int = 100, robot: Robot | None = None, title: str | None = None) -> Path:
+    """Write a GIF of a run.
+
+    Args:
+        series: the run's time series (t, q, tip, tip_des, rcm_point at least).
+        meta: the run's meta (robot, tool_length, problem, method).
+        out: output ``.gif`` path (parent folders are created).
+        fps: frames per second of the GIF.
+        frames: number of frames, evenly spaced over the run's states (at most one per state).
+        robot: the robot (default: rebuilt from ``meta``).
+        title: title prefix (default: ``method on problem``).
+
+    Returns:
+        The GIF path.
+
+    Raises:
+        AnimateError: bad series, unknown robot, or an output that is not a .gif.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from matplotlib import animation
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    out = Path(out)
+    if out.suffix.lower() != ".gif":
+        raise AnimateError(f"output must be a .gif file, got '{out.name}'")
+    if fps < 1 or frames < 1:
+        raise AnimateError(f"fps and frames must be positive, got fps={fps}, frames={frames}")
+    check_series(series, meta)
+    robot = robot or robot_from_meta(meta)
+    q = np.asarray(series["q"], dtype=float)
+    if q.shape[1] != robot.nq:
+        raise AnimateError(f"q has {q.shape[1]} joints, the robot {robot.name} has {robot.nq}")
+    t = np.asarray(series["t"], dtype=float)
+    tip = np.asarray(series["tip"], dtype=float)
+    tip_des = np.asarray(series["tip_des"], dtype=float)
+    r_rcm = np.asarray(series["rcm_point"], dtype=float)
+    idx = np.unique(np.linspace(0, len(q) - 1, min(frames, len(q))).round().astype(int))
+    geo = [arm_points(robot, q[k]) for k in idx]
+    # Paths drawn with at most ~1500 points (a 20 s run at 1 kHz has 20001 states).
+    sub = np.arange(0, len(q), max(1, len(q) // 1500))
+
+    allp = np.vstack([np.vstack([g[0], g[1][None]]) for g in geo] + [tip_des, tip, r_rcm[None]])
+    # Zoom box: the paths, the trocar and the part of the tool near them.
+    zoom = np.vstack([tip_des, tip, r_rcm[None]])
+
+    fig = Figure(figsize=(10.0, 5.2), dpi=90)
+    FigureCanvasAgg(fig)
+    ax_arm = fig.add_subplot(1, 2, 1, projection="3d")
+    ax_zoom = fig.add_subplot(1, 2, 2, projection="3d")
+    _cube(ax_arm, allp, 0.05)
+    _cube(ax_zoom, zoom, 0.01)
+    ax_arm.set_title("arm, tool and trocar", fontsize=9)
+    ax_zoom.set_title("tip paths near the trocar (zoom)", fontsize=9)
+    lines = []
+    for ax in (ax_arm, ax_zoom):
+        ax.plot(*tip_des[sub].T, ls="--", lw=1.0, color="#009E73", label="desired tip path")
+        (achieved,) = ax.plot([], [], [], lw=1.4, color="#D55E00", label="achieved tip path")
+        (arm,) = ax.plot([], [], [], "-o", lw=3.0, ms=4, color="#0072B2",
+                         label="arm (joint origins)")
+        (tool,) = ax.plot([], [], [], lw=2.0, color="#000000", label="tool")
+        ax.scatter(*r_rcm, marker="x", s=60, color="#CC79A7", label="trocar point")
+        (tipdot,) = ax.plot([], [], [], "o", ms=4, color="#D55E00")
+        lines.append((achieved, arm, tool, tipdot))
+    ax_arm.legend(loc="upper left", fontsize=8, frameon=False)
+    head = title or f"{(meta.get('method') or {}).get('name', 'run')} on " \
+                    f"{(meta.get('problem') or {}).get('name', '?')}"
+    txt = fig.suptitle("", fontsize=10)
+
+    def draw(j: int) -> None:
+        k = idx[j]
+        pts, tp = geo[j]
+        for achieved, arm, tool, tipdot in lines:
+            arm.set_data_3d(pts[:, 0], pts[:, 1], pts[:, 2])
+            tool.set_data_3d([pts[-1, 0], tp[0]], [pts[-1, 1], tp[1]], [pts[-1, 2], tp[2]])
+            done = np.vstack([tip[sub[sub < k]], tip[k][None]])
+            achieved.set_data_3d(done[:, 0], done[:, 1], done[:, 2])
+            tipdot.set_data_3d([tp[0]], [tp[1]], [tp[2]])
+        e = float(np.linalg.norm(tip[k] - tip_des[k])) * 1e3
+        d = _shaft_distance(pts[-1], tp, r_rcm) * 1e3
+        txt.set_text(f"{head}:  t = {t[k]:.3f} s,  |E_end| = {e:.3f} mm,  |E_rcm| = {d:.3f} mm")
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".gif")
+    os.close(fd)
+    try:
+        writer = animation.PillowWriter(fps=fps)
+        with writer.saving(fig, tmp, dpi=90):
+            for j in range(len(idx)):
+                draw(j)
+                writer.grab_frame()
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, out)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    return out
+
+
+def animate_command(args: argparse.Namespace) -> int:
+    """``rcmkit animate RUN_FILE [--out GIF] [--fps N] [--frames N]``.
+
+    Raises:
+        AnimateError: bad run file or output path (exit code 2).
+    """
+    run_file = Path(args.run_file)
+    out = Path(args.out) if getattr(args, "out", None) else run_file.with_suffix(".gif")
+    if out.suffix.lower() != ".gif":
+        raise AnimateError(f"--out must be a .gif file, got '{out}'")
+    series, meta = load_run(run_file)
+    path = animate(series, meta, out, fps=int(args.fps), frames=int(args.frames))
+    n = min(int(args.frames), len(series["q"]))
+    print(f"wrote {path} ({n} frames at {args.fps} fps)")
+    return 0
+
