@@ -111,6 +111,12 @@ VARIANTS = [
     ("dt-negative", _set("problem.dt", -0.001), "problem.dt", "positive"),
     ("duration-zero", _set("problem.duration", 0), "problem.duration", "positive"),
     (
+        "too-many-ticks",
+        _both(_set("problem.duration", 1e5), _set("problem.dt", 1e-4)),
+        "problem.dt",
+        "at most",
+    ),
+    (
         "dt-gt-duration",
         _both(_set("problem.duration", 0.5), _set("problem.dt", 1.0)),
         "problem.dt",
@@ -364,3 +370,22 @@ def test_overrides_and_defaults():
     raw["problem"]["dt"] = 1  # a TOML integer is a number
     raw["problem"]["duration"] = 2
     assert problem_from_dict(raw).n_ticks == 2
+
+
+@pytest.mark.parametrize("name", [n for n in SHIPPED if n != "infeasible_limits"])
+def test_shipped_problem_tick0_is_feasible(name: str):
+    """Some q_dot inside the joint-limit box meets both equality tasks at tick 0 (LP)."""
+    from scipy.optimize import linprog
+
+    from toolkit.qp import TickQPBuilder
+
+    p = load_problem(name)
+    qp = TickQPBuilder(p).build(p.q0, 0.0)
+    r = linprog(
+        np.zeros(7),
+        A_eq=qp.A,
+        b_eq=qp.b,
+        bounds=list(zip(qp.lb, qp.ub, strict=True)),
+        method="highs",
+    )
+    assert r.status == 0, r.message

@@ -49,6 +49,9 @@ KIND_PARAMS: dict[str, tuple[str, ...]] = {
     "butterfly": ("scale", "period", "u", "v"),
 }
 
+#: Largest number of ticks ``duration / dt`` of a problem (memory: every state is kept).
+MAX_TICKS = 10_000_000
+
 #: Smallest allowed tip-to-trocar distance along the path [m].
 MIN_TROCAR_TIP_DISTANCE = 1.0e-3
 
@@ -520,6 +523,10 @@ def problem_from_dict(raw: dict, path: str | None = None) -> Problem:
     if pr.dt > pr.duration:
         raise _fail(f"must not exceed duration = {pr.duration} s, got {pr.dt} s", path,
                     "problem.dt")
+
+    if pr.duration / pr.dt > MAX_TICKS:
+        raise _fail(f"duration / dt = {pr.duration / pr.dt:.3g} ticks; at most {MAX_TICKS:.0e} "
+                    "are allowed (the run keeps every state in memory)", path, "problem.dt")
 
     # -- robot
     rs = pf.robot
