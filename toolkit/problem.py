@@ -509,7 +509,7 @@ def problem_from_dict(raw: dict, path: str | None = None) -> Problem:
         errs = e.errors()
         # An unknown key first: a typo in a key name also makes the real key "missing".
         err = next((x for x in errs if x["type"] == "extra_forbidden"), errs[0])
-        raise _fail(_validation_message(err), path, _fmt_loc(tuple(err["loc"]))) from None
+        raise _fail(_validation_message(dict(err)), path, _fmt_loc(tuple(err["loc"]))) from None
 
     # -- time
     pr = pf.problem

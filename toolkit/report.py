@@ -220,7 +220,7 @@ def new_figure(nrows: int = 1, ncols: int = 1, width: float = 6.4, height: float
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    with matplotlib.rc_context(_style()):
+    with matplotlib.rc_context(_style()):  # type: ignore[arg-type]
         fig = Figure(figsize=(width, height), layout="constrained")
         FigureCanvasAgg(fig)
         axes = fig.subplots(nrows, ncols, squeeze=True, subplot_kw=subplot_kw or None)
@@ -256,7 +256,7 @@ def style_axes(ax: Any, xlabel: str, ylabel: str, title: str | None = None,
 def _rc() -> Any:
     import matplotlib
 
-    return matplotlib.rc_context(_style())
+    return matplotlib.rc_context(_style())  # type: ignore[arg-type]
 
 
 def save_figure(fig: Any, path: str | Path, dpi: int | None = None) -> Path:
