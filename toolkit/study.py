@@ -104,13 +104,23 @@ def settle_time(t, err, threshold: float) -> float | None:  # noqa: ANN001 - arr
     return float(t[last + 1])
 
 
+def _merge(base: dict, changes: dict) -> dict:
+    """Nested dict merge (``changes`` wins), without mutating ``base``."""
+    out = dict(base)
+    for k, v in changes.items():
+        out[k] = _merge(out.get(k, {}), v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
 def run_task(params: dict) -> dict:
     """One closed-loop run for a sweep: load, adjust, run, save the series, summarise.
 
     Params: ``problem`` (name or path), ``method``, optional ``duration`` [s], ``rcm_form``,
     ``options`` (method options), ``problem_changes`` (``Problem.with_`` keyword arguments:
     lists become arrays), ``series_path`` (where to save the time series; optional),
-    ``settle_threshold`` [m] (default 1e-4).
+    ``settle_threshold`` [m] (default 1e-4), ``toml_changes`` (nested changes to the problem
+    file's dict, re-validated: e.g. ``{"perturbation": {"seed": 3}}``), ``record`` (names of
+    per-tick ``TickSolution.extras`` scalars to store in the series as ``extra_<name>``).
 
     Returns:
         The run summary plus ``settle_time_tracking_s``, ``settle_time_rcm_s`` (None when
@@ -133,9 +143,25 @@ def run_task(params: dict) -> dict:
         changes["duration"] = float(params["duration"])
     if params.get("rcm_form"):
         changes["rcm_form"] = params["rcm_form"]
+    if params.get("toml_changes"):
+        from toolkit.problem import problem_from_dict
+
+        raw = _merge(problem.source, params["toml_changes"])
+        problem = problem_from_dict(raw, path=problem.path)
     if changes:
         problem = problem.with_(**changes)
-    res = run(problem, params["method"], **(params.get("options") or {}))
+    record = list(params.get("record") or [])
+    recorded: dict[str, list[float]] = {k: [] for k in record}
+
+    def on_tick(k: int, sol) -> None:  # noqa: ANN001 - TickSolution
+        for name in record:
+            v = sol.extras.get(name)
+            recorded[name].append(float(v) if isinstance(v, (int, float)) else float("nan"))
+
+    res = run(problem, params["method"], on_tick=on_tick if record else None,
+              **(params.get("options") or {}))
+    for name, vals in recorded.items():
+        res.series[f"extra_{name}"] = np.asarray(vals)
     if params.get("series_path"):
         res.save(params["series_path"])
     s = dict(res.summary)
