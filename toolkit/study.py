@@ -175,3 +175,43 @@ def run_task(params: dict) -> dict:
             s[k] = None
             s.setdefault("nonfinite_fields", []).append(k)
     return s
+
+
+def reference_task(params: dict) -> dict:
+    """The offline NLP reference of a problem for a sweep (saved as a series file).
+
+    Params: ``problem``, optional ``duration``, ``grid_dt`` (default 0.01 s), ``objective``
+    (``mu``), ``kind`` (``trajectory`` or ``pointwise``), ``starts``, ``seed``,
+    ``series_path``.
+
+    Returns:
+        The reference summary (IPOPT status, iterations, timings, mu figures) and ``wall_s``.
+    """
+    import time
+
+    from toolkit import nlp
+    from toolkit.problem import load_problem
+
+    t0 = time.perf_counter()
+    problem = load_problem(params["problem"])
+    if params.get("duration"):
+        problem = problem.with_(duration=float(params["duration"]))
+    grid = float(params.get("grid_dt", nlp.DEFAULT_GRID_DT))
+    obj = params.get("objective", "mu")
+    if params.get("kind", "trajectory") == "pointwise":
+        res = nlp.pointwise_reference(problem, grid, obj, starts=int(params.get("starts", 3)),
+                                      seed=int(params.get("seed", 0)))
+    else:
+        res = nlp.trajectory_reference(problem, grid, obj)
+    if params.get("series_path"):
+        nlp.save_reference(params["series_path"], problem, res)
+    s = res.summary()
+    s["wall_s"] = time.perf_counter() - t0
+    return s
+
+
+def sweep_task(params: dict) -> dict:
+    """Dispatch a sweep task by ``params['task']``: ``run`` (default) or ``reference``."""
+    if params.get("task") == "reference":
+        return reference_task(params)
+    return run_task(params)

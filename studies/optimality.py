@@ -1,0 +1,162 @@
+"""Study `optimality`: each method's gap to the true optimum, from the offline NLP.
+
+For every problem, the trajectory-level reference (CasADi + IPOPT, exact Hessians, MUMPS)
+maximises sum_k mu(q_k) over the whole horizon subject to exact tracking, the RCM
+constraint, position limits and the velocity bound between grid points, from the same q0
+as the online runs (DESIGN §2.7). Each online method runs on the identical problem; its
+optimality gap (mu*(t) - mu(t)) / mu*(t) is computed on the reference grid (100 Hz). A gap
+is only meaningful for runs that keep the equality tasks: runs whose tracking or RCM error
+after the first second exceeds 1 mm are marked infeasible (they may beat mu* by leaving
+the constraints). A pointwise reference (each time alone, multi-start) on a coarser grid
+checks that the trajectory optimum is not a poor local optimum: pointwise mu >= trajectory
+mu at every time.
+
+Run: ``rcmkit study optimality`` (``--rerun`` recomputes, ``--quick`` for a smoke run).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from toolkit.nlp import optimality_gap
+from toolkit.report import COLORS, new_figure, provenance, save_figure, style_axes, write_report
+from toolkit.simulate import load_series
+from toolkit.study import study_dirs, study_parser, sweep_task
+from toolkit.sweep import run_sweep
+
+PROBLEMS = ["paper_sinusoid", "circle", "figure_eight", "butterfly"]
+METHODS = ["vprnn", "vprnn-bounded", "znn", "gnn", "rnn-jin", "rnn-jin-rcm", "nullspace",
+           "proxqp-warm", "qp-daqp"]
+FEASIBLE_M = 1e-3
+POINTWISE_GRID = 0.5
+
+
+def tasks(quick: bool, cache: Path) -> list[tuple[str, dict]]:
+    probs = PROBLEMS[:1] if quick else PROBLEMS
+    dur = 0.5 if quick else None
+    out = []
+    for prob in probs:
+        key = f"{prob}__reference"
+        out.append((key, {"task": "reference", "problem": prob, "duration": dur, "grid_dt": 0.01,
+                          "series_path": str(cache / "series" / f"{key}.npz")}))
+        for m in (METHODS[:3] if quick else METHODS):
+            key = f"{prob}__{m}"
+            out.append((key, {"task": "run", "problem": prob, "method": m, "duration": dur,
+                              "series_path": str(cache / "series" / f"{key}.npz")}))
+    key = f"{PROBLEMS[0]}__pointwise"
+    out.append((key, {"task": "reference", "kind": "pointwise", "problem": PROBLEMS[0],
+                      "duration": dur, "grid_dt": 0.1 if quick else POINTWISE_GRID, "starts": 3,
+                      "seed": 0, "series_path": str(cache / "series" / f"{key}.npz")}))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = study_parser("optimality", __doc__.splitlines()[0])
+    args = ap.parse_args(argv)
+    out, cache = study_dirs("optimality", args)
+    t0 = time.perf_counter()
+    tl = tasks(args.quick, cache)
+    for key, params in tl:
+        if not Path(params["series_path"]).is_file() and (cache / f"{key}.json").exists():
+            (cache / f"{key}.json").unlink()
+    rows = run_sweep(tl, sweep_task, cache_dir=cache, jobs=args.jobs, scheduler=args.scheduler,
+                     rerun=args.rerun, desc="optimality study")
+    by = {r.key: r for r in rows}
+    series = {r.key: load_series(r.params["series_path"])[0] for r in rows if r.ok}
+    probs = sorted({r.params["problem"] for r in rows}, key=PROBLEMS.index)
+    ref_rows, gap_rows = [], []
+    for prob in probs:
+        rr = by.get(f"{prob}__reference")
+        if rr is None or not rr.ok:
+            ref_rows.append({"problem": prob, "status": "error", "error": rr.error if rr else "missing"})
+            continue
+        s = rr.result
+        ref_rows.append({"problem": prob, "ipopt_status": s["status"], "iterations": s["iterations"],
+                         "points": s["points"], "manipulability_mean": s["manipulability_mean"],
+                         "tracking_error_max_m": s["tracking_error_max_m"],
+                         "rcm_error_max_m": s["rcm_error_max_m"],
+                         "solve_wall_s": s["timings"].get("t_wall_total"), "task_wall_s": s["wall_s"]})
+        ref = series[f"{prob}__reference"]
+        for r in rows:
+            if r.params.get("task") != "run" or r.params["problem"] != prob:
+                continue
+            rec = {"problem": prob, "method": r.params["method"], "status": r.status}
+            if r.ok:
+                g = optimality_gap(series[r.key], ref)
+                res = r.result
+                trk = res["tracking_error_max_after_1s_m"]
+                rcm = res["rcm_error_max_after_1s_m"]
+                if trk is None:  # horizon shorter than 1 s (quick runs)
+                    trk, rcm = res["tracking_error_max_m"], res["rcm_error_max_m"]
+                feasible = trk <= FEASIBLE_M and rcm <= FEASIBLE_M
+                rec.update({"gap_mean": g["mean"], "gap_p95": g["p95"], "gap_max": g["max"],
+                            "gap_min": g["min"], "feasible": feasible,
+                            "tracking_error_max_after_1s_m": trk, "rcm_error_max_after_1s_m": rcm,
+                            "manipulability_mean": res["manipulability_mean"]})
+            else:
+                rec["error"] = r.error
+            gap_rows.append(rec)
+    figs = {}
+    main_prob = probs[0]
+    if f"{main_prob}__reference" in series:
+        ref = series[f"{main_prob}__reference"]
+        fig, axes = new_figure(1, 2, width=13, height=4.2)
+        axes[0].plot(ref["t"], ref["manipulability"], "k", lw=2.4, label="trajectory optimum mu*")
+        pw = series.get(f"{main_prob}__pointwise")
+        if pw is not None:
+            axes[0].plot(pw["t"], pw["manipulability"], "k^", ms=4, label="pointwise optimum")
+        for c, m in zip(COLORS, METHODS):
+            s = series.get(f"{main_prob}__{m}")
+            if s is None:
+                continue
+            axes[0].plot(s["t"], s["manipulability"], color=c, lw=1.0, label=m)
+            g = optimality_gap(s, ref)
+            axes[1].plot(g["t"], g["gap"] * 100, color=c, lw=1.0, label=m)
+        style_axes(axes[0], "time t [s]", "manipulability mu [m^3]", f"mu(t) vs the optimum ({main_prob})")
+        style_axes(axes[1], "time t [s]", "optimality gap (mu* - mu)/mu* [%]", "gap", legend=False)
+        figs[f"manipulability and optimality gap ({main_prob})"] = save_figure(fig, out / f"gap_{main_prob}.png")
+    feas = [g for g in gap_rows if g.get("feasible")]
+    if feas:
+        fig, ax = new_figure(width=10, height=4.5)
+        names = [m for m in METHODS if any(g["method"] == m for g in feas)]
+        w = 0.8 / max(len(probs), 1)
+        for i, prob in enumerate(probs):
+            vals = [next((g["gap_mean"] * 100 for g in feas if g["method"] == m and g["problem"] == prob), np.nan)
+                    for m in names]
+            ax.bar(np.arange(len(names)) + i * w, vals, width=w, color=COLORS[i % len(COLORS)], label=prob)
+        ax.set_xticks(np.arange(len(names)) + w * (len(probs) - 1) / 2)
+        ax.set_xticklabels(names, rotation=30, ha="right")
+        style_axes(ax, "method", "mean optimality gap [%]", "mean gap, feasible runs only")
+        figs["mean optimality gap per method and problem"] = save_figure(fig, out / "gap_bars.png")
+    pw_line = "not computed"
+    pr = by.get(f"{PROBLEMS[0]}__pointwise")
+    if pr is not None and pr.ok and f"{PROBLEMS[0]}__reference" in series:
+        pw = series[f"{PROBLEMS[0]}__pointwise"]
+        ref = series[f"{PROBLEMS[0]}__reference"]
+        mu_traj = np.interp(pw["t"], ref["t"], ref["manipulability"])
+        diff = pw["manipulability"] - mu_traj
+        pw_line = (f"{pr.result['status']}; pointwise - trajectory mu on {len(diff)} times: "
+                   f"min {diff.min():.3g}, max {diff.max():.3g} m^3 "
+                   f"({'never below' if diff.min() >= -1e-8 else 'BELOW at some times'} the trajectory optimum)")
+    elapsed = time.perf_counter() - t0
+    sections = [
+        ("What this study does", __doc__.split("\n\n", 1)[1].strip()),
+        ("Pointwise check", pw_line),
+        ("Timing", f"Study wall time {elapsed:.1f} s on this machine."),
+    ]
+    write_report(out, "Study: optimality gap to the offline NLP optimum", sections,
+                 tables={"gaps": gap_rows, "references": ref_rows}, figures=figs,
+                 params={"problems": probs, "methods": METHODS, "grid_dt_s": 0.01,
+                         "feasible_threshold_m": FEASIBLE_M, "pointwise_grid_s": POINTWISE_GRID,
+                         "quick": args.quick},
+                 prov=provenance(elapsed_s=round(elapsed, 1)))
+    print(f"optimality study: {len(rows)} tasks, report {out / 'REPORT.md'} ({elapsed:.1f} s)")
+    return 0 if all(r.ok for r in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
