@@ -5,10 +5,9 @@ from __future__ import annotations
 import csv
 import json
 
+from problems import base_problem
 from toolkit.cli import main
 from toolkit.compare import compare, format_table
-
-from problems import base_problem
 
 
 def test_compare_rows_and_failures():

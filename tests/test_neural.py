@@ -9,13 +9,12 @@ import pytest
 import qpsolvers
 from scipy.integrate import solve_ivp
 
+from problems import base_problem
 from toolkit.qp import TickQPBuilder
 from toolkit.simulate import run
 from toolkit.solvers import make_method
 from toolkit.solvers.vprnn import MethodOptionError, delta_closed_form
 from toolkit.trajectories import Trajectory
-
-from problems import base_problem
 
 
 def _collect(problem, method):
@@ -62,7 +61,7 @@ def test_gnn_tick_is_exact_solution_of_frozen_gradient_flow():
     h = 0.004
     sol = m.step(1, h, pr.q0)
     qp = TickQPBuilder(pr).build(pr.q0, h, paper=True)
-    W, l = qp.W, qp.l
+    W, l = qp.W, qp.l  # noqa: E741 - the paper's l
     ref = solve_ivp(lambda t, z: -50.0 * W.T @ (W @ z - l), (0, h), z0, method="Radau",
                     rtol=1e-12, atol=1e-14).y[:, -1]
     assert np.max(np.abs(m.z - ref)) < 1e-9

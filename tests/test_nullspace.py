@@ -5,13 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from problems import base_problem
 from toolkit.qp import TickQPBuilder
 from toolkit.simulate import run
 from toolkit.solvers import make_method
 from toolkit.solvers.nullspace import damped_pinv, scale_into_box
 from toolkit.solvers.vprnn import MethodOptionError
-
-from problems import base_problem
 
 
 def _state(pr):

@@ -9,12 +9,11 @@ import json
 import numpy as np
 import pytest
 
+from problems import base_problem
 from toolkit.qp import TickQPBuilder
 from toolkit.simulate import load_series, run, save_series
 from toolkit.solvers import available_methods
 from toolkit.solvers.base import Method, TickSolution
-
-from problems import base_problem
 
 SUMMARY_KEYS = (
     "problem", "method", "ticks", "tracking_error_max_m", "tracking_error_rms_m",
@@ -99,7 +98,8 @@ def test_summary_recomputed_from_saved_run_with_pinocchio(tmp_path):
     assert summary["tracking_error_max_m"] == pytest.approx(err.max(), rel=1e-9, abs=1e-15)
     assert summary["tracking_error_rms_m"] == pytest.approx(np.sqrt(np.mean(err**2)), rel=1e-9)
     assert summary["rcm_error_max_m"] == pytest.approx(dist.max(), rel=1e-7, abs=1e-13)
-    assert summary["rcm_error_rms_m"] == pytest.approx(np.sqrt(np.mean(dist**2)), rel=1e-7, abs=1e-13)
+    rms = np.sqrt(np.mean(dist**2))
+    assert summary["rcm_error_rms_m"] == pytest.approx(rms, rel=1e-7, abs=1e-13)
     for key in SUMMARY_KEYS:
         assert key in summary
     assert summary["ticks"] == pr.n_ticks
@@ -118,7 +118,8 @@ def test_every_method_runs_short_default_problem(method):
     assert s["ticks"] == 30
     assert np.all(np.isfinite(res.series["qdot"]))
     assert np.all(np.isfinite(res.series["q"]))
-    assert "failed" not in s["status_counts"] and "nan" not in s["status_counts"], s["status_counts"]
+    counts = s["status_counts"]
+    assert "failed" not in counts and "nan" not in counts, counts
     assert res.meta["tick_errors"] == {}
     json.dumps(res.meta)  # metadata is JSON-serialisable
 

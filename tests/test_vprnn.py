@@ -10,6 +10,7 @@ import pytest
 import qpsolvers
 from scipy.integrate import solve_ivp
 
+from problems import base_problem
 from toolkit.qp import TickQPBuilder, tick_symbols
 from toolkit.simulate import run
 from toolkit.solvers import available_methods, make_method
@@ -22,8 +23,6 @@ from toolkit.solvers.vprnn import (
     phi,
     qp_kkt,
 )
-
-from problems import base_problem
 
 
 def _collect(problem, method):
@@ -64,7 +63,7 @@ def test_closed_form_matches_integration_of_27(d0, clock):
     # integrate piecewise so that the reset discontinuity is a grid point
     edges = sorted({t1, t2, *(x for x in (0.04, 0.05, 0.08) if t1 < x < t2)})
     y = np.array([d0])
-    for a, b in zip(edges[:-1], edges[1:]):
+    for a, b in zip(edges[:-1], edges[1:], strict=False):
         y = solve_ivp(rhs, (a, b), y, method="LSODA", rtol=1e-11,
                       atol=1e-14).y[:, -1]
     G = beta * c.integral(t1, t2)
@@ -88,9 +87,11 @@ def test_clock_integral_exact():
     c = Clock("run")
     assert c.integral(1.0, 1.5) == pytest.approx(math.exp(1.5) - math.exp(1.0), rel=1e-14)
     c = Clock("cap", t_cap=1.2)
-    assert c.integral(1.0, 1.5) == pytest.approx(math.exp(1.2) - math.exp(1.0) + 0.3 * math.exp(1.2))
+    expect = math.exp(1.2) - math.exp(1.0) + 0.3 * math.exp(1.2)
+    assert c.integral(1.0, 1.5) == pytest.approx(expect)
     c = Clock("reset", period=1.0)
-    assert c.integral(0.5, 1.5) == pytest.approx((math.exp(1.0) - math.exp(0.5)) + (math.exp(0.5) - 1.0))
+    expect = (math.exp(1.0) - math.exp(0.5)) + (math.exp(0.5) - 1.0)
+    assert c.integral(0.5, 1.5) == pytest.approx(expect)
 
 
 def test_unknown_option_rejected():
@@ -152,7 +153,8 @@ def test_vprnn_converges_to_tick_qp_optimum(vprnn_run):
         assert np.max(np.abs(sol.x - xref)) <= 1e-6
         checked += 1
         # the filled KKT residuals are those of base.kkt_residuals at that point
-        pr_, du_, gap_ = kkt_residuals(qp.P, qp.c, qp.A, qp.b, qp.lb, qp.ub, sol.x, sol.y, sol.z_box)
+        pr_, du_, gap_ = kkt_residuals(qp.P, qp.c, qp.A, qp.b, qp.lb, qp.ub, sol.x, sol.y,
+                                       sol.z_box)
         assert sol.primal_residual == pytest.approx(pr_, abs=1e-12)
         assert sol.dual_residual == pytest.approx(du_, abs=1e-9)
         assert sol.kkt_residual < 1e-8
@@ -307,7 +309,8 @@ def test_bounded_variant_keeps_qdot_in_box_and_tasks():
             assert np.max(np.abs(x - xref)) < 1e-6
     assert res.summary["tracking_error_max_after_1s_m"] is None
     # tracking as good as the plain network's (the start transient decays at k1 = 5)
-    assert np.max(res.series["tracking_error"][100:]) < 1.5 * np.max(p2.series["tracking_error"][100:])
+    plain_err = np.max(p2.series["tracking_error"][100:])
+    assert np.max(res.series["tracking_error"][100:]) < 1.5 * plain_err
     free = run(pr, "vprnn-bounded")
     assert np.array_equal(free.series["qdot"], plain.series["qdot"])
     qd_max[j] = 0.8 * vmax[j]

@@ -100,8 +100,8 @@ def format_table(rows: list[dict[str, Any]]) -> str:
         text = tabulate(body, headers=headers, tablefmt="simple")
     except ImportError:  # pragma: no cover - tabulate is a dependency
         widths = [max(len(h), *(len(b[i]) for b in body)) for i, h in enumerate(headers)]
-        lines = ["  ".join(h.ljust(w) for h, w in zip(headers, widths))]
-        lines += ["  ".join(x.ljust(w) for x, w in zip(b, widths)) for b in body]
+        lines = ["  ".join(h.ljust(w) for h, w in zip(headers, widths, strict=True))]
+        lines += ["  ".join(x.ljust(w) for x, w in zip(b, widths, strict=True)) for b in body]
         text = "\n".join(lines)
     errs = [f"  {r['method']}: {r['error']}" for r in rows if r.get("error")]
     if errs:

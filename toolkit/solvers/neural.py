@@ -71,7 +71,7 @@ class GNN(_PaperNetwork):
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         t0 = time.perf_counter()
         d = self.tick(q, t)
-        W, l = d["W"], d["l"]
+        W, l = d["W"], d["l"]  # noqa: E741 - the paper's l
         t1 = time.perf_counter()
         z = self.z
         if self.t_prev is not None and t > self.t_prev:

@@ -137,7 +137,8 @@ class NullSpace(Method):
             "k0": self.opts["k0"], "k1": self.problem.qp_params.get("k1"),
             "k2": self.problem.qp_params.get("k2"),
             "damping": {"eps": self.opts["damping_eps"], "rho_max": self.opts["damping_max"],
-                        "law": "rho^2 = (1 - (s_min/eps)^2) rho_max^2 if s_min < eps (J1#, (J2 N1)#)"},
+                        "law": "rho^2 = (1 - (s_min/eps)^2) rho_max^2 if s_min < eps "
+                               "(J1#, (J2 N1)#)"},
             "limits_policy": "uniform scaling of the whole q_dot into Omega (keeps direction); "
                              "clip only if 0 is outside Omega" if self.opts["limits"] == "scale"
             else "none (limits not enforced)",

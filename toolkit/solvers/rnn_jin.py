@@ -51,8 +51,10 @@ _DEFAULTS = {"beta": None, "lam": None, "rcm_form": "tangent", "substep_factor":
 
 
 class QPTick:
-    """One fused CasADi Function per tick with the reduced QP P, c, A, b, lb, ub (and the
-    per-tick quantities J, J_rcm, v_d, v_rcm, mu, grad_logmu) of ``(q, t, qdot, p)``.
+    """One fused CasADi Function per tick of ``(q, t, qdot, p)``.
+
+    Outputs: the reduced QP P, c, A, b, lb, ub and the per-tick quantities J, J_rcm, v_d,
+    v_rcm, mu, grad_logmu.
 
     Args:
         problem: the scenario.
@@ -188,7 +190,8 @@ class ProjectionRNN(Method):
             "weights_note": self._h3_note,
             "beta": self.beta,
             "lambda": self.lam,
-            "lambda_use": "projection step inside P_Omega(x - lambda (P x + c - A^T y)) and dual gain",
+            "lambda_use": "projection step inside P_Omega(x - lambda (P x + c - A^T y)) "
+                          "and dual gain",
             "network": "projection neural network (Xia, Leung & Wang 2002) on the reduced QP",
             "integration": "RK4 sub-steps over G = beta dt per tick, QP data held at the tick, "
                            f"h <= {self.opts['substep_factor']} / rho",

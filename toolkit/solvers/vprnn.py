@@ -37,7 +37,8 @@ Methods registered here:
   reduced QP restricted to the free joints), repeated until q_dot is inside Omega (at most
   7 clamps). The re-solve uses the network's *current* system: the reduced QP with the data
   ``c_eff = -(P x_v + A^T y_v)``, ``b_eff = A x_v`` for which the VPRNN's (x_v, y_v) is exact;
-  these equal c, b once delta has decayed, and keep the start transient the network's. Inside Omega it returns exactly the VPRNN's q_dot. Clamps are never released,
+  these equal c, b once delta has decayed, and keep the start transient the network's.
+  Inside Omega it returns exactly the VPRNN's q_dot. Clamps are never released,
   so the result can differ from the box-constrained QP optimum when a clamped joint's box
   multiplier has the wrong sign; the KKT residuals (with the implied box duals) show it.
 
@@ -84,7 +85,8 @@ def check_options(name: str, options: dict[str, Any], defaults: dict[str, Any]) 
     bad = sorted(set(options) - set(defaults))
     if bad:
         raise MethodOptionError(
-            f"method '{name}' has no option(s) {', '.join(bad)}; allowed: {', '.join(sorted(defaults))}"
+            f"method '{name}' has no option(s) {', '.join(bad)}; "
+            f"allowed: {', '.join(sorted(defaults))}"
         )
     out = dict(defaults)
     out.update(options)
@@ -115,7 +117,7 @@ class Clock:
         self.period = float(period)
 
     def tau(self, t: float) -> float:
-        """The clock value tau(t) [s]."""
+        """Network clock at time t [s]."""
         if self.policy == "run":
             return t
         if self.policy == "cap":
@@ -166,13 +168,15 @@ class Clock:
             "euler_unstable_after_tau": euler_t,
             "euler_ever_unstable": beta * math.exp(tm) * dt > 2.0,
             "note": "tau = t since the run start (paper)" if self.policy == "run" else
-            ("tau = min(t, t_cap): the gain stops growing at beta exp(t_cap)" if self.policy == "cap"
+            ("tau = min(t, t_cap): the gain stops growing at beta exp(t_cap)"
+             if self.policy == "cap"
              else "tau = t mod reset_period: the gain restarts at beta every period"),
         }
 
 
 # ---------------------------------------------------------------------------- delta
-def delta_closed_form(d: np.ndarray, G: float, lo: np.ndarray | float, hi: np.ndarray | float) -> np.ndarray:
+def delta_closed_form(d: np.ndarray, G: float, lo: np.ndarray | float,
+                      hi: np.ndarray | float) -> np.ndarray:
     """Exact solution of ``d delta / dG = -phi(delta)`` after an integrated gain ``G`` >= 0.
 
     phi is the saturation (28) with bounds ``lo < 0 < hi`` (may be infinite). Per component:
@@ -182,7 +186,8 @@ def delta_closed_form(d: np.ndarray, G: float, lo: np.ndarray | float, hi: np.nd
     Args:
         d: (N,) error at the start.
         G: integrated gain ``beta int exp(tau) ds`` (or ``beta dt`` for a constant gain).
-        lo, hi: saturation bounds (scalars or (N,)).
+        lo: lower saturation bound (< 0; scalar or (N,)).
+        hi: upper saturation bound (> 0; scalar or (N,)).
     """
     d = np.asarray(d, dtype=float)
     out = d * math.exp(-G)
@@ -225,8 +230,10 @@ def implied_box_duals(x: np.ndarray, r: np.ndarray, lb: np.ndarray, ub: np.ndarr
 
 # ---------------------------------------------------------------------------- tick data
 class PaperTick:
-    """One fused CasADi Function per tick: paper form W, l (optionally W_dot, l_dot) and the
-    reduced QP P, c, A, b, lb, ub, all of ``(q, t, qdot, p)``.
+    """One fused CasADi Function per tick of ``(q, t, qdot, p)``.
+
+    Outputs: the paper form W, l (optionally W_dot, l_dot) and the reduced QP P, c, A, b,
+    lb, ub.
 
     Called through :class:`toolkit.fastpath.FastFunction` (compiled and cached when a C
     compiler is available; ``RCMKIT_COMPILE=0`` disables that). Returned arrays are views
@@ -260,14 +267,17 @@ class PaperTick:
         self.fast = FastFunction(f, compile=compile)
         self._zero = np.zeros(NQ)
 
-    def __call__(self, q: np.ndarray, t: float, qdot: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    def __call__(self, q: np.ndarray, t: float,
+                 qdot: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Evaluate at (q, t, qdot) (qdot only enters W_dot, l_dot)."""
         return self.fast(q, t, self._zero if qdot is None else qdot, self.p)
 
 
 def solve_w(W: np.ndarray, r: np.ndarray, form: str, singular: str, eps: float) -> np.ndarray:
-    """Solve ``W z = r``: LU for the full-rank tangent form; for the paper form minimum-norm
-    least squares (``lstsq``) or Tikhonov ``(W^T W + eps I) z = W^T r`` (``tikhonov``).
+    """Solve ``W z = r``.
+
+    LU for the full-rank tangent form; for the paper form minimum-norm least squares
+    (``lstsq``) or Tikhonov ``(W^T W + eps I) z = W^T r`` (``tikhonov``).
     """
     if form == "tangent":
         return np.linalg.solve(W, r)
@@ -278,8 +288,9 @@ def solve_w(W: np.ndarray, r: np.ndarray, form: str, singular: str, eps: float) 
 
 def qp_kkt(d: dict[str, np.ndarray], x: np.ndarray, y: np.ndarray, n_eq: int | None = None
            ) -> tuple[float, float, float, np.ndarray]:
-    """KKT residuals of the reduced QP at x with equality duals y (qpsolvers sign) and the
-    implied box duals; returns (primal, dual, gap, z_box).
+    """KKT residuals of the reduced QP at x: returns (primal, dual, gap, z_box).
+
+    y are the equality duals (qpsolvers sign); the box duals are the implied ones.
 
     Same definitions as :func:`toolkit.solvers.base.kkt_residuals` (a test holds them equal),
     written with fewer temporaries because it runs every tick.
@@ -322,7 +333,8 @@ class _PaperNetwork(Method):
             raise MethodOptionError(f"rcm_form must be tangent or paper, got '{self.rcm_form}'")
         if opts["singular"] not in SINGULAR_MODES:
             raise MethodOptionError(f"singular must be one of {', '.join(SINGULAR_MODES)}")
-        self.beta = float(problem.qp_params.get("beta", 1e3) if opts["beta"] is None else opts["beta"])
+        beta = problem.qp_params.get("beta", 1e3) if opts["beta"] is None else opts["beta"]
+        self.beta = float(beta)
         self.lo = float(opts["delta_lo"])
         self.hi = float(opts["delta_hi"])
         if not (self.lo < 0.0 < self.hi):
@@ -359,7 +371,8 @@ class _PaperNetwork(Method):
         if not np.all(np.isfinite(z)):
             return TickSolution(x=np.zeros(NQ), status=Status.NAN, build_time=t_build,
                                 solve_time=t_solve, extras={**extras, "error": "non-finite z"})
-        sol = TickSolution(x=x, status=status, build_time=t_build, solve_time=t_solve, extras=extras)
+        sol = TickSolution(x=x, status=status, build_time=t_build, solve_time=t_solve,
+                           extras=extras)
         if self.opts["kkt"]:
             # The paper form's lambda1, lambda2 are the equality multipliers with
             # L = f - lambda^T (A x - b): qpsolvers' y = -[lambda1; lambda2].
@@ -378,12 +391,13 @@ class _PaperNetwork(Method):
                  f"W singular on the shaft: Tikhonov (W^T W + {self.opts['tikhonov_eps']:g} I)"))
         m.update({
             "rcm_form": self.rcm_form,
-            "weights": {k: self.problem.qp_params.get(k) for k in ("h0", "h1", "h2", "h3", "h4", "k1", "k2")},
+            "weights": {k: self.problem.qp_params.get(k)
+                        for k in ("h0", "h1", "h2", "h3", "h4", "k1", "k2")},
             "beta": self.beta, "delta_lo": self.lo, "delta_hi": self.hi,
             "singular_W": sing,
             "clock_policy": self.clock.meta(self.beta, self.dt, self.problem.duration),
             "z0": "zeros" if self.opts["z0"] is None else "given",
-            "kkt": "reduced-QP residuals at q_dot with y = -[lambda1; lambda2] and implied box duals"
+            "kkt": "reduced-QP residuals at q_dot, y = -[lambda1; lambda2], implied box duals"
             if self.opts["kkt"] else None,
             "enforces_limits": False,
         })
@@ -424,7 +438,7 @@ class VPRNN(_PaperNetwork):
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         t0 = time.perf_counter()
         d = self.tick(q, t)
-        W, l = d["W"], d["l"]
+        W, l = d["W"], d["l"]  # noqa: E741 - the paper's l
         t1 = time.perf_counter()
         if self.delta is None or self.t_prev is None:
             delta = W @ self.z - l
@@ -460,7 +474,7 @@ class VPRNNEuler(_PaperNetwork):
             return TickSolution(x=np.zeros(NQ), status=Status.NAN,
                                 extras={"error": "network state diverged to non-finite values"})
         d = self.tick(q, t, z[:NQ])
-        W, l, Wd, ld = d["W"], d["l"], d["W_dot"], d["l_dot"]
+        W, l, Wd, ld = d["W"], d["l"], d["W_dot"], d["l_dot"]  # noqa: E741
         t1 = time.perf_counter()
         delta = W @ z - l
         gain = self.beta * math.exp(self.clock.tau(t))
@@ -470,7 +484,8 @@ class VPRNNEuler(_PaperNetwork):
         t2 = time.perf_counter()
         with np.errstate(all="ignore"):
             V = 0.5 * float(delta @ delta)
-        extras = {"delta": delta.copy(), "delta_norm": math.sqrt(2.0 * V) if math.isfinite(V) else V,
+        extras = {"delta": delta.copy(),
+                  "delta_norm": math.sqrt(2.0 * V) if math.isfinite(V) else V,
                   "V": V, "stability_factor": gain * self.dt}
         err = float(np.max(np.abs(delta))) if np.all(np.isfinite(delta)) else float("inf")
         status = Status.OK if err <= self.opts["ok_tol"] else Status.INACCURATE
@@ -479,7 +494,8 @@ class VPRNNEuler(_PaperNetwork):
     def meta(self) -> dict[str, Any]:
         """As VPRNN, plus the stability condition of explicit Euler."""
         m = super().meta()
-        m["integration"] = ("explicit Euler of (29) at the tick dt; unstable when beta exp(tau) dt > 2; "
+        m["integration"] = ("explicit Euler of (29) at the tick dt; unstable when "
+                            "beta exp(tau) dt > 2; "
                             "status inaccurate when |W z - l|_inf > ok_tol")
         return m
 
@@ -556,7 +572,8 @@ class VPRNNBounded(VPRNN):
         m = super().meta()
         m["enforces_limits"] = True
         m["limits_policy"] = ("exact VPRNN q_dot; if outside Omega: clamp the most violating joint "
-                              "to its bound and re-solve the equality tasks + QP objective over the "
+                              "to its bound and re-solve the equality tasks + QP objective "
+                              "over the "
                               "free joints (saturation in the null space, Flacco et al. 2012), "
                               "repeated until inside Omega")
         return m
@@ -592,8 +609,8 @@ class VPRNNOde(_PaperNetwork):
         tau_cap = ca.SX.sym("tau_cap")
         qv = ca.SX.sym("qv", NQ)
         zv = ca.SX.sym("zv", self.N)
-        W, l, Wd, ld = ca.substitute([sym.W, sym.l, sym.W_dot, sym.l_dot],
-                                     [sym.q, sym.t, sym.qdot], [qv, tk + s, zv[:NQ]])
+        W, l, Wd, ld = ca.substitute(  # noqa: E741 - the paper's l
+            [sym.W, sym.l, sym.W_dot, sym.l_dot], [sym.q, sym.t, sym.qdot], [qv, tk + s, zv[:NQ]])
         tau = ca.fmin(tau_k + s, tau_cap)
         ph = ca.fmin(ca.fmax(W @ zv - l, self.lo), self.hi)
         rhs = -Wd @ zv + ld - self.beta * ca.exp(tau) * ph
@@ -671,7 +688,8 @@ class VPRNNOde(_PaperNetwork):
         """As VPRNN, plus the integrator settings and the returned-velocity convention."""
         m = super().meta()
         if self.rcm_form == "paper":
-            m["singular_W"] = f"W singular: Tikhonov normal equations, eps = {self.opts['tikhonov_eps']:g}"
+            eps = self.opts["tikhonov_eps"]
+            m["singular_W"] = f"W singular: Tikhonov normal equations, eps = {eps:g}"
         m["integration"] = {
             "integrator": "CVODES (BDF, Newton, exact AD Jacobian) on [q, z], continuous over "
                           f"chunks of {self.chunk} ticks with output at every tick",
