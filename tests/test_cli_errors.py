@@ -150,11 +150,6 @@ def test_animate_not_a_run_file(tmp_path: Path, capsys: pytest.CaptureFixture):
     assert not out.exists()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="toolkit.solvers.make_method: a typo in a qp-/cvxpy- name "
-    "is reported as 'needs a solver that is not installed', with no suggestion",
-)
 def test_unknown_qp_method_typo_suggests_nearest(tmp_path: Path, capsys: pytest.CaptureFixture):
     from toolkit.solvers import available_methods
 

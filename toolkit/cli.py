@@ -40,15 +40,23 @@ def _positive_float(s: str) -> float:
     return v
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``rcmkit: error: ...`` and exit code 2, no usage dump."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"rcmkit: error: {self.prog}: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="rcmkit",
         description="Compare VPRNN, neural dynamics, null-space and QP solvers on the RCM "
         "manipulability QP of a 7-DoF surgical arm, against an offline NLP optimum.",
     )
     p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                           parser_class=_Parser)
 
     r = sub.add_parser("run", help="closed-loop run of one method on a problem")
     r.add_argument("problem", help="problem TOML file or name in problems/")

@@ -178,6 +178,7 @@ def atomic_write_bytes(path: str | Path, write: Callable[[Any], None], suffix: s
             write(f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; results are shared files
         os.replace(tmp, path)
     except BaseException:
         try:

@@ -64,6 +64,10 @@ def make_method(name: str, problem: Problem, **options: Any) -> Method:
     """
     reg = registry()
     if name not in reg:
+        import difflib
+
+        if difflib.get_close_matches(name, list(reg), n=1, cutoff=0.8):
+            raise UnknownMethodError(name, list(reg))
         if name.startswith(("qp-", "cvxpy-")):
             raise SolverNotFound(
                 f"method '{name}' needs a solver that is not installed here "

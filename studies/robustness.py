@@ -1,0 +1,169 @@
+"""Study `robustness`: random starts, trocar offsets, a near-singular start, infeasible limits.
+
+Every method runs on the same seeded scenarios:
+
+* ``random_start`` with N seeds (joint-space start perturbation and trocar offset drawn
+  from the seed: tip and trocar off their targets);
+* ``random_start`` with larger trocar offsets (``trocar_noise`` 2 cm);
+* ``near_singular`` (a stretched arm, small manipulability) and ``infeasible_limits``
+  (velocity limits too tight for the path: no joint velocity satisfies the tasks inside
+  the box).
+
+A run *succeeds* when every tick has a success status (``ok``/``optimal``), no joint
+position or velocity limit is violated (by more than 1e-6), and the tracking and RCM errors
+after the first second stay below 1 mm. Reported per method and
+scenario: success rate, distributions (median, p90, max) of the errors after 1 s and of
+the limit violations, and the counts of tick statuses (failed, infeasible, nan, ...).
+
+Run: ``rcmkit study robustness`` (``--rerun`` recomputes, ``--quick`` for a smoke run).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from toolkit.report import COLORS, new_figure, provenance, save_figure, style_axes, write_report
+from toolkit.study import run_task, study_dirs, study_parser
+from toolkit.sweep import run_sweep
+
+METHODS = ["vprnn", "vprnn-bounded", "znn", "gnn", "rnn-jin-rcm", "nullspace", "proxqp-warm",
+           "qp-daqp"]
+SUCCESS_M = 1e-3
+OK_STATUSES = {"ok", "optimal"}
+LIMIT_TOL = 1e-6  # [rad], [rad/s]: joint limits are hard constraints
+
+
+def scenarios(quick: bool) -> list[dict]:
+    n = 2 if quick else 10
+    dur = 0.5 if quick else 3.0
+    out = []
+    for seed in range(n):
+        out.append({"scenario": "random_start", "problem": "random_start", "seed": seed,
+                    "duration": dur, "toml_changes": {"perturbation": {"seed": 100 + seed}}})
+    for seed in range(n // 2 if not quick else 1):
+        out.append({"scenario": "trocar_offset", "problem": "random_start", "seed": seed,
+                    "duration": dur,
+                    "toml_changes": {"perturbation": {"seed": 200 + seed, "trocar_noise": 0.02,
+                                                      "q0_noise": 0.0}}})
+    out.append({"scenario": "near_singular", "problem": "near_singular", "seed": 0,
+                "duration": dur if quick else 5.0})
+    out.append({"scenario": "infeasible_limits", "problem": "infeasible_limits", "seed": 0,
+                "duration": dur if quick else 5.0})
+    return out
+
+
+def tasks(quick: bool) -> list[tuple[str, dict]]:
+    out = []
+    for sc in scenarios(quick):
+        for m in (METHODS[:3] + ["proxqp-warm"] if quick else METHODS):
+            key = f"{sc['scenario']}__{m}__seed{sc['seed']}"
+            out.append((key, {**sc, "method": m}))
+    return out
+
+
+def _succeeded(res: dict) -> bool:
+    trk = res["tracking_error_max_after_1s_m"]
+    rcm = res["rcm_error_max_after_1s_m"]
+    if trk is None:
+        trk, rcm = res["tracking_error_max_m"], res["rcm_error_max_m"]
+    statuses_ok = set(res["status_counts"]) <= OK_STATUSES
+    limits_ok = (res["joint_limit_violation_max_rad"] <= LIMIT_TOL
+                 and res["velocity_limit_violation_max_rad_s"] <= LIMIT_TOL)
+    return bool(statuses_ok and limits_ok and trk <= SUCCESS_M and rcm <= SUCCESS_M)
+
+
+def _dist(vals: list[float]) -> tuple[float, float, float]:
+    a = np.asarray([v for v in vals if v is not None], dtype=float)
+    if a.size == 0:
+        return (float("nan"),) * 3  # type: ignore[return-value]
+    return float(np.median(a)), float(np.percentile(a, 90)), float(np.max(a))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = study_parser("robustness", __doc__.splitlines()[0])
+    args = ap.parse_args(argv)
+    out, cache = study_dirs("robustness", args)
+    t0 = time.perf_counter()
+    tl = tasks(args.quick)
+    rows = run_sweep(tl, run_task, cache_dir=cache, jobs=args.jobs, scheduler=args.scheduler,
+                     rerun=args.rerun, desc="robustness study")
+    runs = []
+    for r in rows:
+        rec = {"scenario": r.params["scenario"], "method": r.params["method"],
+               "seed": r.params["seed"], "status": r.status}
+        if r.ok:
+            s = r.result
+            rec.update({"succeeded": _succeeded(s),
+                        "tracking_error_max_after_1s_m": s["tracking_error_max_after_1s_m"],
+                        "rcm_error_max_after_1s_m": s["rcm_error_max_after_1s_m"],
+                        "tracking_error_max_m": s["tracking_error_max_m"],
+                        "rcm_error_max_m": s["rcm_error_max_m"],
+                        "manipulability_min": s["manipulability_min"],
+                        "joint_limit_violation_max_rad": s["joint_limit_violation_max_rad"],
+                        "velocity_limit_violation_max_rad_s": s["velocity_limit_violation_max_rad_s"],
+                        "statuses": ", ".join(f"{k}: {v}" for k, v in sorted(s["status_counts"].items())),
+                        **{f"ticks_{k}": v for k, v in s["status_counts"].items()}})
+        else:
+            rec.update({"succeeded": False, "error": r.error})
+        runs.append(rec)
+    agg = []
+    for sc in dict.fromkeys(x["scenario"] for x in runs):
+        for m in dict.fromkeys(x["method"] for x in runs):
+            sel = [x for x in runs if x["scenario"] == sc and x["method"] == m]
+            if not sel:
+                continue
+            trk = _dist([x.get("tracking_error_max_after_1s_m") or x.get("tracking_error_max_m") for x in sel])
+            rcm = _dist([x.get("rcm_error_max_after_1s_m") or x.get("rcm_error_max_m") for x in sel])
+            jv = _dist([x.get("joint_limit_violation_max_rad") for x in sel])
+            vv = _dist([x.get("velocity_limit_violation_max_rad_s") for x in sel])
+            counts: dict[str, int] = {}
+            for x in sel:
+                for k, v in x.items():
+                    if k.startswith("ticks_"):
+                        counts[k[6:]] = counts.get(k[6:], 0) + int(v)
+            agg.append({"scenario": sc, "method": m, "runs": len(sel),
+                        "success_rate": sum(bool(x["succeeded"]) for x in sel) / len(sel),
+                        "tracking_after_1s_p50_m": trk[0], "tracking_after_1s_p90_m": trk[1],
+                        "tracking_after_1s_max_m": trk[2], "rcm_after_1s_p50_m": rcm[0],
+                        "rcm_after_1s_p90_m": rcm[1], "rcm_after_1s_max_m": rcm[2],
+                        "joint_violation_max_rad": jv[2], "velocity_violation_max_rad_s": vv[2],
+                        "tick_statuses": ", ".join(f"{k}: {v}" for k, v in sorted(counts.items()))})
+    figs = {}
+    scen = list(dict.fromkeys(a["scenario"] for a in agg))
+    meths = list(dict.fromkeys(a["method"] for a in agg))
+    fig, ax = new_figure(width=11, height=4.5)
+    w = 0.8 / max(len(scen), 1)
+    for i, sc in enumerate(scen):
+        vals = [next((a["success_rate"] * 100 for a in agg if a["scenario"] == sc and a["method"] == m), np.nan)
+                for m in meths]
+        ax.bar(np.arange(len(meths)) + i * w, vals, width=w, color=COLORS[i % len(COLORS)], label=sc)
+    ax.set_xticks(np.arange(len(meths)) + w * (len(scen) - 1) / 2)
+    ax.set_xticklabels(meths, rotation=30, ha="right")
+    style_axes(ax, "method", "success rate [%]", "success rate per scenario")
+    figs["success rate per method and scenario"] = save_figure(fig, out / "success_rates.png")
+    fig, ax = new_figure(width=11, height=4.5)
+    data = [[x.get("tracking_error_max_after_1s_m") or np.nan for x in runs
+             if x["method"] == m and x["scenario"] == "random_start"] for m in meths]
+    ax.boxplot([np.maximum(np.asarray(d, dtype=float), 1e-12) for d in data], tick_labels=meths)
+    ax.set_yscale("log")
+    ax.tick_params(axis="x", rotation=30)
+    style_axes(ax, "method", "max tracking error after 1 s [m]", "random starts: error distribution", legend=False)
+    figs["random starts: distribution of the tracking error after 1 s"] = save_figure(fig, out / "random_start_errors.png")
+    elapsed = time.perf_counter() - t0
+    sections = [("What this study does", __doc__.split("\n\n", 1)[1].strip()),
+                ("Timing", f"Study wall time {elapsed:.1f} s on this machine.")]
+    write_report(out, "Study: robustness", sections, tables={"summary": agg, "runs": runs},
+                 figures=figs,
+                 params={"methods": METHODS, "success_threshold_m": SUCCESS_M, "quick": args.quick,
+                         "scenarios": [s["scenario"] for s in scenarios(args.quick)]},
+                 prov=provenance(elapsed_s=round(elapsed, 1)))
+    print(f"robustness study: {len(rows)} runs, report {out / 'REPORT.md'} ({elapsed:.1f} s)")
+    return 0 if all(r.ok for r in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
