@@ -28,7 +28,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -288,7 +288,8 @@ class TickQP:
 
     def save(self, path: str | Path) -> None:
         """Save to ``.npz``: the reduced QP under qpsolvers' names (P, q, G, h, A, b, lb, ub),
-        so ``qpsolvers.Problem.load`` reads it, plus the state and the paper form."""
+        so ``qpsolvers.Problem.load`` reads it, plus the state and the paper form.
+        """
         extra = {}
         if self.W is not None:
             extra["W"] = self.W
@@ -309,6 +310,22 @@ class TickQP:
                        info=info)
 
 
+class ReducedQP(NamedTuple):
+    """The reduced tick QP's data only (fast path of :meth:`TickQPBuilder.reduced`).
+
+    Attributes:
+        P (7, 7), c (7,), A (m_eq, 7), b (m_eq,), lb (7,), ub (7,) in qpsolvers' notation
+        (``c`` is qpsolvers' ``q``).
+    """
+
+    P: np.ndarray
+    c: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+
+
 class TickQPBuilder:
     """Builds numeric :class:`TickQP` objects for a problem (clear, slow path: one call each).
 
@@ -316,15 +333,60 @@ class TickQPBuilder:
         problem: the scenario.
         rcm_form: override the problem's RCM form.
         weights: override the QP weights (default ``problem.qp_params``).
+        compile: let the fast path :meth:`reduced` compile its Function (``toolkit.fastpath``).
     """
 
-    def __init__(self, problem: Problem, rcm_form: str | None = None, weights: dict | None = None):
+    def __init__(self, problem: Problem, rcm_form: str | None = None, weights: dict | None = None,
+                 compile: bool = True):
         self.problem = problem
+        self.compile = compile
         self.sym = tick_symbols(problem, rcm_form)
         self.rcm_form = self.sym.rcm_form
         self.p = param_vector(problem, weights)
-        self.f_qp = self.sym.function("tick_qp", self.sym.outputs_qp())
-        self.f_paper = self.sym.function("tick_paper", self.sym.outputs_paper())
+        self._f_qp: ca.Function | None = None
+        self._f_paper: ca.Function | None = None
+        self._f_flat: Any = None  # toolkit.fastpath.FastFunction, built on first use
+        self.m_eq = 3 + self.sym.n_rcm
+
+    @property
+    def f_qp(self) -> ca.Function:
+        """The clear tick Function (reduced QP and per-tick metrics), built on first use."""
+        if self._f_qp is None:
+            self._f_qp = self.sym.function("tick_qp", self.sym.outputs_qp())
+        return self._f_qp
+
+    @property
+    def f_paper(self) -> ca.Function:
+        """The clear paper-form Function (W, l, W_dot, l_dot, H_paper), built on first use."""
+        if self._f_paper is None:
+            self._f_paper = self.sym.function("tick_paper", self.sym.outputs_paper())
+        return self._f_paper
+
+    def reduced(self, q: np.ndarray, t: float) -> ReducedQP:
+        """The reduced QP's data at (q, t) only: one call of one dense output (fast path).
+
+        Same numbers as :meth:`build` (P, c, A, b, lb, ub), without the per-tick metrics.
+        The Function is compiled (``toolkit.fastpath``, cached on disk; CasADi VM fallback)
+        and called through preallocated buffers. The returned arrays are fresh copies.
+        """
+        if self._f_flat is None:
+            from toolkit.fastpath import FastFunction
+
+            self._f_flat = FastFunction(_flat_function(self.sym, self.compile), compile=False)
+        v = self._f_flat(q, t, self.p)["qp"].copy()
+        n, m = NQ, self.m_eq
+        i = 0
+        P = v[i:i + n * n].reshape(n, n, order="F")
+        i += n * n
+        c = v[i:i + n]
+        i += n
+        A = v[i:i + m * n].reshape(m, n, order="F")
+        i += m * n
+        b = v[i:i + m]
+        i += m
+        lb = v[i:i + n]
+        ub = v[i + n:i + 2 * n]
+        return ReducedQP(P, c, A, b, lb, ub)
 
     def build(self, q: np.ndarray, t: float, paper: bool = False,
               qdot: np.ndarray | None = None) -> TickQP:
@@ -341,6 +403,24 @@ class TickQPBuilder:
             qp.l = po.pop("l")
             qp.info.update(po)
         return qp
+
+
+_FLAT_CACHE: dict[tuple[int, bool], ca.Function] = {}
+
+
+def _flat_function(sym: TickSymbols, compile: bool) -> ca.Function:
+    """The reduced QP as one dense output of ``(q, t, p)``, compiled once per symbols."""
+    key = (id(sym), compile)
+    if key not in _FLAT_CACHE:
+        s = sym
+        flat = ca.densify(ca.vertcat(ca.vec(s.P), s.c, ca.vec(s.A), s.b, s.lb, s.ub))
+        f = ca.Function("tick_qp_flat", [s.q, s.t, s.p], [flat], ["q", "t", "p"], ["qp"])
+        if compile:
+            from toolkit.fastpath import compiled
+
+            f = compiled(f)
+        _FLAT_CACHE[key] = f
+    return _FLAT_CACHE[key]
 
 
 def build_tick_qp(problem: Problem, q: np.ndarray, t: float, rcm_form: str | None = None,

@@ -1,0 +1,400 @@
+"""Conventional QP solvers through qpsolvers: one method ``qp-<solver>`` per installed backend.
+
+Each tick builds the reduced convex QP of DESIGN §2.4 (explicit joint-limit box) with
+:meth:`toolkit.qp.TickQPBuilder.reduced` and hands it to ``qpsolvers.solve_problem`` with the
+settings of a **tolerance profile** copied from qpbenchmark (``qpbenchmark.TestSet.
+define_solver_settings``, qpbenchmark 2.7.1):
+
+============== ======== =============================================================
+profile        eps      solver settings
+============== ======== =============================================================
+default        1.0      the solver's own defaults (qpbenchmark validates at 1.0)
+low_accuracy   1e-3     eps_abs = 1e-3, eps_rel = 0 (per-solver names below)
+mid_accuracy   1e-6     eps_abs = 1e-6, eps_rel = 0
+high_accuracy  1e-9     eps_abs = 1e-9, eps_rel = 0 (the default profile of a run)
+============== ======== =============================================================
+
+Status of a tick (the same rule for every QP family, :func:`classify`):
+
+* ``optimal``: the solver returned a finite point and the primal residual, dual residual and
+  duality gap (qpsolvers definitions, :func:`toolkit.solvers.base.kkt_residuals`) are all at
+  most ``OPTIMAL_FACTOR * eps`` (``OPTIMAL_FACTOR = 10``: solvers stop on their own, often
+  scaled, criteria, so an unscaled residual a few times eps is still a converged solve; the
+  factor is an option, ``optimal_factor=``);
+* ``inaccurate``: a finite point whose residuals exceed that, or that the solver did not
+  certify (it is still the commanded ``x``);
+* ``infeasible``: the box is empty (lb > ub) or the solver reports primal infeasibility;
+* ``failed``: the solver raised or returned no point; ``nan``: non-finite input or output.
+
+On ``failed``/``infeasible``/``nan`` the commanded ``x`` is a finite fallback: zeros
+(``fallback="zeros"``, default) or the previous command clipped to the current box
+(``fallback="hold"``). ``step`` never raises.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import qpsolvers
+import scipy.sparse as spa
+
+from toolkit.problem import Problem
+from toolkit.qp import ReducedQP, TickQPBuilder
+from toolkit.solvers.base import Method, Status, TickSolution
+
+#: Validation tolerance of each profile (qpbenchmark ``TestSet.define_tolerances``).
+TOLERANCES: dict[str, float] = {
+    "default": 1.0,
+    "low_accuracy": 1e-3,
+    "mid_accuracy": 1e-6,
+    "high_accuracy": 1e-9,
+}
+
+#: A tick is ``optimal`` when every KKT residual is at most ``OPTIMAL_FACTOR * eps``.
+OPTIMAL_FACTOR = 10.0
+
+DEFAULT_PROFILE = "high_accuracy"
+
+FALLBACKS = ("zeros", "hold")
+
+
+def solver_settings(solver: str, profile: str) -> dict[str, Any]:
+    """Qpsolvers keyword arguments of ``solver`` for a tolerance profile (as qpbenchmark).
+
+    Mirrors ``qpbenchmark.SolverSettings.set_eps_abs / set_eps_rel`` and the per-profile
+    extras of ``TestSet.define_solver_settings`` (``check_duality_gap`` for piqp and proxqp),
+    without time limits. Solvers without tolerance settings (quadprog, an exact active-set
+    method) get ``{}``.
+
+    Raises:
+        ValueError: unknown profile.
+    """
+    if profile not in TOLERANCES:
+        raise ValueError(f"unknown tolerance profile '{profile}'; use one of {list(TOLERANCES)}")
+    if profile == "default":
+        return {}
+    eps = TOLERANCES[profile]
+    table: dict[str, dict[str, Any]] = {
+        "clarabel": {"tol_feas": eps, "tol_gap_abs": eps, "tol_gap_rel": 0.0},
+        "cvxopt": {"feastol": eps},
+        "daqp": {"dual_tol": eps, "primal_tol": eps},
+        "ecos": {"feastol": eps},
+        "highs": {"dual_feasibility_tolerance": eps, "primal_feasibility_tolerance": eps},
+        "hpipm": {"tol_dual_gap": eps, "tol_eq": eps, "tol_ineq": eps, "tol_stat": eps},
+        "osqp": {"eps_abs": eps, "eps_rel": 0.0},
+        "piqp": {"eps_abs": eps, "eps_duality_gap_abs": eps, "eps_rel": 0.0,
+                 "eps_duality_gap_rel": 0.0, "check_duality_gap": True},
+        "proxqp": {"eps_abs": eps, "eps_duality_gap_abs": eps, "eps_rel": 0.0,
+                   "eps_duality_gap_rel": 0.0, "check_duality_gap": True},
+        "qpalm": {"eps_abs": eps, "eps_rel": 0.0},
+        "scs": {"eps_abs": eps, "eps_rel": 0.0},
+        "sip": {"eps_abs": eps, "eps_rel": 0.0},
+        "qpswift": {"RELTOL": eps * math.sqrt(3.0)},
+    }
+    return dict(table.get(solver, {}))
+
+
+def check_profile(profile: str) -> str:
+    """Validate a tolerance profile name.
+
+    Raises:
+        ValueError: unknown profile.
+    """
+    if profile not in TOLERANCES:
+        raise ValueError(f"unknown tolerance profile '{profile}'; use one of {list(TOLERANCES)}")
+    return profile
+
+
+def fallback_x(kind: str, prev: np.ndarray | None, lb: np.ndarray | None,
+               ub: np.ndarray | None) -> np.ndarray:
+    """The finite command of a failed tick: zeros, or ``prev`` clipped to the box (``hold``)."""
+    if kind == "hold" and prev is not None and np.all(np.isfinite(prev)):
+        x = prev.copy()
+        if lb is not None and ub is not None and np.all(np.isfinite(lb)) \
+                and np.all(np.isfinite(ub)) and np.all(lb <= ub):
+            x = np.clip(x, lb, ub)
+        return x
+    return np.zeros(7 if prev is None else prev.shape[0])
+
+
+def _looks_infeasible(text: str) -> bool:
+    t = text.lower()
+    return ("infeas" in t and "dual infeas" not in t) or "inconsistent" in t
+
+
+def kkt_fast(data: ReducedQP, x: np.ndarray, y: np.ndarray | None,
+             z_box: np.ndarray | None) -> tuple[float, float, float]:
+    """:func:`toolkit.solvers.base.kkt_residuals` for a :class:`ReducedQP`, faster (same maths).
+
+    Missing duals are taken as zero; tests hold the two equal.
+    """
+    P, c, A, b, lb, ub = data
+    y = np.zeros(A.shape[0]) if y is None else y
+    z = np.zeros_like(x) if z_box is None else z_box
+    r_eq = np.abs(A @ x - b).max() if A.size else 0.0
+    primal = max(float(r_eq), float((x - ub).max()), float((lb - x).max()), 0.0)
+    Px = P @ x
+    dual = float(np.abs(Px + c + A.T @ y + z).max())
+    zp = np.maximum(z, 0.0)
+    gap = abs(float(x @ Px + c @ x + b @ y + ub @ zp + lb @ (z - zp)))
+    return primal, dual, gap
+
+
+def classify(data: ReducedQP, x: np.ndarray | None, y: np.ndarray | None,
+             z_box: np.ndarray | None, eps: float, factor: float = OPTIMAL_FACTOR,
+             certified: bool = True, message: str = "") -> tuple[Status, dict[str, Any]]:
+    """Status and residual evidence of a returned point (the rule in the module docstring).
+
+    Args:
+        data: the tick's reduced QP.
+        x: the solver's primal point (7,), or None.
+        y: equality duals, or None.
+        z_box: box duals (qpsolvers signs: > 0 at the upper bound), or None.
+        eps: the profile's tolerance.
+        factor: ``optimal`` needs every residual <= ``factor * eps``.
+        certified: whether the solver itself reported success.
+        message: the solver's status text (searched for "infeasible").
+
+    Returns:
+        (status, evidence) with ``primal``, ``dual``, ``gap`` (None when no point).
+    """
+    ev: dict[str, Any] = {"primal": None, "dual": None, "gap": None, "tol": factor * eps}
+    if (data.lb > data.ub).any():
+        ev["reason"] = "empty joint-limit box (lb > ub)"
+        ev["box_overlap_min"] = float(np.min(data.ub - data.lb))
+        return Status.INFEASIBLE, ev
+    if x is None or np.shape(x) != data.lb.shape:
+        ev["reason"] = "no point returned"
+        return (Status.INFEASIBLE if _looks_infeasible(message) else Status.FAILED), ev
+    if not np.isfinite(x).all():
+        ev["reason"] = "non-finite point"
+        return Status.NAN, ev
+    yy = None if y is None or not np.isfinite(y).all() else np.asarray(y, dtype=float)
+    zz = None if z_box is None or not np.isfinite(z_box).all() else np.asarray(z_box, dtype=float)
+    pr, du, gap = kkt_fast(data, x, yy, zz)
+    ev.update(primal=pr, dual=du, gap=gap)
+    if yy is None or zz is None:
+        ev["duals_missing"] = True
+    tol = factor * eps
+    if not certified and _looks_infeasible(message):
+        ev["reason"] = "solver reports infeasibility"
+        return Status.INFEASIBLE, ev
+    if certified and max(pr, du, gap) <= tol:
+        return Status.OPTIMAL, ev
+    ev["reason"] = ("solver did not certify the point" if not certified
+                    else "KKT residuals above tolerance")
+    return Status.INACCURATE, ev
+
+
+def finalize(data: ReducedQP | None, status: Status, ev: dict[str, Any], x: np.ndarray | None,
+             y: np.ndarray | None, z_box: np.ndarray | None, fallback: str,
+             prev: np.ndarray | None, build_time: float, solve_time: float,
+             extras: dict[str, Any]) -> TickSolution:
+    """Assemble the :class:`TickSolution` of a QP tick (fallback x when no usable point)."""
+    usable = status in (Status.OPTIMAL, Status.INACCURATE)
+    if not usable:
+        lb = None if data is None else data.lb
+        ub = None if data is None else data.ub
+        x_cmd = fallback_x(fallback, prev, lb, ub)
+        extras["fallback"] = fallback
+    else:
+        x_cmd = np.array(x, dtype=float)
+    extras.update({k: v for k, v in ev.items() if k not in ("primal", "dual", "gap")})
+    return TickSolution(
+        x=x_cmd, status=status,
+        y=None if (y is None or not usable) else np.asarray(y, dtype=float),
+        z_box=None if (z_box is None or not usable) else np.asarray(z_box, dtype=float),
+        build_time=build_time, solve_time=solve_time,
+        primal_residual=ev.get("primal"), dual_residual=ev.get("dual"),
+        duality_gap=ev.get("gap"), extras=extras,
+    )
+
+
+class QPMethodBase(Method):
+    """Shared machinery of the QP families: builder, profile, fallback, NaN guard.
+
+    Options:
+        rcm_form: ``tangent`` or ``paper`` (default ``problem.rcm_form``).
+        tolerance: tolerance profile (default ``high_accuracy``).
+        optimal_factor: residual factor of the ``optimal`` status (default 10).
+        fallback: ``zeros`` (default) or ``hold``.
+    """
+
+    has_kkt = True
+    family = "qp"
+
+    def __init__(self, problem: Problem, rcm_form: str | None = None,
+                 tolerance: str = DEFAULT_PROFILE, optimal_factor: float = OPTIMAL_FACTOR,
+                 fallback: str = "zeros", **options: Any):
+        super().__init__(problem, rcm_form=rcm_form, tolerance=tolerance,
+                         optimal_factor=optimal_factor, fallback=fallback, **options)
+        if fallback not in FALLBACKS:
+            raise ValueError(f"fallback must be one of {FALLBACKS}, got '{fallback}'")
+        self.tolerance = check_profile(tolerance)
+        self.eps = TOLERANCES[tolerance]
+        self.optimal_factor = float(optimal_factor)
+        self.fallback = fallback
+        self.builder = TickQPBuilder(problem, rcm_form)
+        self.rcm_form = self.builder.rcm_form
+        self.n = problem.robot.nq
+        self.m_eq = self.builder.m_eq
+        self._prev: np.ndarray | None = None
+
+    def reset(self, q0: np.ndarray) -> None:
+        """Forget the previous command."""
+        self._prev = None
+
+    def _build(self, t: float, q: np.ndarray) -> tuple[ReducedQP | None, float, str]:
+        """Reduced QP at (q, t), its build time, and a non-empty reason if it is unusable."""
+        t0 = time.perf_counter()
+        if not (np.isfinite(q).all() and math.isfinite(t)):
+            return None, time.perf_counter() - t0, "non-finite state"
+        try:
+            data = self.builder.reduced(q, t)
+        except Exception as e:  # CasADi evaluation error
+            return None, time.perf_counter() - t0, f"build failed: {type(e).__name__}: {e}"
+        bt = time.perf_counter() - t0
+        if not math.isfinite(float(data.P.sum() + data.c.sum() + data.A.sum() + data.b.sum()
+                                   + data.lb.sum() + data.ub.sum())):
+            bad = [k for k, v in data._asdict().items() if not np.isfinite(v).all()]
+            if bad:
+                return data, bt, f"non-finite QP data ({', '.join(bad)})"
+        return data, bt, ""
+
+    def _unusable(self, data: ReducedQP | None, reason: str, bt: float,
+                  extras: dict[str, Any]) -> TickSolution:
+        status = Status.NAN if "non-finite" in reason else Status.FAILED
+        extras["reason"] = reason
+        return finalize(None, status, {}, None, None, None, self.fallback, self._prev, bt,
+                        0.0, extras)
+
+    def _record(self, sol: TickSolution) -> TickSolution:
+        self._prev = sol.x.copy()
+        return sol
+
+    def _base_meta(self) -> dict[str, Any]:
+        m = super().meta()
+        m.update({"family": self.family, "rcm_form": self.rcm_form, "tolerance": self.tolerance,
+                  "eps": self.eps, "optimal_factor": self.optimal_factor,
+                  "fallback": self.fallback, "box": "explicit lb <= q_dot <= ub",
+                  "m_eq": self.m_eq})
+        return m
+
+
+class QpsolversMethod(QPMethodBase):
+    """``qp-<solver>``: each tick a cold ``qpsolvers.solve_problem`` of the reduced QP.
+
+    Options (beyond :class:`QPMethodBase`):
+        solver_options: extra keyword arguments for the solver (override the profile's).
+        warm_start: pass the previous command as ``initvals`` (default False: cold).
+    """
+
+    family = "qpsolvers"
+
+    def __init__(self, problem: Problem, solver: str, solver_options: dict | None = None,
+                 warm_start: bool = False, **options: Any):
+        if solver not in qpsolvers.available_solvers:
+            from toolkit.exceptions import SolverNotFound
+
+            raise SolverNotFound(f"qpsolvers backend '{solver}' is not installed "
+                                 f"(pip install 'qpsolvers[{solver}]')")
+        super().__init__(problem, solver_options=solver_options, warm_start=warm_start,
+                         **options)
+        self.solver = solver
+        self.name = f"qp-{solver}"  # type: ignore[misc]
+        self.settings = solver_settings(solver, self.tolerance)
+        self.settings.update(solver_options or {})
+        self.warm_start = bool(warm_start)
+        self.sparse = solver not in qpsolvers.dense_solvers
+
+    def step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
+        """Solve the tick's reduced QP with the backend (never raises)."""
+        extras: dict[str, Any] = {"solver": self.solver}
+        data, bt, reason = self._build(t, q)
+        if reason:
+            return self._record(self._unusable(data, reason, bt, extras))
+        assert data is not None
+        if self.sparse:
+            P, A = spa.csc_matrix(data.P), spa.csc_matrix(data.A)
+        else:
+            P, A = data.P, data.A
+        prob = qpsolvers.Problem(P, data.c, None, None, A, data.b, data.lb, data.ub)
+        initvals = self._prev if self.warm_start else None
+        t0 = time.perf_counter()
+        message = ""
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                sol = qpsolvers.solve_problem(prob, solver=self.solver, initvals=initvals,
+                                              verbose=False, **self.settings)
+        except Exception as e:  # a backend error is a tick status
+            st = time.perf_counter() - t0
+            message = f"{type(e).__name__}: {e}"
+            extras["error"] = message[:300]
+            status, ev = classify(data, None, None, None, self.eps, self.optimal_factor,
+                                  certified=False, message=message)
+            return self._record(finalize(data, status, ev, None, None, None, self.fallback,
+                                         self._prev, bt, st, extras))
+        st = time.perf_counter() - t0
+        extras["solver_found"] = bool(sol.found)
+        message = _solver_message(sol.extras)
+        if message:
+            extras["solver_status"] = message[:200]
+        x = None if sol.x is None else np.asarray(sol.x, dtype=float)
+        status, ev = classify(data, x, sol.y, sol.z_box, self.eps, self.optimal_factor,
+                              certified=bool(sol.found), message=message)
+        return self._record(finalize(data, status, ev, x, sol.y, sol.z_box, self.fallback,
+                                     self._prev, bt, st, extras))
+
+    def meta(self) -> dict[str, Any]:
+        """Solver, version, settings, RCM form."""
+        m = self._base_meta()
+        m.update({"solver": self.solver, "solver_version": _version(self.solver),
+                  "qpsolvers_version": qpsolvers.__version__, "settings": dict(self.settings),
+                  "matrices": "csc" if self.sparse else "dense", "warm_start": self.warm_start})
+        return m
+
+
+def _solver_message(extras: Any) -> str:
+    """A short text of the backend's status from ``Solution.extras`` (for evidence)."""
+    if not isinstance(extras, dict):
+        return ""
+    parts = []
+    for key in ("status", "exitflag", "info", "model_status", "status_val"):
+        if key in extras:
+            v = extras[key]
+            for attr in ("status", "status_val"):
+                if hasattr(v, attr):
+                    v = getattr(v, attr)
+            parts.append(f"{key}={v}")
+    return "; ".join(parts)
+
+
+_PKG = {"clarabel": "clarabel", "daqp": "daqp", "highs": "highspy", "osqp": "osqp",
+        "piqp": "piqp", "proxqp": "proxsuite", "quadprog": "quadprog", "scs": "scs",
+        "ecos": "ecos", "cvxopt": "cvxopt", "qpalm": "qpalm", "gurobi": "gurobipy",
+        "mosek": "mosek", "hpipm": "hpipm_python", "qpoases": "qpoases", "qpswift": "qpSWIFT",
+        "kvxopt": "kvxopt", "sip": "sip_python", "jaxopt_osqp": "jaxopt", "qpax": "qpax"}
+
+
+def _version(solver: str) -> str | None:
+    import importlib.metadata as md
+
+    try:
+        return md.version(_PKG.get(solver, solver))
+    except md.PackageNotFoundError:
+        return None
+
+
+def methods() -> dict[str, Callable[..., Method]]:
+    """``qp-<solver>`` for every installed qpsolvers backend."""
+    out: dict[str, Callable[..., Method]] = {}
+    for s in qpsolvers.available_solvers:
+        out[f"qp-{s}"] = (lambda solver: (lambda problem, **o: QpsolversMethod(
+            problem, solver, **o)))(s)
+    return out
