@@ -61,7 +61,7 @@ def _series(rows: dict, prob: str, m: str) -> dict | None:
     return load_series(r.params["series_path"])[0]
 
 
-def figures(rows: dict, out: Path, prob: str) -> dict[str, Path]:
+def figures(rows: dict, out: Path, prob: str, only: tuple[int, ...] = (4, 5, 6, 7, 8)) -> dict[str, Path]:
     figs: dict[str, Path] = {}
     data = {m: _series(rows, prob, m) for m in METHODS}
     data = {m: s for m, s in data.items() if s is not None}
@@ -69,6 +69,15 @@ def figures(rows: dict, out: Path, prob: str) -> dict[str, Path]:
         return figs
     any_s = next(iter(data.values()))
     # Fig. 4: tip path vs desired (x-y and x-z projections).
+    if 4 in only:
+        _fig4(data, any_s, out, prob, figs)
+    _figs567(data, out, prob, only, figs)
+    if 8 in only and "vprnn" in data:
+        _fig8(data["vprnn"], out, prob, figs)
+    return figs
+
+
+def _fig4(data: dict, any_s: dict, out: Path, prob: str, figs: dict) -> None:
     fig, axes = new_figure(1, 2, width=10, height=4.2)
     des = any_s["tip_des"] * 1e3
     for ax, (i, j, lab) in zip(axes, [(0, 1, ("x [mm]", "y [mm]")), (0, 2, ("x [mm]", "z [mm]"))]):
@@ -80,12 +89,16 @@ def figures(rows: dict, out: Path, prob: str) -> dict[str, Path]:
     axes[0].legend(fontsize=7, loc="best")
     fig.suptitle(f"Fig. 4 - tool-tip path vs desired ({prob})")
     figs["Fig. 4: tool-tip path vs desired"] = save_figure(fig, out / f"fig4_path_{prob}.png")
-    # Figs. 5-7: errors and manipulability over time.
+
+
+def _figs567(data: dict, out: Path, prob: str, only: tuple[int, ...], figs: dict) -> None:
     for num, key, ylabel, fname, logy in [
         (5, "tracking_error", "tracking error |E_end| [m]", "fig5_tracking", True),
         (6, "rcm_error", "RCM error |E_rcm| [m]", "fig6_rcm", True),
         (7, "manipulability", "manipulability mu [m^3]", "fig7_manipulability", False),
     ]:
+        if num not in only:
+            continue
         fig, ax = new_figure(width=8, height=4.2)
         for c, (m, s) in zip(COLORS, data.items()):
             y = np.maximum(s[key], 1e-12) if logy else s[key]
@@ -96,15 +109,14 @@ def figures(rows: dict, out: Path, prob: str) -> dict[str, Path]:
             ax.axhline(RCM_OK_M, color="grey", ls=":", label="paper's 15 mm bound")
         style_axes(ax, "time t [s]", ylabel, title=f"Fig. {num} - {prob}", logy=logy)
         figs[f"Fig. {num}: {ylabel}"] = save_figure(fig, out / f"{fname}_{prob}.png")
-    # Fig. 8: VPRNN joint angles.
-    if "vprnn" in data:
-        s = data["vprnn"]
-        fig, ax = new_figure(width=8, height=4.2)
-        for j in range(s["q"].shape[1]):
-            ax.plot(s["t"], s["q"][:, j], color=COLORS[j % len(COLORS)], label=f"q{j + 1}")
-        style_axes(ax, "time t [s]", "joint angle [rad]", title=f"Fig. 8 - VPRNN joint angles ({prob})")
-        figs["Fig. 8: VPRNN joint angles"] = save_figure(fig, out / f"fig8_joints_{prob}.png")
-    return figs
+
+
+def _fig8(s: dict, out: Path, prob: str, figs: dict) -> None:
+    fig, ax = new_figure(width=8, height=4.2)
+    for j in range(s["q"].shape[1]):
+        ax.plot(s["t"], s["q"][:, j], color=COLORS[j % len(COLORS)], label=f"q{j + 1}")
+    style_axes(ax, "time t [s]", "joint angle [rad]", title=f"Fig. 8 - VPRNN joint angles ({prob})")
+    figs["Fig. 8: VPRNN joint angles"] = save_figure(fig, out / f"fig8_joints_{prob}.png")
 
 
 def _rank(values: dict[str, float], higher_better: bool) -> list[str]:
@@ -240,9 +252,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.quick:
             break
     # Convergence from the random start (Fig. 5/6 analogue).
-    for cap, path in figures(rows, out, "random_start").items():
-        if "Fig. 5" in cap or "Fig. 6" in cap:
-            figs[f"{cap} (random_start)"] = path
+    for cap, path in figures(rows, out, "random_start", only=(5, 6)).items():
+        figs[f"{cap} (random_start)"] = path
     anim = None
     vs = rows.get(f"{MAIN}__vprnn")
     if vs is not None and vs.ok:
@@ -250,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
 
         series, meta, _ = load_series(vs.params["series_path"])
         anim = animate(series, meta, out / f"animation_{MAIN}_vprnn.gif", fps=15,
-                       frames=20 if args.quick else 80)
+                       frames=4 if args.quick else 60)
     cl = claims(rows, probs)
     elapsed = time.perf_counter() - t0
     tab_claims = "\n".join(f"| {c['claim']} | **{c['verdict']}** | {c['evidence']} |" for c in cl)
