@@ -295,7 +295,10 @@ class TickQP:
             extra["W"] = self.W
             extra["l"] = self.l
         info = {f"info_{k}": np.asarray(v) for k, v in self.info.items()}
-        np.savez(path, P=self.P, q=self.c, G=np.empty((0, self.P.shape[0])), h=np.empty(0),
+        # G and h as qpsolvers.Problem.save writes absent ones (np.array(None)): its load
+        # (allow_pickle=False) then reads them as None. Zero-row arrays would break the
+        # residuals of qpsolvers.Solution (max of an empty array) and so qpbenchmark.
+        np.savez(path, P=self.P, q=self.c, G=np.array(None), h=np.array(None),
                  A=self.A, b=self.b, lb=self.lb, ub=self.ub, state_q=self.q, state_t=self.t,
                  rcm_form=self.rcm_form, **extra, **info)
 
