@@ -95,6 +95,7 @@ class CvxpyMethod(QPMethodBase):
     """
 
     family = "cvxpy"
+    extra_options = ("solver_options",)
 
     def __init__(self, problem: Problem, solver: str, solver_options: dict | None = None,
                  **options: Any):

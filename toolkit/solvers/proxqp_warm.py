@@ -48,6 +48,7 @@ class ProxqpWarm(QPMethodBase):
 
     name = "proxqp-warm"
     family = "proxsuite"
+    extra_options = ("eps_abs", "max_iter", "box_api", "update_preconditioner", "warm_start")
 
     def __init__(self, problem: Problem, eps_abs: float | None = None,
                  max_iter: int | None = None, box_api: str = "auto",

@@ -172,6 +172,9 @@ def classify(data: ReducedQP, x: np.ndarray | None, y: np.ndarray | None,
         ev["reason"] = "no point returned"
         return (Status.INFEASIBLE if _looks_infeasible(message) else Status.FAILED), ev
     if not np.isfinite(x).all():
+        if not certified and _looks_infeasible(message):  # e.g. SCS: NaN point + infeasible
+            ev["reason"] = "solver reports infeasibility (non-finite point)"
+            return Status.INFEASIBLE, ev
         ev["reason"] = "non-finite point"
         return Status.NAN, ev
     yy = None if y is None or not np.isfinite(y).all() else np.asarray(y, dtype=float)
@@ -207,8 +210,9 @@ def finalize(data: ReducedQP | None, status: Status, ev: dict[str, Any], x: np.n
     extras.update({k: v for k, v in ev.items() if k not in ("primal", "dual", "gap")})
     return TickSolution(
         x=x_cmd, status=status,
-        y=None if (y is None or not usable) else np.asarray(y, dtype=float),
-        z_box=None if (z_box is None or not usable) else np.asarray(z_box, dtype=float),
+        # copies: backends (cvxpy's dual_value) may reuse their arrays at the next solve
+        y=None if (y is None or not usable) else np.array(y, dtype=float),
+        z_box=None if (z_box is None or not usable) else np.array(z_box, dtype=float),
         build_time=build_time, solve_time=solve_time,
         primal_residual=ev.get("primal"), dual_residual=ev.get("dual"),
         duality_gap=ev.get("gap"), extras=extras,
@@ -227,10 +231,18 @@ class QPMethodBase(Method):
 
     has_kkt = True
     family = "qp"
+    #: option names a subclass adds (anything else is rejected with TypeError)
+    extra_options: tuple[str, ...] = ()
 
     def __init__(self, problem: Problem, rcm_form: str | None = None,
                  tolerance: str = DEFAULT_PROFILE, optimal_factor: float = OPTIMAL_FACTOR,
                  fallback: str = "zeros", **options: Any):
+        unknown = sorted(set(options) - set(self.extra_options))
+        if unknown:
+            allowed = ["rcm_form", "tolerance", "optimal_factor", "fallback",
+                       *self.extra_options]
+            raise TypeError(f"{type(self).__name__}: unknown option(s) {unknown}; "
+                            f"allowed: {', '.join(allowed)}")
         super().__init__(problem, rcm_form=rcm_form, tolerance=tolerance,
                          optimal_factor=optimal_factor, fallback=fallback, **options)
         if fallback not in FALLBACKS:
@@ -259,6 +271,8 @@ class QPMethodBase(Method):
         except Exception as e:  # CasADi evaluation error
             return None, time.perf_counter() - t0, f"build failed: {type(e).__name__}: {e}"
         bt = time.perf_counter() - t0
+        if (data.lb > data.ub).any():  # never hand an empty box to a C library
+            return data, bt, "empty joint-limit box (lb > ub)"
         if not math.isfinite(float(data.P.sum() + data.c.sum() + data.A.sum() + data.b.sum()
                                    + data.lb.sum() + data.ub.sum())):
             bad = [k for k, v in data._asdict().items() if not np.isfinite(v).all()]
@@ -268,6 +282,11 @@ class QPMethodBase(Method):
 
     def _unusable(self, data: ReducedQP | None, reason: str, bt: float,
                   extras: dict[str, Any]) -> TickSolution:
+        if reason.startswith("empty joint-limit box"):
+            assert data is not None
+            status, ev = classify(data, None, None, None, self.eps, self.optimal_factor)
+            return finalize(data, status, ev, None, None, None, self.fallback, self._prev, bt,
+                            0.0, extras)
         status = Status.NAN if "non-finite" in reason else Status.FAILED
         extras["reason"] = reason
         return finalize(None, status, {}, None, None, None, self.fallback, self._prev, bt,
@@ -295,6 +314,7 @@ class QpsolversMethod(QPMethodBase):
     """
 
     family = "qpsolvers"
+    extra_options = ("solver_options", "warm_start")
 
     def __init__(self, problem: Problem, solver: str, solver_options: dict | None = None,
                  warm_start: bool = False, **options: Any):
