@@ -76,4 +76,9 @@ def summarize(series: dict[str, Any], problem_name: str, method: str, dt: float)
         "tick_us_median": float(np.median(tick_us)) if tick_us.size else None,
         "tick_us_p99": float(np.percentile(tick_us, 99)) if tick_us.size else None,
         "status_counts": counts,
+        "infeasible_ticks": int(np.sum(~np.asarray(series["tick_feasible"], dtype=bool)))
+        if "tick_feasible" in series else None,
+        "fallback_ticks": int(np.sum(series["fallback_used"])) if "fallback_used" in series else 0,
+        "near_singular_states": int(np.sum(series["near_singular"])) if "near_singular" in series else None,
+        "jjt_cond_max": float(np.max(series["jjt_cond"])) if "jjt_cond" in series else None,
     }

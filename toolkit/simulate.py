@@ -11,6 +11,7 @@ per-tick solver status, KKT residual and tick time. The time series is written a
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import tempfile
@@ -30,6 +31,7 @@ from toolkit.solvers.base import Method, Status, TickSolution
 SERIES_KEYS = (
     "t", "q", "qdot", "tip", "tip_des", "rcm_point", "tracking_error", "rcm_error",
     "manipulability", "position_margin", "velocity_margin", "status", "kkt_residual", "tick_us",
+    "fallback_used", "jjt_cond", "near_singular", "tick_feasible",
 )
 
 
@@ -81,8 +83,16 @@ def machine() -> dict[str, Any]:
     return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform()}
 
 
+#: Statuses after which the simulator's fallback method (if any) supplies the command.
+FALLBACK_STATUSES = frozenset({Status.FAILED, Status.NAN, Status.TIMEOUT})
+#: cond(J J^T) above this flags a state as near-singular (cond(J) > 100).
+NEAR_SINGULAR_COND = 1e4
+
+
 def run(problem: Problem, method: Method | str, progress: bool = False,
-        on_tick: Callable[[int, TickSolution], None] | None = None, **method_options: Any) -> RunResult:
+        on_tick: Callable[[int, TickSolution], None] | None = None, *,
+        fallback: Method | str | None = None, time_budget_us: float | None = None,
+        check_feasibility: bool = True, **method_options: Any) -> RunResult:
     """Run ``method`` in closed loop on ``problem`` for ``problem.n_ticks`` ticks.
 
     Args:
@@ -90,39 +100,60 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         method: a :class:`Method` or a registered method name.
         progress: show a progress bar.
         on_tick: optional callback ``(k, solution)`` after each tick.
+        fallback: a method (or name) that supplies the command on ticks whose status is
+            ``failed``, ``nan`` or ``timeout``; without one such ticks command q_dot = 0
+            (the arm holds still: the safe stop of a velocity-controlled robot).
+        time_budget_us: per-tick budget [us]; a tick that takes longer gets status
+            ``timeout`` and its late command is discarded (fallback or zero).
+        check_feasibility: after the run, check every tick's tasks for feasibility within
+            the box (series ``tick_feasible``, summary ``infeasible_ticks``).
         **method_options: passed to the method factory when ``method`` is a name.
 
     Returns:
         The :class:`RunResult`. A method that raises inside a tick gets status ``failed`` for
-        that tick (q_dot = 0) and the run goes on; a non-finite q_dot gets status ``nan``.
+        that tick and the run goes on; a non-finite q_dot gets status ``nan``. No NaN or inf
+        ever enters q or q_dot.
+
+    Raises:
+        ProblemError: a non-finite start q0 or trocar point (the run does not start).
     """
+    from toolkit.exceptions import ProblemError
     from toolkit.solvers import make_method
 
+    if not (np.all(np.isfinite(problem.q0)) and np.all(np.isfinite(problem.r_rcm))):
+        raise ProblemError("q0 and the trocar point must be finite", path=problem.path, field="start")
     m = make_method(method, problem, **method_options) if isinstance(method, str) else method
+    fb = make_method(fallback, problem) if isinstance(fallback, str) else fallback
+    nq = problem.robot.nq
     N = problem.n_ticks
     dt = problem.dt
     times = problem.times()
-    q = np.empty((N + 1, problem.robot.nq))
-    qdot = np.zeros((N, problem.robot.nq))
+    q = np.empty((N + 1, nq))
+    qdot = np.zeros((N, nq))
     status = np.empty(N, dtype=object)
     kkt = np.full(N, np.nan)
     tick_us = np.zeros(N)
+    used_fb = np.zeros(N, dtype=bool)
     errors: dict[str, int] = {}
     q[0] = problem.q0
     m.reset(problem.q0.copy())
+    if fb is not None:
+        fb.reset(problem.q0.copy())
     it = range(N)
     if progress:
         from tqdm import tqdm
 
         it = tqdm(it, desc=f"{m.name} on {problem.name}", unit="tick", mininterval=0.5)
     clock = time.perf_counter
+    zeros = np.zeros(nq)
     for k in it:
         qk = q[k]
+        tk = float(times[k])
         t0 = clock()
         try:
-            sol = m.step(k, float(times[k]), qk)
+            sol = m.step(k, tk, qk)
         except Exception as e:  # a method fault is a tick status, never a crash of the run
-            sol = TickSolution(x=np.zeros(problem.robot.nq), status=Status.FAILED,
+            sol = TickSolution(x=zeros.copy(), status=Status.FAILED,
                                extras={"error": f"{type(e).__name__}: {e}"})
             key = f"{type(e).__name__}: {e}"[:200]
             if key not in errors:
@@ -130,16 +161,32 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
                 sol.extras["traceback"] = traceback.format_exc(limit=3)
         t1 = clock()
         x = sol.x
-        if x is None or x.shape != (problem.robot.nq,) or not np.all(np.isfinite(x)):
+        if x is None or np.shape(x) != (nq,) or not np.all(np.isfinite(x)):
             sol.status = Status.NAN
-            x = np.zeros(problem.robot.nq)
+            x = zeros
+        if time_budget_us is not None and (t1 - t0) * 1e6 > time_budget_us:
+            sol.status = Status.TIMEOUT
+        if sol.status in FALLBACK_STATUSES:
+            x = zeros
+            if fb is not None:
+                try:
+                    fs = fb.step(k, tk, qk)
+                    if fs.x is not None and np.shape(fs.x) == (nq,) and np.all(np.isfinite(fs.x)):
+                        x = fs.x
+                        used_fb[k] = True
+                except Exception:  # noqa: BLE001 - a failing fallback leaves the zero command
+                    pass
+        q_next = qk + dt * x
+        if not np.all(np.isfinite(q_next)):  # overflow of a finite but absurd command
+            sol.status = Status.NAN
+            x, q_next = zeros, qk.copy()
         qdot[k] = x
         status[k] = str(sol.status)
         r = sol.kkt_residual
-        if r is not None:
+        if r is not None and math.isfinite(r):
             kkt[k] = r
         tick_us[k] = (t1 - t0) * 1e6
-        q[k + 1] = qk + dt * x
+        q[k + 1] = q_next
         if on_tick is not None:
             on_tick(k, sol)
     kin = Kinematics(problem.robot) if not hasattr(m, "kin") else m.kin
@@ -152,13 +199,17 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         "tracking_error": met["tracking_error"], "rcm_error": met["rcm_error"],
         "manipulability": met["manipulability"], **marg,
         "status": status.astype(str), "kkt_residual": kkt, "tick_us": tick_us,
+        "fallback_used": used_fb,
     }
+    series.update(tick_conditions(problem, q, qdot, times, check_feasibility))
     meta = {
         "problem": problem.meta(),
         "method": m.meta(),
         "rcm_form": getattr(m, "rcm_form", problem.rcm_form),
         "robot": problem.robot.name,
         "tool_length": problem.robot.tool_length,
+        "fallback": None if fb is None else fb.name,
+        "time_budget_us": time_budget_us,
         "versions": versions(),
         "machine": machine(),
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -166,6 +217,46 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
     }
     summary = summarize(series, problem.name, m.name, dt)
     return RunResult(series=series, summary=summary, meta=meta)
+
+
+def tick_conditions(problem: Problem, q: np.ndarray, qdot: np.ndarray, times: np.ndarray,
+                    check_feasibility: bool = True) -> dict[str, np.ndarray]:
+    """Per-state conditioning and per-tick feasibility, from the stored q (one batched call).
+
+    * ``jjt_cond`` (N + 1,): condition number of J J^T; ``near_singular`` where it exceeds
+      :data:`NEAR_SINGULAR_COND`.
+    * ``tick_feasible`` (N,): whether some q_dot satisfies the tick's tracking and RCM tasks
+      inside the joint-limit box (tangent RCM form). The commanded q_dot is tried first as a
+      certificate; only ticks it does not certify get the least-squares check of
+      :func:`toolkit.feasibility.is_feasible`.
+    """
+    from toolkit.feasibility import is_feasible
+    from toolkit.qp import param_vector, tick_symbols
+
+    S = tick_symbols(problem, "tangent")
+    f = S.function("tick_conditions", {"A": S.A, "b": S.b, "lb": S.lb, "ub": S.ub, "J": S.J})
+    n = len(q)
+    fm = f.map(n)
+    p = param_vector(problem)
+    out = fm(q.T, times.reshape(1, -1), np.zeros((7, n)), np.tile(p.reshape(-1, 1), (1, n)))
+    m_eq = S.A.shape[0]
+    A = np.asarray(out[0]).reshape(m_eq, 7, n, order="F").transpose(2, 0, 1)  # (n, m_eq, 7)
+    b = np.asarray(out[1]).T
+    lb = np.asarray(out[2]).T
+    ub = np.asarray(out[3]).T
+    J = np.asarray(out[4]).reshape(3, 7, n, order="F").transpose(2, 0, 1)  # (n, 3, 7)
+    JJt = J @ J.transpose(0, 2, 1)
+    with np.errstate(all="ignore"):
+        cond = np.linalg.cond(JJt)
+    cond = np.where(np.isfinite(cond), cond, 1e300)
+    res: dict[str, np.ndarray] = {"jjt_cond": cond, "near_singular": cond > NEAR_SINGULAR_COND}
+    if check_feasibility:
+        N = len(qdot)
+        feas = np.ones(N, dtype=bool)
+        for k in range(N):
+            feas[k] = is_feasible(A[k], b[k], lb[k], ub[k], x=qdot[k])
+        res["tick_feasible"] = feas
+    return res
 
 
 def atomic_write_bytes(path: str | Path, write: Callable[[Any], None], suffix: str = "") -> None:
