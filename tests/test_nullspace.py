@@ -98,3 +98,13 @@ def test_closed_loop_scaling_with_tight_limits():
     assert "scaling" in meta["limits_policy"]
     with pytest.raises(MethodOptionError):
         make_method("nullspace", pr, limits="clip")
+
+
+def test_paper_rcm_form_rank_deficiency_is_not_damped_as_a_singularity():
+    """Regression: the paper RCM Jacobian has rank 2 by construction; treating its zero
+    singular value as a singularity damped task 2 and left mm RCM errors."""
+    pr = base_problem().with_(duration=0.2)
+    a = run(pr, "nullspace", rcm_form="paper").summary
+    b = run(pr, "nullspace", rcm_form="tangent").summary
+    assert a["rcm_error_max_m"] < 1e-5
+    assert a["rcm_error_max_m"] == pytest.approx(b["rcm_error_max_m"], rel=1e-3)

@@ -317,3 +317,8 @@ def test_bounded_variant_keeps_qdot_in_box_and_tasks():
     inf = run(pr.with_(qd_max=qd_max), "vprnn-bounded")
     assert inf.summary["velocity_limit_violation_max_rad_s"] <= 1e-12
     assert inf.summary["status_counts"].get("inaccurate", 0) > 0
+
+
+def test_ode_reference_refuses_the_paper_form():
+    with pytest.raises(MethodOptionError, match="tangent"):
+        make_method("vprnn-ode", base_problem("paper"))

@@ -44,13 +44,21 @@ _DEFAULTS = {"k0": 1.0, "rcm_form": "tangent", "damping_eps": 0.02, "damping_max
              "limits": "scale", "compile": True}
 
 
-def damped_pinv(J: np.ndarray, eps: float, rho_max: float) -> tuple[np.ndarray, float, float]:
-    """Damped least-squares inverse with variable damping; returns (J#, s_min, rho^2)."""
+def damped_pinv(J: np.ndarray, eps: float, rho_max: float,
+                rtol: float = 1e-10) -> tuple[np.ndarray, float, float]:
+    """Damped least-squares inverse with variable damping; returns (J#, s_min, rho^2).
+
+    Singular values below ``rtol * s_max`` are a structural rank deficiency (e.g. the paper
+    RCM form's rank-2 Jacobian, or J2 N1 when task 2 has fewer independent rows than
+    components) and are dropped, as the Moore-Penrose inverse does; the damping acts on the
+    smallest remaining singular value s_min.
+    """
     U, s, Vt = np.linalg.svd(J, full_matrices=False)
-    smin = float(s[-1]) if s.size else 0.0
+    keep = s > rtol * (s[0] if s.size else 0.0)
+    smin = float(s[keep][-1]) if keep.any() else 0.0
     rho2 = (1.0 - (smin / eps) ** 2) * rho_max**2 if smin < eps else 0.0
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.where(s**2 + rho2 > 0, s / (s**2 + rho2), 0.0)
+        inv = np.where(keep, s / (s**2 + rho2), 0.0)
     return (Vt.T * inv) @ U.T, smin, rho2
 
 

@@ -590,9 +590,10 @@ class VPRNNOde(_PaperNetwork):
     recomputed from the given q. Consequently the tick time is amortised: one tick in every
     ``chunk`` carries the integration of the whole chunk (tick_us p99 >> median).
 
-    Options as :class:`VPRNN` (for the ``paper`` form the ODE uses the Tikhonov-regularised
-    normal equations ``(W^T W + eps I) z_dot = W^T rhs``: the ODE needs z_dot as a function)
-    plus ``abstol`` (1e-10), ``reltol`` (1e-8), ``max_num_steps`` (100000), ``chunk`` (100).
+    Tangent RCM form only: with the paper form W is singular, l leaves range(W) off the shaft
+    and (29) has no solution (tried with Tikhonov-regularised normal equations: CVODES
+    stalls at mxstep), so construction raises :class:`MethodOptionError`. Options as
+    :class:`VPRNN` plus ``abstol`` (1e-10), ``reltol`` (1e-8), ``max_num_steps`` (100000), ``chunk`` (100).
     Extras: ``delta`` (W z - l at the tick), ``delta_norm``, ``V``, ``q_end`` (integrator's q
     at the tick end), ``integrated`` (whether this tick ran the integrator).
     """
@@ -601,6 +602,12 @@ class VPRNNOde(_PaperNetwork):
     extra_defaults = {"abstol": 1e-10, "reltol": 1e-8, "max_num_steps": 100000, "chunk": 100}
 
     def __init__(self, problem: Problem, **options: Any):
+        form = options.get("rcm_form") or problem.rcm_form
+        if form != "tangent":
+            raise MethodOptionError(
+                "vprnn-ode needs the tangent RCM form: with the paper form W is singular, "
+                "l leaves range(W) off the shaft and (29) has no solution (CVODES stalls); "
+                "use vprnn (exact scheme, least squares) for the paper form")
         super().__init__(problem, **options)
         sym = self.tick.sym
         s = ca.SX.sym("s")  # time since the chunk start [s]
@@ -614,11 +621,7 @@ class VPRNNOde(_PaperNetwork):
         tau = ca.fmin(tau_k + s, tau_cap)
         ph = ca.fmin(ca.fmax(W @ zv - l, self.lo), self.hi)
         rhs = -Wd @ zv + ld - self.beta * ca.exp(tau) * ph
-        if self.rcm_form == "tangent":
-            zdot = ca.solve(W, rhs)
-        else:
-            eps = float(self.opts["tikhonov_eps"])
-            zdot = ca.solve(W.T @ W + eps * ca.SX.eye(self.N), W.T @ rhs)
+        zdot = ca.solve(W, rhs)  # tangent form: W is full rank
         x = ca.vertcat(qv, zv)
         par = ca.vertcat(tk, tau_k, tau_cap, sym.p)
         dae = {"x": x, "p": par, "t": s, "ode": ca.vertcat(zv[:NQ], zdot)}
@@ -687,9 +690,6 @@ class VPRNNOde(_PaperNetwork):
     def meta(self) -> dict[str, Any]:
         """As VPRNN, plus the integrator settings and the returned-velocity convention."""
         m = super().meta()
-        if self.rcm_form == "paper":
-            eps = self.opts["tikhonov_eps"]
-            m["singular_W"] = f"W singular: Tikhonov normal equations, eps = {eps:g}"
         m["integration"] = {
             "integrator": "CVODES (BDF, Newton, exact AD Jacobian) on [q, z], continuous over "
                           f"chunks of {self.chunk} ticks with output at every tick",
