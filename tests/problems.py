@@ -85,19 +85,30 @@ def is_feasible(problem: Problem, t: float, q: np.ndarray, margin: float = 1e-6)
 
 
 def random_configurations(n_problems: int = 3, per_problem: int = 4, seed: int = 0,
-                          rcm_form: str = "tangent", spread: float = 0.8
+                          rcm_form: str = "tangent", spread: float = 0.8,
+                          feasible_only: bool = True, max_draws: int = 200
                           ) -> list[tuple[Problem, list[tuple[float, np.ndarray]]]]:
     """Random tick states with feasible QPs, grouped by problem (a problem per random q).
 
     Each group: a uniform random configuration within ``spread`` of the joint limits, the
     problem moved there (:func:`problem_at`, with 1 mm tip and trocar offsets), and
     ``per_problem`` states: that q and nearby ones (N(0, 0.01 rad)) at random times.
-    Draws whose tick QP is infeasible (:func:`is_feasible`) are redrawn.
+    With ``feasible_only``, draws whose tick QP is infeasible (:func:`is_feasible`) are
+    redrawn (at most ``max_draws`` draws). Note: in the ``paper`` RCM form the equalities are
+    inconsistent as soon as E_rcm != 0 (rank-5 rows), so feasible paper-form draws need
+    :func:`problem_at` without trocar offset and ``per_problem=1``.
+
+    Raises:
+        RuntimeError: not enough feasible draws.
     """
     rng = np.random.default_rng(seed)
     pr0 = base_problem(rcm_form)
     groups: list[tuple[Problem, list[tuple[float, np.ndarray]]]] = []
+    draws = 0
     while len(groups) < n_problems:
+        draws += 1
+        if draws > max_draws:
+            raise RuntimeError(f"only {len(groups)} feasible draws in {max_draws}")
         q = rng.uniform(spread * pr0.q_min, spread * pr0.q_max)
         t = float(rng.uniform(0.0, 10.0))
         pr = problem_at(q, t, rcm_form, tip_offset=rng.normal(0, 1e-3, 3),
@@ -105,6 +116,6 @@ def random_configurations(n_problems: int = 3, per_problem: int = 4, seed: int =
         states = [(t, q.copy())]
         for _ in range(per_problem - 1):
             states.append((float(t + rng.uniform(0, 0.5)), q + rng.normal(0, 0.01, 7)))
-        if all(is_feasible(pr, tt, qq) for tt, qq in states):
+        if not feasible_only or all(is_feasible(pr, tt, qq) for tt, qq in states):
             groups.append((pr, states))
     return groups

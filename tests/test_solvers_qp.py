@@ -12,8 +12,8 @@ import math
 import numpy as np
 import pytest
 import qpsolvers
-from problems import base_problem, is_feasible, problem_at, random_configurations, trajectory_states
 
+from problems import base_problem, is_feasible, problem_at, random_configurations, trajectory_states
 from toolkit.qp import TickQPBuilder
 from toolkit.solvers import Status, available_methods, make_method
 from toolkit.solvers.base import kkt_residuals
@@ -24,7 +24,8 @@ from toolkit.solvers.qpsolvers_backend import (
     solver_settings,
 )
 
-QP_METHODS = [m for m in available_methods() if m.startswith(("qp-", "cvxpy-")) or m == "proxqp-warm"]
+QP_METHODS = [m for m in available_methods()
+              if m.startswith(("qp-", "cvxpy-")) or m == "proxqp-warm"]
 
 # Whether each solver, at high_accuracy, is `optimal` (all three KKT residuals <= 1e-8) on
 # every one of the 60 trajectory ticks + 12 random configurations (tangent RCM form).
@@ -115,7 +116,8 @@ def test_high_accuracy_residuals_agreement_and_pins(high_accuracy_results):
     res = high_accuracy_results
     n_ticks = len(next(iter(res.values())))
     assert n_ticks >= 70
-    optimal_everywhere = {n: all(s.status == Status.OPTIMAL for s in sols) for n, sols in res.items()}
+    optimal_everywhere = {n: all(s.status == Status.OPTIMAL for s in sols)
+                          for n, sols in res.items()}
     trusted = [n for n, ok in optimal_everywhere.items() if ok]
     assert len(trusted) >= 3
     ref = _consensus(res, trusted)

@@ -1,4 +1,4 @@
-"""``rcmkit export-qps``: a closed-loop run's tick QPs as qpsolvers files and a qpbenchmark test set.
+"""``rcmkit export-qps``: a closed-loop run's tick QPs as qpsolvers files, a qpbenchmark test set.
 
 Output directory layout::
 
@@ -224,9 +224,9 @@ Exported by `rcmkit export-qps`: {len(ticks)} reduced tick QPs (every {every}-th
     minimise 1/2 x'Px + q'x   s.t.  A x = b,  lb <= x <= ub      (x = joint velocity, rad/s)
 
 * `tick_KKKKK.npz`: the QP, in the keys of `qpsolvers.Problem.save` (P, q, G, h, A, b, lb,
-  ub; G and h absent, stored as qpsolvers stores None), plus `state_q`, `state_t`, `rcm_form`, the paper form `W`,
-  `l` and per-tick metrics (`info_*`). Load with `qpsolvers.Problem.load(path)` or
-  `toolkit.qp.TickQP.load(path)`.
+  ub; G and h absent, stored as qpsolvers stores None), plus `state_q`, `state_t`,
+  `rcm_form`, the paper form `W`, `l` and per-tick metrics (`info_*`). Load with
+  `qpsolvers.Problem.load(path)` or `toolkit.qp.TickQP.load(path)`.
 * `tick_KKKKK.<method>.npz`: the solution of {names}: `x`, and when the method has them
   `y` (equality duals), `z_box` (box duals, > 0 at the upper bound), `status`, residuals.
 * `{TEST_SET_FILE}`: a qpbenchmark test set over these problems:
