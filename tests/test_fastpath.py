@@ -59,3 +59,35 @@ def test_vm_fallback_when_compilation_disabled(monkeypatch, problem):
     ff = FastFunction(dense_function("lin", [x], {"y": 2 * x}, ["x"]))
     assert not ff.is_compiled
     np.testing.assert_allclose(ff(np.ones(3))["y"], 2 * np.ones(3))
+
+
+def test_vprnn_fast_tick_compiled_equals_vm(problem):
+    from toolkit.solvers.vprnn import FastVPRNNTick
+
+    ft = FastVPRNNTick(problem, compile=True)
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        q = problem.robot.random_configuration(rng, 0.3)
+        d = rng.normal(scale=0.5, size=ft.N)
+        args = (q, float(rng.uniform(0, 5)), ft.p, d, float(rng.uniform(0, 50)), -1.0, 1.0)
+        fast = {k: np.array(v) for k, v in ft.fast(*args).items()}
+        clear = ft.fast.call_clear(*args)
+        for k in clear:
+            scale = max(1.0, float(np.max(np.abs(clear[k]))))
+            assert np.max(np.abs(fast[k] - clear[k])) <= 1e-12 * scale, k
+
+
+def test_vprnn_fast_path_matches_the_clear_numpy_path(problem):
+    """The structured compiled solve and numpy's dense LU of W agree to W's conditioning."""
+    from toolkit.simulate import run
+
+    p = problem.with_(duration=1.0)
+    fast = run(p, "vprnn", check_feasibility=False)
+    clear = run(p, "vprnn", check_feasibility=False, fast=False)
+    assert np.max(np.abs(fast.series["q"] - clear.series["q"])) <= 1e-11
+    assert np.max(np.abs(fast.series["qdot"] - clear.series["qdot"])) <= 1e-9
+    k = np.isfinite(clear.series["kkt_residual"])
+    np.testing.assert_allclose(fast.series["kkt_residual"][k], clear.series["kkt_residual"][k],
+                               atol=1e-8)
+    for key in ("tracking_error_max_m", "rcm_error_max_m", "manipulability_mean"):
+        assert fast.summary[key] == pytest.approx(clear.summary[key], rel=1e-9, abs=1e-12)

@@ -63,6 +63,32 @@ def delta_propagate(delta: Any, E: Any, lo: Any, hi: Any) -> Any:
     return out
 
 
+def structured_solve(S: Any, rhs: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+    """``(q_dot (7,), [lambda1; lambda2] (m_eq,), psi (9,), lambda3 (9,))`` of ``W z = rhs``
+    by the block structure of (25) (tangent form; see :func:`structured_qdot`).
+
+    lambda3 comes from the second block row
+    ``-h0 (J <> h)^T q_dot + h4 K K psi - K lambda3 = rhs_2`` (rhs_2 = l_12 + delta_2) with
+    ``(J <> h)^T q_dot = vec(J J_dot^T)``, ``J_dot = dJ/dq q_dot`` (forward-mode AD) and
+    ``K^-1 = I_3 kron (J J^T)^-1``.
+    """
+    n_eq = S.A.shape[0]
+    sl = S.z_slices
+    h0 = S.p[6]
+    Kinv = ca.kron(ca.SX.eye(3), ca.inv(S.kin.JJt))
+    psi = Kinv @ rhs[sl["lambda3"]]
+    Psi = ca.reshape(psi, 3, 3)
+    diamond_psi = ca.jtimes(ca.vec(S.J), S.q, ca.vec(Psi.T @ S.J), True)
+    r1 = rhs[0:7] + h0 * diamond_psi
+    KKT = ca.vertcat(ca.horzcat(S.P, -S.A.T), ca.horzcat(S.A, ca.SX.zeros(n_eq, n_eq)))
+    sol = ca.solve(KKT, ca.vertcat(r1, rhs[16:16 + n_eq]))
+    qdot = sol[:7]
+    h4 = S.p[10]
+    Jdot = ca.jtimes(S.J, S.q, qdot)
+    lam3 = -h0 * (Kinv @ ca.vec(S.J @ Jdot.T)) + h4 * (S.K @ psi) - Kinv @ rhs[sl["psi"]]
+    return qdot, sol[7:7 + n_eq], psi, lam3
+
+
 def structured_qdot(S: Any, rhs: ca.SX) -> ca.SX:
     """q_dot (7,) of ``W z = rhs`` by the block structure of (25) (tangent form, W regular).
 

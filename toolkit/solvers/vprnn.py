@@ -273,6 +273,64 @@ class PaperTick:
         return self.fast(q, t, self._zero if qdot is None else qdot, self.p)
 
 
+def kkt_sx(P: ca.SX, c: ca.SX, A: ca.SX, b: ca.SX, lb: ca.SX, ub: ca.SX, x: ca.SX, y: ca.SX,
+           tol: float = 1e-9) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+    """:func:`qp_kkt` as CasADi expressions: (primal, dual, gap, implied box duals)."""
+    Px = P @ x
+    r = Px + c + A.T @ y
+    zu = -r
+    at_ub = ca.logic_and(x >= ub - tol * ca.fmax(1.0, ca.fabs(ub)), zu > 0)
+    at_lb = ca.logic_and(x <= lb + tol * ca.fmax(1.0, ca.fabs(lb)), zu < 0)
+    z = ca.if_else(ca.logic_or(at_ub, at_lb), zu, 0.0)
+    primal = ca.fmax(ca.fmax(ca.mmax(ca.fabs(A @ x - b)), ca.mmax(x - ub)),
+                     ca.fmax(ca.mmax(lb - x), 0.0))
+    dual = ca.mmax(ca.fabs(r + z))
+    gap = ca.fabs(ca.dot(x, Px) + ca.dot(c, x) + ca.dot(b, y) + ca.dot(ub, ca.fmax(z, 0.0))
+                  + ca.dot(lb, ca.fmin(z, 0.0)))
+    return primal, dual, gap, z
+
+
+class FastVPRNNTick:
+    """The whole exact-scheme VPRNN tick (tangent form) as one compiled CasADi call.
+
+    Inputs ``(q, t, p, delta_prev, G, lo, hi)``: the closed-form update of delta over the
+    integrated gain G (:func:`toolkit.batch.delta_propagate`), then ``W z = l + delta`` by
+    the block structure of (25) (:func:`toolkit.batch.structured_solve`: psi from the last
+    block row, q_dot and the task multipliers from the (7 + m_eq) KKT system, lambda_3 from
+    the second block row), then the reduced QP's KKT residuals at q_dot with
+    y = -[lambda1; lambda2] and the implied box duals (:func:`kkt_sx`, the same rule as
+    :func:`qp_kkt`). Outputs: ``delta``, ``qdot``, ``lam``, ``psi``, ``lam3``, ``primal``, ``dual``,
+    ``gap``, ``z_box``.
+
+    The clear path (:class:`PaperTick` + ``numpy.linalg.solve`` of the dense 30 x 30 W)
+    computes the same quantities; a test holds them together to the conditioning of W.
+    """
+
+    def __init__(self, problem: Problem, weights: dict | None = None, compile: bool = True):
+        from toolkit.batch import delta_propagate, structured_solve
+
+        S = tick_symbols(problem, "tangent")
+        self.N = S.N
+        self.p = param_vector(problem, weights)
+        dprev = ca.SX.sym("delta_prev", S.N)
+        G = ca.SX.sym("G")
+        lo = ca.SX.sym("lo")
+        hi = ca.SX.sym("hi")
+        delta = delta_propagate(dprev, G, lo, hi)
+        qdot, lam, psi, lam3 = structured_solve(S, S.l + delta)
+        pr, du, gap, zb = kkt_sx(S.P, S.c, S.A, S.b, S.lb, S.ub, qdot, -lam)
+        f = dense_function("vprnn_fast_tick", [S.q, S.t, S.p, dprev, G, lo, hi],
+                           {"delta": delta, "qdot": qdot, "lam": lam, "psi": psi, "lam3": lam3,
+                            "primal": pr, "dual": du, "gap": gap, "z_box": zb},
+                           ["q", "t", "p", "delta_prev", "G", "lo", "hi"])
+        self.fast = FastFunction(f, compile=compile)
+
+    def __call__(self, q: np.ndarray, t: float, delta_prev: np.ndarray, G: float, lo: float,
+                 hi: float) -> dict[str, np.ndarray]:
+        """One tick; the returned arrays are views overwritten by the next call."""
+        return self.fast(q, t, self.p, delta_prev, G, lo, hi)
+
+
 def solve_w(W: np.ndarray, r: np.ndarray, form: str, singular: str, eps: float) -> np.ndarray:
     """Solve ``W z = r``.
 
@@ -313,7 +371,7 @@ def qp_kkt(d: dict[str, np.ndarray], x: np.ndarray, y: np.ndarray, n_eq: int | N
 _COMMON = {
     "rcm_form": None, "beta": None, "delta_lo": -1.0, "delta_hi": 1.0, "clock": "run",
     "t_cap": 5.0, "reset_period": 1.0, "z0": None, "singular": "lstsq", "tikhonov_eps": 1e-9,
-    "kkt": True, "compile": True,
+    "kkt": True, "compile": True, "fast": True,
 }
 
 
@@ -424,7 +482,9 @@ class VPRNN(_PaperNetwork):
     ``cap``, ``reset``) with ``t_cap`` (5 s) and ``reset_period`` (1 s), ``z0`` initial
     network state (default zeros; defines delta_0 = W_0 z0 - l_0), ``singular``
     (``lstsq``/``tikhonov``) and ``tikhonov_eps`` for the paper form, ``kkt`` (fill the
-    reduced QP's KKT residuals), ``compile``.
+    reduced QP's KKT residuals), ``compile``, ``fast`` (default True: tangent-form ticks
+    after the first run as one compiled call, :class:`FastVPRNNTick`; False: the clear
+    numpy path on the dense W, also used for the paper form and the first tick).
 
     Per-tick extras: ``delta`` (N,), ``delta_norm``, ``V`` = 1/2 delta^T delta, ``gain``
     (integrated gain G of the tick), ``solve_residual`` ``|W z - l - delta|``.
@@ -435,7 +495,54 @@ class VPRNN(_PaperNetwork):
     def _gain(self, t1: float, t2: float) -> float:
         return self.beta * self.clock.integral(t1, t2)
 
+    def _fast_tick(self) -> FastVPRNNTick | None:
+        if not (self.opts["fast"] and self.rcm_form == "tangent"):
+            return None
+        if getattr(self, "_fast", None) is None:
+            self._fast = FastVPRNNTick(self.problem, compile=self.opts["compile"])
+        return self._fast
+
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
+        fast = self._fast_tick()
+        if fast is not None and self.delta is not None and self.t_prev is not None:
+            return self._step_fast(fast, t, q)
+        return self._step_clear(k, t, q)
+
+    def _step_fast(self, fast: FastVPRNNTick, t: float, q: np.ndarray) -> TickSolution:
+        """Fast path: one compiled call (closed form, structured solve, KKT residuals)."""
+        t0 = time.perf_counter()
+        G = self._gain(self.t_prev, t)  # type: ignore[arg-type]
+        o = fast(q, t, self.delta, G, self.lo, self.hi)
+        t1 = time.perf_counter()
+        delta = o["delta"].copy()
+        x = o["qdot"].copy()
+        self.delta, self.t_prev = delta, t
+        z = self.z
+        z[self.sl["qdot"]] = x
+        z[self.sl["psi"]] = o["psi"]
+        n1 = self.sl["lambda1"]
+        n2 = self.sl["lambda2"]
+        lam = o["lam"]
+        z[n1] = lam[:3]
+        z[n2] = lam[3:]
+        z[self.sl["lambda3"]] = o["lam3"]
+        V = 0.5 * float(delta @ delta)
+        extras = {"delta": delta, "delta_norm": math.sqrt(2.0 * V), "V": V, "gain": G,
+                  "path": "fast"}
+        if not (math.isfinite(V) and math.isfinite(float(x.sum()))):
+            return TickSolution(x=np.zeros(NQ), status=Status.NAN, solve_time=t1 - t0,
+                                extras={**extras, "error": "non-finite z"})
+        sol = TickSolution(x=x, status=Status.OK, solve_time=t1 - t0, extras=extras)
+        if self.opts["kkt"]:
+            sol.y = -lam.copy()
+            sol.z_box = o["z_box"].copy()
+            sol.primal_residual = float(o["primal"])
+            sol.dual_residual = float(o["dual"])
+            sol.duality_gap = float(o["gap"])
+        return sol
+
+    def _step_clear(self, k: int, t: float, q: np.ndarray) -> TickSolution:
+        """Clear path: the paper form's dense W z = l + delta with numpy."""
         t0 = time.perf_counter()
         d = self.tick(q, t)
         W, l = d["W"], d["l"]  # noqa: E741 - the paper's l
