@@ -336,9 +336,17 @@ def test_step_never_raises(name):
 def test_backend_error_is_failed_with_evidence():
     pr, states = trajectory_states(60)
     for name, opts in (("qp-quadprog", {"no_such_option": 1}), ("cvxpy-osqp", {"bogus": 1})):
-        s = make_method(name, pr, solver_options=opts).step(0, *states[0])
+        s = make_method(name, pr, solver_options=opts, fallback="zeros").step(0, *states[0])
         assert s.status == Status.FAILED, name
         assert "error" in s.extras and np.array_equal(s.x, np.zeros(7))
+        # Default fallback: the least-squares relaxation of the tasks within the box, which
+        # on this feasible tick meets the tasks exactly.
+        m = make_method(name, pr, solver_options=opts)
+        s = m.step(0, *states[0])
+        assert s.status == Status.FAILED and s.extras["fallback"] == "relax"
+        d = m.builder.reduced(states[0][1], states[0][0])
+        assert np.all(s.x >= d.lb - 1e-12) and np.all(s.x <= d.ub + 1e-12)
+        assert np.max(np.abs(d.A @ s.x - d.b)) <= 1e-7
     for name in ("qp-clarabel", "cvxpy-clarabel"):  # stopped early: a point, uncertified
         s = make_method(name, pr, solver_options={"max_iter": 0}).step(0, *states[0])
         assert s.status == Status.INACCURATE, name

@@ -101,8 +101,10 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         progress: show a progress bar.
         on_tick: optional callback ``(k, solution)`` after each tick.
         fallback: a method (or name) that supplies the command on ticks whose status is
-            ``failed``, ``nan`` or ``timeout``; without one such ticks command q_dot = 0
-            (the arm holds still: the safe stop of a velocity-controlled robot).
+            ``failed``, ``nan`` or ``timeout``. Without one, a failed tick commands the
+            method's own finite fallback (QP methods: the least-squares relaxation within the
+            box), and a tick that raised, returned a non-finite command or timed out commands
+            q_dot = 0 (the arm holds still: the safe stop of a velocity-controlled robot).
         time_budget_us: per-tick budget [us]; a tick that takes longer gets status
             ``timeout`` and its late command is discarded (fallback or zero).
         check_feasibility: after the run, check every tick's tasks for feasibility within
@@ -166,8 +168,11 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
             x = zeros
         if time_budget_us is not None and (t1 - t0) * 1e6 > time_budget_us:
             sol.status = Status.TIMEOUT
+        if sol.status is Status.TIMEOUT:
+            x = zeros  # a late command is discarded
         if sol.status in FALLBACK_STATUSES:
-            x = zeros
+            # Without a fallback method the method's own finite fallback command stands
+            # (zeros for a raise or a non-finite command).
             if fb is not None:
                 try:
                     fs = fb.step(k, tk, qk)

@@ -26,9 +26,10 @@ Status of a tick (the same rule for every QP family, :func:`classify`):
 * ``infeasible``: the box is empty (lb > ub) or the solver reports primal infeasibility;
 * ``failed``: the solver raised or returned no point; ``nan``: non-finite input or output.
 
-On ``failed``/``infeasible``/``nan`` the commanded ``x`` is a finite fallback: zeros
-(``fallback="zeros"``, default) or the previous command clipped to the current box
-(``fallback="hold"``). ``step`` never raises.
+On ``failed``/``infeasible``/``nan`` the commanded ``x`` is a finite fallback: the
+least-squares relaxation of the equality tasks within the box (``fallback="relax"``,
+default; :mod:`toolkit.feasibility`), zeros (``"zeros"``) or the previous command clipped to
+the current box (``"hold"``). ``step`` never raises.
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ OPTIMAL_FACTOR = 10.0
 
 DEFAULT_PROFILE = "high_accuracy"
 
-FALLBACKS = ("zeros", "hold")
+FALLBACKS = ("relax", "zeros", "hold")
 
 
 def solver_settings(solver: str, profile: str) -> dict[str, Any]:
@@ -111,8 +112,21 @@ def check_profile(profile: str) -> str:
 
 
 def fallback_x(kind: str, prev: np.ndarray | None, lb: np.ndarray | None,
-               ub: np.ndarray | None) -> np.ndarray:
-    """The finite command of a failed tick: zeros, or ``prev`` clipped to the box (``hold``)."""
+               ub: np.ndarray | None, data: ReducedQP | None = None) -> np.ndarray:
+    """The finite command of a failed tick.
+
+    ``relax`` (default): the least-squares relaxation of the equality tasks within the box
+    (:func:`toolkit.feasibility.relaxed_velocity`), the closest the arm can come to the task
+    velocities without leaving its limits; ``zeros``: hold still; ``hold``: the previous
+    command clipped to the box. ``relax`` falls back to ``zeros`` when the tick has no finite
+    QP data.
+    """
+    if kind == "relax" and data is not None and all(np.isfinite(v).all() for v in data):
+        from toolkit.feasibility import relaxed_velocity
+
+        x, _ = relaxed_velocity(data.A, data.b, data.lb, data.ub)
+        if np.all(np.isfinite(x)):
+            return x
     if kind == "hold" and prev is not None and np.all(np.isfinite(prev)):
         x = prev.copy()
         if lb is not None and ub is not None and np.all(np.isfinite(lb)) \
@@ -203,7 +217,7 @@ def finalize(data: ReducedQP | None, status: Status, ev: dict[str, Any], x: np.n
     if not usable:
         lb = None if data is None else data.lb
         ub = None if data is None else data.ub
-        x_cmd = fallback_x(fallback, prev, lb, ub)
+        x_cmd = fallback_x(fallback, prev, lb, ub, data)
         extras["fallback"] = fallback
     else:
         x_cmd = np.array(x, dtype=float)
@@ -226,7 +240,8 @@ class QPMethodBase(Method):
         rcm_form: ``tangent`` or ``paper`` (default ``problem.rcm_form``).
         tolerance: tolerance profile (default ``high_accuracy``).
         optimal_factor: residual factor of the ``optimal`` status (default 10).
-        fallback: ``zeros`` (default) or ``hold``.
+        fallback: ``relax`` (default: least-squares relaxation of the tasks within the box),
+            ``zeros`` or ``hold``.
     """
 
     has_kkt = True
@@ -236,7 +251,7 @@ class QPMethodBase(Method):
 
     def __init__(self, problem: Problem, rcm_form: str | None = None,
                  tolerance: str = DEFAULT_PROFILE, optimal_factor: float = OPTIMAL_FACTOR,
-                 fallback: str = "zeros", **options: Any):
+                 fallback: str = "relax", **options: Any):
         unknown = sorted(set(options) - set(self.extra_options))
         if unknown:
             allowed = ["rcm_form", "tolerance", "optimal_factor", "fallback",
