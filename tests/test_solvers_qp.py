@@ -151,8 +151,11 @@ def test_duals_follow_qpsolvers_signs(high_accuracy_results, tangent_groups):
                 continue
             d = B.reduced(states[k][1], states[k][0])
             r = kkt_residuals(*d, s.x, s.y, s.z_box)
+            # The methods compute the same sums in compiled code, in another order: residuals
+            # that are themselves at round-off level (~1e-14) may differ by round-off.
+            atol = 64 * np.finfo(float).eps * max(1.0, float(np.abs(d.P).max()))
             assert np.allclose(r, (s.primal_residual, s.dual_residual, s.duality_gap),
-                               rtol=1e-6, atol=1e-14), name
+                               rtol=1e-6, atol=atol), name
             assert s.y is not None and s.y.shape == (5,) and s.z_box is not None
 
 

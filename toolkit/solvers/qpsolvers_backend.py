@@ -141,22 +141,57 @@ def _looks_infeasible(text: str) -> bool:
     return ("infeas" in t and "dual infeas" not in t) or "inconsistent" in t
 
 
+_KKT_FUNCTIONS: dict[tuple[int, int], Any] = {}
+
+
+def _kkt_function(n: int, m: int) -> Any:
+    """Compiled KKT residuals of the reduced QP (one buffered call; see toolkit.fastpath)."""
+    key = (n, m)
+    if key not in _KKT_FUNCTIONS:
+        import casadi as ca
+
+        from toolkit.fastpath import FastFunction, dense_function
+
+        P = ca.SX.sym("P", n, n)
+        c = ca.SX.sym("c", n)
+        A = ca.SX.sym("A", m, n)
+        b = ca.SX.sym("b", m)
+        lb = ca.SX.sym("lb", n)
+        ub = ca.SX.sym("ub", n)
+        x = ca.SX.sym("x", n)
+        y = ca.SX.sym("y", m)
+        z = ca.SX.sym("z", n)
+        Px = P @ x
+        primal = ca.fmax(ca.fmax(ca.mmax(ca.fabs(A @ x - b)), ca.mmax(x - ub)),
+                         ca.fmax(ca.mmax(lb - x), 0.0))
+        dual = ca.mmax(ca.fabs(Px + c + A.T @ y + z))
+        zp = ca.fmax(z, 0.0)
+        gap = ca.fabs(ca.dot(x, Px) + ca.dot(c, x) + ca.dot(b, y) + ca.dot(ub, zp)
+                      + ca.dot(lb, z - zp))
+        f = dense_function(f"qp_kkt_{n}_{m}", [P, c, A, b, lb, ub, x, y, z],
+                           {"primal": primal, "dual": dual, "gap": gap},
+                           ["P", "c", "A", "b", "lb", "ub", "x", "y", "z"])
+        _KKT_FUNCTIONS[key] = FastFunction(f)
+    return _KKT_FUNCTIONS[key]
+
+
 def kkt_fast(data: ReducedQP, x: np.ndarray, y: np.ndarray | None,
              z_box: np.ndarray | None) -> tuple[float, float, float]:
-    """:func:`toolkit.solvers.base.kkt_residuals` for a :class:`ReducedQP`, faster (same maths).
+    """:func:`toolkit.solvers.base.kkt_residuals` for a :class:`ReducedQP`, as one compiled call.
 
-    Missing duals are taken as zero; tests hold the two equal.
+    Same maths (primal residual, dual residual, duality gap of qpsolvers); missing duals are
+    taken as zero; tests hold the two equal.
     """
     P, c, A, b, lb, ub = data
-    y = np.zeros(A.shape[0]) if y is None else y
-    z = np.zeros_like(x) if z_box is None else z_box
-    r_eq = np.abs(A @ x - b).max() if A.size else 0.0
-    primal = max(float(r_eq), float((x - ub).max()), float((lb - x).max()), 0.0)
-    Px = P @ x
-    dual = float(np.abs(Px + c + A.T @ y + z).max())
-    zp = np.maximum(z, 0.0)
-    gap = abs(float(x @ Px + c @ x + b @ y + ub @ zp + lb @ (z - zp)))
-    return primal, dual, gap
+    n, m = P.shape[0], A.shape[0]
+    if m == 0:  # no equality rows: the generic numpy definition
+        from toolkit.solvers.base import kkt_residuals
+
+        return kkt_residuals(P, c, A, b, lb, ub, x, y, z_box)
+    f = _kkt_function(n, m)
+    o = f(P.ravel(order="F"), c, A.ravel(order="F"), b, lb, ub, x,
+          0.0 if y is None else y, 0.0 if z_box is None else z_box)
+    return float(o["primal"]), float(o["dual"]), float(o["gap"])
 
 
 def classify(data: ReducedQP, x: np.ndarray | None, y: np.ndarray | None,
