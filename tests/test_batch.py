@@ -47,7 +47,7 @@ def problem():
 
 def test_batched_runs_match_a_per_tick_loop_with_dense_solves(problem):
     n, ticks = 3, 20
-    step, init = batched_step_function(problem, n, compile=True)
+    step, init = batched_step_function(problem, n, bound=np.inf, compile=True)
     state = init()
     rng = np.random.default_rng(1)
     state["q"] += rng.normal(scale=0.01, size=state["q"].shape)  # distinct runs
@@ -68,3 +68,18 @@ def test_batched_runs_match_a_per_tick_loop_with_dense_solves(problem):
             deltas[i] = delta_propagate(deltas[i], beta * (np.exp(t + dt) - np.exp(t)), -np.inf, np.inf)
     np.testing.assert_allclose(state["q"], q_ref, atol=1e-9)
     np.testing.assert_allclose(state["delta"], np.array(deltas), atol=1e-9)
+
+
+def test_batched_run_equals_the_vprnn_method(problem):
+    from toolkit.simulate import run
+
+    p = problem.with_(duration=0.05)
+    step, init = batched_step_function(p, 2)
+    state = init()
+    qs = [state["q"][0].copy()]
+    for _ in range(p.n_ticks):
+        state = step(state)
+        qs.append(state["q"][0].copy())
+    res = run(p, "vprnn", check_feasibility=False)
+    np.testing.assert_allclose(np.array(qs), res.series["q"], atol=1e-10)
+    np.testing.assert_allclose(state["q"][1], state["q"][0], atol=0)  # identical runs

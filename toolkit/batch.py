@@ -137,14 +137,14 @@ def initial_delta_function(problem: Problem) -> ca.Function:
                        ["q", "t", "p", "z0"], ["delta0"])
 
 
-def batched_step_function(problem: Problem, n: int, bound: float = np.inf,
+def batched_step_function(problem: Problem, n: int, bound: float = 1.0,
                           compile: bool = True) -> tuple[Callable[[dict], dict], Callable[[], dict]]:
     """Step and init callables for ``n`` runs of ``problem`` advanced together.
 
     Args:
         problem: the scenario (its q0 and trocar for every run; perturb ``state['q']`` for sweeps).
         n: number of runs.
-        bound: symmetric saturation bound |delta_i| <= bound of (28) (inf: linear).
+        bound: symmetric saturation bound of (28) (default 1, as the ``vprnn`` method; inf: linear).
         compile: compile the mapped Function (cached).
 
     Returns:

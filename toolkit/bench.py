@@ -33,6 +33,7 @@ TARGETS = [
     ("cvxpy-proxqp / proxqp-warm >= 40", "ratio_ge", ("cvxpy-proxqp", "proxqp-warm"), 40.0),
     ("qp-proxqp / proxqp-warm >= 3", "ratio_ge", ("qp-proxqp", "proxqp-warm"), 3.0),
     ("batched vprnn at N = 1000 <= 3 us per run-tick", "batched", 1000, 3.0),
+    ("trajectory reference, 20 s at 100 Hz, <= 60 s", "reference", None, 60.0),
 ]
 
 
@@ -81,8 +82,8 @@ def bench_methods(problem: Any, ticks: int, methods: list[str], progress: bool =
         try:
             m = make_method(name, prob)
             # Warm-up (compilation, first-call allocations) is outside the measurement.
-            run(prob.with_(duration=20 * prob.dt), m)
-            res = run(prob, m)
+            run(prob.with_(duration=20 * prob.dt), m, check_feasibility=False)
+            res = run(prob, m, check_feasibility=False)
         except Exception as e:  # a method that cannot run is reported, not fatal
             out[name] = {"error": f"{type(e).__name__}: {e}"}
             continue
@@ -119,6 +120,11 @@ def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
             if a in meth and b in meth and "median_us" in meth[a] and "median_us" in meth[b]:
                 val = meth[a]["median_us"] / meth[b]["median_us"]
                 met = val >= bound
+        elif kind == "reference":
+            ref = report.get("reference", {})
+            if "t_wall_total" in ref:
+                val = ref["t_wall_total"]
+                met = val <= bound and ref.get("status") == "Solve_Succeeded"
         elif kind == "batched":
             bt = report.get("batched", {}).get("vprnn", {})
             if str(key) in bt:
@@ -127,8 +133,9 @@ def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
         if val is None:
             out.append({"target": desc, "measured": None, "met": False, "note": "not measured"})
             continue
+        unit = "s" if kind == "reference" else "us"
         note = "met" if met else (
-            f"missed by {val - bound:.1f} us ({val / bound:.2f}x)" if kind != "ratio_ge"
+            f"missed by {val - bound:.1f} {unit} ({val / bound:.2f}x)" if kind != "ratio_ge"
             else f"missed: ratio {val:.1f} < {bound:g}")
         out.append({"target": desc, "measured": val, "met": bool(met), "note": note})
     return out
@@ -155,7 +162,7 @@ def bench_batched(problem: Any, sizes: tuple[int, ...] = (1, 100, 1000), steps: 
 
 
 def bench(ticks: int = 5000, methods: list[str] | None = None, progress: bool = True,
-          batched: bool = True) -> dict[str, Any]:
+          batched: bool = True, reference: bool = True) -> dict[str, Any]:
     """The whole benchmark as one JSON-serialisable dict."""
     from toolkit.solvers import available_methods
 
@@ -172,6 +179,13 @@ def bench(ticks: int = 5000, methods: list[str] | None = None, progress: bool = 
     report["ratios"] = ratios(report["methods"])
     if batched:
         report["batched"] = bench_batched(problem)
+    if reference:
+        try:
+            from toolkit.nlp import benchmark_reference
+
+            report["reference"] = benchmark_reference("paper_sinusoid")
+        except Exception as e:  # reported, not fatal
+            report["reference"] = {"error": f"{type(e).__name__}: {e}"}
     report["targets"] = check_targets(report)
     return report
 
