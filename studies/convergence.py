@@ -146,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     style_axes(axes[0], "time t [s]", "|delta| = |W z - l| [-]", "network error (seed 0)")
     style_axes(axes[1], "time t [s]", "tracking error [m]", "tracking (seed 0)", legend=False)
     style_axes(axes[2], "time t [s]", "RCM error [m]", "RCM (seed 0)", legend=False)
-    figs["delta and task errors from a random start (seed 0)"] = save_figure(fig, out / "random_start_errors.png")
+    cap = "delta and task errors from a random start (seed 0)"
+    figs[cap] = save_figure(fig, out / "random_start_errors.png")
 
     # Part 2: beta sweep.
     beta_rows = []
@@ -195,7 +196,8 @@ def main(argv: list[str] | None = None) -> int:
         euler_rows.append(rec)
     style_axes(ax, "time t [s]", "|delta| [-]",
                "vprnn-euler: |delta| (dotted: predicted t* = ln(2/(beta dt)))")
-    figs["naive Euler: delta growth vs the predicted instability time"] = save_figure(fig, out / "euler_failure.png")
+    cap = "naive Euler: delta growth vs the predicted instability time"
+    figs[cap] = save_figure(fig, out / "euler_failure.png")
 
     elapsed = time.perf_counter() - t0
     agree = [e for e in euler_rows if e.get("measured_onset_s") is not None]

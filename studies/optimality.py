@@ -118,15 +118,16 @@ def main(argv: list[str] | None = None) -> int:
             axes[1].plot(g["t"], g["gap"] * 100, color=c, lw=1.0, label=m)
         style_axes(axes[0], "time t [s]", "manipulability mu [m^3]", f"mu(t) vs the optimum ({main_prob})")
         style_axes(axes[1], "time t [s]", "optimality gap (mu* - mu)/mu* [%]", "gap", legend=False)
-        figs[f"manipulability and optimality gap ({main_prob})"] = save_figure(fig, out / f"gap_{main_prob}.png")
+        cap = f"manipulability and optimality gap ({main_prob})"
+        figs[cap] = save_figure(fig, out / f"gap_{main_prob}.png")
     feas = [g for g in gap_rows if g.get("feasible")]
     if feas:
         fig, ax = new_figure(width=10, height=4.5)
         names = [m for m in METHODS if any(g["method"] == m for g in feas)]
         w = 0.8 / max(len(probs), 1)
         for i, prob in enumerate(probs):
-            vals = [next((g["gap_mean"] * 100 for g in feas if g["method"] == m and g["problem"] == prob), np.nan)
-                    for m in names]
+            vals = [next((g["gap_mean"] * 100 for g in feas
+                          if g["method"] == m and g["problem"] == prob), np.nan) for m in names]
             ax.bar(np.arange(len(names)) + i * w, vals, width=w, color=COLORS[i % len(COLORS)], label=prob)
         ax.set_xticks(np.arange(len(names)) + w * (len(probs) - 1) / 2)
         ax.set_xticklabels(names, rotation=30, ha="right")
@@ -141,7 +142,8 @@ def main(argv: list[str] | None = None) -> int:
         diff = pw["manipulability"] - mu_traj
         pw_line = (f"{pr.result['status']}; pointwise - trajectory mu on {len(diff)} times: "
                    f"min {diff.min():.3g}, max {diff.max():.3g} m^3 "
-                   f"({'never below' if diff.min() >= -1e-8 else 'BELOW at some times'} the trajectory optimum)")
+                   f"({'never below' if diff.min() >= -1e-8 else 'BELOW at some times'} "
+                   "the trajectory optimum)")
     elapsed = time.perf_counter() - t0
     sections = [
         ("What this study does", __doc__.split("\n\n", 1)[1].strip()),

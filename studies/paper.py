@@ -185,7 +185,8 @@ def claims(rows: dict, probs: list[str]) -> list[dict]:
                 if r[key] > bound:
                     bad.append(f"{m} on {p}: {r[key] * 1e3:.2f} mm")
         out.append({"claim": f"All methods keep {label}", "verdict": "reproduced" if not bad else "refuted",
-                    "evidence": (f"worst {worst * 1e3:.3g} mm" if not bad else "exceeded by " + "; ".join(bad))})
+                    "evidence": (f"worst {worst * 1e3:.3g} mm" if not bad
+                                 else "exceeded by " + "; ".join(bad))})
     # 4. RNN (Jin) better than null-space on all three.
     better, worse = 0, []
     for p in tracked:
@@ -201,7 +202,8 @@ def claims(rows: dict, probs: list[str]) -> list[dict]:
             else:
                 worse.append(f"{p}/{task}: RNN {a[key]:.3g} vs null-space {b[key]:.3g}")
     out.append({"claim": "The RNN of [11] beats the null-space method on all three tasks",
-                "verdict": "reproduced" if not worse and better else ("refuted" if not better else "conditional"),
+                "verdict": ("reproduced" if not worse and better
+                            else ("refuted" if not better else "conditional")),
                 "evidence": f"RNN better in {better} of {better + len(worse)}; not better: "
                             + ("; ".join(worse) if worse else "none")})
     return out

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -116,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
             sel = [x for x in runs if x["scenario"] == sc and x["method"] == m]
             if not sel:
                 continue
-            trk = _dist([x.get("tracking_error_max_after_1s_m") or x.get("tracking_error_max_m") for x in sel])
+            trk = _dist([x.get("tracking_error_max_after_1s_m") or x.get("tracking_error_max_m")
+                         for x in sel])
             rcm = _dist([x.get("rcm_error_max_after_1s_m") or x.get("rcm_error_max_m") for x in sel])
             jv = _dist([x.get("joint_limit_violation_max_rad") for x in sel])
             vv = _dist([x.get("velocity_limit_violation_max_rad_s") for x in sel])
@@ -138,8 +138,8 @@ def main(argv: list[str] | None = None) -> int:
     fig, ax = new_figure(width=11, height=4.5)
     w = 0.8 / max(len(scen), 1)
     for i, sc in enumerate(scen):
-        vals = [next((a["success_rate"] * 100 for a in agg if a["scenario"] == sc and a["method"] == m), np.nan)
-                for m in meths]
+        vals = [next((a["success_rate"] * 100 for a in agg
+                      if a["scenario"] == sc and a["method"] == m), np.nan) for m in meths]
         ax.bar(np.arange(len(meths)) + i * w, vals, width=w, color=COLORS[i % len(COLORS)], label=sc)
     ax.set_xticks(np.arange(len(meths)) + w * (len(scen) - 1) / 2)
     ax.set_xticklabels(meths, rotation=30, ha="right")
@@ -151,8 +151,10 @@ def main(argv: list[str] | None = None) -> int:
     ax.boxplot([np.maximum(np.asarray(d, dtype=float), 1e-12) for d in data], tick_labels=meths)
     ax.set_yscale("log")
     ax.tick_params(axis="x", rotation=30)
-    style_axes(ax, "method", "max tracking error after 1 s [m]", "random starts: error distribution", legend=False)
-    figs["random starts: distribution of the tracking error after 1 s"] = save_figure(fig, out / "random_start_errors.png")
+    style_axes(ax, "method", "max tracking error after 1 s [m]", "random starts: error distribution",
+               legend=False)
+    cap = "random starts: distribution of the tracking error after 1 s"
+    figs[cap] = save_figure(fig, out / "random_start_errors.png")
     elapsed = time.perf_counter() - t0
     sections = [("What this study does", __doc__.split("\n\n", 1)[1].strip()),
                 ("Timing", f"Study wall time {elapsed:.1f} s on this machine.")]

@@ -250,7 +250,8 @@ def main(argv: list[str] | None = None) -> int:
         figs["tick time per method at high accuracy"] = save_figure(fig, out / "times_high_accuracy.png")
         fig, ax = new_figure(width=11, height=4.8)
         for c, prof in zip(COLORS, PROFILES):
-            sel = {t["method"]: t["success_rate"] for t in table if t["profile"] == prof and "success_rate" in t}
+            sel = {t["method"]: t["success_rate"] for t in table
+                   if t["profile"] == prof and "success_rate" in t}
             ax.plot([sel.get(n, np.nan) * 100 for n in names], "o", color=c, label=prof)
         ax.set_xticks(xs)
         ax.set_xticklabels(names, rotation=40, ha="right")

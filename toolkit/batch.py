@@ -18,7 +18,8 @@ of the ``vprnn`` method with the same options (a test holds them together).
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -64,8 +65,10 @@ def delta_propagate(delta: Any, E: Any, lo: Any, hi: Any) -> Any:
 
 
 def structured_solve(S: Any, rhs: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
-    """``(q_dot (7,), [lambda1; lambda2] (m_eq,), psi (9,), lambda3 (9,))`` of ``W z = rhs``
-    by the block structure of (25) (tangent form; see :func:`structured_qdot`).
+    """q_dot, the task multipliers, psi and lambda3 of ``W z = rhs`` by the structure of (25).
+
+    Returns ``(q_dot (7,), [lambda1; lambda2] (m_eq,), psi (9,), lambda3 (9,))`` (tangent
+    form; see :func:`structured_qdot`).
 
     lambda3 comes from the second block row
     ``-h0 (J <> h)^T q_dot + h4 K K psi - K lambda3 = rhs_2`` (rhs_2 = l_12 + delta_2) with

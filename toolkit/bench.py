@@ -24,7 +24,7 @@ from toolkit.kinematics import Kinematics
 from toolkit.problem import load_problem
 from toolkit.simulate import machine, run, versions
 
-TARGETS = [
+TARGETS: list[tuple[str, str, Any, float]] = [
     # (description, kind, key(s), bound)
     ("proxqp-warm full tick median <= 30 us", "median", "proxqp-warm", 30.0),
     ("proxqp-warm p99 <= 100 us", "p99", "proxqp-warm", 100.0),

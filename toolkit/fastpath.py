@@ -130,9 +130,9 @@ class FastFunction:
         self.inputs = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
         self.raw = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
         for i, a in enumerate(self.inputs):
-            self._buf.set_arg(i, memoryview(a))
+            self._buf.set_arg(i, memoryview(a))  # type: ignore[arg-type]
         for i, r in enumerate(self.raw):
-            self._buf.set_res(i, memoryview(r))
+            self._buf.set_res(i, memoryview(r))  # type: ignore[arg-type]
         self.names_in = [f.name_in(i) for i in range(f.n_in())]
         self.out: dict[str, np.ndarray] = {}
         for i, r in enumerate(self.raw):

@@ -14,7 +14,8 @@ import numpy as np
 from toolkit.kinematics import Kinematics
 
 
-def state_metrics(kin: Kinematics, q: np.ndarray, r_rcm: np.ndarray, tip_des: np.ndarray) -> dict[str, np.ndarray]:
+def state_metrics(kin: Kinematics, q: np.ndarray, r_rcm: np.ndarray,
+                  tip_des: np.ndarray) -> dict[str, np.ndarray]:
     """Tip, tracking error, RCM distance and manipulability at each row of ``q`` (K, 7).
 
     One batched CasADi call (``map``) over all K states.
@@ -31,8 +32,11 @@ def state_metrics(kin: Kinematics, q: np.ndarray, r_rcm: np.ndarray, tip_des: np
 
 def limit_margins(q: np.ndarray, qdot: np.ndarray, q_min: np.ndarray, q_max: np.ndarray,
                   qd_max: np.ndarray) -> dict[str, np.ndarray]:
-    """Smallest distance to a position limit per state [rad] (< 0: violated), and the
-    smallest velocity margin ``qd_max - |q_dot|`` per tick [rad/s] (< 0: violated)."""
+    """Margins to the position and velocity limits.
+
+    Returns the smallest distance to a position limit per state [rad] (< 0: violated) and
+    the smallest velocity margin ``qd_max - |q_dot|`` per tick [rad/s] (< 0: violated).
+    """
     pos = np.minimum(q - q_min, q_max - q).min(axis=1)
     vel = (qd_max - np.abs(qdot)).min(axis=1) if len(qdot) else np.zeros(0)
     return {"position_margin": pos, "velocity_margin": vel}

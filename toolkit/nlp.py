@@ -663,16 +663,16 @@ def pointwise_reference(problem: Problem, grid_dt: float | None = DEFAULT_GRID_D
                 continue
             r = float(np.max(np.abs(np.asarray(st.eq(qk, Xd[k])))))
             out = float(max(0.0, np.max(qk - problem.q_max), np.max(problem.q_min - qk)))
-            viol = max(r, out)
+            v_k = max(r, out)
             val = float(st.phi(qk))
-            if viol <= feas_tol and np.isfinite(val):
+            if v_k <= feas_tol and np.isfinite(val):
                 n_feas[k] += 1
                 if stat in SUCCESS and (best is None or val > best[0]):
                     best = (val, qk, stat)
                 if stat not in SUCCESS and (loose is None or val > loose[0]):
                     loose = (val, qk, stat)
-            if least is None or viol < least[0]:
-                least = (viol, qk, stat)
+            if least is None or v_k < least[0]:
+                least = (v_k, qk, stat)
         if best is not None:
             q[k], tick_status[k] = best[1], best[2]
             if loose is not None and loose[0] > best[0]:

@@ -58,7 +58,8 @@ class ParamLayout(NamedTuple):
 LAYOUT = ParamLayout()
 
 
-def param_vector(problem: Problem, weights: dict | None = None, r_rcm: np.ndarray | None = None) -> np.ndarray:
+def param_vector(problem: Problem, weights: dict | None = None,
+                 r_rcm: np.ndarray | None = None) -> np.ndarray:
     """The parameter vector p (35,) of a problem for the tick Function.
 
     Args:
@@ -287,14 +288,15 @@ class TickQP:
                    "method": method, "residual": float(np.linalg.norm(self.W @ z - self.l))}
 
     def save(self, path: str | Path) -> None:
-        """Save to ``.npz``: the reduced QP under qpsolvers' names (P, q, G, h, A, b, lb, ub),
-        so ``qpsolvers.Problem.load`` reads it, plus the state and the paper form.
+        """Save to ``.npz`` (qpsolvers' names, so ``qpsolvers.Problem.load`` reads it).
+
+        The reduced QP is stored as P, q, G, h, A, b, lb, ub, plus the state and the paper form.
         """
-        extra = {}
+        extra: dict[str, Any] = {}
         if self.W is not None:
             extra["W"] = self.W
             extra["l"] = self.l
-        info = {f"info_{k}": np.asarray(v) for k, v in self.info.items()}
+        info: dict[str, Any] = {f"info_{k}": np.asarray(v) for k, v in self.info.items()}
         # G and h as qpsolvers.Problem.save writes absent ones (np.array(None)): its load
         # (allow_pickle=False) then reads them as None. Zero-row arrays would break the
         # residuals of qpsolvers.Solution (max of an empty array) and so qpbenchmark.

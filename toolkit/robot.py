@@ -16,6 +16,7 @@ import sys
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -68,7 +69,7 @@ class Robot:
     q_min: np.ndarray
     q_max: np.ndarray
     qd_max: np.ndarray
-    pin_model: object = field(repr=False, compare=False)
+    pin_model: Any = field(repr=False, compare=False)
 
     @property
     def nq(self) -> int:

@@ -17,9 +17,10 @@ import platform
 import tempfile
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -286,7 +287,7 @@ def atomic_write_bytes(path: str | Path, write: Callable[[Any], None], suffix: s
 
 def save_series(path: str | Path, series: dict[str, Any], meta: dict, summary: dict | None = None) -> None:
     """Save a time series (dict of arrays) with ``meta`` (and ``summary``) as JSON strings."""
-    arrays = {k: np.asarray(v) for k, v in series.items()}
+    arrays: dict[str, Any] = {k: np.asarray(v) for k, v in series.items()}
     arrays["meta"] = np.asarray(json.dumps(meta, default=_default))
     if summary is not None:
         arrays["summary"] = np.asarray(json.dumps(summary, default=_default))

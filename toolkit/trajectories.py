@@ -75,8 +75,8 @@ class Trajectory:
             r = float(p.get("radius", 0.03))
             return c + r * ((ca.cos(w * t) - 1) * ca.DM(u) + ca.sin(w * t) * ca.DM(v))
         if self.kind == "figure_eight":
-            a = float(p.get("amplitude", 0.03))
-            return c + a * (ca.sin(w * t) * ca.DM(u) + 0.5 * ca.sin(2 * w * t) * ca.DM(v))
+            amp = float(p.get("amplitude", 0.03))
+            return c + amp * (ca.sin(w * t) * ca.DM(u) + 0.5 * ca.sin(2 * w * t) * ca.DM(v))
         # butterfly
         s = float(p.get("scale", 0.05))
         tau = w * t

@@ -9,7 +9,8 @@ Each family module defines ``methods() -> dict[str, factory]`` where
 from __future__ import annotations
 
 import importlib
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from toolkit.exceptions import SolverNotFound, UnknownMethodError
 from toolkit.problem import Problem

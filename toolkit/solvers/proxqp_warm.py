@@ -31,7 +31,7 @@ from toolkit.solvers.qpsolvers_backend import (
 try:
     import proxsuite
 except ImportError:  # pragma: no cover - proxsuite is a core dependency
-    proxsuite = None  # type: ignore[assignment]
+    proxsuite = None
 
 
 class ProxqpWarm(QPMethodBase):

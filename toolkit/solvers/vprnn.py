@@ -512,6 +512,7 @@ class VPRNN(_PaperNetwork):
         """Fast path: one compiled call (closed form, structured solve, KKT residuals)."""
         t0 = time.perf_counter()
         G = self._gain(self.t_prev, t)  # type: ignore[arg-type]
+        assert self.delta is not None
         o = fast(q, t, self.delta, G, self.lo, self.hi)
         t1 = time.perf_counter()
         delta = o["delta"].copy()
