@@ -141,3 +141,21 @@ def test_fused_function_is_one_call_with_documented_shapes(lwr):
 def test_unknown_rcm_form(lwr):
     with pytest.raises(ValueError, match="unknown RCM form"):
         lwr.fused("cross")
+
+
+def test_paper_rcm_rows_are_rank_deficient_everywhere(lwr):
+    """[J; J_rcm_paper] has rank <= 5 at every state, not only on the shaft.
+
+    With w = r_rcm - tip and z the shaft axis, J_rcm = [z]x J - [w]x J_z (J_z = dz/dq), and
+    [w]x has rank 2: the six rows span at most 3 + 2 dimensions. Off the shaft the
+    feedback's right-hand side is then generally inconsistent with them (no exact q_dot).
+    """
+    rng = np.random.default_rng(13)
+    deriv = lwr.derivatives()
+    for q in random_qs(lwr.robot, 20, seed=14, margin=0.2):
+        r = rng.uniform(-0.8, 0.8, 3)
+        out = lwr.evaluate(q, r, "paper")
+        assert float(np.linalg.norm(out["e_rcm"])) > 1e-3  # off the shaft
+        Jp = np.array(deriv(q=q, r_rcm=r)["J_rcm_paper"])
+        s = np.linalg.svd(np.vstack([out["J"], Jp]), compute_uv=False)
+        assert s[4] > 1e-6 * s[0] and s[5] <= 1e-12 * s[0]
