@@ -13,7 +13,10 @@ A run *succeeds* when every tick has a success status (``ok``/``optimal``), no j
 position or velocity limit is violated (by more than 1e-6), and the tracking and RCM errors
 after the first second stay below 1 mm. Reported per method and
 scenario: success rate, distributions (median, p90, max) of the errors after 1 s and of
-the limit violations, and the counts of tick statuses (failed, infeasible, nan, ...).
+the limit violations, the counts of tick statuses (failed, infeasible, nan, ...), of the
+ticks whose tasks are infeasible within the joint-limit box (checked for every method from
+the stored states, whatever the method reports) and of near-singular states
+(cond(J J^T) > 1e4).
 
 Run: ``rcmkit study robustness`` (``--rerun`` recomputes, ``--quick`` for a smoke run).
 """
@@ -104,6 +107,9 @@ def main(argv: list[str] | None = None) -> int:
                         "manipulability_min": s["manipulability_min"],
                         "joint_limit_violation_max_rad": s["joint_limit_violation_max_rad"],
                         "velocity_limit_violation_max_rad_s": s["velocity_limit_violation_max_rad_s"],
+                        "infeasible_ticks": s.get("infeasible_ticks"),
+                        "near_singular_states": s.get("near_singular_states"),
+                        "fallback_ticks": s.get("fallback_ticks"),
                         "statuses": ", ".join(f"{k}: {v}" for k, v in sorted(s["status_counts"].items())),
                         **{f"ticks_{k}": v for k, v in s["status_counts"].items()}})
         else:
@@ -125,7 +131,10 @@ def main(argv: list[str] | None = None) -> int:
                 for k, v in x.items():
                     if k.startswith("ticks_"):
                         counts[k[6:]] = counts.get(k[6:], 0) + int(v)
+            infeasible = sum(int(x.get("infeasible_ticks") or 0) for x in sel)
+            singular = sum(int(x.get("near_singular_states") or 0) for x in sel)
             agg.append({"scenario": sc, "method": m, "runs": len(sel),
+                        "infeasible_ticks": infeasible, "near_singular_states": singular,
                         "success_rate": sum(bool(x["succeeded"]) for x in sel) / len(sel),
                         "tracking_after_1s_p50_m": trk[0], "tracking_after_1s_p90_m": trk[1],
                         "tracking_after_1s_max_m": trk[2], "rcm_after_1s_p50_m": rcm[0],

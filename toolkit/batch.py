@@ -140,8 +140,9 @@ def initial_delta_function(problem: Problem) -> ca.Function:
                        ["q", "t", "p", "z0"], ["delta0"])
 
 
-def batched_step_function(problem: Problem, n: int, bound: float = 1.0,
-                          compile: bool = True) -> tuple[Callable[[dict], dict], Callable[[], dict]]:
+def batched_step_function(problem: Problem, n: int, bound: float = 1.0, compile: bool = True,
+                          parallel: str = "serial", flags: str = "-O2"
+                          ) -> tuple[Callable[[dict], dict], Callable[[], dict]]:
     """Step and init callables for ``n`` runs of ``problem`` advanced together.
 
     Args:
@@ -149,18 +150,24 @@ def batched_step_function(problem: Problem, n: int, bound: float = 1.0,
         n: number of runs.
         bound: symmetric saturation bound of (28) (default 1, as the ``vprnn`` method; inf: linear).
         compile: compile the mapped Function (cached).
+        parallel: CasADi ``map`` parallelisation: ``serial`` (one core) or ``openmp``
+            (compiled with ``-fopenmp``; all cores).
+        flags: compiler optimisation flags.
 
     Returns:
         ``step(state) -> state`` advancing all runs one tick, and ``init() -> state`` with
         ``state = {'q': (n, 7), 'delta': (n, N), 'k': int}`` (z_0 = 0).
     """
     f = step_function(problem)
-    fm = f.map(n, "serial")
+    if parallel not in ("serial", "openmp"):
+        raise ValueError(f"parallel must be serial or openmp, got '{parallel}'")
+    fm = f.map(n, parallel)
     sym = fm.mx_in()
     outs = fm(*sym)
     g = dense_function(f"vprnn_batched_{n}", sym, dict(zip(["q_next", "delta_next", "qdot"], outs)),
                        ["q", "delta", "t", "p", "lo", "hi"])
-    ff = FastFunction(g, compile=compile)
+    ff = FastFunction(g, compile=compile,
+                      flags=flags + (" -fopenmp" if parallel == "openmp" else ""))
     Nz = f.size1_in(1)
     p = np.tile(param_vector(problem), n)
     lo = np.full(Nz * n, -bound)

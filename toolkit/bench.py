@@ -127,8 +127,10 @@ def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
                 met = val <= bound and ref.get("status") == "Solve_Succeeded"
         elif kind == "batched":
             bt = report.get("batched", {}).get("vprnn", {})
-            if str(key) in bt:
-                val = bt[str(key)]["us_per_run_tick"]
+            cands = [bt[k]["us_per_run_tick"] for k in (str(key), f"openmp_{key}")
+                     if k in bt and "us_per_run_tick" in bt[k]]
+            if cands:
+                val = min(cands)
                 met = val <= bound
         if val is None:
             out.append({"target": desc, "measured": None, "met": False, "note": "not measured"})
@@ -142,22 +144,35 @@ def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def bench_batched(problem: Any, sizes: tuple[int, ...] = (1, 100, 1000), steps: int = 50) -> dict[str, Any]:
-    """Throughput of N independent VPRNN runs advanced together by CasADi ``map``."""
+    """Throughput of N independent VPRNN runs advanced together by CasADi ``map``.
+
+    ``serial``: the mapped Function on one core; ``openmp``: the same map compiled with
+    OpenMP over this machine's cores (N >= 100 only).
+    """
     try:
         from toolkit.batch import batched_step_function
     except ImportError as e:
         return {"error": f"batched VPRNN not available: {e}"}
     res: dict[str, Any] = {}
-    for n in sizes:
-        step, init = batched_step_function(problem, n)
-        state = init()
-        for _ in range(3):
-            state = step(state)
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            state = step(state)
-        dt = time.perf_counter() - t0
-        res[str(n)] = {"us_per_run_tick": dt / (steps * n) * 1e6, "runs": n, "steps": steps}
+    for mode in ("serial", "openmp"):
+        for n in sizes:
+            if mode == "openmp" and n < 100:
+                continue
+            try:
+                step, init = batched_step_function(problem, n, parallel=mode)
+            except Exception as e:  # e.g. no OpenMP runtime: reported, not fatal
+                res[f"{mode}_{n}"] = {"error": f"{type(e).__name__}: {e}"}
+                continue
+            state = init()
+            for _ in range(3):
+                state = step(state)
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                state = step(state)
+            dt = time.perf_counter() - t0
+            key = str(n) if mode == "serial" else f"openmp_{n}"
+            res[key] = {"us_per_run_tick": dt / (steps * n) * 1e6, "runs": n, "steps": steps,
+                        "parallel": mode}
     return {"vprnn": res}
 
 

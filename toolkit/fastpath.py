@@ -114,9 +114,10 @@ class FastFunction:
     Args:
         f: the Function.
         compile: compile it (cached) when possible; otherwise use the VM.
+        flags: compiler flags (e.g. ``"-O2 -fopenmp"`` for an OpenMP ``map``).
     """
 
-    def __init__(self, f: ca.Function, compile: bool = True):
+    def __init__(self, f: ca.Function, compile: bool = True, flags: str = "-O1"):
         for i in range(f.n_in()):
             if not f.sparsity_in(i).is_dense():
                 raise ValueError(f"input {f.name_in(i)} of {f.name()} is sparse")
@@ -124,7 +125,7 @@ class FastFunction:
             if not f.sparsity_out(i).is_dense():
                 raise ValueError(f"output {f.name_out(i)} of {f.name()} is sparse; densify it")
         self.clear = f
-        self.f = compiled(f) if compile else f
+        self.f = compiled(f, flags) if compile else f
         self.is_compiled = self.f is not f
         self._buf, self._eval = self.f.buffer()
         self.inputs = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
