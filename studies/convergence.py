@@ -26,7 +26,7 @@ import numpy as np
 
 from toolkit.report import COLORS, new_figure, provenance, save_figure, style_axes, write_report
 from toolkit.simulate import load_series
-from toolkit.study import run_task, study_dirs, study_parser
+from toolkit.study import run_task, study_dirs, study_parser, timing_text
 from toolkit.sweep import run_sweep
 
 NETWORKS = ["vprnn", "vprnn-ode", "vprnn-euler", "znn", "gnn"]
@@ -223,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
          "only while beta exp(t) dt < 2. The paper's Table I gains (beta = 1e3) cannot be run by "
          "naive Euler at 1 kHz beyond about 0.69 s. Task errors settle at the rate of the "
          "feedback (20) (k = 5), not of the network, once delta is negligible."),
-        ("Timing", f"Study wall time {elapsed:.1f} s on this machine."),
+        ("Timing", timing_text(rows, elapsed)),
     ]
     write_report(out, "Study: convergence of the neural dynamics", sections,
                  tables={"random_start": random_rows, "beta_sweep": beta_rows, "euler_failure": euler_rows},

@@ -25,7 +25,7 @@ import numpy as np
 from toolkit.nlp import optimality_gap
 from toolkit.report import COLORS, new_figure, provenance, save_figure, style_axes, write_report
 from toolkit.simulate import load_series
-from toolkit.study import study_dirs, study_parser, sweep_task
+from toolkit.study import study_dirs, study_parser, sweep_task, timing_text
 from toolkit.sweep import run_sweep
 
 PROBLEMS = ["paper_sinusoid", "circle", "figure_eight", "butterfly"]
@@ -148,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     sections = [
         ("What this study does", __doc__.split("\n\n", 1)[1].strip()),
         ("Pointwise check", pw_line),
-        ("Timing", f"Study wall time {elapsed:.1f} s on this machine."),
+        ("Timing", timing_text(rows, elapsed)),
     ]
     write_report(out, "Study: optimality gap to the offline NLP optimum", sections,
                  tables={"gaps": gap_rows, "references": ref_rows}, figures=figs,

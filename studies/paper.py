@@ -21,7 +21,7 @@ import numpy as np
 
 from toolkit.report import COLORS, new_figure, provenance, save_figure, style_axes, write_report
 from toolkit.simulate import load_series
-from toolkit.study import run_task, study_dirs, study_parser
+from toolkit.study import run_task, study_dirs, study_parser, timing_text
 from toolkit.sweep import run_sweep
 
 METHODS = ["vprnn", "rnn-jin", "rnn-jin-rcm", "nullspace", "proxqp-warm"]
@@ -37,6 +37,7 @@ MAIN = "paper_sinusoid"
 TRACK_OK_M = 5e-3  # the paper: tracking errors within 5 mm
 RCM_OK_M = 15e-3  # the paper: RCM errors within 15 mm
 SETTLE_M = 1e-4  # convergence: error stays below 0.1 mm
+TASK_OK_M = 1e-3  # a run "keeps the tasks" when tracking and RCM stay within 1 mm after 1 s
 FLOORS: dict[str, float] = {}  # problem -> tracking floor 1/2 dt |X_dd|_max / k1 [m]
 
 
@@ -131,9 +132,17 @@ def claims(rows: dict, probs: list[str]) -> list[dict]:
 
     out = []
     tracked = [p for p in probs if p != "random_start"]
+
+    def keeps_tasks(r: dict) -> bool:
+        trk = r.get("tracking_error_max_after_1s_m") or r["tracking_error_max_m"]
+        rcm = r.get("rcm_error_max_after_1s_m") or r["rcm_error_max_m"]
+        return trk <= TASK_OK_M and rcm <= TASK_OK_M
+
     # 1. VPRNN best on all three tasks. Ties: within 1 % of the best, or (errors) within the
     # closed loop's discretisation floor 1/2 dt |X_dd|_max / k, which no method can beat.
-    wins, losses = [], []
+    # Manipulability is compared only among runs that keep both equality tasks (a method
+    # that drops the RCM task can always reach a higher mu).
+    wins, losses, excluded = [], [], set()
     for p in tracked:
         rs = {m: res(p, m) for m in METHODS}
         rs = {m: r for m, r in rs.items() if r is not None}
@@ -143,7 +152,14 @@ def claims(rows: dict, probs: list[str]) -> list[dict]:
         for task, key, hb in [("tracking", "tracking_error_rms_m", False),
                               ("RCM", "rcm_error_rms_m", False),
                               ("manipulability", "manipulability_mean", True)]:
-            vals = {m: r[key] for m, r in rs.items() if r.get(key) is not None}
+            pool = rs
+            if task == "manipulability":
+                pool = {m: r for m, r in rs.items() if keeps_tasks(r)}
+                excluded |= set(rs) - set(pool)
+                if "vprnn" not in pool:
+                    losses.append(f"{p}/{task}: VPRNN does not keep the tasks")
+                    continue
+            vals = {m: r[key] for m, r in pool.items() if r.get(key) is not None}
             best = _rank(vals, hb)[0]
             gap = abs(vals["vprnn"] - vals[best])
             tie = gap <= 0.01 * abs(vals[best]) or (not hb and gap <= floor)
@@ -151,31 +167,47 @@ def claims(rows: dict, probs: list[str]) -> list[dict]:
             (wins if best == "vprnn" or tie else losses).append(
                 line + ("" if best == "vprnn" else " (tie)" if tie else ""))
     verdict = "reproduced" if wins and not losses else ("refuted" if not wins else "conditional")
+    note = (f" Manipulability compared among runs keeping tracking and RCM within "
+            f"{TASK_OK_M * 1e3:g} mm after 1 s (excluded: {', '.join(sorted(excluded))})."
+            if excluded else "")
+    ties = [w for w in wins if w.endswith("(tie)")]
     out.append({"claim": "VPRNN is best on tracking, RCM and manipulability (all three tasks)",
                 "verdict": verdict,
                 "evidence": f"VPRNN best or tied (within 1 % or the discretisation floor) in "
-                            f"{len(wins)} of {len(wins) + len(losses)} (problem, task) pairs. "
-                            "Not best: " + ("; ".join(losses) if losses else "none")})
-    # 2. Fastest convergence (random start).
+                            f"{len(wins)} of {len(wins) + len(losses)} (problem, task) pairs, "
+                            f"{len(ties)} of them ties: " + "; ".join(ties[:6])
+                            + (" ..." if len(ties) > 6 else "") + ". Not best: "
+                            + ("; ".join(losses) if losses else "none") + "." + note})
+    # 2. Fastest convergence (random start). Ties: within 1 % or 10 ticks of the fastest.
     rs = {m: res("random_start", m) for m in METHODS}
     st = {m: max(r["settle_time_tracking_s"] or np.inf, r["settle_time_rcm_s"] or np.inf)
           for m, r in rs.items() if r is not None}
     if st:
         order = _rank(st, False)
-        fastest = [m for m in order if st[m] == st[order[0]]]
+        t_best = st[order[0]]
+        tol = max(0.01 * t_best, 0.01) if np.isfinite(t_best) else 0.0
+        fastest = [m for m in order if st[m] <= t_best + tol]
         ev = ", ".join(f"{m} {st[m]:.3f} s" if np.isfinite(st[m]) else f"{m} never" for m in order)
-        if not np.isfinite(st[order[0]]):
+        if not np.isfinite(t_best):
             verdict = "not shown"  # no method settles within the horizon
+        elif fastest == ["vprnn"]:
+            verdict = "reproduced"
+        elif "vprnn" in fastest:
+            verdict = "conditional"
+            ev += (f". VPRNN ties with {', '.join(m for m in fastest if m != 'vprnn')} (within "
+                   f"{tol * 1e3:.0f} ms): once delta has vanished (a few ms), the task errors "
+                   "converge at the rate of the feedback (20), k = 5, for every method that meets "
+                   "the equality tasks")
         else:
-            verdict = ("reproduced" if fastest == ["vprnn"] else
-                       "conditional" if "vprnn" in fastest else "refuted")
+            verdict = "refuted"
         out.append({"claim": "VPRNN has the fastest convergence (random initial position)",
                     "verdict": verdict,
-                    "evidence": f"time until tracking and RCM errors stay below {SETTLE_M * 1e3:g} mm: {ev}"})
+                    "evidence": f"time until tracking and RCM errors stay below "
+                                f"{SETTLE_M * 1e3:g} mm: {ev}"})
     # 3. Errors within 5 mm / 15 mm.
     for label, key, bound in [("tracking errors within 5 mm", "tracking_error_max_m", TRACK_OK_M),
                               ("RCM errors within 15 mm", "rcm_error_max_m", RCM_OK_M)]:
-        bad, worst = [], 0.0
+        bad, worst, bad_methods = [], 0.0, set()
         for p in tracked:
             for m in METHODS:
                 r = res(p, m)
@@ -184,28 +216,36 @@ def claims(rows: dict, probs: list[str]) -> list[dict]:
                 worst = max(worst, r[key])
                 if r[key] > bound:
                     bad.append(f"{m} on {p}: {r[key] * 1e3:.2f} mm")
-        out.append({"claim": f"All methods keep {label}", "verdict": "reproduced" if not bad else "refuted",
-                    "evidence": (f"worst {worst * 1e3:.3g} mm" if not bad
-                                 else "exceeded by " + "; ".join(bad))})
-    # 4. RNN (Jin) better than null-space on all three.
-    better, worse = 0, []
-    for p in tracked:
-        a, b = res(p, "rnn-jin"), res(p, "nullspace")
-        if a is None or b is None:
-            continue
-        for task, key, hb in [("tracking", "tracking_error_rms_m", False),
-                              ("RCM", "rcm_error_rms_m", False),
-                              ("manipulability", "manipulability_mean", True)]:
-            ok = a[key] > b[key] if hb else a[key] < b[key]
-            if ok:
-                better += 1
-            else:
-                worse.append(f"{p}/{task}: RNN {a[key]:.3g} vs null-space {b[key]:.3g}")
-    out.append({"claim": "The RNN of [11] beats the null-space method on all three tasks",
-                "verdict": ("reproduced" if not worse and better
-                            else ("refuted" if not better else "conditional")),
-                "evidence": f"RNN better in {better} of {better + len(worse)}; not better: "
-                            + ("; ".join(worse) if worse else "none")})
+                    bad_methods.add(m)
+        if not bad:
+            verdict, ev = "reproduced", f"worst {worst * 1e3:.3g} mm"
+        elif bad_methods == {"rnn-jin"}:
+            verdict = "conditional"
+            ev = ("holds for every method with the RCM task; rnn-jin (Jin et al. [11], which "
+                  "has no RCM task) exceeds it: " + "; ".join(bad))
+        else:
+            verdict, ev = "refuted", "exceeded by " + "; ".join(bad)
+        out.append({"claim": f"All methods keep {label}", "verdict": verdict, "evidence": ev})
+    # 4. RNN (Jin) better than null-space on all three, for both RNN variants.
+    for rnn in ("rnn-jin", "rnn-jin-rcm"):
+        better, worse = 0, []
+        for p in tracked:
+            a, b = res(p, rnn), res(p, "nullspace")
+            if a is None or b is None:
+                continue
+            for task, key, hb in [("tracking", "tracking_error_rms_m", False),
+                                  ("RCM", "rcm_error_rms_m", False),
+                                  ("manipulability", "manipulability_mean", True)]:
+                ok = a[key] > b[key] if hb else a[key] < b[key]
+                if ok:
+                    better += 1
+                else:
+                    worse.append(f"{p}/{task}: {a[key]:.3g} vs null-space {b[key]:.3g}")
+        out.append({"claim": f"The RNN of [11] ({rnn}) beats the null-space method on all three tasks",
+                    "verdict": ("reproduced" if not worse and better
+                                else ("refuted" if not better else "conditional")),
+                    "evidence": f"{rnn} better in {better} of {better + len(worse)}; not better: "
+                                + ("; ".join(worse) if worse else "none")})
     return out
 
 
@@ -280,8 +320,7 @@ def main(argv: list[str] | None = None) -> int:
          "grows; `rnn-jin-rcm` adds the task. `random_start` starts off the path and off the "
          "trocar, which is where convergence rates differ."),
         ("Animation", f"![VPRNN on {MAIN}]({anim.name})" if anim else "not generated"),
-        ("Timing", f"Study wall time {elapsed:.1f} s on this machine (cached rows are reused; "
-                   f"`--rerun` recomputes)."),
+        ("Timing", timing_text(rows_list, elapsed)),
     ]
     write_report(out, "Study: the paper's figures and claims", sections,
                  tables={"results": table, "claims": cl, "results_main": short},

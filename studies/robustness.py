@@ -29,7 +29,7 @@ import time
 import numpy as np
 
 from toolkit.report import COLORS, new_figure, provenance, save_figure, style_axes, write_report
-from toolkit.study import run_task, study_dirs, study_parser
+from toolkit.study import run_task, study_dirs, study_parser, timing_text
 from toolkit.sweep import run_sweep
 
 METHODS = ["vprnn", "vprnn-bounded", "znn", "gnn", "rnn-jin-rcm", "nullspace", "proxqp-warm",
@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     figs[cap] = save_figure(fig, out / "random_start_errors.png")
     elapsed = time.perf_counter() - t0
     sections = [("What this study does", __doc__.split("\n\n", 1)[1].strip()),
-                ("Timing", f"Study wall time {elapsed:.1f} s on this machine.")]
+                ("Timing", timing_text(rows, elapsed))]
     write_report(out, "Study: robustness", sections, tables={"summary": agg, "runs": runs},
                  figures=figs,
                  params={"methods": METHODS, "success_threshold_m": SUCCESS_M, "quick": args.quick,

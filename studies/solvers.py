@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from toolkit.report import COLORS, new_figure, provenance, save_figure, style_axes, write_report
-from toolkit.study import study_dirs, study_parser
+from toolkit.study import study_dirs, study_parser, timing_text
 from toolkit.sweep import run_sweep
 
 PROBLEMS = ["paper_sinusoid", "circle", "figure_eight", "butterfly"]
@@ -274,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
          "they do not solve the box-constrained QP to that accuracy, not that they fail in "
          "closed loop. With the paper's 3-D RCM form the stacked equality matrix is rank "
          "deficient and, off the shaft, inconsistent: conventional solvers report it."),
-        ("Timing", f"Study wall time {elapsed:.1f} s on this machine."),
+        ("Timing", timing_text(rows, elapsed)),
     ]
     write_report(out, "Study: QP solvers and neural dynamics on identical tick QPs", sections,
                  tables={"solvers_by_profile": table, "paper_rcm_form": paper, "warm_vs_cold": warmcold},

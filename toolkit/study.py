@@ -215,3 +215,18 @@ def sweep_task(params: dict) -> dict:
     if params.get("task") == "reference":
         return reference_task(params)
     return run_task(params)
+
+
+def timing_text(rows: list, elapsed: float) -> str:  # noqa: ANN001 - SweepRow list
+    """The Timing section of a report: this invocation's wall time and the rows' compute time.
+
+    Cached rows keep the wall time they took when they were computed, so the total compute
+    time of the study is stated even when the report is regenerated from the cache.
+    """
+    cached = sum(1 for r in rows if getattr(r, "cached", False))
+    compute = sum(float(getattr(r, "elapsed_s", 0.0) or 0.0) for r in rows)
+    return (f"This invocation: {elapsed:.1f} s wall on this machine ({len(rows) - cached} rows "
+            f"computed, {cached} reused from the cache; `--rerun` recomputes them all). "
+            f"Compute time of all {len(rows)} rows when they were computed: {compute:.1f} s "
+            f"(sum over tasks; with 2 local processes the fresh study takes about half of it, "
+            f"plus figures).")
