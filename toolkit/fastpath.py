@@ -169,3 +169,53 @@ class FastFunction:
 def dense_function(name: str, inputs: list, outputs: dict[str, ca.SX], names_in: list[str]) -> ca.Function:
     """A Function with every output densified (as :class:`FastFunction` requires)."""
     return ca.Function(name, inputs, [ca.densify(v) for v in outputs.values()], names_in, list(outputs))
+
+
+_MAPPED: dict[tuple[str, int], FastFunction] = {}
+
+
+def map_eval(f: ca.Function, args: list[np.ndarray], chunk: int = 1024,
+             compile: bool = True) -> list[np.ndarray]:
+    """Evaluate ``f`` on K states at once, as ``f.map(K)`` would, through a compiled map.
+
+    One mapped Function of fixed size ``chunk`` is compiled (and cached) per ``f``; the K
+    states are evaluated chunk by chunk (the last chunk padded by repeating its last state),
+    so runs of any length reuse the same compiled code.
+
+    Args:
+        f: the per-state Function (dense inputs and outputs).
+        args: one array per input of shape ``(rows_i, cols_i * K)`` (``f.map(K)``'s layout).
+        chunk: states per compiled call.
+        compile: compile the mapped Function (else the VM is used).
+
+    Returns:
+        One array per output of shape ``(rows_o, cols_o * K)``.
+    """
+    cols_in = [f.size2_in(i) for i in range(f.n_in())]
+    K = args[0].shape[1] // cols_in[0]
+    key = (f.serialize() if compile else f.name(), chunk)
+    if key not in _MAPPED:
+        g = f.map(chunk)
+        sym = g.mx_in()
+        outs = g.call(sym)
+        _MAPPED[key] = FastFunction(
+            dense_function(f"{f.name()}_map{chunk}", sym,
+                           {g.name_out(i): outs[i] for i in range(g.n_out())},
+                           [g.name_in(i) for i in range(g.n_in())]), compile=compile)
+    ff = _MAPPED[key]
+    outs_acc: list[list[np.ndarray]] = [[] for _ in range(f.n_out())]
+    for start in range(0, K, chunk):
+        n = min(chunk, K - start)
+        call_args = []
+        for a, c in zip(args, cols_in):
+            block = np.asarray(a, dtype=float)[:, start * c:(start + n) * c]
+            if n < chunk:  # pad with the last state
+                block = np.concatenate([block, np.tile(block[:, -c:], (1, chunk - n))], axis=1)
+            call_args.append(block.ravel(order="F"))
+        res = ff(*call_args)
+        for i in range(f.n_out()):
+            r, c = f.size_out(i)
+            v = res[f.name_out(i)]
+            v2 = np.asarray(v).reshape(r, c * chunk, order="F") if v.ndim < 2 else v
+            outs_acc[i].append(np.array(v2[:, : n * c]))
+    return [np.concatenate(o, axis=1) for o in outs_acc]

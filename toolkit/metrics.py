@@ -18,16 +18,23 @@ def state_metrics(kin: Kinematics, q: np.ndarray, r_rcm: np.ndarray,
                   tip_des: np.ndarray) -> dict[str, np.ndarray]:
     """Tip, tracking error, RCM distance and manipulability at each row of ``q`` (K, 7).
 
-    One batched CasADi call (``map``) over all K states.
+    All K states in a few calls of one compiled, mapped CasADi Function
+    (:func:`toolkit.fastpath.map_eval`).
     """
+    from toolkit.fastpath import map_eval
+
     K = q.shape[0]
-    f = kin.fused("tangent").map(K)
-    out = f(q=q.T, r_rcm=np.tile(np.asarray(r_rcm, dtype=float).reshape(3, 1), (1, K)))
-    tip = np.asarray(out["tip"]).T
-    rcm = np.asarray(out["shaft_distance"]).ravel()
-    mu = np.asarray(out["mu"]).ravel()
+    f = kin._fn_cache.get("metrics")
+    if f is None:
+        f = kin.function("metrics", {"tip": kin.tip, "shaft_distance": kin.shaft_distance,
+                                     "mu": kin.mu})
+        kin._fn_cache["metrics"] = f
+    r = np.tile(np.asarray(r_rcm, dtype=float).reshape(3, 1), (1, K))
+    tip_m, dist, mu_m = map_eval(f, [np.asarray(q, dtype=float).T, r])
+    tip = tip_m.T
     err = np.linalg.norm(tip - tip_des, axis=1)
-    return {"tip": tip, "tracking_error": err, "rcm_error": rcm, "manipulability": mu}
+    return {"tip": tip, "tracking_error": err, "rcm_error": dist.ravel(),
+            "manipulability": mu_m.ravel()}
 
 
 def limit_margins(q: np.ndarray, qdot: np.ndarray, q_min: np.ndarray, q_max: np.ndarray,

@@ -225,6 +225,9 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
     return RunResult(series=series, summary=summary, meta=meta)
 
 
+_CONDITION_FNS: dict[int, Any] = {}
+
+
 def tick_conditions(problem: Problem, q: np.ndarray, qdot: np.ndarray, times: np.ndarray,
                     check_feasibility: bool = True) -> dict[str, np.ndarray]:
     """Per-state conditioning and per-tick feasibility, from the stored q (one batched call).
@@ -239,12 +242,16 @@ def tick_conditions(problem: Problem, q: np.ndarray, qdot: np.ndarray, times: np
     from toolkit.feasibility import is_feasible
     from toolkit.qp import param_vector, tick_symbols
 
+    from toolkit.fastpath import map_eval
+
     S = tick_symbols(problem, "tangent")
-    f = S.function("tick_conditions", {"A": S.A, "b": S.b, "lb": S.lb, "ub": S.ub, "J": S.J})
+    f = _CONDITION_FNS.get(id(S))
+    if f is None:
+        f = S.function("tick_conditions", {"A": S.A, "b": S.b, "lb": S.lb, "ub": S.ub, "J": S.J})
+        _CONDITION_FNS[id(S)] = f
     n = len(q)
-    fm = f.map(n)
     p = param_vector(problem)
-    out = fm(q.T, times.reshape(1, -1), np.zeros((7, n)), np.tile(p.reshape(-1, 1), (1, n)))
+    out = map_eval(f, [q.T, times.reshape(1, -1), np.zeros((7, n)), np.tile(p.reshape(-1, 1), (1, n))])
     m_eq = S.A.shape[0]
     A = np.asarray(out[0]).reshape(m_eq, 7, n, order="F").transpose(2, 0, 1)  # (n, m_eq, 7)
     b = np.asarray(out[1]).T
