@@ -239,10 +239,9 @@ def tick_conditions(problem: Problem, q: np.ndarray, qdot: np.ndarray, times: np
       certificate; only ticks it does not certify get the least-squares check of
       :func:`toolkit.feasibility.is_feasible`.
     """
+    from toolkit.fastpath import map_eval
     from toolkit.feasibility import is_feasible
     from toolkit.qp import param_vector, tick_symbols
-
-    from toolkit.fastpath import map_eval
 
     S = tick_symbols(problem, "tangent")
     f = _CONDITION_FNS.get(id(S))
