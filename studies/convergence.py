@@ -26,7 +26,7 @@ import numpy as np
 
 from toolkit.report import COLORS, new_figure, provenance, save_figure, style_axes, write_report
 from toolkit.simulate import load_series
-from toolkit.study import run_task, study_dirs, study_parser, timing_text
+from toolkit.study import drop_stale_rows, run_task, study_dirs, study_parser, timing_text
 from toolkit.sweep import run_sweep
 
 NETWORKS = ["vprnn", "vprnn-ode", "vprnn-euler", "znn", "gnn"]
@@ -103,9 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     out, cache = study_dirs("convergence", args)
     t0 = time.perf_counter()
     tl = tasks(args.quick, cache)
-    for key, params in tl:
-        if not Path(params["series_path"]).is_file() and (cache / f"{key}.json").exists():
-            (cache / f"{key}.json").unlink()
+    drop_stale_rows(tl, cache)
     rows = run_sweep(tl, run_task, cache_dir=cache, jobs=args.jobs, scheduler=args.scheduler,
                      rerun=args.rerun, desc="convergence study")
     series = {r.key: load_series(r.params["series_path"])[0] for r in rows if r.ok}

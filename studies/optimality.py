@@ -25,7 +25,7 @@ import numpy as np
 from toolkit.nlp import optimality_gap
 from toolkit.report import COLORS, new_figure, provenance, save_figure, style_axes, write_report
 from toolkit.simulate import load_series
-from toolkit.study import study_dirs, study_parser, sweep_task, timing_text
+from toolkit.study import drop_stale_rows, study_dirs, study_parser, sweep_task, timing_text
 from toolkit.sweep import run_sweep
 
 PROBLEMS = ["paper_sinusoid", "circle", "figure_eight", "butterfly"]
@@ -60,9 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     out, cache = study_dirs("optimality", args)
     t0 = time.perf_counter()
     tl = tasks(args.quick, cache)
-    for key, params in tl:
-        if not Path(params["series_path"]).is_file() and (cache / f"{key}.json").exists():
-            (cache / f"{key}.json").unlink()
+    drop_stale_rows(tl, cache)
     rows = run_sweep(tl, sweep_task, cache_dir=cache, jobs=args.jobs, scheduler=args.scheduler,
                      rerun=args.rerun, desc="optimality study")
     by = {r.key: r for r in rows}

@@ -21,7 +21,7 @@ import numpy as np
 
 from toolkit.report import COLORS, new_figure, provenance, save_figure, style_axes, write_report
 from toolkit.simulate import load_series
-from toolkit.study import run_task, study_dirs, study_parser, timing_text
+from toolkit.study import drop_stale_rows, run_task, study_dirs, study_parser, timing_text
 from toolkit.sweep import run_sweep
 
 METHODS = ["vprnn", "rnn-jin", "rnn-jin-rcm", "nullspace", "proxqp-warm"]
@@ -255,12 +255,7 @@ def main(argv: list[str] | None = None) -> int:
     out, cache = study_dirs("paper", args)
     t0 = time.perf_counter()
     tl = tasks(args.quick, cache)
-    # A cached row whose time series file is gone is recomputed (the figures need it).
-    for key, params in tl:
-        if not Path(params["series_path"]).is_file():
-            stale = cache / f"{key}.json"
-            if stale.exists():
-                stale.unlink()
+    drop_stale_rows(tl, cache)  # a row whose series file is gone is recomputed
     rows_list = run_sweep(tl, run_task, cache_dir=cache, jobs=args.jobs, scheduler=args.scheduler,
                           rerun=args.rerun, desc="paper study")
     rows = {r.key: r for r in rows_list}

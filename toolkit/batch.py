@@ -97,20 +97,10 @@ def structured_qdot(S: Any, rhs: ca.SX) -> ca.SX:
 
     The product ``w12 psi = -h0 (J <> h) psi`` is formed without the (7, 9) matrix: row i of
     ``(J <> h) psi`` is ``<dJ/dq_i, Psi^T J>`` with ``Psi = mat(psi)``, i.e. the vector-Jacobian
-    product ``(d vec J / dq)^T vec(Psi^T J)`` (reverse-mode AD, exact).
+    product ``(d vec J / dq)^T vec(Psi^T J)`` (reverse-mode AD, exact); see
+    :func:`structured_solve`, whose first output this is.
     """
-    n_eq = S.A.shape[0]
-    sl = S.z_slices
-    h0 = S.p[6]
-    Kinv = ca.kron(ca.SX.eye(3), ca.inv(S.kin.JJt))
-    # Row blocks of W: [0:7] q_dot, [7:16] psi, [16:16+n_eq] tasks, last 9: K psi = vec I.
-    psi = Kinv @ rhs[sl["lambda3"]]
-    Psi = ca.reshape(psi, 3, 3)
-    diamond_psi = ca.jtimes(ca.vec(S.J), S.q, ca.vec(Psi.T @ S.J), True)
-    r1 = rhs[0:7] + h0 * diamond_psi
-    KKT = ca.vertcat(ca.horzcat(S.P, -S.A.T), ca.horzcat(S.A, ca.SX.zeros(n_eq, n_eq)))
-    sol = ca.solve(KKT, ca.vertcat(r1, rhs[16:16 + n_eq]))
-    return sol[:7]
+    return structured_solve(S, rhs)[0]
 
 
 def step_function(problem: Problem) -> ca.Function:

@@ -90,6 +90,18 @@ def study_dirs(name: str, args: argparse.Namespace) -> tuple[Path, Path]:
     return out, cache
 
 
+def drop_stale_rows(tasks: list, cache: Path) -> None:  # noqa: ANN001 - (key, params) pairs
+    """Delete cached rows whose time series file (``params['series_path']``) is gone.
+
+    Such a row is recomputed by the sweep: the figures need its series.
+    """
+    for key, params in tasks:
+        sp = params.get("series_path")
+        stale = cache / f"{key}.json"
+        if sp and not Path(sp).is_file() and stale.exists():
+            stale.unlink()
+
+
 def settle_time(t, err, threshold: float) -> float | None:  # noqa: ANN001 - arrays
     """First time after which ``err`` stays <= ``threshold`` (None if it never settles)."""
     import numpy as np
