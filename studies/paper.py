@@ -121,7 +121,14 @@ def _fig8(s: dict, out: Path, prob: str, figs: dict) -> None:
 
 
 def _rank(values: dict[str, float], higher_better: bool) -> list[str]:
-    return sorted(values, key=lambda m: -values[m] if higher_better else values[m])
+    """Method names best first; non-finite values are left out."""
+    finite = {m: v for m, v in values.items() if v is not None and np.isfinite(v)}
+    return sorted(finite, key=lambda m: -finite[m] if higher_better else finite[m])
+
+
+def _first(*vals: float | None) -> float | None:
+    """The first value that is not None (0.0 is a value)."""
+    return next((v for v in vals if v is not None), None)
 
 
 def claims(rows: dict, probs: list[str]) -> list[dict]:
@@ -133,10 +140,12 @@ def claims(rows: dict, probs: list[str]) -> list[dict]:
     out = []
     tracked = [p for p in probs if p != "random_start"]
 
+    missing = [f"{p}/{m}" for p in probs for m in METHODS if res(p, m) is None]
+
     def keeps_tasks(r: dict) -> bool:
-        trk = r.get("tracking_error_max_after_1s_m") or r["tracking_error_max_m"]
-        rcm = r.get("rcm_error_max_after_1s_m") or r["rcm_error_max_m"]
-        return trk <= TASK_OK_M and rcm <= TASK_OK_M
+        trk = _first(r.get("tracking_error_max_after_1s_m"), r["tracking_error_max_m"])
+        rcm = _first(r.get("rcm_error_max_after_1s_m"), r["rcm_error_max_m"])
+        return trk is not None and rcm is not None and trk <= TASK_OK_M and rcm <= TASK_OK_M
 
     # 1. VPRNN best on all three tasks. Ties: within 1 % of the best, or (errors) within the
     # closed loop's discretisation floor 1/2 dt |X_dd|_max / k, which no method can beat.
@@ -160,29 +169,45 @@ def claims(rows: dict, probs: list[str]) -> list[dict]:
                     losses.append(f"{p}/{task}: VPRNN does not keep the tasks")
                     continue
             vals = {m: r[key] for m, r in pool.items() if r.get(key) is not None}
-            best = _rank(vals, hb)[0]
+            order = _rank(vals, hb)
+            if "vprnn" not in order:
+                losses.append(f"{p}/{task}: no finite VPRNN value")
+                continue
+            best = order[0]
             gap = abs(vals["vprnn"] - vals[best])
-            tie = gap <= 0.01 * abs(vals[best]) or (not hb and gap <= floor)
+            # The discretisation floor is a tracking floor; RCM ties need the 1 % rule.
+            tie = gap <= 0.01 * abs(vals[best]) or (task == "tracking" and gap <= floor)
             line = (f"{p}/{task}: best {best} ({vals[best]:.3g}), VPRNN {vals['vprnn']:.3g}")
             (wins if best == "vprnn" or tie else losses).append(
                 line + ("" if best == "vprnn" else " (tie)" if tie else ""))
-    verdict = "reproduced" if wins and not losses else ("refuted" if not wins else "conditional")
+    strict = [w for w in wins if not w.endswith("(tie)")]
+    if wins and not losses and strict and not missing:
+        verdict = "reproduced"
+    elif not wins:
+        verdict = "refuted"
+    else:
+        verdict = "conditional"  # losses, only ties, or missing runs
     note = (f" Manipulability compared among runs keeping tracking and RCM within "
             f"{TASK_OK_M * 1e3:g} mm after 1 s (excluded: {', '.join(sorted(excluded))})."
             if excluded else "")
     ties = [w for w in wins if w.endswith("(tie)")]
     out.append({"claim": "VPRNN is best on tracking, RCM and manipulability (all three tasks)",
                 "verdict": verdict,
-                "evidence": f"VPRNN best or tied (within 1 % or the discretisation floor) in "
+                "evidence": ("" if not missing else f"Runs missing: {', '.join(missing)}. ")
+                            + "VPRNN best or tied (within 1 %, or for tracking within the "
+                            f"discretisation floor) in "
                             f"{len(wins)} of {len(wins) + len(losses)} (problem, task) pairs, "
                             f"{len(ties)} of them ties: " + "; ".join(ties[:6])
                             + (" ..." if len(ties) > 6 else "") + ". Not best: "
                             + ("; ".join(losses) if losses else "none") + "." + note})
     # 2. Fastest convergence (random start). Ties: within 1 % or 10 ticks of the fastest.
     rs = {m: res("random_start", m) for m in METHODS}
-    st = {m: max(r["settle_time_tracking_s"] or np.inf, r["settle_time_rcm_s"] or np.inf)
+    st = {m: max(_first(r["settle_time_tracking_s"], np.inf), _first(r["settle_time_rcm_s"], np.inf))
           for m, r in rs.items() if r is not None}
-    if st:
+    if "vprnn" not in st:
+        out.append({"claim": "VPRNN has the fastest convergence (random initial position)",
+                    "verdict": "not shown", "evidence": "the VPRNN run on random_start is missing"})
+    elif st:
         order = _rank(st, False)
         t_best = st[order[0]]
         tol = max(0.01 * t_best, 0.01) if np.isfinite(t_best) else 0.0
@@ -217,7 +242,9 @@ def claims(rows: dict, probs: list[str]) -> list[dict]:
                 if r[key] > bound:
                     bad.append(f"{m} on {p}: {r[key] * 1e3:.2f} mm")
                     bad_methods.add(m)
-        if not bad:
+        if not bad and missing:
+            verdict, ev = "conditional", f"worst {worst * 1e3:.3g} mm, but runs missing: {', '.join(missing)}"
+        elif not bad:
             verdict, ev = "reproduced", f"worst {worst * 1e3:.3g} mm"
         elif bad_methods == {"rnn-jin"}:
             verdict = "conditional"

@@ -48,16 +48,16 @@ def problem():
 def test_batched_runs_match_a_per_tick_loop_with_dense_solves(problem):
     n, ticks = 3, 20
     step, init = batched_step_function(problem, n, bound=np.inf, compile=True)
-    state = init()
     rng = np.random.default_rng(1)
-    state["q"] += rng.normal(scale=0.01, size=state["q"].shape)  # distinct runs
-    q_ref = state["q"].copy()
+    q_start = problem.q0 + rng.normal(scale=0.01, size=(n, 7))  # distinct runs
+    state = init(q=q_start)
+    q_ref = q_start.copy()
     B = TickQPBuilder(problem, "tangent")
     p = param_vector(problem)
     d0 = initial_delta_function(problem)
     beta, dt = problem.qp_params["beta"], problem.dt
     deltas = [np.asarray(d0(q_ref[i], 0.0, p, np.zeros(B.sym.N))).ravel() for i in range(n)]
-    state["delta"] = np.array(deltas)
+    np.testing.assert_allclose(state["delta"], np.array(deltas), atol=1e-12)  # per-run delta_0
     for k in range(ticks):
         state = step(state)
         t = k * dt
@@ -83,3 +83,21 @@ def test_batched_run_equals_the_vprnn_method(problem):
     res = run(p, "vprnn", check_feasibility=False)
     np.testing.assert_allclose(np.array(qs), res.series["q"], atol=1e-10)
     np.testing.assert_allclose(state["q"][1], state["q"][0], atol=0)  # identical runs
+
+
+def test_batched_perturbed_starts_equal_vprnn_from_those_starts(problem):
+    from toolkit.simulate import run
+
+    p = problem.with_(duration=0.03)
+    rng = np.random.default_rng(5)
+    starts = p.q0 + rng.normal(scale=0.02, size=(2, 7))
+    step, init = batched_step_function(p, 2)
+    state = init(q=starts)
+    traj = [state["q"].copy()]
+    for _ in range(p.n_ticks):
+        state = step(state)
+        traj.append(state["q"].copy())
+    traj = np.array(traj)
+    for i in range(2):
+        res = run(p.with_(q0=starts[i]), "vprnn", check_feasibility=False)
+        np.testing.assert_allclose(traj[:, i], res.series["q"], atol=1e-10)

@@ -65,6 +65,8 @@ def test_vprnn_fast_tick_compiled_equals_vm(problem):
     from toolkit.solvers.vprnn import FastVPRNNTick
 
     ft = FastVPRNNTick(problem, compile=True)
+    if not ft.fast.is_compiled:
+        pytest.skip("no C compiler here: the compiled path does not exist")
     rng = np.random.default_rng(3)
     for _ in range(10):
         q = problem.robot.random_configuration(rng, 0.3)

@@ -111,11 +111,11 @@ def step_function(problem: Problem) -> ca.Function:
     delta = ca.SX.sym("delta", S.N)
     lo = ca.SX.sym("lo", S.N)
     hi = ca.SX.sym("hi", S.N)
-    beta = float(problem.qp_params["beta"])
+    beta = float(problem.qp_params.get("beta", 1e3))
     dt = problem.dt
     qdot = structured_qdot(S, S.l + delta)
     q_next = S.q + dt * qdot
-    E = beta * (ca.exp(S.t + dt) - ca.exp(S.t))
+    E = beta * ca.exp(S.t) * ca.expm1(dt)
     delta_next = delta_propagate(delta, E, lo, hi)
     return ca.Function("vprnn_run_tick", [S.q, delta, S.t, S.p, lo, hi],
                        [q_next, delta_next, qdot], ["q", "delta", "t", "p", "lo", "hi"],
@@ -136,7 +136,7 @@ def batched_step_function(problem: Problem, n: int, bound: float = 1.0, compile:
     """Step and init callables for ``n`` runs of ``problem`` advanced together.
 
     Args:
-        problem: the scenario (its q0 and trocar for every run; perturb ``state['q']`` for sweeps).
+        problem: the scenario (robot, path shape, dt, beta; per-run starts go to ``init``).
         n: number of runs.
         bound: symmetric saturation bound of (28) (default 1, as the ``vprnn`` method; inf: linear).
         compile: compile the mapped Function (cached).
@@ -145,8 +145,10 @@ def batched_step_function(problem: Problem, n: int, bound: float = 1.0, compile:
         flags: compiler optimisation flags.
 
     Returns:
-        ``step(state) -> state`` advancing all runs one tick, and ``init() -> state`` with
-        ``state = {'q': (n, 7), 'delta': (n, N), 'k': int}`` (z_0 = 0).
+        ``step(state) -> state`` advancing all runs one tick, and ``init(q=None, p=None) ->
+        state`` with ``state = {'q': (n, 7), 'delta': (n, N), 'p': (n, 35), 'k': int}``
+        (z_0 = 0; pass per-run starts ``q`` and parameter vectors ``p`` -- e.g. trocar
+        offsets -- to ``init``, not by editing the state afterwards).
     """
     f = step_function(problem)
     if parallel not in ("serial", "openmp"):
@@ -159,19 +161,22 @@ def batched_step_function(problem: Problem, n: int, bound: float = 1.0, compile:
     ff = FastFunction(g, compile=compile,
                       flags=flags + (" -fopenmp" if parallel == "openmp" else ""))
     Nz = f.size1_in(1)
-    p = np.tile(param_vector(problem), n)
     lo = np.full(Nz * n, -bound)
     hi = np.full(Nz * n, bound)
-    d0 = initial_delta_function(problem)
+    d0 = initial_delta_function(problem).map(n)
     dt = problem.dt
+    p_default = param_vector(problem)
 
-    def init() -> dict:
-        q = np.tile(problem.q0, (n, 1))
-        delta = np.asarray(d0(problem.q0, 0.0, param_vector(problem), np.zeros(Nz))).ravel()
-        return {"q": q, "delta": np.tile(delta, (n, 1)), "k": 0}
+    def init(q: np.ndarray | None = None, p: np.ndarray | None = None) -> dict:
+        """Start state: per-run q (n, 7) and parameter vectors p (n, 35) (default: the
+        problem's), delta_0 = W_0 z_0 - l_0 per run with z_0 = 0 (as the ``vprnn`` method)."""
+        qs = np.tile(problem.q0, (n, 1)) if q is None else np.array(q, dtype=float).reshape(n, 7)
+        ps = np.tile(p_default, (n, 1)) if p is None else np.array(p, dtype=float).reshape(n, -1)
+        delta = np.asarray(d0(qs.T, 0.0, ps.T, np.zeros((Nz, n)))).T.copy()
+        return {"q": qs, "delta": delta, "p": ps, "k": 0}
 
     def step(state: dict) -> dict:
-        out = ff(state["q"].ravel(), state["delta"].ravel(), state["k"] * dt, p, lo, hi)
+        out = ff(state["q"].ravel(), state["delta"].ravel(), state["k"] * dt, state["p"].ravel(), lo, hi)
         state["q"] = out["q_next"].reshape((7, n), order="F").T.copy()
         state["delta"] = out["delta_next"].reshape((Nz, n), order="F").T.copy()
         state["k"] += 1

@@ -148,6 +148,8 @@ class FastFunction:
 
     def __call__(self, *args: Any) -> dict[str, np.ndarray]:
         """Evaluate at positional inputs; returns the output views."""
+        if len(args) != len(self.inputs):
+            raise TypeError(f"{self.clear.name()} takes {len(self.inputs)} inputs, got {len(args)}")
         # Inputs are scalars, vectors, or matrices given as their flat column-major vector
         # (an (N, 7) C-ordered array's ravel() is the column-major vector of a (7, N) input).
         for buf, a in zip(self.inputs, args):

@@ -102,7 +102,9 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         progress: show a progress bar.
         on_tick: optional callback ``(k, solution)`` after each tick.
         fallback: a method (or name) that supplies the command on ticks whose status is
-            ``failed``, ``nan`` or ``timeout``. Without one, a failed tick commands the
+            ``failed``, ``nan`` or ``timeout`` (its time counts in the tick). It is stepped on
+            those ticks only, so prefer a stateless one (a QP solver, not a neural network,
+            whose state would integrate over the gap). Without one, a failed tick commands the
             method's own finite fallback (QP methods: the least-squares relaxation within the
             box), and a tick that raised, returned a non-finite command or timed out commands
             q_dot = 0 (the arm holds still: the safe stop of a velocity-controlled robot).
@@ -177,6 +179,7 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
             if fb is not None:
                 try:
                     fs = fb.step(k, tk, qk)
+                    t1 = clock()  # the fallback's time counts in the tick
                     if fs.x is not None and np.shape(fs.x) == (nq,) and np.all(np.isfinite(fs.x)):
                         x = fs.x
                         used_fb[k] = True
@@ -189,7 +192,9 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         qdot[k] = x
         status[k] = str(sol.status)
         r = sol.kkt_residual
-        if r is not None and math.isfinite(r):
+        # A residual describes the method's own point: recorded only when that point is the
+        # command actually sent (not after a timeout, a NaN, an overflow or a fallback).
+        if r is not None and math.isfinite(r) and x is sol.x:
             kkt[k] = r
         tick_us[k] = (t1 - t0) * 1e6
         q[k + 1] = q_next

@@ -257,6 +257,10 @@ def finalize(data: ReducedQP | None, status: Status, ev: dict[str, Any], x: np.n
     else:
         x_cmd = np.array(x, dtype=float)
     extras.update({k: v for k, v in ev.items() if k not in ("primal", "dual", "gap")})
+    if not usable and ev.get("primal") is not None:
+        # The residuals describe the discarded point, not the command: kept as evidence only.
+        extras["discarded_point_residuals"] = {k: ev.get(k) for k in ("primal", "dual", "gap")}
+        ev = {**ev, "primal": None, "dual": None, "gap": None}
     return TickSolution(
         x=x_cmd, status=status,
         # copies: backends (cvxpy's dual_value) may reuse their arrays at the next solve

@@ -530,7 +530,8 @@ class VPRNN(_PaperNetwork):
         V = 0.5 * float(delta @ delta)
         extras = {"delta": delta, "delta_norm": math.sqrt(2.0 * V), "V": V, "gain": G,
                   "path": "fast"}
-        if not (math.isfinite(V) and math.isfinite(float(x.sum()))):
+        if not (math.isfinite(V) and math.isfinite(float(x.sum() + lam.sum() + o["psi"].sum()
+                                                          + o["lam3"].sum()))):
             return TickSolution(x=np.zeros(NQ), status=Status.NAN, solve_time=t1 - t0,
                                 extras={**extras, "error": "non-finite z"})
         sol = TickSolution(x=x, status=Status.OK, solve_time=t1 - t0, extras=extras)
