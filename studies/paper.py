@@ -208,7 +208,7 @@ def claims(rows: dict, probs: list[str]) -> list[dict]:
         out.append({"claim": "VPRNN has the fastest convergence (random initial position)",
                     "verdict": "not shown", "evidence": "the VPRNN run on random_start is missing"})
     elif st:
-        order = _rank(st, False)
+        order = sorted(st, key=lambda m: st[m])  # inf (never settles) sorts last
         t_best = st[order[0]]
         tol = max(0.01 * t_best, 0.01) if np.isfinite(t_best) else 0.0
         fastest = [m for m in order if st[m] <= t_best + tol]

@@ -168,8 +168,11 @@ def batched_step_function(problem: Problem, n: int, bound: float = 1.0, compile:
     p_default = param_vector(problem)
 
     def init(q: np.ndarray | None = None, p: np.ndarray | None = None) -> dict:
-        """Start state: per-run q (n, 7) and parameter vectors p (n, 35) (default: the
-        problem's), delta_0 = W_0 z_0 - l_0 per run with z_0 = 0 (as the ``vprnn`` method)."""
+        """Start state of the n runs.
+
+        Per-run q (n, 7) and parameter vectors p (n, 35) (default: the problem's);
+        delta_0 = W_0 z_0 - l_0 per run with z_0 = 0 (as the ``vprnn`` method).
+        """
         qs = np.tile(problem.q0, (n, 1)) if q is None else np.array(q, dtype=float).reshape(n, 7)
         ps = np.tile(p_default, (n, 1)) if p is None else np.array(p, dtype=float).reshape(n, -1)
         delta = np.asarray(d0(qs.T, 0.0, ps.T, np.zeros((Nz, n)))).T.copy()
