@@ -435,13 +435,20 @@ def _vec(v: Any, n: int, path: str | None, fld: str) -> np.ndarray:
 
 
 def problem_path(name_or_path: str | Path) -> Path:
-    """Resolve a problem argument: a file path, or a name in ``problems/``."""
+    """Resolve a problem argument: a file path, a name in ``problems/``, or a shipped file.
+
+    A relative path that does not exist from the working directory is also tried from the
+    rcmkit checkout (so ``problems/paper_sinusoid.toml`` works from anywhere).
+    """
     p = Path(name_or_path)
     if p.is_file():
         return p
-    cand = PROBLEMS_DIR / f"{name_or_path}.toml"
-    if cand.is_file():
-        return cand
+    cands = [PROBLEMS_DIR / f"{name_or_path}.toml"]
+    if not p.is_absolute():
+        cands.append(PROBLEMS_DIR.parent / p)
+    for cand in cands:
+        if cand.is_file():
+            return cand
     return p
 
 
