@@ -109,8 +109,20 @@ class Method:
     def reset(self, q0: np.ndarray) -> None:
         """Start a run at q0 (clears any warm start / network state)."""
 
-    def step(self, k: int, t: float, q: np.ndarray) -> TickSolution:  # pragma: no cover
-        """Joint velocity for tick ``k`` at time ``t`` [s] and configuration ``q`` (7,)."""
+    def step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
+        """Joint velocity for tick ``k`` at time ``t`` [s] and configuration ``q`` (7,).
+
+        Never raises: a fault inside :meth:`_step` is a ``failed`` tick with q_dot = 0 and
+        the error in ``extras``. Subclasses implement :meth:`_step` (or override ``step``
+        with their own fault handling, as the QP families do).
+        """
+        try:
+            return self._step(k, t, q)
+        except Exception as e:  # noqa: BLE001 - a tick fault is a status, not a crash
+            return TickSolution(x=np.zeros(self.problem.robot.nq), status=Status.FAILED,
+                                extras={"error": f"{type(e).__name__}: {e}"})
+
+    def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:  # pragma: no cover
         raise NotImplementedError
 
     def meta(self) -> dict[str, Any]:

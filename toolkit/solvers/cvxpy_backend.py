@@ -32,6 +32,7 @@ from toolkit.solvers.base import Method, TickSolution
 from toolkit.solvers.qpsolvers_backend import (
     TOLERANCES,
     QPMethodBase,
+    check_profile,
     classify,
     finalize,
 )
@@ -55,8 +56,7 @@ def cvxpy_settings(solver: str, profile: str) -> dict[str, Any]:
     Raises:
         ValueError: unknown profile.
     """
-    if profile not in TOLERANCES:
-        raise ValueError(f"unknown tolerance profile '{profile}'; use one of {list(TOLERANCES)}")
+    check_profile(profile)
     if profile == "default":
         return {}
     eps = TOLERANCES[profile]

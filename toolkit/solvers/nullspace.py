@@ -101,14 +101,6 @@ class NullSpace(Method):
         self.rcm_form = opts["rcm_form"]
         self.tick = QPTick(problem, self.rcm_form, problem.qp_params, compile=opts["compile"])
 
-    def step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
-        """One tick; never raises."""
-        try:
-            return self._step(k, t, q)
-        except Exception as e:  # noqa: BLE001 - a tick fault is a status, not a crash
-            return TickSolution(x=np.zeros(NQ), status=Status.FAILED,
-                                extras={"error": f"{type(e).__name__}: {e}"})
-
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         t0 = time.perf_counter()
         d = self.tick(q, t)

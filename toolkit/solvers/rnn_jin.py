@@ -43,8 +43,8 @@ import numpy as np
 from toolkit.fastpath import FastFunction, dense_function
 from toolkit.problem import Problem
 from toolkit.qp import NQ, param_vector, tick_symbols
-from toolkit.solvers.base import Method, Status, TickSolution, kkt_residuals
-from toolkit.solvers.vprnn import MethodOptionError, check_options, implied_box_duals
+from toolkit.solvers.base import Method, Status, TickSolution
+from toolkit.solvers.vprnn import MethodOptionError, check_options, qp_kkt
 
 _DEFAULTS = {"beta": None, "lam": None, "rcm_form": "tangent", "substep_factor": 2.0,
              "kkt": True, "compile": True}
@@ -128,14 +128,6 @@ class ProjectionRNN(Method):
         p = np.minimum(np.maximum(x - lam * (P @ x + c - A.T @ y), lb), ub)
         return p - x, lam * (b - A @ p)
 
-    def step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
-        """One tick; never raises."""
-        try:
-            return self._step(k, t, q)
-        except Exception as e:  # noqa: BLE001 - a tick fault is a status, not a crash
-            return TickSolution(x=np.zeros(NQ), status=Status.FAILED,
-                                extras={"error": f"{type(e).__name__}: {e}"})
-
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         t0 = time.perf_counter()
         d = self.tick(q, t)
@@ -173,11 +165,9 @@ class ProjectionRNN(Method):
                            extras=extras)
         if self.opts["kkt"]:
             yq = -y
-            r = P @ x + c + A.T @ yq
-            zb = implied_box_duals(x, r, lb, ub)
+            pr, du, gap, zb = qp_kkt({"P": P, "c": c, "A": A, "b": b, "lb": lb, "ub": ub}, x, yq)
             sol.y, sol.z_box = yq, zb
-            sol.primal_residual, sol.dual_residual, sol.duality_gap = kkt_residuals(
-                P, c, A, b, lb, ub, x, yq, zb)
+            sol.primal_residual, sol.dual_residual, sol.duality_gap = pr, du, gap
         return sol
 
     def meta(self) -> dict[str, Any]:

@@ -66,7 +66,7 @@ from toolkit.exceptions import RcmkitError
 from toolkit.fastpath import FastFunction, dense_function
 from toolkit.problem import Problem
 from toolkit.qp import NQ, param_vector, tick_symbols
-from toolkit.solvers.base import Method, Status, TickSolution, kkt_residuals
+from toolkit.solvers.base import Method, Status, TickSolution
 
 CLOCKS = ("run", "cap", "reset")
 SINGULAR_MODES = ("lstsq", "tikhonov")
@@ -461,17 +461,6 @@ class _PaperNetwork(Method):
         })
         return m
 
-    def step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
-        """One tick; never raises (a fault is a ``failed`` tick with q_dot = 0)."""
-        try:
-            return self._step(k, t, q)
-        except Exception as e:  # noqa: BLE001 - a tick fault is a status, not a crash
-            return TickSolution(x=np.zeros(NQ), status=Status.FAILED,
-                                extras={"error": f"{type(e).__name__}: {e}"})
-
-    def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:  # pragma: no cover
-        raise NotImplementedError
-
 
 class VPRNN(_PaperNetwork):
     """VPRNN, exact discrete scheme (see the module docstring).
@@ -669,11 +658,9 @@ class VPRNNBounded(VPRNN):
         if eq_res > 1e-8:
             sol.status = Status.INACCURATE
         if self.opts["kkt"]:
-            r = P @ xc + c + A.T @ y
-            zb = implied_box_duals(xc, r, lb, ub)
+            pr, du, gap, zb = qp_kkt({"P": P, "c": c, "A": A, "b": b, "lb": lb, "ub": ub}, xc, y)
             sol.y, sol.z_box = y, zb
-            sol.primal_residual, sol.dual_residual, sol.duality_gap = kkt_residuals(
-                P, c, A, b, lb, ub, xc, y, zb)
+            sol.primal_residual, sol.dual_residual, sol.duality_gap = pr, du, gap
         return sol
 
     def meta(self) -> dict[str, Any]:
