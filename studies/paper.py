@@ -290,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
 
     for prob in {p["problem"] for _, p in tl}:
         pr = load_problem(prob)
-        FLOORS[prob] = 0.5 * pr.dt * pr.trajectory.max_acceleration(pr.duration) / pr.qp_params["k1"]
+        FLOORS[prob] = 0.5 * pr.dt * pr.trajectory.max_acceleration(pr.duration) / pr.qp_params.k1
     probs = sorted({p["problem"] for _, p in tl}, key=PROBLEMS.index)
     table = []
     for r in rows_list:

@@ -89,7 +89,7 @@ def replay_task(params: dict) -> dict:
             p = p.with_(rcm_form=params["rcm_form"])
         m = make_method(params["method"], p, **opts)
         m.reset(st["q"][0])
-        B = TickQPBuilder(p, "tangent")
+        B = TickQPBuilder(p.with_(rcm_form="tangent"))
         for k, (qk, tk) in enumerate(zip(st["q"], st["t"])):
             t0 = time.perf_counter()
             sol = m.step(k, float(tk), qk)

@@ -52,10 +52,10 @@ def test_batched_runs_match_a_per_tick_loop_with_dense_solves(problem):
     q_start = problem.q0 + rng.normal(scale=0.01, size=(n, 7))  # distinct runs
     state = init(q=q_start)
     q_ref = q_start.copy()
-    B = TickQPBuilder(problem, "tangent")
+    B = TickQPBuilder(problem)
     p = param_vector(problem)
     d0 = initial_delta_function(problem)
-    beta, dt = problem.qp_params["beta"], problem.dt
+    beta, dt = problem.qp_params.beta, problem.dt
     deltas = [np.asarray(d0(q_ref[i], 0.0, p, np.zeros(B.sym.N))).ravel() for i in range(n)]
     np.testing.assert_allclose(state["delta"], np.array(deltas), atol=1e-12)  # per-run delta_0
     for k in range(ticks):

@@ -6,6 +6,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from toolkit.exceptions import ProblemError
 from toolkit.kinematics import Kinematics
 from toolkit.robot import lwr4p, panda
 
@@ -139,7 +140,7 @@ def test_fused_function_is_one_call_with_documented_shapes(lwr):
 
 
 def test_unknown_rcm_form(lwr):
-    with pytest.raises(ValueError, match="unknown RCM form"):
+    with pytest.raises(ProblemError, match="unknown RCM form"):
         lwr.fused("cross")
 
 

@@ -13,7 +13,8 @@ from problems import base_problem
 from toolkit.qp import TickQPBuilder
 from toolkit.simulate import run
 from toolkit.solvers import make_method
-from toolkit.solvers.vprnn import MethodOptionError, delta_closed_form
+from toolkit.exceptions import OptionError
+from toolkit.solvers.vprnn import delta_closed_form
 from toolkit.trajectories import Trajectory
 
 
@@ -79,8 +80,7 @@ def test_gnn_lags_a_moving_solution_znn_does_not():
 # ---------------------------------------------------------------------------- RNN (Jin)
 def _rnn_reference(pr, q, t, with_rcm):
     rp = pr.rnn_params
-    w = {k: rp.get(k, 0.0) for k in ("h0", "h1", "h2", "h4", "k1")}
-    w.update(h3=w["h2"], k2=w["k1"]) if with_rcm else w.update(h3=0.0, k2=0.0)
+    w = rp.replace(h3=rp.h2, k2=rp.k1) if with_rcm else rp.replace(h3=0.0, k2=0.0)
     qp = TickQPBuilder(pr, weights=w).build(q, t)
     n = qp.A.shape[0] if with_rcm else 3
     prob = qpsolvers.Problem(qp.P, qp.c, None, None, qp.A[:n], qp.b[:n], qp.lb, qp.ub)
@@ -119,12 +119,12 @@ def test_projection_rnn_converges_to_its_qp_optimum(name, with_rcm, tight):
 def test_rnn_jin_rcm_meta_states_h3_k2():
     pr = base_problem()
     meta = make_method("rnn-jin-rcm", pr).meta()
-    assert meta["weights"]["h3"] == pr.rnn_params["h2"]
-    assert meta["weights"]["k2"] == pr.rnn_params["k1"]
+    assert meta["weights"]["h3"] == pr.rnn_params.h2
+    assert meta["weights"]["k2"] == pr.rnn_params.k1
     assert "h3 = h2" in meta["weights_note"]
     assert meta["lambda"] == 0.5 and meta["beta"] == 1e3
     assert make_method("rnn-jin", pr).meta()["weights"]["h3"] == 0.0
-    with pytest.raises(MethodOptionError):
+    with pytest.raises(OptionError):
         make_method("rnn-jin", pr, lamda=0.3)
 
 

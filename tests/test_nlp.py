@@ -142,7 +142,7 @@ def _feasible(run_result):
 
 @pytest.mark.parametrize("h0", [None, 5.0])
 def test_trajectory_reference_beats_inline_qp_method(problem, ref, h0):
-    weights = None if h0 is None else {**problem.qp_params, "h0": h0}
+    weights = None if h0 is None else problem.qp_params.replace(h0=h0)
     res = run(problem, ProxQPDouble(problem, weights))
     assert _feasible(res), res.summary
     mu_run = _mu_on_grid(res, ref.t)

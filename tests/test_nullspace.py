@@ -10,7 +10,7 @@ from toolkit.qp import TickQPBuilder
 from toolkit.simulate import run
 from toolkit.solvers import make_method
 from toolkit.solvers.nullspace import damped_pinv, scale_into_box
-from toolkit.solvers.vprnn import MethodOptionError
+from toolkit.exceptions import OptionError
 
 
 def _state(pr):
@@ -96,7 +96,7 @@ def test_closed_loop_scaling_with_tight_limits():
     assert np.min(scales) < 1.0
     meta = make_method("nullspace", pr).meta()
     assert "scaling" in meta["limits_policy"]
-    with pytest.raises(MethodOptionError):
+    with pytest.raises(OptionError):
         make_method("nullspace", pr, limits="clip")
 
 
@@ -104,7 +104,7 @@ def test_paper_rcm_form_rank_deficiency_is_not_damped_as_a_singularity():
     """Regression: the paper RCM Jacobian has rank 2 by construction; treating its zero
     singular value as a singularity damped task 2 and left mm RCM errors."""
     pr = base_problem().with_(duration=0.2)
-    a = run(pr, "nullspace", rcm_form="paper").summary
-    b = run(pr, "nullspace", rcm_form="tangent").summary
+    a = run(pr.with_(rcm_form="paper"), "nullspace").summary
+    b = run(pr, "nullspace").summary
     assert a["rcm_error_max_m"] < 1e-5
     assert a["rcm_error_max_m"] == pytest.approx(b["rcm_error_max_m"], rel=1e-3)

@@ -364,8 +364,8 @@ def test_overrides_and_defaults():
     raw = copy.deepcopy(BASE)
     raw["params"] = {"qp": {"h0": 0.5}, "rnn": {"lambda": 0.25}}
     p = problem_from_dict(raw)
-    assert p.qp_params["h0"] == 0.5 and p.qp_params["h1"] == 10.0  # preset defaults to vprnn
-    assert p.rnn_params["lambda"] == 0.25 and p.rnn_params["h0"] == 0.01
+    assert p.qp_params.h0 == 0.5 and p.qp_params.h1 == 10.0  # preset defaults to vprnn
+    assert p.rnn_params.lam == 0.25 and p.rnn_params.h0 == 0.01
     raw = copy.deepcopy(BASE)
     raw["problem"]["dt"] = 1  # a TOML integer is a number
     raw["problem"]["duration"] = 2

@@ -62,7 +62,7 @@ def test_paper_hessian_convexity_report():
     assert lam == pytest.approx(np.linalg.eigvalsh(0.5 * (H + H.T))[0], rel=1e-12)
     assert lam > 0 and qp.is_paper_hessian_convex()
     # the bilinear h0 term makes it indefinite for a large manipulability weight
-    w = dict(pr.qp_params, h0=100.0)
+    w = pr.qp_params.replace(h0=100.0)
     qpw = TickQPBuilder(pr, weights=w).build(q, t, paper=True)
     assert qpw.paper_hessian_min_eig() < 0 and not qpw.is_paper_hessian_convex()
     with pytest.raises(ValueError, match="paper form not built"):

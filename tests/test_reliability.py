@@ -164,4 +164,4 @@ def test_tick_qp_is_finite_and_convex(u, near, t):
     qp = TickQPBuilder(_PROBLEM).build(q, t)
     for a in (qp.P, qp.c, qp.A, qp.b, qp.lb, qp.ub):
         assert np.all(np.isfinite(a))
-    assert np.linalg.eigvalsh(qp.P)[0] >= _PROBLEM.qp_params["h1"] * (1 - 1e-12)
+    assert np.linalg.eigvalsh(qp.P)[0] >= _PROBLEM.qp_params.h1 * (1 - 1e-12)

@@ -30,7 +30,7 @@ def discretisation_floor(problem) -> float:
     e_{k+1} = (1 - k1 dt) e_k + 1/2 dt^2 (tip'' - X_dd), so |e| ~ 1/2 dt |X_dd| / k1."""
     t = np.linspace(0.0, problem.duration, 2001)
     acc = max(np.linalg.norm(problem.trajectory.evaluate(float(s))[2]) for s in t)
-    return 0.5 * problem.dt * acc / problem.qp_params["k1"]
+    return 0.5 * problem.dt * acc / problem.qp_params.k1
 
 
 def _accuracy(method: str, duration: float) -> None:

@@ -406,7 +406,7 @@ def test_settings_match_qpbenchmark():
 def test_meta_says_solver_version_settings_form():
     pr = base_problem()
     for name in QP_METHODS:
-        m = make_method(name, pr, rcm_form="paper")
+        m = make_method(name, pr.with_(rcm_form="paper"))
         meta = m.meta()
         assert meta["rcm_form"] == "paper" and m.rcm_form == "paper"
         assert meta["solver"] and "settings" in meta and meta["tolerance"] == "high_accuracy"

@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+
+from toolkit.exceptions import OptionError
 import qpsolvers
 from scipy.integrate import solve_ivp
 
@@ -17,7 +19,6 @@ from toolkit.solvers import available_methods, make_method
 from toolkit.solvers.base import kkt_residuals
 from toolkit.solvers.vprnn import (
     Clock,
-    MethodOptionError,
     PaperTick,
     delta_closed_form,
     phi,
@@ -95,9 +96,9 @@ def test_clock_integral_exact():
 
 
 def test_unknown_option_rejected():
-    with pytest.raises(MethodOptionError, match="no option"):
+    with pytest.raises(OptionError, match="no option"):
         make_method("vprnn", base_problem(), betta=3.0)
-    with pytest.raises(MethodOptionError):
+    with pytest.raises(OptionError):
         make_method("vprnn", base_problem(), clock="sometimes")
 
 
@@ -167,7 +168,7 @@ def test_vprnn_converges_to_tick_qp_optimum(vprnn_run):
 
 def test_qp_kkt_equals_base_definition():
     pr = base_problem()
-    tick = PaperTick(pr, "tangent")
+    tick = PaperTick(pr)
     rng = np.random.default_rng(3)
     d = {k: np.array(v) for k, v in tick(pr.q0, 0.3).items()}
     for _ in range(5):
@@ -183,7 +184,7 @@ def test_paper_form_min_norm_and_meta():
     res, ticks = _collect(pr, "vprnn")
     meta = res.meta["method"]
     assert "least squares" in meta["singular_W"]
-    b = TickQPBuilder(pr, rcm_form="paper")
+    b = TickQPBuilder(pr)
     k = 140
     qp = b.build(res.series["q"][k], ticks[k][0], paper=True)
     z, rep = qp.solve_paper_equations()
@@ -257,8 +258,8 @@ def test_ode_reference_consistent_with_simulator_and_exact_scheme():
 # ---------------------------------------------------------------------------- W_dot, l_dot
 def test_W_dot_l_dot_against_central_differences():
     pr = base_problem()
-    sym = tick_symbols(pr, "tangent")
-    tick = PaperTick(pr, "tangent", derivatives=True)
+    sym = tick_symbols(pr)
+    tick = PaperTick(pr, derivatives=True)
     res = run(pr.with_(duration=0.05), "vprnn")
     rng = np.random.default_rng(0)
     for k in (10, 30, 49):
@@ -320,5 +321,5 @@ def test_bounded_variant_keeps_qdot_in_box_and_tasks():
 
 
 def test_ode_reference_refuses_the_paper_form():
-    with pytest.raises(MethodOptionError, match="tangent"):
+    with pytest.raises(OptionError, match="tangent"):
         make_method("vprnn-ode", base_problem("paper"))

@@ -25,14 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from toolkit.exceptions import RcmkitError, RobotError
+from toolkit.exceptions import AnimateError, RobotError
 from toolkit.robot import ROBOTS, Robot, load_robot, robot_by_name
 
 REQUIRED_KEYS = ("t", "q", "tip", "tip_des", "rcm_point")
 
-
-class AnimateError(RcmkitError):
-    """A run file cannot be animated (missing, not a run file, unknown robot, bad output)."""
 
 
 # ---------------------------------------------------------------------------- input

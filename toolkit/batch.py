@@ -24,7 +24,9 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from toolkit.exceptions import OptionError
 from toolkit.fastpath import FastFunction, dense_function
+from toolkit.params import RcmForm
 from toolkit.problem import Problem
 from toolkit.qp import param_vector, tick_symbols
 
@@ -105,13 +107,13 @@ def structured_qdot(S: Any, rhs: ca.SX) -> ca.SX:
 
 def step_function(problem: Problem) -> ca.Function:
     """One VPRNN exact-scheme run-tick: ``(q, delta, t, p, lo, hi) -> (q_next, delta_next, qdot)``."""
-    S = tick_symbols(problem, "tangent")
-    if S.rcm_form != "tangent":
-        raise ValueError("batched VPRNN supports the tangent RCM form only")
+    S = tick_symbols(problem, RcmForm.TANGENT)
+    if S.rcm_form is not RcmForm.TANGENT:
+        raise OptionError("batched VPRNN supports the tangent RCM form only")
     delta = ca.SX.sym("delta", S.N)
     lo = ca.SX.sym("lo", S.N)
     hi = ca.SX.sym("hi", S.N)
-    beta = float(problem.qp_params.get("beta", 1e3))
+    beta = float(problem.qp_params.beta)
     dt = problem.dt
     qdot = structured_qdot(S, S.l + delta)
     q_next = S.q + dt * qdot
@@ -124,7 +126,7 @@ def step_function(problem: Problem) -> ca.Function:
 
 def initial_delta_function(problem: Problem) -> ca.Function:
     """``delta_0 = W_0 z_0 - l_0`` for a given z_0: ``(q, t, p, z0) -> delta0``."""
-    S = tick_symbols(problem, "tangent")
+    S = tick_symbols(problem, RcmForm.TANGENT)
     z0 = ca.SX.sym("z0", S.N)
     return ca.Function("vprnn_delta0", [S.q, S.t, S.p, z0], [S.W @ z0 - S.l],
                        ["q", "t", "p", "z0"], ["delta0"])
@@ -152,7 +154,7 @@ def batched_step_function(problem: Problem, n: int, bound: float = 1.0, compile:
     """
     f = step_function(problem)
     if parallel not in ("serial", "openmp"):
-        raise ValueError(f"parallel must be serial or openmp, got '{parallel}'")
+        raise OptionError(f"parallel must be serial or openmp, got '{parallel}'")
     fm = f.map(n, parallel)
     sym = fm.mx_in()
     outs = fm(*sym)

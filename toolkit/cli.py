@@ -15,10 +15,6 @@ from typing import Any
 from toolkit.exceptions import RcmkitError
 
 
-class UsageError(RcmkitError):
-    """Bad command-line input."""
-
-
 def _positive_int(s: str) -> int:
     try:
         v = int(s)

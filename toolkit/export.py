@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from toolkit.exceptions import RcmkitError
+from toolkit.exceptions import ExportError
 from toolkit.problem import Problem, load_problem
 from toolkit.qp import TickQPBuilder
 from toolkit.solvers.base import TickSolution
@@ -92,9 +92,6 @@ if __name__ == "__main__":
          results_path=os.path.join(here, "results", "rcmkit_qps.csv"))
 '''
 
-
-class ExportError(RcmkitError):
-    """Bad ``export-qps`` input (e.g. an output path that is a file)."""
 
 
 def tick_name(k: int) -> str:
@@ -187,7 +184,7 @@ def export_qps(problem: Problem, out: str | Path, every: int = 100,
     manifest = {
         "format": "rcmkit export-qps 1",
         "problem": problem.meta(),
-        "rcm_form": builder.rcm_form,
+        "rcm_form": builder.rcm_form.value,
         "method": method,
         "method_meta": driver.meta(),
         "solvers": solvers,

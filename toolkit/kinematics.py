@@ -19,15 +19,12 @@ placements with symbolic joint rotations, so every derivative below is exact (AD
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 import casadi as ca
 import numpy as np
 
+from toolkit.params import RcmForm
 from toolkit.robot import Robot
-
-RcmForm = Literal["tangent", "paper"]
-RCM_FORMS: tuple[str, ...] = ("tangent", "paper")
 
 
 def _rot_axis(axis: np.ndarray, angle: ca.SX) -> ca.SX:
@@ -113,8 +110,8 @@ class Kinematics:
         self.diamond = diamond(self.J, self.h)  # (7, 9)
         self.grad_logmu_diamond = self.diamond @ self.psi
         self.e_rcm = {
-            "paper": rcm_paper(self.p_flange, self.tip, self.r_rcm),
-            "tangent": rcm_tangent(self.R_flange, self.p_flange, self.r_rcm),
+            RcmForm.PAPER: rcm_paper(self.p_flange, self.tip, self.r_rcm),
+            RcmForm.TANGENT: rcm_tangent(self.R_flange, self.p_flange, self.r_rcm),
         }
         self.J_rcm = {k: ca.jacobian(v, self.q) for k, v in self.e_rcm.items()}
         a = self.r_rcm - self.p_flange
@@ -131,7 +128,7 @@ class Kinematics:
             name, [self.q, self.r_rcm], list(outputs.values()), ["q", "r_rcm"], list(outputs)
         )
 
-    def fused(self, rcm_form: RcmForm = "tangent") -> ca.Function:
+    def fused(self, rcm_form: RcmForm | str = RcmForm.TANGENT) -> ca.Function:
         """One CasADi Function with every per-tick kinematic quantity (one call per tick).
 
         Inputs: ``q`` (7,), ``r_rcm`` (3,). Outputs: ``tip`` (3,), ``p_flange`` (3,),
@@ -139,7 +136,7 @@ class Kinematics:
         ``diamond`` (7, 9), ``e_rcm`` (2,) or (3,), ``J_rcm`` (2, 7) or (3, 7),
         ``shaft_distance`` ().
         """
-        _check_form(rcm_form)
+        rcm_form = RcmForm.parse(rcm_form)
         key = f"fused_{rcm_form}"
         if key not in self._fn_cache:
             self._fn_cache[key] = self.function(
@@ -173,20 +170,21 @@ class Kinematics:
                     "h": ca.horzcat(*[ca.vec(hi) for hi in self.h]),
                     "grad_logmu": self.grad_logmu,
                     "grad_logmu_diamond": self.grad_logmu_diamond,
-                    "J_rcm_paper": self.J_rcm["paper"],
-                    "J_rcm_tangent": self.J_rcm["tangent"],
+                    "J_rcm_paper": self.J_rcm[RcmForm.PAPER],
+                    "J_rcm_tangent": self.J_rcm[RcmForm.TANGENT],
                 },
             )
         return self._fn_cache["derivatives"]
 
-    def sparsity(self, rcm_form: RcmForm = "tangent") -> dict[str, ca.Sparsity]:
+    def sparsity(self, rcm_form: RcmForm | str = RcmForm.TANGENT) -> dict[str, ca.Sparsity]:
         """Sparsity patterns of the fused Function's outputs, by name."""
         f = self.fused(rcm_form)
         return {f.name_out(i): f.sparsity_out(i) for i in range(f.n_out())}
 
     # ------------------------------------------------------------------ numeric helpers
     def evaluate(
-        self, q: np.ndarray, r_rcm: np.ndarray | None = None, rcm_form: RcmForm = "tangent"
+        self, q: np.ndarray, r_rcm: np.ndarray | None = None,
+        rcm_form: RcmForm | str = RcmForm.TANGENT,
     ) -> dict[str, np.ndarray]:
         """Evaluate the fused Function numerically.
 
@@ -210,8 +208,3 @@ def _to_numpy(v: ca.DM) -> np.ndarray:
     if a.shape[1] == 1:
         return a[:, 0]
     return a
-
-
-def _check_form(rcm_form: str) -> None:
-    if rcm_form not in RCM_FORMS:
-        raise ValueError(f"unknown RCM form '{rcm_form}'; allowed: {', '.join(RCM_FORMS)}")

@@ -57,6 +57,7 @@ import numpy as np
 
 from toolkit.exceptions import NLPError
 from toolkit.kinematics import Kinematics
+from toolkit.params import RcmForm
 from toolkit.problem import Problem
 
 Objective = Literal["mu", "logmu"]
@@ -213,7 +214,7 @@ class StageFunctions:
         k = self.kin
         r = ca.DM(np.asarray(problem.r_rcm, dtype=float))
         xd = ca.SX.sym("X_d", 3)
-        e_rcm = ca.substitute(k.e_rcm["tangent"], k.r_rcm, r)
+        e_rcm = ca.substitute(k.e_rcm[RcmForm.TANGENT], k.r_rcm, r)
         res = ca.vertcat(k.tip - xd, e_rcm)
         self.eq = ca.Function("stage_eq", [k.q, xd], [res], ["q", "X_d"], ["res"])
         self.eq_jac = ca.Function("stage_eq_jac", [k.q, xd], [res, ca.jacobian(res, k.q)],

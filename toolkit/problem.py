@@ -34,7 +34,7 @@ import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
 from toolkit.exceptions import ProblemError, RobotError
-from toolkit.presets import NUMERIC_KEYS, PRESETS, preset
+from toolkit.params import PARAM_KEYS, PRESETS, Compliance, RcmForm, Weights, preset
 from toolkit.robot import ROBOTS, Robot, load_robot, robot_by_name
 from toolkit.trajectories import KINDS, Trajectory
 
@@ -279,7 +279,9 @@ class Problem:
         q_min, q_max: (7,) position limits [rad]; qd_max: (7,) velocity limits [rad/s].
         qp_params: QP (22) weights, gains and beta (Table I VPRNN row + overrides).
         rnn_params: RNN of Jin et al. parameters (Table I RNN row + overrides).
-        rcm_form: ``tangent`` (default) or ``paper``.
+        compliance: Table I's torque-level compliance gains (for the dynamics layer).
+        rcm_form: the RCM error form (:class:`~toolkit.params.RcmForm`), read by every
+            method from here.
         seed: perturbation seed.
         description: free text documenting the scenario's choices.
         source: the raw TOML dict (for provenance).
@@ -296,15 +298,17 @@ class Problem:
     q_min: np.ndarray = field(default_factory=lambda: np.zeros(0))
     q_max: np.ndarray = field(default_factory=lambda: np.zeros(0))
     qd_max: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    qp_params: dict = field(default_factory=lambda: preset("vprnn"))
-    rnn_params: dict = field(default_factory=lambda: preset("rnn"))
-    rcm_form: str = "tangent"
+    qp_params: Weights = field(default_factory=lambda: preset("vprnn"))
+    rnn_params: Weights = field(default_factory=lambda: preset("rnn"))
+    compliance: Compliance = field(default_factory=Compliance)
+    rcm_form: RcmForm = RcmForm.TANGENT
     seed: int = 0
     description: str = ""
     path: str | None = None
     source: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        self.rcm_form = RcmForm.parse(self.rcm_form)
         if self.q_min.size == 0:
             self.q_min = self.robot.q_min.copy()
         if self.q_max.size == 0:
@@ -346,15 +350,12 @@ class Problem:
             "q_min": self.q_min.tolist(),
             "q_max": self.q_max.tolist(),
             "qd_max": self.qd_max.tolist(),
-            "qp_params": _jsonable(self.qp_params),
-            "rnn_params": _jsonable(self.rnn_params),
-            "rcm_form": self.rcm_form,
+            "qp_params": self.qp_params.as_dict(),
+            "rnn_params": self.rnn_params.as_dict(),
+            "compliance": self.compliance.as_dict(),
+            "rcm_form": self.rcm_form.value,
             "seed": self.seed,
         }
-
-
-def _jsonable(d: dict) -> dict:
-    return {k: (list(v) if isinstance(v, (list, tuple, np.ndarray)) else v) for k, v in d.items()}
 
 
 # ---------------------------------------------------------------------------- loading
@@ -505,21 +506,66 @@ def arm_reach(robot: Robot) -> tuple[np.ndarray, float]:
 def problem_from_dict(raw: dict, path: str | None = None) -> Problem:
     """Validate a problem given as a dict (the parsed TOML).
 
+    The sections are checked in the order of the module docstring, each by its own
+    function below; the trocar and the path centre are placed from the unperturbed q0.
+
     Raises:
         ProblemError: one line naming the file, the field and what is allowed.
     """
+    pf = _parse(raw, path)
+    _check_time(pf.problem, path)
+    robot = _robot(pf.robot, path)
+    q_min, q_max, qd_max = _limits(pf.limits, robot, path)
+    q0 = _start(pf, q_min, q_max, robot.nq, path)
+
+    from toolkit.kinematics import Kinematics
+
+    k0 = Kinematics(robot).evaluate(q0)
+    r_rcm = _trocar(pf.trocar, robot, k0["tip"], k0["p_flange"], path)
+    trajectory = _trajectory(pf.trajectory, k0["tip"], path)
+    qp_params = _params(pf.params.qp, "vprnn", "params.qp", path)
+    rnn_params = _params(pf.params.rnn, "rnn", "params.rnn", path)
+    q0, r_rcm = _perturb(pf.perturbation, q0, r_rcm, q_min, q_max)
+
+    problem = Problem(
+        name=pf.problem.name,
+        robot=robot,
+        q0=q0,
+        r_rcm=r_rcm,
+        trajectory=trajectory,
+        duration=pf.problem.duration,
+        dt=pf.problem.dt,
+        alpha=pf.limits.alpha,
+        q_min=q_min,
+        q_max=q_max,
+        qd_max=qd_max,
+        qp_params=qp_params,
+        rnn_params=rnn_params,
+        rcm_form=RcmForm(pf.method.rcm_form),
+        seed=pf.perturbation.seed,
+        description=pf.problem.description,
+        path=path,
+        source=raw,
+    )
+    check_reachable(problem, path)
+    return problem
+
+
+def _parse(raw: Any, path: str | None) -> ProblemFile:
+    """The structure: known sections and keys, required keys, value types."""
     if not isinstance(raw, dict):
         raise _fail(f"a problem must be a table of sections, got {_type_name(raw)}", path)
     try:
-        pf = ProblemFile.model_validate(raw)
+        return ProblemFile.model_validate(raw)
     except ValidationError as e:
         errs = e.errors()
         # An unknown key first: a typo in a key name also makes the real key "missing".
         err = next((x for x in errs if x["type"] == "extra_forbidden"), errs[0])
         raise _fail(_validation_message(dict(err)), path, _fmt_loc(tuple(err["loc"]))) from None
 
-    # -- time
-    pr = pf.problem
+
+def _check_time(pr: ProblemSection, path: str | None) -> None:
+    """``[problem]``: a name, 0 < dt <= duration, at most ``MAX_TICKS`` ticks."""
     if not pr.name.strip():
         raise _fail("must be a non-empty string", path, "problem.name")
     if pr.duration <= 0:
@@ -530,13 +576,13 @@ def problem_from_dict(raw: dict, path: str | None = None) -> Problem:
     if pr.dt > pr.duration:
         raise _fail(f"must not exceed duration = {pr.duration} s, got {pr.dt} s", path,
                     "problem.dt")
-
     if pr.duration / pr.dt > MAX_TICKS:
         raise _fail(f"duration / dt = {pr.duration / pr.dt:.3g} ticks; at most {MAX_TICKS:.0e} "
                     "are allowed (the run keeps every state in memory)", path, "problem.dt")
 
-    # -- robot
-    rs = pf.robot
+
+def _robot(rs: RobotSection, path: str | None) -> Robot:
+    """``[robot]``: a URDF with its flange frame, or a built-in robot by name."""
     if not rs.tool_length > 0:
         raise _fail(f"must be a positive length in metres, got {rs.tool_length}", path,
                     "robot.tool_length")
@@ -548,26 +594,27 @@ def problem_from_dict(raw: dict, path: str | None = None) -> Problem:
         if not urdf.is_absolute() and path is not None:
             urdf = Path(path).parent / urdf
         try:
-            robot = load_robot(urdf, rs.flange_frame, rs.tool_length, name=rs.name)
+            return load_robot(urdf, rs.flange_frame, rs.tool_length, name=rs.name)
         except RobotError as e:
             raise _fail(str(e), path, "robot.urdf") from None
-    else:
-        if rs.flange_frame is not None:
-            raise _fail("only used with urdf; a named robot has its own flange", path,
-                        "robot.flange_frame")
-        name = rs.name or "lwr4p"
-        if name not in ROBOTS:
-            raise _fail(f"unknown robot '{name}'; {_suggest(name, list(ROBOTS))}"
-                        f"allowed: {', '.join(ROBOTS)} (or give urdf and flange_frame)",
-                        path, "robot.name")
-        try:
-            robot = robot_by_name(name, rs.tool_length)
-        except RobotError as e:
-            raise _fail(str(e), path, "robot.name") from None
-    nq = robot.nq
+    if rs.flange_frame is not None:
+        raise _fail("only used with urdf; a named robot has its own flange", path,
+                    "robot.flange_frame")
+    name = rs.name or "lwr4p"
+    if name not in ROBOTS:
+        raise _fail(f"unknown robot '{name}'; {_suggest(name, list(ROBOTS))}"
+                    f"allowed: {', '.join(ROBOTS)} (or give urdf and flange_frame)",
+                    path, "robot.name")
+    try:
+        return robot_by_name(name, rs.tool_length)
+    except RobotError as e:
+        raise _fail(str(e), path, "robot.name") from None
 
-    # -- limits
-    lim = pf.limits
+
+def _limits(lim: LimitsSection, robot: Robot,
+            path: str | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``[limits]``: ordered position limits, positive (scaled) velocity limits, alpha > 0."""
+    nq = robot.nq
     q_min = robot.q_min.copy() if lim.q_min is None else _vec(lim.q_min, nq, path, "limits.q_min")
     q_max = robot.q_max.copy() if lim.q_max is None else _vec(lim.q_max, nq, path, "limits.q_max")
     if np.any(q_max <= q_min):
@@ -582,30 +629,29 @@ def problem_from_dict(raw: dict, path: str | None = None) -> Problem:
     if not lim.velocity_scale > 0:
         raise _fail(f"must be a positive factor, got {lim.velocity_scale}", path,
                     "limits.velocity_scale")
-    qd_max = qd_max * lim.velocity_scale
     if not lim.alpha > 0:
         raise _fail(f"must be a positive gain in 1/s, got {lim.alpha}", path, "limits.alpha")
+    return q_min, q_max, qd_max * lim.velocity_scale
 
-    # -- start
+
+def _start(pf: ProblemFile, q_min: np.ndarray, q_max: np.ndarray, nq: int,
+           path: str | None) -> np.ndarray:
+    """``[start]`` q0 inside the limits; ``[perturbation]`` standard deviations >= 0."""
     q0 = _vec(pf.start.q0, nq, path, "start.q0")
     if np.any(q0 < q_min) or np.any(q0 > q_max):
         bad = int(np.argmax((q0 < q_min) | (q0 > q_max)))
         raise _fail(f"joint {bad + 1} = {q0[bad]:.4f} rad is outside its limits "
                     f"[{q_min[bad]:.4f}, {q_max[bad]:.4f}]", path, "start.q0")
-    pert = pf.perturbation
     for key in ("q0_noise", "trocar_noise"):
-        if getattr(pert, key) < 0:
-            raise _fail(f"must be >= 0 (a standard deviation), got {getattr(pert, key)}", path,
-                        f"perturbation.{key}")
+        if getattr(pf.perturbation, key) < 0:
+            raise _fail(f"must be >= 0 (a standard deviation), got {getattr(pf.perturbation, key)}",
+                        path, f"perturbation.{key}")
+    return q0
 
-    from toolkit.kinematics import Kinematics
 
-    k0 = Kinematics(robot).evaluate(q0)
-    tip0 = k0["tip"]
-    flange0 = k0["p_flange"]
-
-    # -- trocar (placed from the unperturbed q0)
-    tr = pf.trocar
+def _trocar(tr: TrocarSection, robot: Robot, tip0: np.ndarray, flange0: np.ndarray,
+            path: str | None) -> np.ndarray:
+    """``[trocar]``: a point, or a distance from the tip along the shaft at q0 (+ offset)."""
     if (tr.point is None) == (tr.distance_from_tip is None):
         raise _fail("give exactly one of point = [x, y, z] or distance_from_tip", path, "trocar")
     if tr.point is not None:
@@ -617,44 +663,18 @@ def problem_from_dict(raw: dict, path: str | None = None) -> Problem:
                         f"{robot.tool_length} m, got {s}", path, "trocar.distance_from_tip")
         axis = (tip0 - flange0) / np.linalg.norm(tip0 - flange0)
         r_rcm = tip0 - s * axis
-    r_rcm = r_rcm + np.asarray(tr.offset, dtype=float)
+    return r_rcm + np.asarray(tr.offset, dtype=float)
 
-    # -- trajectory (centred on the unperturbed tip unless given)
-    trajectory = _trajectory(pf.trajectory, tip0, path)
 
-    # -- parameters
-    qp_params = _params(pf.params.qp, "vprnn", "params.qp", path)
-    rnn_params = _params(pf.params.rnn, "rnn", "params.rnn", path)
-
-    # -- perturbation: moves the start off its targets (tip and trocar)
+def _perturb(pert: PerturbationSection, q0: np.ndarray, r_rcm: np.ndarray, q_min: np.ndarray,
+             q_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``[perturbation]``: move the start off its targets (tip and trocar), seeded."""
     rng = np.random.default_rng(pert.seed)
     if pert.q0_noise > 0:
-        q0 = np.clip(q0 + rng.normal(0.0, pert.q0_noise, nq), q_min, q_max)
+        q0 = np.clip(q0 + rng.normal(0.0, pert.q0_noise, q0.size), q_min, q_max)
     if pert.trocar_noise > 0:
         r_rcm = r_rcm + rng.normal(0.0, pert.trocar_noise, 3)
-
-    problem = Problem(
-        name=pr.name,
-        robot=robot,
-        q0=q0,
-        r_rcm=r_rcm,
-        trajectory=trajectory,
-        duration=pr.duration,
-        dt=pr.dt,
-        alpha=lim.alpha,
-        q_min=q_min,
-        q_max=q_max,
-        qd_max=qd_max,
-        qp_params=qp_params,
-        rnn_params=rnn_params,
-        rcm_form=pf.method.rcm_form,
-        seed=pert.seed,
-        description=pr.description,
-        path=path,
-        source=raw,
-    )
-    check_reachable(problem, path)
-    return problem
+    return q0, r_rcm
 
 
 def _trajectory(tj: TrajectorySection, tip0: np.ndarray, path: str | None) -> Trajectory:
@@ -696,13 +716,13 @@ def _trajectory(tj: TrajectorySection, tip0: np.ndarray, path: str | None) -> Tr
     return Trajectory(tj.kind, center, params)
 
 
-def _params(block: ParamsBlock, default: str, fld: str, path: str | None) -> dict:
+def _params(block: ParamsBlock, default: str, fld: str, path: str | None) -> Weights:
     name = block.preset if block.preset is not None else default
     if name not in PRESETS:
         raise _fail(f"unknown preset '{name}'; {_suggest(name, list(PRESETS))}"
                     f"allowed: {', '.join(PRESETS)}", path, f"{fld}.preset")
     over = {}
-    for k in NUMERIC_KEYS:
+    for k in PARAM_KEYS:
         v = getattr(block, "lambda_" if k == "lambda" else k)
         if v is None:
             continue

@@ -34,11 +34,11 @@ import casadi as ca
 import numpy as np
 import qpsolvers
 
-from toolkit.kinematics import Kinematics, _check_form
+from toolkit.kinematics import Kinematics
+from toolkit.params import WEIGHT_KEYS, RcmForm, Weights
 from toolkit.problem import Problem
 from toolkit.trajectories import Trajectory
 
-WEIGHT_KEYS = ("h0", "h1", "h2", "h3", "h4", "k1", "k2")
 NQ = 7
 
 
@@ -47,7 +47,7 @@ class ParamLayout(NamedTuple):
 
     r_rcm: slice = slice(0, 3)
     center: slice = slice(3, 6)
-    weights: slice = slice(6, 13)  # h0, h1, h2, h3, h4, k1, k2
+    weights: slice = slice(6, 13)  # WEIGHT_KEYS: h0, h1, h2, h3, h4, k1, k2
     alpha: slice = slice(13, 14)
     q_min: slice = slice(14, 21)
     q_max: slice = slice(21, 28)
@@ -58,20 +58,21 @@ class ParamLayout(NamedTuple):
 LAYOUT = ParamLayout()
 
 
-def param_vector(problem: Problem, weights: dict | None = None,
+def param_vector(problem: Problem, weights: Weights | None = None,
                  r_rcm: np.ndarray | None = None) -> np.ndarray:
     """The parameter vector p (35,) of a problem for the tick Function.
 
     Args:
         problem: the problem (trocar, path centre, limits, alpha).
-        weights: QP weights h0..h4, k1, k2; defaults to ``problem.qp_params``.
+        weights: which weight set (``problem.qp_params`` by default, ``problem.rnn_params``
+            for the RNN of Jin et al.).
         r_rcm: trocar point override (3,).
     """
     w = problem.qp_params if weights is None else weights
     p = np.zeros(LAYOUT.size)
     p[LAYOUT.r_rcm] = problem.r_rcm if r_rcm is None else r_rcm
     p[LAYOUT.center] = problem.trajectory.center
-    p[LAYOUT.weights] = [float(w.get(k, 0.0)) for k in WEIGHT_KEYS]
+    p[LAYOUT.weights] = w.vector()
     p[LAYOUT.alpha] = problem.alpha
     p[LAYOUT.q_min] = problem.q_min
     p[LAYOUT.q_max] = problem.q_max
@@ -89,8 +90,9 @@ class TickSymbols:
     with N = 28 + n_rcm.
     """
 
-    def __init__(self, kin: Kinematics, trajectory: Trajectory, rcm_form: str = "tangent"):
-        _check_form(rcm_form)
+    def __init__(self, kin: Kinematics, trajectory: Trajectory,
+                 rcm_form: RcmForm = RcmForm.TANGENT):
+        rcm_form = RcmForm.parse(rcm_form)
         self.kin = kin
         self.rcm_form = rcm_form
         self.q = kin.q
@@ -100,7 +102,7 @@ class TickSymbols:
         p = self.p
         r_rcm = p[LAYOUT.r_rcm]
         center = p[LAYOUT.center]
-        h0, h1, h2, h3, h4, k1, k2 = (p[LAYOUT.weights][i] for i in range(7))
+        h0, h1, h2, h3, h4, k1, k2 = (p[LAYOUT.weights][i] for i in range(len(WEIGHT_KEYS)))
         alpha = p[LAYOUT.alpha]
         q_min, q_max, qd_max = p[LAYOUT.q_min], p[LAYOUT.q_max], p[LAYOUT.qd_max]
 
@@ -210,9 +212,13 @@ class TickSymbols:
 _SYMBOL_CACHE: dict[tuple, TickSymbols] = {}
 
 
-def tick_symbols(problem: Problem, rcm_form: str | None = None) -> TickSymbols:
-    """Cached :class:`TickSymbols` for a problem's robot, path shape and RCM form."""
-    form = rcm_form or problem.rcm_form
+def tick_symbols(problem: Problem, form: RcmForm | None = None) -> TickSymbols:
+    """Cached :class:`TickSymbols` for a problem's robot, path shape and RCM form.
+
+    ``form`` is for the toolkit's own fixed-form uses (the batched VPRNN and the per-state
+    metrics are tangent-form by construction); a method reads ``problem.rcm_form``.
+    """
+    form = problem.rcm_form if form is None else RcmForm.parse(form)
     tr = problem.trajectory
     key = (problem.robot.urdf_path, problem.robot.flange_frame, problem.robot.tool_length,
            tr.kind, repr(sorted(tr.params.items())), form)
@@ -231,7 +237,7 @@ class TickQP:
     Attributes:
         P (7, 7), c (7,), A (m_eq, 7), b (m_eq,), lb, ub (7,): the reduced convex QP.
         W (N, N), l (N,): the paper form (25); ``None`` when not built.
-        q (7,), t: the state; rcm_form: ``tangent`` or ``paper``.
+        q (7,), t: the state; rcm_form: the RCM error form of the rows of A.
         info: per-tick quantities (tip, X_d, e_rcm, mu, grad_logmu, ...), numpy arrays.
     """
 
@@ -243,7 +249,7 @@ class TickQP:
     ub: np.ndarray
     q: np.ndarray
     t: float
-    rcm_form: str = "tangent"
+    rcm_form: RcmForm = RcmForm.TANGENT
     W: np.ndarray | None = None
     l: np.ndarray | None = None
     info: dict = field(default_factory=dict)
@@ -302,7 +308,7 @@ class TickQP:
         # residuals of qpsolvers.Solution (max of an empty array) and so qpbenchmark.
         np.savez(path, P=self.P, q=self.c, G=np.array(None), h=np.array(None),
                  A=self.A, b=self.b, lb=self.lb, ub=self.ub, state_q=self.q, state_t=self.t,
-                 rcm_form=self.rcm_form, **extra, **info)
+                 rcm_form=self.rcm_form.value, **extra, **info)
 
     @classmethod
     def load(cls, path: str | Path) -> TickQP:
@@ -310,7 +316,7 @@ class TickQP:
         with np.load(path, allow_pickle=False) as d:
             info = {k[5:]: d[k] for k in d.files if k.startswith("info_")}
             return cls(P=d["P"], c=d["q"], A=d["A"], b=d["b"], lb=d["lb"], ub=d["ub"],
-                       q=d["state_q"], t=float(d["state_t"]), rcm_form=str(d["rcm_form"]),
+                       q=d["state_q"], t=float(d["state_t"]), rcm_form=RcmForm(str(d["rcm_form"])),
                        W=d["W"] if "W" in d.files else None, l=d["l"] if "l" in d.files else None,
                        info=info)
 
@@ -335,17 +341,15 @@ class TickQPBuilder:
     """Builds numeric :class:`TickQP` objects for a problem (clear, slow path: one call each).
 
     Args:
-        problem: the scenario.
-        rcm_form: override the problem's RCM form.
-        weights: override the QP weights (default ``problem.qp_params``).
+        problem: the scenario (its RCM form is the form of the QP's rows).
+        weights: which weight set (default ``problem.qp_params``).
         compile: let the fast path :meth:`reduced` compile its Function (``toolkit.fastpath``).
     """
 
-    def __init__(self, problem: Problem, rcm_form: str | None = None, weights: dict | None = None,
-                 compile: bool = True):
+    def __init__(self, problem: Problem, weights: Weights | None = None, compile: bool = True):
         self.problem = problem
         self.compile = compile
-        self.sym = tick_symbols(problem, rcm_form)
+        self.sym = tick_symbols(problem)
         self.rcm_form = self.sym.rcm_form
         self.p = param_vector(problem, weights)
         self._f_qp: ca.Function | None = None
@@ -428,10 +432,9 @@ def _flat_function(sym: TickSymbols, compile: bool) -> ca.Function:
     return _FLAT_CACHE[key]
 
 
-def build_tick_qp(problem: Problem, q: np.ndarray, t: float, rcm_form: str | None = None,
-                  paper: bool = False) -> TickQP:
+def build_tick_qp(problem: Problem, q: np.ndarray, t: float, paper: bool = False) -> TickQP:
     """Convenience: the tick QP of ``problem`` at (q, t)."""
-    return TickQPBuilder(problem, rcm_form).build(q, t, paper=paper)
+    return TickQPBuilder(problem).build(q, t, paper=paper)
 
 
 def _np(v: ca.DM) -> np.ndarray:

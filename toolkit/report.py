@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from toolkit.exceptions import RcmkitError
+from toolkit.exceptions import ReportError
 from toolkit.simulate import atomic_write_bytes, machine, versions
 
 #: matplotlib rcParams shared by every study figure (plus the colour cycle :data:`COLORS`).
@@ -52,9 +52,6 @@ COLORS = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F0
 
 _REPO = Path(__file__).resolve().parent.parent
 
-
-class ReportError(RcmkitError):
-    """A report cannot be written (missing figure, bad table)."""
 
 
 # ---------------------------------------------------------------------------- provenance

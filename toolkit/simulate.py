@@ -26,6 +26,7 @@ import numpy as np
 
 from toolkit.kinematics import Kinematics
 from toolkit.metrics import limit_margins, state_metrics, summarize
+from toolkit.params import RcmForm
 from toolkit.problem import Problem
 from toolkit.solvers.base import Method, Status, TickSolution
 
@@ -216,7 +217,7 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
     meta = {
         "problem": problem.meta(),
         "method": m.meta(),
-        "rcm_form": getattr(m, "rcm_form", problem.rcm_form),
+        "rcm_form": problem.rcm_form.value,
         "robot": problem.robot.name,
         "tool_length": problem.robot.tool_length,
         "fallback": None if fb is None else fb.name,
@@ -248,7 +249,7 @@ def tick_conditions(problem: Problem, q: np.ndarray, qdot: np.ndarray, times: np
     from toolkit.feasibility import is_feasible
     from toolkit.qp import param_vector, tick_symbols
 
-    S = tick_symbols(problem, "tangent")
+    S = tick_symbols(problem, RcmForm.TANGENT)
     f = _CONDITION_FNS.get(id(S))
     if f is None:
         f = S.function("tick_conditions", {"A": S.A, "b": S.b, "lb": S.lb, "ub": S.ub, "J": S.J})

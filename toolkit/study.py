@@ -11,15 +11,12 @@ import argparse
 import importlib.util
 from pathlib import Path
 
-from toolkit.exceptions import RcmkitError
+from toolkit.exceptions import StudyError
 
 STUDIES_DIR = Path(__file__).resolve().parent.parent / "studies"
 REPORTS_DIR = Path(__file__).resolve().parent.parent / "reports"
 STUDIES = ("paper", "solvers", "optimality", "convergence", "robustness")
 
-
-class StudyError(RcmkitError):
-    """Unknown study or a study that cannot start."""
 
 
 def load_study(name: str):  # noqa: ANN201 - returns a module

@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from toolkit.exceptions import ProblemError
+
 KINDS = ("hold", "sinusoid", "circle", "figure_eight", "butterfly")
 
 
@@ -44,7 +46,8 @@ class Trajectory:
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
-            raise ValueError(f"unknown trajectory kind '{self.kind}'; allowed: {', '.join(KINDS)}")
+            raise ProblemError(f"unknown kind '{self.kind}'; allowed: {', '.join(KINDS)}",
+                               field="trajectory.kind")
         self.center = np.asarray(self.center, dtype=float).reshape(3)
         t = ca.SX.sym("t")
         x = self.expr(t)

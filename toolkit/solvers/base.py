@@ -22,6 +22,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from toolkit.exceptions import OptionError
 from toolkit.problem import Problem
 
 
@@ -89,6 +90,23 @@ class TickSolution:
         """Whether all three KKT residuals are at most ``eps``."""
         r = self.kkt_residual
         return r is not None and math.isfinite(r) and r <= eps
+
+
+def check_options(name: str, options: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    """Merge ``options`` into ``defaults``; unknown keys are rejected.
+
+    Raises:
+        OptionError: an option name that ``defaults`` does not have.
+    """
+    bad = sorted(set(options) - set(defaults))
+    if bad:
+        raise OptionError(
+            f"method '{name}' has no option(s) {', '.join(bad)}; "
+            f"allowed: {', '.join(sorted(defaults))}"
+        )
+    out = dict(defaults)
+    out.update(options)
+    return out
 
 
 class Method:

@@ -54,7 +54,7 @@ def cvxpy_settings(solver: str, profile: str) -> dict[str, Any]:
     option names of cvxpy's interface to each solver. ``default`` keeps cvxpy's defaults.
 
     Raises:
-        ValueError: unknown profile.
+        OptionError: unknown profile.
     """
     check_profile(profile)
     if profile == "default":

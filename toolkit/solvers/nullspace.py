@@ -34,13 +34,13 @@ from typing import Any
 
 import numpy as np
 
+from toolkit.exceptions import OptionError
 from toolkit.problem import Problem
 from toolkit.qp import NQ
-from toolkit.solvers.base import Method, Status, TickSolution
+from toolkit.solvers.base import Method, Status, TickSolution, check_options
 from toolkit.solvers.rnn_jin import QPTick
-from toolkit.solvers.vprnn import MethodOptionError, check_options
 
-_DEFAULTS = {"k0": 1.0, "rcm_form": "tangent", "damping_eps": 0.02, "damping_max": 0.05,
+_DEFAULTS = {"k0": 1.0, "damping_eps": 0.02, "damping_max": 0.05,
              "limits": "scale", "compile": True}
 
 
@@ -83,7 +83,7 @@ def scale_into_box(x: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> tuple[np.nd
 class NullSpace(Method):
     """Task-priority controller (see the module docstring).
 
-    Options: ``k0`` manipulability gain (1.0), ``rcm_form`` (``tangent``), ``damping_eps``
+    Options: ``k0`` manipulability gain (1.0), ``damping_eps``
     (0.02), ``damping_max`` (0.05), ``limits`` (``scale`` or ``none``), ``compile``.
     Extras: ``scale``, ``clipped``, ``s_min_1``, ``s_min_2`` (smallest singular values of J1
     and J2 N1), ``task1_residual``, ``task2_residual``.
@@ -96,10 +96,10 @@ class NullSpace(Method):
         opts = check_options(self.name, options, _DEFAULTS)
         super().__init__(problem, **options)
         if opts["limits"] not in ("scale", "none"):
-            raise MethodOptionError("limits must be 'scale' or 'none'")
+            raise OptionError("limits must be 'scale' or 'none'")
         self.opts = opts
-        self.rcm_form = opts["rcm_form"]
-        self.tick = QPTick(problem, self.rcm_form, problem.qp_params, compile=opts["compile"])
+        self.rcm_form = problem.rcm_form
+        self.tick = QPTick(problem, problem.qp_params, compile=opts["compile"])
 
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         t0 = time.perf_counter()
@@ -133,9 +133,9 @@ class NullSpace(Method):
         """Gains, damping and the limits policy."""
         m = super().meta()
         m.update({
-            "rcm_form": self.rcm_form,
-            "k0": self.opts["k0"], "k1": self.problem.qp_params.get("k1"),
-            "k2": self.problem.qp_params.get("k2"),
+            "rcm_form": self.rcm_form.value,
+            "k0": self.opts["k0"], "k1": self.problem.qp_params.k1,
+            "k2": self.problem.qp_params.k2,
             "damping": {"eps": self.opts["damping_eps"], "rho_max": self.opts["damping_max"],
                         "law": "rho^2 = (1 - (s_min/eps)^2) rho_max^2 if s_min < eps "
                                "(J1#, (J2 N1)#)"},

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from toolkit.exceptions import OptionError
 from toolkit.problem import Problem
 from toolkit.solvers.base import Method, Status, TickSolution
 from toolkit.solvers.qpsolvers_backend import (
@@ -61,7 +62,7 @@ class ProxqpWarm(QPMethodBase):
                          update_preconditioner=update_preconditioner, warm_start=warm_start,
                          **options)
         if box_api not in ("auto", "box", "rows"):
-            raise ValueError(f"box_api must be auto, box or rows, got '{box_api}'")
+            raise OptionError(f"box_api must be auto, box or rows, got '{box_api}'")
         prof = solver_settings("proxqp", self.tolerance)
         if eps_abs is not None:
             prof.update(eps_abs=float(eps_abs), eps_duality_gap_abs=float(eps_abs))

@@ -44,6 +44,7 @@ import numpy as np
 import qpsolvers
 import scipy.sparse as spa
 
+from toolkit.exceptions import OptionError
 from toolkit.problem import Problem
 from toolkit.qp import ReducedQP, TickQPBuilder
 from toolkit.solvers.base import Method, Status, TickSolution
@@ -73,10 +74,10 @@ def solver_settings(solver: str, profile: str) -> dict[str, Any]:
     method) get ``{}``.
 
     Raises:
-        ValueError: unknown profile.
+        OptionError: unknown profile.
     """
     if profile not in TOLERANCES:
-        raise ValueError(f"unknown tolerance profile '{profile}'; use one of {list(TOLERANCES)}")
+        raise OptionError(f"unknown tolerance profile '{profile}'; use one of {list(TOLERANCES)}")
     if profile == "default":
         return {}
     eps = TOLERANCES[profile]
@@ -104,10 +105,10 @@ def check_profile(profile: str) -> str:
     """Validate a tolerance profile name.
 
     Raises:
-        ValueError: unknown profile.
+        OptionError: unknown profile.
     """
     if profile not in TOLERANCES:
-        raise ValueError(f"unknown tolerance profile '{profile}'; use one of {list(TOLERANCES)}")
+        raise OptionError(f"unknown tolerance profile '{profile}'; use one of {list(TOLERANCES)}")
     return profile
 
 
@@ -276,7 +277,6 @@ class QPMethodBase(Method):
     """Shared machinery of the QP families: builder, profile, fallback, NaN guard.
 
     Options:
-        rcm_form: ``tangent`` or ``paper`` (default ``problem.rcm_form``).
         tolerance: tolerance profile (default ``high_accuracy``).
         optimal_factor: residual factor of the ``optimal`` status (default 10).
         fallback: ``relax`` (default: least-squares relaxation of the tasks within the box),
@@ -285,27 +285,27 @@ class QPMethodBase(Method):
 
     has_kkt = True
     family = "qp"
-    #: option names a subclass adds (anything else is rejected with TypeError)
+    #: option names a subclass adds (anything else is rejected with OptionError)
     extra_options: tuple[str, ...] = ()
 
-    def __init__(self, problem: Problem, rcm_form: str | None = None,
+    def __init__(self, problem: Problem,
                  tolerance: str = DEFAULT_PROFILE, optimal_factor: float = OPTIMAL_FACTOR,
                  fallback: str = "relax", **options: Any):
         unknown = sorted(set(options) - set(self.extra_options))
         if unknown:
-            allowed = ["rcm_form", "tolerance", "optimal_factor", "fallback",
+            allowed = ["tolerance", "optimal_factor", "fallback",
                        *self.extra_options]
-            raise TypeError(f"{type(self).__name__}: unknown option(s) {unknown}; "
+            raise OptionError(f"{type(self).__name__}: unknown option(s) {unknown}; "
                             f"allowed: {', '.join(allowed)}")
-        super().__init__(problem, rcm_form=rcm_form, tolerance=tolerance,
+        super().__init__(problem, tolerance=tolerance,
                          optimal_factor=optimal_factor, fallback=fallback, **options)
         if fallback not in FALLBACKS:
-            raise ValueError(f"fallback must be one of {FALLBACKS}, got '{fallback}'")
+            raise OptionError(f"fallback must be one of {FALLBACKS}, got '{fallback}'")
         self.tolerance = check_profile(tolerance)
         self.eps = TOLERANCES[tolerance]
         self.optimal_factor = float(optimal_factor)
         self.fallback = fallback
-        self.builder = TickQPBuilder(problem, rcm_form)
+        self.builder = TickQPBuilder(problem)
         self.rcm_form = self.builder.rcm_form
         self.n = problem.robot.nq
         self.m_eq = self.builder.m_eq
@@ -352,7 +352,7 @@ class QPMethodBase(Method):
 
     def _base_meta(self) -> dict[str, Any]:
         m = super().meta()
-        m.update({"family": self.family, "rcm_form": self.rcm_form, "tolerance": self.tolerance,
+        m.update({"family": self.family, "rcm_form": self.rcm_form.value, "tolerance": self.tolerance,
                   "eps": self.eps, "optimal_factor": self.optimal_factor,
                   "fallback": self.fallback, "box": "explicit lb <= q_dot <= ub",
                   "m_eq": self.m_eq})

@@ -40,13 +40,15 @@ from typing import Any
 
 import numpy as np
 
+from toolkit.exceptions import OptionError
 from toolkit.fastpath import FastFunction, dense_function
+from toolkit.params import WEIGHT_KEYS, Weights
 from toolkit.problem import Problem
 from toolkit.qp import NQ, param_vector, tick_symbols
-from toolkit.solvers.base import Method, Status, TickSolution
-from toolkit.solvers.vprnn import MethodOptionError, check_options, qp_kkt
+from toolkit.solvers.base import Method, Status, TickSolution, check_options
+from toolkit.solvers.vprnn import qp_kkt
 
-_DEFAULTS = {"beta": None, "lam": None, "rcm_form": "tangent", "substep_factor": 2.0,
+_DEFAULTS = {"beta": None, "lam": None, "substep_factor": 2.0,
              "kkt": True, "compile": True}
 
 
@@ -59,12 +61,13 @@ class QPTick:
     Args:
         problem: the scenario.
         rcm_form: RCM error form of the equality rows.
-        weights: the QP weights (h0..h4, k1, k2).
+        weights: the weight set of the QP rows.
         compile: compile the Function (cached) when a C compiler exists.
     """
 
-    def __init__(self, problem: Problem, rcm_form: str, weights: dict, compile: bool = True):
-        self.sym = sym = tick_symbols(problem, rcm_form)
+    def __init__(self, problem: Problem, weights: Weights, compile: bool = True):
+        self.sym = sym = tick_symbols(problem)
+        rcm_form = sym.rcm_form
         self.p = param_vector(problem, weights)
         outs = {"P": sym.P, "c": sym.c, "A": sym.A, "b": sym.b, "lb": sym.lb, "ub": sym.ub,
                 "J": sym.J, "J_rcm": sym.J_rcm, "v_d": sym.v_d, "v_rcm": sym.v_rcm,
@@ -81,8 +84,8 @@ class QPTick:
 class ProjectionRNN(Method):
     """Projection recurrent network on the reduced QP (see the module docstring).
 
-    Options: ``beta`` (default ``problem.rnn_params['beta']``), ``lam`` (projection step,
-    default ``problem.rnn_params['lambda']``), ``rcm_form`` (``tangent``), ``substep_factor``
+    Options: ``beta`` (default ``problem.rnn_params.beta``), ``lam`` (projection step,
+    default ``problem.rnn_params.lam``), ``substep_factor``
     (RK4 sub-step ``h = substep_factor / rho``, default 2), ``kkt``, ``compile``.
     Extras: ``substeps``, ``fixed_point_residual`` ``|P_Omega(r) - x|_inf``, ``eq_residual``.
     """
@@ -96,22 +99,22 @@ class ProjectionRNN(Method):
         super().__init__(problem, **options)
         self.opts = opts
         rp = problem.rnn_params
-        self.beta = float(rp.get("beta", 1e3) if opts["beta"] is None else opts["beta"])
-        self.lam = float(rp.get("lambda", 0.5) if opts["lam"] is None else opts["lam"])
+        self.beta = float(rp.beta if opts["beta"] is None else opts["beta"])
+        lam = rp.lam if rp.lam is not None else 0.5
+        self.lam = float(lam if opts["lam"] is None else opts["lam"])
         if not (self.beta > 0 and self.lam > 0):
-            raise MethodOptionError("beta and lam must be positive")
-        self.rcm_form = opts["rcm_form"]
-        w = {k: float(rp.get(k, 0.0)) for k in ("h0", "h1", "h2", "h4", "k1")}
+            raise OptionError("beta and lam must be positive")
+        self.rcm_form = problem.rcm_form
         if self.with_rcm:
-            w["h3"] = float(rp["h3"]) if rp.get("h3") is not None else w["h2"]
-            w["k2"] = float(rp["k2"]) if rp.get("k2") is not None else w["k1"]
-            self._h3_note = ("h3, k2 from [params.rnn]" if rp.get("h3") is not None
+            w = rp.replace(h3=rp.h2 if rp.h3 is None else rp.h3,
+                           k2=rp.k1 if rp.k2 is None else rp.k2)
+            self._h3_note = ("h3, k2 from [params.rnn]" if rp.h3 is not None
                              else "Table I gives no h3/k2 for the RNN: h3 = h2, k2 = k1")
         else:
-            w["h3"], w["k2"] = 0.0, 0.0
+            w = rp.replace(h3=0.0, k2=0.0)
             self._h3_note = "no RCM task: h3 = k2 = 0"
         self.weights = w
-        self.tick = QPTick(problem, self.rcm_form, w, compile=opts["compile"])
+        self.tick = QPTick(problem, w, compile=opts["compile"])
         self.n_eq = 3 + self.tick.sym.n_rcm if self.with_rcm else 3
         self.dt = problem.dt
         self.reset(problem.q0)
@@ -174,9 +177,9 @@ class ProjectionRNN(Method):
         """Weights, gains, network and integration."""
         m = super().meta()
         m.update({
-            "rcm_form": self.rcm_form if self.with_rcm else None,
+            "rcm_form": self.rcm_form.value if self.with_rcm else None,
             "rcm_task": bool(self.with_rcm),
-            "weights": self.weights,
+            "weights": {k: getattr(self.weights, k) for k in WEIGHT_KEYS},
             "weights_note": self._h3_note,
             "beta": self.beta,
             "lambda": self.lam,

@@ -62,35 +62,15 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from toolkit.exceptions import RcmkitError
+from toolkit.exceptions import OptionError
 from toolkit.fastpath import FastFunction, dense_function
+from toolkit.params import WEIGHT_KEYS, RcmForm, Weights
 from toolkit.problem import Problem
 from toolkit.qp import NQ, param_vector, tick_symbols
-from toolkit.solvers.base import Method, Status, TickSolution
+from toolkit.solvers.base import Method, Status, TickSolution, check_options
 
 CLOCKS = ("run", "cap", "reset")
 SINGULAR_MODES = ("lstsq", "tikhonov")
-
-
-class MethodOptionError(RcmkitError, TypeError):
-    """A method was given an unknown or invalid option."""
-
-
-def check_options(name: str, options: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
-    """Merge ``options`` into ``defaults``; unknown keys are rejected.
-
-    Raises:
-        MethodOptionError: an option name that ``defaults`` does not have.
-    """
-    bad = sorted(set(options) - set(defaults))
-    if bad:
-        raise MethodOptionError(
-            f"method '{name}' has no option(s) {', '.join(bad)}; "
-            f"allowed: {', '.join(sorted(defaults))}"
-        )
-    out = dict(defaults)
-    out.update(options)
-    return out
 
 
 # ---------------------------------------------------------------------------- clock
@@ -104,14 +84,14 @@ class Clock:
         period: [s] period of the ``reset`` policy.
 
     Raises:
-        MethodOptionError: unknown policy or non-positive t_cap / period.
+        OptionError: unknown policy or non-positive t_cap / period.
     """
 
     def __init__(self, policy: str = "run", t_cap: float = 5.0, period: float = 1.0):
         if policy not in CLOCKS:
-            raise MethodOptionError(f"unknown clock '{policy}'; allowed: {', '.join(CLOCKS)}")
+            raise OptionError(f"unknown clock '{policy}'; allowed: {', '.join(CLOCKS)}")
         if not (t_cap > 0 and period > 0):
-            raise MethodOptionError("clock t_cap and reset_period must be positive [s]")
+            raise OptionError("clock t_cap and reset_period must be positive [s]")
         self.policy = policy
         self.t_cap = float(t_cap)
         self.period = float(period)
@@ -240,18 +220,18 @@ class PaperTick:
     overwritten by the next call.
 
     Args:
-        problem: the scenario.
-        rcm_form: ``tangent`` or ``paper``.
-        weights: QP weights (default ``problem.qp_params``).
+        problem: the scenario (its RCM form is the form of W).
+        weights: weight set (default ``problem.qp_params``).
         derivatives: include ``W_dot`` and ``l_dot``.
         extra: further named SX outputs of the tick symbols.
         compile: compile the Function.
     """
 
-    def __init__(self, problem: Problem, rcm_form: str, weights: dict | None = None,
+    def __init__(self, problem: Problem, weights: Weights | None = None,
                  derivatives: bool = False, extra: dict[str, Callable] | None = None,
                  compile: bool = True):
-        self.sym = sym = tick_symbols(problem, rcm_form)
+        self.sym = sym = tick_symbols(problem)
+        rcm_form = sym.rcm_form
         self.N = sym.N
         self.n_eq = 3 + sym.n_rcm
         self.p = param_vector(problem, weights)
@@ -306,10 +286,10 @@ class FastVPRNNTick:
     computes the same quantities; a test holds them together to the conditioning of W.
     """
 
-    def __init__(self, problem: Problem, weights: dict | None = None, compile: bool = True):
+    def __init__(self, problem: Problem, weights: Weights | None = None, compile: bool = True):
         from toolkit.batch import delta_propagate, structured_solve
 
-        S = tick_symbols(problem, "tangent")
+        S = tick_symbols(problem, RcmForm.TANGENT)
         self.N = S.N
         self.p = param_vector(problem, weights)
         dprev = ca.SX.sym("delta_prev", S.N)
@@ -331,13 +311,13 @@ class FastVPRNNTick:
         return self.fast(q, t, self.p, delta_prev, G, lo, hi)
 
 
-def solve_w(W: np.ndarray, r: np.ndarray, form: str, singular: str, eps: float) -> np.ndarray:
+def solve_w(W: np.ndarray, r: np.ndarray, form: RcmForm, singular: str, eps: float) -> np.ndarray:
     """Solve ``W z = r``.
 
     LU for the full-rank tangent form; for the paper form minimum-norm least squares
     (``lstsq``) or Tikhonov ``(W^T W + eps I) z = W^T r`` (``tikhonov``).
     """
-    if form == "tangent":
+    if form is RcmForm.TANGENT:
         return np.linalg.solve(W, r)
     if singular == "lstsq":
         return np.linalg.lstsq(W, r, rcond=None)[0]
@@ -369,7 +349,7 @@ def qp_kkt(d: dict[str, np.ndarray], x: np.ndarray, y: np.ndarray, n_eq: int | N
 
 # ---------------------------------------------------------------------------- methods
 _COMMON = {
-    "rcm_form": None, "beta": None, "delta_lo": -1.0, "delta_hi": 1.0, "clock": "run",
+    "beta": None, "delta_lo": -1.0, "delta_hi": 1.0, "clock": "run",
     "t_cap": 5.0, "reset_period": 1.0, "z0": None, "singular": "lstsq", "tikhonov_eps": 1e-9,
     "kkt": True, "compile": True, "fast": True,
 }
@@ -386,19 +366,17 @@ class _PaperNetwork(Method):
         opts = check_options(self.name, options, {**_COMMON, **self.extra_defaults})
         super().__init__(problem, **options)
         self.opts = opts
-        self.rcm_form = opts["rcm_form"] or problem.rcm_form
-        if self.rcm_form not in ("tangent", "paper"):
-            raise MethodOptionError(f"rcm_form must be tangent or paper, got '{self.rcm_form}'")
+        self.rcm_form = problem.rcm_form
         if opts["singular"] not in SINGULAR_MODES:
-            raise MethodOptionError(f"singular must be one of {', '.join(SINGULAR_MODES)}")
-        beta = problem.qp_params.get("beta", 1e3) if opts["beta"] is None else opts["beta"]
+            raise OptionError(f"singular must be one of {', '.join(SINGULAR_MODES)}")
+        beta = problem.qp_params.beta if opts["beta"] is None else opts["beta"]
         self.beta = float(beta)
         self.lo = float(opts["delta_lo"])
         self.hi = float(opts["delta_hi"])
         if not (self.lo < 0.0 < self.hi):
-            raise MethodOptionError("saturation bounds need delta_lo < 0 < delta_hi")
+            raise OptionError("saturation bounds need delta_lo < 0 < delta_hi")
         self.clock = Clock(opts["clock"], opts["t_cap"], opts["reset_period"])
-        self.tick = PaperTick(problem, self.rcm_form, derivatives=self.derivatives,
+        self.tick = PaperTick(problem, derivatives=self.derivatives,
                               compile=opts["compile"])
         self.N = self.tick.N
         self.sl = self.tick.sym.z_slices
@@ -411,7 +389,7 @@ class _PaperNetwork(Method):
             return np.zeros(self.N)
         z0 = np.asarray(z0, dtype=float).ravel()
         if z0.shape != (self.N,):
-            raise MethodOptionError(f"z0 must have {self.N} entries for the {self.rcm_form} form")
+            raise OptionError(f"z0 must have {self.N} entries for the {self.rcm_form} form")
         return z0.copy()
 
     def reset(self, q0: np.ndarray) -> None:
@@ -443,14 +421,13 @@ class _PaperNetwork(Method):
     def meta(self) -> dict[str, Any]:
         """Parameters, RCM form, singular-W handling and clock policy."""
         m = super().meta()
-        sing = ("none: W is full rank (LU solve)" if self.rcm_form == "tangent" else
+        sing = ("none: W is full rank (LU solve)" if self.rcm_form is RcmForm.TANGENT else
                 ("W singular on the shaft: minimum-norm least squares (LAPACK gelsd)"
                  if self.opts["singular"] == "lstsq" else
                  f"W singular on the shaft: Tikhonov (W^T W + {self.opts['tikhonov_eps']:g} I)"))
         m.update({
-            "rcm_form": self.rcm_form,
-            "weights": {k: self.problem.qp_params.get(k)
-                        for k in ("h0", "h1", "h2", "h3", "h4", "k1", "k2")},
+            "rcm_form": self.rcm_form.value,
+            "weights": {k: getattr(self.problem.qp_params, k) for k in WEIGHT_KEYS},
             "beta": self.beta, "delta_lo": self.lo, "delta_hi": self.hi,
             "singular_W": sing,
             "clock_policy": self.clock.meta(self.beta, self.dt, self.problem.duration),
@@ -485,7 +462,7 @@ class VPRNN(_PaperNetwork):
         return self.beta * self.clock.integral(t1, t2)
 
     def _fast_tick(self) -> FastVPRNNTick | None:
-        if not (self.opts["fast"] and self.rcm_form == "tangent"):
+        if not (self.opts["fast"] and self.rcm_form is RcmForm.TANGENT):
             return None
         if getattr(self, "_fast", None) is None:
             self._fast = FastVPRNNTick(self.problem, compile=self.opts["compile"])
@@ -688,7 +665,7 @@ class VPRNNOde(_PaperNetwork):
 
     Tangent RCM form only: with the paper form W is singular, l leaves range(W) off the shaft
     and (29) has no solution (tried with Tikhonov-regularised normal equations: CVODES
-    stalls at mxstep), so construction raises :class:`MethodOptionError`. Options as
+    stalls at mxstep), so construction raises :class:`OptionError`. Options as
     :class:`VPRNN` plus ``abstol`` (1e-10), ``reltol`` (1e-8), ``max_num_steps`` (100000), ``chunk`` (100).
     Extras: ``delta`` (W z - l at the tick), ``delta_norm``, ``V``, ``q_end`` (integrator's q
     at the tick end), ``integrated`` (whether this tick ran the integrator).
@@ -698,9 +675,8 @@ class VPRNNOde(_PaperNetwork):
     extra_defaults = {"abstol": 1e-10, "reltol": 1e-8, "max_num_steps": 100000, "chunk": 100}
 
     def __init__(self, problem: Problem, **options: Any):
-        form = options.get("rcm_form") or problem.rcm_form
-        if form != "tangent":
-            raise MethodOptionError(
+        if problem.rcm_form is not RcmForm.TANGENT:
+            raise OptionError(
                 "vprnn-ode needs the tangent RCM form: with the paper form W is singular, "
                 "l leaves range(W) off the shaft and (29) has no solution (CVODES stalls); "
                 "use vprnn (exact scheme, least squares) for the paper form")
@@ -725,7 +701,7 @@ class VPRNNOde(_PaperNetwork):
                  "max_num_steps": int(self.opts["max_num_steps"])}
         self.chunk = int(self.opts["chunk"])
         if self.chunk < 1:
-            raise MethodOptionError("chunk must be a positive number of ticks")
+            raise OptionError("chunk must be a positive number of ticks")
         grid = self.dt * np.arange(1, self.chunk + 1)
         self.integrator = ca.integrator("vprnn_ode", "cvodes", dae, 0.0, grid, iopts)
 
