@@ -367,9 +367,10 @@ def test_overrides_and_defaults():
     assert p.qp_params.h0 == 0.5 and p.qp_params.h1 == 10.0  # preset defaults to vprnn
     assert p.rnn_params.lam == 0.25 and p.rnn_params.h0 == 0.01
     raw = copy.deepcopy(BASE)
-    raw["problem"]["dt"] = 1  # a TOML integer is a number
-    raw["problem"]["duration"] = 2
-    assert problem_from_dict(raw).n_ticks == 2
+    raw["problem"]["duration"] = 2  # a TOML integer is a number
+    raw["limits"] = {"alpha": 10}
+    p = problem_from_dict(raw)
+    assert p.n_ticks == 2000 and p.alpha == 10.0
 
 
 @pytest.mark.parametrize("name", [n for n in SHIPPED if n != "infeasible_limits"])

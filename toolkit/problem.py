@@ -23,9 +23,11 @@ naming the file, the field and what is allowed. Checked, in order:
 
 from __future__ import annotations
 
+import copy
 import difflib
 import math
 import tomllib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -55,6 +57,21 @@ MAX_TICKS = 10_000_000
 #: Smallest allowed tip-to-trocar distance along the path [m].
 MIN_TROCAR_TIP_DISTANCE = 1.0e-3
 
+#: Physical bounds a problem must respect (documented in the README's problem section):
+#: a surgical instrument is at most 1 m long; the control period lies between 10 us and
+#: 0.1 s; a path period spans at least 10 control ticks (fewer cannot be tracked by the
+#: feedback (20)); a joint is commanded at most 50 rad/s (far above any arm's limit, so a
+#: typo such as 1e6 is refused); the joint-velocity weight h1 is positive, so the reduced
+#: QP's Hessian P = h1 I + ... is positive definite.
+MAX_TOOL_LENGTH = 1.0
+MIN_DT, MAX_DT = 1.0e-5, 0.1
+MIN_TICKS_PER_PERIOD = 10
+MAX_JOINT_SPEED = 50.0
+
+#: Peak memory of a closed-loop run per control tick [bytes] (every state, command, metric
+#: and tick record is kept; measured with tracemalloc on a vprnn run: about 2.1 kB).
+RUN_BYTES_PER_TICK = 2500
+
 
 # ---------------------------------------------------------------------------- value checks
 def _show(v: Any) -> str:
@@ -81,7 +98,10 @@ def _type_name(v: Any) -> str:
 def _number(v: Any, what: str = "a number") -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise ValueError(f"must be {what}, got {_type_name(v)} {_show(v)}")
-    x = float(v)
+    try:
+        x = float(v)
+    except OverflowError:
+        raise ValueError(f"must be finite, got an integer too large for a float ({_show(v)})") from None
     if not math.isfinite(x):
         raise ValueError(f"must be finite (no nan or inf), got {_show(v)}")
     return x
@@ -131,12 +151,20 @@ def _integer(v: Any) -> int:
     return v
 
 
+def _seed(v: Any) -> int:
+    n = _integer(v)
+    if not 0 <= n < 2**63:
+        raise ValueError(f"must be an integer in [0, 2^63), got {_show(v)}")
+    return n
+
+
 Num = Annotated[float, BeforeValidator(_num)]
 Vec = Annotated[list[float], BeforeValidator(_numbers)]
 Vec3 = Annotated[list[float], BeforeValidator(_vec3)]
 NumOrVec3 = Annotated[Any, BeforeValidator(_num_or_vec3)]
 Str = Annotated[str, BeforeValidator(_string)]
 Int = Annotated[int, BeforeValidator(_integer)]
+Seed = Annotated[int, BeforeValidator(_seed)]
 
 
 # ---------------------------------------------------------------------------- schema
@@ -233,7 +261,7 @@ class MethodSection(_Strict):
 class PerturbationSection(_Strict):
     """``[perturbation]``: seed and standard deviations of the start noise (rad, m)."""
 
-    seed: Int = 0
+    seed: Seed = 0
     q0_noise: Num = 0.0
     trocar_noise: Num = 0.0
 
@@ -453,8 +481,15 @@ def problem_path(name_or_path: str | Path) -> Path:
     return p
 
 
-def load_problem(name_or_path: str | Path) -> Problem:
+def load_problem(name_or_path: str | Path,
+                 overrides: Mapping[str, Any] | Sequence[str] | None = None) -> Problem:
     """Load and validate a problem TOML file (or a name from ``problems/``).
+
+    Args:
+        name_or_path: a file path or the name of a shipped problem.
+        overrides: dotted TOML keys and values applied to the file before validation,
+            as a mapping (``{"problem.duration": 1.0}``) or ``KEY=VALUE`` strings (the
+            command line's ``--set``, VALUE in TOML syntax); validated exactly like the file.
 
     Raises:
         ProblemError: one line naming the file, the field and what is allowed.
@@ -476,10 +511,59 @@ def load_problem(name_or_path: str | Path) -> Problem:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise _fail(f"not valid TOML ({e})", spath) from None
+    except RecursionError:
+        raise _fail("not a usable problem file: its tables or arrays are nested too deeply",
+                    spath) from None
     if not raw:
         raise _fail("file is empty; a problem needs [problem], [start], [trocar], [trajectory] "
                     "(copy problems/paper_sinusoid.toml)", spath)
+    if overrides:
+        raw = apply_overrides(raw, overrides, spath)
     return problem_from_dict(raw, path=spath)
+
+
+def parse_override(item: str, path: str | None = None) -> tuple[str, Any]:
+    """``KEY=VALUE`` (``--set``) as (dotted key, value); VALUE is TOML, else a bare string.
+
+    Raises:
+        ProblemError: no ``=``, or an empty or malformed key.
+    """
+    key, sep, text = item.partition("=")
+    key = key.strip()
+    if not sep or not key or any(not part.strip() for part in key.split(".")):
+        raise _fail(f"--set takes KEY=VALUE with a dotted TOML key (e.g. params.qp.h0=0), "
+                    f"got {_show(item)}", path)
+    try:
+        value = tomllib.loads(f"v = {text.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = text.strip()
+    return key, value
+
+
+def apply_overrides(raw: dict, overrides: Mapping[str, Any] | Sequence[str],
+                    path: str | None = None) -> dict:
+    """A copy of the parsed file ``raw`` with dotted-key overrides applied.
+
+    Tables along the key are created when missing; a key that crosses a value that is not
+    a table is refused. Unknown keys are left to the schema, which names them.
+
+    Raises:
+        ProblemError: a malformed ``KEY=VALUE`` or a key through a non-table value.
+    """
+    items = (overrides.items() if isinstance(overrides, Mapping)
+             else [parse_override(o, path) for o in overrides])
+    out = copy.deepcopy(raw)
+    for key, value in items:
+        parts = key.split(".")
+        node = out
+        for i, part in enumerate(parts[:-1]):
+            nxt = node.setdefault(part, {})
+            if not isinstance(nxt, dict):
+                raise _fail(f"cannot set {key}: {'.'.join(parts[:i + 1])} is not a table", path,
+                            key)
+            node = nxt
+        node[parts[-1]] = value
+    return out
 
 
 def arm_reach(robot: Robot) -> tuple[np.ndarray, float]:
@@ -526,6 +610,7 @@ def problem_from_dict(raw: dict, path: str | None = None) -> Problem:
     qp_params = _params(pf.params.qp, "vprnn", "params.qp", path)
     rnn_params = _params(pf.params.rnn, "rnn", "params.rnn", path)
     q0, r_rcm = _perturb(pf.perturbation, q0, r_rcm, q_min, q_max)
+    _check_periods(trajectory, pf.problem.dt, path)
 
     problem = Problem(
         name=pf.problem.name,
@@ -576,16 +661,25 @@ def _check_time(pr: ProblemSection, path: str | None) -> None:
     if pr.dt > pr.duration:
         raise _fail(f"must not exceed duration = {pr.duration} s, got {pr.dt} s", path,
                     "problem.dt")
+    if not MIN_DT <= pr.dt <= MAX_DT:
+        raise _fail(f"must lie between {MIN_DT:g} and {MAX_DT:g} s, got {pr.dt:g} s", path,
+                    "problem.dt")
     if pr.duration / pr.dt > MAX_TICKS:
         raise _fail(f"duration / dt = {pr.duration / pr.dt:.3g} ticks; at most {MAX_TICKS:.0e} "
                     "are allowed (the run keeps every state in memory)", path, "problem.dt")
+    need = run_memory_estimate(pr.duration / pr.dt)
+    have = available_memory()
+    if have is not None and need > have:
+        raise _fail(f"a run of duration / dt = {pr.duration / pr.dt:.3g} ticks needs about "
+                    f"{need / 2**30:.1f} GiB of memory, more than the {have / 2**30:.1f} GiB "
+                    "available here; shorten duration or raise dt", path, "problem.duration")
 
 
 def _robot(rs: RobotSection, path: str | None) -> Robot:
     """``[robot]``: a URDF with its flange frame, or a built-in robot by name."""
-    if not rs.tool_length > 0:
-        raise _fail(f"must be a positive length in metres, got {rs.tool_length}", path,
-                    "robot.tool_length")
+    if not 0 < rs.tool_length <= MAX_TOOL_LENGTH:
+        raise _fail(f"must be a positive length of at most {MAX_TOOL_LENGTH:g} m, got "
+                    f"{rs.tool_length}", path, "robot.tool_length")
     if rs.urdf is not None:
         if rs.flange_frame is None:
             raise _fail("a URDF robot needs flange_frame (the link the tool is mounted on)", path,
@@ -631,7 +725,13 @@ def _limits(lim: LimitsSection, robot: Robot,
                     "limits.velocity_scale")
     if not lim.alpha > 0:
         raise _fail(f"must be a positive gain in 1/s, got {lim.alpha}", path, "limits.alpha")
-    return q_min, q_max, qd_max * lim.velocity_scale
+    qd_max = qd_max * lim.velocity_scale
+    if not np.all(qd_max <= MAX_JOINT_SPEED):
+        j = int(np.argmax(~(qd_max <= MAX_JOINT_SPEED)))
+        fld = "limits.velocity_scale" if lim.qd_max is None else "limits.qd_max"
+        raise _fail(f"joint {j + 1} velocity limit {qd_max[j]:.4g} rad/s exceeds "
+                    f"{MAX_JOINT_SPEED:g} rad/s", path, fld)
+    return q_min, q_max, qd_max
 
 
 def _start(pf: ProblemFile, q_min: np.ndarray, q_max: np.ndarray, nq: int,
@@ -664,6 +764,35 @@ def _trocar(tr: TrocarSection, robot: Robot, tip0: np.ndarray, flange0: np.ndarr
         axis = (tip0 - flange0) / np.linalg.norm(tip0 - flange0)
         r_rcm = tip0 - s * axis
     return r_rcm + np.asarray(tr.offset, dtype=float)
+
+
+def run_memory_estimate(n_ticks: float) -> float:
+    """Estimated peak memory [bytes] of a closed-loop run of ``n_ticks`` control ticks."""
+    return float(n_ticks) * RUN_BYTES_PER_TICK
+
+
+def available_memory() -> int | None:
+    """Memory available to a new run [bytes] (``MemAvailable`` of /proc/meminfo), or None."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def _check_periods(trajectory: Trajectory, dt: float, path: str | None) -> None:
+    """A path period spans at least ``MIN_TICKS_PER_PERIOD`` control ticks."""
+    period = trajectory.params.get("period")
+    if period is None:
+        return
+    shortest = float(np.min(np.asarray(period, dtype=float)))
+    if shortest < MIN_TICKS_PER_PERIOD * dt:
+        raise _fail(f"must span at least {MIN_TICKS_PER_PERIOD} control ticks "
+                    f"({MIN_TICKS_PER_PERIOD * dt:g} s at dt = {dt:g} s), got {shortest:g} s",
+                    path, "trajectory.period")
 
 
 def _perturb(pert: PerturbationSection, q0: np.ndarray, r_rcm: np.ndarray, q_min: np.ndarray,
@@ -731,7 +860,11 @@ def _params(block: ParamsBlock, default: str, fld: str, path: str | None) -> Wei
         if v < 0:
             raise _fail(f"must be a non-negative number, got {v}", path, f"{fld}.{k}")
         over[k] = v
-    return preset(name, **over)
+    w = preset(name, **over)
+    if not w.h1 > 0:
+        raise _fail(f"must be positive (the joint-velocity weight keeps the QP strictly convex), "
+                    f"got {w.h1}", path, f"{fld}.h1")
+    return w
 
 
 def check_reachable(problem: Problem, path: str | None = None, n_samples: int = 2001) -> None:
