@@ -27,6 +27,7 @@ import difflib
 import math
 import tomllib
 from dataclasses import dataclass, field, replace
+from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -38,7 +39,23 @@ from toolkit.presets import NUMERIC_KEYS, PRESETS, preset
 from toolkit.robot import ROBOTS, Robot, load_robot, robot_by_name
 from toolkit.trajectories import KINDS, Trajectory
 
-PROBLEMS_DIR = Path(__file__).resolve().parent.parent / "problems"
+
+def _shipped_problems_dir() -> Path:
+    """The folder of the shipped problem files: the package data of ``toolkit.problems``.
+
+    An install maps the repository's top-level ``problems/`` to ``toolkit.problems``
+    (``package-dir`` in pyproject.toml); a bare source checkout put on ``sys.path`` without
+    an install has no such package, and its ``problems/`` beside ``toolkit/`` is used.
+    """
+    try:
+        where = resources.files("toolkit.problems")
+    except ModuleNotFoundError:
+        return Path(__file__).resolve().parent.parent / "problems"
+    return Path(str(where))
+
+
+#: The shipped problem files ``<name>.toml`` (inside the installed package).
+PROBLEMS_DIR = _shipped_problems_dir()
 
 #: Parameters each trajectory kind accepts (besides ``kind``, ``center``, ``offset``).
 KIND_PARAMS: dict[str, tuple[str, ...]] = {
@@ -435,17 +452,19 @@ def _vec(v: Any, n: int, path: str | None, fld: str) -> np.ndarray:
 
 
 def problem_path(name_or_path: str | Path) -> Path:
-    """Resolve a problem argument: a file path, a name in ``problems/``, or a shipped file.
+    """Resolve a problem argument: a file path, or the name of a shipped problem.
 
-    A relative path that does not exist from the working directory is also tried from the
-    rcmkit checkout (so ``problems/paper_sinusoid.toml`` works from anywhere).
+    A path is tried from the working directory first. A shipped problem is found by its
+    name (``circle``) or, when no such file exists from the working directory, by the
+    path it has in the repository (``problems/circle.toml``), so that command works from
+    anywhere, installed or not. An unresolved argument is returned as given.
     """
     p = Path(name_or_path)
     if p.is_file():
         return p
     cands = [PROBLEMS_DIR / f"{name_or_path}.toml"]
-    if not p.is_absolute():
-        cands.append(PROBLEMS_DIR.parent / p)
+    if not p.is_absolute() and len(p.parts) == 2 and p.parts[0] == "problems":
+        cands.append(PROBLEMS_DIR / p.name)
     for cand in cands:
         if cand.is_file():
             return cand
@@ -756,5 +775,5 @@ def check_reachable(problem: Problem, path: str | None = None, n_samples: int = 
 
 
 def list_problems() -> list[str]:
-    """Names of the problems shipped in ``problems/``."""
+    """Names of the shipped problems (the ``*.toml`` files of :data:`PROBLEMS_DIR`)."""
     return sorted(p.stem for p in PROBLEMS_DIR.glob("*.toml"))

@@ -1,20 +1,24 @@
 """``rcmkit study NAME``: run one of the study programs in ``studies/``.
 
 Each study is a thin, resumable program ``studies/<name>.py`` with ``main(argv) -> int``,
-also runnable as a script (``python studies/paper.py``). It writes
-``reports/<name>/REPORT.md``, its figures and its results table.
+also runnable as a script (``python studies/paper.py``). The studies ship with the package
+as ``toolkit.studies`` (the repository's top-level ``studies/``, mapped by ``package-dir``
+in pyproject.toml). A study writes ``REPORT.md``, its figures and its results table into
+``--out DIR``, by default ``reports/<name>/`` under the working directory, and caches its
+rows in ``DIR/.cache`` (default ``.rcmkit_cache/studies/<name>/`` under the working
+directory): never into the installed package or the source tree.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import importlib.util
 from pathlib import Path
+from types import ModuleType
 
 from toolkit.exceptions import RcmkitError
 
-STUDIES_DIR = Path(__file__).resolve().parent.parent / "studies"
-REPORTS_DIR = Path(__file__).resolve().parent.parent / "reports"
 STUDIES = ("paper", "solvers", "optimality", "convergence", "robustness")
 
 
@@ -22,19 +26,31 @@ class StudyError(RcmkitError):
     """Unknown study or a study that cannot start."""
 
 
-def load_study(name: str):  # noqa: ANN201 - returns a module
-    """Import ``studies/<name>.py`` as a module.
+def load_study(name: str) -> ModuleType:
+    """Import the study ``name`` (``toolkit.studies.<name>``) as a module.
+
+    A bare source checkout put on ``sys.path`` without an install has no package
+    ``toolkit.studies``: there the file ``studies/<name>.py`` beside ``toolkit/`` is loaded.
 
     Raises:
-        StudyError: unknown study name.
+        StudyError: unknown study name, or the studies are not installed.
     """
-    path = STUDIES_DIR / f"{name}.py"
-    if name not in STUDIES or not path.is_file():
+    if name not in STUDIES:
         import difflib
 
         close = difflib.get_close_matches(name, STUDIES, n=1)
         hint = f" (did you mean '{close[0]}'?)" if close else ""
         raise StudyError(f"unknown study '{name}'{hint}; available: {', '.join(STUDIES)}")
+    modname = f"toolkit.studies.{name}"
+    try:
+        return importlib.import_module(modname)
+    except ModuleNotFoundError as e:
+        if e.name not in ("toolkit.studies", modname):
+            raise  # the study itself imports something that is missing
+    path = Path(__file__).resolve().parent.parent / "studies" / f"{name}.py"
+    if not path.is_file():
+        raise StudyError(f"study '{name}' is not installed (no module {modname}); "
+                         "reinstall rcmkit: pip install rcmkit")
     spec = importlib.util.spec_from_file_location(f"rcmkit_study_{name}", path)
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
@@ -65,7 +81,14 @@ def study_command(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------- shared study code
-CACHE_ROOT = Path(__file__).resolve().parent.parent / ".rcmkit_cache" / "studies"
+def reports_dir() -> Path:
+    """Default parent of the report folders: ``reports/`` under the working directory."""
+    return Path.cwd() / "reports"
+
+
+def cache_root() -> Path:
+    """Default parent of the study caches: ``.rcmkit_cache/studies/`` under the working directory."""
+    return Path.cwd() / ".rcmkit_cache" / "studies"
 
 
 def study_parser(name: str, description: str) -> argparse.ArgumentParser:
@@ -73,20 +96,34 @@ def study_parser(name: str, description: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=f"rcmkit study {name}", description=description)
     p.add_argument("--rerun", action="store_true", help="recompute finished rows")
     p.add_argument("--quick", action="store_true", help="tiny sizes (tests, smoke runs)")
-    p.add_argument("--out", help=f"report folder (default reports/{name})")
+    p.add_argument("--out", help=f"report folder, its cache in OUT/.cache (default ./reports/{name}, "
+                                 f"cache ./.rcmkit_cache/studies/{name})")
     p.add_argument("--jobs", type=int, default=-1, help="local processes (joblib; -1: all cores)")
     p.add_argument("--scheduler", help="Dask scheduler address tcp://host:port")
     return p
 
 
 def study_dirs(name: str, args: argparse.Namespace) -> tuple[Path, Path]:
-    """(report folder, cache folder) of a study; quick runs get their own cache."""
-    out = Path(args.out) if args.out else REPORTS_DIR / name
-    cache = CACHE_ROOT / (f"{name}-quick" if args.quick else name)
+    """(report folder, cache folder) of a study, both created; quick runs get their own cache.
+
+    With ``--out DIR``: ``DIR`` and ``DIR/.cache``. Without: ``./reports/<name>`` and
+    ``./.rcmkit_cache/studies/<name>[-quick]`` under the working directory.
+
+    Raises:
+        StudyError: a folder cannot be created (a file is in the way, no permission).
+    """
     if args.out:
-        cache = Path(args.out) / ".cache"
-    out.mkdir(parents=True, exist_ok=True)
-    cache.mkdir(parents=True, exist_ok=True)
+        out = Path(args.out)
+        cache = out / ".cache"
+    else:
+        out = reports_dir() / name
+        cache = cache_root() / (f"{name}-quick" if args.quick else name)
+    for d in (out, cache):
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise StudyError(f"cannot create the folder {d} ({e.strerror or e}); "
+                             "give a writable --out DIR") from None
     return out, cache
 
 

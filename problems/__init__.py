@@ -1,0 +1,1 @@
+"""The problem files shipped with rcmkit (``<name>.toml``), installed as ``toolkit.problems``."""

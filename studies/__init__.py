@@ -1,0 +1,1 @@
+"""The study programs (``<name>.py`` with ``main(argv)``), installed as ``toolkit.studies``."""
