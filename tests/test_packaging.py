@@ -234,8 +234,14 @@ def test_wheel_install_runs_list_named_problem_and_study(tmp_path):
     need no download; rcmkit itself comes from the wheel, not from this checkout.
     """
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+    # build from a clean copy: setuptools builds in the source folder, and a build/ left
+    # there (stale files included) must neither leak into the wheel nor litter the checkout
+    src = tmp_path / "src"
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(
+        ".git", "build", "dist", "*.egg-info", ".venv", "reports", ".rcmkit_cache", "__pycache__",
+        ".*_cache"))
     wheels = tmp_path / "wheels"
-    _run([sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps", "-q", "-w", str(wheels)],
+    _run([sys.executable, "-m", "pip", "wheel", str(src), "--no-deps", "-q", "-w", str(wheels)],
          cwd=tmp_path, env=env)
     (wheel,) = wheels.glob("rcmkit-*.whl")
     vdir = tmp_path / "venv"
