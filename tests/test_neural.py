@@ -10,10 +10,10 @@ import qpsolvers
 from scipy.integrate import solve_ivp
 
 from problems import base_problem
+from toolkit.exceptions import OptionError
 from toolkit.qp import TickQPBuilder
 from toolkit.simulate import run
 from toolkit.solvers import make_method
-from toolkit.exceptions import OptionError
 from toolkit.solvers.vprnn import delta_closed_form
 from toolkit.trajectories import Trajectory
 

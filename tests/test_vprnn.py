@@ -7,12 +7,11 @@ import math
 
 import numpy as np
 import pytest
-
-from toolkit.exceptions import OptionError
 import qpsolvers
 from scipy.integrate import solve_ivp
 
 from problems import base_problem
+from toolkit.exceptions import OptionError
 from toolkit.qp import TickQPBuilder, tick_symbols
 from toolkit.simulate import run
 from toolkit.solvers import available_methods, make_method
