@@ -29,7 +29,6 @@ import math
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -38,26 +37,12 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationEr
 
 from toolkit.exceptions import ProblemError, RobotError
 from toolkit.params import PARAM_KEYS, PRESETS, Compliance, RcmForm, Weights, preset
+from toolkit.resources import problems_dir
 from toolkit.robot import ROBOTS, Robot, load_robot, robot_by_name
 from toolkit.trajectories import KINDS, Trajectory
 
-
-def _shipped_problems_dir() -> Path:
-    """The folder of the shipped problem files: the package data of ``toolkit.problems``.
-
-    An install maps the repository's top-level ``problems/`` to ``toolkit.problems``
-    (``package-dir`` in pyproject.toml); a bare source checkout put on ``sys.path`` without
-    an install has no such package, and its ``problems/`` beside ``toolkit/`` is used.
-    """
-    try:
-        where = resources.files("toolkit.problems")
-    except ModuleNotFoundError:
-        return Path(__file__).resolve().parent.parent / "problems"
-    return Path(str(where))
-
-
 #: The shipped problem files ``<name>.toml`` (inside the installed package).
-PROBLEMS_DIR = _shipped_problems_dir()
+PROBLEMS_DIR = problems_dir()
 
 #: Parameters each trajectory kind accepts (besides ``kind``, ``center``, ``offset``).
 KIND_PARAMS: dict[str, tuple[str, ...]] = {

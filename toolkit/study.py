@@ -18,16 +18,16 @@ from pathlib import Path
 from types import ModuleType
 
 from toolkit.exceptions import StudyError
+from toolkit.resources import checkout_root, studies_dir
 
 STUDIES = ("paper", "solvers", "optimality", "convergence", "robustness")
-
 
 
 def load_study(name: str) -> ModuleType:
     """Import the study ``name`` (``toolkit.studies.<name>``) as a module.
 
-    A bare source checkout put on ``sys.path`` without an install has no package
-    ``toolkit.studies``: there the file ``studies/<name>.py`` beside ``toolkit/`` is loaded.
+    From a source checkout (:func:`toolkit.resources.checkout_root`) the checkout's own
+    ``studies/<name>.py`` is loaded.
 
     Raises:
         StudyError: unknown study name, or the studies are not installed.
@@ -39,12 +39,15 @@ def load_study(name: str) -> ModuleType:
         hint = f" (did you mean '{close[0]}'?)" if close else ""
         raise StudyError(f"unknown study '{name}'{hint}; available: {', '.join(STUDIES)}")
     modname = f"toolkit.studies.{name}"
-    try:
-        return importlib.import_module(modname)
-    except ModuleNotFoundError as e:
-        if e.name not in ("toolkit.studies", modname):
-            raise  # the study itself imports something that is missing
-    path = Path(__file__).resolve().parent.parent / "studies" / f"{name}.py"
+    if checkout_root() is None:
+        try:
+            return importlib.import_module(modname)
+        except ModuleNotFoundError as e:
+            if e.name not in ("toolkit.studies", modname):
+                raise  # the study itself imports something that is missing
+    # A source checkout runs its own study file (an editable install of another checkout
+    # would otherwise serve that one's toolkit.studies).
+    path = studies_dir() / f"{name}.py"
     if not path.is_file():
         raise StudyError(f"study '{name}' is not installed (no module {modname}); "
                          "reinstall rcmkit: pip install rcmkit")
