@@ -197,3 +197,97 @@ def test_dask_local_cluster_matches_local(tmp_path: Path):
         assert all(r.cached for r in again)
     assert [r.key for r in rows] == [t.key for t in tasks]
     assert [r.result for r in rows] == [r.result for r in local]
+
+
+# ---------------------------------------------------------------------------- issue 17
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    return "\nState:\tZ" not in state  # a zombie has exited
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc")
+def test_workers_die_with_their_parent(tmp_path: Path):
+    """Regression: after the sweep's process was killed, its joblib workers kept running."""
+    cache, pids = tmp_path / "cache", tmp_path / "pids"
+    pids.mkdir()
+    script = textwrap.dedent(f"""
+        import os, time
+        from pathlib import Path
+        from toolkit.sweep import run_sweep
+        def slow(params):
+            Path({str(pids)!r}, str(os.getpid())).touch()
+            time.sleep(30)
+            return {{"i": params["i"]}}
+        run_sweep([(f"i={{i}}", {{"i": i}}) for i in range(6)], slow, cache_dir={str(cache)!r},
+                  jobs=2, progress=False)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script])
+    try:
+        deadline = time.monotonic() + 60
+        while len(list(pids.iterdir())) < 2:
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        workers = [int(p.name) for p in pids.iterdir()]
+        assert all(_alive(w) for w in workers)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+        deadline = time.monotonic() + 15
+        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(_alive(w) for w in workers), "workers outlived the sweep"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for p in pids.iterdir():
+            try:
+                os.kill(int(p.name), signal.SIGKILL)
+            except OSError:
+                pass
+    assert not list(cache.glob("*.json"))
+
+
+def test_second_sweep_on_a_folder_is_refused(tmp_path: Path):
+    from toolkit.sweep import cache_lock
+
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    with cache_lock(cache), pytest.raises(SweepError, match=rf"pid {os.getpid()}\) is using"):
+        run_sweep(_tasks(2), demo_task, cache_dir=cache, jobs=1, progress=False)
+    rows = run_sweep(_tasks(2), demo_task, cache_dir=cache, jobs=1, progress=False)  # released
+    assert all(r.ok for r in rows)
+
+
+def test_lock_held_by_another_process_exits_2(tmp_path: Path):
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import time
+        from pathlib import Path
+        from toolkit.sweep import cache_lock
+        with cache_lock(Path({str(cache)!r})):
+            Path({str(cache)!r}, "held").touch()
+            time.sleep(30)
+    """)])
+    try:
+        deadline = time.monotonic() + 30
+        while not (cache / "held").exists():
+            assert holder.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        with pytest.raises(SweepError, match=f"pid {holder.pid}"):
+            run_sweep(_tasks(1), demo_task, cache_dir=cache, jobs=1, progress=False)
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_stale_temporaries_are_cleaned(tmp_path: Path):
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    stale = cache / ".seed=0.json.abc123.tmp"
+    stale.write_text("{half")
+    rows = run_sweep(_tasks(1), demo_task, cache_dir=cache, jobs=1, progress=False)
+    assert rows[0].ok and not stale.exists()
+    assert not list(cache.glob(".*.tmp"))

@@ -23,10 +23,19 @@ requires (``required=``). A task that raises, or returns a non-finite number, ge
 Same task params -> same numbers: results are stored as exact JSON (float repr round-trips)
 and fresh results go through the same round trip, so cached and fresh rows are identical.
 Seeds for a task come from :func:`task_seed` (stable across processes, unlike ``hash``).
+
+Interrupted and concurrent work: a sweep holds an exclusive lock on ``cache_dir/.lock``
+(``fcntl.flock``) while it runs, so a second sweep on the same folder stops at once with a
+:class:`SweepError` naming the holder's pid (the CLI exits 2); with the lock held, the
+temporary files of atomic writes that an earlier, killed sweep left behind are removed.
+Local worker processes watch their parent and exit as soon as it is gone, so a killed
+sweep leaves no worker running (loky would otherwise keep them busy with queued tasks).
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import functools
 import hashlib
 import json
@@ -34,10 +43,11 @@ import math
 import os
 import re
 import sys
+import threading
 import time
 import traceback
 import warnings
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -260,9 +270,35 @@ def _write(cache_dir: Path, row: SweepRow) -> None:
 
 
 # ---------------------------------------------------------------------------- execution
+_WATCHING: list[int] = []  # the parent pid this worker process watches (set once)
+WATCH_PERIOD_S = 0.5
+
+
+def _watch_parent(parent_pid: int) -> None:
+    """In a worker process: exit at once when the sweep's process ``parent_pid`` is gone.
+
+    A process whose parent dies is re-parented, so ``os.getppid()`` changes; checked every
+    :data:`WATCH_PERIOD_S` by a daemon thread, started once per worker process.
+    """
+    if os.getpid() == parent_pid or _WATCHING:
+        return
+    _WATCHING.append(parent_pid)
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent_pid:
+                os._exit(1)
+            time.sleep(WATCH_PERIOD_S)
+
+    threading.Thread(target=watch, name="rcmkit-parent-watch", daemon=True).start()
+
+
 def _run_task(fn: Callable[[dict], Mapping[str, Any]], key: str, params: dict,
-              required: tuple[str, ...]) -> tuple[str, str, Any, str | None, float]:
+              required: tuple[str, ...], parent_pid: int | None = None
+              ) -> tuple[str, str, Any, str | None, float]:
     """Run one task in a worker: (key, status, result, error, elapsed). Never raises Exception."""
+    if parent_pid is not None:
+        _watch_parent(parent_pid)
     t0 = time.perf_counter()
     try:
         res = fn(params)
@@ -314,6 +350,35 @@ def _dask_results(call: Callable, todo: list[Task], scheduler: str) -> Iterable[
         client.close()
 
 
+@contextlib.contextmanager
+def cache_lock(cache_dir: Path) -> Iterator[None]:
+    """Hold the exclusive lock of ``cache_dir`` for one sweep; clean stale temporaries.
+
+    Raises:
+        SweepError: another sweep holds the lock (its pid is in the message).
+    """
+    lock = cache_dir / ".lock"
+    f = open(lock, "a+", encoding="ascii")  # noqa: SIM115 - held for the whole sweep
+    try:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.seek(0)
+            holder = f.read().strip() or "unknown"
+            raise SweepError(f"another rcmkit sweep (pid {holder}) is using {cache_dir}; wait for "
+                             "it to finish or give another cache folder") from None
+        f.seek(0)
+        f.truncate()
+        f.write(str(os.getpid()))
+        f.flush()
+        for tmp in cache_dir.glob(".*.tmp"):  # left by an atomic write that was killed
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+        yield
+    finally:
+        f.close()  # releases the lock
+
+
 def run_sweep(
     tasks: Iterable[Task | tuple[str, dict] | Mapping[str, Any]],
     fn: Callable[[dict], Mapping[str, Any]],
@@ -344,11 +409,20 @@ def run_sweep(
         One :class:`SweepRow` per task, in task order (cached rows have ``cached=True``).
 
     Raises:
-        SweepError: bad task keys, or the Dask scheduler cannot be reached.
+        SweepError: bad task keys, the Dask scheduler cannot be reached, or another sweep
+            is running on ``cache_dir``.
     """
     task_list = as_tasks(tasks)
     cache = Path(cache_dir)
     cache.mkdir(parents=True, exist_ok=True)
+    with cache_lock(cache):
+        return _run_locked(task_list, fn, cache, jobs, scheduler, rerun, progress,
+                           tuple(required), desc)
+
+
+def _run_locked(task_list: list[Task], fn: Callable[[dict], Mapping[str, Any]], cache: Path,
+                jobs: int, scheduler: str | None, rerun: bool, progress: bool,
+                required: tuple[str, ...], desc: str) -> list[SweepRow]:
     req = tuple(required)
     rows: dict[str, SweepRow] = {}
     todo: list[Task] = []
@@ -365,7 +439,8 @@ def run_sweep(
 
         bar = tqdm(total=len(task_list), initial=len(rows), desc=desc, unit="task",
                    file=sys.stderr, mininterval=0.5, dynamic_ncols=True)
-    call = functools.partial(_run_task, fn, required=req)
+    call = functools.partial(_run_task, fn, required=req,
+                             parent_pid=None if scheduler else os.getpid())
     try:
         if todo:
             results = (_dask_results(call, todo, scheduler) if scheduler
