@@ -90,3 +90,7 @@ class StudyError(RcmkitError):
 
 class SweepError(RcmkitError):
     """A sweep cannot run: bad task keys, an unreachable Dask scheduler, a missing backend."""
+
+
+class DynamicsError(RcmkitError):
+    """The dynamic regime cannot run (no inertials, bad physics step, bad gain or disturbance)."""

@@ -1,0 +1,242 @@
+r"""rcmkit's reconstruction of the paper's experiment controller (torque level, per tick).
+
+The paper runs the online method's joint motion on a KUKA LWR4+ under a hierarchical
+Cartesian compliance controller with gravity compensation, with the gains of Table I halved
+(the issue states them; :class:`toolkit.params.Compliance` holds them). The paper does not give
+the control law in full; this is rcmkit's reconstruction, after the task-hierarchy impedance
+controllers of the DLR/KUKA light-weight arms (Ott et al., "Cartesian impedance control of
+redundant robots", 2008; Khatib's operational-space projectors, 1987).
+
+**What is tracked.** The online method returns a joint velocity ``qdot_ref(k)`` from the
+measured configuration; the controller's joint reference is its integral
+``q_ref(k+1) = q_ref(k) + dt qdot_ref(k)``, ``q_ref(0) = q(0)``. The tip reference is the exact
+forward kinematics of that reference: ``x_ref = f1(q_ref)``, ``xdot_ref = J_T(q_ref) qdot_ref``.
+The RCM reference is zero error (the trocar does not move).
+
+**Hierarchy mode** (default), all quantities at the measured (q, qdot):
+
+.. math::
+
+    F_1 &= K_X (x_{ref} - x) + D_X (\dot x_{ref} - J_T \dot q)                 && \text{(T1, tip)}\\
+    F_2 &= -K_N e_{rcm} - D_N J_{rcm} \dot q                                     && \text{(T2, RCM)}\\
+    \tau_3 &= K_{N2} (q_{ref} - q) + K_{D2} (\dot q_{ref} - \dot q)               && \text{(T3, joints)}\\
+    \tau &= g(q) + J_T^T F_1 + P_1 J_{rcm}^T F_2 + P_{12} \tau_3
+
+with ``e_rcm`` the RCM error of the problem's form (``tangent``: 2 components, ``paper``: 3,
+rank 2 — its K_N, D_N use the first 2 or 3 diagonal entries), and the **dynamically consistent**
+torque projectors
+
+.. math::
+
+    P_1 = I - J_T^T \Lambda_1 J_T M^{-1},\quad \Lambda_1 = (J_T M^{-1} J_T^T)^{-1},\qquad
+    P_{12} = I - J_{12}^T \Lambda_{12} J_{12} M^{-1},\quad J_{12} = [J_T; J_{rcm}],
+
+``Lambda_1`` by a linear solve; ``Lambda_12`` by a linear solve for the tangent form and by an
+eigen-decomposition pseudo-inverse (relative cut-off 1e-9) for the rank-2 paper form.
+Why dynamically consistent: ``J_T M^{-1} P_1 = 0`` and ``J_{12} M^{-1} P_{12} = 0``, so the lower
+tasks' torques produce no acceleration of the higher tasks (the hierarchy is strict in the
+dynamics, not only in velocities), and at rest the tip sees exactly ``F_1 = -f_ext``: the static
+tip stiffness is ``K_X`` in every direction, whatever the RCM and joint terms do (they are free
+to re-shape the arm in the 4-D null space of the tip). With the plain projector
+``I - J^T (J J^T)^{-1} J`` (``projector="plain"``) the lower tasks leak into the tip and its
+stiffness differs from ``K_X``; it is offered for comparison.
+
+``g(q)`` is the gravity torque of the controller's model (the KUKA controller compensates
+gravity with its model of robot + configured tool load), which differs from the plant's under
+model mismatch. No J-dot or Coriolis feed-forward is used (none is in the law above).
+
+**Joint-impedance mode** (as the FRI joint-impedance mode):
+``tau = g(q) + K_N2 (q_ref - q) + K_D2 (qdot_ref - qdot)``.
+
+Kinematic quantities (tip, J_T, e_rcm, J_rcm) come from the toolkit's exact CasADi kinematics
+(:class:`toolkit.kinematics.Kinematics`), in one compiled Function called once per tick at q and
+once at q_ref; M, g from Pinocchio (CRBA, RNEA-based gravity) on the controller's model.
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from toolkit.dynamics.model import DynamicsModel
+from toolkit.dynamics.plant import GRAVITY
+from toolkit.exceptions import DynamicsError
+from toolkit.kinematics import Kinematics
+from toolkit.params import Compliance, RcmForm
+
+
+class ControlMode(str, Enum):
+    """Which torque law the controller applies."""
+
+    HIERARCHY = "hierarchy"
+    JOINT_IMPEDANCE = "joint-impedance"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+class Projector(str, Enum):
+    """Null-space projector of the hierarchy."""
+
+    DYNAMIC = "dynamic"
+    PLAIN = "plain"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+def _parse(enum: type[Enum], value: Any, what: str) -> Any:
+    try:
+        return enum(str(value))
+    except ValueError:
+        raise DynamicsError(
+            f"unknown {what} '{value}'; available: {', '.join(e.value for e in enum)}") from None
+
+
+class ComplianceController:
+    """Per-tick torque of the hierarchical compliance law (see the module docstring).
+
+    Args:
+        dyn: the controller's model (chain + tool; scaled masses under model mismatch).
+        r_rcm: (3,) trocar point [m].
+        rcm_form: RCM error form used by T2.
+        gains: Table I compliance gains (default: halved values of the issue).
+        mode: ``hierarchy`` or ``joint-impedance``.
+        projector: ``dynamic`` (default) or ``plain``.
+        gravity: compensate gravity (match the plant's gravity setting).
+        kin: prebuilt kinematics of ``dyn.robot`` (built if None).
+
+    Raises:
+        DynamicsError: unknown mode / projector, or gains of the wrong length.
+    """
+
+    def __init__(self, dyn: DynamicsModel, r_rcm: np.ndarray, rcm_form: RcmForm | str = RcmForm.TANGENT,
+                 gains: Compliance | None = None, mode: ControlMode | str = ControlMode.HIERARCHY,
+                 projector: Projector | str = Projector.DYNAMIC, gravity: bool = True,
+                 kin: Kinematics | None = None):
+        import pinocchio as pin
+
+        self._pin = pin
+        self.dyn = dyn
+        self.mode = _parse(ControlMode, mode, "control mode")
+        self.projector = _parse(Projector, projector, "projector")
+        self.rcm_form = RcmForm.parse(rcm_form)
+        self.gains = gains or Compliance()
+        g = self.gains
+        if len(g.K_X) != 3 or len(g.D_X) != 3 or len(g.K_N) != 3 or len(g.D_N) != 3:
+            raise DynamicsError("K_X, D_X, K_N, D_N must have 3 entries")
+        if len(g.K_N2) != 7 or len(g.K_D2) != 7:
+            raise DynamicsError("K_N2, K_D2 must have 7 entries")
+        self.r_rcm = np.asarray(r_rcm, dtype=float).reshape(3)
+        self.model = pin.Model(dyn.model)
+        self.model.gravity = pin.Motion(np.array(GRAVITY if gravity else (0, 0, 0.0)), np.zeros(3))
+        self.gravity = bool(gravity)
+        self.data = self.model.createData()
+        self.kin = kin if kin is not None else Kinematics(dyn.robot)
+        k = self.kin
+        self.n_rcm = 2 if self.rcm_form is RcmForm.TANGENT else 3
+        e, Jr = k.e_rcm[self.rcm_form], k.J_rcm[self.rcm_form]
+        # One packed output: tip (3), vec(J) (21), e (n), vec(J_rcm) (7n) - column-major vec.
+        self._f = ca.Function("dyn_ctrl", [k.q, k.r_rcm],
+                              [ca.densify(ca.vertcat(k.tip, ca.vec(k.J), e, ca.vec(Jr)))])
+        self._f_ref = ca.Function("dyn_ref", [k.q], [ca.densify(ca.vertcat(k.tip, ca.vec(k.J)))])
+        # Zero-copy evaluation through CasADi buffers (one compiled call, no DM conversion).
+        self._q_in = np.zeros(7)
+        self._r_in = self.r_rcm.copy()
+        self._out = np.zeros(24 + 8 * self.n_rcm)
+        self._buf, self._eval = self._f.buffer()
+        self._buf.set_arg(0, memoryview(self._q_in))
+        self._buf.set_arg(1, memoryview(self._r_in))
+        self._buf.set_res(0, memoryview(self._out))
+        self._qr_in = np.zeros(7)
+        self._out_ref = np.zeros(24)
+        self._buf_ref, self._eval_ref = self._f_ref.buffer()
+        self._buf_ref.set_arg(0, memoryview(self._qr_in))
+        self._buf_ref.set_res(0, memoryview(self._out_ref))
+        self._tril = np.tril_indices(7, -1)
+        self.K_X = np.diag(g.K_X)
+        self.D_X = np.diag(g.D_X)
+        self.K_N = np.diag(g.K_N[: self.n_rcm])
+        self.D_N = np.diag(g.D_N[: self.n_rcm])
+        self.K_N2 = np.asarray(g.K_N2, dtype=float)
+        self.K_D2 = np.asarray(g.K_D2, dtype=float)
+        self.nv = self.model.nv
+        self.last: dict[str, np.ndarray] = {}
+
+    def kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """tip (3,), J_T (3, 7), e_rcm (n,), J_rcm (n, 7) at ``q`` (exact CasADi kinematics)."""
+        self._q_in[:] = q
+        self._eval()
+        out = self._out.copy()
+        n = self.n_rcm
+        tip = out[:3]
+        J = out[3:24].reshape(7, 3).T
+        e = out[24:24 + n]
+        Jr = out[24 + n:].reshape(7, n).T
+        return tip, J, e, Jr
+
+    def reference(self, q_ref: np.ndarray, qdot_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Tip reference x_ref (3,) and xdot_ref (3,) of the joint reference."""
+        self._qr_in[:] = q_ref
+        self._eval_ref()
+        out = self._out_ref
+        return out[:3].copy(), out[3:24].reshape(7, 3).T @ qdot_ref
+
+    def gravity_torque(self, q: np.ndarray) -> np.ndarray:
+        """g(q) (7,) of the controller's model [N m]."""
+        return self._pin.computeGeneralizedGravity(self.model, self.data, q).copy()
+
+    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """M(q) (7, 7) of the controller's model (CRBA, symmetrised)."""
+        M = self._pin.crba(self.model, self.data, q).copy()
+        M[self._tril] = M.T[self._tril]
+        return M
+
+    def inverse_mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """M(q)^-1 (7, 7) of the controller's model (Pinocchio's computeMinverse, symmetrised)."""
+        Mi = self._pin.computeMinverse(self.model, self.data, q).copy()
+        Mi[self._tril] = Mi.T[self._tril]
+        return Mi
+
+    def _proj(self, J: np.ndarray, Minv: np.ndarray, rank_deficient: bool) -> np.ndarray:
+        """Torque projector onto the null space of ``J`` (dynamically consistent or plain)."""
+        W = Minv if self.projector is Projector.DYNAMIC else np.eye(self.nv)
+        JW = J @ W
+        A = JW @ J.T
+        if rank_deficient:  # paper form: rank 2 RCM Jacobian, pseudo-inverse by eigh
+            w, U = np.linalg.eigh(A)
+            keep = w > 1e-9 * w.max()
+            X = (U[:, keep] / w[keep]) @ (U[:, keep].T @ JW)
+        else:
+            X = np.linalg.solve(A, JW)
+        return np.eye(self.nv) - J.T @ X
+
+    def torque(self, q: np.ndarray, qdot: np.ndarray, q_ref: np.ndarray,
+               qdot_ref: np.ndarray) -> np.ndarray:
+        """Commanded joint torque (7,) [N m] (before saturation) for the measured (q, qdot)."""
+        g = self.gravity_torque(q)
+        if self.mode is ControlMode.JOINT_IMPEDANCE:
+            tau3 = self.K_N2 * (q_ref - q) + self.K_D2 * (qdot_ref - qdot)
+            self.last = {"tau3": tau3}
+            return g + tau3
+        tip, J, e, Jr = self.kinematics(q)
+        x_ref, xd_ref = self.reference(q_ref, qdot_ref)
+        F1 = self.K_X @ (x_ref - tip) + self.D_X @ (xd_ref - J @ qdot)
+        F2 = -self.K_N @ e - self.D_N @ (Jr @ qdot)
+        tau3 = self.K_N2 * (q_ref - q) + self.K_D2 * (qdot_ref - qdot)
+        Minv = self.inverse_mass_matrix(q) if self.projector is Projector.DYNAMIC else None
+        P1 = self._proj(J, Minv, False)
+        P12 = self._proj(np.vstack([J, Jr]), Minv, self.rcm_form is RcmForm.PAPER)
+        self.last = {"F1": F1, "F2": F2, "tau3": tau3, "e_rcm": e, "tip": tip, "x_ref": x_ref}
+        return g + J.T @ F1 + P1 @ (Jr.T @ F2) + P12 @ tau3
+
+    def meta(self) -> dict[str, Any]:
+        """JSON-ready description of the law."""
+        return {"mode": str(self.mode), "projector": str(self.projector),
+                "rcm_form": str(self.rcm_form), "gains": self.gains.as_dict(),
+                "gravity_compensation": self.gravity, "mass_scale": self.dyn.mass_scale,
+                "tracked": "q_ref = integral of the method's qdot; x_ref = f1(q_ref), "
+                           "xdot_ref = J_T(q_ref) qdot_ref; e_rcm -> 0"}

@@ -1,0 +1,182 @@
+"""Closed loop of the dynamic regime: method -> controller -> plant, one call per control tick.
+
+Tick k (time t_k = k dt), with the plant's true state (q_k, v_k):
+
+1. the sensor reports ``q_meas = q_k + n_k`` (``n_k`` white Gaussian, off by default); the
+   velocity given to the controller is the plant's ``v_k`` (position noise only);
+2. the method returns ``qdot_ref(k) = method_step(k, t_k, q_meas)`` (any online method: its
+   ``Method.step(k, t, q).x``);
+3. the controller computes ``tau_cmd(k)`` from (q_meas, v_k, q_ref(k), qdot_ref(k)); then
+   ``q_ref(k+1) = q_ref(k) + dt qdot_ref(k)``;
+4. the plant applies ``tau_cmd(k - delay)`` (saturated) over the tick, by physics sub-steps.
+
+The series follow the kinematic simulator's convention: states (``t``, ``q``, ``qdot``,
+``q_ref``, ``incision_force``) have N + 1 rows, per-tick arrays (``q_measured``, ``qdot_ref``,
+``tau``, ``tau_cmd``, ``saturated``) N rows.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from toolkit.dynamics.controller import ComplianceController, ControlMode, Projector
+from toolkit.dynamics.model import DEFAULT_ARMATURE, DEFAULT_TOOL_MASS, DynamicsModel, build_dynamics_model
+from toolkit.dynamics.plant import Disturbances, Plant, PlantConfig
+from toolkit.exceptions import DynamicsError
+from toolkit.kinematics import Kinematics
+from toolkit.params import Compliance, RcmForm
+from toolkit.robot import Robot
+
+MethodStep = Callable[[int, float, np.ndarray], Any]
+
+
+@dataclass
+class DynamicRun:
+    """Arrays of a dynamic-regime run (see the module docstring for the row conventions).
+
+    Attributes:
+        series: ``t`` (N+1,), ``q``, ``qdot`` (N+1, 7) true plant state, ``q_ref`` (N+1, 7),
+            ``q_measured`` (N, 7), ``qdot_ref`` (N, 7), ``tau`` (N, 7) applied [N m],
+            ``tau_cmd`` (N, 7) commanded, ``saturated`` (N, 7) bool, ``incision_force`` (N+1, 3) [N].
+        meta: the ``dynamics`` meta object (physics, model, tool, disturbances, controller).
+        wall_time: [s] spent in the loop.
+    """
+
+    series: dict[str, np.ndarray]
+    meta: dict[str, Any]
+    wall_time: float = 0.0
+
+    def summary(self) -> dict[str, Any]:
+        """Torque and incision figures: max |tau| per joint, saturated ticks, incision max/RMS."""
+        s = self.series
+        f = np.linalg.norm(s["incision_force"], axis=1)
+        return {"tau_abs_max": np.abs(s["tau"]).max(axis=0).tolist() if len(s["tau"]) else [],
+                "saturated_ticks": int(np.any(s["saturated"], axis=1).sum()),
+                "saturated_joint_ticks": int(s["saturated"].sum()),
+                "incision_force_max": float(f.max()), "incision_force_rms": float(np.sqrt(np.mean(f ** 2)))}
+
+
+@dataclass
+class DynamicSetup:
+    """A plant and its controller, built consistently (see :func:`build_setup`)."""
+
+    plant: Plant
+    controller: ComplianceController
+    nominal: DynamicsModel
+    urdf: str
+    disturbances: Disturbances = field(default_factory=Disturbances)
+
+    def meta(self) -> dict[str, Any]:
+        """The run's ``dynamics`` meta object."""
+        cfg = self.plant.config
+        d = cfg.as_dict()
+        d.update({
+            "urdf": self.urdf,
+            "robot_urdf": self.nominal.robot.urdf_path,
+            "armature": self.nominal.armature.tolist(),
+            "tau_max": self.nominal.tau_max.tolist(),
+            "body_masses": self.nominal.body_masses.tolist(),
+            "tool": self.nominal.tool.as_dict(),
+            "tool_mass": self.nominal.tool.mass,
+            "disturbances": self.disturbances.as_dict(),
+            "controller": self.controller.meta(),
+        })
+        return d
+
+
+def build_setup(
+    robot: Robot, r_rcm: np.ndarray, *, rcm_form: RcmForm | str = RcmForm.TANGENT,
+    config: PlantConfig | None = None, disturbances: Disturbances | None = None,
+    gains: Compliance | None = None, mode: ControlMode | str = ControlMode.HIERARCHY,
+    projector: Projector | str = Projector.DYNAMIC, tool_mass: float = DEFAULT_TOOL_MASS,
+    armature: tuple[float, ...] | None = DEFAULT_ARMATURE, kin: Kinematics | None = None,
+    urdf_dir: str | None = None,
+) -> DynamicSetup:
+    """Plant (nominal model) + controller (model with ``disturbances.mass_scale``), and the URDF.
+
+    Raises:
+        DynamicsError: bad settings (see :class:`PlantConfig`, :class:`Disturbances`).
+    """
+    config = (config or PlantConfig()).validated()
+    disturbances = (disturbances or Disturbances()).validated()
+    nominal = build_dynamics_model(robot, tool_mass=tool_mass, armature=armature)
+    urdf = str(nominal.write_urdf(urdf_dir))
+    plant = Plant(nominal, config, disturbances, r_rcm)
+    ctrl_model = nominal if disturbances.mass_scale == 1.0 else nominal.scaled(disturbances.mass_scale)
+    controller = ComplianceController(ctrl_model, r_rcm, rcm_form, gains, mode, projector,
+                                      gravity=config.gravity, kin=kin)
+    return DynamicSetup(plant, controller, nominal, urdf, disturbances)
+
+
+def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray, ticks: int,
+                    qdot0: np.ndarray | None = None) -> DynamicRun:
+    """Run ``ticks`` control ticks from (q0, qdot0) and return the arrays.
+
+    ``method_step(k, t, q_measured)`` returns the commanded joint velocity (7,) or an object with
+    an ``x`` attribute (a :class:`toolkit.solvers.base.TickSolution`).
+
+    Raises:
+        DynamicsError: ``ticks`` < 0, or a state that is not finite (the plant diverged).
+    """
+    import time
+
+    if ticks < 0:
+        raise DynamicsError("ticks must be >= 0")
+    plant, ctrl, dist = setup.plant, setup.controller, setup.disturbances
+    dt = plant.config.control_dt
+    nq = plant.nv
+    q0 = np.asarray(q0, dtype=float)
+    plant.reset(q0, qdot0)
+    rng = np.random.default_rng(dist.noise_seed)
+    t = np.arange(ticks + 1) * dt
+    Q = np.empty((ticks + 1, nq))
+    V = np.empty((ticks + 1, nq))
+    QR = np.empty((ticks + 1, nq))
+    QM = np.empty((ticks, nq))
+    QDR = np.empty((ticks, nq))
+    TAU = np.empty((ticks, nq))
+    TAUC = np.empty((ticks, nq))
+    SAT = np.zeros((ticks, nq), dtype=bool)
+    FINC = np.zeros((ticks + 1, 3))
+    q_ref = q0.copy()
+    pending: deque[np.ndarray] = deque([ctrl.gravity_torque(q0)] * dist.delay_ticks)
+    noise = dist.sensor_noise
+    incision = plant.k_inc > 0
+    start = time.perf_counter()
+    for k in range(ticks):
+        q, v = plant.q, plant.v
+        Q[k], V[k], QR[k] = q, v, q_ref
+        if incision:
+            FINC[k] = plant.incision_force(q)[0]
+        q_meas = q + rng.normal(0.0, noise, nq) if noise > 0 else q.copy()
+        QM[k] = q_meas
+        out = method_step(k, float(t[k]), q_meas)
+        qd_ref = np.asarray(getattr(out, "x", out), dtype=float)
+        QDR[k] = qd_ref
+        tau_cmd = ctrl.torque(q_meas, v, q_ref, qd_ref)
+        TAUC[k] = tau_cmd
+        q_ref = q_ref + dt * qd_ref
+        if dist.delay_ticks:
+            pending.append(tau_cmd)
+            tau_cmd = pending.popleft()
+        res = plant.step(tau_cmd)
+        TAU[k], SAT[k] = res.tau, res.saturated
+        if not np.all(np.isfinite(plant.q)):
+            raise DynamicsError(f"the plant state is not finite at tick {k} (diverged)")
+    Q[ticks], V[ticks], QR[ticks] = plant.q, plant.v, q_ref
+    if incision:
+        FINC[ticks] = plant.incision_force(plant.q)[0]
+    wall = time.perf_counter() - start
+    series = {"t": t, "q": Q, "qdot": V, "q_ref": QR, "q_measured": QM, "qdot_ref": QDR,
+              "tau": TAU, "tau_cmd": TAUC, "saturated": SAT, "incision_force": FINC}
+    meta = setup.meta()
+    meta["ticks"] = int(ticks)
+    meta["wall_time_s"] = wall
+    run = DynamicRun(series, meta, wall)
+    meta["summary"] = run.summary()
+    return run

@@ -1,0 +1,337 @@
+"""Rigid-body plant of the dynamic regime: Pinocchio forward dynamics with physics sub-steps.
+
+Each control tick of length ``dt`` holds the applied torque constant (zero-order hold) and
+advances the state by ``n = dt / physics_dt`` sub-steps (``physics_dt`` default 0.2 ms) of
+
+    M(q) q'' + C(q, q') q' + g(q) = tau_sat - F_v q' + J_p(q)^T f_ext,
+
+solved for q'' by ABA (``pin.aba``, the armature included) with
+
+* ``tau_sat = clip(tau, -tau_max, tau_max)`` (URDF ``effort``); joints with |tau| > tau_max are
+  reported as saturated for that tick;
+* ``F_v`` the viscous joint friction [N m s/rad] (:data:`DEFAULT_FRICTION_VISCOUS`, an assumed
+  order of magnitude, not an identified set);
+* gravity ``(0, 0, -9.81) m/s^2`` in the world frame unless ``gravity=False``;
+* external forces (each off by default, :class:`Disturbances`), re-evaluated every sub-step and
+  passed to ABA as spatial forces on the last body: the **incision** spring, a lateral spring of
+  stiffness ``k`` [N/m] at the trocar ``r_rcm`` acting on the shaft point nearest the trocar,
+  ``f = k (r_rcm - foot)``, ``foot = p_flange + s z_flange``, ``s = clip((r_rcm - p_flange).z, 0, L)``
+  (the material point at abscissa s takes the force); and a constant world force at the tool tip.
+
+Integrators (``integrator``):
+
+* ``semi-implicit-euler`` (default, symplectic, first order): ``v+ = v + h a(q, v)``, ``q+ = q + h v+``;
+  the energy error of a free motion stays bounded and is O(h).
+* ``rk4`` (classical Runge-Kutta on (q, v), fourth order, four ABA calls per sub-step).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from enum import Enum
+from typing import Any
+
+import numpy as np
+
+from toolkit.dynamics.model import DynamicsModel
+from toolkit.exceptions import DynamicsError
+
+GRAVITY = (0.0, 0.0, -9.81)  # m/s^2, world frame
+#: Assumed viscous joint friction [N m s/rad] (order of magnitude of LWR identifications).
+DEFAULT_FRICTION_VISCOUS = (0.5, 0.5, 0.3, 0.3, 0.2, 0.1, 0.1)
+
+
+class Integrator(str, Enum):
+    """Integration scheme of the physics sub-steps."""
+
+    SEMI_IMPLICIT_EULER = "semi-implicit-euler"
+    RK4 = "rk4"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Physics settings.
+
+    Attributes:
+        control_dt: control tick [s] (torque held over it).
+        physics_dt: physics sub-step [s]; ``control_dt / physics_dt`` must be an integer.
+        integrator: :class:`Integrator` value.
+        gravity: gravity on (world -z, 9.81 m/s^2).
+        friction_viscous: (7,) viscous friction coefficients [N m s/rad].
+        saturate: clip torques at the URDF effort limits.
+    """
+
+    control_dt: float = 1.0e-3
+    physics_dt: float = 2.0e-4
+    integrator: Integrator | str = Integrator.SEMI_IMPLICIT_EULER
+    gravity: bool = True
+    friction_viscous: tuple[float, ...] = DEFAULT_FRICTION_VISCOUS
+    saturate: bool = True
+
+    @property
+    def substeps(self) -> int:
+        """Physics sub-steps per control tick."""
+        return int(round(self.control_dt / self.physics_dt))
+
+    def validated(self) -> PlantConfig:
+        """This config with the integrator parsed.
+
+        Raises:
+            DynamicsError: non-positive steps, a tick that is not a whole number of sub-steps,
+                an unknown integrator or bad friction values.
+        """
+        if not (self.control_dt > 0 and self.physics_dt > 0):
+            raise DynamicsError("control_dt and physics_dt must be > 0 s")
+        n = self.control_dt / self.physics_dt
+        if abs(n - round(n)) > 1e-9 * max(1.0, n) or round(n) < 1:
+            raise DynamicsError(
+                f"control_dt ({self.control_dt} s) must be a whole multiple of physics_dt "
+                f"({self.physics_dt} s)")
+        try:
+            integ = Integrator(str(self.integrator))
+        except ValueError:
+            raise DynamicsError(
+                f"unknown integrator '{self.integrator}'; available: "
+                f"{', '.join(i.value for i in Integrator)}") from None
+        fv = tuple(float(f) for f in self.friction_viscous)
+        if len(fv) != 7 or not all(np.isfinite(f) and f >= 0 for f in fv):
+            raise DynamicsError(f"friction_viscous must be 7 values >= 0, got {self.friction_viscous!r}")
+        return PlantConfig(self.control_dt, self.physics_dt, integ, bool(self.gravity), fv,
+                           bool(self.saturate))
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready values."""
+        d = asdict(self)
+        d["integrator"] = str(self.integrator)
+        d["friction_viscous"] = list(self.friction_viscous)
+        d["gravity_vector"] = list(GRAVITY) if self.gravity else [0.0, 0.0, 0.0]
+        d["substeps"] = self.substeps
+        return d
+
+
+@dataclass(frozen=True)
+class Disturbances:
+    """Optional disturbances, each off by default.
+
+    Attributes:
+        incision_stiffness: lateral spring at the trocar on the shaft [N/m] (0 = off).
+        tip_force: constant external force at the tool tip, world frame [N] ((0,0,0) = off).
+        sensor_noise: standard deviation of white Gaussian noise on measured joint positions
+            [rad] (0 = off); the controller and the method see the noisy value.
+        noise_seed: seed of the noise generator.
+        delay_ticks: the torque computed at tick k is applied over tick k + delay_ticks
+            (before the first one arrives, the gravity torque at q0 is held).
+        mass_scale: the controller's model has every mass and inertia times this (1 = exact).
+    """
+
+    incision_stiffness: float = 0.0
+    tip_force: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    sensor_noise: float = 0.0
+    noise_seed: int = 0
+    delay_ticks: int = 0
+    mass_scale: float = 1.0
+
+    def validated(self) -> Disturbances:
+        """Checked copy.
+
+        Raises:
+            DynamicsError: a negative stiffness, noise or delay, a non-positive mass scale or a
+                tip force that is not 3 finite numbers.
+        """
+        tf = tuple(float(f) for f in self.tip_force)
+        if len(tf) != 3 or not all(np.isfinite(tf)):
+            raise DynamicsError(f"tip_force must be 3 finite numbers [N], got {self.tip_force!r}")
+        if not (np.isfinite(self.incision_stiffness) and self.incision_stiffness >= 0):
+            raise DynamicsError("incision_stiffness must be >= 0 N/m")
+        if not (np.isfinite(self.sensor_noise) and self.sensor_noise >= 0):
+            raise DynamicsError("sensor_noise must be >= 0 rad")
+        if int(self.delay_ticks) != self.delay_ticks or self.delay_ticks < 0:
+            raise DynamicsError("delay_ticks must be an integer >= 0")
+        if not (np.isfinite(self.mass_scale) and self.mass_scale > 0):
+            raise DynamicsError("mass_scale must be > 0")
+        return Disturbances(float(self.incision_stiffness), tf, float(self.sensor_noise),
+                            int(self.noise_seed), int(self.delay_ticks), float(self.mass_scale))
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready values (with an ``active`` list naming the disturbances that are on)."""
+        d = asdict(self)
+        d["tip_force"] = list(self.tip_force)
+        d["active"] = [name for name, on in (
+            ("incision", self.incision_stiffness > 0), ("tip_force", any(self.tip_force)),
+            ("sensor_noise", self.sensor_noise > 0), ("delay", self.delay_ticks > 0),
+            ("model_mismatch", self.mass_scale != 1.0)) if on]
+        return d
+
+
+@dataclass(frozen=True)
+class PlantStep:
+    """What one control tick did.
+
+    Attributes:
+        tau: (7,) torque applied over the tick (after saturation) [N m].
+        saturated: (7,) bool, joints whose command exceeded the limit.
+    """
+
+    tau: np.ndarray
+    saturated: np.ndarray
+
+
+@dataclass
+class Plant:
+    """The simulated robot: state (q, v), one :meth:`step` per control tick.
+
+    Attributes:
+        dyn: the nominal model (chain + tool) that is integrated.
+        config: physics settings.
+        disturbances: external forces used here (incision, tip force); the others act in the loop.
+        r_rcm: (3,) trocar point [m] (world), anchor of the incision spring.
+    """
+
+    dyn: DynamicsModel
+    config: PlantConfig = field(default_factory=PlantConfig)
+    disturbances: Disturbances = field(default_factory=Disturbances)
+    r_rcm: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        import pinocchio as pin
+
+        self.config = self.config.validated()
+        self.disturbances = self.disturbances.validated()
+        self._pin = pin
+        self.model = pin.Model(self.dyn.model)
+        self.model.gravity = pin.Motion(np.array(GRAVITY if self.config.gravity else (0, 0, 0.0)),
+                                        np.zeros(3))
+        self.data = self.model.createData()
+        self._kdata = self.model.createData()
+        self.nv = self.model.nv
+        self.fv = np.asarray(self.config.friction_viscous, dtype=float)
+        self.tau_max = self.dyn.tau_max.copy()
+        self.h = self.config.physics_dt
+        self.n_sub = self.config.substeps
+        self.k_inc = self.disturbances.incision_stiffness
+        self.f_tip = np.asarray(self.disturbances.tip_force, dtype=float)
+        self.has_fext = self.k_inc > 0 or bool(np.any(self.f_tip))
+        if self.k_inc > 0:
+            if self.r_rcm is None:
+                raise DynamicsError("the incision spring needs the trocar point r_rcm")
+            self.r_rcm = np.asarray(self.r_rcm, dtype=float).reshape(3)
+        self.last = self.model.njoints - 1
+        fp = self.dyn.robot.flange_placement
+        self._R_fl = fp[:3, :3].copy()  # flange axes in the last joint frame
+        self._p_fl = fp[:3, 3].copy()
+        self.L = self.dyn.robot.tool_length
+        self._fext = pin.StdVec_Force()
+        for _ in range(self.model.njoints):
+            self._fext.append(pin.Force.Zero())
+        self.q = pin.neutral(self.model)
+        self.v = np.zeros(self.nv)
+        self.t = 0.0
+
+    # ------------------------------------------------------------------ state
+    def reset(self, q: np.ndarray, v: np.ndarray | None = None) -> None:
+        """Set the state (q, v) and the clock to 0."""
+        self.q = np.asarray(q, dtype=float).copy()
+        self.v = np.zeros(self.nv) if v is None else np.asarray(v, dtype=float).copy()
+        self.t = 0.0
+
+    def energy(self, q: np.ndarray | None = None, v: np.ndarray | None = None) -> float:
+        """Kinetic + potential energy [J] of the plant (armature included in M)."""
+        pin = self._pin
+        q = self.q if q is None else q
+        v = self.v if v is None else v
+        M = pin.crba(self.model, self._kdata, q)
+        M = np.triu(M) + np.triu(M, 1).T
+        return float(0.5 * v @ M @ v + pin.computePotentialEnergy(self.model, self._kdata, q))
+
+    # ------------------------------------------------------------------ external forces
+    def shaft_geometry(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """Last-joint pose (R (3,3), p (3,)), flange z axis (3,) and flange origin, for ``q``."""
+        pin = self._pin
+        pin.forwardKinematics(self.model, self._kdata, q)
+        oMi = self._kdata.oMi[self.last]
+        R, p = oMi.rotation, oMi.translation
+        return R, p, R @ self._R_fl, p + R @ self._p_fl  # type: ignore[return-value]
+
+    def incision_force(self, q: np.ndarray) -> tuple[np.ndarray, float]:
+        """Incision spring force on the shaft (3,) [N, world] and the foot abscissa s [m].
+
+        Zero when the incision is off.
+        """
+        if self.k_inc <= 0:
+            return np.zeros(3), 0.0
+        _, _, Rf, pf = self.shaft_geometry(q)
+        z = Rf[:, 2]
+        s = float(np.clip((self.r_rcm - pf) @ z, 0.0, self.L))
+        foot = pf + s * z
+        return self.k_inc * (self.r_rcm - foot), s
+
+    def _external(self, q: np.ndarray) -> Any:
+        """Spatial force on the last body (local frame) for ABA, from the active disturbances."""
+        pin = self._pin
+        R, p, Rf, pf = self.shaft_geometry(q)
+        z = Rf[:, 2]
+        f_lin = np.zeros(3)
+        torque = np.zeros(3)
+        if self.k_inc > 0:
+            s = float(np.clip((self.r_rcm - pf) @ z, 0.0, self.L))
+            f = self.k_inc * (self.r_rcm - (pf + s * z))
+            fl = R.T @ f
+            point = self._p_fl + self._R_fl[:, 2] * s
+            f_lin += fl
+            torque += np.cross(point, fl)
+        if np.any(self.f_tip):
+            fl = R.T @ self.f_tip
+            point = self._p_fl + self._R_fl[:, 2] * self.L
+            f_lin += fl
+            torque += np.cross(point, fl)
+        self._fext[self.last] = pin.Force(f_lin, torque)
+        return self._fext
+
+    # ------------------------------------------------------------------ integration
+    def _accel(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        tau_net = tau - self.fv * v
+        if self.has_fext:
+            return self._pin.aba(self.model, self.data, q, v, tau_net, self._external(q))
+        return self._pin.aba(self.model, self.data, q, v, tau_net)
+
+    def saturate(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Clipped torque and the (7,) bool mask of saturated joints."""
+        tau = np.asarray(tau, dtype=float)
+        if not self.config.saturate:
+            return tau.copy(), np.zeros(self.nv, dtype=bool)
+        sat = np.abs(tau) > self.tau_max
+        return np.clip(tau, -self.tau_max, self.tau_max), sat
+
+    def step(self, tau: np.ndarray) -> PlantStep:
+        """Advance one control tick with ``tau`` (7,) [N m] held constant (after saturation)."""
+        tau_a, sat = self.saturate(tau)
+        q, v, h = self.q, self.v, self.h
+        pin, model, data = self._pin, self.model, self.data
+        if self.config.integrator is Integrator.SEMI_IMPLICIT_EULER:
+            if not self.has_fext:
+                fv = self.fv
+                for _ in range(self.n_sub):
+                    a = pin.aba(model, data, q, v, tau_a - fv * v)
+                    v = v + h * a
+                    q = q + h * v
+            else:
+                for _ in range(self.n_sub):
+                    v = v + h * self._accel(q, v, tau_a)
+                    q = q + h * v
+        else:
+            for _ in range(self.n_sub):
+                k1q, k1v = v, self._accel(q, v, tau_a)
+                q2, v2 = q + 0.5 * h * k1q, v + 0.5 * h * k1v
+                k2q, k2v = v2, self._accel(q2, v2, tau_a)
+                q3, v3 = q + 0.5 * h * k2q, v + 0.5 * h * k2v
+                k3q, k3v = v3, self._accel(q3, v3, tau_a)
+                q4, v4 = q + h * k3q, v + h * k3v
+                k4q, k4v = v4, self._accel(q4, v4, tau_a)
+                q = q + (h / 6.0) * (k1q + 2 * k2q + 2 * k3q + k4q)
+                v = v + (h / 6.0) * (k1v + 2 * k2v + 2 * k3v + k4v)
+        self.q, self.v = q, v
+        self.t += self.config.control_dt
+        return PlantStep(tau_a, sat)
