@@ -116,9 +116,12 @@ class ComplianceController:
     def __init__(self, dyn: DynamicsModel, r_rcm: np.ndarray, rcm_form: RcmForm | str = RcmForm.TANGENT,
                  gains: Compliance | None = None, mode: ControlMode | str = ControlMode.HIERARCHY,
                  projector: Projector | str = Projector.DYNAMIC, gravity: bool = True,
-                 kin: Kinematics | None = None):
+                 kin: Kinematics | None = None, rcm_reference: str = "reference"):
         import pinocchio as pin
 
+        if rcm_reference not in ("reference", "zero"):
+            raise DynamicsError(f"rcm_reference must be 'reference' or 'zero', got {rcm_reference!r}")
+        self.rcm_reference = rcm_reference
         self._pin = pin
         self.dyn = dyn
         self.mode = _parse(ControlMode, mode, "control mode")
@@ -142,7 +145,8 @@ class ComplianceController:
         # One packed output: tip (3), vec(J) (21), e (n), vec(J_rcm) (7n) - column-major vec.
         self._f = ca.Function("dyn_ctrl", [k.q, k.r_rcm],
                               [ca.densify(ca.vertcat(k.tip, ca.vec(k.J), e, ca.vec(Jr)))])
-        self._f_ref = ca.Function("dyn_ref", [k.q], [ca.densify(ca.vertcat(k.tip, ca.vec(k.J)))])
+        self._f_ref = ca.Function("dyn_ref", [k.q, k.r_rcm],
+                                  [ca.densify(ca.vertcat(k.tip, ca.vec(k.J), e, ca.vec(Jr)))])
         # Zero-copy evaluation through CasADi buffers (one compiled call, no DM conversion).
         self._q_in = np.zeros(7)
         self._r_in = self.r_rcm.copy()
@@ -152,9 +156,10 @@ class ComplianceController:
         self._buf.set_arg(1, memoryview(self._r_in))
         self._buf.set_res(0, memoryview(self._out))
         self._qr_in = np.zeros(7)
-        self._out_ref = np.zeros(24)
+        self._out_ref = np.zeros(24 + 8 * self.n_rcm)
         self._buf_ref, self._eval_ref = self._f_ref.buffer()
         self._buf_ref.set_arg(0, memoryview(self._qr_in))
+        self._buf_ref.set_arg(1, memoryview(self._r_in))
         self._buf_ref.set_res(0, memoryview(self._out_ref))
         self._tril = np.tril_indices(7, -1)
         self.K_X = np.diag(g.K_X)
@@ -178,12 +183,16 @@ class ComplianceController:
         Jr = out[24 + n:].reshape(7, n).T
         return tip, J, e, Jr
 
-    def reference(self, q_ref: np.ndarray, qdot_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Tip reference x_ref (3,) and xdot_ref (3,) of the joint reference."""
+    def reference(self, q_ref: np.ndarray, qdot_ref: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """x_ref (3,), xdot_ref (3,), e_ref (n,), edot_ref (n,) of the joint reference."""
         self._qr_in[:] = q_ref
         self._eval_ref()
         out = self._out_ref
-        return out[:3].copy(), out[3:24].reshape(7, 3).T @ qdot_ref
+        n = self.n_rcm
+        J = out[3:24].reshape(7, 3).T
+        Jr = out[24 + n:].reshape(7, n).T
+        return out[:3].copy(), J @ qdot_ref, out[24:24 + n].copy(), Jr @ qdot_ref
 
     def gravity_torque(self, q: np.ndarray) -> np.ndarray:
         """g(q) (7,) of the controller's model [N m]."""
@@ -223,9 +232,12 @@ class ComplianceController:
             self.last = {"tau3": tau3}
             return g + tau3
         tip, J, e, Jr = self.kinematics(q)
-        x_ref, xd_ref = self.reference(q_ref, qdot_ref)
+        x_ref, xd_ref, e_ref, ed_ref = self.reference(q_ref, qdot_ref)
         F1 = self.K_X @ (x_ref - tip) + self.D_X @ (xd_ref - J @ qdot)
-        F2 = -self.K_N @ e - self.D_N @ (Jr @ qdot)
+        if self.rcm_reference == "zero":
+            F2 = -self.K_N @ e - self.D_N @ (Jr @ qdot)
+        else:
+            F2 = self.K_N @ (e_ref - e) + self.D_N @ (ed_ref - Jr @ qdot)
         tau3 = self.K_N2 * (q_ref - q) + self.K_D2 * (qdot_ref - qdot)
         Minv = self.inverse_mass_matrix(q) if self.projector is Projector.DYNAMIC else None
         P1 = self._proj(J, Minv, False)
@@ -237,6 +249,6 @@ class ComplianceController:
         """JSON-ready description of the law."""
         return {"mode": str(self.mode), "projector": str(self.projector),
                 "rcm_form": str(self.rcm_form), "gains": self.gains.as_dict(),
-                "gravity_compensation": self.gravity, "mass_scale": self.dyn.mass_scale,
+                "gravity_compensation": self.gravity, "rcm_reference": self.rcm_reference, "mass_scale": self.dyn.mass_scale,
                 "tracked": "q_ref = integral of the method's qdot; x_ref = f1(q_ref), "
                            "xdot_ref = J_T(q_ref) qdot_ref; e_rcm -> 0"}

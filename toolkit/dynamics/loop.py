@@ -95,7 +95,7 @@ def build_setup(
     gains: Compliance | None = None, mode: ControlMode | str = ControlMode.HIERARCHY,
     projector: Projector | str = Projector.DYNAMIC, tool_mass: float = DEFAULT_TOOL_MASS,
     armature: tuple[float, ...] | None = DEFAULT_ARMATURE, kin: Kinematics | None = None,
-    urdf_dir: str | None = None,
+    urdf_dir: str | None = None, rcm_reference: str = "reference",
 ) -> DynamicSetup:
     """Plant (nominal model) + controller (model with ``disturbances.mass_scale``), and the URDF.
 
@@ -109,16 +109,19 @@ def build_setup(
     plant = Plant(nominal, config, disturbances, r_rcm)
     ctrl_model = nominal if disturbances.mass_scale == 1.0 else nominal.scaled(disturbances.mass_scale)
     controller = ComplianceController(ctrl_model, r_rcm, rcm_form, gains, mode, projector,
-                                      gravity=config.gravity, kin=kin)
+                                      gravity=config.gravity, kin=kin,
+                                      rcm_reference=rcm_reference)
     return DynamicSetup(plant, controller, nominal, urdf, disturbances)
 
 
 def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray, ticks: int,
-                    qdot0: np.ndarray | None = None) -> DynamicRun:
+                    qdot0: np.ndarray | None = None, feedback: str = "measured") -> DynamicRun:
     """Run ``ticks`` control ticks from (q0, qdot0) and return the arrays.
 
     ``method_step(k, t, q_measured)`` returns the commanded joint velocity (7,) or an object with
-    an ``x`` attribute (a :class:`toolkit.solvers.base.TickSolution`).
+    an ``x`` attribute (a :class:`toolkit.solvers.base.TickSolution`). ``feedback`` says what the
+    method sees: ``measured`` (default, the sensor's q) or ``reference`` (its own integrated
+    command q_ref, as a method fed back the commanded FRI position; the plant then only follows).
 
     Raises:
         DynamicsError: ``ticks`` < 0, or a state that is not finite (the plant diverged).
@@ -127,6 +130,8 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
 
     if ticks < 0:
         raise DynamicsError("ticks must be >= 0")
+    if feedback not in ("measured", "reference"):
+        raise DynamicsError(f"feedback must be 'measured' or 'reference', got {feedback!r}")
     plant, ctrl, dist = setup.plant, setup.controller, setup.disturbances
     dt = plant.config.control_dt
     nq = plant.nv
@@ -155,7 +160,7 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
             FINC[k] = plant.incision_force(q)[0]
         q_meas = q + rng.normal(0.0, noise, nq) if noise > 0 else q.copy()
         QM[k] = q_meas
-        out = method_step(k, float(t[k]), q_meas)
+        out = method_step(k, float(t[k]), q_meas if feedback == "measured" else q_ref.copy())
         qd_ref = np.asarray(getattr(out, "x", out), dtype=float)
         QDR[k] = qd_ref
         tau_cmd = ctrl.torque(q_meas, v, q_ref, qd_ref)
@@ -176,6 +181,7 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
               "tau": TAU, "tau_cmd": TAUC, "saturated": SAT, "incision_force": FINC}
     meta = setup.meta()
     meta["ticks"] = int(ticks)
+    meta["method_feedback"] = feedback
     meta["wall_time_s"] = wall
     run = DynamicRun(series, meta, wall)
     meta["summary"] = run.summary()
