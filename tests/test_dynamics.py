@@ -10,7 +10,12 @@ import pinocchio as pin
 import pytest
 
 from toolkit.dynamics import (
-    Disturbances, Plant, PlantConfig, build_dynamics_model, build_setup, run_closed_loop,
+    Disturbances,
+    Plant,
+    PlantConfig,
+    build_dynamics_model,
+    build_setup,
+    run_closed_loop,
 )
 from toolkit.exceptions import DynamicsError
 from toolkit.robot import load_robot, lwr4p, panda

@@ -12,10 +12,19 @@ from __future__ import annotations
 from toolkit.dynamics.controller import ComplianceController, ControlMode, Projector
 from toolkit.dynamics.loop import DynamicRun, DynamicSetup, build_setup, run_closed_loop
 from toolkit.dynamics.model import (
-    DEFAULT_ARMATURE, DEFAULT_TOOL_MASS, DynamicsModel, ToolBody, build_dynamics_model,
+    DEFAULT_ARMATURE,
+    DEFAULT_TOOL_MASS,
+    DynamicsModel,
+    ToolBody,
+    build_dynamics_model,
 )
 from toolkit.dynamics.plant import (
-    DEFAULT_FRICTION_VISCOUS, Disturbances, Integrator, Plant, PlantConfig, PlantStep,
+    DEFAULT_FRICTION_VISCOUS,
+    Disturbances,
+    Integrator,
+    Plant,
+    PlantConfig,
+    PlantStep,
 )
 
 __all__ = [

@@ -172,7 +172,7 @@ class ComplianceController:
         self.last: dict[str, np.ndarray] = {}
 
     def kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """tip (3,), J_T (3, 7), e_rcm (n,), J_rcm (n, 7) at ``q`` (exact CasADi kinematics)."""
+        """Tip (3,), J_T (3, 7), e_rcm (n,), J_rcm (n, 7) at ``q`` (exact CasADi kinematics)."""
         self._q_in[:] = q
         self._eval()
         out = self._out.copy()
