@@ -36,7 +36,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationEr
 from toolkit.exceptions import ProblemError, RobotError
 from toolkit.params import PARAM_KEYS, PRESETS, Compliance, RcmForm, Weights, preset
 from toolkit.robot import ROBOTS, Robot, load_robot, robot_by_name
-from toolkit.trajectories import KINDS, Trajectory
+from toolkit.trajectories import KINDS, SMOOTHINGS, Trajectory, file_sha256, read_samples
 
 PROBLEMS_DIR = Path(__file__).resolve().parent.parent / "problems"
 
@@ -47,7 +47,15 @@ KIND_PARAMS: dict[str, tuple[str, ...]] = {
     "circle": ("radius", "period", "u", "v"),
     "figure_eight": ("amplitude", "period", "u", "v"),
     "butterfly": ("scale", "period", "u", "v"),
+    "recorded": ("file", "smoothing", "knots", "scale", "rotation", "placement"),
 }
+
+#: Where a recorded path is placed: ``start`` (its first sample at the centre, like every
+#: other kind) or ``absolute`` (the transformed samples as they are, plus ``offset``).
+PLACEMENTS = ("start", "absolute")
+
+#: Tolerance of the orthonormality and determinant checks of ``trajectory.rotation``.
+ROTATION_TOL = 1.0e-6
 
 #: Largest number of ticks ``duration / dt`` of a problem (memory: every state is kept).
 MAX_TICKS = 10_000_000
@@ -119,6 +127,19 @@ def _num_or_vec3(v: Any) -> float | list[float]:
     return _number(v)
 
 
+def _mat3(v: Any) -> list[list[float]]:
+    if not isinstance(v, list) or len(v) != 3 or not all(isinstance(r, list) for r in v):
+        raise ValueError("must be a 3x3 matrix given as 3 rows [[r11, r12, r13], [...], [...]], "
+                         f"got {_type_name(v)} {_show(v)}")
+    rows = []
+    for i, r in enumerate(v):
+        try:
+            rows.append(_vec3(r))
+        except ValueError as e:
+            raise ValueError(f"row {i} {e}") from None
+    return rows
+
+
 def _string(v: Any) -> str:
     if not isinstance(v, str):
         raise ValueError(f"must be a string, got {_type_name(v)} {_show(v)}")
@@ -137,6 +158,7 @@ Vec3 = Annotated[list[float], BeforeValidator(_vec3)]
 NumOrVec3 = Annotated[Any, BeforeValidator(_num_or_vec3)]
 Str = Annotated[str, BeforeValidator(_string)]
 Int = Annotated[int, BeforeValidator(_integer)]
+Mat3 = Annotated[list[list[float]], BeforeValidator(_mat3)]
 
 
 # ---------------------------------------------------------------------------- schema
@@ -177,7 +199,18 @@ class TrocarSection(_Strict):
 
 
 class TrajectorySection(_Strict):
-    """``[trajectory]``: kind, centre (default: tip at q0), offset and the kind's parameters."""
+    """``[trajectory]``: kind, centre (default: tip at q0), offset and the kind's parameters.
+
+    ``kind = "recorded"`` reads ``file`` (CSV with header t,x,y,z or NPZ with t and xyz;
+    relative to the problem file), maps each sample into the robot frame as
+    ``scale * rotation @ x`` (``rotation``: 3 rows, orthonormal, det +1; default identity;
+    ``scale`` default 1, e.g. 0.001 for millimetres), and places it by ``placement``:
+    ``start`` (default) shifts it to start at ``center`` (default: tip at q0) + ``offset``;
+    ``absolute`` keeps the transformed samples and adds ``offset`` (no ``center``).
+    ``smoothing``: ``interpolate`` (default; the cubic through every sample) or
+    ``least_squares`` with ``knots`` = knot spacing [s]. The recording must cover the
+    problem's duration.
+    """
 
     kind: Str
     center: Vec3 | None = None
@@ -189,6 +222,11 @@ class TrajectorySection(_Strict):
     scale: Num | None = None
     u: Vec3 | None = None
     v: Vec3 | None = None
+    file: Str | None = None
+    smoothing: Str | None = None
+    knots: Num | None = None
+    rotation: Mat3 | None = None
+    placement: Str | None = None
 
 
 class LimitsSection(_Strict):
@@ -522,7 +560,7 @@ def problem_from_dict(raw: dict, path: str | None = None) -> Problem:
 
     k0 = Kinematics(robot).evaluate(q0)
     r_rcm = _trocar(pf.trocar, robot, k0["tip"], k0["p_flange"], path)
-    trajectory = _trajectory(pf.trajectory, k0["tip"], path)
+    trajectory = _trajectory(pf.trajectory, k0["tip"], path, pf.problem.duration)
     qp_params = _params(pf.params.qp, "vprnn", "params.qp", path)
     rnn_params = _params(pf.params.rnn, "rnn", "params.rnn", path)
     q0, r_rcm = _perturb(pf.perturbation, q0, r_rcm, q_min, q_max)
@@ -677,22 +715,31 @@ def _perturb(pert: PerturbationSection, q0: np.ndarray, r_rcm: np.ndarray, q_min
     return q0, r_rcm
 
 
-def _trajectory(tj: TrajectorySection, tip0: np.ndarray, path: str | None) -> Trajectory:
+def _trajectory(tj: TrajectorySection, tip0: np.ndarray, path: str | None,
+                duration: float | None = None) -> Trajectory:
+    """``[trajectory]``: a known kind, only its own parameters, each valid; the centre.
+
+    ``duration`` [s] is the problem's, which a recorded path must cover.
+    """
     if tj.kind not in KINDS:
         raise _fail(f"unknown kind '{tj.kind}'; {_suggest(tj.kind, KINDS)}"
                     f"allowed: {', '.join(KINDS)}", path, "trajectory.kind")
     allowed = KIND_PARAMS[tj.kind]
+    for key in sorted({k for ks in KIND_PARAMS.values() for k in ks}):
+        if getattr(tj, key) is not None and key not in allowed:
+            ok = ", ".join(allowed) if allowed else "none"
+            raise _fail(f"not a parameter of kind '{tj.kind}'; its parameters: {ok}", path,
+                        f"trajectory.{key}")
     center = np.asarray(tj.center, dtype=float) if tj.center is not None else tip0.copy()
     center = center + np.asarray(tj.offset, dtype=float)
+    if tj.kind == "recorded":
+        return _recorded(tj, center, path, duration)
     params: dict[str, Any] = {}
     for key in ("amplitude", "period", "phase", "radius", "scale", "u", "v"):
         val = getattr(tj, key)
         if val is None:
             continue
         fld = f"trajectory.{key}"
-        if key not in allowed:
-            ok = ", ".join(allowed) if allowed else "none"
-            raise _fail(f"not a parameter of kind '{tj.kind}'; its parameters: {ok}", path, fld)
         arr = np.asarray(val, dtype=float)
         if key == "amplitude" and tj.kind == "sinusoid" and arr.shape != (3,):
             raise _fail("must be an array of 3 amplitudes [m] (x, y, z)", path, fld)
@@ -714,6 +761,68 @@ def _trajectory(tj: TrajectorySection, tip0: np.ndarray, path: str | None) -> Tr
             raise _fail("u and v must be orthonormal (unit length, u . v = 0) to within 1e-3",
                         path, "trajectory.u" if "u" in params else "trajectory.v")
     return Trajectory(tj.kind, center, params)
+
+
+def _recorded(tj: TrajectorySection, center: np.ndarray, path: str | None,
+              duration: float | None) -> Trajectory:
+    """``kind = "recorded"``: the file, its transform into the robot frame, the smoothing.
+
+    The params keep the absolute file path and its SHA-256 (so a run's metadata names
+    exactly the data it followed), the smoothing, knots, scale and rotation.
+    """
+    if tj.file is None:
+        raise _fail("required for kind 'recorded': the samples file (CSV with header t,x,y,z "
+                    "or NPZ with t and xyz), relative to the problem file", path, "trajectory.file")
+    file = Path(tj.file).expanduser()
+    if not file.is_absolute():
+        file = (Path(path).parent if path is not None else Path.cwd()) / file
+    file = file.resolve()
+    smoothing = tj.smoothing if tj.smoothing is not None else "interpolate"
+    if smoothing not in SMOOTHINGS:
+        raise _fail(f"unknown smoothing '{smoothing}'; {_suggest(smoothing, SMOOTHINGS)}"
+                    f"allowed: {', '.join(SMOOTHINGS)}", path, "trajectory.smoothing")
+    if smoothing == "least_squares" and tj.knots is None:
+        raise _fail("least_squares needs knots = the knot spacing in seconds", path,
+                    "trajectory.knots")
+    if tj.knots is not None:
+        if smoothing != "least_squares":
+            raise _fail("only used with smoothing = 'least_squares'", path, "trajectory.knots")
+        if not tj.knots > 0:
+            raise _fail(f"must be a positive knot spacing in seconds, got {tj.knots}", path,
+                        "trajectory.knots")
+    scale = 1.0 if tj.scale is None else float(tj.scale)
+    if not scale > 0:
+        raise _fail(f"must be a positive factor (file units to metres), got {tj.scale}", path,
+                    "trajectory.scale")
+    R = np.eye(3) if tj.rotation is None else np.asarray(tj.rotation, dtype=float)
+    if (np.max(np.abs(R @ R.T - np.eye(3))) > ROTATION_TOL
+            or abs(np.linalg.det(R) - 1.0) > ROTATION_TOL):
+        raise _fail(f"must be a rotation (R R^T = I and det R = +1 to within {ROTATION_TOL:g}); "
+                    f"det = {np.linalg.det(R):.6g}", path, "trajectory.rotation")
+    placement = tj.placement if tj.placement is not None else "start"
+    if placement not in PLACEMENTS:
+        raise _fail(f"unknown placement '{placement}'; allowed: {', '.join(PLACEMENTS)}", path,
+                    "trajectory.placement")
+    if placement == "absolute" and tj.center is not None:
+        raise _fail("not used with placement = 'absolute' (the samples place the path; move it "
+                    "with offset)", path, "trajectory.center")
+    t, _ = read_samples(file, where=path)
+    span = float(t[-1] - t[0])
+    if duration is not None and duration > span + 1e-9:
+        raise _fail(f"{file}: the recording covers {span:.6g} s (t = {t[0]:.6g} .. {t[-1]:.6g}), "
+                    f"shorter than problem.duration = {duration:.6g} s", path, "trajectory.file")
+    params: dict[str, Any] = {"file": str(file), "sha256": file_sha256(file),
+                              "smoothing": smoothing, "scale": scale, "rotation": R.tolist(),
+                              "placement": placement}
+    if tj.knots is not None:
+        params["knots"] = float(tj.knots)
+    try:
+        tr = Trajectory("recorded", np.zeros(3), params)
+    except ProblemError as e:
+        raise _fail(str(e).split(": ", 1)[-1], path, e.field) from None
+    if placement == "absolute":
+        center = np.asarray(tj.offset, dtype=float) + scale * R @ tr.recording.x0
+    return Trajectory("recorded", center, params)
 
 
 def _params(block: ParamsBlock, default: str, fld: str, path: str | None) -> Weights:
