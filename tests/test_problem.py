@@ -389,3 +389,30 @@ def test_shipped_problem_tick0_is_feasible(name: str):
         method="highs",
     )
     assert r.status == 0, r.message
+
+
+# ---------------------------------------------------------------------------- recorded paths
+def test_recorded_suture_loads_on_target_with_provenance():
+    """The shipped recorded problem: starts on target, records its data file and hash."""
+    from toolkit.trajectories import file_sha256
+
+    p = load_problem("recorded_suture")
+    assert p.trajectory.kind == "recorded" and p.duration <= p.trajectory.span
+    tip0 = Kinematics(p.robot).evaluate(p.q0)["tip"]
+    np.testing.assert_allclose(p.trajectory.evaluate(0.0)[0], tip0, atol=1e-12)
+    meta = p.meta()["trajectory"]
+    assert meta["file"] == str(PROBLEMS_DIR / "data" / "recorded_suture.csv")
+    assert meta["sha256"] == file_sha256(meta["file"])
+    assert meta["smoothing"] == "least_squares" and meta["knots"] == 0.1
+
+
+def test_recorded_suture_tick0_is_feasible():
+    from scipy.optimize import linprog
+
+    from toolkit.qp import TickQPBuilder
+
+    p = load_problem("recorded_suture")
+    qp = TickQPBuilder(p).build(p.q0, 0.0)
+    r = linprog(np.zeros(7), A_eq=qp.A, b_eq=qp.b,
+                bounds=list(zip(qp.lb, qp.ub, strict=True)), method="highs")
+    assert r.status == 0, r.message

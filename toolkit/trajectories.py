@@ -33,6 +33,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import math
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -137,7 +138,7 @@ def _read_npz(file: Path, where: str | None) -> tuple[np.ndarray, np.ndarray]:
     try:
         with np.load(file, allow_pickle=False) as z:
             arrays = {k: np.asarray(z[k]) for k in z.files}
-    except (ValueError, OSError) as e:
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
         raise _bad(file, f"not a readable .npz ({e})", where) from None
     if "t" not in arrays:
         raise _bad(file, f"no array 't'; has: {', '.join(arrays) or 'none'}", where)
