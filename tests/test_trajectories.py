@@ -319,3 +319,9 @@ def test_short_recorded_run_stays_within_bounds():
     assert s["tracking_error_max_m"] <= 5e-3 and s["rcm_error_max_m"] <= 15e-3, s
     assert s["tracking_error_max_m"] <= 1e-4, s  # in fact tens of micrometres
     assert set(s["status_counts"]) <= {"ok", "optimal"}
+
+
+def test_recorded_trajectory_without_file_is_a_problem_error():
+    with pytest.raises(ProblemError, match="needs params") as ei:
+        Trajectory("recorded", np.zeros(3), {})
+    assert ei.value.field == "trajectory.file"

@@ -226,6 +226,9 @@ def load_recording(params: dict) -> Recording:
         ProblemError: the file is unreadable or invalid, changed since its ``sha256`` was
             taken, or the smoothing is invalid.
     """
+    if not params.get("file"):
+        raise ProblemError("kind 'recorded' needs params['file'], the samples file",
+                           field="trajectory.file")
     file = Path(params["file"])
     try:
         sha = file_sha256(file)
@@ -257,6 +260,7 @@ class Trajectory:
         kind: one of :data:`KINDS`.
         center: (3,) start point c [m].
         params: the kind's parameters (see module docstring).
+        recording: the fitted samples (:class:`Recording`) of a ``recorded`` path, else None.
     """
 
     kind: str
