@@ -820,7 +820,7 @@ def _recorded(tj: TrajectorySection, center: np.ndarray, path: str | None,
         tr = Trajectory("recorded", np.zeros(3), params)
     except ProblemError as e:
         raise _fail(str(e).split(": ", 1)[-1], path, e.field) from None
-    if placement == "absolute":
+    if placement == "absolute" and tr.recording is not None:
         center = np.asarray(tj.offset, dtype=float) + scale * R @ tr.recording.x0
     return Trajectory("recorded", center, params)
 
