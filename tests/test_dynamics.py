@@ -93,7 +93,8 @@ def test_armature_adds_to_the_diagonal_and_tool_mass_adds_to_last_body():
     np.testing.assert_allclose(M2 - M0, np.diag(a), atol=1e-12)
     np.testing.assert_allclose(d1.body_masses[-1] - d0.body_masses[-1], 0.3, atol=1e-12)
     # The tool's weight: at q = 0 (arm upright, tool vertical) it loads no joint; tilt joint 2.
-    q = np.zeros(7); q[1] = 0.5
+    q = np.zeros(7)
+    q[1] = 0.5
     g0 = pin.computeGeneralizedGravity(d0.model, d0.model.createData(), q)
     g1 = pin.computeGeneralizedGravity(d1.model, d1.model.createData(), q)
     # Joint 2 torque of a 0.3 kg point at height 0.40 + 0.39 + 0.078 + 0.15 m along the arm.

@@ -249,6 +249,7 @@ class ComplianceController:
         """JSON-ready description of the law."""
         return {"mode": str(self.mode), "projector": str(self.projector),
                 "rcm_form": str(self.rcm_form), "gains": self.gains.as_dict(),
-                "gravity_compensation": self.gravity, "rcm_reference": self.rcm_reference, "mass_scale": self.dyn.mass_scale,
+                "gravity_compensation": self.gravity, "rcm_reference": self.rcm_reference,
+                "mass_scale": self.dyn.mass_scale,
                 "tracked": "q_ref = integral of the method's qdot; x_ref = f1(q_ref), "
                            "xdot_ref = J_T(q_ref) qdot_ref; e_rcm -> 0"}

@@ -151,7 +151,8 @@ class DynamicsModel:
                 f"{[float(a) for a in self.armature]}. Masses scaled by {self.mass_scale}. -->\n")
         text = '<?xml version="1.0"?>\n' + note + body + "\n"
         digest = hashlib.sha1(text.encode()).hexdigest()[:12]
-        out_dir = Path(directory) if directory is not None else Path(tempfile.gettempdir()) / "rcmkit-dynamics"
+        default = Path(tempfile.gettempdir()) / "rcmkit-dynamics"
+        out_dir = Path(directory) if directory is not None else default
         out_dir.mkdir(parents=True, exist_ok=True)
         path = (out_dir / f"{self.robot.name}_tool_{digest}.urdf").resolve()
         if not path.exists():
