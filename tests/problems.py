@@ -119,3 +119,18 @@ def random_configurations(n_problems: int = 3, per_problem: int = 4, seed: int =
         if not feasible_only or all(is_feasible(pr, tt, qq) for tt, qq in states):
             groups.append((pr, states))
     return groups
+
+
+def qpsolvers_residuals(qp, x, y=None, z_box=None):
+    """(primal, dual, gap) of a ReducedQP at (x, y, z_box) by ``qpsolvers.Solution`` itself.
+
+    The independent reference for :mod:`toolkit.kkt` (missing duals are zero).
+    """
+    import qpsolvers
+
+    sol = qpsolvers.Solution(qp.problem())
+    sol.found = True
+    sol.x = np.asarray(x, dtype=float)
+    sol.y = np.zeros(qp.A.shape[0]) if y is None else np.asarray(y, dtype=float)
+    sol.z_box = np.zeros(sol.x.shape) if z_box is None else np.asarray(z_box, dtype=float)
+    return sol.primal_residual(), sol.dual_residual(), sol.duality_gap()

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from toolkit.batch import batched_step_function, delta_propagate, initial_delta_function
+from toolkit.batch import batched_step_function, initial_delta_function
 from toolkit.problem import load_problem
 from toolkit.qp import TickQPBuilder, param_vector
+from toolkit.solvers.network import delta_update
 
 
 @pytest.mark.parametrize("d1", [0.3, -0.3, 2.0, -2.0, 1.05, -1.05, 50.0])
@@ -21,10 +22,10 @@ def test_delta_closed_form_matches_ode_integration(d1, t1, t2):
     sol = solve_ivp(lambda t, d: -beta * np.exp(t) * phi(d), (t1, t2), [d1],
                     rtol=1e-12, atol=1e-14, method="LSODA")
     ref = sol.y[0, -1]
-    got = delta_propagate(np.array([d1]), E, lo, hi)[0]
+    got = delta_update(np.array([d1]), E, lo, hi)[0]
     assert got == pytest.approx(ref, rel=1e-7, abs=1e-12)
     x = ca.SX.sym("x")
-    f = ca.Function("f", [x], [delta_propagate(x, E, lo, hi)])
+    f = ca.Function("f", [x], [delta_update(x, E, lo, hi)])
     assert float(f(d1)) == pytest.approx(got, rel=1e-14, abs=1e-300)
 
 
@@ -34,7 +35,7 @@ def test_lyapunov_never_increases_under_closed_form():
     V = [0.5 * d @ d]
     t = 0.0
     for _ in range(50):
-        d = delta_propagate(d, 1e3 * (np.exp(t + 1e-3) - np.exp(t)), -1.0, 1.0)
+        d = delta_update(d, 1e3 * (np.exp(t + 1e-3) - np.exp(t)), -1.0, 1.0)
         t += 1e-3
         V.append(0.5 * d @ d)
     assert np.all(np.diff(V) <= 0.0)
@@ -65,7 +66,7 @@ def test_batched_runs_match_a_per_tick_loop_with_dense_solves(problem):
             qp = B.build(q_ref[i], t, paper=True)
             z = np.linalg.solve(qp.W, qp.l + deltas[i])
             q_ref[i] = q_ref[i] + dt * z[:7]
-            deltas[i] = delta_propagate(deltas[i], beta * (np.exp(t + dt) - np.exp(t)), -np.inf, np.inf)
+            deltas[i] = delta_update(deltas[i], beta * (np.exp(t + dt) - np.exp(t)), -np.inf, np.inf)
     np.testing.assert_allclose(state["q"], q_ref, atol=1e-9)
     np.testing.assert_allclose(state["delta"], np.array(deltas), atol=1e-9)
 

@@ -62,7 +62,7 @@ def test_vm_fallback_when_compilation_disabled(monkeypatch, problem):
 
 
 def test_vprnn_fast_tick_compiled_equals_vm(problem):
-    from toolkit.solvers.vprnn import FastVPRNNTick
+    from toolkit.solvers.network import FastVPRNNTick
 
     ft = FastVPRNNTick(problem, compile=True)
     if not ft.fast.is_compiled:

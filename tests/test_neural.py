@@ -10,11 +10,11 @@ import qpsolvers
 from scipy.integrate import solve_ivp
 
 from problems import base_problem
+from toolkit.exceptions import OptionError
 from toolkit.qp import TickQPBuilder
 from toolkit.simulate import run
 from toolkit.solvers import make_method
-from toolkit.exceptions import OptionError
-from toolkit.solvers.vprnn import delta_closed_form
+from toolkit.solvers.network import delta_update
 from toolkit.trajectories import Trajectory
 
 
@@ -37,7 +37,7 @@ def test_znn_constant_gain_closed_form_vs_vprnn():
     _, vt = _collect(pr, "vprnn")
     m = make_method("znn", pr)
     for k in range(1, len(zt)):
-        expect = delta_closed_form(zt[k - 1].extras["delta"], m.beta * pr.dt, m.lo, m.hi)
+        expect = delta_update(zt[k - 1].extras["delta"], m.beta * pr.dt, m.lo, m.hi)
         assert np.allclose(zt[k].extras["delta"], expect, rtol=1e-12, atol=1e-300)
     # linear region: ZNN's V shrinks by exactly exp(-2 beta dt) per tick, VPRNN's by
     # exp(-2 beta (e^{t_k} - e^{t_{k-1}})), i.e. faster

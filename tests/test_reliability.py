@@ -33,7 +33,7 @@ class Faulty(Method):
 
     name = "faulty"
 
-    def step(self, k, t, q):
+    def _step(self, k, t, q):
         if k % 2 == 0:
             raise RuntimeError("solver crashed")
         if k % 3 == 0:
@@ -46,7 +46,7 @@ class Faulty(Method):
 class Slow(Method):
     name = "slow"
 
-    def step(self, k, t, q):
+    def _step(self, k, t, q):
         time.sleep(0.002)
         return TickSolution(x=np.full(7, 1e-3), status=Status.OK)
 

@@ -13,16 +13,18 @@ import numpy as np
 import pytest
 import qpsolvers
 
-from problems import base_problem, is_feasible, problem_at, random_configurations, trajectory_states
+from problems import (
+    base_problem,
+    is_feasible,
+    problem_at,
+    qpsolvers_residuals,
+    random_configurations,
+    trajectory_states,
+)
+from toolkit import kkt
 from toolkit.qp import TickQPBuilder
 from toolkit.solvers import Status, available_methods, make_method
-from toolkit.solvers.base import kkt_residuals
-from toolkit.solvers.qpsolvers_backend import (
-    TOLERANCES,
-    classify,
-    kkt_fast,
-    solver_settings,
-)
+from toolkit.solvers.qp_base import TOLERANCES, classify, solver_settings
 
 QP_METHODS = [m for m in available_methods()
               if m.startswith(("qp-", "cvxpy-")) or m == "proxqp-warm"]
@@ -150,7 +152,7 @@ def test_duals_follow_qpsolvers_signs(high_accuracy_results, tangent_groups):
             if s.status != Status.OPTIMAL:
                 continue
             d = B.reduced(states[k][1], states[k][0])
-            r = kkt_residuals(*d, s.x, s.y, s.z_box)
+            r = qpsolvers_residuals(d, s.x, s.y, s.z_box)
             # The methods compute the same sums in compiled code, in another order: residuals
             # that are themselves at round-off level (~1e-14) may differ by round-off.
             atol = 64 * np.finfo(float).eps * max(1.0, float(np.abs(d.P).max()))
@@ -159,7 +161,8 @@ def test_duals_follow_qpsolvers_signs(high_accuracy_results, tangent_groups):
             assert s.y is not None and s.y.shape == (5,) and s.z_box is not None
 
 
-def test_kkt_fast_equals_base_definition():
+def test_kkt_residuals_equal_qpsolvers_solution():
+    """kkt.residuals (compiled SX), kkt.residuals_np and qpsolvers.Solution agree."""
     rng = np.random.default_rng(3)
     from toolkit.qp import ReducedQP
 
@@ -168,8 +171,15 @@ def test_kkt_fast_equals_base_definition():
         d = ReducedQP(M @ M.T, rng.normal(size=7), rng.normal(size=(5, 7)), rng.normal(size=5),
                       -rng.uniform(0, 1, 7), rng.uniform(0, 1, 7))
         x, y, z = rng.normal(size=7), rng.normal(size=5), rng.normal(size=7)
-        assert np.allclose(kkt_fast(d, x, y, z), kkt_residuals(*d, x, y, z), rtol=1e-12, atol=1e-14)
-        assert np.allclose(kkt_fast(d, x, None, None), kkt_residuals(*d, x, None, None))
+        ref = qpsolvers_residuals(d, x, y, z)
+        assert np.allclose(d.residuals(x, y, z), ref, rtol=1e-12, atol=1e-14)
+        assert np.allclose(kkt.residuals_np(*d, x, y, z), ref, rtol=1e-12, atol=1e-14)
+        ref0 = qpsolvers_residuals(d, x)
+        assert np.allclose(d.residuals(x), ref0, rtol=1e-12, atol=1e-14)
+        assert np.allclose(kkt.residuals_np(*d, x, None, None), ref0, rtol=1e-12, atol=1e-14)
+    # no equality rows: the numpy path
+    d0 = ReducedQP(np.eye(3), np.ones(3), np.zeros((0, 3)), np.zeros(0), -np.ones(3), np.ones(3))
+    assert d0.residuals(np.full(3, 2.0)) == pytest.approx((1.0, 3.0, 18.0))
 
 
 def _active_box_case():

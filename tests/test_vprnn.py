@@ -7,23 +7,16 @@ import math
 
 import numpy as np
 import pytest
-
-from toolkit.exceptions import OptionError
 import qpsolvers
 from scipy.integrate import solve_ivp
 
-from problems import base_problem
-from toolkit.qp import TickQPBuilder, tick_symbols
+from problems import base_problem, qpsolvers_residuals
+from toolkit import kkt
+from toolkit.exceptions import OptionError
+from toolkit.qp import PaperTick, ReducedQP, TickQPBuilder, tick_symbols
 from toolkit.simulate import run
 from toolkit.solvers import available_methods, make_method
-from toolkit.solvers.base import kkt_residuals
-from toolkit.solvers.vprnn import (
-    Clock,
-    PaperTick,
-    delta_closed_form,
-    phi,
-    qp_kkt,
-)
+from toolkit.solvers.network import Clock, delta_update, phi
 
 
 def _collect(problem, method):
@@ -68,7 +61,7 @@ def test_closed_form_matches_integration_of_27(d0, clock):
         y = solve_ivp(rhs, (a, b), y, method="LSODA", rtol=1e-11,
                       atol=1e-14).y[:, -1]
     G = beta * c.integral(t1, t2)
-    got = delta_closed_form(np.array([d0]), G, lo, hi)
+    got = delta_update(np.array([d0]), G, lo, hi)
     assert got[0] == pytest.approx(y[0], rel=1e-7, abs=1e-12)
 
 
@@ -78,9 +71,9 @@ def test_closed_form_saturated_then_exponential():
     lo, hi = -1.0, 1.0
     # G = 2: first still linear (5 - 2 = 3), second reaches lo at G = 2 exactly (-1),
     # third exponential
-    out = delta_closed_form(d, 2.0, lo, hi)
+    out = delta_update(d, 2.0, lo, hi)
     assert out == pytest.approx([3.0, -1.0, 0.2 * math.exp(-2.0)], rel=1e-14)
-    out = delta_closed_form(d, 5.0, lo, hi)
+    out = delta_update(d, 5.0, lo, hi)
     assert out == pytest.approx([math.exp(-1.0), -math.exp(-3.0), 0.2 * math.exp(-5.0)], rel=1e-14)
 
 
@@ -116,7 +109,7 @@ def test_exact_scheme_delta_follows_closed_form_and_V_decreases(vprnn_run):
     deltas = [s.extras["delta"] for _, s in ticks]
     for k in range(1, len(ticks)):
         G = beta * Clock("run").integral(ticks[k - 1][0], ticks[k][0])
-        expect = delta_closed_form(deltas[k - 1], G, m.lo, m.hi)
+        expect = delta_update(deltas[k - 1], G, m.lo, m.hi)
         assert np.allclose(deltas[k], expect, rtol=1e-12, atol=1e-300)
     V = np.array([s.extras["V"] for _, s in ticks])
     assert V[0] > 1.0  # the start transient is real
@@ -153,9 +146,8 @@ def test_vprnn_converges_to_tick_qp_optimum(vprnn_run):
         assert margin > 1e-3  # no bound active
         assert np.max(np.abs(sol.x - xref)) <= 1e-6
         checked += 1
-        # the filled KKT residuals are those of base.kkt_residuals at that point
-        pr_, du_, gap_ = kkt_residuals(qp.P, qp.c, qp.A, qp.b, qp.lb, qp.ub, sol.x, sol.y,
-                                       sol.z_box)
+        # the filled KKT residuals are qpsolvers' at that point
+        pr_, du_, gap_ = qpsolvers_residuals(qp.qp, sol.x, sol.y, sol.z_box)
         assert sol.primal_residual == pytest.approx(pr_, abs=1e-12)
         assert sol.dual_residual == pytest.approx(du_, abs=1e-9)
         assert sol.kkt_residual < 1e-8
@@ -166,17 +158,30 @@ def test_vprnn_converges_to_tick_qp_optimum(vprnn_run):
     assert np.max(np.abs(sol.x - xref)) > 1e-6
 
 
-def test_qp_kkt_equals_base_definition():
+def test_implied_residuals_numpy_equal_sx_and_qpsolvers():
+    """kkt.implied_residuals (numpy) equals its SX definition and qpsolvers' residuals."""
+    import casadi as ca
+
     pr = base_problem()
     tick = PaperTick(pr)
     rng = np.random.default_rng(3)
-    d = {k: np.array(v) for k, v in tick(pr.q0, 0.3).items()}
-    for _ in range(5):
+    d = ReducedQP.from_outputs({k: np.array(v) for k, v in tick(pr.q0, 0.3).items()})
+    n, m = 7, d.A.shape[0]
+    syms = [ca.SX.sym(k, *np.shape(v)) if np.ndim(v) == 2 else ca.SX.sym(k, np.size(v))
+            for k, v in zip(d._fields, d)]
+    xs, ys = ca.SX.sym("x", n), ca.SX.sym("y", m)
+    f = ca.Function("f", [*syms, xs, ys], list(kkt.implied_residuals_sx(*syms, xs, ys)))
+    for i in range(6):
         x = rng.normal(0, 0.5, 7)
-        y = rng.normal(0, 1, d["A"].shape[0])
-        p, du, g, z = qp_kkt(d, x, y)
-        ref = kkt_residuals(d["P"], d["c"], d["A"], d["b"], d["lb"], d["ub"], x, y, z)
-        assert (p, du, g) == pytest.approx(ref, rel=1e-12, abs=1e-14)
+        if i % 2:  # put some joints on their bounds
+            x[:3] = d.ub[:3]
+            x[3:5] = d.lb[3:5]
+        y = rng.normal(0, 1, m)
+        p, du, g, z = d.implied_residuals(x, y)
+        ref_sx = [np.array(v).ravel() for v in f(*d, x, y)]
+        assert np.allclose([p, du, g], np.concatenate(ref_sx[:3]), rtol=1e-12, atol=1e-14)
+        assert np.allclose(z, ref_sx[3], rtol=1e-12, atol=1e-14)
+        assert (p, du, g) == pytest.approx(qpsolvers_residuals(d, x, y, z), rel=1e-12, abs=1e-14)
 
 
 def test_paper_form_min_norm_and_meta():

@@ -10,7 +10,11 @@ mapped, compiled Function. One run-tick is the VPRNN exact discrete scheme:
    (the second block row only fixes lambda_3, which q_dot does not need);
 2. ``q_{k+1} = q_k + dt q_dot_k``;
 3. ``delta_{k+1}`` is the closed-form solution of (27) over the tick
-   (:func:`delta_propagate`), with the paper's clock (t since the run's start).
+   (:func:`toolkit.solvers.network.delta_update`), with the paper's clock (t since the
+   run's start).
+
+The closed-form update and the structured solve are those of the ``vprnn`` method's fast
+tick (:mod:`toolkit.solvers.network`).
 
 Only the ``tangent`` RCM form is batched (W is regular); the per-run results equal those
 of the ``vprnn`` method with the same options (a test holds them together).
@@ -19,7 +23,6 @@ of the ``vprnn`` method with the same options (a test holds them together).
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -29,80 +32,7 @@ from toolkit.fastpath import FastFunction, dense_function
 from toolkit.params import RcmForm
 from toolkit.problem import Problem
 from toolkit.qp import param_vector, tick_symbols
-
-
-def delta_propagate(delta: Any, E: Any, lo: Any, hi: Any) -> Any:
-    """Closed form of ``d delta/dt = -beta e^t phi(delta)`` per component over one interval.
-
-    With ``E = beta (e^{t2} - e^{t1})`` the integral of the gain over [t1, t2] and the
-    saturation phi of (28) with bounds ``lo < 0 < hi``:
-
-    * inside the bounds: ``delta_2 = delta_1 exp(-E)``;
-    * above ``hi``: ``delta`` decreases linearly in s = int gain, ``delta_1 - hi s``, until it
-      reaches ``hi`` at ``s_c = (delta_1 - hi) / hi``, then decays as ``hi exp(-(E - s_c))``;
-    * below ``lo``: the mirror image.
-
-    Works on numpy arrays and on CasADi SX (``if_else``).
-    """
-    if isinstance(delta, (ca.SX, ca.MX)):
-        s_hi = (delta - hi) / hi
-        s_lo = (delta - lo) / lo
-        above = ca.if_else(E <= s_hi, delta - hi * E, hi * ca.exp(-(E - s_hi)))
-        below = ca.if_else(E <= s_lo, delta - lo * E, lo * ca.exp(-(E - s_lo)))
-        inside = delta * ca.exp(-E)
-        return ca.if_else(delta > hi, above, ca.if_else(delta < lo, below, inside))
-    delta = np.asarray(delta, dtype=float)
-    lo = np.broadcast_to(lo, delta.shape)
-    hi = np.broadcast_to(hi, delta.shape)
-    out = delta * np.exp(-E)
-    up = delta > hi
-    if np.any(up):
-        s = (delta[up] - hi[up]) / hi[up]
-        out[up] = np.where(E <= s, delta[up] - hi[up] * E, hi[up] * np.exp(-(E - s)))
-    dn = delta < lo
-    if np.any(dn):
-        s = (delta[dn] - lo[dn]) / lo[dn]
-        out[dn] = np.where(E <= s, delta[dn] - lo[dn] * E, lo[dn] * np.exp(-(E - s)))
-    return out
-
-
-def structured_solve(S: Any, rhs: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
-    """q_dot, the task multipliers, psi and lambda3 of ``W z = rhs`` by the structure of (25).
-
-    Returns ``(q_dot (7,), [lambda1; lambda2] (m_eq,), psi (9,), lambda3 (9,))`` (tangent
-    form; see :func:`structured_qdot`).
-
-    lambda3 comes from the second block row
-    ``-h0 (J <> h)^T q_dot + h4 K K psi - K lambda3 = rhs_2`` (rhs_2 = l_12 + delta_2) with
-    ``(J <> h)^T q_dot = vec(J J_dot^T)``, ``J_dot = dJ/dq q_dot`` (forward-mode AD) and
-    ``K^-1 = I_3 kron (J J^T)^-1``.
-    """
-    n_eq = S.A.shape[0]
-    sl = S.z_slices
-    h0 = S.p[6]
-    Kinv = ca.kron(ca.SX.eye(3), ca.inv(S.kin.JJt))
-    psi = Kinv @ rhs[sl["lambda3"]]
-    Psi = ca.reshape(psi, 3, 3)
-    diamond_psi = ca.jtimes(ca.vec(S.J), S.q, ca.vec(Psi.T @ S.J), True)
-    r1 = rhs[0:7] + h0 * diamond_psi
-    KKT = ca.vertcat(ca.horzcat(S.P, -S.A.T), ca.horzcat(S.A, ca.SX.zeros(n_eq, n_eq)))
-    sol = ca.solve(KKT, ca.vertcat(r1, rhs[16:16 + n_eq]))
-    qdot = sol[:7]
-    h4 = S.p[10]
-    Jdot = ca.jtimes(S.J, S.q, qdot)
-    lam3 = -h0 * (Kinv @ ca.vec(S.J @ Jdot.T)) + h4 * (S.K @ psi) - Kinv @ rhs[sl["psi"]]
-    return qdot, sol[7:7 + n_eq], psi, lam3
-
-
-def structured_qdot(S: Any, rhs: ca.SX) -> ca.SX:
-    """q_dot (7,) of ``W z = rhs`` by the block structure of (25) (tangent form, W regular).
-
-    The product ``w12 psi = -h0 (J <> h) psi`` is formed without the (7, 9) matrix: row i of
-    ``(J <> h) psi`` is ``<dJ/dq_i, Psi^T J>`` with ``Psi = mat(psi)``, i.e. the vector-Jacobian
-    product ``(d vec J / dq)^T vec(Psi^T J)`` (reverse-mode AD, exact); see
-    :func:`structured_solve`, whose first output this is.
-    """
-    return structured_solve(S, rhs)[0]
+from toolkit.solvers.network import delta_update, structured_qdot
 
 
 def step_function(problem: Problem) -> ca.Function:
@@ -118,7 +48,7 @@ def step_function(problem: Problem) -> ca.Function:
     qdot = structured_qdot(S, S.l + delta)
     q_next = S.q + dt * qdot
     E = beta * ca.exp(S.t) * ca.expm1(dt)
-    delta_next = delta_propagate(delta, E, lo, hi)
+    delta_next = delta_update(delta, E, lo, hi)
     return ca.Function("vprnn_run_tick", [S.q, delta, S.t, S.p, lo, hi],
                        [q_next, delta_next, qdot], ["q", "delta", "t", "p", "lo", "hi"],
                        ["q_next", "delta_next", "qdot"])

@@ -30,6 +30,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from toolkit.exceptions import OptionError
+
 log = logging.getLogger(__name__)
 
 _COMPILED: dict[str, ca.Function] = {}
@@ -115,15 +117,18 @@ class FastFunction:
         f: the Function.
         compile: compile it (cached) when possible; otherwise use the VM.
         flags: compiler flags (e.g. ``"-O2 -fopenmp"`` for an OpenMP ``map``).
+
+    Raises:
+        OptionError: a sparse input or output (also at call time: a wrong number of inputs).
     """
 
     def __init__(self, f: ca.Function, compile: bool = True, flags: str = "-O1"):
         for i in range(f.n_in()):
             if not f.sparsity_in(i).is_dense():
-                raise ValueError(f"input {f.name_in(i)} of {f.name()} is sparse")
+                raise OptionError(f"input {f.name_in(i)} of {f.name()} is sparse")
         for i in range(f.n_out()):
             if not f.sparsity_out(i).is_dense():
-                raise ValueError(f"output {f.name_out(i)} of {f.name()} is sparse; densify it")
+                raise OptionError(f"output {f.name_out(i)} of {f.name()} is sparse; densify it")
         self.clear = f
         self.f = compiled(f, flags) if compile else f
         self.is_compiled = self.f is not f
@@ -149,7 +154,7 @@ class FastFunction:
     def __call__(self, *args: Any) -> dict[str, np.ndarray]:
         """Evaluate at positional inputs; returns the output views."""
         if len(args) != len(self.inputs):
-            raise TypeError(f"{self.clear.name()} takes {len(self.inputs)} inputs, got {len(args)}")
+            raise OptionError(f"{self.clear.name()} takes {len(self.inputs)} inputs, got {len(args)}")
         # Inputs are scalars, vectors, or matrices given as their flat column-major vector
         # (an (N, 7) C-ordered array's ravel() is the column-major vector of a (7, N) input).
         for buf, a in zip(self.inputs, args):

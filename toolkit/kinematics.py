@@ -18,6 +18,7 @@ placements with symbolic joint rotations, so every derivative below is exact (AD
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import casadi as ca
@@ -127,6 +128,12 @@ class Kinematics:
         return ca.Function(
             name, [self.q, self.r_rcm], list(outputs.values()), ["q", "r_rcm"], list(outputs)
         )
+
+    def cached_function(self, name: str, outputs: Callable[[], dict[str, ca.SX]]) -> ca.Function:
+        """:meth:`function` ``name`` with ``outputs()``, built at the first call, then reused."""
+        if name not in self._fn_cache:
+            self._fn_cache[name] = self.function(name, outputs())
+        return self._fn_cache[name]
 
     def fused(self, rcm_form: RcmForm | str = RcmForm.TANGENT) -> ca.Function:
         """One CasADi Function with every per-tick kinematic quantity (one call per tick).

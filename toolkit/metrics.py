@@ -24,11 +24,9 @@ def state_metrics(kin: Kinematics, q: np.ndarray, r_rcm: np.ndarray,
     from toolkit.fastpath import map_eval
 
     K = q.shape[0]
-    f = kin._fn_cache.get("metrics")
-    if f is None:
-        f = kin.function("metrics", {"tip": kin.tip, "shaft_distance": kin.shaft_distance,
-                                     "mu": kin.mu})
-        kin._fn_cache["metrics"] = f
+    f = kin.cached_function("metrics", lambda: {"tip": kin.tip,
+                                                 "shaft_distance": kin.shaft_distance,
+                                                 "mu": kin.mu})
     r = np.tile(np.asarray(r_rcm, dtype=float).reshape(3, 1), (1, K))
     tip_m, dist, mu_m = map_eval(f, [np.asarray(q, dtype=float).T, r])
     tip = tip_m.T

@@ -26,6 +26,7 @@ the total time derivatives ``W_dot = dW/dq qdot`` and ``l_dot = dl/dq qdot + dl/
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -34,6 +35,9 @@ import casadi as ca
 import numpy as np
 import qpsolvers
 
+from toolkit import kkt
+from toolkit.exceptions import OptionError
+from toolkit.fastpath import FastFunction, compiled, dense_function
 from toolkit.kinematics import Kinematics
 from toolkit.params import WEIGHT_KEYS, RcmForm, Weights
 from toolkit.problem import Problem
@@ -174,6 +178,8 @@ class TickSymbols:
         self.W_dot = ca.reshape(ca.jtimes(vecW, self.q, self.qdot), N, N)
         self.l_dot = ca.jtimes(self.l, self.q, self.qdot) + ca.jacobian(self.l, self.t)
 
+        self._flat: dict[bool, ca.Function] = {}  # flat_qp_function's, by `compile`
+
         # Index slices of z.
         self.z_slices = {
             "qdot": slice(0, NQ),
@@ -203,6 +209,22 @@ class TickSymbols:
             "v_d": self.v_d, "v_rcm": self.v_rcm,
         }
 
+    def flat_qp_function(self, compile: bool = True) -> ca.Function:
+        """The reduced QP as one dense output ``qp`` of ``(q, t, p)`` (built once per ``compile``).
+
+        ``qp = [vec P; c; vec A; b; lb; ub]`` (column-major); compiled with
+        :func:`toolkit.fastpath.compiled` when ``compile``.
+        """
+        if compile not in self._flat:
+            flat = ca.densify(ca.vertcat(ca.vec(self.P), self.c, ca.vec(self.A), self.b,
+                                         self.lb, self.ub))
+            f = ca.Function("tick_qp_flat", [self.q, self.t, self.p], [flat], ["q", "t", "p"],
+                            ["qp"])
+            if compile:
+                f = compiled(f)
+            self._flat[compile] = f
+        return self._flat[compile]
+
     def outputs_paper(self) -> dict[str, ca.SX]:
         """Paper form W z = l with its exact time derivatives."""
         return {"W": self.W, "l": self.l, "W_dot": self.W_dot, "l_dot": self.l_dot,
@@ -230,15 +252,14 @@ def tick_symbols(problem: Problem, form: RcmForm | None = None) -> TickSymbols:
 
 
 # ---------------------------------------------------------------------------- numeric QP
-@dataclass
-class TickQP:
-    """The numeric tick QP at one state: reduced form (qpsolvers notation) and paper form.
+class ReducedQP(NamedTuple):
+    """The reduced tick QP with its joint-limit box: the one numeric QP type of rcmkit.
+
+    ``min 1/2 x'Px + c'x  s.t.  Ax = b,  lb <= x <= ub`` in qpsolvers' notation (``c`` is
+    qpsolvers' ``q``). A NamedTuple, so ``P, c, A, b, lb, ub = qp`` unpacks it.
 
     Attributes:
-        P (7, 7), c (7,), A (m_eq, 7), b (m_eq,), lb, ub (7,): the reduced convex QP.
-        W (N, N), l (N,): the paper form (25); ``None`` when not built.
-        q (7,), t: the state; rcm_form: the RCM error form of the rows of A.
-        info: per-tick quantities (tip, X_d, e_rcm, mu, grad_logmu, ...), numpy arrays.
+        P (7, 7), c (7,), A (m_eq, 7), b (m_eq,), lb (7,), ub (7,).
     """
 
     P: np.ndarray
@@ -247,6 +268,49 @@ class TickQP:
     b: np.ndarray
     lb: np.ndarray
     ub: np.ndarray
+
+    @classmethod
+    def from_outputs(cls, d: dict[str, np.ndarray], n_eq: int | None = None) -> ReducedQP:
+        """The QP from a tick Function's outputs (keys P, c, A, b, lb, ub); no copies.
+
+        ``n_eq`` keeps only the first equality rows.
+        """
+        A, b = d["A"], d["b"]
+        if n_eq is not None:
+            A, b = A[:n_eq], b[:n_eq]
+        return cls(d["P"], d["c"], A, b, d["lb"], d["ub"])
+
+    def problem(self) -> qpsolvers.Problem:
+        """The QP as a ``qpsolvers.Problem`` with the explicit joint-limit box (no G, h)."""
+        return qpsolvers.Problem(self.P, self.c, None, None, self.A, self.b, self.lb, self.ub)
+
+    def objective(self, x: np.ndarray) -> float:
+        """Objective 1/2 x^T P x + c^T x."""
+        return float(0.5 * x @ self.P @ x + self.c @ x)
+
+    def residuals(self, x: np.ndarray, y: np.ndarray | None = None,
+                  z_box: np.ndarray | None = None) -> tuple[float, float, float]:
+        """(primal, dual, gap) at (x, y, z_box), qpsolvers definitions (:func:`toolkit.kkt.residuals`)."""
+        return kkt.residuals(self, x, y, z_box)
+
+    def implied_residuals(self, x: np.ndarray, y: np.ndarray
+                          ) -> tuple[float, float, float, np.ndarray]:
+        """(primal, dual, gap, z_box) with the implied box duals (:func:`toolkit.kkt.implied_residuals`)."""
+        return kkt.implied_residuals(self, x, y)
+
+
+@dataclass
+class TickQP:
+    """The inspectable tick QP at one state: the :class:`ReducedQP` plus state and paper form.
+
+    Attributes:
+        qp: the reduced convex QP (also readable as ``P, c, A, b, lb, ub`` here).
+        W (N, N), l (N,): the paper form (25); ``None`` when not built.
+        q (7,), t: the state; rcm_form: the RCM error form of the rows of A.
+        info: per-tick quantities (tip, X_d, e_rcm, mu, grad_logmu, ...), numpy arrays.
+    """
+
+    qp: ReducedQP
     q: np.ndarray
     t: float
     rcm_form: RcmForm = RcmForm.TANGENT
@@ -254,19 +318,40 @@ class TickQP:
     l: np.ndarray | None = None
     info: dict = field(default_factory=dict)
 
+    P = property(lambda self: self.qp.P, doc="(7, 7) Hessian of the reduced QP.")
+    c = property(lambda self: self.qp.c, doc="(7,) linear term (qpsolvers' q).")
+    A = property(lambda self: self.qp.A, doc="(m_eq, 7) equality matrix.")
+    b = property(lambda self: self.qp.b, doc="(m_eq,) equality right-hand side.")
+    lb = property(lambda self: self.qp.lb, doc="(7,) lower bound of the box.")
+    ub = property(lambda self: self.qp.ub, doc="(7,) upper bound of the box.")
+
     def problem(self) -> qpsolvers.Problem:
-        """The reduced QP as a ``qpsolvers.Problem`` with the explicit joint-limit box."""
-        return qpsolvers.Problem(self.P, self.c, None, None, self.A, self.b, self.lb, self.ub)
+        """The reduced QP as a ``qpsolvers.Problem`` (:meth:`ReducedQP.problem`)."""
+        return self.qp.problem()
 
     def objective(self, x: np.ndarray) -> float:
         """Reduced objective 1/2 x^T P x + c^T x."""
-        return float(0.5 * x @ self.P @ x + self.c @ x)
+        return self.qp.objective(x)
+
+    def residuals(self, x: np.ndarray, y: np.ndarray | None = None,
+                  z_box: np.ndarray | None = None) -> tuple[float, float, float]:
+        """KKT residuals of the reduced QP (:meth:`ReducedQP.residuals`)."""
+        return self.qp.residuals(x, y, z_box)
+
+    def _paper(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.W is None or self.l is None:
+            raise OptionError("paper form not built; use build_tick_qp(..., paper=True)")
+        return self.W, self.l
 
     def paper_hessian_min_eig(self) -> float:
-        """Smallest eigenvalue of the paper form's (q_dot, psi) Hessian (< 0: not convex)."""
+        """Smallest eigenvalue of the paper form's (q_dot, psi) Hessian (< 0: not convex).
+
+        Raises:
+            OptionError: the paper form was not built (``paper=True``).
+        """
         H = self.info.get("H_paper")
         if H is None:
-            raise ValueError("paper form not built; use build_tick_qp(..., paper=True)")
+            raise OptionError("paper form not built; use build_tick_qp(..., paper=True)")
         return float(np.linalg.eigvalsh(0.5 * (H + H.T))[0])
 
     def is_paper_hessian_convex(self, tol: float = 0.0) -> bool:
@@ -279,19 +364,22 @@ class TickQP:
         Returns:
             z (N,) and a report: ``rank``, ``cond``, ``method`` (``solve`` or ``lstsq-min-norm``),
             ``residual`` ``|W z - l|``.
+
+        Raises:
+            OptionError: the paper form was not built (``paper=True``).
         """
-        assert self.W is not None and self.l is not None
-        s = np.linalg.svd(self.W, compute_uv=False)
-        tol = s[0] * max(self.W.shape) * np.finfo(float).eps
+        W, l = self._paper()  # noqa: E741 - the paper's l
+        s = np.linalg.svd(W, compute_uv=False)
+        tol = s[0] * max(W.shape) * np.finfo(float).eps
         rank = int(np.sum(s > tol))
-        if rank == self.W.shape[0]:
-            z = np.linalg.solve(self.W, self.l)
+        if rank == W.shape[0]:
+            z = np.linalg.solve(W, l)
             method = "solve"
         else:
-            z = np.linalg.lstsq(self.W, self.l, rcond=None)[0]
+            z = np.linalg.lstsq(W, l, rcond=None)[0]
             method = "lstsq-min-norm"
         return z, {"rank": rank, "cond": float(s[0] / s[-1]) if s[-1] > 0 else float("inf"),
-                   "method": method, "residual": float(np.linalg.norm(self.W @ z - self.l))}
+                   "method": method, "residual": float(np.linalg.norm(W @ z - l))}
 
     def save(self, path: str | Path) -> None:
         """Save to ``.npz`` (qpsolvers' names, so ``qpsolvers.Problem.load`` reads it).
@@ -315,26 +403,11 @@ class TickQP:
         """Load a file written by :meth:`save`."""
         with np.load(path, allow_pickle=False) as d:
             info = {k[5:]: d[k] for k in d.files if k.startswith("info_")}
-            return cls(P=d["P"], c=d["q"], A=d["A"], b=d["b"], lb=d["lb"], ub=d["ub"],
-                       q=d["state_q"], t=float(d["state_t"]), rcm_form=RcmForm(str(d["rcm_form"])),
+            qp = ReducedQP(P=d["P"], c=d["q"], A=d["A"], b=d["b"], lb=d["lb"], ub=d["ub"])
+            return cls(qp=qp, q=d["state_q"], t=float(d["state_t"]),
+                       rcm_form=RcmForm(str(d["rcm_form"])),
                        W=d["W"] if "W" in d.files else None, l=d["l"] if "l" in d.files else None,
                        info=info)
-
-
-class ReducedQP(NamedTuple):
-    """The reduced tick QP's data only (fast path of :meth:`TickQPBuilder.reduced`).
-
-    Attributes:
-        P (7, 7), c (7,), A (m_eq, 7), b (m_eq,), lb (7,), ub (7,) in qpsolvers' notation
-        (``c`` is qpsolvers' ``q``).
-    """
-
-    P: np.ndarray
-    c: np.ndarray
-    A: np.ndarray
-    b: np.ndarray
-    lb: np.ndarray
-    ub: np.ndarray
 
 
 class TickQPBuilder:
@@ -354,7 +427,7 @@ class TickQPBuilder:
         self.p = param_vector(problem, weights)
         self._f_qp: ca.Function | None = None
         self._f_paper: ca.Function | None = None
-        self._f_flat: Any = None  # toolkit.fastpath.FastFunction, built on first use
+        self._f_flat: FastFunction | None = None  # built on first use
         self.m_eq = 3 + self.sym.n_rcm
 
     @property
@@ -379,9 +452,7 @@ class TickQPBuilder:
         and called through preallocated buffers. The returned arrays are fresh copies.
         """
         if self._f_flat is None:
-            from toolkit.fastpath import FastFunction
-
-            self._f_flat = FastFunction(_flat_function(self.sym, self.compile), compile=False)
+            self._f_flat = FastFunction(self.sym.flat_qp_function(self.compile), compile=False)
         v = self._f_flat(q, t, self.p)["qp"].copy()
         n, m = NQ, self.m_eq
         i = 0
@@ -403,9 +474,9 @@ class TickQPBuilder:
         q = np.asarray(q, dtype=float)
         qd = np.zeros(NQ) if qdot is None else np.asarray(qdot, dtype=float)
         out = {k: _np(v) for k, v in self.f_qp(q=q, t=t, qdot=qd, p=self.p).items()}
-        qp = TickQP(P=out.pop("P"), c=out.pop("c"), A=np.atleast_2d(out.pop("A")), b=out.pop("b"),
-                    lb=out.pop("lb"), ub=out.pop("ub"), q=q, t=float(t), rcm_form=self.rcm_form,
-                    info=out)
+        red = ReducedQP(P=out.pop("P"), c=out.pop("c"), A=np.atleast_2d(out.pop("A")),
+                        b=out.pop("b"), lb=out.pop("lb"), ub=out.pop("ub"))
+        qp = TickQP(qp=red, q=q, t=float(t), rcm_form=self.rcm_form, info=out)
         if paper:
             po = {k: _np(v) for k, v in self.f_paper(q=q, t=t, qdot=qd, p=self.p).items()}
             qp.W = po.pop("W")
@@ -414,22 +485,76 @@ class TickQPBuilder:
         return qp
 
 
-_FLAT_CACHE: dict[tuple[int, bool], ca.Function] = {}
+# ---------------------------------------------------------------------------- fused ticks
+class QPTick:
+    """The reduced QP and the task quantities of a tick as one fused, compiled call.
+
+    One CasADi Function of ``(q, t, qdot, p)`` (:class:`toolkit.fastpath.FastFunction`,
+    compiled and cached when a C compiler is available). Outputs: the reduced QP P, c, A, b,
+    lb, ub and J, J_rcm, v_d, v_rcm, mu, grad_logmu. Used by the null-space controller and the
+    projection RNN.
+
+    Args:
+        problem: the scenario (its RCM form is the form of the QP's rows).
+        weights: the weight set of the QP rows.
+        compile: compile the Function (cached) when a C compiler exists.
+    """
+
+    def __init__(self, problem: Problem, weights: Weights, compile: bool = True):
+        self.sym = sym = tick_symbols(problem)
+        self.p = param_vector(problem, weights)
+        outs = {"P": sym.P, "c": sym.c, "A": sym.A, "b": sym.b, "lb": sym.lb, "ub": sym.ub,
+                "J": sym.J, "J_rcm": sym.J_rcm, "v_d": sym.v_d, "v_rcm": sym.v_rcm,
+                "mu": sym.mu, "grad_logmu": sym.grad_logmu}
+        f = dense_function(f"qp_tick_{sym.rcm_form}", sym.inputs, outs, ["q", "t", "qdot", "p"])
+        self.fast = FastFunction(f, compile=compile)
+        self._zero = np.zeros(NQ)
+
+    def __call__(self, q: np.ndarray, t: float) -> dict[str, np.ndarray]:
+        """Evaluate at (q, t); returns views overwritten by the next call."""
+        return self.fast(q, t, self._zero, self.p)
 
 
-def _flat_function(sym: TickSymbols, compile: bool) -> ca.Function:
-    """The reduced QP as one dense output of ``(q, t, p)``, compiled once per symbols."""
-    key = (id(sym), compile)
-    if key not in _FLAT_CACHE:
-        s = sym
-        flat = ca.densify(ca.vertcat(ca.vec(s.P), s.c, ca.vec(s.A), s.b, s.lb, s.ub))
-        f = ca.Function("tick_qp_flat", [s.q, s.t, s.p], [flat], ["q", "t", "p"], ["qp"])
-        if compile:
-            from toolkit.fastpath import compiled
+class PaperTick:
+    """The paper form and the reduced QP of a tick as one fused, compiled call.
 
-            f = compiled(f)
-        _FLAT_CACHE[key] = f
-    return _FLAT_CACHE[key]
+    One CasADi Function of ``(q, t, qdot, p)``. Outputs: the paper form W, l (optionally
+    W_dot, l_dot) and the reduced QP P, c, A, b, lb, ub. Called through
+    :class:`toolkit.fastpath.FastFunction` (compiled and cached when a C compiler is
+    available; ``RCMKIT_COMPILE=0`` disables that). Returned arrays are views overwritten by
+    the next call. Used by the neural networks on the paper form.
+
+    Args:
+        problem: the scenario (its RCM form is the form of W).
+        weights: weight set (default ``problem.qp_params``).
+        derivatives: include ``W_dot`` and ``l_dot``.
+        extra: further named SX outputs of the tick symbols.
+        compile: compile the Function.
+    """
+
+    def __init__(self, problem: Problem, weights: Weights | None = None,
+                 derivatives: bool = False, extra: dict[str, Callable] | None = None,
+                 compile: bool = True):
+        self.sym = sym = tick_symbols(problem)
+        self.N = sym.N
+        self.n_eq = 3 + sym.n_rcm
+        self.p = param_vector(problem, weights)
+        outs: dict[str, ca.SX] = {"W": sym.W, "l": sym.l, "P": sym.P, "c": sym.c, "A": sym.A,
+                                  "b": sym.b, "lb": sym.lb, "ub": sym.ub}
+        if derivatives:
+            outs["W_dot"] = sym.W_dot
+            outs["l_dot"] = sym.l_dot
+        for k, fn in (extra or {}).items():
+            outs[k] = fn(sym)
+        name = f"paper_tick_{sym.rcm_form}{'_d' if derivatives else ''}"
+        f = dense_function(name, sym.inputs, outs, ["q", "t", "qdot", "p"])
+        self.fast = FastFunction(f, compile=compile)
+        self._zero = np.zeros(NQ)
+
+    def __call__(self, q: np.ndarray, t: float,
+                 qdot: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Evaluate at (q, t, qdot) (qdot only enters W_dot, l_dot)."""
+        return self.fast(q, t, self._zero if qdot is None else qdot, self.p)
 
 
 def build_tick_qp(problem: Problem, q: np.ndarray, t: float, paper: bool = False) -> TickQP:

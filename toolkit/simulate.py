@@ -16,7 +16,6 @@ import os
 import platform
 import tempfile
 import time
-import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -156,20 +155,11 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         qk = q[k]
         tk = float(times[k])
         t0 = clock()
-        try:
-            sol = m.step(k, tk, qk)
-        except Exception as e:  # a method fault is a tick status, never a crash of the run
-            sol = TickSolution(x=zeros.copy(), status=Status.FAILED,
-                               extras={"error": f"{type(e).__name__}: {e}"})
-            key = f"{type(e).__name__}: {e}"[:200]
-            if key not in errors:
-                errors[key] = k
-                sol.extras["traceback"] = traceback.format_exc(limit=3)
+        sol = m.step(k, tk, qk)  # never raises; x is finite (Method.step)
         t1 = clock()
+        if "traceback" in sol.extras:  # the method raised inside the tick
+            errors.setdefault(sol.extras["error"][:200], k)
         x = sol.x
-        if x is None or np.shape(x) != (nq,) or not np.all(np.isfinite(x)):
-            sol.status = Status.NAN
-            x = zeros
         if time_budget_us is not None and (t1 - t0) * 1e6 > time_budget_us:
             sol.status = Status.TIMEOUT
         if sol.status is Status.TIMEOUT:

@@ -7,15 +7,21 @@ tick for a joint velocity::
     method.reset(problem.q0)
     sol = method.step(k, t, q)      # -> TickSolution; sol.x is q_dot (7,)
 
-``step`` never raises for a numerical failure and never returns a bare array or None: a
-failing tick is a :class:`TickSolution` with a non-success ``status`` and the evidence in
-``extras``; ``x`` is then always a finite fallback (zeros unless the method says otherwise),
-so no NaN enters the integration.
+``step`` is written once, here, and never raises: a subclass implements ``_step``; a fault
+inside it is a ``failed`` tick with q_dot = 0 and the error in ``extras``, and a command that
+is not a finite (7,) vector becomes a ``nan`` tick with q_dot = 0. A failing tick is a
+:class:`TickSolution` with a non-success ``status`` and the evidence in ``extras``; ``x`` is
+always finite (zeros unless the method supplies its own fallback), so no NaN enters the
+integration. The QP families share one ``_step`` (:class:`toolkit.solvers.qp_base.QPMethod`).
+
+The KKT residuals of the reduced QP are :mod:`toolkit.kkt`'s (``kkt_residuals`` here is
+:func:`toolkit.kkt.residuals_np`, kept under its old name).
 """
 
 from __future__ import annotations
 
 import math
+import traceback
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any, ClassVar
@@ -23,7 +29,10 @@ from typing import Any, ClassVar
 import numpy as np
 
 from toolkit.exceptions import OptionError
+from toolkit.kkt import residuals_np as kkt_residuals
 from toolkit.problem import Problem
+
+__all__ = ["Method", "Status", "TickSolution", "check_options", "kkt_residuals"]
 
 
 class Status(str, Enum):
@@ -112,13 +121,21 @@ def check_options(name: str, options: dict[str, Any], defaults: dict[str, Any]) 
 class Method:
     """Base class of every online method.
 
-    Subclasses set ``name`` and implement :meth:`reset` and :meth:`step`. ``meta()`` says
-    what the method did (parameters, how singular W was handled, limits policy, ...), and
-    goes into every run file.
+    Subclasses set ``name`` and implement :meth:`reset` and :meth:`_step`; :meth:`step` is
+    final. ``meta()`` says what the method did (parameters, how singular W was handled,
+    limits policy, ...), and goes into every run file.
     """
 
     name: ClassVar[str] = "method"
     has_kkt: ClassVar[bool] = False  # whether step() fills the KKT residuals
+
+    def __init_subclass__(cls, **kwargs: Any):
+        super().__init_subclass__(**kwargs)
+        if "step" in cls.__dict__:
+            # A subclass written against the old interface (overriding ``step``): its
+            # ``step`` is its ``_step``, so the one guard of Method.step still applies.
+            cls._step = cls.__dict__["step"]  # type: ignore[method-assign]
+            cls.step = Method.step  # type: ignore[method-assign]
 
     def __init__(self, problem: Problem, **options: Any):
         self.problem = problem
@@ -130,17 +147,30 @@ class Method:
     def step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         """Joint velocity for tick ``k`` at time ``t`` [s] and configuration ``q`` (7,).
 
-        Never raises: a fault inside :meth:`_step` is a ``failed`` tick with q_dot = 0 and
-        the error in ``extras``. Subclasses implement :meth:`_step` (or override ``step``
-        with their own fault handling, as the QP families do).
+        Never raises. A fault inside :meth:`_step` is a ``failed`` tick with q_dot = 0, the
+        error in ``extras["error"]`` and its traceback in ``extras["traceback"]``; a command
+        that is not a finite (7,) vector is a ``nan`` tick with q_dot = 0 (the discarded
+        command's duals and residuals are dropped; the command is kept in
+        ``extras["discarded_x"]``).
         """
+        nq = self.problem.robot.nq
         try:
-            return self._step(k, t, q)
+            sol = self._step(k, t, q)
         except Exception as e:  # noqa: BLE001 - a tick fault is a status, not a crash
-            return TickSolution(x=np.zeros(self.problem.robot.nq), status=Status.FAILED,
-                                extras={"error": f"{type(e).__name__}: {e}"})
+            return TickSolution(x=np.zeros(nq), status=Status.FAILED,
+                                extras={"error": f"{type(e).__name__}: {e}",
+                                        "traceback": traceback.format_exc(limit=3)})
+        x = sol.x
+        if x is None or np.shape(x) != (nq,) or not np.all(np.isfinite(x)):
+            sol.extras["discarded_x"] = x
+            sol.x = np.zeros(nq)
+            sol.status = Status.NAN
+            sol.y = sol.z_box = None
+            sol.primal_residual = sol.dual_residual = sol.duality_gap = None
+        return sol
 
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:  # pragma: no cover
+        """The method's tick (may raise; :meth:`step` guards it)."""
         raise NotImplementedError
 
     def meta(self) -> dict[str, Any]:
@@ -154,29 +184,3 @@ def _json(v: Any) -> Any:
     if isinstance(v, (np.floating, np.integer)):
         return v.item()
     return v
-
-
-def kkt_residuals(P: np.ndarray, c: np.ndarray, A: np.ndarray, b: np.ndarray,
-                  lb: np.ndarray, ub: np.ndarray, x: np.ndarray, y: np.ndarray | None,
-                  z_box: np.ndarray | None) -> tuple[float, float, float]:
-    """Primal residual, dual residual and duality gap of the reduced QP, as in qpsolvers.
-
-    For ``min 1/2 x'Px + c'x  s.t. Ax = b, lb <= x <= ub`` with duals y (equalities) and
-    z_box (box, > 0 at the upper bound), following ``qpsolvers.Solution``:
-
-    * primal: ``max(|Ax - b|_inf, |max(x - ub, 0)|_inf, |max(lb - x, 0)|_inf)``
-    * dual: ``|P x + c + A'y + z_box|_inf``
-    * gap: ``|x'Px + c'x + b'y + ub'max(z_box,0) + lb'min(z_box,0)|``
-
-    Missing duals are taken as zero.
-    """
-    y = np.zeros(A.shape[0]) if y is None else y
-    z = np.zeros_like(x) if z_box is None else z_box
-    primal = max(
-        float(np.max(np.abs(A @ x - b))) if A.size else 0.0,
-        float(np.max(np.maximum(x - ub, 0.0))),
-        float(np.max(np.maximum(lb - x, 0.0))),
-    )
-    dual = float(np.max(np.abs(P @ x + c + A.T @ y + z)))
-    gap = float(abs(x @ P @ x + c @ x + b @ y + ub @ np.maximum(z, 0.0) + lb @ np.minimum(z, 0.0)))
-    return primal, dual, gap

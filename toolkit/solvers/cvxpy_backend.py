@@ -14,8 +14,9 @@ Duals: cvxpy's ``dual_value`` of ``A x == b`` is qpsolvers' ``y`` (same sign: st
 ``P x + c + A^T y + z_box = 0``, checked by the tests through the dual residual), and
 ``z_box = dual(x <= ub) - dual(x >= lb)`` (> 0 at the upper bound), so the KKT residuals are
 the same quantities as for ``qp-*``. Tolerance profiles are mapped to each solver's own option
-names (:func:`cvxpy_settings`); status rules are those of
-:func:`toolkit.solvers.qpsolvers_backend.classify`, with cvxpy's own status as evidence.
+names (:func:`cvxpy_settings`). This module only translates; status rules, residuals and
+fallback are :class:`toolkit.solvers.qp_base.QPMethod`'s, with cvxpy's own status as
+evidence.
 """
 
 from __future__ import annotations
@@ -27,15 +28,11 @@ from typing import Any
 
 import numpy as np
 
+from toolkit.exceptions import SolverNotFound
 from toolkit.problem import Problem
-from toolkit.solvers.base import Method, TickSolution
-from toolkit.solvers.qpsolvers_backend import (
-    TOLERANCES,
-    QPMethodBase,
-    check_profile,
-    classify,
-    finalize,
-)
+from toolkit.qp import ReducedQP
+from toolkit.solvers.base import Method
+from toolkit.solvers.qp_base import TOLERANCES, BackendResult, QPMethod, check_profile
 
 try:
     import cvxpy as cp
@@ -87,10 +84,10 @@ def sqrt_factor(P: np.ndarray) -> tuple[np.ndarray, str]:
         return (np.sqrt(np.maximum(w, 0.0))[:, None] * V.T), "eigh"
 
 
-class CvxpyMethod(QPMethodBase):
+class CvxpyMethod(QPMethod):
     """``cvxpy-<SOLVER>``: DPP-parametrised reduced QP, only parameter values change per tick.
 
-    Options (beyond :class:`~toolkit.solvers.qpsolvers_backend.QPMethodBase`):
+    Options (beyond :class:`~toolkit.solvers.qp_base.QPMethod`):
         solver_options: extra keyword arguments for ``Problem.solve``.
     """
 
@@ -100,8 +97,6 @@ class CvxpyMethod(QPMethodBase):
     def __init__(self, problem: Problem, solver: str, solver_options: dict | None = None,
                  **options: Any):
         if cp is None or solver not in cp.installed_solvers():
-            from toolkit.exceptions import SolverNotFound
-
             raise SolverNotFound(f"cvxpy solver '{solver}' is not installed (pip install cvxpy "
                                  f"and the solver's package)")
         super().__init__(problem, solver_options=solver_options, **options)
@@ -124,13 +119,11 @@ class CvxpyMethod(QPMethodBase):
             raise RuntimeError("the cvxpy tick problem is not DPP")
         self.n_solves = 0
 
-    def step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
-        """Set the parameters to the tick's data and solve (never raises)."""
-        extras: dict[str, Any] = {"solver": self.solver}
-        data, bt, reason = self._build(t, q)
-        if reason:
-            return self._record(self._unusable(data, reason, bt, extras))
-        assert data is not None
+    def _tick_extras(self) -> dict[str, Any]:
+        return {"solver": self.solver}
+
+    def _solve(self, data: ReducedQP, extras: dict[str, Any]) -> BackendResult:
+        """Set the parameters to the tick's data and solve."""
         t0 = time.perf_counter()
         F, how = sqrt_factor(data.P)
         if how != "cholesky":
@@ -141,20 +134,11 @@ class CvxpyMethod(QPMethodBase):
         self.b.value = data.b
         self.lb.value = data.lb
         self.ub.value = data.ub
-        bt += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                self.prob.solve(solver=self.solver, verbose=False, **self.settings)
-        except Exception as e:  # cvxpy.SolverError and backend errors
-            st = time.perf_counter() - t0
-            extras["error"] = f"{type(e).__name__}: {e}"[:300]
-            status, ev = classify(data, None, None, None, self.eps, self.optimal_factor,
-                                  certified=False, message=extras["error"])
-            return self._record(finalize(data, status, ev, None, None, None, self.fallback,
-                                         self._prev, bt, st, extras))
-        st = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self.prob.solve(solver=self.solver, verbose=False, **self.settings)
+        st = time.perf_counter() - t1
         self.n_solves += 1
         cstat = str(self.prob.status)
         extras["solver_status"] = cstat
@@ -164,10 +148,8 @@ class CvxpyMethod(QPMethodBase):
         z_box = None if (dl is None or du is None) else np.asarray(du) - np.asarray(dl)
         x = None if x is None else np.asarray(x, dtype=float)
         y = None if y is None else np.atleast_1d(np.asarray(y, dtype=float))
-        status, ev = classify(data, x, y, z_box, self.eps, self.optimal_factor,
-                              certified=cstat == "optimal", message=cstat)
-        return self._record(finalize(data, status, ev, x, y, z_box, self.fallback, self._prev,
-                                     bt, st, extras))
+        return BackendResult(x, y, z_box, certified=cstat == "optimal", message=cstat,
+                             solve_time=st, setup_time=t1 - t0)
 
     def meta(self) -> dict[str, Any]:
         """Solver, versions, settings, parametrisation, RCM form."""

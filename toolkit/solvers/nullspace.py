@@ -36,9 +36,8 @@ import numpy as np
 
 from toolkit.exceptions import OptionError
 from toolkit.problem import Problem
-from toolkit.qp import NQ
+from toolkit.qp import NQ, QPTick
 from toolkit.solvers.base import Method, Status, TickSolution, check_options
-from toolkit.solvers.rnn_jin import QPTick
 
 _DEFAULTS = {"k0": 1.0, "damping_eps": 0.02, "damping_max": 0.05,
              "limits": "scale", "compile": True}

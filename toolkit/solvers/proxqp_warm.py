@@ -7,8 +7,9 @@ rows ``lb <= I q_dot <= ub``. Every later tick calls ``update(H, g, A, b, l_box,
 (the preconditioner is kept) and solves with
 ``InitialGuess.WARM_START_WITH_PREVIOUS_RESULT``. Default tolerances: ``eps_abs = 1e-9``,
 ``eps_rel = 0``, duality gap checked at the same absolute tolerance (qpbenchmark's
-high_accuracy settings for proxqp). Status and residuals follow
-:func:`toolkit.solvers.qpsolvers_backend.classify`.
+high_accuracy settings for proxqp). This module only translates; status, residuals and
+fallback are :class:`toolkit.solvers.qp_base.QPMethod`'s (a tick without a usable point
+drops the persistent QP, so the next tick starts fresh).
 """
 
 from __future__ import annotations
@@ -21,13 +22,9 @@ import numpy as np
 
 from toolkit.exceptions import OptionError
 from toolkit.problem import Problem
-from toolkit.solvers.base import Method, Status, TickSolution
-from toolkit.solvers.qpsolvers_backend import (
-    QPMethodBase,
-    classify,
-    finalize,
-    solver_settings,
-)
+from toolkit.qp import ReducedQP
+from toolkit.solvers.base import Method
+from toolkit.solvers.qp_base import BackendResult, QPMethod, solver_settings
 
 try:
     import proxsuite
@@ -35,10 +32,10 @@ except ImportError:  # pragma: no cover - proxsuite is a core dependency
     proxsuite = None
 
 
-class ProxqpWarm(QPMethodBase):
+class ProxqpWarm(QPMethod):
     """Persistent warm-started ProxSuite dense QP (see module docstring).
 
-    Options (beyond :class:`~toolkit.solvers.qpsolvers_backend.QPMethodBase`):
+    Options (beyond :class:`~toolkit.solvers.qp_base.QPMethod`):
         eps_abs: absolute tolerance (default: the profile's, 1e-9 at high_accuracy).
         max_iter: iteration cap (default ProxSuite's).
         box_api: ``auto`` (default: use the dense box API when present), ``box`` or ``rows``.
@@ -80,7 +77,7 @@ class ProxqpWarm(QPMethodBase):
         super().reset(q0)
         self._qp = None
 
-    def _new_qp(self, data: Any) -> Any:
+    def _new_qp(self, data: ReducedQP) -> Any:
         # Settings go in before init: setting initial_guess after init and then solving
         # segfaults in ProxSuite 0.8 (seen here).
         n, m = self.n, self.m_eq
@@ -100,33 +97,24 @@ class ProxqpWarm(QPMethodBase):
             qp.init(data.P, data.c, data.A, data.b, np.eye(n), data.lb, data.ub)
         return qp
 
-    def step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
-        """Update the persistent QP to the tick's data and solve (never raises)."""
-        extras: dict[str, Any] = {"solver": "proxqp", "warm": self._qp is not None}
-        data, bt, reason = self._build(t, q)
-        if reason:
-            self._qp = None  # its state may be poisoned; start fresh next tick
-            return self._record(self._unusable(data, reason, bt, extras))
-        assert data is not None
+    def _tick_extras(self) -> dict[str, Any]:
+        return {"solver": "proxqp", "warm": self._qp is not None}
+
+    def _forget(self) -> None:
+        self._qp = None  # its state may be poisoned: do not warm start from it
+
+    def _solve(self, data: ReducedQP, extras: dict[str, Any]) -> BackendResult:
+        """Update the persistent QP to the tick's data (create it at the first tick) and solve."""
         t0 = time.perf_counter()
-        try:
-            if self._qp is None:
-                self._qp = self._new_qp(data)
-            elif self.use_box:
-                self._qp.update(data.P, data.c, data.A, data.b, None, None, None, data.lb,
-                                data.ub, update_preconditioner=self.update_preconditioner)
-            else:
-                self._qp.update(data.P, data.c, data.A, data.b, None, data.lb, data.ub,
-                                update_preconditioner=self.update_preconditioner)
-            self._qp.solve()
-        except Exception as e:
-            st = time.perf_counter() - t0
-            self._qp = None
-            extras["error"] = f"{type(e).__name__}: {e}"[:300]
-            status, ev = classify(data, None, None, None, self.eps, self.optimal_factor,
-                                  certified=False, message=extras["error"])
-            return self._record(finalize(data, status, ev, None, None, None, self.fallback,
-                                         self._prev, bt, st, extras))
+        if self._qp is None:
+            self._qp = self._new_qp(data)
+        elif self.use_box:
+            self._qp.update(data.P, data.c, data.A, data.b, None, None, None, data.lb,
+                            data.ub, update_preconditioner=self.update_preconditioner)
+        else:
+            self._qp.update(data.P, data.c, data.A, data.b, None, data.lb, data.ub,
+                            update_preconditioner=self.update_preconditioner)
+        self._qp.solve()
         st = time.perf_counter() - t0
         r = self._qp.results
         info = r.info
@@ -136,13 +124,8 @@ class ProxqpWarm(QPMethodBase):
         y = np.array(r.y)
         z = np.array(r.z)
         z_box = z[-self.n:] if z.size >= self.n else None
-        certified = name == "PROXQP_SOLVED"
-        status, ev = classify(data, x, y, z_box, self.eps, self.optimal_factor,
-                              certified=certified, message=name)
-        if status not in (Status.OPTIMAL, Status.INACCURATE) or not np.all(np.isfinite(x)):
-            self._qp = None  # do not warm start from garbage
-        return self._record(finalize(data, status, ev, x, y, z_box, self.fallback, self._prev,
-                                     bt, st, extras))
+        return BackendResult(x, y, z_box, certified=name == "PROXQP_SOLVED", message=name,
+                             solve_time=st)
 
     def meta(self) -> dict[str, Any]:
         """Solver, version, settings, box handling, RCM form."""

@@ -1,40 +1,14 @@
 """Conventional QP solvers through qpsolvers: one method ``qp-<solver>`` per installed backend.
 
-Each tick builds the reduced convex QP of DESIGN §2.4 (explicit joint-limit box) with
-:meth:`toolkit.qp.TickQPBuilder.reduced` and hands it to ``qpsolvers.solve_problem`` with the
-settings of a **tolerance profile** copied from qpbenchmark (``qpbenchmark.TestSet.
-define_solver_settings``, qpbenchmark 2.7.1):
-
-============== ======== =============================================================
-profile        eps      solver settings
-============== ======== =============================================================
-default        1.0      the solver's own defaults (qpbenchmark validates at 1.0)
-low_accuracy   1e-3     eps_abs = 1e-3, eps_rel = 0 (per-solver names below)
-mid_accuracy   1e-6     eps_abs = 1e-6, eps_rel = 0
-high_accuracy  1e-9     eps_abs = 1e-9, eps_rel = 0 (the default profile of a run)
-============== ======== =============================================================
-
-Status of a tick (the same rule for every QP family, :func:`classify`):
-
-* ``optimal``: the solver returned a finite point and the primal residual, dual residual and
-  duality gap (qpsolvers definitions, :func:`toolkit.solvers.base.kkt_residuals`) are all at
-  most ``OPTIMAL_FACTOR * eps`` (``OPTIMAL_FACTOR = 10``: solvers stop on their own, often
-  scaled, criteria, so an unscaled residual a few times eps is still a converged solve; the
-  factor is an option, ``optimal_factor=``);
-* ``inaccurate``: a finite point whose residuals exceed that, or that the solver did not
-  certify (it is still the commanded ``x``);
-* ``infeasible``: the box is empty (lb > ub) or the solver reports primal infeasibility;
-* ``failed``: the solver raised or returned no point; ``nan``: non-finite input or output.
-
-On ``failed``/``infeasible``/``nan`` the commanded ``x`` is a finite fallback: the
-least-squares relaxation of the equality tasks within the box (``fallback="relax"``,
-default; :mod:`toolkit.feasibility`), zeros (``"zeros"``) or the previous command clipped to
-the current box (``"hold"``). ``step`` never raises.
+Each tick hands the reduced tick QP to ``qpsolvers.solve_problem`` (cold start unless
+``warm_start=True``) with the settings of the run's tolerance profile
+(:func:`toolkit.solvers.qp_base.solver_settings`, copied from qpbenchmark). This module only
+translates; the tick (build, status classification, residuals, fallback) is
+:class:`toolkit.solvers.qp_base.QPMethod`'s.
 """
 
 from __future__ import annotations
 
-import math
 import time
 import warnings
 from collections.abc import Callable
@@ -44,325 +18,16 @@ import numpy as np
 import qpsolvers
 import scipy.sparse as spa
 
-from toolkit.exceptions import OptionError
 from toolkit.problem import Problem
-from toolkit.qp import ReducedQP, TickQPBuilder
-from toolkit.solvers.base import Method, Status, TickSolution
-
-#: Validation tolerance of each profile (qpbenchmark ``TestSet.define_tolerances``).
-TOLERANCES: dict[str, float] = {
-    "default": 1.0,
-    "low_accuracy": 1e-3,
-    "mid_accuracy": 1e-6,
-    "high_accuracy": 1e-9,
-}
-
-#: A tick is ``optimal`` when every KKT residual is at most ``OPTIMAL_FACTOR * eps``.
-OPTIMAL_FACTOR = 10.0
-
-DEFAULT_PROFILE = "high_accuracy"
-
-FALLBACKS = ("relax", "zeros", "hold")
+from toolkit.qp import ReducedQP
+from toolkit.solvers.base import Method
+from toolkit.solvers.qp_base import BackendResult, QPMethod, solver_settings
 
 
-def solver_settings(solver: str, profile: str) -> dict[str, Any]:
-    """Qpsolvers keyword arguments of ``solver`` for a tolerance profile (as qpbenchmark).
-
-    Mirrors ``qpbenchmark.SolverSettings.set_eps_abs / set_eps_rel`` and the per-profile
-    extras of ``TestSet.define_solver_settings`` (``check_duality_gap`` for piqp and proxqp),
-    without time limits. Solvers without tolerance settings (quadprog, an exact active-set
-    method) get ``{}``.
-
-    Raises:
-        OptionError: unknown profile.
-    """
-    if profile not in TOLERANCES:
-        raise OptionError(f"unknown tolerance profile '{profile}'; use one of {list(TOLERANCES)}")
-    if profile == "default":
-        return {}
-    eps = TOLERANCES[profile]
-    table: dict[str, dict[str, Any]] = {
-        "clarabel": {"tol_feas": eps, "tol_gap_abs": eps, "tol_gap_rel": 0.0},
-        "cvxopt": {"feastol": eps},
-        "daqp": {"dual_tol": eps, "primal_tol": eps},
-        "ecos": {"feastol": eps},
-        "highs": {"dual_feasibility_tolerance": eps, "primal_feasibility_tolerance": eps},
-        "hpipm": {"tol_dual_gap": eps, "tol_eq": eps, "tol_ineq": eps, "tol_stat": eps},
-        "osqp": {"eps_abs": eps, "eps_rel": 0.0},
-        "piqp": {"eps_abs": eps, "eps_duality_gap_abs": eps, "eps_rel": 0.0,
-                 "eps_duality_gap_rel": 0.0, "check_duality_gap": True},
-        "proxqp": {"eps_abs": eps, "eps_duality_gap_abs": eps, "eps_rel": 0.0,
-                   "eps_duality_gap_rel": 0.0, "check_duality_gap": True},
-        "qpalm": {"eps_abs": eps, "eps_rel": 0.0},
-        "scs": {"eps_abs": eps, "eps_rel": 0.0},
-        "sip": {"eps_abs": eps, "eps_rel": 0.0},
-        "qpswift": {"RELTOL": eps * math.sqrt(3.0)},
-    }
-    return dict(table.get(solver, {}))
-
-
-def check_profile(profile: str) -> str:
-    """Validate a tolerance profile name.
-
-    Raises:
-        OptionError: unknown profile.
-    """
-    if profile not in TOLERANCES:
-        raise OptionError(f"unknown tolerance profile '{profile}'; use one of {list(TOLERANCES)}")
-    return profile
-
-
-def fallback_x(kind: str, prev: np.ndarray | None, lb: np.ndarray | None,
-               ub: np.ndarray | None, data: ReducedQP | None = None) -> np.ndarray:
-    """The finite command of a failed tick.
-
-    ``relax`` (default): the least-squares relaxation of the equality tasks within the box
-    (:func:`toolkit.feasibility.relaxed_velocity`), the closest the arm can come to the task
-    velocities without leaving its limits; ``zeros``: hold still; ``hold``: the previous
-    command clipped to the box. ``relax`` falls back to ``zeros`` when the tick has no finite
-    QP data.
-    """
-    if kind == "relax" and data is not None and all(np.isfinite(v).all() for v in data):
-        from toolkit.feasibility import relaxed_velocity
-
-        x, _ = relaxed_velocity(data.A, data.b, data.lb, data.ub)
-        if np.all(np.isfinite(x)):
-            return x
-    if kind == "hold" and prev is not None and np.all(np.isfinite(prev)):
-        x = prev.copy()
-        if lb is not None and ub is not None and np.all(np.isfinite(lb)) \
-                and np.all(np.isfinite(ub)) and np.all(lb <= ub):
-            x = np.clip(x, lb, ub)
-        return x
-    return np.zeros(7 if prev is None else prev.shape[0])
-
-
-def _looks_infeasible(text: str) -> bool:
-    t = text.lower()
-    return ("infeas" in t and "dual infeas" not in t) or "inconsistent" in t
-
-
-_KKT_FUNCTIONS: dict[tuple[int, int], Any] = {}
-
-
-def _kkt_function(n: int, m: int) -> Any:
-    """Compiled KKT residuals of the reduced QP (one buffered call; see toolkit.fastpath)."""
-    key = (n, m)
-    if key not in _KKT_FUNCTIONS:
-        import casadi as ca
-
-        from toolkit.fastpath import FastFunction, dense_function
-
-        P = ca.SX.sym("P", n, n)
-        c = ca.SX.sym("c", n)
-        A = ca.SX.sym("A", m, n)
-        b = ca.SX.sym("b", m)
-        lb = ca.SX.sym("lb", n)
-        ub = ca.SX.sym("ub", n)
-        x = ca.SX.sym("x", n)
-        y = ca.SX.sym("y", m)
-        z = ca.SX.sym("z", n)
-        Px = P @ x
-        primal = ca.fmax(ca.fmax(ca.mmax(ca.fabs(A @ x - b)), ca.mmax(x - ub)),
-                         ca.fmax(ca.mmax(lb - x), 0.0))
-        dual = ca.mmax(ca.fabs(Px + c + A.T @ y + z))
-        zp = ca.fmax(z, 0.0)
-        gap = ca.fabs(ca.dot(x, Px) + ca.dot(c, x) + ca.dot(b, y) + ca.dot(ub, zp)
-                      + ca.dot(lb, z - zp))
-        f = dense_function(f"qp_kkt_{n}_{m}", [P, c, A, b, lb, ub, x, y, z],
-                           {"primal": primal, "dual": dual, "gap": gap},
-                           ["P", "c", "A", "b", "lb", "ub", "x", "y", "z"])
-        _KKT_FUNCTIONS[key] = FastFunction(f)
-    return _KKT_FUNCTIONS[key]
-
-
-def kkt_fast(data: ReducedQP, x: np.ndarray, y: np.ndarray | None,
-             z_box: np.ndarray | None) -> tuple[float, float, float]:
-    """:func:`toolkit.solvers.base.kkt_residuals` for a :class:`ReducedQP`, as one compiled call.
-
-    Same maths (primal residual, dual residual, duality gap of qpsolvers); missing duals are
-    taken as zero; tests hold the two equal.
-    """
-    P, c, A, b, lb, ub = data
-    n, m = P.shape[0], A.shape[0]
-    if m == 0:  # no equality rows: the generic numpy definition
-        from toolkit.solvers.base import kkt_residuals
-
-        return kkt_residuals(P, c, A, b, lb, ub, x, y, z_box)
-    f = _kkt_function(n, m)
-    o = f(P.ravel(order="F"), c, A.ravel(order="F"), b, lb, ub, x,
-          0.0 if y is None else y, 0.0 if z_box is None else z_box)
-    return float(o["primal"]), float(o["dual"]), float(o["gap"])
-
-
-def classify(data: ReducedQP, x: np.ndarray | None, y: np.ndarray | None,
-             z_box: np.ndarray | None, eps: float, factor: float = OPTIMAL_FACTOR,
-             certified: bool = True, message: str = "") -> tuple[Status, dict[str, Any]]:
-    """Status and residual evidence of a returned point (the rule in the module docstring).
-
-    Args:
-        data: the tick's reduced QP.
-        x: the solver's primal point (7,), or None.
-        y: equality duals, or None.
-        z_box: box duals (qpsolvers signs: > 0 at the upper bound), or None.
-        eps: the profile's tolerance.
-        factor: ``optimal`` needs every residual <= ``factor * eps``.
-        certified: whether the solver itself reported success.
-        message: the solver's status text (searched for "infeasible").
-
-    Returns:
-        (status, evidence) with ``primal``, ``dual``, ``gap`` (None when no point).
-    """
-    ev: dict[str, Any] = {"primal": None, "dual": None, "gap": None, "tol": factor * eps}
-    if (data.lb > data.ub).any():
-        ev["reason"] = "empty joint-limit box (lb > ub)"
-        ev["box_overlap_min"] = float(np.min(data.ub - data.lb))
-        return Status.INFEASIBLE, ev
-    if x is None or np.shape(x) != data.lb.shape:
-        ev["reason"] = "no point returned"
-        return (Status.INFEASIBLE if _looks_infeasible(message) else Status.FAILED), ev
-    if not np.isfinite(x).all():
-        if not certified and _looks_infeasible(message):  # e.g. SCS: NaN point + infeasible
-            ev["reason"] = "solver reports infeasibility (non-finite point)"
-            return Status.INFEASIBLE, ev
-        ev["reason"] = "non-finite point"
-        return Status.NAN, ev
-    yy = None if y is None or not np.isfinite(y).all() else np.asarray(y, dtype=float)
-    zz = None if z_box is None or not np.isfinite(z_box).all() else np.asarray(z_box, dtype=float)
-    pr, du, gap = kkt_fast(data, x, yy, zz)
-    ev.update(primal=pr, dual=du, gap=gap)
-    if yy is None or zz is None:
-        ev["duals_missing"] = True
-    tol = factor * eps
-    if not certified and _looks_infeasible(message):
-        ev["reason"] = "solver reports infeasibility"
-        return Status.INFEASIBLE, ev
-    if certified and max(pr, du, gap) <= tol:
-        return Status.OPTIMAL, ev
-    ev["reason"] = ("solver did not certify the point" if not certified
-                    else "KKT residuals above tolerance")
-    return Status.INACCURATE, ev
-
-
-def finalize(data: ReducedQP | None, status: Status, ev: dict[str, Any], x: np.ndarray | None,
-             y: np.ndarray | None, z_box: np.ndarray | None, fallback: str,
-             prev: np.ndarray | None, build_time: float, solve_time: float,
-             extras: dict[str, Any]) -> TickSolution:
-    """Assemble the :class:`TickSolution` of a QP tick (fallback x when no usable point)."""
-    usable = status in (Status.OPTIMAL, Status.INACCURATE)
-    if not usable:
-        lb = None if data is None else data.lb
-        ub = None if data is None else data.ub
-        x_cmd = fallback_x(fallback, prev, lb, ub, data)
-        extras["fallback"] = fallback
-    else:
-        x_cmd = np.array(x, dtype=float)
-    extras.update({k: v for k, v in ev.items() if k not in ("primal", "dual", "gap")})
-    if not usable and ev.get("primal") is not None:
-        # The residuals describe the discarded point, not the command: kept as evidence only.
-        extras["discarded_point_residuals"] = {k: ev.get(k) for k in ("primal", "dual", "gap")}
-        ev = {**ev, "primal": None, "dual": None, "gap": None}
-    return TickSolution(
-        x=x_cmd, status=status,
-        # copies: backends (cvxpy's dual_value) may reuse their arrays at the next solve
-        y=None if (y is None or not usable) else np.array(y, dtype=float),
-        z_box=None if (z_box is None or not usable) else np.array(z_box, dtype=float),
-        build_time=build_time, solve_time=solve_time,
-        primal_residual=ev.get("primal"), dual_residual=ev.get("dual"),
-        duality_gap=ev.get("gap"), extras=extras,
-    )
-
-
-class QPMethodBase(Method):
-    """Shared machinery of the QP families: builder, profile, fallback, NaN guard.
-
-    Options:
-        tolerance: tolerance profile (default ``high_accuracy``).
-        optimal_factor: residual factor of the ``optimal`` status (default 10).
-        fallback: ``relax`` (default: least-squares relaxation of the tasks within the box),
-            ``zeros`` or ``hold``.
-    """
-
-    has_kkt = True
-    family = "qp"
-    #: option names a subclass adds (anything else is rejected with OptionError)
-    extra_options: tuple[str, ...] = ()
-
-    def __init__(self, problem: Problem,
-                 tolerance: str = DEFAULT_PROFILE, optimal_factor: float = OPTIMAL_FACTOR,
-                 fallback: str = "relax", **options: Any):
-        unknown = sorted(set(options) - set(self.extra_options))
-        if unknown:
-            allowed = ["tolerance", "optimal_factor", "fallback",
-                       *self.extra_options]
-            raise OptionError(f"{type(self).__name__}: unknown option(s) {unknown}; "
-                            f"allowed: {', '.join(allowed)}")
-        super().__init__(problem, tolerance=tolerance,
-                         optimal_factor=optimal_factor, fallback=fallback, **options)
-        if fallback not in FALLBACKS:
-            raise OptionError(f"fallback must be one of {FALLBACKS}, got '{fallback}'")
-        self.tolerance = check_profile(tolerance)
-        self.eps = TOLERANCES[tolerance]
-        self.optimal_factor = float(optimal_factor)
-        self.fallback = fallback
-        self.builder = TickQPBuilder(problem)
-        self.rcm_form = self.builder.rcm_form
-        self.n = problem.robot.nq
-        self.m_eq = self.builder.m_eq
-        self._prev: np.ndarray | None = None
-
-    def reset(self, q0: np.ndarray) -> None:
-        """Forget the previous command."""
-        self._prev = None
-
-    def _build(self, t: float, q: np.ndarray) -> tuple[ReducedQP | None, float, str]:
-        """Reduced QP at (q, t), its build time, and a non-empty reason if it is unusable."""
-        t0 = time.perf_counter()
-        if not (np.isfinite(q).all() and math.isfinite(t)):
-            return None, time.perf_counter() - t0, "non-finite state"
-        try:
-            data = self.builder.reduced(q, t)
-        except Exception as e:  # CasADi evaluation error
-            return None, time.perf_counter() - t0, f"build failed: {type(e).__name__}: {e}"
-        bt = time.perf_counter() - t0
-        if (data.lb > data.ub).any():  # never hand an empty box to a C library
-            return data, bt, "empty joint-limit box (lb > ub)"
-        if not math.isfinite(float(data.P.sum() + data.c.sum() + data.A.sum() + data.b.sum()
-                                   + data.lb.sum() + data.ub.sum())):
-            bad = [k for k, v in data._asdict().items() if not np.isfinite(v).all()]
-            if bad:
-                return data, bt, f"non-finite QP data ({', '.join(bad)})"
-        return data, bt, ""
-
-    def _unusable(self, data: ReducedQP | None, reason: str, bt: float,
-                  extras: dict[str, Any]) -> TickSolution:
-        if reason.startswith("empty joint-limit box"):
-            assert data is not None
-            status, ev = classify(data, None, None, None, self.eps, self.optimal_factor)
-            return finalize(data, status, ev, None, None, None, self.fallback, self._prev, bt,
-                            0.0, extras)
-        status = Status.NAN if "non-finite" in reason else Status.FAILED
-        extras["reason"] = reason
-        return finalize(None, status, {}, None, None, None, self.fallback, self._prev, bt,
-                        0.0, extras)
-
-    def _record(self, sol: TickSolution) -> TickSolution:
-        self._prev = sol.x.copy()
-        return sol
-
-    def _base_meta(self) -> dict[str, Any]:
-        m = super().meta()
-        m.update({"family": self.family, "rcm_form": self.rcm_form.value, "tolerance": self.tolerance,
-                  "eps": self.eps, "optimal_factor": self.optimal_factor,
-                  "fallback": self.fallback, "box": "explicit lb <= q_dot <= ub",
-                  "m_eq": self.m_eq})
-        return m
-
-
-class QpsolversMethod(QPMethodBase):
+class QpsolversMethod(QPMethod):
     """``qp-<solver>``: each tick a cold ``qpsolvers.solve_problem`` of the reduced QP.
 
-    Options (beyond :class:`QPMethodBase`):
+    Options (beyond :class:`~toolkit.solvers.qp_base.QPMethod`):
         solver_options: extra keyword arguments for the solver (override the profile's).
         warm_start: pass the previous command as ``initvals`` (default False: cold).
     """
@@ -386,44 +51,31 @@ class QpsolversMethod(QPMethodBase):
         self.warm_start = bool(warm_start)
         self.sparse = solver not in qpsolvers.dense_solvers
 
-    def step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
-        """Solve the tick's reduced QP with the backend (never raises)."""
-        extras: dict[str, Any] = {"solver": self.solver}
-        data, bt, reason = self._build(t, q)
-        if reason:
-            return self._record(self._unusable(data, reason, bt, extras))
-        assert data is not None
+    def _tick_extras(self) -> dict[str, Any]:
+        return {"solver": self.solver}
+
+    def _solve(self, data: ReducedQP, extras: dict[str, Any]) -> BackendResult:
+        """One ``qpsolvers.solve_problem`` of the tick's QP."""
+        t0 = time.perf_counter()
         if self.sparse:
             P, A = spa.csc_matrix(data.P), spa.csc_matrix(data.A)
         else:
             P, A = data.P, data.A
         prob = qpsolvers.Problem(P, data.c, None, None, A, data.b, data.lb, data.ub)
         initvals = self._prev if self.warm_start else None
-        t0 = time.perf_counter()
-        message = ""
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                sol = qpsolvers.solve_problem(prob, solver=self.solver, initvals=initvals,
-                                              verbose=False, **self.settings)
-        except Exception as e:  # a backend error is a tick status
-            st = time.perf_counter() - t0
-            message = f"{type(e).__name__}: {e}"
-            extras["error"] = message[:300]
-            status, ev = classify(data, None, None, None, self.eps, self.optimal_factor,
-                                  certified=False, message=message)
-            return self._record(finalize(data, status, ev, None, None, None, self.fallback,
-                                         self._prev, bt, st, extras))
-        st = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sol = qpsolvers.solve_problem(prob, solver=self.solver, initvals=initvals,
+                                          verbose=False, **self.settings)
+        st = time.perf_counter() - t1
         extras["solver_found"] = bool(sol.found)
         message = _solver_message(sol.extras)
         if message:
             extras["solver_status"] = message[:200]
         x = None if sol.x is None else np.asarray(sol.x, dtype=float)
-        status, ev = classify(data, x, sol.y, sol.z_box, self.eps, self.optimal_factor,
-                              certified=bool(sol.found), message=message)
-        return self._record(finalize(data, status, ev, x, sol.y, sol.z_box, self.fallback,
-                                     self._prev, bt, st, extras))
+        return BackendResult(x, sol.y, sol.z_box, certified=bool(sol.found), message=message,
+                             solve_time=st, setup_time=t1 - t0)
 
     def meta(self) -> dict[str, Any]:
         """Solver, version, settings, RCM form."""

@@ -41,44 +41,13 @@ from typing import Any
 import numpy as np
 
 from toolkit.exceptions import OptionError
-from toolkit.fastpath import FastFunction, dense_function
-from toolkit.params import WEIGHT_KEYS, Weights
+from toolkit.params import WEIGHT_KEYS
 from toolkit.problem import Problem
-from toolkit.qp import NQ, param_vector, tick_symbols
+from toolkit.qp import NQ, QPTick, ReducedQP
 from toolkit.solvers.base import Method, Status, TickSolution, check_options
-from toolkit.solvers.vprnn import qp_kkt
 
 _DEFAULTS = {"beta": None, "lam": None, "substep_factor": 2.0,
              "kkt": True, "compile": True}
-
-
-class QPTick:
-    """One fused CasADi Function per tick of ``(q, t, qdot, p)``.
-
-    Outputs: the reduced QP P, c, A, b, lb, ub and the per-tick quantities J, J_rcm, v_d,
-    v_rcm, mu, grad_logmu.
-
-    Args:
-        problem: the scenario.
-        rcm_form: RCM error form of the equality rows.
-        weights: the weight set of the QP rows.
-        compile: compile the Function (cached) when a C compiler exists.
-    """
-
-    def __init__(self, problem: Problem, weights: Weights, compile: bool = True):
-        self.sym = sym = tick_symbols(problem)
-        rcm_form = sym.rcm_form
-        self.p = param_vector(problem, weights)
-        outs = {"P": sym.P, "c": sym.c, "A": sym.A, "b": sym.b, "lb": sym.lb, "ub": sym.ub,
-                "J": sym.J, "J_rcm": sym.J_rcm, "v_d": sym.v_d, "v_rcm": sym.v_rcm,
-                "mu": sym.mu, "grad_logmu": sym.grad_logmu}
-        f = dense_function(f"qp_tick_{rcm_form}", sym.inputs, outs, ["q", "t", "qdot", "p"])
-        self.fast = FastFunction(f, compile=compile)
-        self._zero = np.zeros(NQ)
-
-    def __call__(self, q: np.ndarray, t: float) -> dict[str, np.ndarray]:
-        """Evaluate at (q, t); returns views overwritten by the next call."""
-        return self.fast(q, t, self._zero, self.p)
 
 
 class ProjectionRNN(Method):
@@ -168,7 +137,7 @@ class ProjectionRNN(Method):
                            extras=extras)
         if self.opts["kkt"]:
             yq = -y
-            pr, du, gap, zb = qp_kkt({"P": P, "c": c, "A": A, "b": b, "lb": lb, "ub": ub}, x, yq)
+            pr, du, gap, zb = ReducedQP(P, c, A, b, lb, ub).implied_residuals(x, yq)
             sol.y, sol.z_box = yq, zb
             sol.primal_residual, sol.dual_residual, sol.duality_gap = pr, du, gap
         return sol

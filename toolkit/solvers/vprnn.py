@@ -11,7 +11,8 @@ Methods registered here:
 * ``vprnn`` (:class:`VPRNN`), the **exact discrete scheme**. Because phi does not depend on
   time, the law (27) is a time-reparametrised autonomous ODE: with the integrated gain
   ``G(t1, t2) = beta * int_{t1}^{t2} exp(tau(s)) ds`` every component follows
-  ``d delta / dG = -phi(delta)``, whose solution is closed form (:func:`delta_closed_form`):
+  ``d delta / dG = -phi(delta)``, whose solution is closed form
+  (:func:`~toolkit.solvers.network.delta_update`):
   linear region ``delta(G) = delta_1 exp(-G)``; above ``delta_hi`` a linear decrease
   ``delta_1 - delta_hi G`` until the bound is reached at ``G* = (delta_1 - delta_hi) /
   delta_hi``, then ``delta_hi exp(-(G - G*))`` (mirror image below ``delta_lo``). Each tick
@@ -48,8 +49,10 @@ singular on the shaft (DESIGN §2.2): the linear solves are then done in the min
 least-squares sense (``singular="lstsq"``, numpy/LAPACK gelsd) or Tikhonov-regularised
 (``singular="tikhonov"``, ``(W^T W + eps I) z = W^T r``); the metadata says which.
 
-Shared helpers (:class:`PaperTick`, :class:`Clock`, :func:`delta_closed_form`,
-:func:`implied_box_duals`, :func:`check_options`) are used by the other neural methods.
+The shared pieces (:class:`~toolkit.solvers.network.Clock`,
+:func:`~toolkit.solvers.network.delta_update`, :func:`~toolkit.solvers.network.solve_w`,
+:class:`~toolkit.solvers.network.FastVPRNNTick`) live in :mod:`toolkit.solvers.network`, the
+tick data in :class:`toolkit.qp.PaperTick`, the KKT residuals in :mod:`toolkit.kkt`.
 """
 
 from __future__ import annotations
@@ -63,288 +66,13 @@ import casadi as ca
 import numpy as np
 
 from toolkit.exceptions import OptionError
-from toolkit.fastpath import FastFunction, dense_function
-from toolkit.params import WEIGHT_KEYS, RcmForm, Weights
+from toolkit.params import WEIGHT_KEYS, RcmForm
 from toolkit.problem import Problem
-from toolkit.qp import NQ, param_vector, tick_symbols
+from toolkit.qp import NQ, PaperTick, ReducedQP
 from toolkit.solvers.base import Method, Status, TickSolution, check_options
+from toolkit.solvers.network import Clock, FastVPRNNTick, delta_update, phi, solve_w
 
-CLOCKS = ("run", "cap", "reset")
 SINGULAR_MODES = ("lstsq", "tikhonov")
-
-
-# ---------------------------------------------------------------------------- clock
-class Clock:
-    """The network clock tau(t) of the gain ``beta exp(tau)`` and its exact integral.
-
-    Args:
-        policy: ``run`` (tau = t), ``cap`` (tau = min(t, t_cap)), ``reset``
-            (tau = t mod period).
-        t_cap: [s] cap of the ``cap`` policy.
-        period: [s] period of the ``reset`` policy.
-
-    Raises:
-        OptionError: unknown policy or non-positive t_cap / period.
-    """
-
-    def __init__(self, policy: str = "run", t_cap: float = 5.0, period: float = 1.0):
-        if policy not in CLOCKS:
-            raise OptionError(f"unknown clock '{policy}'; allowed: {', '.join(CLOCKS)}")
-        if not (t_cap > 0 and period > 0):
-            raise OptionError("clock t_cap and reset_period must be positive [s]")
-        self.policy = policy
-        self.t_cap = float(t_cap)
-        self.period = float(period)
-
-    def tau(self, t: float) -> float:
-        """Network clock at time t [s]."""
-        if self.policy == "run":
-            return t
-        if self.policy == "cap":
-            return min(t, self.t_cap)
-        return t - self.period * math.floor(t / self.period + 1e-12)
-
-    def integral(self, t1: float, t2: float) -> float:
-        """``int_{t1}^{t2} exp(tau(s)) ds`` exactly (t2 >= t1)."""
-        if t2 <= t1:
-            return 0.0
-        if self.policy == "run":
-            return math.exp(t1) * math.expm1(t2 - t1)
-        if self.policy == "cap":
-            a = min(t1, self.t_cap)
-            b = min(t2, self.t_cap)
-            part = math.exp(a) * math.expm1(b - a) if b > a else 0.0
-            return part + math.exp(self.t_cap) * max(0.0, t2 - max(t1, self.t_cap))
-        # reset: split at the period boundaries
-        total = 0.0
-        s = t1
-        while s < t2 - 1e-15:
-            k = math.floor(s / self.period + 1e-12)
-            end = min(t2, (k + 1) * self.period)
-            ts = s - k * self.period
-            total += math.exp(ts) * math.expm1(end - s)
-            s = end
-        return total
-
-    def max_tau(self, duration: float) -> float:
-        """Largest clock value over a run of ``duration`` [s]."""
-        if self.policy == "run":
-            return duration
-        if self.policy == "cap":
-            return min(duration, self.t_cap)
-        return min(duration, self.period)
-
-    def meta(self, beta: float, dt: float, duration: float) -> dict[str, Any]:
-        """What the policy changes: the largest gain of the run and Euler's stability time."""
-        tm = self.max_tau(duration)
-        euler_t = math.log(2.0 / (beta * dt)) if beta * dt < 2.0 else 0.0
-        return {
-            "clock": self.policy,
-            "t_cap": self.t_cap if self.policy == "cap" else None,
-            "reset_period": self.period if self.policy == "reset" else None,
-            "tau_max": tm,
-            "gain_max": beta * math.exp(tm),
-            "gain_max_per_tick": beta * math.exp(tm) * dt,
-            "euler_unstable_after_tau": euler_t,
-            "euler_ever_unstable": beta * math.exp(tm) * dt > 2.0,
-            "note": "tau = t since the run start (paper)" if self.policy == "run" else
-            ("tau = min(t, t_cap): the gain stops growing at beta exp(t_cap)"
-             if self.policy == "cap"
-             else "tau = t mod reset_period: the gain restarts at beta every period"),
-        }
-
-
-# ---------------------------------------------------------------------------- delta
-def delta_closed_form(d: np.ndarray, G: float, lo: np.ndarray | float,
-                      hi: np.ndarray | float) -> np.ndarray:
-    """Exact solution of ``d delta / dG = -phi(delta)`` after an integrated gain ``G`` >= 0.
-
-    phi is the saturation (28) with bounds ``lo < 0 < hi`` (may be infinite). Per component:
-    inside [lo, hi] ``delta exp(-G)``; above hi a linear decrease at unit rate times hi until
-    hi is reached at ``G* = (delta - hi) / hi``, then ``hi exp(-(G - G*))``; below lo the mirror.
-
-    Args:
-        d: (N,) error at the start.
-        G: integrated gain ``beta int exp(tau) ds`` (or ``beta dt`` for a constant gain).
-        lo: lower saturation bound (< 0; scalar or (N,)).
-        hi: upper saturation bound (> 0; scalar or (N,)).
-    """
-    d = np.asarray(d, dtype=float)
-    out = d * math.exp(-G)
-    up = d > hi
-    dn = d < lo
-    if not (up.any() or dn.any()):
-        return out
-    lo = np.broadcast_to(np.asarray(lo, dtype=float), d.shape)
-    hi = np.broadcast_to(np.asarray(hi, dtype=float), d.shape)
-    if np.any(up):
-        du, hu = d[up], hi[up]
-        gs = (du - hu) / hu
-        out[up] = np.where(G <= gs, du - hu * G, hu * np.exp(-(G - gs)))
-    if np.any(dn):
-        dd, ld = d[dn], lo[dn]
-        gs = (dd - ld) / ld
-        out[dn] = np.where(G <= gs, dd - ld * G, ld * np.exp(-(G - gs)))
-    return out
-
-
-def phi(d: np.ndarray, lo: np.ndarray | float, hi: np.ndarray | float) -> np.ndarray:
-    """The saturation activation (28)."""
-    return np.minimum(np.maximum(d, lo), hi)
-
-
-def implied_box_duals(x: np.ndarray, r: np.ndarray, lb: np.ndarray, ub: np.ndarray,
-                      tol: float = 1e-9) -> np.ndarray:
-    """Box duals implied by a point: ``z = -r`` on joints at a bound with the right sign, else 0.
-
-    ``r = P x + c + A^T y`` is the stationarity residual without the box term (qpsolvers
-    convention ``P x + c + A^T y + z_box = 0``, z_box > 0 at the upper bound). A joint not at a
-    bound, or at a bound with a multiplier of the wrong sign, gets 0, so the dual residual
-    shows what is not satisfied.
-    """
-    zu = -r
-    at_ub = (x >= ub - tol * np.maximum(1.0, np.abs(ub))) & (zu > 0)
-    at_lb = (x <= lb + tol * np.maximum(1.0, np.abs(lb))) & (zu < 0)
-    return np.where(at_ub | at_lb, zu, 0.0)
-
-
-# ---------------------------------------------------------------------------- tick data
-class PaperTick:
-    """One fused CasADi Function per tick of ``(q, t, qdot, p)``.
-
-    Outputs: the paper form W, l (optionally W_dot, l_dot) and the reduced QP P, c, A, b,
-    lb, ub.
-
-    Called through :class:`toolkit.fastpath.FastFunction` (compiled and cached when a C
-    compiler is available; ``RCMKIT_COMPILE=0`` disables that). Returned arrays are views
-    overwritten by the next call.
-
-    Args:
-        problem: the scenario (its RCM form is the form of W).
-        weights: weight set (default ``problem.qp_params``).
-        derivatives: include ``W_dot`` and ``l_dot``.
-        extra: further named SX outputs of the tick symbols.
-        compile: compile the Function.
-    """
-
-    def __init__(self, problem: Problem, weights: Weights | None = None,
-                 derivatives: bool = False, extra: dict[str, Callable] | None = None,
-                 compile: bool = True):
-        self.sym = sym = tick_symbols(problem)
-        rcm_form = sym.rcm_form
-        self.N = sym.N
-        self.n_eq = 3 + sym.n_rcm
-        self.p = param_vector(problem, weights)
-        outs: dict[str, ca.SX] = {"W": sym.W, "l": sym.l, "P": sym.P, "c": sym.c, "A": sym.A,
-                                  "b": sym.b, "lb": sym.lb, "ub": sym.ub}
-        if derivatives:
-            outs["W_dot"] = sym.W_dot
-            outs["l_dot"] = sym.l_dot
-        for k, fn in (extra or {}).items():
-            outs[k] = fn(sym)
-        name = f"paper_tick_{rcm_form}{'_d' if derivatives else ''}"
-        f = dense_function(name, sym.inputs, outs, ["q", "t", "qdot", "p"])
-        self.fast = FastFunction(f, compile=compile)
-        self._zero = np.zeros(NQ)
-
-    def __call__(self, q: np.ndarray, t: float,
-                 qdot: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """Evaluate at (q, t, qdot) (qdot only enters W_dot, l_dot)."""
-        return self.fast(q, t, self._zero if qdot is None else qdot, self.p)
-
-
-def kkt_sx(P: ca.SX, c: ca.SX, A: ca.SX, b: ca.SX, lb: ca.SX, ub: ca.SX, x: ca.SX, y: ca.SX,
-           tol: float = 1e-9) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
-    """:func:`qp_kkt` as CasADi expressions: (primal, dual, gap, implied box duals)."""
-    Px = P @ x
-    r = Px + c + A.T @ y
-    zu = -r
-    at_ub = ca.logic_and(x >= ub - tol * ca.fmax(1.0, ca.fabs(ub)), zu > 0)
-    at_lb = ca.logic_and(x <= lb + tol * ca.fmax(1.0, ca.fabs(lb)), zu < 0)
-    z = ca.if_else(ca.logic_or(at_ub, at_lb), zu, 0.0)
-    primal = ca.fmax(ca.fmax(ca.mmax(ca.fabs(A @ x - b)), ca.mmax(x - ub)),
-                     ca.fmax(ca.mmax(lb - x), 0.0))
-    dual = ca.mmax(ca.fabs(r + z))
-    gap = ca.fabs(ca.dot(x, Px) + ca.dot(c, x) + ca.dot(b, y) + ca.dot(ub, ca.fmax(z, 0.0))
-                  + ca.dot(lb, ca.fmin(z, 0.0)))
-    return primal, dual, gap, z
-
-
-class FastVPRNNTick:
-    """The whole exact-scheme VPRNN tick (tangent form) as one compiled CasADi call.
-
-    Inputs ``(q, t, p, delta_prev, G, lo, hi)``: the closed-form update of delta over the
-    integrated gain G (:func:`toolkit.batch.delta_propagate`), then ``W z = l + delta`` by
-    the block structure of (25) (:func:`toolkit.batch.structured_solve`: psi from the last
-    block row, q_dot and the task multipliers from the (7 + m_eq) KKT system, lambda_3 from
-    the second block row), then the reduced QP's KKT residuals at q_dot with
-    y = -[lambda1; lambda2] and the implied box duals (:func:`kkt_sx`, the same rule as
-    :func:`qp_kkt`). Outputs: ``delta``, ``qdot``, ``lam``, ``psi``, ``lam3``, ``primal``, ``dual``,
-    ``gap``, ``z_box``.
-
-    The clear path (:class:`PaperTick` + ``numpy.linalg.solve`` of the dense 30 x 30 W)
-    computes the same quantities; a test holds them together to the conditioning of W.
-    """
-
-    def __init__(self, problem: Problem, weights: Weights | None = None, compile: bool = True):
-        from toolkit.batch import delta_propagate, structured_solve
-
-        S = tick_symbols(problem, RcmForm.TANGENT)
-        self.N = S.N
-        self.p = param_vector(problem, weights)
-        dprev = ca.SX.sym("delta_prev", S.N)
-        G = ca.SX.sym("G")
-        lo = ca.SX.sym("lo")
-        hi = ca.SX.sym("hi")
-        delta = delta_propagate(dprev, G, lo, hi)
-        qdot, lam, psi, lam3 = structured_solve(S, S.l + delta)
-        pr, du, gap, zb = kkt_sx(S.P, S.c, S.A, S.b, S.lb, S.ub, qdot, -lam)
-        f = dense_function("vprnn_fast_tick", [S.q, S.t, S.p, dprev, G, lo, hi],
-                           {"delta": delta, "qdot": qdot, "lam": lam, "psi": psi, "lam3": lam3,
-                            "primal": pr, "dual": du, "gap": gap, "z_box": zb},
-                           ["q", "t", "p", "delta_prev", "G", "lo", "hi"])
-        self.fast = FastFunction(f, compile=compile)
-
-    def __call__(self, q: np.ndarray, t: float, delta_prev: np.ndarray, G: float, lo: float,
-                 hi: float) -> dict[str, np.ndarray]:
-        """One tick; the returned arrays are views overwritten by the next call."""
-        return self.fast(q, t, self.p, delta_prev, G, lo, hi)
-
-
-def solve_w(W: np.ndarray, r: np.ndarray, form: RcmForm, singular: str, eps: float) -> np.ndarray:
-    """Solve ``W z = r``.
-
-    LU for the full-rank tangent form; for the paper form minimum-norm least squares
-    (``lstsq``) or Tikhonov ``(W^T W + eps I) z = W^T r`` (``tikhonov``).
-    """
-    if form is RcmForm.TANGENT:
-        return np.linalg.solve(W, r)
-    if singular == "lstsq":
-        return np.linalg.lstsq(W, r, rcond=None)[0]
-    return np.linalg.solve(W.T @ W + eps * np.eye(W.shape[0]), W.T @ r)
-
-
-def qp_kkt(d: dict[str, np.ndarray], x: np.ndarray, y: np.ndarray, n_eq: int | None = None
-           ) -> tuple[float, float, float, np.ndarray]:
-    """KKT residuals of the reduced QP at x: returns (primal, dual, gap, z_box).
-
-    y are the equality duals (qpsolvers sign); the box duals are the implied ones.
-
-    Same definitions as :func:`toolkit.solvers.base.kkt_residuals` (a test holds them equal),
-    written with fewer temporaries because it runs every tick.
-    """
-    P, c, A, b, lb, ub = d["P"], d["c"], d["A"], d["b"], d["lb"], d["ub"]
-    if n_eq is not None:
-        A, b = A[:n_eq], b[:n_eq]
-    Px = P @ x
-    r = Px + c + A.T @ y
-    z = implied_box_duals(x, r, lb, ub)
-    with np.errstate(all="ignore"):
-        primal = max(float(np.max(np.abs(A @ x - b))), float(np.max(x - ub)),
-                     float(np.max(lb - x)), 0.0)
-        dual = float(np.max(np.abs(r + z)))
-        gap = abs(float(x @ Px + c @ x + b @ y + ub @ np.maximum(z, 0.0) + lb @ np.minimum(z, 0.0)))
-    return primal, dual, gap, z
 
 
 # ---------------------------------------------------------------------------- methods
@@ -413,7 +141,7 @@ class _PaperNetwork(Method):
             # The paper form's lambda1, lambda2 are the equality multipliers with
             # L = f - lambda^T (A x - b): qpsolvers' y = -[lambda1; lambda2].
             y = -np.concatenate([z[self.sl["lambda1"]], z[self.sl["lambda2"]]])
-            pr, du, gap, zb = qp_kkt(d, x, y)
+            pr, du, gap, zb = ReducedQP.from_outputs(d).implied_residuals(x, y)
             sol.y, sol.z_box = y, zb
             sol.primal_residual, sol.dual_residual, sol.duality_gap = pr, du, gap
         return sol
@@ -458,13 +186,17 @@ class VPRNN(_PaperNetwork):
 
     name = "vprnn"
 
+    def __init__(self, problem: Problem, **options: Any):
+        super().__init__(problem, **options)
+        self._fast: FastVPRNNTick | None = None  # the compiled tick, built at first use
+
     def _gain(self, t1: float, t2: float) -> float:
         return self.beta * self.clock.integral(t1, t2)
 
     def _fast_tick(self) -> FastVPRNNTick | None:
         if not (self.opts["fast"] and self.rcm_form is RcmForm.TANGENT):
             return None
-        if getattr(self, "_fast", None) is None:
+        if self._fast is None:
             self._fast = FastVPRNNTick(self.problem, compile=self.opts["compile"])
         return self._fast
 
@@ -520,7 +252,7 @@ class VPRNN(_PaperNetwork):
             G = 0.0
         else:
             G = self._gain(self.t_prev, t)
-            delta = delta_closed_form(self.delta, G, self.lo, self.hi)
+            delta = delta_update(self.delta, G, self.lo, self.hi)
         z = self._solve(W, l + delta)
         t2 = time.perf_counter()
         self.delta, self.t_prev, self.z = delta, t, z
@@ -635,7 +367,7 @@ class VPRNNBounded(VPRNN):
         if eq_res > 1e-8:
             sol.status = Status.INACCURATE
         if self.opts["kkt"]:
-            pr, du, gap, zb = qp_kkt({"P": P, "c": c, "A": A, "b": b, "lb": lb, "ub": ub}, xc, y)
+            pr, du, gap, zb = ReducedQP(P, c, A, b, lb, ub).implied_residuals(xc, y)
             sol.y, sol.z_box = y, zb
             sol.primal_residual, sol.dual_residual, sol.duality_gap = pr, du, gap
         return sol

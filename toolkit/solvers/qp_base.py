@@ -1,0 +1,372 @@
+"""The tick of every QP family, written once: build -> solve -> classify -> record.
+
+:class:`QPMethod` implements :meth:`~toolkit.solvers.base.Method._step` for the QP families
+(``qp-<solver>``, ``proxqp-warm``, ``cvxpy-<SOLVER>``): it builds the reduced convex QP of
+DESIGN §2.4 (explicit joint-limit box, :meth:`toolkit.qp.TickQPBuilder.reduced`), hands it to
+the family's :meth:`QPMethod._solve` hook, classifies the returned point (:func:`classify`),
+substitutes the fallback command when the point is unusable (:func:`finalize`) and records
+the command. A family only translates (as qpsolvers' ``solvers/daqp_.py``): unpack the QP,
+call its solver, return a :class:`BackendResult` (x, y, z_box, whether the solver certified
+the point, its status text, the solve time). An exception inside ``_solve`` is a tick status
+(``failed``, or ``infeasible`` when the message says so), never a crash.
+
+Tolerance **profiles** are copied from qpbenchmark (``qpbenchmark.TestSet.
+define_solver_settings``, qpbenchmark 2.7.1):
+
+============== ======== =============================================================
+profile        eps      solver settings
+============== ======== =============================================================
+default        1.0      the solver's own defaults (qpbenchmark validates at 1.0)
+low_accuracy   1e-3     eps_abs = 1e-3, eps_rel = 0 (per-solver names in solver_settings)
+mid_accuracy   1e-6     eps_abs = 1e-6, eps_rel = 0
+high_accuracy  1e-9     eps_abs = 1e-9, eps_rel = 0 (the default profile of a run)
+============== ======== =============================================================
+
+Status of a tick (the same rule for every QP family, :func:`classify`):
+
+* ``optimal``: the solver returned a finite point and the primal residual, dual residual and
+  duality gap (qpsolvers definitions, :mod:`toolkit.kkt`) are all at most
+  ``OPTIMAL_FACTOR * eps`` (``OPTIMAL_FACTOR = 10``: solvers stop on their own, often
+  scaled, criteria, so an unscaled residual a few times eps is still a converged solve; the
+  factor is an option, ``optimal_factor=``);
+* ``inaccurate``: a finite point whose residuals exceed that, or that the solver did not
+  certify (it is still the commanded ``x``);
+* ``infeasible``: the box is empty (lb > ub) or the solver reports primal infeasibility;
+* ``failed``: the solver raised or returned no point; ``nan``: non-finite input or output.
+
+On ``failed``/``infeasible``/``nan`` the commanded ``x`` is a finite fallback: the
+least-squares relaxation of the equality tasks within the box (``fallback="relax"``,
+default; :mod:`toolkit.feasibility`), zeros (``"zeros"``) or the previous command clipped to
+the current box (``"hold"``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from toolkit.exceptions import OptionError
+from toolkit.problem import Problem
+from toolkit.qp import ReducedQP, TickQPBuilder
+from toolkit.solvers.base import Method, Status, TickSolution
+
+#: Validation tolerance of each profile (qpbenchmark ``TestSet.define_tolerances``).
+TOLERANCES: dict[str, float] = {
+    "default": 1.0,
+    "low_accuracy": 1e-3,
+    "mid_accuracy": 1e-6,
+    "high_accuracy": 1e-9,
+}
+
+#: A tick is ``optimal`` when every KKT residual is at most ``OPTIMAL_FACTOR * eps``.
+OPTIMAL_FACTOR = 10.0
+
+DEFAULT_PROFILE = "high_accuracy"
+
+FALLBACKS = ("relax", "zeros", "hold")
+
+
+def solver_settings(solver: str, profile: str) -> dict[str, Any]:
+    """Qpsolvers keyword arguments of ``solver`` for a tolerance profile (as qpbenchmark).
+
+    Mirrors ``qpbenchmark.SolverSettings.set_eps_abs / set_eps_rel`` and the per-profile
+    extras of ``TestSet.define_solver_settings`` (``check_duality_gap`` for piqp and proxqp),
+    without time limits. Solvers without tolerance settings (quadprog, an exact active-set
+    method) get ``{}``.
+
+    Raises:
+        OptionError: unknown profile.
+    """
+    if profile not in TOLERANCES:
+        raise OptionError(f"unknown tolerance profile '{profile}'; use one of {list(TOLERANCES)}")
+    if profile == "default":
+        return {}
+    eps = TOLERANCES[profile]
+    table: dict[str, dict[str, Any]] = {
+        "clarabel": {"tol_feas": eps, "tol_gap_abs": eps, "tol_gap_rel": 0.0},
+        "cvxopt": {"feastol": eps},
+        "daqp": {"dual_tol": eps, "primal_tol": eps},
+        "ecos": {"feastol": eps},
+        "highs": {"dual_feasibility_tolerance": eps, "primal_feasibility_tolerance": eps},
+        "hpipm": {"tol_dual_gap": eps, "tol_eq": eps, "tol_ineq": eps, "tol_stat": eps},
+        "osqp": {"eps_abs": eps, "eps_rel": 0.0},
+        "piqp": {"eps_abs": eps, "eps_duality_gap_abs": eps, "eps_rel": 0.0,
+                 "eps_duality_gap_rel": 0.0, "check_duality_gap": True},
+        "proxqp": {"eps_abs": eps, "eps_duality_gap_abs": eps, "eps_rel": 0.0,
+                   "eps_duality_gap_rel": 0.0, "check_duality_gap": True},
+        "qpalm": {"eps_abs": eps, "eps_rel": 0.0},
+        "scs": {"eps_abs": eps, "eps_rel": 0.0},
+        "sip": {"eps_abs": eps, "eps_rel": 0.0},
+        "qpswift": {"RELTOL": eps * math.sqrt(3.0)},
+    }
+    return dict(table.get(solver, {}))
+
+
+def check_profile(profile: str) -> str:
+    """Validate a tolerance profile name.
+
+    Raises:
+        OptionError: unknown profile.
+    """
+    if profile not in TOLERANCES:
+        raise OptionError(f"unknown tolerance profile '{profile}'; use one of {list(TOLERANCES)}")
+    return profile
+
+
+def fallback_x(kind: str, prev: np.ndarray | None, lb: np.ndarray | None,
+               ub: np.ndarray | None, data: ReducedQP | None = None) -> np.ndarray:
+    """The finite command of a failed tick.
+
+    ``relax`` (default): the least-squares relaxation of the equality tasks within the box
+    (:func:`toolkit.feasibility.relaxed_velocity`), the closest the arm can come to the task
+    velocities without leaving its limits; ``zeros``: hold still; ``hold``: the previous
+    command clipped to the box. ``relax`` falls back to ``zeros`` when the tick has no finite
+    QP data.
+    """
+    if kind == "relax" and data is not None and all(np.isfinite(v).all() for v in data):
+        from toolkit.feasibility import relaxed_velocity
+
+        x, _ = relaxed_velocity(data.A, data.b, data.lb, data.ub)
+        if np.all(np.isfinite(x)):
+            return x
+    if kind == "hold" and prev is not None and np.all(np.isfinite(prev)):
+        x = prev.copy()
+        if lb is not None and ub is not None and np.all(np.isfinite(lb)) \
+                and np.all(np.isfinite(ub)) and np.all(lb <= ub):
+            x = np.clip(x, lb, ub)
+        return x
+    return np.zeros(7 if prev is None else prev.shape[0])
+
+
+def _looks_infeasible(text: str) -> bool:
+    t = text.lower()
+    return ("infeas" in t and "dual infeas" not in t) or "inconsistent" in t
+
+
+@dataclass
+class BackendResult:
+    """What a QP family's :meth:`QPMethod._solve` returns (the shape of qpsolvers' Solution).
+
+    Attributes:
+        x: primal point (7,), or None when the solver returned none.
+        y: equality duals (qpsolvers signs), or None.
+        z_box: box duals (> 0 at the upper bound), or None.
+        certified: whether the solver itself reported success.
+        message: the solver's status text (evidence; searched for "infeasible").
+        solve_time: [s] in the solver proper.
+        setup_time: [s] spent translating the QP for the solver (counted as build time).
+    """
+
+    x: np.ndarray | None
+    y: np.ndarray | None
+    z_box: np.ndarray | None
+    certified: bool
+    message: str
+    solve_time: float
+    setup_time: float = 0.0
+
+
+def classify(data: ReducedQP, x: np.ndarray | None, y: np.ndarray | None,
+             z_box: np.ndarray | None, eps: float, factor: float = OPTIMAL_FACTOR,
+             certified: bool = True, message: str = "") -> tuple[Status, dict[str, Any]]:
+    """Status and residual evidence of a returned point (the rule in the module docstring).
+
+    Args:
+        data: the tick's reduced QP.
+        x: the solver's primal point (7,), or None.
+        y: equality duals, or None.
+        z_box: box duals (qpsolvers signs: > 0 at the upper bound), or None.
+        eps: the profile's tolerance.
+        factor: ``optimal`` needs every residual <= ``factor * eps``.
+        certified: whether the solver itself reported success.
+        message: the solver's status text (searched for "infeasible").
+
+    Returns:
+        (status, evidence) with ``primal``, ``dual``, ``gap`` (None when no point).
+    """
+    ev: dict[str, Any] = {"primal": None, "dual": None, "gap": None, "tol": factor * eps}
+    if (data.lb > data.ub).any():
+        ev["reason"] = "empty joint-limit box (lb > ub)"
+        ev["box_overlap_min"] = float(np.min(data.ub - data.lb))
+        return Status.INFEASIBLE, ev
+    if x is None or np.shape(x) != data.lb.shape:
+        ev["reason"] = "no point returned"
+        return (Status.INFEASIBLE if _looks_infeasible(message) else Status.FAILED), ev
+    if not np.isfinite(x).all():
+        if not certified and _looks_infeasible(message):  # e.g. SCS: NaN point + infeasible
+            ev["reason"] = "solver reports infeasibility (non-finite point)"
+            return Status.INFEASIBLE, ev
+        ev["reason"] = "non-finite point"
+        return Status.NAN, ev
+    yy = None if y is None or not np.isfinite(y).all() else np.asarray(y, dtype=float)
+    zz = None if z_box is None or not np.isfinite(z_box).all() else np.asarray(z_box, dtype=float)
+    pr, du, gap = data.residuals(x, yy, zz)
+    ev.update(primal=pr, dual=du, gap=gap)
+    if yy is None or zz is None:
+        ev["duals_missing"] = True
+    tol = factor * eps
+    if not certified and _looks_infeasible(message):
+        ev["reason"] = "solver reports infeasibility"
+        return Status.INFEASIBLE, ev
+    if certified and max(pr, du, gap) <= tol:
+        return Status.OPTIMAL, ev
+    ev["reason"] = ("solver did not certify the point" if not certified
+                    else "KKT residuals above tolerance")
+    return Status.INACCURATE, ev
+
+
+def finalize(data: ReducedQP | None, status: Status, ev: dict[str, Any], x: np.ndarray | None,
+             y: np.ndarray | None, z_box: np.ndarray | None, fallback: str,
+             prev: np.ndarray | None, build_time: float, solve_time: float,
+             extras: dict[str, Any]) -> TickSolution:
+    """Assemble the :class:`TickSolution` of a QP tick (fallback x when no usable point)."""
+    usable = status in (Status.OPTIMAL, Status.INACCURATE)
+    if not usable:
+        lb = None if data is None else data.lb
+        ub = None if data is None else data.ub
+        x_cmd = fallback_x(fallback, prev, lb, ub, data)
+        extras["fallback"] = fallback
+    else:
+        x_cmd = np.array(x, dtype=float)
+    extras.update({k: v for k, v in ev.items() if k not in ("primal", "dual", "gap")})
+    if not usable and ev.get("primal") is not None:
+        # The residuals describe the discarded point, not the command: kept as evidence only.
+        extras["discarded_point_residuals"] = {k: ev.get(k) for k in ("primal", "dual", "gap")}
+        ev = {**ev, "primal": None, "dual": None, "gap": None}
+    return TickSolution(
+        x=x_cmd, status=status,
+        # copies: backends (cvxpy's dual_value) may reuse their arrays at the next solve
+        y=None if (y is None or not usable) else np.array(y, dtype=float),
+        z_box=None if (z_box is None or not usable) else np.array(z_box, dtype=float),
+        build_time=build_time, solve_time=solve_time,
+        primal_residual=ev.get("primal"), dual_residual=ev.get("dual"),
+        duality_gap=ev.get("gap"), extras=extras,
+    )
+
+
+class QPMethod(Method):
+    """Base of the QP families: the whole tick, with the :meth:`_solve` hook per family.
+
+    Options:
+        tolerance: tolerance profile (default ``high_accuracy``).
+        optimal_factor: residual factor of the ``optimal`` status (default 10).
+        fallback: ``relax`` (default: least-squares relaxation of the tasks within the box),
+            ``zeros`` or ``hold``.
+
+    Subclasses set ``extra_options`` (option names they add; anything else is rejected with
+    :class:`OptionError`) and implement :meth:`_solve`; :meth:`_tick_extras` and
+    :meth:`_forget` are optional hooks.
+    """
+
+    has_kkt = True
+    family = "qp"
+    #: option names a subclass adds (anything else is rejected with OptionError)
+    extra_options: tuple[str, ...] = ()
+
+    def __init__(self, problem: Problem,
+                 tolerance: str = DEFAULT_PROFILE, optimal_factor: float = OPTIMAL_FACTOR,
+                 fallback: str = "relax", **options: Any):
+        unknown = sorted(set(options) - set(self.extra_options))
+        if unknown:
+            allowed = ["tolerance", "optimal_factor", "fallback",
+                       *self.extra_options]
+            raise OptionError(f"{type(self).__name__}: unknown option(s) {unknown}; "
+                              f"allowed: {', '.join(allowed)}")
+        super().__init__(problem, tolerance=tolerance,
+                         optimal_factor=optimal_factor, fallback=fallback, **options)
+        if fallback not in FALLBACKS:
+            raise OptionError(f"fallback must be one of {FALLBACKS}, got '{fallback}'")
+        self.tolerance = check_profile(tolerance)
+        self.eps = TOLERANCES[tolerance]
+        self.optimal_factor = float(optimal_factor)
+        self.fallback = fallback
+        self.builder = TickQPBuilder(problem)
+        self.rcm_form = self.builder.rcm_form
+        self.n = problem.robot.nq
+        self.m_eq = self.builder.m_eq
+        self._prev: np.ndarray | None = None
+
+    def reset(self, q0: np.ndarray) -> None:
+        """Forget the previous command."""
+        self._prev = None
+
+    # ------------------------------------------------------------------ hooks
+    def _solve(self, data: ReducedQP, extras: dict[str, Any]) -> BackendResult:
+        """Solve the tick's QP with the family's solver (may raise; may add ``extras``)."""
+        raise NotImplementedError
+
+    def _tick_extras(self) -> dict[str, Any]:
+        """The evidence every tick starts with (e.g. the solver name)."""
+        return {}
+
+    def _forget(self) -> None:
+        """Called after a tick without a usable point (e.g. drop a poisoned warm start)."""
+
+    # ------------------------------------------------------------------ the tick
+    def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
+        """Build, solve (:meth:`_solve`), classify and record the tick."""
+        extras = self._tick_extras()
+        data, bt, reason = self._build(t, q)
+        if reason:
+            sol = self._unusable(data, reason, bt, extras)
+        else:
+            assert data is not None
+            t0 = time.perf_counter()
+            try:
+                res = self._solve(data, extras)
+            except Exception as e:  # noqa: BLE001 - a backend error is a tick status
+                message = f"{type(e).__name__}: {e}"
+                extras["error"] = message[:300]
+                res = BackendResult(None, None, None, certified=False, message=message,
+                                    solve_time=time.perf_counter() - t0)
+            status, ev = classify(data, res.x, res.y, res.z_box, self.eps, self.optimal_factor,
+                                  certified=res.certified, message=res.message)
+            sol = finalize(data, status, ev, res.x, res.y, res.z_box, self.fallback,
+                           self._prev, bt + res.setup_time, res.solve_time, extras)
+        if sol.status not in (Status.OPTIMAL, Status.INACCURATE):
+            self._forget()
+        self._prev = sol.x.copy()
+        return sol
+
+    def _build(self, t: float, q: np.ndarray) -> tuple[ReducedQP | None, float, str]:
+        """Reduced QP at (q, t), its build time, and a non-empty reason if it is unusable."""
+        t0 = time.perf_counter()
+        if not (np.isfinite(q).all() and math.isfinite(t)):
+            return None, time.perf_counter() - t0, "non-finite state"
+        try:
+            data = self.builder.reduced(q, t)
+        except Exception as e:  # CasADi evaluation error
+            return None, time.perf_counter() - t0, f"build failed: {type(e).__name__}: {e}"
+        bt = time.perf_counter() - t0
+        if (data.lb > data.ub).any():  # never hand an empty box to a C library
+            return data, bt, "empty joint-limit box (lb > ub)"
+        if not math.isfinite(float(data.P.sum() + data.c.sum() + data.A.sum() + data.b.sum()
+                                   + data.lb.sum() + data.ub.sum())):
+            bad = [k for k, v in data._asdict().items() if not np.isfinite(v).all()]
+            if bad:
+                return data, bt, f"non-finite QP data ({', '.join(bad)})"
+        return data, bt, ""
+
+    def _unusable(self, data: ReducedQP | None, reason: str, bt: float,
+                  extras: dict[str, Any]) -> TickSolution:
+        if reason.startswith("empty joint-limit box"):
+            assert data is not None
+            status, ev = classify(data, None, None, None, self.eps, self.optimal_factor)
+            return finalize(data, status, ev, None, None, None, self.fallback, self._prev, bt,
+                            0.0, extras)
+        status = Status.NAN if "non-finite" in reason else Status.FAILED
+        extras["reason"] = reason
+        return finalize(None, status, {}, None, None, None, self.fallback, self._prev, bt,
+                        0.0, extras)
+
+    def _base_meta(self) -> dict[str, Any]:
+        m = super().meta()
+        m.update({"family": self.family, "rcm_form": self.rcm_form.value, "tolerance": self.tolerance,
+                  "eps": self.eps, "optimal_factor": self.optimal_factor,
+                  "fallback": self.fallback, "box": "explicit lb <= q_dot <= ub",
+                  "m_eq": self.m_eq})
+        return m
