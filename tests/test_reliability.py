@@ -21,6 +21,7 @@ from toolkit.qp import TickQPBuilder
 from toolkit.simulate import run
 from toolkit.solvers import available_methods, make_method
 from toolkit.solvers.base import Method, Status, TickSolution
+from toolkit.solvers.qp_base import QPMethod
 
 
 @pytest.fixture(scope="module")
@@ -165,3 +166,48 @@ def test_tick_qp_is_finite_and_convex(u, near, t):
     for a in (qp.P, qp.c, qp.A, qp.b, qp.lb, qp.ub):
         assert np.all(np.isfinite(a))
     assert np.linalg.eigvalsh(qp.P)[0] >= _PROBLEM.qp_params.h1 * (1 - 1e-12)
+
+
+class _RaisingBackend(QPMethod):
+    """A QP family whose solver always raises (only the _solve hook is written)."""
+
+    name = "qp-raising"
+
+    def _tick_extras(self):
+        return {"solver": "raising"}
+
+    def _solve(self, data, extras):
+        raise RuntimeError("backend exploded")
+
+
+class _NonFinite(Method):
+    name = "nonfinite"
+
+    def _step(self, k, t, q):
+        return TickSolution(x=np.full(7, np.inf), status=Status.OK, primal_residual=0.0,
+                            dual_residual=0.0, duality_gap=0.0)
+
+
+def test_method_step_is_the_one_guard(problem):
+    """Method.step: a raise is `failed` with zeros and the traceback; a non-finite command
+    is `nan` with zeros and no residuals; a subclass never overrides step."""
+    s = Faulty(problem).step(0, 0.0, problem.q0)
+    assert s.status is Status.FAILED and np.all(s.x == 0.0)
+    assert "solver crashed" in s.extras["error"] and "traceback" in s.extras
+    s = _NonFinite(problem).step(0, 0.0, problem.q0)
+    assert s.status is Status.NAN and np.all(s.x == 0.0) and s.kkt_residual is None
+    assert "step" not in Faulty.__dict__ and Faulty.step is Method.step
+
+
+def test_qp_family_only_translates_and_the_base_classifies(problem):
+    """A backend that raises: `failed`, the relaxation fallback, the error as evidence."""
+    m = _RaisingBackend(problem)
+    m.reset(problem.q0)
+    s = m.step(0, 0.0, problem.q0)
+    assert s.status is Status.FAILED
+    assert s.extras["fallback"] == "relax" and s.extras["solver"] == "raising"
+    assert "backend exploded" in s.extras["error"]
+    data = TickQPBuilder(problem).reduced(problem.q0, 0.0)
+    x_relax, _ = relaxed_velocity(data.A, data.b, data.lb, data.ub)
+    assert np.allclose(s.x, x_relax)
+    assert s.primal_residual is None and s.y is None
