@@ -12,7 +12,7 @@ from toolkit.animate import AnimateError, animate, arm_points, load_run, robot_f
 from toolkit.cli import main
 from toolkit.kinematics import Kinematics
 from toolkit.problem import load_problem
-from toolkit.simulate import save_series
+from toolkit.runfile import save_series
 
 
 def _tiny_run(path: Path, n: int = 40) -> Path:

@@ -16,7 +16,8 @@ from toolkit import nlp
 from toolkit.exceptions import NLPError
 from toolkit.problem import load_problem
 from toolkit.qp import TickQPBuilder
-from toolkit.simulate import load_series, run
+from toolkit.runfile import load_series
+from toolkit.simulate import run
 from toolkit.solvers import available_methods
 from toolkit.solvers.base import Method, Status, TickSolution
 

@@ -10,13 +10,12 @@ import pandas as pd
 import pytest
 from PIL import Image
 
+from toolkit.provenance import git_commit, provenance
 from toolkit.report import (
     ReportError,
     format_value,
-    git_commit,
     markdown_table,
     new_figure,
-    provenance,
     save_figure,
     style_axes,
     write_csv,

@@ -11,7 +11,8 @@ import pytest
 
 from problems import base_problem
 from toolkit.qp import TickQPBuilder
-from toolkit.simulate import load_series, run, save_series
+from toolkit.runfile import load_series, save_series
+from toolkit.simulate import run
 from toolkit.solvers import available_methods
 from toolkit.solvers.base import Method, TickSolution
 

@@ -22,7 +22,8 @@ import numpy as np
 from toolkit.fastpath import FastFunction, dense_function
 from toolkit.kinematics import Kinematics
 from toolkit.problem import load_problem
-from toolkit.simulate import machine, run, versions
+from toolkit.provenance import machine, versions
+from toolkit.simulate import run
 
 TARGETS: list[tuple[str, str, Any, float]] = [
     # (description, kind, key(s), bound)
@@ -221,7 +222,7 @@ def bench_command(args: argparse.Namespace) -> int:
     report = bench(ticks=args.ticks, methods=methods, progress=not args.json)
     text = json.dumps(report, indent=2)
     if args.out:
-        from toolkit.simulate import atomic_write_bytes
+        from toolkit.runfile import atomic_write_bytes
 
         atomic_write_bytes(args.out, lambda f: f.write(text.encode()))
     if args.json:

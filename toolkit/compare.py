@@ -111,7 +111,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
 
 def write_csv(rows: list[dict[str, Any]], path: str | Path) -> None:
     """Write the rows as CSV (columns: problem then :data:`COLUMNS`, then any others)."""
-    from toolkit.simulate import atomic_write_bytes
+    from toolkit.runfile import atomic_write_bytes
 
     keys = ["problem", *COLUMNS]
     for r in rows:

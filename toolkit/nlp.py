@@ -303,7 +303,7 @@ def load_warm_start(source: Any, times: np.ndarray) -> tuple[np.ndarray, str]:
         NLPError: unreadable file or wrong shapes.
     """
     if isinstance(source, (str, Path)):
-        from toolkit.simulate import load_series
+        from toolkit.runfile import load_series
 
         try:
             series, _, _ = load_series(source)
@@ -712,7 +712,7 @@ def pointwise_reference(problem: Problem, grid_dt: float | None = DEFAULT_GRID_D
 # ---------------------------------------------------------------------------- optimality gap
 def _series_of(x: Any) -> Mapping[str, np.ndarray]:
     if isinstance(x, (str, Path)):
-        from toolkit.simulate import load_series
+        from toolkit.runfile import load_series
 
         return load_series(x)[0]
     if isinstance(x, ReferenceResult):
@@ -771,7 +771,7 @@ def optimality_gap(run_series: Any, reference_series: Any) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------------- CLI
 def _meta(problem: Problem, res: ReferenceResult, extra: dict[str, Any]) -> dict[str, Any]:
-    from toolkit.simulate import machine, versions
+    from toolkit.provenance import machine, versions
 
     return {
         "kind": "reference",
@@ -799,8 +799,8 @@ def _meta(problem: Problem, res: ReferenceResult, extra: dict[str, Any]) -> dict
 
 def save_reference(path: str | Path, problem: Problem, res: ReferenceResult,
                    extra_meta: dict[str, Any] | None = None) -> None:
-    """Write a reference as a run-like time series (``toolkit.simulate.save_series``)."""
-    from toolkit.simulate import save_series
+    """Write a reference as a run-like time series (:func:`toolkit.runfile.save_series`)."""
+    from toolkit.runfile import save_series
 
     save_series(path, res.series(), _meta(problem, res, extra_meta or {}), res.summary())
 

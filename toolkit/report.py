@@ -17,9 +17,6 @@ import io
 import json
 import math
 import os
-import subprocess
-import sys
-import time
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -27,7 +24,8 @@ from typing import Any
 import numpy as np
 
 from toolkit.exceptions import ReportError
-from toolkit.simulate import atomic_write_bytes, machine, versions
+from toolkit.provenance import provenance
+from toolkit.runfile import atomic_write_bytes
 
 #: matplotlib rcParams shared by every study figure (plus the colour cycle :data:`COLORS`).
 STYLE: dict[str, Any] = {
@@ -49,44 +47,6 @@ STYLE: dict[str, Any] = {
 }
 #: Okabe-Ito colour-blind safe palette.
 COLORS = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F0E442", "#000000")
-
-_REPO = Path(__file__).resolve().parent.parent
-
-
-
-# ---------------------------------------------------------------------------- provenance
-def git_commit(repo: str | Path | None = None) -> str | None:
-    """``git rev-parse HEAD`` of the rcmkit checkout (``+dirty`` if modified), or None."""
-    where = Path(repo) if repo else _REPO
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=where, capture_output=True,
-                              text=True, timeout=10)
-        if head.returncode != 0:
-            return None
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=where, capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
-
-
-def provenance(**extra: Any) -> dict[str, Any]:
-    """Where and with what a result was computed.
-
-    Returns:
-        ``date`` (ISO 8601), ``versions`` (rcmkit, python, casadi, solvers, ...),
-        ``machine`` (cpu, cores, platform), ``git_commit``, ``command`` (argv), plus ``extra``
-        (e.g. ``problem=``, ``seed=``, ``elapsed_s=``).
-    """
-    out: dict[str, Any] = {
-        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "versions": versions(),
-        "machine": machine(),
-        "git_commit": git_commit(),
-        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv else "",
-    }
-    out.update(extra)
-    return out
 
 
 # ---------------------------------------------------------------------------- tables

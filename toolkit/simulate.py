@@ -5,16 +5,12 @@ rate). A run stores the states q_0..q_N (N = ticks), the commands q_dot_0..q_dot
 the desired tip, the trocar point, the per-state metrics recomputed from q with the
 kinematics (tip, tracking error, RCM distance, manipulability, limit margins) and the
 per-tick solver status, KKT residual and tick time. The time series is written as an
-``.npz`` file (atomic write) with a ``meta`` JSON string.
+``.npz`` run file (:mod:`toolkit.runfile`) with a ``meta`` JSON string.
 """
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import platform
-import tempfile
 import time
 import traceback
 from collections.abc import Callable
@@ -28,7 +24,11 @@ from toolkit.kinematics import Kinematics
 from toolkit.metrics import limit_margins, state_metrics, summarize
 from toolkit.params import RcmForm
 from toolkit.problem import Problem
+from toolkit.provenance import machine, versions
+from toolkit.runfile import atomic_write_bytes, load_series, save_series  # noqa: F401 - re-export
 from toolkit.solvers.base import Method, Status, TickSolution
+
+# Re-export: toolkit/sweep.py and studies/ still import atomic_write_bytes, load_series from here.
 
 SERIES_KEYS = (
     "t", "q", "qdot", "tip", "tip_des", "rcm_point", "tracking_error", "rcm_error",
@@ -55,34 +55,6 @@ class RunResult:
     def save(self, path: str | Path) -> None:
         """Write the time series and meta to ``path`` (.npz), atomically."""
         save_series(path, self.series, self.meta, self.summary)
-
-
-def versions() -> dict[str, str]:
-    """Versions of rcmkit and the numerical libraries it uses."""
-    import importlib.metadata as md
-
-    out = {"python": platform.python_version()}
-    for pkg in ("rcmkit", "casadi", "numpy", "pin", "qpsolvers", "proxsuite", "clarabel", "osqp",
-                "daqp", "piqp", "quadprog", "highspy", "cvxpy", "scipy"):
-        try:
-            out[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            pass
-    return out
-
-
-def machine() -> dict[str, Any]:
-    """CPU and platform of this machine."""
-    cpu = platform.processor() or ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform()}
 
 
 #: Statuses after which the simulator's fallback method (if any) supplies the command.
@@ -275,49 +247,3 @@ def tick_conditions(problem: Problem, q: np.ndarray, qdot: np.ndarray, times: np
             feas[k] = is_feasible(A[k], b[k], lb[k], ub[k], x=qdot[k])
         res["tick_feasible"] = feas
     return res
-
-
-def atomic_write_bytes(path: str | Path, write: Callable[[Any], None], suffix: str = "") -> None:
-    """Write a file atomically: ``write(fileobj)`` into a temporary file, then rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix + ".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; results are shared files
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
-def save_series(path: str | Path, series: dict[str, Any], meta: dict, summary: dict | None = None) -> None:
-    """Save a time series (dict of arrays) with ``meta`` (and ``summary``) as JSON strings."""
-    arrays: dict[str, Any] = {k: np.asarray(v) for k, v in series.items()}
-    arrays["meta"] = np.asarray(json.dumps(meta, default=_default))
-    if summary is not None:
-        arrays["summary"] = np.asarray(json.dumps(summary, default=_default))
-    atomic_write_bytes(path, lambda f: np.savez(f, **arrays))
-
-
-def load_series(path: str | Path) -> tuple[dict[str, np.ndarray], dict, dict | None]:
-    """Load a run (or reference) file: (series, meta, summary or None)."""
-    with np.load(path, allow_pickle=False) as d:
-        series = {k: d[k] for k in d.files if k not in ("meta", "summary")}
-        meta = json.loads(str(d["meta"])) if "meta" in d.files else {}
-        summary = json.loads(str(d["summary"])) if "summary" in d.files else None
-    return series, meta, summary
-
-
-def _default(o: Any) -> Any:
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    return str(o)
