@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import qpsolvers
 
-from toolkit import nlp
+from toolkit import cli, nlp
 from toolkit.exceptions import NLPError
 from toolkit.problem import load_problem
 from toolkit.qp import TickQPBuilder
@@ -288,7 +288,7 @@ def _args(**kw):
 
 def test_reference_command_writes_run_like_series(tmp_path, capsys, problem):
     out = tmp_path / "ref.npz"
-    assert nlp.reference_command(_args(out=str(out))) == 0
+    assert cli.reference_command(_args(out=str(out))) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["status"] == "Solve_Succeeded"
     series, meta, summary = load_series(out)
@@ -310,7 +310,7 @@ def test_reference_command_writes_run_like_series(tmp_path, capsys, problem):
 
 def test_reference_command_pointwise(tmp_path, capsys):
     out = tmp_path / "pw.npz"
-    assert nlp.reference_command(_args(out=str(out), pointwise=True, duration=0.05)) == 0
+    assert cli.reference_command(_args(out=str(out), pointwise=True, duration=0.05)) == 0
     series, meta, _ = load_series(out)
     assert meta["reference"] == "pointwise"
     assert series["ipopt_status"].shape == (6,)
@@ -322,7 +322,7 @@ def test_reference_command_infeasible_returns_1_and_writes(tmp_path, capsys):
     toml = tmp_path / "tight.toml"
     toml.write_text(text)
     out = tmp_path / "bad.npz"
-    rc = nlp.reference_command(_args(problem=str(toml), out=str(out), duration=0.2, json=False))
+    rc = cli.reference_command(_args(problem=str(toml), out=str(out), duration=0.2, json=False))
     captured = capsys.readouterr()
     assert rc == 1
     assert "not solved" in captured.err
@@ -333,4 +333,4 @@ def test_reference_command_infeasible_returns_1_and_writes(tmp_path, capsys):
 
 def test_reference_command_missing_warm_start_is_bad_input(tmp_path):
     with pytest.raises(NLPError, match="not found"):
-        nlp.reference_command(_args(out=str(tmp_path / "x.npz"), warm_start="/no/such.npz"))
+        cli.reference_command(_args(out=str(tmp_path / "x.npz"), warm_start="/no/such.npz"))

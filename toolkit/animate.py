@@ -17,7 +17,6 @@ that is renamed at the end, so a failure leaves no partial output.
 
 from __future__ import annotations
 
-import argparse
 import os
 import tempfile
 import zipfile
@@ -246,21 +245,3 @@ def animate(series: dict[str, np.ndarray], meta: dict, out: str | Path, fps: int
             pass
         raise
     return out
-
-
-def animate_command(args: argparse.Namespace) -> int:
-    """``rcmkit animate RUN_FILE [--out GIF] [--fps N] [--frames N]``.
-
-    Raises:
-        AnimateError: bad run file or output path (exit code 2).
-    """
-    run_file = Path(args.run_file)
-    out = Path(args.out) if getattr(args, "out", None) else run_file.with_suffix(".gif")
-    if out.suffix.lower() != ".gif":
-        raise AnimateError(f"--out must be a .gif file, got '{out}'")
-    series, meta = load_run(run_file)
-    path = animate(series, meta, out, fps=int(args.fps), frames=int(args.frames))
-    n = min(int(args.frames), len(series["q"]))
-    print(f"wrote {path} ({n} frames at {args.fps} fps)")
-    return 0
-

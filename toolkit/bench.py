@@ -11,8 +11,6 @@ speed is measured.
 
 from __future__ import annotations
 
-import argparse
-import json
 import time
 from typing import Any
 
@@ -204,39 +202,3 @@ def bench(ticks: int = 5000, methods: list[str] | None = None, progress: bool = 
             report["reference"] = {"error": f"{type(e).__name__}: {e}"}
     report["targets"] = check_targets(report)
     return report
-
-
-def bench_command(args: argparse.Namespace) -> int:
-    """``rcmkit bench [--json] [--ticks N] [--methods a,b] [--out FILE]``."""
-    from toolkit.solvers import available_methods
-
-    methods = None
-    if args.methods:
-        methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-        avail = available_methods()
-        from toolkit.exceptions import UnknownMethodError
-
-        for m in methods:
-            if m not in avail:
-                raise UnknownMethodError(m, avail)
-    report = bench(ticks=args.ticks, methods=methods, progress=not args.json)
-    text = json.dumps(report, indent=2)
-    if args.out:
-        from toolkit.runfile import atomic_write_bytes
-
-        atomic_write_bytes(args.out, lambda f: f.write(text.encode()))
-    if args.json:
-        print(text)
-    else:
-        print(f"machine: {report['machine']['cpu']} ({report['machine']['cores']} cores)")
-        print("floor [us]: " + ", ".join(f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}"
-                                         for k, v in report["floor"].items()))
-        print(f"{'method':<22}{'median us':>12}{'p99 us':>12}")
-        for k, v in report["methods"].items():
-            if "median_us" in v:
-                print(f"{k:<22}{v['median_us']:>12.1f}{v['p99_us']:>12.1f}")
-            else:
-                print(f"{k:<22}  {v.get('error')}")
-        for t in report["targets"]:
-            print(f"[{'x' if t['met'] else ' '}] {t['target']}: {t['note']}")
-    return 0

@@ -1,18 +1,24 @@
 """Command-line interface ``rcmkit``.
 
 Exit codes: 0 success, 2 bad input (one-line message, no traceback), 1 internal error.
-Subcommands that live in their own modules are imported lazily so ``rcmkit --help`` is fast.
+Every subcommand's handler lives here: it parses its arguments, calls plain library
+functions (which return data and never print), prints and returns the exit code. The
+parser maps each subcommand to its handler (``set_defaults(handler=...)``); the library
+modules are imported inside the handlers so ``rcmkit --help`` is fast.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import sys
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 from toolkit.exceptions import RcmkitError
+
+if TYPE_CHECKING:
+    from toolkit.problem import Problem
 
 
 def _positive_int(s: str) -> int:
@@ -61,6 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=_positive_float, help="override the problem duration [s]")
     r.add_argument("--rcm-form", choices=["tangent", "paper"], help="override the RCM error form")
     r.add_argument("--progress", action="store_true", help="show a progress bar")
+    r.set_defaults(handler=run_command)
 
     c = sub.add_parser("compare", help="run every available method on the identical problem")
     c.add_argument("problem")
@@ -68,8 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--duration", type=_positive_float, help="override the problem duration [s]")
     c.add_argument("--csv", help="write the comparison table here (default: compare_<problem>.csv)")
     c.add_argument("--json", action="store_true", help="print the rows as JSON")
+    c.set_defaults(handler=compare_command)
 
-    sub.add_parser("list", help="list methods and problems")
+    sub.add_parser("list", help="list methods and problems").set_defaults(handler=list_command)
 
     ref = sub.add_parser("reference", help="offline NLP optimum (CasADi + IPOPT)")
     ref.add_argument("problem")
@@ -82,6 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     ref.add_argument("--seed", type=int, default=0)
     ref.add_argument("--warm-start", help="run .npz file to warm-start from")
     ref.add_argument("--json", action="store_true", help="print the summary as JSON")
+    ref.set_defaults(handler=reference_command)
 
     e = sub.add_parser("export-qps", help="write a run's tick QPs as qpsolvers Problem files")
     e.add_argument("problem")
@@ -91,6 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--duration", type=_positive_float, help="override the problem duration [s]")
     e.add_argument("--solvers", help="comma-separated methods whose solutions are stored beside")
     e.add_argument("--rcm-form", choices=["tangent", "paper"])
+    e.set_defaults(handler=export_qps_command)
 
     s = sub.add_parser("study", help="run a study and write reports/<name>/REPORT.md")
     s.add_argument("name", help="paper, solvers, optimality, convergence, robustness")
@@ -99,38 +109,50 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="report directory (default reports/<name>)")
     s.add_argument("--jobs", type=int, default=-1, help="parallel local processes (joblib)")
     s.add_argument("--scheduler", help="Dask scheduler address tcp://host:port")
+    s.set_defaults(handler=study_command)
 
     b = sub.add_parser("bench", help="tick-time benchmark of every method, in one run")
     b.add_argument("--json", action="store_true")
     b.add_argument("--ticks", type=_positive_int, default=5000)
     b.add_argument("--methods", help="comma-separated subset")
     b.add_argument("--out", help="also write the JSON here")
+    b.set_defaults(handler=bench_command)
 
     a = sub.add_parser("animate", help="GIF of the arm, tool, trocar and paths of a run file")
     a.add_argument("run_file")
     a.add_argument("--out", "-o", help="output GIF (default: RUN_FILE with .gif)")
     a.add_argument("--fps", type=_positive_int, default=20)
     a.add_argument("--frames", type=_positive_int, default=100)
+    a.set_defaults(handler=animate_command)
     return p
 
 
-def _dispatch(module: str, func: str, args: argparse.Namespace) -> int:
-    mod = importlib.import_module(module)
-    return int(getattr(mod, func)(args) or 0)
-
-
-def cmd_run(args: argparse.Namespace) -> int:
-    """``rcmkit run``."""
+# ---------------------------------------------------------------------------- handlers
+def _problem(args: argparse.Namespace) -> Problem:
+    """The problem of ``args.problem``, with the ``--duration`` and ``--rcm-form`` overrides."""
     from toolkit.problem import load_problem
-    from toolkit.simulate import run
 
     problem = load_problem(args.problem)
-    if args.duration:
+    if getattr(args, "duration", None):
         problem = problem.with_(duration=args.duration)
-    if args.rcm_form:
+    if getattr(args, "rcm_form", None):
         problem = problem.with_(rcm_form=args.rcm_form)
+    return problem
+
+
+def _names(csv_list: str | None) -> list[str] | None:
+    """``a, b,c`` -> ``["a", "b", "c"]``; None or empty -> None."""
+    if not csv_list:
+        return None
+    return [m.strip() for m in csv_list.split(",") if m.strip()]
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """``rcmkit run PROBLEM [--method M] [--json] [--out FILE] [--duration S] [--rcm-form F]``."""
+    from toolkit.simulate import run
     from toolkit.solvers import make_method
 
+    problem = _problem(args)
     method = make_method(args.method, problem)
     res = run(problem, method, progress=args.progress)
     if args.out:
@@ -146,8 +168,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_list(args: argparse.Namespace) -> int:
-    """``rcmkit list``."""
+def list_command(args: argparse.Namespace) -> int:
+    """``rcmkit list``: the registered methods and the shipped problems."""
     from toolkit.problem import list_problems
     from toolkit.solvers import available_methods
 
@@ -160,24 +182,148 @@ def cmd_list(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS: dict[str, Any] = {
-    "run": cmd_run,
-    "list": cmd_list,
-    "compare": lambda a: _dispatch("toolkit.compare", "compare_command", a),
-    "reference": lambda a: _dispatch("toolkit.nlp", "reference_command", a),
-    "export-qps": lambda a: _dispatch("toolkit.export", "export_qps_command", a),
-    "study": lambda a: _dispatch("toolkit.study", "study_command", a),
-    "bench": lambda a: _dispatch("toolkit.bench", "bench_command", a),
-    "animate": lambda a: _dispatch("toolkit.animate", "animate_command", a),
-}
+def compare_command(args: argparse.Namespace) -> int:
+    """``rcmkit compare``: run, print the table, write the CSV (and JSON with --json)."""
+    from toolkit.compare import compare, format_table, write_csv
 
+    problem = _problem(args)
+    rows = compare(problem, _names(getattr(args, "methods", None)))
+    path = Path(args.csv) if getattr(args, "csv", None) else Path(f"compare_{problem.name}.csv")
+    write_csv(rows, path)
+    if getattr(args, "json", False):
+        print(json.dumps(rows, default=str))
+    else:
+        print(f"{problem.name}: {problem.duration:g} s at dt = {problem.dt:g} s, "
+              f"{len(rows)} methods")
+        print(format_table(rows))
+        print(f"written: {path}")
+    return 0
+
+
+def reference_command(args: argparse.Namespace) -> int:
+    """``rcmkit reference PROBLEM [--pointwise] --out FILE ...``.
+
+    Writes the reference (always, even after a failed solve: IPOPT's last iterate), prints
+    one line (or the summary JSON with ``--json``), and returns 0 if IPOPT reported
+    Solve_Succeeded / Solved_To_Acceptable_Level (pointwise: at every tick), else 1.
+
+    Raises:
+        RcmkitError: bad problem, grid or warm-start file (exit 2 via the CLI).
+    """
+    from toolkit.exceptions import NLPError
+    from toolkit.nlp import DEFAULT_GRID_DT, pointwise_reference, save_reference, trajectory_reference
+
+    problem = _problem(args)
+    grid_dt = getattr(args, "grid_dt", None) or DEFAULT_GRID_DT
+    objective = getattr(args, "objective", "mu") or "mu"
+    warm = getattr(args, "warm_start", None)
+    if warm is not None and not Path(warm).is_file():
+        raise NLPError(f"warm-start file not found: {warm}")
+    if getattr(args, "pointwise", False):
+        res = pointwise_reference(problem, grid_dt, objective, starts=int(args.starts),
+                                  seed=int(args.seed), base=warm)
+    else:
+        res = trajectory_reference(problem, grid_dt, objective, warm_start=warm)
+    save_reference(args.out, problem, res, {"command": "reference"})
+    summary = res.summary()
+    if getattr(args, "json", False):
+        print(json.dumps({"problem": problem.name, "out": str(args.out), **summary}, default=str))
+    else:
+        print(f"reference ({res.kind}, objective {res.objective}) on {problem.name}: "
+              f"status {res.status}, {res.iterations} iterations, "
+              f"{res.timings['t_wall_total']:.2f} s wall; {len(res.t)} points at "
+              f"{res.grid_dt:g} s; mu mean {summary['manipulability_mean']:.5f}, "
+              f"min {summary['manipulability_min']:.5f}; constraint violation "
+              f"{res.violation['max']:.2e}; wrote {args.out}"
+              + (f"; per-tick status {res.info['status_counts']}" if res.kind == "pointwise"
+                 else ""))
+    if not res.success:
+        print(f"rcmkit: reference not solved: {res.status} (partial result written to "
+              f"{args.out})", file=sys.stderr)
+        return 1
+    return 0
+
+
+def export_qps_command(args: argparse.Namespace) -> int:
+    """``rcmkit export-qps PROBLEM --out DIR [--every K] [--method M] [--solvers a,b]``."""
+    from toolkit.export import TEST_SET_FILE, export_qps
+
+    problem = _problem(args)
+    solvers = _names(args.solvers) or []
+    man = export_qps(problem, args.out, every=args.every, method=args.method, solvers=solvers)
+    n = len(man["ticks"])
+    print(f"wrote {n} tick QPs of {problem.name} ({man['rcm_form']} form, driven by "
+          f"{args.method}) to {args.out}; qpbenchmark test set {TEST_SET_FILE}")
+    return 0
+
+
+def study_command(args: argparse.Namespace) -> int:
+    """``rcmkit study NAME [--rerun] [--quick] [--out DIR] [--jobs N] [--scheduler ADDR]``."""
+    from toolkit.study import load_study, study_argv
+
+    mod = load_study(args.name)
+    return int(mod.main(study_argv(args)) or 0)
+
+
+def bench_command(args: argparse.Namespace) -> int:
+    """``rcmkit bench [--json] [--ticks N] [--methods a,b] [--out FILE]``."""
+    from toolkit.bench import bench
+    from toolkit.exceptions import UnknownMethodError
+    from toolkit.runfile import atomic_write_bytes
+    from toolkit.solvers import available_methods
+
+    methods = _names(args.methods)
+    if methods is not None:
+        avail = available_methods()
+        for m in methods:
+            if m not in avail:
+                raise UnknownMethodError(m, avail)
+    report = bench(ticks=args.ticks, methods=methods, progress=not args.json)
+    text = json.dumps(report, indent=2)
+    if args.out:
+        atomic_write_bytes(args.out, lambda f: f.write(text.encode()))
+    if args.json:
+        print(text)
+    else:
+        print(f"machine: {report['machine']['cpu']} ({report['machine']['cores']} cores)")
+        print("floor [us]: " + ", ".join(f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}"
+                                         for k, v in report["floor"].items()))
+        print(f"{'method':<22}{'median us':>12}{'p99 us':>12}")
+        for k, v in report["methods"].items():
+            if "median_us" in v:
+                print(f"{k:<22}{v['median_us']:>12.1f}{v['p99_us']:>12.1f}")
+            else:
+                print(f"{k:<22}  {v.get('error')}")
+        for t in report["targets"]:
+            print(f"[{'x' if t['met'] else ' '}] {t['target']}: {t['note']}")
+    return 0
+
+
+def animate_command(args: argparse.Namespace) -> int:
+    """``rcmkit animate RUN_FILE [--out GIF] [--fps N] [--frames N]``.
+
+    Raises:
+        AnimateError: bad run file or output path (exit code 2).
+    """
+    from toolkit.animate import animate, load_run
+    from toolkit.exceptions import AnimateError
+
+    run_file = Path(args.run_file)
+    out = Path(args.out) if getattr(args, "out", None) else run_file.with_suffix(".gif")
+    if out.suffix.lower() != ".gif":
+        raise AnimateError(f"--out must be a .gif file, got '{out}'")
+    series, meta = load_run(run_file)
+    path = animate(series, meta, out, fps=int(args.fps), frames=int(args.frames))
+    n = min(int(args.frames), len(series["q"]))
+    print(f"wrote {path} ({n} frames at {args.fps} fps)")
+    return 0
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``rcmkit`` console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return COMMANDS[args.command](args)
+        return int(args.handler(args) or 0)
     except RcmkitError as e:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         print(f"rcmkit: error: {msg}", file=sys.stderr)

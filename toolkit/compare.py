@@ -1,15 +1,15 @@
 """Run several online methods on the identical problem and tabulate their run summaries.
 
-``rcmkit compare PROBLEM [--methods a,b] [--duration S] [--csv FILE] [--json]`` runs every
-available method (or the subset), prints one row per method with the DESIGN §5 summary
-fields, and writes the table as CSV (default ``compare_<problem>.csv`` in the working
-directory). A method that is unknown, not installed or fails gets a row with its status
-and the error message; the comparison itself never crashes on one method.
+:func:`compare` runs every available method (or the subset) and returns one row per
+method with the DESIGN §5 summary fields; :func:`format_table` and :func:`write_csv` turn
+the rows into text and CSV (``rcmkit compare PROBLEM [--methods a,b] [--duration S]
+[--csv FILE] [--json]`` prints the table and writes ``compare_<problem>.csv`` by default).
+A method that is unknown, not installed or fails gets a row with its status and the error
+message; the comparison itself never crashes on one method.
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import time
@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from toolkit.exceptions import RcmkitError, SolverNotFound, UnknownMethodError
-from toolkit.problem import Problem, load_problem
+from toolkit.problem import Problem
 
 COLUMNS = (
     "method", "run_status", "ticks", "tracking_error_max_m", "tracking_error_rms_m",
@@ -128,24 +128,3 @@ def write_csv(rows: list[dict[str, Any]], path: str | Path) -> None:
         f.write(buf.getvalue().encode())
 
     atomic_write_bytes(path, _write)
-
-
-def compare_command(args: argparse.Namespace) -> int:
-    """``rcmkit compare``: run, print the table, write the CSV (and JSON with --json)."""
-    problem = load_problem(args.problem)
-    if getattr(args, "duration", None):
-        problem = problem.with_(duration=args.duration)
-    methods = None
-    if getattr(args, "methods", None):
-        methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    rows = compare(problem, methods)
-    path = Path(args.csv) if getattr(args, "csv", None) else Path(f"compare_{problem.name}.csv")
-    write_csv(rows, path)
-    if getattr(args, "json", False):
-        print(json.dumps(rows, default=str))
-    else:
-        print(f"{problem.name}: {problem.duration:g} s at dt = {problem.dt:g} s, "
-              f"{len(rows)} methods")
-        print(format_table(rows))
-        print(f"written: {path}")
-    return 0

@@ -21,7 +21,6 @@ cold).
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -30,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from toolkit.exceptions import ExportError
-from toolkit.problem import Problem, load_problem
+from toolkit.problem import Problem
 from toolkit.qp import TickQPBuilder
 from toolkit.solvers.base import TickSolution
 
@@ -242,18 +241,3 @@ def _json(o: Any) -> Any:
     if isinstance(o, (np.floating, np.integer)):
         return o.item()
     return str(o)
-
-
-def export_qps_command(args: argparse.Namespace) -> int:
-    """``rcmkit export-qps PROBLEM --out DIR [--every K] [--method M] [--solvers a,b]``."""
-    problem = load_problem(args.problem)
-    if getattr(args, "duration", None):
-        problem = problem.with_(duration=args.duration)
-    if getattr(args, "rcm_form", None):
-        problem = problem.with_(rcm_form=args.rcm_form)
-    solvers = [s.strip() for s in (args.solvers or "").split(",") if s.strip()]
-    man = export_qps(problem, args.out, every=args.every, method=args.method, solvers=solvers)
-    n = len(man["ticks"])
-    print(f"wrote {n} tick QPs of {problem.name} ({man['rcm_form']} form, driven by "
-          f"{args.method}) to {args.out}; qpbenchmark test set {TEST_SET_FILE}")
-    return 0

@@ -44,8 +44,6 @@ tick), 1 otherwise.
 
 from __future__ import annotations
 
-import argparse
-import json
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -769,7 +767,7 @@ def optimality_gap(run_series: Any, reference_series: Any) -> dict[str, Any]:
     }
 
 
-# ---------------------------------------------------------------------------- CLI
+# ---------------------------------------------------------------------------- reference files
 def _meta(problem: Problem, res: ReferenceResult, extra: dict[str, Any]) -> dict[str, Any]:
     from toolkit.provenance import machine, versions
 
@@ -803,53 +801,6 @@ def save_reference(path: str | Path, problem: Problem, res: ReferenceResult,
     from toolkit.runfile import save_series
 
     save_series(path, res.series(), _meta(problem, res, extra_meta or {}), res.summary())
-
-
-def reference_command(args: argparse.Namespace) -> int:
-    """``rcmkit reference PROBLEM [--pointwise] --out FILE ...``.
-
-    Writes the reference (always, even after a failed solve: IPOPT's last iterate), prints
-    one line (or the summary JSON with ``--json``), and returns 0 if IPOPT reported
-    Solve_Succeeded / Solved_To_Acceptable_Level (pointwise: at every tick), else 1.
-
-    Raises:
-        RcmkitError: bad problem, grid or warm-start file (exit 2 via the CLI).
-    """
-    from toolkit.problem import load_problem
-
-    problem = load_problem(args.problem)
-    if getattr(args, "duration", None):
-        problem = problem.with_(duration=float(args.duration))
-    grid_dt = getattr(args, "grid_dt", None) or DEFAULT_GRID_DT
-    objective = getattr(args, "objective", "mu") or "mu"
-    warm = getattr(args, "warm_start", None)
-    if warm is not None and not Path(warm).is_file():
-        raise NLPError(f"warm-start file not found: {warm}")
-    if getattr(args, "pointwise", False):
-        res = pointwise_reference(problem, grid_dt, objective, starts=int(args.starts),
-                                  seed=int(args.seed), base=warm)
-    else:
-        res = trajectory_reference(problem, grid_dt, objective, warm_start=warm)
-    save_reference(args.out, problem, res, {"command": "reference"})
-    summary = res.summary()
-    if getattr(args, "json", False):
-        print(json.dumps({"problem": problem.name, "out": str(args.out), **summary}, default=str))
-    else:
-        print(f"reference ({res.kind}, objective {res.objective}) on {problem.name}: "
-              f"status {res.status}, {res.iterations} iterations, "
-              f"{res.timings['t_wall_total']:.2f} s wall; {len(res.t)} points at "
-              f"{res.grid_dt:g} s; mu mean {summary['manipulability_mean']:.5f}, "
-              f"min {summary['manipulability_min']:.5f}; constraint violation "
-              f"{res.violation['max']:.2e}; wrote {args.out}"
-              + (f"; per-tick status {res.info['status_counts']}" if res.kind == "pointwise"
-                 else ""))
-    if not res.success:
-        import sys
-
-        print(f"rcmkit: reference not solved: {res.status} (partial result written to "
-              f"{args.out})", file=sys.stderr)
-        return 1
-    return 0
 
 
 # ---------------------------------------------------------------------------- benchmark

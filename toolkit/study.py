@@ -55,12 +55,6 @@ def study_argv(args: argparse.Namespace) -> list[str]:
     return argv
 
 
-def study_command(args: argparse.Namespace) -> int:
-    """``rcmkit study NAME [--rerun] [--quick] [--out DIR] [--jobs N] [--scheduler ADDR]``."""
-    mod = load_study(args.name)
-    return int(mod.main(study_argv(args)) or 0)
-
-
 # ---------------------------------------------------------------------------- shared study code
 CACHE_ROOT = Path(__file__).resolve().parent.parent / ".rcmkit_cache" / "studies"
 
