@@ -1,81 +1,42 @@
 """GIF animation of a run: the arm, the tool, the trocar and the desired vs achieved tip path.
 
 ``rcmkit animate RUN_FILE [--out GIF] [--fps N] [--frames N]`` reads a run file written by
-``rcmkit run --out`` (:func:`toolkit.simulate.save_series`), rebuilds the robot from the
-file's meta (named robot, or URDF + flange frame, with its tool length), computes the joint
-origins of every shown state with the robot's own joint placements (numpy, the same
-composition as :mod:`toolkit.kinematics`), and draws in 3-D with matplotlib (Agg):
+``rcmkit run --out`` (:func:`toolkit.runfile.save_series`, checked by
+:func:`toolkit.runfile.load_run`), rebuilds the robot from the file's meta (named robot, or
+URDF + flange frame, with its tool length), computes the joint origins, flange and tool tip
+of every shown state with Pinocchio's forward kinematics on the robot's model, and draws in
+3-D with matplotlib (Agg):
 
 * the arm as a polyline through the joint origins to the flange, the tool from the flange
   to the tip, the trocar point;
 * the whole desired tip path (dashed) and the achieved tip path up to the current time;
-* the time, the tracking error and the RCM error (shaft-to-trocar distance) in the title.
+* the time, the tracking error and the RCM error (shaft-to-trocar distance, the run
+  metric of :func:`toolkit.metrics.state_metrics`) in the title.
 
 The GIF is written with :class:`matplotlib.animation.PillowWriter` into a temporary file
-that is renamed at the end, so a failure leaves no partial output.
+that is renamed at the end (:func:`toolkit.runfile.atomic_path`), so a failure leaves no
+partial output.
 """
 
 from __future__ import annotations
 
-import os
-import tempfile
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from toolkit import runfile
 from toolkit.exceptions import AnimateError, RobotError
-from toolkit.robot import ROBOTS, Robot, load_robot, robot_by_name
-
-REQUIRED_KEYS = ("t", "q", "tip", "tip_des", "rcm_point")
-
+from toolkit.robot import ROBOTS, TOOL_TIP_FRAME, Robot, load_robot, robot_by_name
 
 
 # ---------------------------------------------------------------------------- input
 def load_run(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
-    """Load and check a run file: (series, meta).
+    """Load and check a run file (:func:`toolkit.runfile.load_run`): (series, meta).
 
     Raises:
         AnimateError: missing file, not a run file, missing or inconsistent arrays.
     """
-    from toolkit.simulate import load_series
-
-    p = Path(path)
-    if not p.is_file():
-        raise AnimateError(f"{p}: no such run file")
-    try:
-        series, meta, _ = load_series(p)
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as e:
-        first = " ".join(str(e).split())[:120]
-        raise AnimateError(f"{p}: not a run file (.npz written by rcmkit run --out): "
-                           f"{first}") from None
-    check_series(series, meta, str(p))
-    return series, meta
-
-
-def check_series(series: dict[str, np.ndarray], meta: dict, name: str = "run") -> None:
-    """Check the arrays an animation needs.
-
-    Raises:
-        AnimateError: a key is missing, a shape is wrong or a value is not finite.
-    """
-    missing = [k for k in REQUIRED_KEYS if k not in series]
-    if missing:
-        raise AnimateError(f"{name}: not a run file, it lacks {', '.join(missing)} "
-                           f"(has {', '.join(sorted(series)) or 'nothing'})")
-    if not isinstance(meta, dict) or "tool_length" not in meta or "robot" not in meta:
-        raise AnimateError(f"{name}: not a run file, its meta lacks robot and tool_length")
-    q = np.asarray(series["q"])
-    n = q.shape[0] if q.ndim == 2 else -1
-    shapes = {"t": (n,), "tip": (n, 3), "tip_des": (n, 3), "rcm_point": (3,)}
-    if q.ndim != 2 or n < 1:
-        raise AnimateError(f"{name}: q must be a (states, joints) array, got shape {q.shape}")
-    for k, shape in shapes.items():
-        if np.shape(series[k]) != shape:
-            raise AnimateError(f"{name}: {k} has shape {np.shape(series[k])}, expected {shape}")
-    for k in REQUIRED_KEYS:
-        if not np.all(np.isfinite(np.asarray(series[k], dtype=float))):
-            raise AnimateError(f"{name}: {k} contains NaN or inf")
+    return runfile.load_run(path, error=AnimateError)
 
 
 def robot_from_meta(meta: dict) -> Robot:
@@ -100,32 +61,20 @@ def robot_from_meta(meta: dict) -> Robot:
 
 
 # ---------------------------------------------------------------------------- geometry
-def _rot(axis: np.ndarray, a: float) -> np.ndarray:
-    x, y, z = axis
-    c, s = np.cos(a), np.sin(a)
-    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    return np.eye(3) + s * K + (1 - c) * (K @ K)
-
-
 def arm_points(robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Joint origins, flange (rows of the first array, (9, 3)) and tool tip (3,) at ``q``."""
-    T = np.eye(4)
-    pts = [np.zeros(3)]
-    for link, qi in zip(robot.chain, q, strict=True):
-        T = T @ link.placement
-        R = np.eye(4)
-        R[:3, :3] = _rot(link.axis, float(qi))
-        T = T @ R
-        pts.append(T[:3, 3].copy())
-    F = T @ robot.flange_placement
-    pts.append(F[:3, 3].copy())
-    tip = F[:3, 3] + robot.tool_length * F[:3, 2]
-    return np.array(pts), tip
+    """Joint origins, flange (rows of the first array, (9, 3)) and tool tip (3,) at ``q``.
 
+    Pinocchio's forward kinematics on the robot's model: the world origin and the origins of
+    the 7 joint frames, then the flange frame and the ``tool_tip`` frame.
+    """
+    import pinocchio as pin
 
-def _shaft_distance(flange: np.ndarray, tip: np.ndarray, r: np.ndarray) -> float:
-    s = tip - flange
-    return float(np.linalg.norm(np.cross(r - flange, s)) / np.linalg.norm(s))
+    model = robot.pin_model
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, np.asarray(q, dtype=float))
+    pts = [data.oMi[j].translation.copy() for j in range(model.njoints)]
+    pts.append(data.oMf[model.getFrameId(robot.flange_frame)].translation.copy())
+    return np.array(pts), data.oMf[model.getFrameId(TOOL_TIP_FRAME)].translation.copy()
 
 
 # ---------------------------------------------------------------------------- drawing
@@ -168,12 +117,15 @@ def animate(series: dict[str, np.ndarray], meta: dict, out: str | Path, fps: int
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
+    from toolkit.kinematics import Kinematics
+    from toolkit.metrics import state_metrics
+
     out = Path(out)
     if out.suffix.lower() != ".gif":
         raise AnimateError(f"output must be a .gif file, got '{out.name}'")
     if fps < 1 or frames < 1:
         raise AnimateError(f"fps and frames must be positive, got fps={fps}, frames={frames}")
-    check_series(series, meta)
+    runfile.check_run(series, meta, error=AnimateError)
     robot = robot or robot_from_meta(meta)
     q = np.asarray(series["q"], dtype=float)
     if q.shape[1] != robot.nq:
@@ -184,6 +136,7 @@ def animate(series: dict[str, np.ndarray], meta: dict, out: str | Path, fps: int
     r_rcm = np.asarray(series["rcm_point"], dtype=float)
     idx = np.unique(np.linspace(0, len(q) - 1, min(frames, len(q))).round().astype(int))
     geo = [arm_points(robot, q[k]) for k in idx]
+    rcm_err = state_metrics(Kinematics(robot), q[idx], r_rcm, tip_des[idx])["rcm_error"]  # (frames,)
     # Paths drawn with at most ~1500 points (a 20 s run at 1 kHz has 20001 states).
     sub = np.arange(0, len(q), max(1, len(q) // 1500))
 
@@ -224,24 +177,13 @@ def animate(series: dict[str, np.ndarray], meta: dict, out: str | Path, fps: int
             achieved.set_data_3d(done[:, 0], done[:, 1], done[:, 2])
             tipdot.set_data_3d([tp[0]], [tp[1]], [tp[2]])
         e = float(np.linalg.norm(tip[k] - tip_des[k])) * 1e3
-        d = _shaft_distance(pts[-1], tp, r_rcm) * 1e3
+        d = float(rcm_err[j]) * 1e3
         txt.set_text(f"{head}:  t = {t[k]:.3f} s,  |E_end| = {e:.3f} mm,  |E_rcm| = {d:.3f} mm")
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".gif")
-    os.close(fd)
-    try:
+    with runfile.atomic_path(out, suffix=".gif") as tmp:
         writer = animation.PillowWriter(fps=fps)
-        with writer.saving(fig, tmp, dpi=90):
+        with writer.saving(fig, str(tmp), dpi=90):
             for j in range(len(idx)):
                 draw(j)
                 writer.grab_frame()
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, out)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
     return out
