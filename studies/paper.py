@@ -38,7 +38,6 @@ TRACK_OK_M = 5e-3  # the paper: tracking errors within 5 mm
 RCM_OK_M = 15e-3  # the paper: RCM errors within 15 mm
 SETTLE_M = 1e-4  # convergence: error stays below 0.1 mm
 TASK_OK_M = 1e-3  # a run "keeps the tasks" when tracking and RCM stay within 1 mm after 1 s
-FLOORS: dict[str, float] = {}  # problem -> tracking floor 1/2 dt |X_dd|_max / k1 [m]
 
 
 def tasks(quick: bool, cache: Path) -> list[tuple[str, dict]]:
@@ -131,8 +130,11 @@ def _first(*vals: float | None) -> float | None:
     return next((v for v in vals if v is not None), None)
 
 
-def claims(rows: dict, probs: list[str]) -> list[dict]:
-    """The paper's claims, each marked reproduced / refuted / conditional with evidence."""
+def claims(rows: dict, probs: list[str], floors: dict[str, float]) -> list[dict]:
+    """The paper's claims, each marked reproduced / refuted / conditional with evidence.
+
+    ``floors``: problem -> tracking floor 1/2 dt |X_dd|_max / k1 [m] (0 for a missing problem).
+    """
     def res(prob: str, m: str) -> dict | None:
         r = rows.get(f"{prob}__{m}")
         return r.result if r is not None and r.ok else None
@@ -157,7 +159,7 @@ def claims(rows: dict, probs: list[str]) -> list[dict]:
         rs = {m: r for m, r in rs.items() if r is not None}
         if "vprnn" not in rs:
             continue
-        floor = FLOORS.get(p, 0.0)
+        floor = floors.get(p, 0.0)
         for task, key, hb in [("tracking", "tracking_error_rms_m", False),
                               ("RCM", "rcm_error_rms_m", False),
                               ("manipulability", "manipulability_mean", True)]:
@@ -288,9 +290,10 @@ def main(argv: list[str] | None = None) -> int:
     rows = {r.key: r for r in rows_list}
     from toolkit.problem import load_problem
 
+    floors: dict[str, float] = {}  # problem -> tracking floor 1/2 dt |X_dd|_max / k1 [m]
     for prob in {p["problem"] for _, p in tl}:
         pr = load_problem(prob)
-        FLOORS[prob] = 0.5 * pr.dt * pr.trajectory.max_acceleration(pr.duration) / pr.qp_params.k1
+        floors[prob] = 0.5 * pr.dt * pr.trajectory.max_acceleration(pr.duration) / pr.qp_params.k1
     probs = sorted({p["problem"] for _, p in tl}, key=PROBLEMS.index)
     table = []
     for r in rows_list:
@@ -326,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
         series, meta, _ = load_series(vs.params["series_path"])
         anim = animate(series, meta, out / f"animation_{MAIN}_vprnn.gif", fps=15,
                        frames=4 if args.quick else 60)
-    cl = claims(rows, probs)
+    cl = claims(rows, probs, floors)
     elapsed = time.perf_counter() - t0
     tab_claims = "\n".join(f"| {c['claim']} | **{c['verdict']}** | {c['evidence']} |" for c in cl)
     short = [rec for rec in table if rec["problem"] == MAIN]
