@@ -12,10 +12,9 @@ import platform
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
-
-_REPO = Path(__file__).resolve().parent.parent
 
 
 def versions() -> dict[str, str]:
@@ -46,19 +45,39 @@ def machine() -> dict[str, Any]:
     return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform()}
 
 
-def git_commit(repo: str | Path | None = None) -> str | None:
-    """``git rev-parse HEAD`` of the rcmkit checkout (``+dirty`` if modified), or None."""
-    where = Path(repo) if repo else _REPO
+def _git(args: Sequence[str], cwd: Path) -> str | None:
+    """Stdout of ``git ARGS`` run in ``cwd`` (stripped), or None if git fails or is missing."""
     try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=where, capture_output=True,
-                              text=True, timeout=10)
-        if head.returncode != 0:
-            return None
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=where, capture_output=True, text=True, timeout=10)
+        r = subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.SubprocessError):
         return None
-    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    return r.stdout.strip() if r.returncode == 0 else None
+
+
+def git_commit(repo: str | Path | None = None) -> str | None:
+    """The git commit the rcmkit code comes from (``+dirty`` if modified), or None.
+
+    Without ``repo``: the checkout that holds this very module, i.e. an editable install or
+    a source tree on ``sys.path``. A regular install (site-packages) is no checkout, and
+    neither is a package that merely sits below an unrelated or ignored folder of one (a
+    ``.venv`` inside a checkout): this file must be tracked there. Then the answer is None,
+    and the installed version is in :func:`versions` (``rcmkit``). Never raises.
+
+    Args:
+        repo: a folder of the checkout to ask instead (no tracking check).
+    """
+    if repo is not None:
+        where = Path(repo)
+    else:
+        here = Path(__file__).resolve()
+        where = here.parent
+        if not where.is_dir() or _git(["ls-files", "--error-unmatch", "--", here.name], where) is None:
+            return None
+    head = _git(["rev-parse", "HEAD"], where)
+    if not head:
+        return None
+    dirty = _git(["status", "--porcelain", "--untracked-files=no"], where)
+    return head + ("+dirty" if dirty else "")
 
 
 def provenance(**extra: Any) -> dict[str, Any]:
