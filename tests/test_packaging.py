@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 
-from toolkit import report
+from toolkit import provenance
 from toolkit.problem import PROBLEMS_DIR, list_problems, problem_path
 from toolkit.study import STUDIES, StudyError, load_study, study_dirs
 
@@ -195,16 +195,16 @@ def test_study_folders_default_to_the_working_directory(tmp_path, monkeypatch):
 
 @pytest.mark.skipif(shutil.which("git") is None, reason="git is not installed")
 def test_git_commit_only_for_a_checkout_that_tracks_the_package(tmp_path, monkeypatch):
-    assert report.git_commit() is None or re.match(r"^[0-9a-f]{40}(\+dirty)?$", report.git_commit())
+    assert provenance.git_commit() is None or re.match(r"^[0-9a-f]{40}(\+dirty)?$", provenance.git_commit())
     # a copy of the package outside any checkout (like site-packages): no commit
-    fake = tmp_path / "site" / "toolkit" / "report.py"
+    fake = tmp_path / "site" / "toolkit" / "provenance.py"
     fake.parent.mkdir(parents=True)
     fake.write_text("")
-    monkeypatch.setattr(report, "__file__", str(fake))
-    assert report.git_commit() is None
+    monkeypatch.setattr(provenance, "__file__", str(fake))
+    assert provenance.git_commit() is None
     # a package below an ignored folder of an unrelated checkout (a .venv inside it): no commit
     repo = tmp_path / "repo"
-    venv_pkg = repo / ".venv" / "lib" / "toolkit" / "report.py"
+    venv_pkg = repo / ".venv" / "lib" / "toolkit" / "provenance.py"
     venv_pkg.parent.mkdir(parents=True)
     venv_pkg.write_text("")
     (repo / ".gitignore").write_text(".venv/\n")
@@ -212,11 +212,11 @@ def test_git_commit_only_for_a_checkout_that_tracks_the_package(tmp_path, monkey
     subprocess.run(["git", "init", "-q", str(repo)], check=True)
     subprocess.run([*git, "-C", str(repo), "add", ".gitignore"], check=True)
     subprocess.run([*git, "-C", str(repo), "commit", "-qm", "x"], check=True)
-    monkeypatch.setattr(report, "__file__", str(venv_pkg))
-    assert report.git_commit() is None
+    monkeypatch.setattr(provenance, "__file__", str(venv_pkg))
+    assert provenance.git_commit() is None
     # no git at all: None, not a crash
     monkeypatch.setenv("PATH", str(tmp_path / "nothing"))
-    assert report.git_commit() is None
+    assert provenance.git_commit() is None
 
 
 # ---------------------------------------------------------------------------- the real install

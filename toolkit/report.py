@@ -17,9 +17,6 @@ import io
 import json
 import math
 import os
-import subprocess
-import sys
-import time
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -27,7 +24,8 @@ from typing import Any
 import numpy as np
 
 from toolkit.exceptions import ReportError
-from toolkit.simulate import atomic_write_bytes, machine, versions
+from toolkit.provenance import provenance
+from toolkit.runfile import atomic_write_bytes
 
 #: matplotlib rcParams shared by every study figure (plus the colour cycle :data:`COLORS`).
 STYLE: dict[str, Any] = {
@@ -49,63 +47,6 @@ STYLE: dict[str, Any] = {
 }
 #: Okabe-Ito colour-blind safe palette.
 COLORS = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F0E442", "#000000")
-
-
-
-# ---------------------------------------------------------------------------- provenance
-def _git(args: Sequence[str], cwd: Path) -> str | None:
-    """Stdout of ``git ARGS`` run in ``cwd`` (stripped), or None if git fails or is missing."""
-    try:
-        r = subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return r.stdout.strip() if r.returncode == 0 else None
-
-
-def git_commit(repo: str | Path | None = None) -> str | None:
-    """The git commit the rcmkit code comes from (``+dirty`` if modified), or None.
-
-    Without ``repo``: the checkout that holds this very module, i.e. an editable install or
-    a source tree on ``sys.path``. A regular install (site-packages) is no checkout, and
-    neither is a package that merely sits below an unrelated or ignored folder of one (a
-    ``.venv`` inside a checkout): this file must be tracked there. Then the answer is None,
-    and the installed version is in :func:`toolkit.simulate.versions` (``rcmkit``).
-    Never raises.
-
-    Args:
-        repo: a folder of the checkout to ask instead (no tracking check).
-    """
-    if repo is not None:
-        where = Path(repo)
-    else:
-        here = Path(__file__).resolve()
-        where = here.parent
-        if not where.is_dir() or _git(["ls-files", "--error-unmatch", "--", here.name], where) is None:
-            return None
-    head = _git(["rev-parse", "HEAD"], where)
-    if not head:
-        return None
-    dirty = _git(["status", "--porcelain", "--untracked-files=no"], where)
-    return head + ("+dirty" if dirty else "")
-
-
-def provenance(**extra: Any) -> dict[str, Any]:
-    """Where and with what a result was computed.
-
-    Returns:
-        ``date`` (ISO 8601), ``versions`` (rcmkit, python, casadi, solvers, ...),
-        ``machine`` (cpu, cores, platform), ``git_commit``, ``command`` (argv), plus ``extra``
-        (e.g. ``problem=``, ``seed=``, ``elapsed_s=``).
-    """
-    out: dict[str, Any] = {
-        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "versions": versions(),
-        "machine": machine(),
-        "git_commit": git_commit(),
-        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv else "",
-    }
-    out.update(extra)
-    return out
 
 
 # ---------------------------------------------------------------------------- tables

@@ -74,12 +74,6 @@ def study_argv(args: argparse.Namespace) -> list[str]:
     return argv
 
 
-def study_command(args: argparse.Namespace) -> int:
-    """``rcmkit study NAME [--rerun] [--quick] [--out DIR] [--jobs N] [--scheduler ADDR]``."""
-    mod = load_study(args.name)
-    return int(mod.main(study_argv(args)) or 0)
-
-
 # ---------------------------------------------------------------------------- shared study code
 def reports_dir() -> Path:
     """Default parent of the report folders: ``reports/`` under the working directory."""
