@@ -24,8 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from toolkit.report import COLORS, new_figure, provenance, save_figure, style_axes, write_report
-from toolkit.simulate import load_series
+from toolkit.provenance import provenance
+from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
+from toolkit.runfile import load_series
 from toolkit.study import drop_stale_rows, run_task, study_dirs, study_parser, timing_text
 from toolkit.sweep import run_sweep
 

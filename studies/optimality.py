@@ -23,8 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from toolkit.nlp import optimality_gap
-from toolkit.report import COLORS, new_figure, provenance, save_figure, style_axes, write_report
-from toolkit.simulate import load_series
+from toolkit.provenance import provenance
+from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
+from toolkit.runfile import load_series
 from toolkit.study import drop_stale_rows, study_dirs, study_parser, sweep_task, timing_text
 from toolkit.sweep import run_sweep
 

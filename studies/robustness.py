@@ -28,7 +28,8 @@ import time
 
 import numpy as np
 
-from toolkit.report import COLORS, new_figure, provenance, save_figure, style_axes, write_report
+from toolkit.provenance import provenance
+from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
 from toolkit.study import run_task, study_dirs, study_parser, timing_text
 from toolkit.sweep import run_sweep
 

@@ -33,7 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from toolkit.report import COLORS, new_figure, provenance, save_figure, style_axes, write_report
+from toolkit.provenance import provenance
+from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
 from toolkit.study import study_dirs, study_parser, timing_text
 from toolkit.sweep import run_sweep
 
@@ -54,7 +55,8 @@ def make_states(prob: str, duration: float, every: int, path: Path) -> None:
 
     from toolkit.problem import load_problem
     from toolkit.qp import TickQPBuilder
-    from toolkit.simulate import atomic_write_bytes, run
+    from toolkit.runfile import atomic_write_bytes
+    from toolkit.simulate import run
 
     p = load_problem(prob).with_(duration=duration)
     res = run(p, "proxqp-warm", check_feasibility=False)

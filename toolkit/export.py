@@ -31,6 +31,7 @@ import numpy as np
 from toolkit.exceptions import ExportError
 from toolkit.problem import Problem
 from toolkit.qp import TickQPBuilder
+from toolkit.runfile import json_default
 from toolkit.solvers.base import TickSolution
 
 TEST_SET_FILE = "rcmkit_qps.py"
@@ -134,7 +135,8 @@ def export_qps(problem: Problem, out: str | Path, every: int = 100,
         ExportError: ``out`` exists and is not a directory, or ``every`` < 1.
         UnknownMethodError, SolverNotFound: a method name is not available.
     """
-    from toolkit.simulate import run, versions
+    from toolkit.provenance import versions
+    from toolkit.simulate import run
     from toolkit.solvers import make_method
 
     out = Path(out)
@@ -198,7 +200,7 @@ def export_qps(problem: Problem, out: str | Path, every: int = 100,
         "versions": versions(),
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2, default=_json) + "\n")
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2, default=json_default) + "\n")
     title = f"rcmkit tick QPs: {problem.name} ({builder.rcm_form} RCM form)"
     desc = (f"Reduced tick QPs (DESIGN 2.4) of a {problem.duration:g} s closed-loop run of "
             f"'{method}' on {problem.name}, every {every}-th tick; 7 variables, "
@@ -234,10 +236,3 @@ Exported by `rcmkit export-qps`: {len(ticks)} reduced tick QPs (every {every}-th
 * `manifest.json`: problem, methods, statuses, versions.
 """
 
-
-def _json(o: Any) -> Any:
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    return str(o)

@@ -24,10 +24,8 @@ from toolkit.metrics import limit_margins, state_metrics, summarize
 from toolkit.params import RcmForm
 from toolkit.problem import Problem
 from toolkit.provenance import machine, versions
-from toolkit.runfile import atomic_write_bytes, load_series, save_series  # noqa: F401 - re-export
+from toolkit.runfile import save_series
 from toolkit.solvers.base import Method, Status, TickSolution
-
-# Re-export: toolkit/sweep.py and studies/ still import atomic_write_bytes, load_series from here.
 
 SERIES_KEYS = (
     "t", "q", "qdot", "tip", "tip_des", "rcm_point", "tracking_error", "rcm_error",

@@ -55,7 +55,7 @@ from typing import Any
 import numpy as np
 
 from toolkit.exceptions import SweepError
-from toolkit.simulate import atomic_write_bytes
+from toolkit.runfile import atomic_write_bytes
 
 SCHEMA = "rcmkit.sweep/1"
 _KEY_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._=+,-]{0,200}$")
