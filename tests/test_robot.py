@@ -71,8 +71,8 @@ def test_unknown_frame_lists_valid_frames():
 
 
 def test_wrong_joint_count():
-    # The chain to link 5 has only 5 joints.
-    with pytest.raises(RobotError, match="5 degrees of freedom.*exactly 7"):
+    # The chain to link 5 has only 5 joints (issue 15: n >= 6 joints are accepted).
+    with pytest.raises(RobotError, match="has 5 joints .*at least 6"):
         load_robot(lwr4p_urdf_path(), "lwr_link_5")
 
 

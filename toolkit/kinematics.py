@@ -1,19 +1,27 @@
-"""Exact symbolic kinematics of a 7-DoF robot with a straight tool, in CasADi SX.
+"""Exact symbolic kinematics of a serial robot (n >= 6 joints) with a straight tool, in CasADi SX.
 
 Built from a :class:`toolkit.robot.Robot` by composing Pinocchio's numeric joint
-placements with symbolic joint rotations, so every derivative below is exact (AD):
+placements with symbolic joint rotations (one angle per joint, continuous joints too),
+so every derivative below is exact (AD). With ``a`` the tool axis and ``o`` the tool
+offset in the flange frame (defaults ``a = +z``, ``o = 0``, the paper's tool):
 
-* flange pose ``T(q)`` (4, 4); tool tip ``f1(q) = p_flange + L z_flange`` (3,);
-* ``J_T = df1/dq`` (3, 7) and the tensor ``h_i = dJ_T/dq_i`` (7 matrices (3, 7));
+* flange pose ``T(q)`` (4, 4); shaft start ``r_{m-1} = p_flange + R_flange o`` (3,);
+  tool tip ``f1(q) = r_m = r_{m-1} + L R_flange a`` (3,);
+* ``J_T = df1/dq`` (3, n) and the tensor ``h_i = dJ_T/dq_i`` (n matrices (3, n));
 * ``mu = sqrt(det(J_T J_T^T))`` and ``grad log mu`` by AD **and** by the paper's
   construction ``(J_T <> h) psi`` of eqs. (16)-(18), ``psi = vec((J_T J_T^T)^-1)``;
 * the RCM error in two forms (DESIGN §2.2), for a trocar point ``r_rcm`` (3,):
   ``paper``: eq. (2), ``(r_rcm - r_{m-1}) x (r_m - r_{m-1}) / d`` with ``d = |r_m - r_{m-1}|``
   (3 components, Jacobian of rank 2 on the shaft); ``tangent``: the components of
-  ``r_rcm - r_{m-1}`` along the flange x and y axes (2 components, full rank);
-* the distance from the trocar point to the shaft line (equal to the norm of either form).
+  ``r_rcm - r_{m-1}`` along two unit axes ``u, v`` orthogonal to the tool axis
+  (:func:`toolkit.robot.tangent_axes`; exactly the flange x and y axes for ``a = +z``),
+  2 components, full rank;
+* the distance from the trocar point to the shaft line (equal to the norm of either form)
+  and the trocar's abscissa along the shaft from ``r_{m-1}``.
 
-``vec`` is column-major everywhere, as in the paper and in CasADi.
+``p_flange`` is always the flange origin; ``shaft_start`` is ``r_{m-1}`` (the same point
+when the tool offset is zero). ``vec`` is column-major everywhere, as in the paper and in
+CasADi.
 """
 
 from __future__ import annotations
@@ -53,22 +61,50 @@ def diamond(J: ca.SX, h: list[ca.SX]) -> ca.SX:
     return ca.vertcat(*rows)
 
 
+def frame_vector(R: ca.SX, v: np.ndarray) -> ca.SX:
+    """``R @ v`` for a constant (3,) ``v``; a ±basis ``v`` picks the column exactly (no products)."""
+    v = np.asarray(v, dtype=float)
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = 1.0
+        if np.array_equal(v, e):
+            return R[:, k]
+        if np.array_equal(v, -e):
+            return -R[:, k]
+    return R @ ca.DM(v)
+
+
 def rcm_paper(p_flange: ca.SX, tip: ca.SX, r_rcm: ca.SX) -> ca.SX:
-    """RCM error of eq. (2): ``(r_rcm - r_{m-1}) x (r_m - r_{m-1}) / |r_m - r_{m-1}|``, (3,)."""
+    """RCM error of eq. (2): ``(r_rcm - r_{m-1}) x (r_m - r_{m-1}) / |r_m - r_{m-1}|``, (3,).
+
+    ``p_flange`` is the shaft start ``r_{m-1}`` (the flange origin when the tool offset is 0).
+    """
     a = r_rcm - p_flange
     s = tip - p_flange
     return ca.cross(a, s) / ca.norm_2(s)
 
 
-def rcm_tangent(R_flange: ca.SX, p_flange: ca.SX, r_rcm: ca.SX) -> ca.SX:
-    """Tangent RCM error: ``r_rcm - r_{m-1}`` along the flange x and y axes, (2,)."""
+def rcm_tangent(R_flange: ca.SX, p_flange: ca.SX, r_rcm: ca.SX,
+                axes: tuple[np.ndarray, np.ndarray] | None = None) -> ca.SX:
+    """Tangent RCM error: ``r_rcm - r_{m-1}`` along two axes orthogonal to the tool, (2,).
+
+    Args:
+        R_flange: (3, 3) flange orientation.
+        p_flange: (3,) the shaft start ``r_{m-1}`` (the flange origin when the tool offset is 0).
+        r_rcm: (3,) trocar point.
+        axes: the two unit axes (u, v) in the flange frame, orthogonal to the tool axis;
+            default the flange x and y axes (tool along +z).
+    """
     a = r_rcm - p_flange
-    return ca.vertcat(ca.dot(R_flange[:, 0], a), ca.dot(R_flange[:, 1], a))
+    if axes is None:
+        return ca.vertcat(ca.dot(R_flange[:, 0], a), ca.dot(R_flange[:, 1], a))
+    u, v = axes
+    return ca.vertcat(ca.dot(frame_vector(R_flange, u), a), ca.dot(frame_vector(R_flange, v), a))
 
 
 @dataclass(frozen=True)
 class KinematicsOutputs:
-    """Names and shapes of the fused kinematics Function's outputs (inputs: q (7,), r_rcm (3,))."""
+    """Names and shapes of the fused kinematics Function's outputs (inputs: q (n,), r_rcm (3,))."""
 
     names: tuple[str, ...]
     shapes: dict[str, tuple[int, int]]
@@ -77,10 +113,13 @@ class KinematicsOutputs:
 class Kinematics:
     """Symbolic kinematics of a :class:`Robot` (CasADi SX), plus numeric helpers.
 
-    Attributes (CasADi SX expressions of the symbols ``q`` (7,) and ``r_rcm`` (3,)):
-        T_flange (4, 4), p_flange (3,), R_flange (3, 3), tip (3,), J (3, 7), h (list of 7 (3, 7)),
-        JJt (3, 3), mu (), psi (9,), grad_logmu (7,) by AD, grad_logmu_diamond (7,),
-        diamond (7, 9), e_rcm[form], J_rcm[form], shaft_distance ().
+    Attributes (CasADi SX expressions of the symbols ``q`` (n,) and ``r_rcm`` (3,), n the
+    robot's number of joints):
+        T_flange (4, 4), p_flange (3,) the flange origin, R_flange (3, 3), shaft_start (3,)
+        ``r_{m-1}``, tool_axis (3,) the tool axis in the world, tip (3,), J (3, n),
+        h (list of n (3, n)), JJt (3, 3), mu (), psi (9,), grad_logmu (n,) by AD,
+        grad_logmu_diamond (n,), diamond (n, 9), e_rcm[form], J_rcm[form],
+        shaft_distance (), shaft_abscissa ().
     """
 
     def __init__(self, robot: Robot):
@@ -96,9 +135,14 @@ class Kinematics:
         self.T_flange = T
         self.R_flange = T[:3, :3]
         self.p_flange = T[:3, 3]
-        self.tip = self.p_flange + robot.tool_length * self.R_flange[:, 2]
-        self.J = ca.jacobian(self.tip, self.q)  # (3, 7)
-        dvecJ = ca.jacobian(ca.vec(self.J), self.q)  # (21, 7): column i is vec(h_i)
+        offset = np.asarray(robot.tool_offset, dtype=float)
+        # Shaft start r_{m-1}: the flange origin itself when there is no offset (same SX).
+        self.shaft_start = (self.p_flange if not np.any(offset)
+                            else self.p_flange + self.R_flange @ ca.DM(offset))
+        self.tool_axis = frame_vector(self.R_flange, robot.tool_axis)
+        self.tip = self.shaft_start + robot.tool_length * self.tool_axis
+        self.J = ca.jacobian(self.tip, self.q)  # (3, n)
+        dvecJ = ca.jacobian(ca.vec(self.J), self.q)  # (3n, n): column i is vec(h_i)
         self.h = [ca.reshape(dvecJ[:, i], 3, self.nq) for i in range(self.nq)]
         self.JJt = self.J @ self.J.T
         self.det_JJt = ca.det(self.JJt)
@@ -107,17 +151,21 @@ class Kinematics:
         self.grad_logmu = ca.gradient(self.logmu, self.q)
         self.grad_mu = ca.gradient(self.mu, self.q)
         self.psi = ca.vec(ca.inv(self.JJt))
-        self.diamond = diamond(self.J, self.h)  # (7, 9)
+        self.diamond = diamond(self.J, self.h)  # (n, 9)
         self.grad_logmu_diamond = self.diamond @ self.psi
+        axes = robot.tangent_axes
+        default_axes = (np.array_equal(axes[0], [1.0, 0.0, 0.0])
+                        and np.array_equal(axes[1], [0.0, 1.0, 0.0]))
         self.e_rcm = {
-            RcmForm.PAPER: rcm_paper(self.p_flange, self.tip, self.r_rcm),
-            RcmForm.TANGENT: rcm_tangent(self.R_flange, self.p_flange, self.r_rcm),
+            RcmForm.PAPER: rcm_paper(self.shaft_start, self.tip, self.r_rcm),
+            RcmForm.TANGENT: rcm_tangent(self.R_flange, self.shaft_start, self.r_rcm,
+                                         None if default_axes else axes),
         }
         self.J_rcm = {k: ca.jacobian(v, self.q) for k, v in self.e_rcm.items()}
-        a = self.r_rcm - self.p_flange
-        s = self.tip - self.p_flange
+        a = self.r_rcm - self.shaft_start
+        s = self.tip - self.shaft_start
         self.shaft_distance = ca.norm_2(ca.cross(a, s)) / ca.norm_2(s)
-        # Signed position of the trocar's foot along the shaft, from the flange [m].
+        # Signed position of the trocar's foot along the shaft, from the shaft start r_{m-1} [m].
         self.shaft_abscissa = ca.dot(a, s) / ca.norm_2(s)
         self._fn_cache: dict[str, ca.Function] = {}
 
@@ -131,10 +179,10 @@ class Kinematics:
     def fused(self, rcm_form: RcmForm | str = RcmForm.TANGENT) -> ca.Function:
         """One CasADi Function with every per-tick kinematic quantity (one call per tick).
 
-        Inputs: ``q`` (7,), ``r_rcm`` (3,). Outputs: ``tip`` (3,), ``p_flange`` (3,),
-        ``R_flange`` (3, 3), ``J`` (3, 7), ``mu`` (), ``grad_logmu`` (7,), ``psi`` (9,),
-        ``diamond`` (7, 9), ``e_rcm`` (2,) or (3,), ``J_rcm`` (2, 7) or (3, 7),
-        ``shaft_distance`` ().
+        Inputs: ``q`` (n,), ``r_rcm`` (3,). Outputs: ``tip`` (3,), ``p_flange`` (3,) the
+        flange origin, ``R_flange`` (3, 3), ``J`` (3, n), ``mu`` (), ``grad_logmu`` (n,),
+        ``psi`` (9,), ``diamond`` (n, 9), ``e_rcm`` (2,) or (3,), ``J_rcm`` (2, n) or (3, n),
+        ``shaft_distance`` (), ``shaft_start`` (3,) ``r_{m-1}``.
         """
         rcm_form = RcmForm.parse(rcm_form)
         key = f"fused_{rcm_form}"
@@ -153,6 +201,7 @@ class Kinematics:
                     "e_rcm": self.e_rcm[rcm_form],
                     "J_rcm": self.J_rcm[rcm_form],
                     "shaft_distance": self.shaft_distance,
+                    "shaft_start": self.shaft_start,
                 },
             )
         return self._fn_cache[key]
@@ -160,8 +209,8 @@ class Kinematics:
     def derivatives(self) -> ca.Function:
         """Function of ``(q, r_rcm)`` with the heavier derivative objects.
 
-        Outputs: ``h`` (21, 7) whose column i is ``vec(h_i)``, ``grad_logmu`` (7,),
-        ``grad_logmu_diamond`` (7,), ``J_rcm_paper`` (3, 7), ``J_rcm_tangent`` (2, 7).
+        Outputs: ``h`` (3n, n) whose column i is ``vec(h_i)``, ``grad_logmu`` (n,),
+        ``grad_logmu_diamond`` (n,), ``J_rcm_paper`` (3, n), ``J_rcm_tangent`` (2, n).
         """
         if "derivatives" not in self._fn_cache:
             self._fn_cache["derivatives"] = self.function(
@@ -189,7 +238,7 @@ class Kinematics:
         """Evaluate the fused Function numerically.
 
         Returns:
-            dict of numpy arrays: vectors as 1-D arrays ((3,), (7,), (9,)), matrices 2-D,
+            dict of numpy arrays: vectors as 1-D arrays ((3,), (n,), (9,)), matrices 2-D,
             scalars as 0-D arrays (``float(out["mu"])`` works).
         """
         r = np.zeros(3) if r_rcm is None else np.asarray(r_rcm, dtype=float)
