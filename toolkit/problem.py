@@ -184,12 +184,24 @@ class ProblemSection(_Strict):
 
 
 class RobotSection(_Strict):
-    """``[robot]``: a named robot, or a URDF with its flange frame; tool length [m]."""
+    """``[robot]``: a named robot, or a URDF with its flange frame; locks; the tool frame.
+
+    Keys: ``name``; ``urdf`` (relative to the problem file) and ``flange_frame``;
+    ``tool_length`` [m]; ``lock``, a table of joint name -> fixed value [rad, or m for a
+    prismatic joint], on or off the chain (``lock = { torso_lift_joint = 0.15 }``);
+    ``tool_axis``, the unit tool axis in the flange frame (default [0, 0, 1]);
+    ``tool_offset``, flange origin -> shaft start in the flange frame [m] (default 0).
+    Continuous joints get no position box from the robot (-inf, +inf); ``[limits]`` q_min
+    and q_max may give finite ones.
+    """
 
     name: Str | None = None
     urdf: Str | None = None
     flange_frame: Str | None = None
     tool_length: Num = 0.30
+    lock: dict[str, Num] | None = None
+    tool_axis: Vec3 = [0.0, 0.0, 1.0]
+    tool_offset: Vec3 = [0.0, 0.0, 0.0]
 
 
 class StartSection(_Strict):
@@ -680,10 +692,24 @@ def _check_time(pr: ProblemSection, path: str | None) -> None:
 
 
 def _robot(rs: RobotSection, path: str | None) -> Robot:
-    """``[robot]``: a URDF with its flange frame, or a built-in robot by name."""
+    """``[robot]``: a URDF with its flange frame, or a built-in robot by name; lock; tool frame."""
     if not 0 < rs.tool_length <= MAX_TOOL_LENGTH:
         raise _fail(f"must be a positive length of at most {MAX_TOOL_LENGTH:g} m, got "
                     f"{rs.tool_length}", path, "robot.tool_length")
+    if not np.linalg.norm(rs.tool_axis) > 1e-9:
+        raise _fail(f"must be a non-zero direction in the flange frame, got {rs.tool_axis}",
+                    path, "robot.tool_axis")
+    if not np.linalg.norm(rs.tool_offset) <= MAX_TOOL_LENGTH:
+        raise _fail(f"must be at most {MAX_TOOL_LENGTH:g} m from the flange, got "
+                    f"{rs.tool_offset}", path, "robot.tool_offset")
+    tool = {"lock": dict(rs.lock or {}), "tool_axis": rs.tool_axis,
+            "tool_offset": rs.tool_offset}
+
+    def fail(e: RobotError, default: str) -> ProblemError:
+        key = getattr(e, "key", None)
+        fld = default if key in (None, "urdf", "tool_length") else f"robot.{key}"
+        return _fail(str(e), path, fld)
+
     if rs.urdf is not None:
         if rs.flange_frame is None:
             raise _fail("a URDF robot needs flange_frame (the link the tool is mounted on)", path,
@@ -692,9 +718,9 @@ def _robot(rs: RobotSection, path: str | None) -> Robot:
         if not urdf.is_absolute() and path is not None:
             urdf = Path(path).parent / urdf
         try:
-            return load_robot(urdf, rs.flange_frame, rs.tool_length, name=rs.name)
+            return load_robot(urdf, rs.flange_frame, rs.tool_length, name=rs.name, **tool)
         except RobotError as e:
-            raise _fail(str(e), path, "robot.urdf") from None
+            raise fail(e, "robot.urdf") from None
     if rs.flange_frame is not None:
         raise _fail("only used with urdf; a named robot has its own flange", path,
                     "robot.flange_frame")
@@ -704,9 +730,9 @@ def _robot(rs: RobotSection, path: str | None) -> Robot:
                     f"allowed: {', '.join(ROBOTS)} (or give urdf and flange_frame)",
                     path, "robot.name")
     try:
-        return robot_by_name(name, rs.tool_length)
+        return robot_by_name(name, rs.tool_length, **tool)
     except RobotError as e:
-        raise _fail(str(e), path, "robot.name") from None
+        raise fail(e, "robot.name") from None
 
 
 def _limits(lim: LimitsSection, robot: Robot,
