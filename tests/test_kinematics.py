@@ -160,3 +160,13 @@ def test_paper_rcm_rows_are_rank_deficient_everywhere(lwr):
         Jp = np.array(deriv(q=q, r_rcm=r)["J_rcm_paper"])
         s = np.linalg.svd(np.vstack([out["J"], Jp]), compute_uv=False)
         assert s[4] > 1e-6 * s[0] and s[5] <= 1e-12 * s[0]
+
+
+def test_default_tool_shaft_starts_at_the_flange_origin(kin):
+    """Issue 15: with tool_axis +z and no offset, shaft_start is p_flange and tip is p + L z."""
+    assert kin.shaft_start is kin.p_flange
+    for q in random_qs(kin.robot, 5, seed=15):
+        out = kin.evaluate(q)
+        np.testing.assert_array_equal(out["shaft_start"], out["p_flange"])
+        L = kin.robot.tool_length
+        np.testing.assert_allclose(out["tip"], out["p_flange"] + L * out["R_flange"][:, 2], atol=1e-15)
