@@ -266,6 +266,13 @@ class Robot:
 
 
 # ---------------------------------------------------------------------------- helpers
+def _error(message: str, key: str) -> RobotError:
+    """A :class:`RobotError` tagged with the ``[robot]`` key at fault (``err.key``)."""
+    err = RobotError(message)
+    err.key = key  # type: ignore[attr-defined]
+    return err
+
+
 def file_sha256(path: str | Path) -> str:
     """SHA-256 (hex) of a file's bytes."""
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
@@ -295,7 +302,8 @@ def _unit_axis(v: Any, what: str) -> np.ndarray:
     a = _vector3(v, what)
     n = float(np.linalg.norm(a))
     if not n > 1e-9:
-        raise RobotError(f"{what} must be a non-zero vector in the flange frame, got {a.tolist()}")
+        raise _error(f"{what} must be a non-zero vector in the flange frame, got {a.tolist()}",
+                     what)
     if abs(n - 1.0) > 1e-9:
         a = a / n
     return a
@@ -305,9 +313,9 @@ def _vector3(v: Any, what: str) -> np.ndarray:
     try:
         a = np.array(v, dtype=float).ravel()
     except (TypeError, ValueError):
-        raise RobotError(f"{what} must be 3 numbers [x, y, z], got {v!r}") from None
+        raise _error(f"{what} must be 3 numbers [x, y, z], got {v!r}", what) from None
     if a.shape != (3,) or not np.all(np.isfinite(a)):
-        raise RobotError(f"{what} must be 3 finite numbers [x, y, z], got {v!r}")
+        raise _error(f"{what} must be 3 finite numbers [x, y, z], got {v!r}", what)
     return a
 
 
@@ -363,11 +371,11 @@ def _kind_and_axis(joint: Any, name: str, path: Path) -> tuple[str, np.ndarray]:
                  else np.asarray(joint.extract().axis, dtype=float).ravel())
             return label, a / np.linalg.norm(a)
     if kind in _PRISMATIC:
-        raise RobotError(f"{path.name}: joint '{name}' on the chain is prismatic; rcmkit "
-                         f"drives revolute joints only: lock it at a length, e.g. "
-                         f"lock = {{ {name} = 0.1 }} (m)")
-    raise RobotError(f"{path.name}: joint '{name}' on the chain is of type {kind}; only "
-                     "revolute and continuous joints are supported (lock it)")
+        raise _error(f"{path.name}: joint '{name}' on the chain is prismatic; rcmkit "
+                     f"drives revolute joints only: lock it at a length, e.g. "
+                     f"lock = {{ {name} = 0.1 }} (m)", "lock")
+    raise _error(f"{path.name}: joint '{name}' on the chain is of type {kind}; only "
+                 "revolute and continuous joints are supported (lock it)", "lock")
 
 
 def _parse_urdf(path: Path) -> Any:
@@ -397,27 +405,27 @@ def _reference_configuration(full: Any, lock: Mapping[str, float], path: Path) -
     valid = [full.names[j] for j in range(1, full.njoints)]
     for name, value in lock.items():
         if name == "universe" or not full.existJointName(name):
-            raise RobotError(f"{path.name}: cannot lock unknown joint '{name}'; joints are: "
-                             f"{', '.join(valid)}")
+            raise _error(f"{path.name}: cannot lock unknown joint '{name}'; joints are: "
+                         f"{', '.join(valid)}", "lock")
         try:
             val = float(value)
         except (TypeError, ValueError):
-            raise RobotError(f"lock value of '{name}' must be a number (rad or m), "
-                             f"got {value!r}") from None
+            raise _error(f"lock value of '{name}' must be a number (rad or m), "
+                         f"got {value!r}", "lock") from None
         if not math.isfinite(val):
-            raise RobotError(f"lock value of '{name}' must be finite, got {value!r}")
+            raise _error(f"lock value of '{name}' must be finite, got {value!r}", "lock")
         j = full.getJointId(name)
         nq, nv, iq = full.nqs[j], full.nvs[j], full.idx_qs[j]
         if nv != 1:
-            raise RobotError(f"{path.name}: joint '{name}' has {nv} degrees of freedom; only "
-                             "1-DoF joints can be locked at a value")
+            raise _error(f"{path.name}: joint '{name}' has {nv} degrees of freedom; only "
+                         "1-DoF joints can be locked at a value", "lock")
         if nq == 2:  # continuous: cos/sin
             x[iq], x[iq + 1] = math.cos(val), math.sin(val)
             continue
         lo, hi = float(full.lowerPositionLimit[iq]), float(full.upperPositionLimit[iq])
         if lo < hi and not lo <= val <= hi:
-            raise RobotError(f"{path.name}: lock value {val:g} of '{name}' is outside its limits "
-                             f"[{lo:g}, {hi:g}]")
+            raise _error(f"{path.name}: lock value {val:g} of '{name}' is outside its limits "
+                         f"[{lo:g}, {hi:g}]", "lock")
         x[iq] = val
     return x
 
@@ -450,7 +458,9 @@ def load_robot(
         ``tool_shaft_start`` frames.
 
     Raises:
-        RobotError: missing or malformed file (one line with the parser's cause), unknown
+        RobotError: (its ``key`` attribute names the argument at fault where one is, e.g.
+            ``"lock"``, ``"tool_axis"``, ``"flange_frame"``) missing or malformed file (one
+            line with the parser's cause), unknown
             frame, unknown lock joint (the message lists the valid names), a lock value
             outside the joint's limits, fewer than 6 joints left on the chain, a prismatic
             or multi-DoF joint left on the chain, missing velocity limits, a bad tool frame
@@ -464,9 +474,11 @@ def load_robot(
     try:
         L = float(tool_length)
     except (TypeError, ValueError):
-        raise RobotError(f"tool_length must be a positive number of metres, got {tool_length!r}") from None
+        raise _error(f"tool_length must be a positive number of metres, got {tool_length!r}",
+                     "tool_length") from None
     if not (np.isfinite(L) and L > 0):
-        raise RobotError(f"tool_length must be a positive number of metres, got {tool_length!r}")
+        raise _error(f"tool_length must be a positive number of metres, got {tool_length!r}",
+                     "tool_length")
     axis = _unit_axis(tool_axis, "tool_axis")
     offset = _vector3(tool_offset, "tool_offset")
     lock = dict(lock or {})
@@ -474,8 +486,9 @@ def load_robot(
     full = _parse_urdf(path)
     if not full.existFrame(flange_frame):
         names = [f.name for f in full.frames if f.name != "universe"]
-        raise RobotError(
-            f"unknown frame '{flange_frame}' in {path.name}; frames are: {', '.join(names)}"
+        raise _error(
+            f"unknown frame '{flange_frame}' in {path.name}; frames are: {', '.join(names)}",
+            "flange_frame",
         )
     for reserved in (TOOL_TIP_FRAME, TOOL_BASE_FRAME):
         if full.existFrame(reserved):
@@ -499,10 +512,11 @@ def load_robot(
     if n < MIN_JOINTS:
         names = [model.names[j] for j in range(1, model.njoints)]
         after = f" after locking {', '.join(locked_on_chain)}" if locked_on_chain else ""
-        raise RobotError(
+        raise _error(
             f"{path.name}: the chain to '{flange_frame}' has {n} joints{after} "
             f"({', '.join(names) or 'none'}); rcmkit needs at least {MIN_JOINTS} "
-            "(tracking 3 + RCM 2 + 1 for manipulability)"
+            "(tracking 3 + RCM 2 + 1 for manipulability)",
+            "lock" if locked_on_chain else "flange_frame",
         )
     fid = model.getFrameId(flange_frame)
     frame = model.frames[fid]
