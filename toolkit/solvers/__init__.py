@@ -27,6 +27,7 @@ FAMILIES = (
     "toolkit.solvers.proxqp_warm",
     "toolkit.solvers.qpsolvers_backend",
     "toolkit.solvers.cvxpy_backend",
+    "toolkit.solvers.mpc",  # receding-horizon NMPC (issue 14)
 )
 
 _REGISTRY: dict[str, Callable[..., Method]] | None = None

@@ -1,0 +1,174 @@
+"""Receding-horizon NMPC (toolkit.solvers.mpc): constraints, statuses, horizon vs optimum, RTI."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from toolkit.exceptions import OptionError
+from toolkit.nlp import optimality_gap, trajectory_reference
+from toolkit.problem import load_problem
+from toolkit.simulate import run
+from toolkit.solvers import Status, make_method
+from toolkit.solvers.mpc import Mpc, MpcRti, map_status
+
+TOL_EQ = 1e-7  # [m] equality residual of a converged plan (solver tolerance 1e-8, scaled)
+
+
+def _problem(name: str = "paper_sinusoid", duration: float = 0.05):
+    return load_problem(name).with_(duration=duration)
+
+
+def _check_plan(pr, plan, q_meas, t):
+    """Re-check a plan's constraints with Pinocchio and numpy (not the NLP's own functions)."""
+    Q, U, h = plan.q, plan.qdot, plan.h
+    N = U.shape[0]
+    assert Q.shape == (N + 1, 7)
+    assert np.max(np.abs(Q[0] - q_meas)) <= 1e-12  # q_0 is the measured state
+    assert np.max(np.abs(Q[1:] - Q[:-1] - h * U)) <= 1e-9  # q_{i+1} = q_i + h qd_i
+    Xd = pr.trajectory.sample(t + h * np.arange(1, N + 1))
+    for i in range(1, N + 1):
+        tip, _ = pr.robot.pin_tip(Q[i])
+        assert np.max(np.abs(tip - Xd[i - 1])) <= TOL_EQ
+        T = pr.robot.pin_flange(Q[i])
+        a = pr.r_rcm - T[:3, 3]
+        e_rcm = np.array([T[:3, 0] @ a, T[:3, 1] @ a])  # tangent RCM form
+        assert np.max(np.abs(e_rcm)) <= TOL_EQ
+    assert np.all(Q[1:] <= pr.q_max + 1e-9) and np.all(Q[1:] >= pr.q_min - 1e-9)
+    assert np.all(np.abs(U) <= pr.qd_max + 1e-9)
+    lb = np.maximum(-pr.qd_max, pr.alpha * (pr.q_min - q_meas))
+    ub = np.minimum(pr.qd_max, pr.alpha * (pr.q_max - q_meas))
+    assert np.all(U[0] <= ub + 1e-9) and np.all(U[0] >= lb - 1e-9)  # command inside Omega
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "fatrop"])
+def test_converged_plans_satisfy_their_constraints_and_report_the_solver_status(solver):
+    pr = _problem(duration=0.03)
+    m = Mpc(pr, N=4, solver=solver, compile=False)
+    m.reset(pr.q0)
+    q = pr.q0.copy()
+    for k in range(pr.n_ticks):
+        t = k * pr.dt
+        sol = m.step(k, t, q)
+        assert sol.status is Status.OPTIMAL, sol.extras
+        # the solver's own word, as the solver gave it
+        stats = m.solver.stats()
+        assert sol.extras["return_status"] == str(stats["return_status"])
+        assert sol.extras["unified_status"] == stats["unified_return_status"]
+        assert sol.extras["solver"] == solver and sol.extras["iterations"] >= 0
+        assert sol.kkt_residual is not None and sol.kkt_residual <= 1e-6
+        _check_plan(pr, m.plan, q, t)
+        assert np.array_equal(sol.x, m.plan.qdot[0])
+        q = q + pr.dt * sol.x
+
+
+def test_unsolvable_tick_is_not_optimal_and_keeps_the_solver_status():
+    # the velocity limit is far too small to keep the tip on the path for one stage
+    pr = _problem().with_(qd_max=np.full(7, 1e-4))
+    m = Mpc(pr, N=3, solver="ipopt", compile=False, solver_options={"max_iter": 50})
+    m.reset(pr.q0)
+    sol = m.step(0, 0.0, pr.q0)
+    assert sol.status in (Status.INFEASIBLE, Status.INACCURATE, Status.FAILED)
+    assert sol.extras["return_status"] == str(m.solver.stats()["return_status"])
+    assert sol.primal_residual is not None and sol.primal_residual > 1e-6
+    assert np.all(np.abs(sol.x) <= 1e-4 + 1e-12)  # the command stays inside the box
+
+
+def test_status_map():
+    assert map_status({"return_status": "Solve_Succeeded"}) is Status.OPTIMAL
+    assert map_status({"return_status": "Maximum_Iterations_Exceeded"}) is Status.INACCURATE
+    assert map_status({"return_status": "Solved_To_Acceptable_Level"}) is Status.INACCURATE
+    assert map_status({"return_status": "Infeasible_Problem_Detected"}) is Status.INFEASIBLE
+    assert map_status({"return_status": 0, "unified_return_status": "SOLVER_RET_SUCCESS"}) \
+        is Status.OPTIMAL
+    assert map_status({"return_status": "Restoration_Failed"}) is Status.FAILED
+    assert map_status({}) is Status.FAILED
+
+
+def test_gap_to_the_trajectory_optimum_shrinks_with_the_horizon():
+    # 0.3 s: the longest horizon (0.4 s) sees the whole remaining task at every solve
+    pr = _problem(duration=0.3)
+    ref = trajectory_reference(pr, 0.01)
+    assert ref.success
+    gaps = []
+    for N in (1, 3, 10, 40):
+        r = run(pr, Mpc(pr, N=N, replan=10, solver="ipopt", compile=False), check_feasibility=False)
+        assert r.summary["tracking_error_max_m"] < 5e-4 and r.summary["rcm_error_max_m"] < 5e-4
+        gaps.append(optimality_gap(r.series, ref.series())["mean"])
+    assert all(b <= a + 1e-4 for a, b in zip(gaps, gaps[1:])), gaps
+    assert abs(gaps[-1]) <= 0.005, gaps
+
+
+def test_rti_iterated_at_a_fixed_state_converges_to_the_converged_plan():
+    pr = _problem(duration=0.06)
+    conv = Mpc(pr, N=6, solver="ipopt", compile=False)
+    r = run(pr, conv, check_feasibility=False)
+    q, t = r.series["q"][-1], float(r.series["t"][-1])  # a state on the path, 6 stages in
+    ref = conv.solve_at(q, t)[-1]
+    assert ref.status is Status.OPTIMAL
+    rti = MpcRti(pr, N=6, compile=False, tol=1e-10)  # iterate past the default 1e-6
+    rti.reset(pr.q0)  # its plan was made at t = 0 from q0: the warm start is 0.06 s old
+    plans = rti.solve_at(q, t, iterations=25)
+    first, last = plans[0], plans[-1]
+    assert np.max(np.abs(first.q - ref.q)) > 1e-7  # one iteration is not the solution ...
+    # ... iterating converges to it: a KKT point of the same NLP, the same plan (to the
+    # flatness of mu along the path: the converged plan itself is accurate to ~1e-5 rad)
+    lbx, ubx = rti.nlp.bounds(q)
+    assert max(rti.nlp.residuals(last.w, t, last.lam_g, last.lam_x, lbx, ubx)) < 1e-7
+    assert np.max(np.abs(last.q - ref.q)) < 1e-4
+    assert np.max(np.abs(last.qdot - ref.qdot)) < 1e-2
+    f = rti.nlp.nlp["f"]
+    import casadi as ca
+
+    fun = ca.Function("f", [rti.nlp.w_sym, rti.nlp.p_sym], [f])
+    assert abs(float(fun(last.w, t)) - float(fun(ref.w, t))) < 1e-9
+    assert first.return_status == "Maximum_Iterations_Exceeded"
+
+
+def test_rti_closed_loop_tracks_and_reports_residuals():
+    pr = _problem(duration=0.05)
+    r = run(pr, MpcRti(pr, N=4, compile=False), check_feasibility=False)
+    assert r.summary["tracking_error_max_m"] < 1e-4 and r.summary["rcm_error_max_m"] < 1e-4
+    assert set(r.series["status"]) <= {"optimal", "inaccurate"}
+    assert np.all(np.isfinite(r.series["kkt_residual"]))
+
+
+def test_replan_follows_the_plan_between_solves():
+    pr = _problem(duration=0.02)
+    m = Mpc(pr, N=3, replan=10, solver="ipopt", compile=False)
+    sols = []
+    run(pr, m, on_tick=lambda k, s: sols.append(s), check_feasibility=False)
+    replanned = [s.extras["replanned"] for s in sols]
+    assert replanned == [k % 10 == 0 for k in range(20)]
+    assert all(s.kkt_residual is None for s, rp in zip(sols, replanned) if not rp)
+    assert np.allclose(sols[1].x, sols[0].x)  # within the first stage: its velocity
+
+
+def test_unknown_and_bad_options_rejected():
+    pr = _problem()
+    with pytest.raises(OptionError, match="no option"):
+        make_method("mpc", pr, horizon=5)
+    with pytest.raises(OptionError, match="no option"):
+        make_method("mpc-rti", pr, max_iter=3)
+    for bad in ({"N": 0}, {"N": 2.5}, {"stage_dt": -1.0}, {"replan": 0}, {"objective": "mean"},
+                {"solver": "snopt"}, {"solver_options": 3}, {"qd_reg": -1.0}, {"qd_reg": [1, 2]}):
+        with pytest.raises(OptionError):
+            Mpc(pr, compile=False, **bad)
+    with pytest.raises(OptionError):
+        MpcRti(pr, compile=False, solver="nosuchqp")
+
+
+def test_registered():
+    from toolkit.solvers import available_methods
+
+    assert {"mpc", "mpc-rti"} <= set(available_methods())
+
+
+@pytest.mark.slow
+def test_compiled_rti_tick_is_fast():
+    from toolkit.solvers.mpc import bench_mpc
+
+    b = bench_mpc(N=10, duration=1.0, converged_duration=0.1)
+    assert b["mpc-rti"]["median_us"] < 3000, b  # goal 1 ms; loose against a busy machine
+    assert set(b["mpc-rti"]["statuses"]) <= {"optimal", "inaccurate"}
+    assert set(b["mpc"]["statuses"]) == {"optimal"}
