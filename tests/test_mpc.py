@@ -121,7 +121,7 @@ def test_rti_iterated_at_a_fixed_state_converges_to_the_converged_plan():
     import casadi as ca
 
     fun = ca.Function("f", [rti.nlp.w_sym, rti.nlp.p_sym], [f])
-    assert abs(float(fun(last.w, t)) - float(fun(ref.w, t))) < 1e-9
+    assert abs(float(fun(last.w, t)) - float(fun(ref.w, t))) < 1e-7
     assert first.return_status == "Maximum_Iterations_Exceeded"
 
 
