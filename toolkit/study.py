@@ -15,7 +15,8 @@ from toolkit.exceptions import StudyError
 
 STUDIES_DIR = Path(__file__).resolve().parent.parent / "studies"
 REPORTS_DIR = Path(__file__).resolve().parent.parent / "reports"
-STUDIES = ("paper", "solvers", "optimality", "convergence", "robustness")
+STUDIES = ("paper", "solvers", "optimality", "convergence", "robustness",
+           "horizon")  # horizon: issue 14
 
 
 

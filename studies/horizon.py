@@ -1,0 +1,142 @@
+"""Study `horizon`: what a finite look-ahead buys between the greedy tick QP and the optimum.
+
+The receding-horizon NMPC family (``mpc`` converged with fatrop, ``mpc-rti`` one SQP
+iteration with HPIPM; toolkit/solvers/mpc.py) is run for N in {1, 2, 5, 10, 20, 50}
+stages of 0.01 s (the offline reference's grid, so N = infinity is the trajectory
+reference of toolkit/nlp.py), on paper_sinusoid and circle, over the first DURATION
+seconds (2 s by default, to keep the study at a few minutes; `--quick`: 0.3 s and
+N in {1, 5}). The NLP is re-solved every 10 ticks (100 Hz, one solve per stage: the robot
+follows the plan exactly in between, in this kinematic regime) so that the converged
+N = 50 runs stay affordable. The per-tick QP (22) (``proxqp-warm``) is the greedy
+reference point. Reported per run: the mean optimality gap (mu* - mu)/mu* on the 100 Hz
+grid against the trajectory optimum over the same duration, and the solve-tick time
+(median, p99 over the ticks that solve the NLP; every tick for the tick QP).
+
+Run: ``rcmkit study horizon`` (``--rerun`` recomputes, ``--quick`` for a smoke run).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from toolkit.nlp import optimality_gap
+from toolkit.report import COLORS, new_figure, provenance, save_figure, style_axes, write_report
+from toolkit.simulate import load_series
+from toolkit.study import drop_stale_rows, study_dirs, study_parser, sweep_task, timing_text
+from toolkit.sweep import run_sweep
+
+PROBLEMS = ["paper_sinusoid", "circle"]
+HORIZONS = [1, 2, 5, 10, 20, 50]
+MODES = ["mpc", "mpc-rti"]
+GREEDY = "proxqp-warm"
+DURATION = 2.0  # [s]
+REPLAN = 10  # ticks between solves (= stage_dt / dt)
+
+
+def tasks(quick: bool, cache: Path) -> list[tuple[str, dict]]:
+    dur = 0.3 if quick else DURATION
+    hs = [1, 5] if quick else HORIZONS
+    out = []
+    for prob in PROBLEMS[:1] if quick else PROBLEMS:
+        key = f"{prob}__reference"
+        out.append((key, {"task": "reference", "problem": prob, "duration": dur, "grid_dt": 0.01,
+                          "series_path": str(cache / "series" / f"{key}.npz")}))
+        key = f"{prob}__{GREEDY}"
+        out.append((key, {"task": "run", "problem": prob, "method": GREEDY, "duration": dur,
+                          "series_path": str(cache / "series" / f"{key}.npz")}))
+        for mode in MODES:
+            for N in hs:
+                key = f"{prob}__{mode}__N{N}"
+                out.append((key, {"task": "run", "problem": prob, "method": mode, "duration": dur,
+                                  "options": {"N": N, "replan": REPLAN}, "record": ["t_solve"],
+                                  "series_path": str(cache / "series" / f"{key}.npz")}))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = study_parser("horizon", __doc__.splitlines()[0])
+    args = ap.parse_args(argv)
+    out, cache = study_dirs("horizon", args)
+    t0 = time.perf_counter()
+    tl = tasks(args.quick, cache)
+    drop_stale_rows(tl, cache)
+    rows = run_sweep(tl, sweep_task, cache_dir=cache, jobs=args.jobs, scheduler=args.scheduler,
+                     rerun=args.rerun, desc="horizon study")
+    series = {r.key: load_series(r.params["series_path"])[0] for r in rows if r.ok}
+    table = []
+    for r in rows:
+        p = r.params
+        if p.get("task") != "run":
+            continue
+        ref = series.get(f"{p['problem']}__reference")
+        rec = {"problem": p["problem"], "method": p["method"],
+               "N": (p.get("options") or {}).get("N"), "status": r.status}
+        if r.ok and ref is not None and r.key in series:
+            s, res = series[r.key], r.result
+            g = optimality_gap(s, ref)
+            us = np.asarray(s["tick_us"], float)
+            if "extra_t_solve" in s:  # NaN on the ticks that follow the plan
+                us = us[np.isfinite(np.asarray(s["extra_t_solve"], float))]
+            st, cnt = np.unique(s["status"], return_counts=True)
+            rec.update({"gap_mean_pct": 100 * g["mean"], "gap_max_pct": 100 * g["max"],
+                        "solve_us_median": float(np.median(us)),
+                        "solve_us_p99": float(np.percentile(us, 99)), "solves": int(len(us)),
+                        "tracking_error_max_m": res["tracking_error_max_m"],
+                        "rcm_error_max_m": res["rcm_error_max_m"],
+                        "statuses": ", ".join(f"{a}:{b}" for a, b in zip(st, cnt))})
+        else:
+            rec["error"] = r.error
+        table.append(rec)
+    refs = [{"problem": r.params["problem"], "status": r.result.get("status"),
+             "manipulability_mean": r.result.get("manipulability_mean"),
+             "solve_wall_s": r.result.get("timings", {}).get("t_wall_total")}
+            for r in rows if r.ok and r.params.get("task") == "reference"]
+    figs = {}
+    ok = [t for t in table if "gap_mean_pct" in t]
+    probs = sorted({t["problem"] for t in ok}, key=PROBLEMS.index)
+    if ok:
+        fig, axes = new_figure(1, len(probs), width=6.5 * len(probs), height=4.6)
+        axes = np.atleast_1d(axes)
+        for ax, prob in zip(axes, probs):
+            for c, mode in zip(COLORS, MODES):
+                pts = sorted((t for t in ok if t["problem"] == prob and t["method"] == mode),
+                             key=lambda t: t["N"])
+                if not pts:
+                    continue
+                x = [t["solve_us_median"] / 1e3 for t in pts]
+                y = [t["gap_mean_pct"] for t in pts]
+                ax.plot(x, y, "o-", color=c, label=f"{mode} (solve-tick median)")
+                for t, xi, yi in zip(pts, x, y):
+                    ax.annotate(f"N={t['N']}", (xi, yi), textcoords="offset points", xytext=(4, 4),
+                                fontsize=8, color=c)
+            gr = [t for t in ok if t["problem"] == prob and t["method"] == GREEDY]
+            for t in gr:
+                ax.plot([t["solve_us_median"] / 1e3], [t["gap_mean_pct"]], "k*", ms=12,
+                        label=f"tick QP (22), {GREEDY}")
+            ax.axhline(0.0, color="k", lw=0.8, ls="--", label="N = inf (trajectory optimum)")
+            ax.set_xscale("log")
+            style_axes(ax, "tick time [ms] (log)", "mean optimality gap [%]",
+                       f"gap vs tick time ({prob})")
+        figs["optimality gap vs tick time, labelled by horizon N"] = save_figure(
+            fig, out / "horizon_tradeoff.png")
+    elapsed = time.perf_counter() - t0
+    sections = [
+        ("What this study does", __doc__.split("\n\n", 1)[1].strip()),
+        ("Timing", timing_text(rows, elapsed)),
+    ]
+    write_report(out, "Study: horizon -- NMPC between the tick QP and the trajectory optimum",
+                 sections, tables={"horizon": table, "references": refs}, figures=figs,
+                 params={"problems": probs, "horizons": HORIZONS, "modes": MODES,
+                         "greedy": GREEDY, "duration_s": 0.3 if args.quick else DURATION,
+                         "stage_dt_s": 0.01, "replan_ticks": REPLAN, "quick": args.quick},
+                 prov=provenance(elapsed_s=round(elapsed, 1)))
+    print(f"horizon study: {len(rows)} tasks, report {out / 'REPORT.md'} ({elapsed:.1f} s)")
+    return 0 if all(r.ok for r in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
