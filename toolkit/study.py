@@ -20,7 +20,7 @@ from types import ModuleType
 from toolkit.exceptions import StudyError
 from toolkit.resources import checkout_root, studies_dir
 
-STUDIES = ("paper", "solvers", "optimality", "convergence", "robustness")
+STUDIES = ("paper", "solvers", "optimality", "convergence", "robustness", "horizon")
 
 
 def load_study(name: str) -> ModuleType:
