@@ -101,6 +101,11 @@ def failure_time(t: np.ndarray, dn: np.ndarray, status: np.ndarray, linear_limit
 def main(argv: list[str] | None = None) -> int:
     ap = study_parser("convergence", __doc__.splitlines()[0])
     args = ap.parse_args(argv)
+    if args.methods:  # this study is about the networks' own error delta
+        from toolkit.exceptions import StudyError
+
+        raise StudyError("the convergence study measures the neural networks' delta = W z - l; "
+                         "--methods applies to paper, optimality, robustness and solvers")
     out, cache = study_dirs("convergence", args)
     t0 = time.perf_counter()
     tl = tasks(args.quick, cache)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import sys
 import time
+from itertools import cycle
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +27,8 @@ from toolkit.nlp import optimality_gap
 from toolkit.provenance import provenance
 from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
 from toolkit.runfile import load_series
-from toolkit.study import drop_stale_rows, study_dirs, study_parser, sweep_task, timing_text
+from toolkit.study import (drop_stale_rows, extra_methods, study_dirs, study_parser, sweep_task,
+                           timing_text)
 from toolkit.sweep import run_sweep
 
 PROBLEMS = ["paper_sinusoid", "circle", "figure_eight", "butterfly"]
@@ -36,7 +38,7 @@ FEASIBLE_M = 1e-3
 POINTWISE_GRID = 0.5
 
 
-def tasks(quick: bool, cache: Path) -> list[tuple[str, dict]]:
+def tasks(quick: bool, cache: Path, extra: list[str] | None = None) -> list[tuple[str, dict]]:
     probs = PROBLEMS[:1] if quick else PROBLEMS
     dur = 0.5 if quick else None
     out = []
@@ -44,7 +46,7 @@ def tasks(quick: bool, cache: Path) -> list[tuple[str, dict]]:
         key = f"{prob}__reference"
         out.append((key, {"task": "reference", "problem": prob, "duration": dur, "grid_dt": 0.01,
                           "series_path": str(cache / "series" / f"{key}.npz")}))
-        for m in (METHODS[:3] if quick else METHODS):
+        for m in (METHODS[:3] if quick else METHODS) + list(extra or []):  # extra: --methods
             key = f"{prob}__{m}"
             out.append((key, {"task": "run", "problem": prob, "method": m, "duration": dur,
                               "series_path": str(cache / "series" / f"{key}.npz")}))
@@ -60,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     out, cache = study_dirs("optimality", args)
     t0 = time.perf_counter()
-    tl = tasks(args.quick, cache)
+    extra = extra_methods(args, METHODS)
+    tl = tasks(args.quick, cache, extra)
     drop_stale_rows(tl, cache)
     rows = run_sweep(tl, sweep_task, cache_dir=cache, jobs=args.jobs, scheduler=args.scheduler,
                      rerun=args.rerun, desc="optimality study")
@@ -108,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         pw = series.get(f"{main_prob}__pointwise")
         if pw is not None:
             axes[0].plot(pw["t"], pw["manipulability"], "k^", ms=4, label="pointwise optimum")
-        for c, m in zip(COLORS, METHODS):
+        for c, m in zip(cycle(COLORS), METHODS + extra):
             s = series.get(f"{main_prob}__{m}")
             if s is None:
                 continue
@@ -122,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     feas = [g for g in gap_rows if g.get("feasible")]
     if feas:
         fig, ax = new_figure(width=10, height=4.5)
-        names = [m for m in METHODS if any(g["method"] == m for g in feas)]
+        names = [m for m in METHODS + extra if any(g["method"] == m for g in feas)]
         w = 0.8 / max(len(probs), 1)
         for i, prob in enumerate(probs):
             vals = [next((g["gap_mean"] * 100 for g in feas
@@ -151,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     write_report(out, "Study: optimality gap to the offline NLP optimum", sections,
                  tables={"gaps": gap_rows, "references": ref_rows}, figures=figs,
-                 params={"problems": probs, "methods": METHODS, "grid_dt_s": 0.01,
+                 params={"problems": probs, "methods": METHODS + extra, "grid_dt_s": 0.01,
                          "feasible_threshold_m": FEASIBLE_M, "pointwise_grid_s": POINTWISE_GRID,
                          "quick": args.quick},
                  prov=provenance(elapsed_s=round(elapsed, 1)))

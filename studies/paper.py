@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import sys
 import time
+from itertools import cycle
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,8 @@ import numpy as np
 from toolkit.provenance import provenance
 from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
 from toolkit.runfile import load_series
-from toolkit.study import drop_stale_rows, run_task, study_dirs, study_parser, timing_text
+from toolkit.study import (drop_stale_rows, extra_methods, run_task, study_dirs, study_parser,
+                           timing_text)
 from toolkit.sweep import run_sweep
 
 METHODS = ["vprnn", "rnn-jin", "rnn-jin-rcm", "nullspace", "proxqp-warm"]
@@ -33,7 +35,7 @@ LABELS = {
     "nullspace": "null-space (task priority)",
     "proxqp-warm": "QP: ProxQP warm-started",
 }
-PROBLEMS = ["paper_sinusoid", "circle", "figure_eight", "butterfly", "random_start"]
+PROBLEMS = ["paper_sinusoid", "circle", "figure_eight", "butterfly", "recorded_suture", "random_start"]
 MAIN = "paper_sinusoid"
 TRACK_OK_M = 5e-3  # the paper: tracking errors within 5 mm
 RCM_OK_M = 15e-3  # the paper: RCM errors within 15 mm
@@ -41,11 +43,11 @@ SETTLE_M = 1e-4  # convergence: error stays below 0.1 mm
 TASK_OK_M = 1e-3  # a run "keeps the tasks" when tracking and RCM stay within 1 mm after 1 s
 
 
-def tasks(quick: bool, cache: Path) -> list[tuple[str, dict]]:
+def tasks(quick: bool, cache: Path, extra: list[str] | None = None) -> list[tuple[str, dict]]:
     out = []
     probs = PROBLEMS[:1] + ["random_start"] if quick else PROBLEMS
     for prob in probs:
-        for m in METHODS:
+        for m in METHODS + list(extra or []):  # extra: --methods, in tables and figures
             key = f"{prob}__{m}"
             params = {"problem": prob, "method": m, "settle_threshold": SETTLE_M,
                       "series_path": str(cache / "series" / f"{key}.npz")}
@@ -64,7 +66,8 @@ def _series(rows: dict, prob: str, m: str) -> dict | None:
 
 def figures(rows: dict, out: Path, prob: str, only: tuple[int, ...] = (4, 5, 6, 7, 8)) -> dict[str, Path]:
     figs: dict[str, Path] = {}
-    data = {m: _series(rows, prob, m) for m in METHODS}
+    methods = dict.fromkeys(r.params["method"] for r in rows.values())  # ours, then --methods
+    data = {m: _series(rows, prob, m) for m in methods}
     data = {m: s for m, s in data.items() if s is not None}
     if not data:
         return figs
@@ -83,8 +86,8 @@ def _fig4(data: dict, any_s: dict, out: Path, prob: str, figs: dict) -> None:
     des = any_s["tip_des"] * 1e3
     for ax, (i, j, lab) in zip(axes, [(0, 1, ("x [mm]", "y [mm]")), (0, 2, ("x [mm]", "z [mm]"))]):
         ax.plot(des[:, i], des[:, j], "k--", lw=2.2, label="desired X_d")
-        for c, (m, s) in zip(COLORS, data.items()):
-            ax.plot(s["tip"][:, i] * 1e3, s["tip"][:, j] * 1e3, color=c, lw=1.0, label=LABELS[m])
+        for c, (m, s) in zip(cycle(COLORS), data.items()):
+            ax.plot(s["tip"][:, i] * 1e3, s["tip"][:, j] * 1e3, color=c, lw=1.0, label=LABELS.get(m, m))
         style_axes(ax, lab[0], lab[1], legend=False)
         ax.set_aspect("equal", adjustable="datalim")
     axes[0].legend(fontsize=7, loc="best")
@@ -101,9 +104,9 @@ def _figs567(data: dict, out: Path, prob: str, only: tuple[int, ...], figs: dict
         if num not in only:
             continue
         fig, ax = new_figure(width=8, height=4.2)
-        for c, (m, s) in zip(COLORS, data.items()):
+        for c, (m, s) in zip(cycle(COLORS), data.items()):
             y = np.maximum(s[key], 1e-12) if logy else s[key]
-            ax.plot(s["t"], y, color=c, label=LABELS[m])
+            ax.plot(s["t"], y, color=c, label=LABELS.get(m, m))
         if key == "tracking_error":
             ax.axhline(TRACK_OK_M, color="grey", ls=":", label="paper's 5 mm bound")
         if key == "rcm_error":
@@ -284,7 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     out, cache = study_dirs("paper", args)
     t0 = time.perf_counter()
-    tl = tasks(args.quick, cache)
+    extra = extra_methods(args, METHODS)
+    tl = tasks(args.quick, cache, extra)
     drop_stale_rows(tl, cache)  # a row whose series file is gone is recomputed
     rows_list = run_sweep(tl, run_task, cache_dir=cache, jobs=args.jobs, scheduler=args.scheduler,
                           rerun=args.rerun, desc="paper study")
@@ -351,7 +355,7 @@ def main(argv: list[str] | None = None) -> int:
     write_report(out, "Study: the paper's figures and claims", sections,
                  tables={"results": table, "claims": cl, "results_main": short},
                  figures={cap: p for cap, p in figs.items()},
-                 params={"methods": METHODS, "problems": probs, "settle_threshold_m": SETTLE_M,
+                 params={"methods": METHODS + extra, "problems": probs, "settle_threshold_m": SETTLE_M,
                          "quick": args.quick},
                  prov=provenance(elapsed_s=round(elapsed, 1)))
     print(f"paper study: {len(rows_list)} runs, report {out / 'REPORT.md'} ({elapsed:.1f} s)")

@@ -30,7 +30,7 @@ import numpy as np
 
 from toolkit.provenance import provenance
 from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
-from toolkit.study import run_task, study_dirs, study_parser, timing_text
+from toolkit.study import extra_methods, run_task, study_dirs, study_parser, timing_text
 from toolkit.sweep import run_sweep
 
 METHODS = ["vprnn", "vprnn-bounded", "znn", "gnn", "rnn-jin-rcm", "nullspace", "proxqp-warm",
@@ -59,10 +59,10 @@ def scenarios(quick: bool) -> list[dict]:
     return out
 
 
-def tasks(quick: bool) -> list[tuple[str, dict]]:
+def tasks(quick: bool, extra: list[str] | None = None) -> list[tuple[str, dict]]:
     out = []
     for sc in scenarios(quick):
-        for m in (METHODS[:3] + ["proxqp-warm"] if quick else METHODS):
+        for m in (METHODS[:3] + ["proxqp-warm"] if quick else METHODS) + list(extra or []):
             key = f"{sc['scenario']}__{m}__seed{sc['seed']}"
             out.append((key, {**sc, "method": m}))
     return out
@@ -91,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     out, cache = study_dirs("robustness", args)
     t0 = time.perf_counter()
-    tl = tasks(args.quick)
+    extra = extra_methods(args, METHODS)
+    tl = tasks(args.quick, extra)
     rows = run_sweep(tl, run_task, cache_dir=cache, jobs=args.jobs, scheduler=args.scheduler,
                      rerun=args.rerun, desc="robustness study")
     runs = []
@@ -170,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
                 ("Timing", timing_text(rows, elapsed))]
     write_report(out, "Study: robustness", sections, tables={"summary": agg, "runs": runs},
                  figures=figs,
-                 params={"methods": METHODS, "success_threshold_m": SUCCESS_M, "quick": args.quick,
+                 params={"methods": METHODS + extra, "success_threshold_m": SUCCESS_M, "quick": args.quick,
                          "scenarios": [s["scenario"] for s in scenarios(args.quick)]},
                  prov=provenance(elapsed_s=round(elapsed, 1)))
     print(f"robustness study: {len(rows)} runs, report {out / 'REPORT.md'} ({elapsed:.1f} s)")

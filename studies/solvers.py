@@ -35,7 +35,7 @@ import numpy as np
 
 from toolkit.provenance import provenance
 from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
-from toolkit.study import study_dirs, study_parser, timing_text
+from toolkit.study import extra_methods, study_dirs, study_parser, timing_text
 from toolkit.sweep import run_sweep
 
 PROBLEMS = ["paper_sinusoid", "circle", "figure_eight", "butterfly"]
@@ -125,7 +125,8 @@ def replay_task(params: dict) -> dict:
     return out
 
 
-def tasks(quick: bool, cache: Path, states: dict[str, str]) -> list[tuple[str, dict]]:
+def tasks(quick: bool, cache: Path, states: dict[str, str],
+          extra: list[str] | None = None) -> list[tuple[str, dict]]:
     from toolkit.solvers import available_methods
 
     avail = available_methods()
@@ -141,7 +142,7 @@ def tasks(quick: bool, cache: Path, states: dict[str, str]) -> list[tuple[str, d
         out.append((f"paper__{m}", {"method": m, "profile": "high_accuracy", "problems": probs,
                                     "states": states, "rcm_form": "paper",
                                     "options": {"tolerance": "high_accuracy"}}))
-    for m in (NEURAL[:2] if quick else NEURAL):
+    for m in (NEURAL[:2] if quick else NEURAL) + list(extra or []):  # extra: --methods
         if m in avail:
             out.append((f"tangent__{m}__high_accuracy", {"method": m, "profile": "high_accuracy",
                                                          "problems": probs, "states": states}))
@@ -197,6 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = study_parser("solvers", __doc__.splitlines()[0])
     args = ap.parse_args(argv)
     out, cache = study_dirs("solvers", args)
+    extra = extra_methods(args, NEURAL)  # replayed as the neural methods are
     t0 = time.perf_counter()
     probs = PROBLEMS[:1] if args.quick else PROBLEMS
     dur, every = (0.2, 20) if args.quick else (10.0, 100)
@@ -209,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.rerun or not dense.is_file():  # consecutive ticks for warm vs cold
             make_states(prob, 0.1 if args.quick else 1.0, 1, dense)
         states[prob] = str(sp)
-    tl = tasks(args.quick, cache, states)
+    tl = tasks(args.quick, cache, states, extra)
     rows = run_sweep(tl, replay_task, cache_dir=cache / "rows", jobs=args.jobs,
                      scheduler=args.scheduler, rerun=args.rerun, desc="solvers study")
     table, paper, warmcold = [], [], []

@@ -109,6 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="report directory (default reports/<name>)")
     s.add_argument("--jobs", type=int, default=-1, help="parallel local processes (joblib)")
     s.add_argument("--scheduler", help="Dask scheduler address tcp://host:port")
+    s.add_argument("--methods", help="extra methods a,b run beside the study's own (plugins too)")
     s.set_defaults(handler=study_command)
 
     b = sub.add_parser("bench", help="tick-time benchmark of every method, in one run")
@@ -154,6 +155,7 @@ def run_command(args: argparse.Namespace) -> int:
 
     problem = _problem(args)
     method = make_method(args.method, problem)
+    _plugin_warnings([args.method])
     res = run(problem, method, progress=args.progress)
     if args.out:
         res.save(args.out)
@@ -168,14 +170,30 @@ def run_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def list_command(args: argparse.Namespace) -> int:
-    """``rcmkit list``: the registered methods and the shipped problems."""
-    from toolkit.problem import list_problems
-    from toolkit.solvers import available_methods
+def _plugin_warnings(names: list[str] | None = None) -> None:
+    """One stderr line per plugin problem (about ``names`` only, when given)."""
+    from toolkit.solvers import REGISTRY
 
+    for pp in REGISTRY.problems(names):
+        print(f"rcmkit: warning: {pp.line()}", file=sys.stderr)
+
+
+def list_command(args: argparse.Namespace) -> int:
+    """``rcmkit list``: the methods with their origin, and the shipped problems.
+
+    A broken plugin is one line on stderr (the exit code stays 0).
+    """
+    from toolkit.problem import list_problems
+    from toolkit.solvers import REGISTRY
+
+    entries = REGISTRY.entries()
+    width = max((len(n) for n in entries), default=0) + 2
+    kinds = {"builtin": "built-in", "plugin": "plugin", "runtime": "run time"}
     print("methods:")
-    for m in available_methods():
-        print(f"  {m}")
+    for name, e in entries.items():
+        origin = e.origin if e.kind == "runtime" else f"{kinds[e.kind]}: {e.origin}"
+        print(f"  {name:<{width}}{origin}")
+    _plugin_warnings()
     print("problems:")
     for name in list_problems():
         print(f"  {name}")
@@ -187,7 +205,9 @@ def compare_command(args: argparse.Namespace) -> int:
     from toolkit.compare import compare, format_table, write_csv
 
     problem = _problem(args)
-    rows = compare(problem, _names(getattr(args, "methods", None)))
+    names = _names(getattr(args, "methods", None))
+    _plugin_warnings(names)
+    rows = compare(problem, names)
     path = Path(args.csv) if getattr(args, "csv", None) else Path(f"compare_{problem.name}.csv")
     write_csv(rows, path)
     if getattr(args, "json", False):

@@ -60,6 +60,11 @@ class UnknownMethodError(RcmkitError):
         super().__init__(f"unknown method '{name}'{hint}; available: {', '.join(valid)}")
 
 
+class PluginError(RcmkitError):
+    """A method plugin is broken (cannot load, clashing name, factory raised or returned no
+    Method), or a run-time registration is invalid; the message is one line naming it."""
+
+
 class SolverNotFound(RcmkitError):
     """A solver backend is not installed; the message carries the install hint."""
 

@@ -71,6 +71,8 @@ def study_argv(args: argparse.Namespace) -> list[str]:
         argv += ["--jobs", str(args.jobs)]
     if args.scheduler:
         argv += ["--scheduler", args.scheduler]
+    if getattr(args, "methods", None):
+        argv += ["--methods", args.methods]
     return argv
 
 
@@ -94,7 +96,38 @@ def study_parser(name: str, description: str) -> argparse.ArgumentParser:
                                  f"cache ./.rcmkit_cache/studies/{name})")
     p.add_argument("--jobs", type=int, default=-1, help="local processes (joblib; -1: all cores)")
     p.add_argument("--scheduler", help="Dask scheduler address tcp://host:port")
+    p.add_argument("--methods", type=method_list, default=[], metavar="A,B",
+                   help="extra methods (see `rcmkit list`; plugins included) run beside the "
+                        "study's own, in the same tables and figures")
     return p
+
+
+def method_list(text: str) -> list[str]:
+    """``"a, b,c"`` -> ``["a", "b", "c"]`` (empty items dropped, order kept, no repeats)."""
+    return list(dict.fromkeys(m.strip() for m in text.split(",") if m.strip()))
+
+
+def extra_methods(args: argparse.Namespace, base: list[str]) -> list[str]:
+    """The ``--methods`` names that are not already in the study's list ``base``, checked.
+
+    A study appends them to its own methods: they run on the same problems and appear in
+    the same tables and figures (a study's claims stay about its own methods). Worker
+    processes find plugin methods through the installed entry points; a method registered
+    at run time with :func:`toolkit.register_method` is seen by ``--jobs 1`` runs only.
+
+    Raises:
+        StudyError: a name that is not an available method (one line, with the valid names).
+    """
+    from toolkit.solvers import REGISTRY
+
+    names = list(getattr(args, "methods", None) or [])
+    avail = REGISTRY.names()
+    for m in names:
+        if m not in avail:
+            broken = [p for p in REGISTRY.problems([m]) if p.blocks]
+            why = broken[0].line() if broken else f"available: {', '.join(avail)}"
+            raise StudyError(f"--methods: unknown method '{m}'; {why}")
+    return [m for m in names if m not in base]
 
 
 def study_dirs(name: str, args: argparse.Namespace) -> tuple[Path, Path]:
