@@ -160,8 +160,9 @@ class MethodRegistry:
             except Exception as e:  # noqa: BLE001 - a broken plugin must not break the others
                 self._problems.append(PluginProblem((ep.name,), origin, f"cannot load: {_one_line(e)}"))
                 continue
+            is_method_class = isinstance(obj, type) and issubclass(obj, Method)
             if isinstance(obj, ModuleType) or (callable(getattr(obj, "methods", None))
-                                               and not isinstance(obj, type)):
+                                               and not is_method_class):
                 try:
                     found = obj.methods()
                     if not isinstance(found, dict):
