@@ -27,8 +27,7 @@ from toolkit.nlp import optimality_gap
 from toolkit.provenance import provenance
 from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
 from toolkit.runfile import load_series
-from toolkit.study import (drop_stale_rows, extra_methods, study_dirs, study_parser, sweep_task,
-                           timing_text)
+from toolkit.study import drop_stale_rows, extra_methods, study_dirs, study_parser, sweep_task, timing_text
 from toolkit.sweep import run_sweep
 
 PROBLEMS = ["paper_sinusoid", "circle", "figure_eight", "butterfly"]

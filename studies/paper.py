@@ -23,8 +23,7 @@ import numpy as np
 from toolkit.provenance import provenance
 from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
 from toolkit.runfile import load_series
-from toolkit.study import (drop_stale_rows, extra_methods, run_task, study_dirs, study_parser,
-                           timing_text)
+from toolkit.study import drop_stale_rows, extra_methods, run_task, study_dirs, study_parser, timing_text
 from toolkit.sweep import run_sweep
 
 METHODS = ["vprnn", "rnn-jin", "rnn-jin-rcm", "nullspace", "proxqp-warm"]

@@ -17,13 +17,12 @@ import pytest
 
 import toolkit
 import toolkit.solvers as solvers
+from problems import base_problem
 from toolkit.cli import main as cli_main
 from toolkit.exceptions import OptionError, PluginError, StudyError, UnknownMethodError
 from toolkit.solvers import MethodRegistry
 from toolkit.solvers.base import Method, Status, TickSolution
 from toolkit.study import extra_methods, study_parser
-
-from problems import base_problem
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "examples" / "rcmkit-dls"
@@ -243,8 +242,8 @@ def test_studies_take_extra_methods(fresh_registry, tmp_path):
     assert ap.parse_args([]).methods == []
     with pytest.raises(StudyError, match="unknown method 'nope'"):
         extra_methods(ap.parse_args(["--methods", "nope"]), [])
-    from toolkit.study import load_study, study_argv
     from toolkit.cli import build_parser
+    from toolkit.study import load_study, study_argv
 
     ns = build_parser().parse_args(["study", "paper", "--quick", "--methods", "dls,vprnn"])
     assert study_argv(ns)[-2:] == ["--methods", "dls,vprnn"]

@@ -61,8 +61,11 @@ class UnknownMethodError(RcmkitError):
 
 
 class PluginError(RcmkitError):
-    """A method plugin is broken (cannot load, clashing name, factory raised or returned no
-    Method), or a run-time registration is invalid; the message is one line naming it."""
+    """A method plugin is broken, or a run-time registration is invalid.
+
+    Broken: it cannot load, a name clashes, its factory raised or returned no Method. The
+    message is one line naming the plugin (distribution, version, entry point).
+    """
 
 
 class SolverNotFound(RcmkitError):

@@ -21,6 +21,7 @@ from toolkit.problem import Problem
 from toolkit.qp import QPTick
 from toolkit.solvers.base import Method, Status, TickSolution, check_options
 
+
 class DLS(Method):
     """Damped least squares on the stacked tracking + RCM task.
 

@@ -151,6 +151,7 @@ class MethodRegistry:
         return entries
 
     def _load_plugins(self, entries: dict[str, MethodEntry]) -> None:
+        assert self.group is not None
         eps = sorted(md.entry_points(group=self.group),
                      key=lambda ep: (getattr(getattr(ep, "dist", None), "name", "") or "", ep.name))
         for ep in eps:
