@@ -60,6 +60,14 @@ class UnknownMethodError(RcmkitError):
         super().__init__(f"unknown method '{name}'{hint}; available: {', '.join(valid)}")
 
 
+class PluginError(RcmkitError):
+    """A method plugin is broken, or a run-time registration is invalid.
+
+    Broken: it cannot load, a name clashes, its factory raised or returned no Method. The
+    message is one line naming the plugin (distribution, version, entry point).
+    """
+
+
 class SolverNotFound(RcmkitError):
     """A solver backend is not installed; the message carries the install hint."""
 
