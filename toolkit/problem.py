@@ -35,6 +35,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
+from toolkit.dynamics.settings import DynamicsSettings
 from toolkit.exceptions import ProblemError, RobotError
 from toolkit.params import PARAM_KEYS, PRESETS, Compliance, RcmForm, Weights, preset
 from toolkit.resources import problems_dir
@@ -174,6 +175,12 @@ def _integer(v: Any) -> int:
     return v
 
 
+def _boolean(v: Any) -> bool:
+    if not isinstance(v, bool):
+        raise ValueError(f"must be true or false, got {_type_name(v)} {_show(v)}")
+    return v
+
+
 def _seed(v: Any) -> int:
     n = _integer(v)
     if not 0 <= n < 2**63:
@@ -189,6 +196,7 @@ Str = Annotated[str, BeforeValidator(_string)]
 Int = Annotated[int, BeforeValidator(_integer)]
 Seed = Annotated[int, BeforeValidator(_seed)]
 Mat3 = Annotated[list[list[float]], BeforeValidator(_mat3)]
+Bool = Annotated[bool, BeforeValidator(_boolean)]
 
 
 # ---------------------------------------------------------------------------- schema
@@ -318,6 +326,52 @@ class PerturbationSection(_Strict):
     trocar_noise: Num = 0.0
 
 
+class DisturbancesSection(_Strict):
+    """``[dynamics.disturbances]``: each off by default (see :class:`toolkit.dynamics.Disturbances`).
+
+    ``incision_stiffness`` [N/m] lateral spring at the trocar; ``tip_force`` [N] constant world
+    force at the tip; ``sensor_noise`` [rad] std of joint-position noise, ``noise_seed``;
+    ``delay_ticks`` control delay; ``mass_scale`` the controller model's masses times this.
+    """
+
+    incision_stiffness: Num = 0.0
+    tip_force: Vec3 = [0.0, 0.0, 0.0]
+    sensor_noise: Num = 0.0
+    noise_seed: Seed = 0
+    delay_ticks: Int = 0
+    mass_scale: Num = 1.0
+
+
+class GainsSection(_Strict):
+    """``[dynamics.gains]``: Table I's halved compliance gains (defaults), 3 or 7 values each."""
+
+    K_X: Vec3 = list(Compliance().K_X)
+    D_X: Vec3 = list(Compliance().D_X)
+    K_N: Vec3 = list(Compliance().K_N)
+    D_N: Vec3 = list(Compliance().D_N)
+    K_N2: Vec = list(Compliance().K_N2)
+    K_D2: Vec = list(Compliance().K_D2)
+
+
+class DynamicsSection(_Strict):
+    """``[dynamics]``: the regime and the dynamic regime's set-up (:mod:`toolkit.dynamics.settings`)."""
+
+    regime: Str = "kinematic"
+    feedback: Str = "reference"
+    mode: Str = "hierarchy"
+    projector: Str = "dynamic"
+    physics_dt: Num = 2.0e-4
+    integrator: Str = "semi-implicit-euler"
+    gravity: Bool = True
+    friction_viscous: Vec | None = None
+    saturate: Bool = True
+    tool_mass: Num | None = None
+    armature: Vec | None = None
+    rcm_reference: Str = "reference"
+    gains: GainsSection = GainsSection()
+    disturbances: DisturbancesSection = DisturbancesSection()
+
+
 class ProblemFile(_Strict):
     """A whole problem file."""
 
@@ -330,6 +384,7 @@ class ProblemFile(_Strict):
     params: ParamsSection = ParamsSection()
     method: MethodSection = MethodSection()
     perturbation: PerturbationSection = PerturbationSection()
+    dynamics: DynamicsSection = DynamicsSection()
 
 
 #: What a required key must hold, for "missing" messages.
@@ -359,7 +414,8 @@ class Problem:
         q_min, q_max: (7,) position limits [rad]; qd_max: (7,) velocity limits [rad/s].
         qp_params: QP (22) weights, gains and beta (Table I VPRNN row + overrides).
         rnn_params: RNN of Jin et al. parameters (Table I RNN row + overrides).
-        compliance: Table I's torque-level compliance gains (for the dynamics layer).
+        compliance: Table I's torque-level compliance gains (the dynamic regime's controller).
+        dynamics: the regime and the dynamic regime's settings (``[dynamics]``).
         rcm_form: the RCM error form (:class:`~toolkit.params.RcmForm`), read by every
             method from here.
         seed: perturbation seed.
@@ -381,6 +437,7 @@ class Problem:
     qp_params: Weights = field(default_factory=lambda: preset("vprnn"))
     rnn_params: Weights = field(default_factory=lambda: preset("rnn"))
     compliance: Compliance = field(default_factory=Compliance)
+    dynamics: DynamicsSettings = field(default_factory=DynamicsSettings)
     rcm_form: RcmForm = RcmForm.TANGENT
     seed: int = 0
     description: str = ""
@@ -433,6 +490,7 @@ class Problem:
             "qp_params": self.qp_params.as_dict(),
             "rnn_params": self.rnn_params.as_dict(),
             "compliance": self.compliance.as_dict(),
+            "dynamics": self.dynamics.as_dict(),
             "rcm_form": self.rcm_form.value,
             "seed": self.seed,
         }
@@ -665,6 +723,7 @@ def problem_from_dict(raw: dict, path: str | None = None) -> Problem:
     rnn_params = _params(pf.params.rnn, "rnn", "params.rnn", path)
     q0, r_rcm = _perturb(pf.perturbation, q0, r_rcm, q_min, q_max)
     _check_periods(trajectory, pf.problem.dt, path)
+    dynamics, compliance = _dynamics(pf.dynamics, pf.problem.dt, robot.nq, path)
 
     problem = Problem(
         name=pf.problem.name,
@@ -680,6 +739,8 @@ def problem_from_dict(raw: dict, path: str | None = None) -> Problem:
         qd_max=qd_max,
         qp_params=qp_params,
         rnn_params=rnn_params,
+        compliance=compliance,
+        dynamics=dynamics,
         rcm_form=RcmForm(pf.method.rcm_form),
         seed=pf.perturbation.seed,
         description=pf.problem.description,
@@ -1004,6 +1065,60 @@ def _params(block: ParamsBlock, default: str, fld: str, path: str | None) -> Wei
         raise _fail(f"must be positive (the joint-velocity weight keeps the QP strictly convex), "
                     f"got {w.h1}", path, f"{fld}.h1")
     return w
+
+
+def _dynamics(ds: DynamicsSection, dt: float, nq: int, path: str | None
+              ) -> tuple[DynamicsSettings, Compliance]:
+    """``[dynamics]``: known names, a physics step dividing dt, non-negative physics values."""
+    from toolkit.dynamics import settings as st
+
+    for key, allowed in (("regime", st.REGIMES), ("feedback", st.FEEDBACKS), ("mode", st.MODES),
+                         ("projector", st.PROJECTORS), ("integrator", st.INTEGRATORS),
+                         ("rcm_reference", st.RCM_REFERENCES)):
+        v = getattr(ds, key)
+        if v not in allowed:
+            raise _fail(f"unknown value '{v}'; {_suggest(v, list(allowed))}allowed: "
+                        f"{', '.join(allowed)}", path, f"dynamics.{key}")
+    n = dt / ds.physics_dt if ds.physics_dt > 0 else 0.0
+    if not ds.physics_dt > 0 or ds.physics_dt > dt or abs(n - round(n)) > 1e-9 * max(1.0, n):
+        raise _fail(f"must be > 0 s and divide the control tick dt = {dt:g} s a whole number of "
+                    f"times, got {ds.physics_dt:g}", path, "dynamics.physics_dt")
+
+    def nonneg(v: Any, key: str, n: int | None = None) -> Any:
+        if n is not None:
+            a = _vec(v, n, path, key)
+            if np.any(a < 0):
+                raise _fail("must be >= 0", path, key)
+            return tuple(float(x) for x in a)
+        if not v >= 0:
+            raise _fail(f"must be >= 0, got {v:g}", path, key)
+        return float(v)
+
+    d = st.DynamicsSettings()
+    fv = d.friction_viscous if ds.friction_viscous is None else nonneg(
+        ds.friction_viscous, "dynamics.friction_viscous", nq)
+    arm = d.armature if ds.armature is None else nonneg(ds.armature, "dynamics.armature", nq)
+    tool_mass = d.tool_mass if ds.tool_mass is None else nonneg(ds.tool_mass, "dynamics.tool_mass")
+    g = ds.gains
+    gains = {}
+    for key in ("K_X", "D_X", "K_N", "D_N", "K_N2", "K_D2"):
+        gains[key] = nonneg(getattr(g, key), f"dynamics.gains.{key}", 3 if len(key) == 3 else nq)
+    db = ds.disturbances
+    pre = "dynamics.disturbances."
+    nonneg(db.incision_stiffness, pre + "incision_stiffness")
+    nonneg(db.sensor_noise, pre + "sensor_noise")
+    nonneg(db.delay_ticks, pre + "delay_ticks")
+    if not db.mass_scale > 0:
+        raise _fail(f"must be > 0, got {db.mass_scale:g}", path, pre + "mass_scale")
+    from toolkit.dynamics.plant import Disturbances
+
+    dist = Disturbances(float(db.incision_stiffness), (db.tip_force[0], db.tip_force[1], db.tip_force[2]),
+                        float(db.sensor_noise), int(db.noise_seed), int(db.delay_ticks),
+                        float(db.mass_scale))
+    settings = st.DynamicsSettings(ds.regime, ds.feedback, ds.mode, ds.projector,
+                                   float(ds.physics_dt), ds.integrator, bool(ds.gravity), fv,
+                                   bool(ds.saturate), tool_mass, arm, ds.rcm_reference, dist)
+    return settings, Compliance(**gains)
 
 
 def check_reachable(problem: Problem, path: str | None = None, n_samples: int = 2001) -> None:

@@ -50,7 +50,21 @@ class RunResult:
     meta: dict[str, Any]
 
     def save(self, path: str | Path) -> None:
-        """Write the time series and meta to ``path`` (.npz), atomically."""
+        """Write the time series and meta to ``path`` (.npz), atomically.
+
+        A dynamic-regime run also writes the integrated model beside it (``<stem>.urdf``) and
+        records that absolute path as ``meta["dynamics"]["urdf"]``.
+        """
+        dyn = self.meta.get("dynamics")
+        if dyn and dyn.get("urdf"):
+            import shutil
+
+            src = Path(dyn["urdf"])
+            dst = Path(path).with_suffix(".urdf").resolve()
+            if src.resolve() != dst and src.is_file():
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(src, dst)
+                dyn["urdf"] = str(dst)
         save_series(path, self.series, self.meta, self.summary)
 
 
@@ -63,7 +77,8 @@ NEAR_SINGULAR_COND = 1e4
 def run(problem: Problem, method: Method | str, progress: bool = False,
         on_tick: Callable[[int, TickSolution], None] | None = None, *,
         fallback: Method | str | None = None, time_budget_us: float | None = None,
-        check_feasibility: bool = True, **method_options: Any) -> RunResult:
+        check_feasibility: bool = True, regime: str | None = None,
+        **method_options: Any) -> RunResult:
     """Run ``method`` in closed loop on ``problem`` for ``problem.n_ticks`` ticks.
 
     Args:
@@ -82,6 +97,11 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
             ``timeout`` and its late command is discarded (fallback or zero).
         check_feasibility: after the run, check every tick's tasks for feasibility within
             the box (series ``tick_feasible``, summary ``infeasible_ticks``).
+        regime: ``kinematic`` (q_dot integrated exactly) or ``dynamic`` (the rigid-body plant
+            under the compliance controller, :mod:`toolkit.dynamics.run`); default the
+            problem's ``[dynamics] regime``. Both regimes call the method the same way; in the
+            dynamic one ``q``, ``qdot`` are the plant's true state and the series gain
+            ``q_ref``, ``qdot_ref``, ``q_measured``, ``tau`` ... (see ``dynamic_series``).
         **method_options: passed to the method factory when ``method`` is a name.
 
     Returns:
@@ -90,13 +110,21 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         ever enters q or q_dot.
 
     Raises:
-        ProblemError: a non-finite start q0 or trocar point (the run does not start).
+        ProblemError: a non-finite start q0 or trocar point (the run does not start), or an
+            unknown regime.
+        DynamicsError: dynamic-regime settings the plant refuses (before the first tick). A
+            controller failure or a diverging plant ends the run early and cleanly
+            (``summary["ended_early"]``, the series cut at the last finite state).
     """
     from toolkit.exceptions import ProblemError
     from toolkit.solvers import make_method
 
     if not (np.all(np.isfinite(problem.q0)) and np.all(np.isfinite(problem.r_rcm))):
         raise ProblemError("q0 and the trocar point must be finite", path=problem.path, field="start")
+    regime = regime or problem.dynamics.regime
+    if regime not in ("kinematic", "dynamic"):
+        raise ProblemError(f"unknown regime '{regime}'; allowed: kinematic, dynamic",
+                           path=problem.path, field="dynamics.regime")
     m = make_method(method, problem, **method_options) if isinstance(method, str) else method
     fb = make_method(fallback, problem) if isinstance(fallback, str) else fallback
     nq = problem.robot.nq
@@ -121,9 +149,9 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         it = tqdm(it, desc=f"{m.name} on {problem.name}", unit="tick", mininterval=0.5)
     clock = time.perf_counter
     zeros = np.zeros(nq)
-    for k in it:
-        qk = q[k]
-        tk = float(times[k])
+
+    def command(k: int, tk: float, qk: np.ndarray) -> np.ndarray:
+        """Tick k's command from the method (statuses, budget, fallback), recorded in the series."""
         t0 = clock()
         sol = m.step(k, tk, qk)  # never raises; x is finite (Method.step)
         t1 = clock()
@@ -146,10 +174,9 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
                         used_fb[k] = True
                 except Exception:  # noqa: BLE001 - a failing fallback leaves the zero command
                     pass
-        q_next = qk + dt * x
-        if not np.all(np.isfinite(q_next)):  # overflow of a finite but absurd command
+        if not np.all(np.isfinite(qk + dt * x)):  # overflow of a finite but absurd command
             sol.status = Status.NAN
-            x, q_next = zeros, qk.copy()
+            x = zeros
         qdot[k] = x
         status[k] = str(sol.status)
         r = sol.kkt_residual
@@ -158,9 +185,22 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         if r is not None and math.isfinite(r) and x is sol.x:
             kkt[k] = r
         tick_us[k] = (t1 - t0) * 1e6
-        q[k + 1] = q_next
         if on_tick is not None:
             on_tick(k, sol)
+        return x
+
+    dyn_run = None
+    if regime == "dynamic":
+        from toolkit.dynamics.run import run_dynamic
+
+        dyn_run = run_dynamic(problem, command, kin=getattr(m, "kin", None))
+        n = dyn_run.meta["ticks"]
+        q = dyn_run.series["q"]
+        qdot, status, kkt, tick_us, used_fb = qdot[:n], status[:n], kkt[:n], tick_us[:n], used_fb[:n]
+        times = times[:n + 1]
+    else:
+        for k in it:
+            q[k + 1] = q[k] + dt * command(k, float(times[k]), q[k])
     kin = Kinematics(problem.robot) if not hasattr(m, "kin") else m.kin
     tip_des = problem.trajectory.sample(times)
     met = state_metrics(kin, q, problem.r_rcm, tip_des)
@@ -174,6 +214,10 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         "fallback_used": used_fb,
     }
     series.update(tick_conditions(problem, q, qdot, times, check_feasibility))
+    if dyn_run is not None:
+        from toolkit.dynamics.run import dynamic_series
+
+        dynamic_series(series, dyn_run, problem)
     meta = {
         "problem": problem.meta(),
         "method": m.meta(),
@@ -186,8 +230,17 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         "machine": machine(),
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "tick_errors": errors,
+        "regime": regime,
     }
+    if dyn_run is not None:
+        meta["dynamics"] = dyn_run.meta
     summary = summarize(series, problem.name, m.name, dt)
+    summary["regime"] = regime
+    if dyn_run is not None:
+        summary.update(dyn_run.summary())
+        summary["ended_early"] = dyn_run.meta["ended_early"]
+        summary["end_reason"] = dyn_run.meta["end_reason"]
+        summary["real_time_factor"] = dyn_run.meta["real_time_factor"]
     return RunResult(series=series, summary=summary, meta=meta)
 
 

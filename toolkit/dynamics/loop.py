@@ -4,8 +4,9 @@ Tick k (time t_k = k dt), with the plant's true state (q_k, v_k):
 
 1. the sensor reports ``q_meas = q_k + n_k`` (``n_k`` white Gaussian, off by default); the
    velocity given to the controller is the plant's ``v_k`` (position noise only);
-2. the method returns ``qdot_ref(k) = method_step(k, t_k, q_meas)`` (any online method: its
-   ``Method.step(k, t, q).x``);
+2. the method returns ``qdot_ref(k) = method_step(k, t_k, q_seen)`` (any online method: its
+   ``Method.step(k, t, q).x``), ``q_seen = q_ref(k)`` (feedback ``reference``, the default)
+   or ``q_meas`` (feedback ``measured``);
 3. the controller computes ``tau_cmd(k)`` from (q_meas, v_k, q_ref(k), qdot_ref(k)); then
    ``q_ref(k+1) = q_ref(k) + dt qdot_ref(k)``;
 4. the plant applies ``tau_cmd(k - delay)`` (saturated) over the tick, by physics sub-steps.
@@ -55,7 +56,9 @@ class DynamicRun:
         """Torque and incision figures: max |tau| per joint, saturated ticks, incision max/RMS."""
         s = self.series
         f = np.linalg.norm(s["incision_force"], axis=1)
-        return {"tau_abs_max": np.abs(s["tau"]).max(axis=0).tolist() if len(s["tau"]) else [],
+        tau = np.abs(s["tau"])
+        return {"tau_abs_max": tau.max(axis=0).tolist() if len(tau) else [],
+                "tau_abs_max_nm": float(tau.max()) if len(tau) else 0.0,
                 "saturated_ticks": int(np.any(s["saturated"], axis=1).sum()),
                 "saturated_joint_ticks": int(s["saturated"].sum()),
                 "incision_force_max": float(f.max()), "incision_force_rms": float(np.sqrt(np.mean(f ** 2)))}
@@ -115,16 +118,21 @@ def build_setup(
 
 
 def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray, ticks: int,
-                    qdot0: np.ndarray | None = None, feedback: str = "measured") -> DynamicRun:
+                    qdot0: np.ndarray | None = None, feedback: str = "reference") -> DynamicRun:
     """Run ``ticks`` control ticks from (q0, qdot0) and return the arrays.
 
-    ``method_step(k, t, q_measured)`` returns the commanded joint velocity (7,) or an object with
+    ``method_step(k, t, q_seen)`` returns the commanded joint velocity (7,) or an object with
     an ``x`` attribute (a :class:`toolkit.solvers.base.TickSolution`). ``feedback`` says what the
-    method sees: ``measured`` (default, the sensor's q) or ``reference`` (its own integrated
-    command q_ref, as a method fed back the commanded FRI position; the plant then only follows).
+    method sees (:mod:`toolkit.dynamics.settings`): ``reference`` (default, its own integrated
+    command q_ref, streamed as the compliance controller's reference; the plant follows) or
+    ``measured`` (the sensor's q; unstable with Table I's gains, see the settings module).
+
+    A run that cannot go on (the controller raises, or the plant state is not finite) ends
+    cleanly at the last finite state: the series are cut there, and ``meta`` gets
+    ``ended_early = True``, ``end_tick`` (the tick that failed) and ``end_reason``.
 
     Raises:
-        DynamicsError: ``ticks`` < 0, or a state that is not finite (the plant diverged).
+        DynamicsError: ``ticks`` < 0 or an unknown ``feedback``.
     """
     import time
 
@@ -152,6 +160,8 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
     pending: deque[np.ndarray] = deque([ctrl.gravity_torque(q0)] * dist.delay_ticks)
     noise = dist.sensor_noise
     incision = plant.k_inc > 0
+    end_reason: str | None = None
+    n = ticks
     start = time.perf_counter()
     for k in range(ticks):
         q, v = plant.q, plant.v
@@ -163,26 +173,41 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
         out = method_step(k, float(t[k]), q_meas if feedback == "measured" else q_ref.copy())
         qd_ref = np.asarray(getattr(out, "x", out), dtype=float)
         QDR[k] = qd_ref
-        tau_cmd = ctrl.torque(q_meas, v, q_ref, qd_ref)
+        try:
+            tau_cmd = ctrl.torque(q_meas, v, q_ref, qd_ref)
+            if not np.all(np.isfinite(tau_cmd)):
+                raise DynamicsError("the controller's torque is not finite")
+        except (DynamicsError, np.linalg.LinAlgError, ValueError) as e:
+            end_reason, n = f"controller failed at tick {k}: {e}", k
+            break
         TAUC[k] = tau_cmd
         q_ref = q_ref + dt * qd_ref
         if dist.delay_ticks:
             pending.append(tau_cmd)
             tau_cmd = pending.popleft()
+        q_prev, v_prev = plant.q, plant.v
         res = plant.step(tau_cmd)
+        if not (np.all(np.isfinite(plant.q)) and np.all(np.isfinite(plant.v))):
+            plant.q, plant.v = q_prev, v_prev
+            end_reason, n = f"the plant state is not finite after tick {k} (diverged)", k
+            break
         TAU[k], SAT[k] = res.tau, res.saturated
-        if not np.all(np.isfinite(plant.q)):
-            raise DynamicsError(f"the plant state is not finite at tick {k} (diverged)")
-    Q[ticks], V[ticks], QR[ticks] = plant.q, plant.v, q_ref
+    Q[n], V[n], QR[n] = plant.q, plant.v, q_ref
     if incision:
-        FINC[ticks] = plant.incision_force(plant.q)[0]
+        FINC[n] = plant.incision_force(plant.q)[0]
     wall = time.perf_counter() - start
-    series = {"t": t, "q": Q, "qdot": V, "q_ref": QR, "q_measured": QM, "qdot_ref": QDR,
-              "tau": TAU, "tau_cmd": TAUC, "saturated": SAT, "incision_force": FINC}
+    series = {"t": t[:n + 1], "q": Q[:n + 1], "qdot": V[:n + 1], "q_ref": QR[:n + 1],
+              "q_measured": QM[:n], "qdot_ref": QDR[:n], "tau": TAU[:n], "tau_cmd": TAUC[:n],
+              "saturated": SAT[:n], "incision_force": FINC[:n + 1]}
     meta = setup.meta()
-    meta["ticks"] = int(ticks)
+    meta["ticks"] = int(n)
+    meta["ticks_requested"] = int(ticks)
+    meta["ended_early"] = end_reason is not None
+    meta["end_tick"] = None if end_reason is None else int(n)
+    meta["end_reason"] = end_reason
     meta["method_feedback"] = feedback
     meta["wall_time_s"] = wall
+    meta["real_time_factor"] = (n * dt / wall) if wall > 0 else None
     run = DynamicRun(series, meta, wall)
     meta["summary"] = run.summary()
     return run
