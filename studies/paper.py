@@ -8,6 +8,16 @@ them), on the same problems: tip path vs desired (Fig. 4), tracking error |E_end
 (Fig. 8), an animation, and a table of the paper's claims marked reproduced, refuted or
 conditional with the evidence.
 
+Both regimes run. The **kinematic** regime integrates each method's q̇ exactly (the ideal
+reference: methods solving the same tick QP tie there by construction). The **dynamic**
+regime is the paper's: the method's integrated command is the reference of the torque-level
+hierarchical compliance controller (Table I's halved gains, gravity compensation,
+dynamically consistent projectors) on the rigid-body LWR4+ (``toolkit.dynamics``), with an
+incision spring of 1000 N/m at the trocar (the abdominal wall's order of magnitude) so the
+incision force is reported. The claims table is judged in the dynamic regime; the kinematic
+verdicts are given beside it as the ideal reference. Dynamic runs: every method on
+``paper_sinusoid`` (the full 20 s), ``circle`` and ``random_start`` (the first 10 s).
+
 Run: ``rcmkit study paper`` (or ``python studies/paper.py``); ``--rerun`` recomputes.
 """
 
@@ -39,6 +49,10 @@ TRACK_OK_M = 5e-3  # the paper: tracking errors within 5 mm
 RCM_OK_M = 15e-3  # the paper: RCM errors within 15 mm
 SETTLE_M = 1e-4  # convergence: error stays below 0.1 mm
 TASK_OK_M = 1e-3  # a run "keeps the tasks" when tracking and RCM stay within 1 mm after 1 s
+DYN_PROBLEMS = ["paper_sinusoid", "circle", "random_start"]
+DYN_DURATION = {"circle": 10.0, "random_start": 10.0}  # [s]; paper_sinusoid: its full 20 s
+INCISION_N_M = 1000.0  # [N/m] incision spring of the dynamic runs
+DYN = "__dynamic"  # key suffix of the dynamic-regime rows
 
 
 def tasks(quick: bool, cache: Path) -> list[tuple[str, dict]]:
@@ -52,7 +66,58 @@ def tasks(quick: bool, cache: Path) -> list[tuple[str, dict]]:
             if quick:
                 params["duration"] = 0.3
             out.append((key, params))
+    for prob in (DYN_PROBLEMS[:1] + ["random_start"] if quick else DYN_PROBLEMS):
+        for m in METHODS:
+            key = f"{prob}__{m}{DYN}"
+            params = {"problem": prob, "method": m, "settle_threshold": SETTLE_M,
+                      "regime": "dynamic",
+                      "dynamics": {"disturbances": {"incision_stiffness": INCISION_N_M}},
+                      "series_path": str(cache / "series" / f"{key}.npz")}
+            if quick:
+                params["duration"] = 0.3
+            elif prob in DYN_DURATION:
+                params["duration"] = DYN_DURATION[prob]
+            out.append((key, params))
     return out
+
+
+def split_regimes(rows: dict) -> tuple[dict, dict]:
+    """(kinematic rows, dynamic rows), both keyed ``problem__method``."""
+    kin = {k: r for k, r in rows.items() if not k.endswith(DYN)}
+    dyn = {k[: -len(DYN)]: r for k, r in rows.items() if k.endswith(DYN)}
+    return kin, dyn
+
+
+def regime_figures(kin: dict, dyn: dict, out: Path, prob: str) -> dict[str, Path]:
+    """Tracking and RCM error per method in both regimes, and the incision force (dynamic)."""
+    figs: dict[str, Path] = {}
+    dk = {m: _series(kin, prob, m) for m in METHODS}
+    dd = {m: _series(dyn, prob, m) for m in METHODS}
+    if not any(v is not None for v in dd.values()):
+        return figs
+    for key, ylabel, fname, bound in [
+            ("tracking_error", "tracking error |E_end| [m]", "regimes_tracking", TRACK_OK_M),
+            ("rcm_error", "RCM error |E_rcm| [m]", "regimes_rcm", RCM_OK_M)]:
+        fig, axes = new_figure(1, 2, width=12, height=4.2)
+        for ax, (title, data) in zip(axes, [("kinematic (ideal)", dk), ("dynamic (paper's)", dd)]):
+            for c, m in zip(COLORS, METHODS):
+                s = data.get(m)
+                if s is not None:
+                    ax.plot(s["t"], np.maximum(s[key], 1e-12), color=c, label=LABELS[m])
+            ax.axhline(bound, color="grey", ls=":", label=f"paper's {bound * 1e3:g} mm bound")
+            style_axes(ax, "time t [s]", ylabel, title=f"{title} - {prob}", logy=True, legend=False)
+        axes[0].legend(fontsize=7, loc="best")
+        figs[f"{ylabel} per method, kinematic vs dynamic regime ({prob})"] = save_figure(
+            fig, out / f"{fname}_{prob}.png")
+    fig, ax = new_figure(width=8, height=4.2)
+    for c, m in zip(COLORS, METHODS):
+        s = dd.get(m)
+        if s is not None and "incision_force" in s:
+            ax.plot(s["t"], np.linalg.norm(s["incision_force"], axis=1), color=c, label=LABELS[m])
+    style_axes(ax, "time t [s]", "incision force |f| [N]",
+               title=f"incision force, spring {INCISION_N_M:g} N/m - {prob} (dynamic)")
+    figs[f"incision force, dynamic regime ({prob})"] = save_figure(fig, out / f"incision_{prob}.png")
+    return figs
 
 
 def _series(rows: dict, prob: str, m: str) -> dict | None:
@@ -285,20 +350,26 @@ def main(argv: list[str] | None = None) -> int:
     out, cache = study_dirs("paper", args)
     t0 = time.perf_counter()
     tl = tasks(args.quick, cache)
+    if args.regime:  # one regime only
+        tl = [(k, p) for k, p in tl if (p.get("regime") or "kinematic") == args.regime]
     drop_stale_rows(tl, cache)  # a row whose series file is gone is recomputed
     rows_list = run_sweep(tl, run_task, cache_dir=cache, jobs=args.jobs, scheduler=args.scheduler,
                           rerun=args.rerun, desc="paper study")
-    rows = {r.key: r for r in rows_list}
+    all_rows = {r.key: r for r in rows_list}
+    rows, dyn_rows = split_regimes(all_rows)
     from toolkit.problem import load_problem
 
     floors: dict[str, float] = {}  # problem -> tracking floor 1/2 dt |X_dd|_max / k1 [m]
     for prob in {p["problem"] for _, p in tl}:
         pr = load_problem(prob)
         floors[prob] = 0.5 * pr.dt * pr.trajectory.max_acceleration(pr.duration) / pr.qp_params.k1
-    probs = sorted({p["problem"] for _, p in tl}, key=PROBLEMS.index)
+    probs = sorted({p["problem"] for _, p in tl if not p.get("regime")}, key=PROBLEMS.index)
+    dyn_probs = sorted({p["problem"] for _, p in tl if p.get("regime") == "dynamic"},
+                       key=PROBLEMS.index)
     table = []
     for r in rows_list:
-        rec = {"problem": r.params["problem"], "method": r.params["method"], "status": r.status}
+        rec = {"problem": r.params["problem"], "method": r.params["method"],
+               "regime": r.params.get("regime") or "kinematic", "status": r.status}
         if r.ok:
             s = r.result
             rec.update({k: s[k] for k in (
@@ -308,6 +379,10 @@ def main(argv: list[str] | None = None) -> int:
                 "velocity_limit_violation_max_rad_s", "settle_time_tracking_s", "settle_time_rcm_s",
                 "tick_us_median", "tick_us_p99")})
             rec["statuses"] = ", ".join(f"{k}: {v}" for k, v in s["status_counts"].items())
+            if rec["regime"] == "dynamic":
+                rec.update({k: s.get(k) for k in (
+                    "tau_abs_max_nm", "saturated_ticks", "incision_force_max", "incision_force_rms",
+                    "ended_early", "real_time_factor")})
         else:
             rec["error"] = r.error
         table.append(rec)
@@ -330,13 +405,37 @@ def main(argv: list[str] | None = None) -> int:
         series, meta, _ = load_series(vs.params["series_path"])
         anim = animate(series, meta, out / f"animation_{MAIN}_vprnn.gif", fps=15,
                        frames=4 if args.quick else 60)
-    cl = claims(rows, probs, floors)
+    for cap, path in regime_figures(rows, dyn_rows, out, MAIN).items():
+        figs[cap] = path
+    cl_kin = claims(rows, probs, floors) if rows else []
+    cl = claims(dyn_rows, dyn_probs, floors) if dyn_rows else cl_kin
+    for c in cl:
+        ideal = next((k for k in cl_kin if k["claim"] == c["claim"]), None)
+        c["kinematic_verdict"] = ideal["verdict"] if ideal else "-"
+    dyn_main = [rec for rec in table if rec["problem"] == MAIN and rec["regime"] == "dynamic"]
+    dyn_text = "\n".join(
+        f"| {rec['method']} | {rec.get('tracking_error_max_m', float('nan')) * 1e3:.2f} | "
+        f"{rec.get('rcm_error_max_m', float('nan')) * 1e3:.2f} | "
+        f"{rec.get('tau_abs_max_nm', float('nan')):.1f} | {rec.get('saturated_ticks')} | "
+        f"{rec.get('incision_force_max', float('nan')):.2f} | "
+        f"{rec.get('incision_force_rms', float('nan')):.2f} |"
+        for rec in dyn_main if "tracking_error_max_m" in rec)
     elapsed = time.perf_counter() - t0
-    tab_claims = "\n".join(f"| {c['claim']} | **{c['verdict']}** | {c['evidence']} |" for c in cl)
+    tab_claims = "\n".join(f"| {c['claim']} | **{c['verdict']}** | {c['kinematic_verdict']} | "
+                           f"{c['evidence']} |" for c in cl)
     short = [rec for rec in table if rec["problem"] == MAIN]
     sections = [
         ("What this study does", __doc__.split("\n\n", 1)[1].strip()),
-        ("The paper's claims", "| claim | verdict | evidence |\n|---|---|---|\n" + tab_claims),
+        ("The paper's claims (judged in the dynamic regime)",
+         "| claim | verdict (dynamic) | kinematic (ideal) | evidence (dynamic) |\n"
+         "|---|---|---|---|\n" + tab_claims),
+        (f"Dynamic regime on {MAIN}",
+         "| method | tracking max [mm] | RCM max [mm] | max abs tau [N m] | saturated ticks | "
+         "incision max [N] | incision rms [N] |\n|---|---|---|---|---|---|---|\n" + dyn_text
+         + "\n\nThe dynamic regime's controller is rcmkit's reconstruction (toolkit/dynamics/"
+           "controller.py); the joint armature and viscous friction are documented assumptions. "
+           "Each method plans on its own commanded state (feedback `reference`); the plant's "
+           "errors are the compliance controller's execution of that plan."),
         ("How to read it",
          "Errors are recomputed from the stored q(t) with the kinematics (tracking: |f1(q) - X_d|; "
          "RCM: distance from the trocar point to the shaft line). The kinematic closed loop at "
@@ -349,10 +448,12 @@ def main(argv: list[str] | None = None) -> int:
         ("Timing", timing_text(rows_list, elapsed)),
     ]
     write_report(out, "Study: the paper's figures and claims", sections,
-                 tables={"results": table, "claims": cl, "results_main": short},
+                 tables={"results": table, "claims": cl, "claims_kinematic": cl_kin,
+                         "results_main": short},
                  figures={cap: p for cap, p in figs.items()},
-                 params={"methods": METHODS, "problems": probs, "settle_threshold_m": SETTLE_M,
-                         "quick": args.quick},
+                 params={"methods": METHODS, "problems": probs, "dynamic_problems": dyn_probs,
+                         "dynamic_durations_s": DYN_DURATION, "incision_stiffness_n_m": INCISION_N_M,
+                         "settle_threshold_m": SETTLE_M, "quick": args.quick},
                  prov=provenance(elapsed_s=round(elapsed, 1)))
     print(f"paper study: {len(rows_list)} runs, report {out / 'REPORT.md'} ({elapsed:.1f} s)")
     return 0 if all(r.ok for r in rows_list) else 1

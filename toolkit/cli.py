@@ -67,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=_positive_float, help="override the problem duration [s]")
     r.add_argument("--rcm-form", choices=["tangent", "paper"], help="override the RCM error form")
     r.add_argument("--progress", action="store_true", help="show a progress bar")
+    r.add_argument("--regime", choices=["kinematic", "dynamic"],
+                   help="override the problem's [dynamics] regime")
     r.set_defaults(handler=run_command)
 
     c = sub.add_parser("compare", help="run every available method on the identical problem")
@@ -75,6 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--duration", type=_positive_float, help="override the problem duration [s]")
     c.add_argument("--csv", help="write the comparison table here (default: compare_<problem>.csv)")
     c.add_argument("--json", action="store_true", help="print the rows as JSON")
+    c.add_argument("--regime", choices=["kinematic", "dynamic"],
+                   help="override the problem's [dynamics] regime")
     c.set_defaults(handler=compare_command)
 
     sub.add_parser("list", help="list methods and problems").set_defaults(handler=list_command)
@@ -109,6 +113,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="report directory (default reports/<name>)")
     s.add_argument("--jobs", type=int, default=-1, help="parallel local processes (joblib)")
     s.add_argument("--scheduler", help="Dask scheduler address tcp://host:port")
+    s.add_argument("--regime", choices=["kinematic", "dynamic"],
+                   help="run the study's runs in this regime (default: the study's own choice)")
     s.set_defaults(handler=study_command)
 
     b = sub.add_parser("bench", help="tick-time benchmark of every method, in one run")
@@ -137,6 +143,8 @@ def _problem(args: argparse.Namespace) -> Problem:
         problem = problem.with_(duration=args.duration)
     if getattr(args, "rcm_form", None):
         problem = problem.with_(rcm_form=args.rcm_form)
+    if getattr(args, "regime", None):
+        problem = problem.with_(dynamics=problem.dynamics.with_(regime=args.regime))
     return problem
 
 
@@ -165,6 +173,11 @@ def run_command(args: argparse.Namespace) -> int:
               f"tracking max {s['tracking_error_max_m']:.3e} m, RCM max {s['rcm_error_max_m']:.3e} m, "
               f"mu mean {s['manipulability_mean']:.4f}, tick median {s['tick_us_median']:.1f} us, "
               f"status {s['status_counts']}")
+        if s.get("regime") == "dynamic":
+            print(f"dynamic regime: max |tau| {s['tau_abs_max_nm']:.2f} N m, saturated ticks "
+                  f"{s['saturated_ticks']}, incision force max {s['incision_force_max']:.3f} N "
+                  f"rms {s['incision_force_rms']:.3f} N"
+                  + (f"; ENDED EARLY: {s['end_reason']}" if s.get("ended_early") else ""))
     return 0
 
 

@@ -71,6 +71,8 @@ def study_argv(args: argparse.Namespace) -> list[str]:
         argv += ["--jobs", str(args.jobs)]
     if args.scheduler:
         argv += ["--scheduler", args.scheduler]
+    if getattr(args, "regime", None):
+        argv += ["--regime", args.regime]
     return argv
 
 
@@ -94,6 +96,8 @@ def study_parser(name: str, description: str) -> argparse.ArgumentParser:
                                  f"cache ./.rcmkit_cache/studies/{name})")
     p.add_argument("--jobs", type=int, default=-1, help="local processes (joblib; -1: all cores)")
     p.add_argument("--scheduler", help="Dask scheduler address tcp://host:port")
+    p.add_argument("--regime", choices=["kinematic", "dynamic"],
+                   help="regime of the study's runs (run_task param 'regime'; default: the study's)")
     return p
 
 
@@ -163,7 +167,9 @@ def run_task(params: dict) -> dict:
     lists become arrays), ``series_path`` (where to save the time series; optional),
     ``settle_threshold`` [m] (default 1e-4), ``toml_changes`` (nested changes to the problem
     file's dict, re-validated: e.g. ``{"perturbation": {"seed": 3}}``), ``record`` (names of
-    per-tick ``TickSolution.extras`` scalars to store in the series as ``extra_<name>``).
+    per-tick ``TickSolution.extras`` scalars to store in the series as ``extra_<name>``),
+    ``regime`` (``kinematic`` or ``dynamic``; default the problem's), ``dynamics``
+    (``DynamicsSettings.with_`` changes, e.g. ``{"disturbances": {"sensor_noise": 1e-4}}``).
 
     Returns:
         The run summary plus ``settle_time_tracking_s``, ``settle_time_rcm_s`` (None when
@@ -191,6 +197,11 @@ def run_task(params: dict) -> dict:
 
         raw = _merge(problem.source, params["toml_changes"])
         problem = problem_from_dict(raw, path=problem.path)
+    if params.get("regime") or params.get("dynamics"):
+        dyn = dict(params.get("dynamics") or {})
+        if params.get("regime"):
+            dyn["regime"] = params["regime"]
+        changes["dynamics"] = problem.dynamics.with_(**dyn)
     if changes:
         problem = problem.with_(**changes)
     record = list(params.get("record") or [])
