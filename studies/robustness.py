@@ -18,6 +18,14 @@ ticks whose tasks are infeasible within the joint-limit box (checked for every m
 the stored states, whatever the method reports) and of near-singular states
 (cond(J J^T) > 1e4).
 
+In the **dynamic regime** (the rigid-body LWR4+ under the Table I compliance controller,
+``toolkit.dynamics``) VPRNN runs ``paper_sinusoid`` for 5 s nominally and with one disturbance
+at a time: joint-position sensor noise (std 1e-4 rad), a control delay of 2 ticks, model
+mismatch (the controller's masses x 1.2) and the ``measured`` feedback policy (the method sees
+the sensor's q instead of its own commanded state; without anything pulling the plan back
+to the plant it drifts, which the run shows). The 1 mm success rule is the kinematic one; the
+dynamic rows are read from their errors, torques and statuses.
+
 Run: ``rcmkit study robustness`` (``--rerun`` recomputes, ``--quick`` for a smoke run).
 """
 
@@ -59,13 +67,34 @@ def scenarios(quick: bool) -> list[dict]:
     return out
 
 
+#: Dynamic-regime scenarios: name -> run_task ``dynamics`` changes (see the module docstring).
+DYNAMIC_SCENARIOS: dict[str, dict] = {
+    "dynamic_nominal": {},
+    "dynamic_sensor_noise": {"disturbances": {"sensor_noise": 1e-4, "noise_seed": 1}},
+    "dynamic_delay": {"disturbances": {"delay_ticks": 2}},
+    "dynamic_mass_mismatch": {"disturbances": {"mass_scale": 1.2}},
+    "dynamic_measured_feedback": {"feedback": "measured"},
+}
+DYNAMIC_METHODS = ["vprnn"]
+
+
+def dynamic_tasks(quick: bool) -> list[tuple[str, dict]]:
+    out = []
+    for sc, dyn in DYNAMIC_SCENARIOS.items():
+        for m in DYNAMIC_METHODS:
+            out.append((f"{sc}__{m}__seed0", {"scenario": sc, "problem": "paper_sinusoid",
+                                               "seed": 0, "method": m, "regime": "dynamic",
+                                               "dynamics": dyn, "duration": 0.3 if quick else 5.0}))
+    return out
+
+
 def tasks(quick: bool) -> list[tuple[str, dict]]:
     out = []
     for sc in scenarios(quick):
         for m in (METHODS[:3] + ["proxqp-warm"] if quick else METHODS):
             key = f"{sc['scenario']}__{m}__seed{sc['seed']}"
             out.append((key, {**sc, "method": m}))
-    return out
+    return out + dynamic_tasks(quick)
 
 
 def _succeeded(res: dict) -> bool:
@@ -111,6 +140,9 @@ def main(argv: list[str] | None = None) -> int:
                         "infeasible_ticks": s.get("infeasible_ticks"),
                         "near_singular_states": s.get("near_singular_states"),
                         "fallback_ticks": s.get("fallback_ticks"),
+                        "tau_abs_max_nm": s.get("tau_abs_max_nm"),
+                        "saturated_ticks": s.get("saturated_ticks"),
+                        "ended_early": s.get("ended_early"),
                         "statuses": ", ".join(f"{k}: {v}" for k, v in sorted(s["status_counts"].items())),
                         **{f"ticks_{k}": v for k, v in s["status_counts"].items()}})
         else:
@@ -166,12 +198,22 @@ def main(argv: list[str] | None = None) -> int:
     cap = "random starts: distribution of the tracking error after 1 s"
     figs[cap] = save_figure(fig, out / "random_start_errors.png")
     elapsed = time.perf_counter() - t0
+    dyn_rows = [x for x in runs if str(x["scenario"]).startswith("dynamic_")]
+    dyn_text = "| scenario | method | tracking max [mm] | RCM max [mm] | max abs tau [N m] | " \
+               "saturated ticks | statuses |\n|---|---|---|---|---|---|---|\n" + "\n".join(
+                   f"| {x['scenario']} | {x['method']} | "
+                   f"{(x.get('tracking_error_max_m') or float('nan')) * 1e3:.2f} | "
+                   f"{(x.get('rcm_error_max_m') or float('nan')) * 1e3:.2f} | "
+                   f"{x.get('tau_abs_max_nm') or float('nan'):.1f} | {x.get('saturated_ticks')} | "
+                   f"{x.get('statuses', x.get('error'))} |" for x in dyn_rows)
     sections = [("What this study does", __doc__.split("\n\n", 1)[1].strip()),
+                ("Dynamic regime: disturbances (VPRNN on paper_sinusoid)", dyn_text),
                 ("Timing", timing_text(rows, elapsed))]
     write_report(out, "Study: robustness", sections, tables={"summary": agg, "runs": runs},
                  figures=figs,
                  params={"methods": METHODS, "success_threshold_m": SUCCESS_M, "quick": args.quick,
-                         "scenarios": [s["scenario"] for s in scenarios(args.quick)]},
+                         "scenarios": [s["scenario"] for s in scenarios(args.quick)],
+                         "dynamic_scenarios": DYNAMIC_SCENARIOS},
                  prov=provenance(elapsed_s=round(elapsed, 1)))
     print(f"robustness study: {len(rows)} runs, report {out / 'REPORT.md'} ({elapsed:.1f} s)")
     return 0 if all(r.ok for r in rows) else 1

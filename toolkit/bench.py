@@ -175,8 +175,39 @@ def bench_batched(problem: Any, sizes: tuple[int, ...] = (1, 100, 1000), steps: 
     return {"vprnn": res}
 
 
+def bench_dynamic(duration: float = 20.0) -> dict[str, Any]:
+    """Real-time factor of the dynamic regime: ``duration`` s of paper_sinusoid_dynamic at 1 kHz.
+
+    ``loop``: plant + controller alone (the method replaced by the stored VPRNN commands of a
+    kinematic run); ``vprnn``: the whole closed loop with VPRNN (``simulate.run``). Factor =
+    simulated time / wall time (> 1: faster than real time; the issue's target is >= 2).
+    """
+    from toolkit.dynamics.run import run_dynamic
+    from toolkit.simulate import run
+
+    try:
+        problem = load_problem("paper_sinusoid_dynamic").with_(duration=duration)
+        kin = run(problem, "vprnn", regime="kinematic", check_feasibility=False)
+        qd = kin.series["qdot"]
+        t0 = time.perf_counter()
+        dr = run_dynamic(problem, lambda k, t, q: qd[k])
+        loop_wall = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        full = run(problem, "vprnn", check_feasibility=False)
+        full_wall = time.perf_counter() - t0
+    except Exception as e:  # reported, not fatal
+        return {"error": f"{type(e).__name__}: {e}"}
+    sim = problem.n_ticks * problem.dt
+    return {"problem": problem.name, "simulated_s": sim, "control_dt": problem.dt,
+            "physics_dt": problem.dynamics.physics_dt, "integrator": problem.dynamics.integrator,
+            "loop": {"wall_s": loop_wall, "real_time_factor": sim / loop_wall,
+                     "ended_early": dr.meta["ended_early"]},
+            "vprnn": {"wall_s": full_wall, "real_time_factor": sim / full_wall,
+                      "ended_early": full.summary.get("ended_early")}}
+
+
 def bench(ticks: int = 5000, methods: list[str] | None = None, progress: bool = True,
-          batched: bool = True, reference: bool = True) -> dict[str, Any]:
+          batched: bool = True, reference: bool = True, dynamic: bool = True) -> dict[str, Any]:
     """The whole benchmark as one JSON-serialisable dict."""
     from toolkit.solvers import available_methods
 
@@ -200,5 +231,13 @@ def bench(ticks: int = 5000, methods: list[str] | None = None, progress: bool = 
             report["reference"] = benchmark_reference("paper_sinusoid")
         except Exception as e:  # reported, not fatal
             report["reference"] = {"error": f"{type(e).__name__}: {e}"}
+    if dynamic:
+        report["dynamic"] = bench_dynamic()
     report["targets"] = check_targets(report)
+    dyn = report.get("dynamic", {})
+    if "vprnn" in dyn:
+        f = dyn["vprnn"]["real_time_factor"]
+        report["targets"].append({"target": "20 s dynamic run (VPRNN, 1 kHz) >= 2x real time",
+                                  "measured": f, "met": bool(f >= 2.0),
+                                  "note": "met" if f >= 2.0 else f"missed: {f:.2f}x < 2x"})
     return report

@@ -307,6 +307,11 @@ def bench_command(args: argparse.Namespace) -> int:
                 print(f"{k:<22}{v['median_us']:>12.1f}{v['p99_us']:>12.1f}")
             else:
                 print(f"{k:<22}  {v.get('error')}")
+        dyn = report.get("dynamic", {})
+        if "loop" in dyn:
+            print(f"dynamic regime ({dyn['simulated_s']:g} s at 1 kHz): real-time factor "
+                  f"{dyn['loop']['real_time_factor']:.2f}x plant + controller, "
+                  f"{dyn['vprnn']['real_time_factor']:.2f}x with VPRNN")
         for t in report["targets"]:
             print(f"[{'x' if t['met'] else ' '}] {t['target']}: {t['note']}")
     return 0
