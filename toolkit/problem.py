@@ -801,7 +801,7 @@ def _robot(rs: RobotSection, path: str | None) -> Robot:
     if not np.linalg.norm(rs.tool_offset) <= MAX_TOOL_LENGTH:
         raise _fail(f"must be at most {MAX_TOOL_LENGTH:g} m from the flange, got "
                     f"{rs.tool_offset}", path, "robot.tool_offset")
-    tool = {"lock": dict(rs.lock or {}), "tool_axis": rs.tool_axis,
+    tool: dict[str, Any] = {"lock": dict(rs.lock or {}), "tool_axis": rs.tool_axis,
             "tool_offset": rs.tool_offset}
 
     def fail(e: RobotError, default: str) -> ProblemError:

@@ -152,15 +152,15 @@ class ComplianceController:
         self._r_in = self.r_rcm.copy()
         self._out = np.zeros(24 + 8 * self.n_rcm)
         self._buf, self._eval = self._f.buffer()
-        self._buf.set_arg(0, memoryview(self._q_in))
-        self._buf.set_arg(1, memoryview(self._r_in))
-        self._buf.set_res(0, memoryview(self._out))
+        self._buf.set_arg(0, memoryview(self._q_in))  # type: ignore[arg-type]
+        self._buf.set_arg(1, memoryview(self._r_in))  # type: ignore[arg-type]
+        self._buf.set_res(0, memoryview(self._out))  # type: ignore[arg-type]
         self._qr_in = np.zeros(7)
         self._out_ref = np.zeros(24 + 8 * self.n_rcm)
         self._buf_ref, self._eval_ref = self._f_ref.buffer()
-        self._buf_ref.set_arg(0, memoryview(self._qr_in))
-        self._buf_ref.set_arg(1, memoryview(self._r_in))
-        self._buf_ref.set_res(0, memoryview(self._out_ref))
+        self._buf_ref.set_arg(0, memoryview(self._qr_in))  # type: ignore[arg-type]
+        self._buf_ref.set_arg(1, memoryview(self._r_in))  # type: ignore[arg-type]
+        self._buf_ref.set_res(0, memoryview(self._out_ref))  # type: ignore[arg-type]
         self._tril = np.tril_indices(7, -1)
         self.K_X = np.diag(g.K_X)
         self.D_X = np.diag(g.D_X)
@@ -210,9 +210,9 @@ class ComplianceController:
         Mi[self._tril] = Mi.T[self._tril]
         return Mi
 
-    def _proj(self, J: np.ndarray, Minv: np.ndarray, rank_deficient: bool) -> np.ndarray:
+    def _proj(self, J: np.ndarray, Minv: np.ndarray | None, rank_deficient: bool) -> np.ndarray:
         """Torque projector onto the null space of ``J`` (dynamically consistent or plain)."""
-        W = Minv if self.projector is Projector.DYNAMIC else np.eye(self.nv)
+        W = Minv if (self.projector is Projector.DYNAMIC and Minv is not None) else np.eye(self.nv)
         JW = J @ W
         A = JW @ J.T
         if rank_deficient:  # paper form: rank 2 RCM Jacobian, pseudo-inverse by eigh

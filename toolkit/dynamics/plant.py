@@ -218,6 +218,7 @@ class Plant:
             if self.r_rcm is None:
                 raise DynamicsError("the incision spring needs the trocar point r_rcm")
             self.r_rcm = np.asarray(self.r_rcm, dtype=float).reshape(3)
+        self._r: np.ndarray = np.zeros(3) if self.r_rcm is None else np.asarray(self.r_rcm, dtype=float).reshape(3)
         self.last = self.model.njoints - 1
         fp = self.dyn.robot.flange_placement
         self._R_fl = fp[:3, :3].copy()  # flange axes in the last joint frame
@@ -247,13 +248,13 @@ class Plant:
         return float(0.5 * v @ M @ v + pin.computePotentialEnergy(self.model, self._kdata, q))
 
     # ------------------------------------------------------------------ external forces
-    def shaft_geometry(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    def shaft_geometry(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Last-joint pose (R (3,3), p (3,)), flange z axis (3,) and flange origin, for ``q``."""
         pin = self._pin
         pin.forwardKinematics(self.model, self._kdata, q)
         oMi = self._kdata.oMi[self.last]
         R, p = oMi.rotation, oMi.translation
-        return R, p, R @ self._R_fl, p + R @ self._p_fl  # type: ignore[return-value]
+        return R, p, R @ self._R_fl, p + R @ self._p_fl
 
     def incision_force(self, q: np.ndarray) -> tuple[np.ndarray, float]:
         """Incision spring force on the shaft (3,) [N, world] and the foot abscissa s [m].
@@ -264,9 +265,9 @@ class Plant:
             return np.zeros(3), 0.0
         _, _, Rf, pf = self.shaft_geometry(q)
         z = Rf[:, 2]
-        s = float(np.clip((self.r_rcm - pf) @ z, 0.0, self.L))
+        s = float(np.clip((self._r - pf) @ z, 0.0, self.L))
         foot = pf + s * z
-        return self.k_inc * (self.r_rcm - foot), s
+        return self.k_inc * (self._r - foot), s
 
     def _external(self, q: np.ndarray) -> Any:
         """Spatial force on the last body (local frame) for ABA, from the active disturbances."""
@@ -276,8 +277,8 @@ class Plant:
         f_lin = np.zeros(3)
         torque = np.zeros(3)
         if self.k_inc > 0:
-            s = float(np.clip((self.r_rcm - pf) @ z, 0.0, self.L))
-            f = self.k_inc * (self.r_rcm - (pf + s * z))
+            s = float(np.clip((self._r - pf) @ z, 0.0, self.L))
+            f = self.k_inc * (self._r - (pf + s * z))
             fl = R.T @ f
             point = self._p_fl + self._R_fl[:, 2] * s
             f_lin += fl
