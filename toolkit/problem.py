@@ -349,8 +349,8 @@ class GainsSection(_Strict):
     D_X: Vec3 = list(Compliance().D_X)
     K_N: Vec3 = list(Compliance().K_N)
     D_N: Vec3 = list(Compliance().D_N)
-    K_N2: Vec = list(Compliance().K_N2)
-    K_D2: Vec = list(Compliance().K_D2)
+    K_N2: Vec | None = None
+    K_D2: Vec | None = None
 
 
 class DynamicsSection(_Strict):
@@ -1102,7 +1102,11 @@ def _dynamics(ds: DynamicsSection, dt: float, nq: int, path: str | None
     g = ds.gains
     gains = {}
     for key in ("K_X", "D_X", "K_N", "D_N", "K_N2", "K_D2"):
-        gains[key] = nonneg(getattr(g, key), f"dynamics.gains.{key}", 3 if len(key) == 3 else nq)
+        if getattr(g, key) is not None:
+            gains[key] = nonneg(getattr(g, key), f"dynamics.gains.{key}", 3 if len(key) == 3 else nq)
+    if ds.regime == "dynamic" and nq != 7:
+        raise _fail(f"the dynamic regime needs a 7-joint arm (the controller and plant are the "
+                    f"LWR4+'s), this robot has {nq}", path, "dynamics.regime")
     db = ds.disturbances
     pre = "dynamics.disturbances."
     nonneg(db.incision_stiffness, pre + "incision_stiffness")

@@ -218,7 +218,8 @@ class Plant:
             if self.r_rcm is None:
                 raise DynamicsError("the incision spring needs the trocar point r_rcm")
             self.r_rcm = np.asarray(self.r_rcm, dtype=float).reshape(3)
-        self._r: np.ndarray = np.zeros(3) if self.r_rcm is None else np.asarray(self.r_rcm, dtype=float).reshape(3)
+        self._r: np.ndarray = (np.zeros(3) if self.r_rcm is None
+                               else np.asarray(self.r_rcm, dtype=float).reshape(3))
         self.last = self.model.njoints - 1
         fp = self.dyn.robot.flange_placement
         self._R_fl = fp[:3, :3].copy()  # flange axes in the last joint frame
