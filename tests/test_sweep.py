@@ -291,3 +291,28 @@ def test_stale_temporaries_are_cleaned(tmp_path: Path):
     rows = run_sweep(_tasks(1), demo_task, cache_dir=cache, jobs=1, progress=False)
     assert rows[0].ok and not stale.exists()
     assert not list(cache.glob(".*.tmp"))
+
+
+def test_rows_record_the_computing_commit_and_older_files_still_load(tmp_path: Path):
+    """Each cached row names the commit and date that computed it; a file without it loads."""
+    from toolkit.provenance import git_commit
+    from toolkit.study import row_groups, rows_provenance_text
+
+    tasks = _tasks(3)
+    rows = run_sweep(tasks, demo_task, cache_dir=tmp_path, jobs=1, progress=False)
+    commit = git_commit()
+    rec = json.loads((tmp_path / "seed=0.json").read_text())
+    assert rec["commit"] == commit and rec["finished"] == rows[0].finished
+    again = run_sweep(tasks, demo_task, cache_dir=tmp_path, jobs=1, progress=False)
+    assert [r.commit for r in again] == [commit] * 3
+    assert [r.finished for r in again] == [r.finished for r in rows]
+    # An older cache file (no commit field) is still a valid row, of unknown commit.
+    del rec["commit"]
+    (tmp_path / "seed=0.json").write_text(json.dumps(rec))
+    old = run_sweep(tasks, demo_task, cache_dir=tmp_path, jobs=1, progress=False)
+    assert all(r.cached for r in old) and old[0].commit is None and old[1].commit == commit
+    groups = row_groups(old)
+    assert sorted((g["commit"] or "", g["rows"]) for g in groups) == sorted(
+        [("", 1), (commit or "", 2)]) or commit is None
+    text = rows_provenance_text(old)
+    assert "unknown (older cache file" in text and rows[0].finished[:10] in text

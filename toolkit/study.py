@@ -158,7 +158,9 @@ def _merge(base: dict, changes: dict) -> dict:
 def run_task(params: dict) -> dict:
     """One closed-loop run for a sweep: load, adjust, run, save the series, summarise.
 
-    Params: ``problem`` (name or path), ``method``, optional ``duration`` [s], ``rcm_form``,
+    Params: ``problem`` (name or path), ``overrides`` (dotted TOML keys and values applied to
+    the file before validation, :func:`toolkit.problem.load_problem`: e.g.
+    ``{"params.qp.h0": 0.0}``), ``method``, optional ``duration`` [s], ``rcm_form``,
     ``options`` (method options), ``problem_changes`` (``Problem.with_`` keyword arguments:
     lists become arrays), ``series_path`` (where to save the time series; optional),
     ``settle_threshold`` [m] (default 1e-4), ``toml_changes`` (nested changes to the problem
@@ -177,7 +179,7 @@ def run_task(params: dict) -> dict:
     from toolkit.simulate import run
 
     t0 = time.perf_counter()
-    problem = load_problem(params["problem"])
+    problem = load_problem(params["problem"], params.get("overrides"))
     changes = dict(params.get("problem_changes") or {})
     for k, v in list(changes.items()):
         if isinstance(v, list):
@@ -223,7 +225,8 @@ def run_task(params: dict) -> dict:
 def reference_task(params: dict) -> dict:
     """The offline NLP reference of a problem for a sweep (saved as a series file).
 
-    Params: ``problem``, optional ``duration``, ``grid_dt`` (default 0.01 s), ``objective``
+    Params: ``problem``, ``overrides`` (as :func:`run_task`), optional ``duration``,
+    ``grid_dt`` (default 0.01 s), ``objective``
     (``mu``), ``kind`` (``trajectory`` or ``pointwise``), ``starts``, ``seed``,
     ``series_path``.
 
@@ -236,7 +239,7 @@ def reference_task(params: dict) -> dict:
     from toolkit.problem import load_problem
 
     t0 = time.perf_counter()
-    problem = load_problem(params["problem"])
+    problem = load_problem(params["problem"], params.get("overrides"))
     if params.get("duration"):
         problem = problem.with_(duration=float(params["duration"]))
     grid = float(params.get("grid_dt", nlp.DEFAULT_GRID_DT))
@@ -272,4 +275,41 @@ def timing_text(rows: list, elapsed: float) -> str:  # noqa: ANN001 - SweepRow l
             f"computed, {cached} reused from the cache; `--rerun` recomputes them all). "
             f"Compute time of all {len(rows)} rows when they were computed: {compute:.1f} s "
             f"(sum over tasks; with 2 local processes the fresh study takes about half of it, "
-            f"plus figures).")
+            f"plus figures).\n\n" + rows_provenance_text(rows))
+
+
+def row_groups(rows: list) -> list[dict]:  # noqa: ANN001 - SweepRow list
+    """The rows grouped by the commit that computed them, with their dates.
+
+    Returns:
+        One dict per commit (``None``: rows whose cache file predates the commit field, or
+        computed outside a checkout): ``commit``, ``rows`` (count), ``first``/``last``
+        (earliest and latest ``finished`` date), ``keys`` (the row keys, sorted), in order
+        of the first date.
+    """
+    groups: dict[str | None, dict] = {}
+    for r in rows:
+        if not getattr(r, "ok", True):
+            continue
+        c = getattr(r, "commit", None)
+        g = groups.setdefault(c, {"commit": c, "rows": 0, "first": None, "last": None, "keys": []})
+        g["rows"] += 1
+        g["keys"].append(r.key)
+        f = getattr(r, "finished", None)
+        if f:
+            g["first"] = f if g["first"] is None else min(g["first"], f)
+            g["last"] = f if g["last"] is None else max(g["last"], f)
+    for g in groups.values():
+        g["keys"].sort()
+    return sorted(groups.values(), key=lambda g: g["first"] or "")
+
+
+def rows_provenance_text(rows: list) -> str:  # noqa: ANN001 - SweepRow list
+    """Which commit computed which rows, and when: one line per row group."""
+    lines = ["Row provenance (the code commit that computed each group of rows, and when):"]
+    for g in row_groups(rows):
+        commit = g["commit"] or "unknown (older cache file or no checkout)"
+        when = (g["first"] if g["first"] == g["last"] else f"{g['first']} .. {g['last']}") or "?"
+        keys = ", ".join(g["keys"][:4]) + (f", ... ({g['rows']} rows)" if g["rows"] > 4 else "")
+        lines.append(f"- `{commit}`: {g['rows']} rows, computed {when} ({keys})")
+    return "\n".join(lines)

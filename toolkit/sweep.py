@@ -17,7 +17,8 @@ Where the tasks run:
 
 Every cache file has a fixed schema (checked on load): ``schema`` (:data:`SCHEMA`), ``key``,
 ``params``, ``params_sha`` (a file whose params no longer match its task is stale and
-recomputed), ``result``, ``elapsed_s``, ``finished``, and the result keys the caller
+recomputed), ``result``, ``elapsed_s``, ``finished`` (date), ``commit`` (the git commit of
+the code that computed it; optional, older files lack it), and the result keys the caller
 requires (``required=``). A task that raises, or returns a non-finite number, gets status
 ``error`` with a one-line message; its row is returned but not cached, so a rerun retries it.
 Same task params -> same numbers: results are stored as exact JSON (float repr round-trips)
@@ -87,6 +88,10 @@ class SweepRow:
         error: one-line error message (None when ok).
         elapsed_s: wall time of the task [s] (when it was computed).
         cached: True when read from the cache rather than computed in this call.
+        commit: the git commit of the code that computed the row
+            (:func:`toolkit.provenance.git_commit`; None when unknown or from an older cache
+            file that did not record it).
+        finished: when the row was computed (ISO 8601; None when unknown).
     """
 
     key: str
@@ -96,6 +101,8 @@ class SweepRow:
     error: str | None = None
     elapsed_s: float = 0.0
     cached: bool = False
+    commit: str | None = None
+    finished: str | None = None
 
     @property
     def ok(self) -> bool:
@@ -232,8 +239,16 @@ def read_cached(cache_dir: str | Path, task: Task, required: Sequence[str] = ())
     if why is not None:
         warnings.warn(f"{p}: {why}; recomputing", stacklevel=2)
         return None
+    return _cached_row(rec)
+
+
+def _cached_row(rec: dict) -> SweepRow:
+    """A row from a valid cache record (``commit`` is optional: older files lack it)."""
+    commit = rec.get("commit")
     return SweepRow(key=rec["key"], params=rec["params"], result=rec["result"],
-                    elapsed_s=float(rec["elapsed_s"]), cached=True)
+                    elapsed_s=float(rec["elapsed_s"]), cached=True,
+                    commit=commit if isinstance(commit, str) else None,
+                    finished=str(rec["finished"]))
 
 
 def load_rows(cache_dir: str | Path, required: Sequence[str] = ()) -> list[SweepRow]:
@@ -245,8 +260,7 @@ def load_rows(cache_dir: str | Path, required: Sequence[str] = ()) -> list[Sweep
         except (OSError, UnicodeDecodeError, json.JSONDecodeError):
             continue
         if _check_record(rec, None, required) is None and rec["key"] == p.stem:
-            rows.append(SweepRow(key=rec["key"], params=rec["params"], result=rec["result"],
-                                 elapsed_s=float(rec["elapsed_s"]), cached=True))
+            rows.append(_cached_row(rec))
     return rows
 
 
@@ -258,7 +272,8 @@ def _write(cache_dir: Path, row: SweepRow) -> None:
         "params_sha": _params_sha(row.params),
         "result": row.result,
         "elapsed_s": row.elapsed_s,
-        "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "finished": row.finished or time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "commit": row.commit,
     }
     data = (json.dumps(rec, allow_nan=False, sort_keys=True, indent=1) + "\n").encode()
     path = cache_path(cache_dir, row.key)
@@ -433,6 +448,11 @@ def _run_locked(task_list: list[Task], fn: Callable[[dict], Mapping[str, Any]], 
         else:
             rows[t.key] = row
     by_key = {t.key: t for t in todo}
+    commit = None
+    if todo:
+        from toolkit.provenance import git_commit
+
+        commit = git_commit()
     bar = None
     if progress and task_list:
         from tqdm import tqdm
@@ -448,7 +468,8 @@ def _run_locked(task_list: list[Task], fn: Callable[[dict], Mapping[str, Any]], 
             for key, status, res, err, elapsed in results:
                 t = by_key[key]
                 row = SweepRow(key=key, params=_roundtrip(t.params), result=res, status=status,
-                               error=err, elapsed_s=elapsed)
+                               error=err, elapsed_s=elapsed, commit=commit,
+                               finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
                 if row.ok:
                     _write(cache, row)
                 rows[key] = row

@@ -1,0 +1,72 @@
+"""T3 is served: the manipulability task raises mu, for every method that has it.
+
+For each method with a T3 term, a closed-loop run of ``paper_sinusoid`` with Table I's
+weight (h0 = 0.1 for ``vprnn`` and the QP families, the RNN row's h0 = 0.01 for the Jin
+networks, the default k0 = 1 for ``nullspace``) must end with a mean manipulability above
+the same run with the weight set to 0, by a clear margin. A sign error in the
+manipulability term (minimising mu instead) makes the weighted run's mean *lower* and
+fails these tests.
+
+Margins. Over 1 s with Table I's QP weight (h0/h1 = 0.01) the measured rise of mean mu is
+about 1.4e-5 relative; the runs are deterministic and the tick solvers agree to ~1e-9
+relative (``vprnn`` and ``znn`` differ by 3e-9 m^3 on mu), so a required rise of 5e-6
+relative (a third of the effect, 5000 times the solver noise) is a clear margin. The
+null-space law (k0 = 1) and the RNN weights (h0/h1 = 1) move much more along the null
+space (rises 5e-4 and 1.2e-3); they must clear 1e-4.
+"""
+
+from __future__ import annotations
+
+from functools import cache
+
+import pytest
+
+from tests.problems import base_problem
+from toolkit.simulate import run
+
+DURATION = 1.0
+#: method -> (how its T3 weight is set, required relative rise of mean mu)
+METHODS = {
+    "vprnn": ("qp", 5e-6),
+    "vprnn-bounded": ("qp", 5e-6),
+    "znn": ("qp", 5e-6),
+    "proxqp-warm": ("qp", 5e-6),
+    "qp-daqp": ("qp", 5e-6),
+    "nullspace": ("k0", 1e-4),
+    "rnn-jin": ("rnn", 1e-4),
+    "rnn-jin-rcm": ("rnn", 1e-4),
+}
+
+
+@cache
+def mean_mu(method: str, weighted: bool) -> float:
+    """Mean manipulability of a DURATION run of ``method``, T3 weight as Table I or 0."""
+    pr = base_problem().with_(duration=DURATION)
+    kind = METHODS[method][0]
+    opts = {}
+    if kind == "qp" and not weighted:
+        pr = pr.with_(qp_params=pr.qp_params.replace(h0=0.0))
+    elif kind == "rnn" and not weighted:
+        pr = pr.with_(rnn_params=pr.rnn_params.replace(h0=0.0))
+    elif kind == "k0" and not weighted:
+        opts["k0"] = 0.0
+    res = run(pr, method, **opts)
+    counts = res.summary["status_counts"]
+    assert set(counts) <= {"ok", "optimal"}, f"{method}: ticks with a failing status {counts}"
+    return float(res.summary["manipulability_mean"])
+
+
+def test_table_weights_are_positive():
+    """The Table I weights these tests rely on (a zero weight would make them vacuous)."""
+    pr = base_problem()
+    assert pr.qp_params.h0 > 0 and pr.rnn_params.h0 > 0
+
+
+@pytest.mark.parametrize("method", list(METHODS))
+def test_t3_raises_manipulability(method):
+    """Mean mu with the T3 weight exceeds mean mu without it by the method's margin."""
+    on, off = mean_mu(method, True), mean_mu(method, False)
+    rise = (on - off) / off
+    margin = METHODS[method][1]
+    assert rise > margin, (f"{method}: mean mu {on:.9g} with T3 vs {off:.9g} without "
+                           f"(relative rise {rise:.3g}, required > {margin:g})")
