@@ -7,10 +7,17 @@ Three parts, all on identical problems:
    ``vprnn`` (exact discrete scheme), ``vprnn-ode`` (stiff CVODES reference), ``vprnn-euler``
    (naive explicit Euler), ``znn`` (constant gain) and ``gnn`` (gradient network).
 2. A beta sweep of ``vprnn`` and ``znn``: time until tracking and RCM errors settle.
-3. The naive Euler integration of (29): the time at which it leaves its linear-stability
-   region, measured from the growth rate of |delta| (see ``failure_time``) against the
-   prediction t* = ln(2 / (beta dt)) of DESIGN §2.5, and the later time at which the
-   growth becomes visible above the forced part of delta.
+3. The naive Euler integration of (29) on ``paper_sinusoid``: the **measured onset**, the
+   first tick whose tracking or RCM error leaves 10x the discretisation floor
+   1/2 dt max|X_dd| / k1 (``measured_onset``), beside the prediction t* = ln(2 / (beta dt))
+   of DESIGN §2.5. Kept as a separate line, because it uses the predicted growth law and
+   so only checks consistency: the growth-rate estimate of t* from |delta| (see
+   ``failure_time``) and the time its growth becomes visible above the forced part of delta.
+4. The floor's cause: ``vprnn`` (the per-tick exact scheme; the simulator holds q_dot over
+   each tick, a zero-order hold) against ``vprnn-ode`` (the same law integrated
+   continuously by CVODES) on ``paper_sinusoid``: their tracking and RCM errors after 1 s
+   against the predicted floor. The micrometre floor is the zero-order hold's, not the
+   control law's.
 
 Run: ``rcmkit study convergence`` (``--rerun`` recomputes, ``--quick`` for a smoke run).
 """
@@ -34,6 +41,8 @@ NETWORKS = ["vprnn", "vprnn-ode", "vprnn-euler", "znn", "gnn"]
 BETAS = [10.0, 100.0, 1e3, 1e4]
 EULER_BETAS = [100.0, 300.0, 1e3, 3e3]
 SETTLE_M = 1e-4
+FLOOR_METHODS = ["vprnn", "vprnn-ode"]
+ONSET_FACTOR = 10.0  # the Euler onset: the error leaves 10x the discretisation floor
 
 
 def tasks(quick: bool, cache: Path) -> list[tuple[str, dict]]:
@@ -62,7 +71,24 @@ def tasks(quick: bool, cache: Path) -> list[tuple[str, dict]]:
                           "options": {"beta": beta}, "record": ["delta_norm"],
                           "settle_threshold": SETTLE_M,
                           "series_path": str(cache / "series" / f"{key}.npz")}))
+    for m in FLOOR_METHODS:
+        key = f"floor__{m}"
+        out.append((key, {"part": "floor", "problem": "paper_sinusoid", "method": m,
+                          "duration": 1.5 if quick else 5.0, "settle_threshold": SETTLE_M,
+                          "series_path": str(cache / "series" / f"{key}.npz")}))
     return out
+
+
+def measured_onset(t: np.ndarray, tracking: np.ndarray, rcm: np.ndarray, floor: float,
+                   factor: float = 10.0) -> float | None:
+    """First time whose tracking or RCM error exceeds ``factor`` x ``floor`` (None: never).
+
+    Non-finite errors count as exceeding. Measured on the errors alone, with no model of
+    the growth.
+    """
+    e = np.maximum(np.nan_to_num(tracking, nan=np.inf), np.nan_to_num(rcm, nan=np.inf))
+    above = np.nonzero(e > factor * floor)[0]
+    return float(t[above[0]]) if above.size else None
 
 
 def failure_time(t: np.ndarray, dn: np.ndarray, status: np.ndarray, linear_limit: float = 0.1) -> dict:
@@ -171,6 +197,10 @@ def main(argv: list[str] | None = None) -> int:
     figs["beta sweep: tracking settle time"] = save_figure(fig, out / "beta_sweep.png")
 
     # Part 3: Euler failure time.
+    from toolkit.nlp import discretisation_floor
+    from toolkit.problem import load_problem
+
+    floor = discretisation_floor(load_problem("paper_sinusoid"))
     euler_rows = []
     fig, ax = new_figure(width=8, height=4.2)
     for c, r in zip(COLORS, [r for r in rows if r.params["part"] == "euler"]):
@@ -183,9 +213,12 @@ def main(argv: list[str] | None = None) -> int:
             tt = ser["t"][:-1]
             ft = failure_time(tt, ser["extra_delta_norm"], ser["status"])
             tf = ft["onset_s"]
-            rec.update({"measured_onset_s": tf, "visible_growth_s": ft["visible_s"],
+            mo = measured_onset(ser["t"], ser["tracking_error"], ser["rcm_error"], floor,
+                                ONSET_FACTOR)
+            rec.update({"measured_onset_s": mo,
+                        "difference_s": None if mo is None else mo - predicted,
+                        "growth_rate_onset_s": tf, "visible_growth_s": ft["visible_s"],
                         "growth_ticks": ft["growth_ticks"],
-                        "difference_s": None if tf is None else tf - predicted,
                         "statuses": ", ".join(f"{k}: {v}" for k, v in r.result["status_counts"].items()),
                         "tracking_error_max_m": r.result["tracking_error_max_m"]})
             dn = np.where(np.isfinite(ser["extra_delta_norm"]), ser["extra_delta_norm"], np.nan)
@@ -198,37 +231,67 @@ def main(argv: list[str] | None = None) -> int:
     cap = "naive Euler: delta growth vs the predicted instability time"
     figs[cap] = save_figure(fig, out / "euler_failure.png")
 
-    elapsed = time.perf_counter() - t0
-    agree = [e for e in euler_rows if e.get("measured_onset_s") is not None]
     summary_lines = []
-    for e in agree:
-        summary_lines.append(f"- beta = {e['beta']:g}: predicted t* = {e['predicted_t_star_s']:.3f} s, "
-                             f"measured onset {e['measured_onset_s']:.3f} s (growth visible from "
-                             f"{e['visible_growth_s']:.3f} s)")
     for e in euler_rows:
-        if e.get("measured_onset_s") is None and e.get("visible_growth_s") is not None:
-            summary_lines.append(f"- beta = {e['beta']:g}: predicted t* = {e['predicted_t_star_s']:.3f} s "
-                                 f"(unstable from the start); diverges from {e['visible_growth_s']:.3f} s, "
-                                 "never in the linear region where the onset could be measured")
-        elif e.get("measured_onset_s") is None and e["status"] == "ok":
-            summary_lines.append(f"- beta = {e['beta']:g}: no failure within the horizon "
-                                 f"(predicted {e['predicted_t_star_s']:.3f} s)")
+        if e["status"] != "ok":
+            summary_lines.append(f"- beta = {e['beta']:g}: run failed ({e.get('error', '')})")
+            continue
+        mo = e["measured_onset_s"]
+        line = (f"- beta = {e['beta']:g}: predicted t* = {e['predicted_t_star_s']:.3f} s; measured "
+                + (f"onset {mo:.3f} s (first tick with an error above {ONSET_FACTOR:g}x the floor "
+                   f"{floor:.3g} m)" if mo is not None else
+                   f"no error above {ONSET_FACTOR:g}x the floor within the horizon"))
+        summary_lines.append(line)
+        gr = e.get("growth_rate_onset_s")
+        summary_lines.append(
+            "  - growth-rate check (uses the predicted law |1 - beta e^t dt|, so a consistency "
+            "check, not a measurement): " + (f"t* from the growth of |delta| {gr:.3f} s" if gr is not None
+                                                else "no growth phase in the linear region")
+            + (f"; |delta| growth visible from {e['visible_growth_s']:.3f} s"
+               if e.get("visible_growth_s") is not None else ""))
+    floor_rows = []
+    for r in rows:
+        if r.params["part"] != "floor":
+            continue
+        rec = {"method": r.params["method"], "status": r.status, "predicted_floor_m": floor}
+        if r.ok:
+            rec.update({"tracking_error_max_after_1s_m": r.result["tracking_error_max_after_1s_m"],
+                        "rcm_error_max_after_1s_m": r.result["rcm_error_max_after_1s_m"]})
+        floor_rows.append(rec)
+    fl = {f["method"]: f for f in floor_rows if f.get("tracking_error_max_after_1s_m") is not None}
+    if {"vprnn", "vprnn-ode"} <= set(fl):
+        a, b = fl["vprnn"], fl["vprnn-ode"]
+        floor_line = (f"Tracking error max after 1 s on paper_sinusoid: vprnn (q_dot held over each "
+                      f"tick) {a['tracking_error_max_after_1s_m']:.3g} m, vprnn-ode (the same "
+                      f"law integrated continuously) {b['tracking_error_max_after_1s_m']:.3g} m; "
+                      f"RCM {a['rcm_error_max_after_1s_m']:.3g} m vs "
+                      f"{b['rcm_error_max_after_1s_m']:.3g} m; predicted floor "
+                      f"1/2 dt max|X_dd| / k1 = {floor:.3g} m. The floor is the simulator's zero-order "
+                      "hold of q_dot over a tick, not a property of the control law.")
+    else:
+        floor_line = "not computed"
+    elapsed = time.perf_counter() - t0
     sections = [
         ("What this study does", __doc__.split("\n\n", 1)[1].strip()),
         ("Euler's failure time, predicted vs measured", "\n".join(summary_lines) or "no data"),
+        ("The discretisation floor and its cause", floor_line),
         ("Reading the results",
          "The exact discrete scheme advances delta by its closed form, so it has no step-size "
          "limit and matches the CVODES reference; explicit Euler at the control tick follows it "
          "only while beta exp(t) dt < 2. The paper's Table I gains (beta = 1e3) cannot be run by "
-         "naive Euler at 1 kHz beyond about 0.69 s. Task errors settle at the rate of the "
-         "feedback (20) (k = 5), not of the network, once delta is negligible."),
+         "naive Euler at 1 kHz beyond about t* = 0.69 s; the errors leave their floor later, "
+         "once the unstable mode has grown out of round-off (the measured onset above). Task "
+         "errors settle at the rate of the feedback (20) (k = 5), not of the network, once delta "
+         "is negligible, down to the floor set by the zero-order hold of q_dot over a tick."),
         ("Timing", timing_text(rows, elapsed)),
     ]
     write_report(out, "Study: convergence of the neural dynamics", sections,
-                 tables={"random_start": random_rows, "beta_sweep": beta_rows, "euler_failure": euler_rows},
+                 tables={"random_start": random_rows, "beta_sweep": beta_rows, "euler_failure": euler_rows,
+                         "floor": floor_rows},
                  figures=figs,
                  params={"networks": NETWORKS, "betas": BETAS, "euler_betas": EULER_BETAS,
-                         "settle_threshold_m": SETTLE_M, "quick": args.quick},
+                         "settle_threshold_m": SETTLE_M, "onset_factor": ONSET_FACTOR,
+                         "discretisation_floor_m": floor, "quick": args.quick},
                  prov=provenance(elapsed_s=round(elapsed, 1)))
     print(f"convergence study: {len(rows)} runs, report {out / 'REPORT.md'} ({elapsed:.1f} s)")
     return 0 if all(r.ok for r in rows) else 1

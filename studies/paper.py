@@ -22,7 +22,7 @@ import numpy as np
 from toolkit.provenance import provenance
 from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
 from toolkit.runfile import load_series
-from toolkit.study import drop_stale_rows, run_task, study_dirs, study_parser, timing_text
+from toolkit.study import RNN_RCM_WEIGHTS, drop_stale_rows, run_task, study_dirs, study_parser, timing_text
 from toolkit.sweep import run_sweep
 
 METHODS = ["vprnn", "rnn-jin", "rnn-jin-rcm", "nullspace", "proxqp-warm"]
@@ -38,7 +38,6 @@ MAIN = "paper_sinusoid"
 TRACK_OK_M = 5e-3  # the paper: tracking errors within 5 mm
 RCM_OK_M = 15e-3  # the paper: RCM errors within 15 mm
 SETTLE_M = 1e-4  # convergence: error stays below 0.1 mm
-TASK_OK_M = 1e-3  # a run "keeps the tasks" when tracking and RCM stay within 1 mm after 1 s
 
 
 def tasks(quick: bool, cache: Path) -> list[tuple[str, dict]]:
@@ -49,6 +48,8 @@ def tasks(quick: bool, cache: Path) -> list[tuple[str, dict]]:
             key = f"{prob}__{m}"
             params = {"problem": prob, "method": m, "settle_threshold": SETTLE_M,
                       "series_path": str(cache / "series" / f"{key}.npz")}
+            if m == "rnn-jin-rcm":  # its RCM weights: the best of the baselines study
+                params["overrides"] = dict(RNN_RCM_WEIGHTS)
             if quick:
                 params["duration"] = 0.3
             out.append((key, params))
@@ -120,162 +121,115 @@ def _fig8(s: dict, out: Path, prob: str, figs: dict) -> None:
     figs["Fig. 8: VPRNN joint angles"] = save_figure(fig, out / f"fig8_joints_{prob}.png")
 
 
-def _rank(values: dict[str, float], higher_better: bool) -> list[str]:
-    """Method names best first; non-finite values are left out."""
-    finite = {m: v for m, v in values.items() if v is not None and np.isfinite(v)}
-    return sorted(finite, key=lambda m: -finite[m] if higher_better else finite[m])
-
-
 def _first(*vals: float | None) -> float | None:
     """The first value that is not None (0.0 is a value)."""
     return next((v for v in vals if v is not None), None)
 
 
-def claims(rows: dict, probs: list[str], floors: dict[str, float]) -> list[dict]:
-    """The paper's claims, each marked reproduced / refuted / conditional with evidence.
+def claims(rows: dict, probs: list[str], floors: dict[str, float], dt: float = 1e-3) -> list[dict]:
+    """The paper's claims, each with a verdict of :mod:`toolkit.verdicts` and its condition.
 
-    ``floors``: problem -> tracking floor 1/2 dt |X_dd|_max / k1 [m] (0 for a missing problem).
+    ``floors``: problem -> tracking floor 1/2 dt |X_dd|_max / k1 [m] (0 for a missing
+    problem); ``dt``: the tick [s], the resolution of settle times. Every claim row has
+    ``claim``, ``verdict`` (reproduced / refuted / tie / conditional), ``condition`` (empty
+    unless conditional), ``resolution`` (how two figures are told apart) and ``evidence``.
     """
+    from toolkit.nlp import FEASIBLE_FLOOR_MULTIPLE
+    from toolkit.verdicts import compare, verdict_best, verdict_bound
+
     def res(prob: str, m: str) -> dict | None:
         r = rows.get(f"{prob}__{m}")
         return r.result if r is not None and r.ok else None
 
     out = []
     tracked = [p for p in probs if p != "random_start"]
-
     missing = [f"{p}/{m}" for p in probs for m in METHODS if res(p, m) is None]
+    missing_tracked = [x for x in missing if not x.startswith("random_start/")]
 
-    def keeps_tasks(r: dict) -> bool:
+    def keeps_tasks(r: dict, p: str) -> bool:
+        """The strict feasibility rule: errors after 1 s within 3 discretisation floors."""
         trk = _first(r.get("tracking_error_max_after_1s_m"), r["tracking_error_max_m"])
         rcm = _first(r.get("rcm_error_max_after_1s_m"), r["rcm_error_max_m"])
-        return trk is not None and rcm is not None and trk <= TASK_OK_M and rcm <= TASK_OK_M
+        bound = FEASIBLE_FLOOR_MULTIPLE * floors.get(p, 0.0)
+        return trk is not None and rcm is not None and trk <= bound and rcm <= bound
 
-    # 1. VPRNN best on all three tasks. Ties: within 1 % of the best, or (errors) within the
-    # closed loop's discretisation floor 1/2 dt |X_dd|_max / k, which no method can beat.
-    # Manipulability is compared only among runs that keep both equality tasks (a method
-    # that drops the RCM task can always reach a higher mu).
-    wins, losses, excluded = [], [], set()
+    def row(claim: str, v, resolution: str, extra: str = "") -> dict:  # noqa: ANN001 - Verdict
+        return {"claim": claim, "verdict": v.verdict, "condition": v.condition,
+                "resolution": resolution, "evidence": (extra + " " if extra else "") + v.evidence}
+
+    tasks3 = [("tracking", "tracking_error_rms_m", False), ("RCM", "rcm_error_rms_m", False),
+              ("manipulability", "manipulability_mean", True)]
+
+    def tol(task: str, p: str) -> dict:
+        if task == "tracking":
+            return {"abs_tol": floors.get(p, 0.0), "rel_tol": 0.01}
+        return {"rel_tol": 0.01}
+
+    res_text = ("tracking: the larger of 1 % and the discretisation floor 1/2 dt |X_dd| / k1; "
+                "RCM and manipulability: 1 % relative")
+    # 1. VPRNN best on all three tasks. Manipulability only among runs that keep both
+    # equality tasks within 3 floors after 1 s (a method that leaves them can beat mu*).
+    comps, excluded = [], set()
     for p in tracked:
-        rs = {m: res(p, m) for m in METHODS}
-        rs = {m: r for m, r in rs.items() if r is not None}
+        rs = {m: r for m in METHODS if (r := res(p, m)) is not None}
         if "vprnn" not in rs:
             continue
-        floor = floors.get(p, 0.0)
-        for task, key, hb in [("tracking", "tracking_error_rms_m", False),
-                              ("RCM", "rcm_error_rms_m", False),
-                              ("manipulability", "manipulability_mean", True)]:
+        for task, key, hb in tasks3:
             pool = rs
             if task == "manipulability":
-                pool = {m: r for m, r in rs.items() if keeps_tasks(r)}
-                excluded |= set(rs) - set(pool)
-                if "vprnn" not in pool:
-                    losses.append(f"{p}/{task}: VPRNN does not keep the tasks")
-                    continue
-            vals = {m: r[key] for m, r in pool.items() if r.get(key) is not None}
-            order = _rank(vals, hb)
-            if "vprnn" not in order:
-                losses.append(f"{p}/{task}: no finite VPRNN value")
-                continue
-            best = order[0]
-            gap = abs(vals["vprnn"] - vals[best])
-            # The discretisation floor is a tracking floor; RCM ties need the 1 % rule.
-            tie = gap <= 0.01 * abs(vals[best]) or (task == "tracking" and gap <= floor)
-            line = (f"{p}/{task}: best {best} ({vals[best]:.3g}), VPRNN {vals['vprnn']:.3g}")
-            (wins if best == "vprnn" or tie else losses).append(
-                line + ("" if best == "vprnn" else " (tie)" if tie else ""))
-    strict = [w for w in wins if not w.endswith("(tie)")]
-    if wins and not losses and strict and not missing:
-        verdict = "reproduced"
-    elif not wins:
-        verdict = "refuted"
-    else:
-        verdict = "conditional"  # losses, only ties, or missing runs
-    note = (f" Manipulability compared among runs keeping tracking and RCM within "
-            f"{TASK_OK_M * 1e3:g} mm after 1 s (excluded: {', '.join(sorted(excluded))})."
-            if excluded else "")
-    ties = [w for w in wins if w.endswith("(tie)")]
-    out.append({"claim": "VPRNN is best on tracking, RCM and manipulability (all three tasks)",
-                "verdict": verdict,
-                "evidence": ("" if not missing else f"Runs missing: {', '.join(missing)}. ")
-                            + "VPRNN best or tied (within 1 %, or for tracking within the "
-                            f"discretisation floor) in "
-                            f"{len(wins)} of {len(wins) + len(losses)} (problem, task) pairs, "
-                            f"{len(ties)} of them ties: " + "; ".join(ties[:6])
-                            + (" ..." if len(ties) > 6 else "") + ". Not best: "
-                            + ("; ".join(losses) if losses else "none") + "." + note})
-    # 2. Fastest convergence (random start). Ties: within 1 % or 10 ticks of the fastest.
+                pool = {m: r for m, r in rs.items() if keeps_tasks(r, p)}
+                excluded |= {f"{m} on {p}" for m in set(rs) - set(pool)}
+            c = compare({m: r.get(key) for m, r in pool.items()}, "vprnn", higher_better=hb,
+                        context=f"{p}/{task}", **tol(task, p))
+            if c is not None:
+                comps.append(c)
+    note = (f"Manipulability compared among runs keeping tracking and RCM within "
+            f"{FEASIBLE_FLOOR_MULTIPLE:g} discretisation floors after 1 s (excluded: "
+            f"{', '.join(sorted(excluded))})." if excluded else "")
+    out.append(row("VPRNN is best on tracking, RCM and manipulability (all three tasks)",
+                   verdict_best(comps, missing_tracked), res_text, note))
+    # 2. Fastest convergence (random start): settle times told apart by one tick.
     rs = {m: res("random_start", m) for m in METHODS}
     st = {m: max(_first(r["settle_time_tracking_s"], np.inf), _first(r["settle_time_rcm_s"], np.inf))
           for m, r in rs.items() if r is not None}
-    if "vprnn" not in st:
-        out.append({"claim": "VPRNN has the fastest convergence (random initial position)",
-                    "verdict": "not shown", "evidence": "the VPRNN run on random_start is missing"})
-    elif st:
-        order = sorted(st, key=lambda m: st[m])  # inf (never settles) sorts last
-        t_best = st[order[0]]
-        tol = max(0.01 * t_best, 0.01) if np.isfinite(t_best) else 0.0
-        fastest = [m for m in order if st[m] <= t_best + tol]
-        ev = ", ".join(f"{m} {st[m]:.3f} s" if np.isfinite(st[m]) else f"{m} never" for m in order)
-        if not np.isfinite(t_best):
-            verdict = "not shown"  # no method settles within the horizon
-        elif fastest == ["vprnn"]:
-            verdict = "reproduced"
-        elif "vprnn" in fastest:
-            verdict = "conditional"
-            ev += (f". VPRNN ties with {', '.join(m for m in fastest if m != 'vprnn')} (within "
-                   f"{tol * 1e3:.0f} ms): once delta has vanished (a few ms), the task errors "
-                   "converge at the rate of the feedback (20), k = 5, for every method that meets "
-                   "the equality tasks")
-        else:
-            verdict = "refuted"
-        out.append({"claim": "VPRNN has the fastest convergence (random initial position)",
-                    "verdict": verdict,
-                    "evidence": f"time until tracking and RCM errors stay below "
-                                f"{SETTLE_M * 1e3:g} mm: {ev}"})
-    # 3. Errors within 5 mm / 15 mm.
+    c = compare(st, "vprnn", higher_better=False, abs_tol=dt, context="random_start/settle time")
+    miss_rs = [x for x in missing if x.startswith("random_start/")]
+    v = verdict_best([c] if c is not None else [], miss_rs)
+    out.append(row("VPRNN has the fastest convergence (random initial position)", v,
+                   f"one tick ({dt * 1e3:g} ms)",
+                   f"Time until tracking and RCM errors stay below {SETTLE_M * 1e3:g} mm: "
+                   + ", ".join(f"{m} {t:.3f} s" if np.isfinite(t) else f"{m} never"
+                               for m, t in sorted(st.items(), key=lambda kv: kv[1])) + "."))
+    # 3. Errors within 5 mm / 15 mm (a bound: no resolution needed).
     for label, key, bound in [("tracking errors within 5 mm", "tracking_error_max_m", TRACK_OK_M),
                               ("RCM errors within 15 mm", "rcm_error_max_m", RCM_OK_M)]:
-        bad, worst, bad_methods = [], 0.0, set()
+        checks, detail = [], {}
         for p in tracked:
             for m in METHODS:
                 r = res(p, m)
                 if r is None:
                     continue
-                worst = max(worst, r[key])
-                if r[key] > bound:
-                    bad.append(f"{m} on {p}: {r[key] * 1e3:.2f} mm")
-                    bad_methods.add(m)
-        if not bad and missing:
-            verdict, ev = "conditional", f"worst {worst * 1e3:.3g} mm, but runs missing: {', '.join(missing)}"
-        elif not bad:
-            verdict, ev = "reproduced", f"worst {worst * 1e3:.3g} mm"
-        elif bad_methods == {"rnn-jin"}:
-            verdict = "conditional"
-            ev = ("holds for every method with the RCM task; rnn-jin (Jin et al. [11], which "
-                  "has no RCM task) exceeds it: " + "; ".join(bad))
-        else:
-            verdict, ev = "refuted", "exceeded by " + "; ".join(bad)
-        out.append({"claim": f"All methods keep {label}", "verdict": verdict, "evidence": ev})
+                checks.append((f"{m} on {p}", r[key] <= bound))
+                detail[f"{m} on {p}"] = f"{r[key] * 1e3:.2f} mm"
+        worst = max((r[key] for p in tracked for m in METHODS if (r := res(p, m)) is not None),
+                    default=float("nan"))
+        out.append(row(f"All methods keep {label}", verdict_bound(checks, missing_tracked, detail),
+                       "a bound (max over the run)", f"Worst {worst * 1e3:.3g} mm."))
     # 4. RNN (Jin) better than null-space on all three, for both RNN variants.
     for rnn in ("rnn-jin", "rnn-jin-rcm"):
-        better, worse = 0, []
+        comps = []
         for p in tracked:
             a, b = res(p, rnn), res(p, "nullspace")
             if a is None or b is None:
                 continue
-            for task, key, hb in [("tracking", "tracking_error_rms_m", False),
-                                  ("RCM", "rcm_error_rms_m", False),
-                                  ("manipulability", "manipulability_mean", True)]:
-                ok = a[key] > b[key] if hb else a[key] < b[key]
-                if ok:
-                    better += 1
-                else:
-                    worse.append(f"{p}/{task}: {a[key]:.3g} vs null-space {b[key]:.3g}")
-        out.append({"claim": f"The RNN of [11] ({rnn}) beats the null-space method on all three tasks",
-                    "verdict": ("reproduced" if not worse and better
-                                else ("refuted" if not better else "conditional")),
-                    "evidence": f"{rnn} better in {better} of {better + len(worse)}; not better: "
-                                + ("; ".join(worse) if worse else "none")})
+            for task, key, hb in tasks3:
+                c = compare({rnn: a[key], "nullspace": b[key]}, rnn, higher_better=hb,
+                            context=f"{p}/{task}", **tol(task, p))
+                if c is not None:
+                    comps.append(c)
+        miss = [x for x in missing_tracked if x.endswith(f"/{rnn}") or x.endswith("/nullspace")]
+        out.append(row(f"The RNN of [11] ({rnn}) beats the null-space method on all three tasks",
+                       verdict_best(comps, miss), res_text))
     return out
 
 
@@ -330,20 +284,29 @@ def main(argv: list[str] | None = None) -> int:
         series, meta, _ = load_series(vs.params["series_path"])
         anim = animate(series, meta, out / f"animation_{MAIN}_vprnn.gif", fps=15,
                        frames=4 if args.quick else 60)
-    cl = claims(rows, probs, floors)
+    cl = claims(rows, probs, floors, dt=load_problem(MAIN).dt)
     elapsed = time.perf_counter() - t0
-    tab_claims = "\n".join(f"| {c['claim']} | **{c['verdict']}** | {c['evidence']} |" for c in cl)
+    tab_claims = "\n".join(f"| {c['claim']} | **{c['verdict']}** | {c['condition'] or '-'} | "
+                           f"{c['resolution']} | {c['evidence']} |" for c in cl)
     short = [rec for rec in table if rec["problem"] == MAIN]
     sections = [
         ("What this study does", __doc__.split("\n\n", 1)[1].strip()),
-        ("The paper's claims", "| claim | verdict | evidence |\n|---|---|---|\n" + tab_claims),
+        ("The paper's claims", "| claim | verdict | condition | resolution | evidence |\n"
+                              "|---|---|---|---|---|\n" + tab_claims),
         ("How to read it",
          "Errors are recomputed from the stored q(t) with the kinematics (tracking: |f1(q) - X_d|; "
-         "RCM: distance from the trocar point to the shaft line). The kinematic closed loop at "
-         "dt = 1 ms with the feedback (20), k = 5, leaves a tracking floor of about "
-         "1/2 dt |X_dd| / k (micrometres) whatever the solver: differences below it are not "
-         "differences between methods. `rnn-jin` has no RCM task (as in [11]), so its RCM error "
-         "grows; `rnn-jin-rcm` adds the task. `random_start` starts off the path and off the "
+         "RCM: distance from the trocar point to the shaft line). The simulator holds each tick's "
+         "q_dot constant over the tick (zero-order hold, dt = 1 ms) while X_d accelerates; with "
+         "the feedback (20), k = 5, that leaves a tracking floor of about 1/2 dt |X_dd| / k "
+         "(micrometres). The floor comes from the zero-order hold, not from the control law: "
+         "`vprnn-ode`, which integrates the same law continuously, stays at 2.8e-7 m where the "
+         "per-tick `vprnn` stays at 6.1e-6 m (paper_sinusoid, 5 s, max after 1 s; the "
+         "convergence study measures it). Differences below the floor are not differences "
+         "between methods; every comparison's resolution is in the claims table. "
+         "`rnn-jin` has no RCM task (as in [11]), so its RCM error "
+         "grows; `rnn-jin-rcm` adds the task, with h3 and k2 from the baselines study "
+         f"({', '.join(f'{k} = {v:g}' for k, v in RNN_RCM_WEIGHTS.items())}). "
+         "`random_start` starts off the path and off the "
          "trocar, which is where convergence rates differ."),
         ("Animation", f"![VPRNN on {MAIN}]({anim.name})" if anim else "not generated"),
         ("Timing", timing_text(rows_list, elapsed)),

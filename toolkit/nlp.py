@@ -768,6 +768,40 @@ def optimality_gap(run_series: Any, reference_series: Any) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------- reference files
+#: A run's gap counts only when its tracking and RCM errors after 1 s stay within this
+#: multiple of the discretisation floor (:func:`discretisation_floor`).
+FEASIBLE_FLOOR_MULTIPLE = 3.0
+
+
+def discretisation_floor(problem: Problem) -> float:
+    """The closed loop's discretisation floor ``1/2 dt max|X_dd| / k1`` [m].
+
+    A kinematic loop that holds q_dot over a tick of length dt (zero-order hold) while the
+    target accelerates by X_dd lags the target by about ``1/2 dt |X_dd|`` per tick; the
+    feedback (20) with gain k1 turns that into a steady error ``1/2 dt |X_dd| / k1``. It is
+    the yardstick of :func:`gap_feasibility` for both equality tasks (Table I: k2 = k1).
+    """
+    acc = float(problem.trajectory.max_acceleration(problem.duration))
+    return 0.5 * problem.dt * acc / float(problem.qp_params.k1)
+
+
+def gap_feasibility(tracking_after_1s: float | None, rcm_after_1s: float | None, floor: float,
+                    multiple: float = FEASIBLE_FLOOR_MULTIPLE) -> dict[str, Any]:
+    """The strict rule under which a run's optimality gap counts.
+
+    A run counts (``feasible``) only if its tracking and RCM errors after 1 s are both at
+    most ``multiple * floor`` (default 3x the discretisation floor): a run that leaves the
+    equality tasks can beat mu* by leaving them, so its gap means nothing. ``violation``
+    is ``max(tracking, rcm) / floor`` (how many floors the worse error is), reported beside
+    every gap; None errors (no data after 1 s) are not feasible.
+    """
+    if tracking_after_1s is None or rcm_after_1s is None or not floor > 0:
+        return {"feasible": False, "violation_floors": None, "feasible_bound_m": multiple * floor}
+    worst = max(float(tracking_after_1s), float(rcm_after_1s))
+    return {"feasible": bool(worst <= multiple * floor), "violation_floors": worst / floor,
+            "feasible_bound_m": multiple * floor}
+
+
 def _meta(problem: Problem, res: ReferenceResult, extra: dict[str, Any]) -> dict[str, Any]:
     from toolkit.provenance import machine, versions
 

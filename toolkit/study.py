@@ -20,7 +20,12 @@ from types import ModuleType
 from toolkit.exceptions import StudyError
 from toolkit.resources import checkout_root, studies_dir
 
-STUDIES = ("paper", "solvers", "optimality", "convergence", "robustness")
+STUDIES = ("paper", "solvers", "optimality", "convergence", "robustness", "pareto", "baselines")
+
+#: rnn-jin-rcm's RCM weights (Table I's RNN row gives no h3, k2), as dotted problem keys:
+#: the best setting of the ``baselines`` study's sensitivity sweep (its report is the
+#: evidence); used by the ``paper``, ``optimality`` and ``pareto`` studies.
+RNN_RCM_WEIGHTS: dict[str, float] = {"params.rnn.h3": 1.0, "params.rnn.k2": 5.0}
 
 
 def load_study(name: str) -> ModuleType:

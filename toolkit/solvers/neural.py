@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg as sla
 
+from toolkit.exceptions import OptionError
 from toolkit.qp import NQ
 from toolkit.solvers.base import Method, TickSolution
 from toolkit.solvers.vprnn import VPRNN, _PaperNetwork
@@ -56,17 +57,29 @@ class ZNN(VPRNN):
 class GNN(_PaperNetwork):
     """Gradient neural network ``dz/dt = -gamma W^T (W z - l)``, exact per tick (W, l frozen).
 
-    Options as :class:`VPRNN` (clock and saturation options unused) plus ``gamma`` (default:
-    the problem's beta, 1e3). Extras: ``delta`` (W z - l at the tick), ``delta_norm``, ``V``.
+    Options as :class:`VPRNN` (clock and saturation options unused) plus ``gamma``
+    (``"auto"``, the default: ``gnn_rate / (sigma_min(W)^2 dt)`` from the first tick; or a
+    positive number) and ``gnn_rate`` (e-folds of the slowest mode per tick, default 5).
+    Extras: ``delta`` (W z - l at the tick), ``delta_norm``, ``V``.
     """
 
     name = "gnn"
-    extra_defaults = {"gamma": None}
+    extra_defaults = {"gamma": "auto", "gnn_rate": 5.0}
 
     def __init__(self, problem: Any, **options: Any):
         super().__init__(problem, **options)
         g = self.opts["gamma"]
-        self.gamma = float(self.beta if g is None else g)
+        rate = self.opts["gnn_rate"]
+        if not isinstance(rate, (int, float)) or not rate > 0:
+            raise OptionError(f"gnn_rate must be a positive number, got {rate!r}")
+        self.gnn_rate = float(rate)
+        if g == "auto":
+            self.gamma: float | None = None  # set from W at the first tick
+        elif isinstance(g, (int, float)) and not isinstance(g, bool) and g > 0:
+            self.gamma = float(g)
+        else:
+            raise OptionError(f"gamma must be 'auto' or a positive number, got {g!r}")
+        self.sigma_min_W: float | None = None
 
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         t0 = time.perf_counter()
@@ -79,6 +92,11 @@ class GNN(_PaperNetwork):
             M = W.T @ W
             s, V = sla.eigh(M, check_finite=False)
             s = np.maximum(s, 0.0)
+            if self.gamma is None:
+                pos = s[s > 1e-14 * max(float(s.max()), 1e-300)]
+                s_min = float(pos.min()) if pos.size else 1.0
+                self.sigma_min_W = math.sqrt(s_min)
+                self.gamma = self.gnn_rate / (s_min * h)
             g0 = W.T @ (W @ z - l)
             gh = self.gamma * h
             with np.errstate(divide="ignore", invalid="ignore"):
@@ -97,6 +115,9 @@ class GNN(_PaperNetwork):
         for key in ("clock_policy", "delta_lo", "delta_hi"):
             m.pop(key, None)
         m["gamma"] = self.gamma
+        m["gamma_option"] = self.opts["gamma"]
+        m["sigma_min_W_first_tick"] = self.sigma_min_W
+        m["gnn_rate"] = self.gnn_rate
         m["law"] = ("dz/dt = -gamma W^T (W z - l); exact solution per tick with W, l held at the "
                     "tick's values (eigen-decomposition of W^T W)")
         return m
