@@ -3,7 +3,9 @@
 * ``rnn-jin-rcm``: Table I's RNN row has no RCM task, so no h3 (RCM weight) and no k2
   (RCM feedback gain). The study sweeps ``params.rnn.h3`` over ``H3`` and
   ``params.rnn.k2`` over ``K2`` (everything else the RNN row: h0 = h1 = 0.01, h2 = 1,
-  k1 = 5, beta = 1e3, lambda = 0.5). The best setting is the one with the smallest worse
+  k1 = 5, beta = 1e3, lambda = 0.5). The cost of a run grows with h3 (the RK4 sub-step is
+  bounded by 2 / |P|_F, so h3 = 100 takes ~50 s of compute per 5 s run and h3 = 1000 ~10x
+  that): the grid stops at 100. The best setting is the one with the smallest worse
   error (max of tracking and RCM error after 1 s); ties within 1 % go to the smaller
   settle time. It is :data:`toolkit.study.RNN_RCM_WEIGHTS`, used by the ``paper`` and
   ``pareto`` studies; this report is its evidence.
@@ -33,7 +35,7 @@ from toolkit.sweep import run_sweep
 
 PROBLEM = "paper_sinusoid"
 DURATION = 5.0
-H3 = (0.1, 1.0, 10.0, 100.0, 1000.0)
+H3 = (0.1, 1.0, 10.0, 100.0)
 K2 = (5.0, 20.0, 50.0)
 GAMMAS: tuple[float | str, ...] = (1e3, 1e5, 1e7, 1e9, 1e11, "auto")
 SETTLE_M = 1e-4

@@ -5,11 +5,12 @@ maximises sum_k mu(q_k) over the whole horizon subject to exact tracking, the RC
 constraint, position limits and the velocity bound between grid points, from the same q0
 as the online runs (DESIGN §2.7). Each online method runs on the identical problem; its
 optimality gap (mu*(t) - mu(t)) / mu*(t) is computed on the reference grid (100 Hz). A gap
-is only meaningful for runs that keep the equality tasks: runs whose tracking or RCM error
-after the first second exceeds 1 mm are marked infeasible (they may beat mu* by leaving
-the constraints). A pointwise reference (each time alone, multi-start) on a coarser grid
-checks that the trajectory optimum is not a poor local optimum: pointwise mu >= trajectory
-mu at every time.
+is only meaningful for runs that keep the equality tasks: a run counts only if its tracking
+and RCM errors after the first second stay within 3 discretisation floors 1/2 dt max|X_dd| /
+k1 (``toolkit.nlp.gap_feasibility``; runs beyond it may beat mu* by leaving the
+constraints), and every gap is reported with that violation (in floors) beside it.
+A pointwise reference (each time alone, multi-start) on a coarser grid checks that the
+trajectory optimum is not a poor local optimum: pointwise mu >= trajectory mu at every time.
 
 Run: ``rcmkit study optimality`` (``--rerun`` recomputes, ``--quick`` for a smoke run).
 """
@@ -22,17 +23,16 @@ from pathlib import Path
 
 import numpy as np
 
-from toolkit.nlp import optimality_gap
+from toolkit.nlp import FEASIBLE_FLOOR_MULTIPLE, discretisation_floor, gap_feasibility, optimality_gap
 from toolkit.provenance import provenance
 from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
 from toolkit.runfile import load_series
-from toolkit.study import drop_stale_rows, study_dirs, study_parser, sweep_task, timing_text
+from toolkit.study import RNN_RCM_WEIGHTS, drop_stale_rows, study_dirs, study_parser, sweep_task, timing_text
 from toolkit.sweep import run_sweep
 
 PROBLEMS = ["paper_sinusoid", "circle", "figure_eight", "butterfly"]
 METHODS = ["vprnn", "vprnn-bounded", "znn", "gnn", "rnn-jin", "rnn-jin-rcm", "nullspace",
            "proxqp-warm", "qp-daqp"]
-FEASIBLE_M = 1e-3
 POINTWISE_GRID = 0.5
 
 
@@ -46,8 +46,11 @@ def tasks(quick: bool, cache: Path) -> list[tuple[str, dict]]:
                           "series_path": str(cache / "series" / f"{key}.npz")}))
         for m in (METHODS[:3] if quick else METHODS):
             key = f"{prob}__{m}"
-            out.append((key, {"task": "run", "problem": prob, "method": m, "duration": dur,
-                              "series_path": str(cache / "series" / f"{key}.npz")}))
+            p = {"task": "run", "problem": prob, "method": m, "duration": dur,
+                 "series_path": str(cache / "series" / f"{key}.npz")}
+            if m == "rnn-jin-rcm":  # its RCM weights: the best of the baselines study
+                p["overrides"] = dict(RNN_RCM_WEIGHTS)
+            out.append((key, p))
     key = f"{PROBLEMS[0]}__pointwise"
     out.append((key, {"task": "reference", "kind": "pointwise", "problem": PROBLEMS[0],
                       "duration": dur, "grid_dt": 0.1 if quick else POINTWISE_GRID, "starts": 3,
@@ -80,6 +83,9 @@ def main(argv: list[str] | None = None) -> int:
                          "rcm_error_max_m": s["rcm_error_max_m"],
                          "solve_wall_s": s["timings"].get("t_wall_total"), "task_wall_s": s["wall_s"]})
         ref = series[f"{prob}__reference"]
+        from toolkit.problem import load_problem
+
+        floor = discretisation_floor(load_problem(prob))
         for r in rows:
             if r.params.get("task") != "run" or r.params["problem"] != prob:
                 continue
@@ -91,9 +97,10 @@ def main(argv: list[str] | None = None) -> int:
                 rcm = res["rcm_error_max_after_1s_m"]
                 if trk is None:  # horizon shorter than 1 s (quick runs)
                     trk, rcm = res["tracking_error_max_m"], res["rcm_error_max_m"]
-                feasible = trk <= FEASIBLE_M and rcm <= FEASIBLE_M
-                rec.update({"gap_mean": g["mean"], "gap_p95": g["p95"], "gap_max": g["max"],
-                            "gap_min": g["min"], "feasible": feasible,
+                fz = gap_feasibility(trk, rcm, floor)
+                rec.update({"gap_mean": g["mean"], "violation_floors": fz["violation_floors"],
+                            "feasible": fz["feasible"], "gap_p95": g["p95"], "gap_max": g["max"],
+                            "gap_min": g["min"], "floor_m": floor,
                             "tracking_error_max_after_1s_m": trk, "rcm_error_max_after_1s_m": rcm,
                             "manipulability_mean": res["manipulability_mean"]})
             else:
@@ -152,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     write_report(out, "Study: optimality gap to the offline NLP optimum", sections,
                  tables={"gaps": gap_rows, "references": ref_rows}, figures=figs,
                  params={"problems": probs, "methods": METHODS, "grid_dt_s": 0.01,
-                         "feasible_threshold_m": FEASIBLE_M, "pointwise_grid_s": POINTWISE_GRID,
+                         "feasible_floor_multiple": FEASIBLE_FLOOR_MULTIPLE,
+                         "pointwise_grid_s": POINTWISE_GRID,
                          "quick": args.quick},
                  prov=provenance(elapsed_s=round(elapsed, 1)))
     print(f"optimality study: {len(rows)} tasks, report {out / 'REPORT.md'} ({elapsed:.1f} s)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from toolkit.study import STUDIES, StudyError, load_study
@@ -58,3 +59,54 @@ def test_study_runs_as_a_script(tmp_path):
     r = subprocess.run([sys.executable, str(root / "studies" / "convergence.py"), "--help"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "--rerun" in r.stdout
+
+
+def _row(result: dict):
+    from toolkit.sweep import SweepRow
+
+    return SweepRow(key="k", params={}, result=result)
+
+
+def _res(trk: float, rcm: float, mu: float, settle: float = 1.0) -> dict:
+    return {"tracking_error_rms_m": trk, "tracking_error_max_m": trk,
+            "tracking_error_max_after_1s_m": trk, "rcm_error_rms_m": rcm, "rcm_error_max_m": rcm,
+            "rcm_error_max_after_1s_m": rcm, "manipulability_mean": mu,
+            "settle_time_tracking_s": settle, "settle_time_rcm_s": settle}
+
+
+def test_paper_claims_verdicts_and_conditions_on_a_synthetic_table():
+    """VPRNN best on tracking, beaten on RCM, tied on mu -> conditional with a condition;
+    settle times within one tick -> tie; a bound failing for one method -> conditional."""
+    mod = load_study("paper")
+    floor = 5e-6
+    base = {"vprnn": _res(6e-6, 1e-6, 0.340, 1.0000), "rnn-jin": _res(8e-6, 2e-2, 0.341, 2.0),
+            "rnn-jin-rcm": _res(5e-4, 5e-4, 0.345, 3.0), "nullspace": _res(7e-5, 5e-7, 0.3401, 1.0005),
+            "proxqp-warm": _res(6.01e-6, 1.2e-6, 0.3399, 1.0)}
+    rows = {f"{p}__{m}": _row(r) for p in ("paper_sinusoid", "random_start") for m, r in base.items()}
+    cl = {c["claim"]: c for c in mod.claims(rows, ["paper_sinusoid", "random_start"],
+                                            {"paper_sinusoid": floor, "random_start": floor})}
+    assert all(set(c) >= {"claim", "verdict", "condition", "resolution", "evidence"} for c in cl.values())
+    best = cl["VPRNN is best on tracking, RCM and manipulability (all three tasks)"]
+    # tracking: vprnn 6e-6 vs proxqp 6.01e-6 (within the floor) -> tie; RCM: nullspace 5e-7
+    # beats 1e-6 -> loss; mu among feasible runs (rnn-jin-rcm excluded): within 1 % -> tie.
+    assert best["verdict"] == "conditional"
+    assert "beaten on paper_sinusoid/RCM" in best["condition"]
+    assert "tied on paper_sinusoid/tracking" in best["condition"]
+    assert "rnn-jin-rcm on paper_sinusoid" in best["evidence"]  # excluded from the mu pool
+    fast = cl["VPRNN has the fastest convergence (random initial position)"]
+    assert fast["verdict"] == "tie" and fast["condition"] == ""  # 0.5 ms apart < one tick
+    trk = cl["All methods keep tracking errors within 5 mm"]
+    assert trk["verdict"] == "reproduced" and trk["condition"] == ""
+    rcm = cl["All methods keep RCM errors within 15 mm"]
+    assert rcm["verdict"] == "conditional" and "fails on rnn-jin on paper_sinusoid" in rcm["condition"]
+    # Every conditional verdict names its condition, and only those do.
+    assert all(bool(c["condition"]) == (c["verdict"] == "conditional") for c in cl.values())
+
+
+def test_convergence_measured_onset_uses_the_errors_only():
+    mod = load_study("convergence")
+    t = np.arange(0, 1.0, 1e-3)
+    trk = np.full_like(t, 5e-6)
+    trk[t >= 0.84] = 1e-3
+    assert mod.measured_onset(t, trk, np.zeros_like(t), 5e-6) == pytest.approx(0.84)
+    assert mod.measured_onset(t, np.full_like(t, 4e-5), np.zeros_like(t), 5e-6) is None

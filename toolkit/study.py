@@ -25,7 +25,7 @@ STUDIES = ("paper", "solvers", "optimality", "convergence", "robustness", "paret
 #: rnn-jin-rcm's RCM weights (Table I's RNN row gives no h3, k2), as dotted problem keys:
 #: the best setting of the ``baselines`` study's sensitivity sweep (its report is the
 #: evidence); used by the ``paper``, ``optimality`` and ``pareto`` studies.
-RNN_RCM_WEIGHTS: dict[str, float] = {"params.rnn.h3": 1.0, "params.rnn.k2": 5.0}
+RNN_RCM_WEIGHTS: dict[str, float] = {"params.rnn.h3": 100.0, "params.rnn.k2": 5.0}
 
 
 def load_study(name: str) -> ModuleType:
