@@ -81,14 +81,19 @@ def tasks(quick: bool, cache: Path) -> list[tuple[str, dict]]:
 
 def measured_onset(t: np.ndarray, tracking: np.ndarray, rcm: np.ndarray, floor: float,
                    factor: float = 10.0) -> float | None:
-    """First time whose tracking or RCM error exceeds ``factor`` x ``floor`` (None: never).
+    """First time the tracking or RCM error leaves ``factor`` x ``floor`` (None: never).
 
-    Non-finite errors count as exceeding. Measured on the errors alone, with no model of
-    the growth.
+    "Leaves": the first tick above the bound after the error has been within it (an
+    initial transient, e.g. a slow network still converging, is not a departure).
+    Non-finite errors count as above. Measured on the errors alone, with no growth model.
     """
     e = np.maximum(np.nan_to_num(tracking, nan=np.inf), np.nan_to_num(rcm, nan=np.inf))
-    above = np.nonzero(e > factor * floor)[0]
-    return float(t[above[0]]) if above.size else None
+    inside = np.nonzero(e <= factor * floor)[0]
+    if not inside.size:
+        return None
+    k0 = int(inside[0])
+    above = np.nonzero(e[k0:] > factor * floor)[0]
+    return float(t[k0 + above[0]]) if above.size else None
 
 
 def failure_time(t: np.ndarray, dn: np.ndarray, status: np.ndarray, linear_limit: float = 0.1) -> dict:

@@ -18,9 +18,9 @@ from toolkit.solvers.network import delta_update
 from toolkit.trajectories import Trajectory
 
 
-def _collect(problem, method):
+def _collect(problem, method, **options):
     ticks = []
-    res = run(problem, method, on_tick=lambda k, s: ticks.append(s))
+    res = run(problem, method, on_tick=lambda k, s: ticks.append(s), **options)
     return res, ticks
 
 
@@ -70,10 +70,14 @@ def test_gnn_tick_is_exact_solution_of_frozen_gradient_flow():
 
 
 def test_gnn_lags_a_moving_solution_znn_does_not():
+    """With Table I's beta as gamma (slowest rate gamma sigma_min(W)^2 ~ 1e-5 1/s) the GNN
+    cannot follow; with the default gain scaled to sigma_min(W) it follows within a tick."""
     pr = base_problem().with_(duration=0.3)
-    _, gt = _collect(pr, "gnn")
+    _, gt = _collect(pr, "gnn", gamma=1e3)
+    _, at = _collect(pr, "gnn")
     _, zt = _collect(pr, "znn")
     assert gt[-1].extras["delta_norm"] > 1e-3
+    assert at[-1].extras["delta_norm"] < 1e-2 * gt[-1].extras["delta_norm"]
     assert zt[-1].extras["delta_norm"] < 1e-10
 
 

@@ -110,3 +110,5 @@ def test_convergence_measured_onset_uses_the_errors_only():
     trk[t >= 0.84] = 1e-3
     assert mod.measured_onset(t, trk, np.zeros_like(t), 5e-6) == pytest.approx(0.84)
     assert mod.measured_onset(t, np.full_like(t, 4e-5), np.zeros_like(t), 5e-6) is None
+    trk[:5] = 1e-3  # an initial transient above the bound is not the onset
+    assert mod.measured_onset(t, trk, np.zeros_like(t), 5e-6) == pytest.approx(0.84)
