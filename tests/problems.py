@@ -43,7 +43,7 @@ _KIN: dict = {}
 
 
 def _kin(problem: Problem) -> Kinematics:
-    key = (problem.robot.urdf_path, problem.robot.tool_length)
+    key = problem.robot.cache_key  # file, content, frame, lock and tool
     if key not in _KIN:
         _KIN[key] = Kinematics(problem.robot)
     return _KIN[key]

@@ -2,13 +2,16 @@
 
 ``rcmkit animate RUN_FILE [--out GIF] [--fps N] [--frames N]`` reads a run file written by
 ``rcmkit run --out`` (:func:`toolkit.runfile.save_series`, checked by
-:func:`toolkit.runfile.load_run`), rebuilds the robot from the file's meta (named robot, or
-URDF + flange frame, with its tool length), computes the joint origins, flange and tool tip
-of every shown state with Pinocchio's forward kinematics on the robot's model, and draws in
-3-D with matplotlib (Agg):
+:func:`toolkit.runfile.load_run`), rebuilds the robot from the robot record in the file's
+meta (:func:`toolkit.robot.robot_from_record`: the recorded absolute URDF path, checked
+against its SHA-256, the flange frame, lock values and tool frame; never from a name, so a
+URDF robot named like a built-in one is drawn as the URDF robot), computes the joint
+origins, flange, shaft start and tool tip of every shown state with Pinocchio's forward
+kinematics on the robot's model, and draws in 3-D with matplotlib (Agg):
 
-* the arm as a polyline through the joint origins to the flange, the tool from the flange
-  to the tip, the trocar point;
+* the arm as a polyline through the world origin, the n joint origins and the flange
+  (n + 2 points), the tool shaft from its start ``r_{m-1}`` (flange + tool offset) along the
+  tool axis to the tip, the trocar point;
 * the whole desired tip path (dashed) and the achieved tip path up to the current time;
 * the time, the tracking error and the RCM error (shaft-to-trocar distance, the run
   metric of :func:`toolkit.metrics.state_metrics`) in the title.
@@ -26,7 +29,7 @@ import numpy as np
 
 from toolkit import runfile
 from toolkit.exceptions import AnimateError, RobotError
-from toolkit.robot import ROBOTS, TOOL_TIP_FRAME, Robot, load_robot, robot_by_name
+from toolkit.robot import TOOL_BASE_FRAME, TOOL_TIP_FRAME, Robot, robot_from_record
 
 
 # ---------------------------------------------------------------------------- input
@@ -40,41 +43,44 @@ def load_run(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
 
 
 def robot_from_meta(meta: dict) -> Robot:
-    """Rebuild the run's robot: a named robot, or the URDF with its flange frame.
+    """Rebuild the run's robot from its record (``meta["robot"]``, :meth:`Robot.record`).
 
     Raises:
-        AnimateError: the robot cannot be rebuilt.
+        AnimateError: the meta has no robot record (a run file from before records), the
+            recorded URDF is missing or changed since the run (SHA-256), or the record is
+            malformed.
     """
-    name = meta.get("robot")
-    tool = float(meta["tool_length"])
-    prob = meta.get("problem") or {}
+    rec = meta.get("robot")
+    if not isinstance(rec, dict):
+        rec = (meta.get("problem") or {}).get("robot")
+    if not isinstance(rec, dict):
+        raise AnimateError(f"the run's meta has no robot record (robot = {meta.get('robot')!r}); "
+                           "re-run the problem with this rcmkit to animate it")
     try:
-        if name in ROBOTS:
-            return robot_by_name(name, tool)
-        urdf, flange = prob.get("urdf"), prob.get("flange_frame")
-        if urdf and flange:
-            return load_robot(urdf, flange, tool, name=name)
+        return robot_from_record(rec)
     except RobotError as e:
-        raise AnimateError(f"cannot rebuild the run's robot '{name}': {e}") from None
-    raise AnimateError(f"cannot rebuild the run's robot '{name}': not one of "
-                       f"{', '.join(ROBOTS)} and the meta has no urdf + flange_frame")
+        raise AnimateError(f"cannot rebuild the run's robot '{rec.get('name')}': {e}") from None
 
 
 # ---------------------------------------------------------------------------- geometry
 def arm_points(robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Joint origins, flange (rows of the first array, (9, 3)) and tool tip (3,) at ``q``.
+    """Arm polyline (n + 2, 3) and tool shaft (2, 3) at joint angles ``q`` (n,).
 
-    Pinocchio's forward kinematics on the robot's model: the world origin and the origins of
-    the 7 joint frames, then the flange frame and the ``tool_tip`` frame.
+    Pinocchio's forward kinematics on the robot's model: the arm's rows are the world origin,
+    the origins of the n joint frames and the flange frame; the shaft's rows are its start
+    ``r_{m-1}`` (the ``tool_shaft_start`` frame: flange + tool offset) and the tip (the
+    ``tool_tip`` frame, ``r_{m-1} + L a`` along the tool axis a).
     """
     import pinocchio as pin
 
     model = robot.pin_model
     data = model.createData()
-    pin.framesForwardKinematics(model, data, np.asarray(q, dtype=float))
+    pin.framesForwardKinematics(model, data, robot.pin_configuration(q))
     pts = [data.oMi[j].translation.copy() for j in range(model.njoints)]
     pts.append(data.oMf[model.getFrameId(robot.flange_frame)].translation.copy())
-    return np.array(pts), data.oMf[model.getFrameId(TOOL_TIP_FRAME)].translation.copy()
+    shaft = np.array([data.oMf[model.getFrameId(TOOL_BASE_FRAME)].translation,
+                      data.oMf[model.getFrameId(TOOL_TIP_FRAME)].translation])
+    return np.array(pts), shaft
 
 
 # ---------------------------------------------------------------------------- drawing
@@ -101,14 +107,15 @@ def animate(series: dict[str, np.ndarray], meta: dict, out: str | Path, fps: int
         out: output ``.gif`` path (parent folders are created).
         fps: frames per second of the GIF.
         frames: number of frames, evenly spaced over the run's states (at most one per state).
-        robot: the robot (default: rebuilt from ``meta``).
+        robot: the robot (default: rebuilt from the robot record in ``meta``).
         title: title prefix (default: ``method on problem``).
 
     Returns:
         The GIF path.
 
     Raises:
-        AnimateError: bad series, unknown robot, or an output that is not a .gif.
+        AnimateError: bad series, no robot record or a changed URDF (:func:`robot_from_meta`),
+            or an output that is not a .gif.
     """
     import matplotlib
 
@@ -140,7 +147,7 @@ def animate(series: dict[str, np.ndarray], meta: dict, out: str | Path, fps: int
     # Paths drawn with at most ~1500 points (a 20 s run at 1 kHz has 20001 states).
     sub = np.arange(0, len(q), max(1, len(q) // 1500))
 
-    allp = np.vstack([np.vstack([g[0], g[1][None]]) for g in geo] + [tip_des, tip, r_rcm[None]])
+    allp = np.vstack([np.vstack([g[0], g[1]]) for g in geo] + [tip_des, tip, r_rcm[None]])
     # Zoom box: the paths, the trocar and the part of the tool near them.
     zoom = np.vstack([tip_des, tip, r_rcm[None]])
 
@@ -158,10 +165,11 @@ def animate(series: dict[str, np.ndarray], meta: dict, out: str | Path, fps: int
         (achieved,) = ax.plot([], [], [], lw=1.4, color="#D55E00", label="achieved tip path")
         (arm,) = ax.plot([], [], [], "-o", lw=3.0, ms=4, color="#0072B2",
                          label="arm (joint origins)")
-        (tool,) = ax.plot([], [], [], lw=2.0, color="#000000", label="tool")
+        (mount,) = ax.plot([], [], [], lw=1.0, color="#999999")  # flange -> shaft start
+        (tool,) = ax.plot([], [], [], lw=2.0, color="#000000", label="tool shaft")
         ax.scatter(*r_rcm, marker="x", s=60, color="#CC79A7", label="trocar point")
         (tipdot,) = ax.plot([], [], [], "o", ms=4, color="#D55E00")
-        lines.append((achieved, arm, tool, tipdot))
+        lines.append((achieved, arm, mount, tool, tipdot))
     ax_arm.legend(loc="upper left", fontsize=8, frameon=False)
     head = title or f"{(meta.get('method') or {}).get('name', 'run')} on " \
                     f"{(meta.get('problem') or {}).get('name', '?')}"
@@ -169,10 +177,13 @@ def animate(series: dict[str, np.ndarray], meta: dict, out: str | Path, fps: int
 
     def draw(j: int) -> None:
         k = idx[j]
-        pts, tp = geo[j]
-        for achieved, arm, tool, tipdot in lines:
+        pts, shaft = geo[j]
+        tp = shaft[1]
+        mnt = np.vstack([pts[-1], shaft[0]])
+        for achieved, arm, mount, tool, tipdot in lines:
             arm.set_data_3d(pts[:, 0], pts[:, 1], pts[:, 2])
-            tool.set_data_3d([pts[-1, 0], tp[0]], [pts[-1, 1], tp[1]], [pts[-1, 2], tp[2]])
+            mount.set_data_3d(mnt[:, 0], mnt[:, 1], mnt[:, 2])
+            tool.set_data_3d(shaft[:, 0], shaft[:, 1], shaft[:, 2])
             done = np.vstack([tip[sub[sub < k]], tip[k][None]])
             achieved.set_data_3d(done[:, 0], done[:, 1], done[:, 2])
             tipdot.set_data_3d([tp[0]], [tp[1]], [tp[2]])

@@ -6,7 +6,7 @@ mapped, compiled Function. One run-tick is the VPRNN exact discrete scheme:
 
 1. ``z_k`` solves ``W_k z = l_k + delta_k`` — by the structure of (25): the last block row
    gives ``psi = (I_3 kron (J J^T)^-1)(vec I + delta_5)``, then q_dot and the task
-   multipliers solve the (7 + m_eq) KKT system of the first, third and fourth block rows
+   multipliers solve the (n + m_eq) KKT system (n joints) of the first, third and fourth block rows
    (the second block row only fixes lambda_3, which q_dot does not need);
 2. ``q_{k+1} = q_k + dt q_dot_k``;
 3. ``delta_{k+1}`` is the closed-form solution of (27) over the tick
@@ -78,8 +78,8 @@ def batched_step_function(problem: Problem, n: int, bound: float = 1.0, compile:
 
     Returns:
         ``step(state) -> state`` advancing all runs one tick, and ``init(q=None, p=None) ->
-        state`` with ``state = {'q': (n, 7), 'delta': (n, N), 'p': (n, 35), 'k': int}``
-        (z_0 = 0; pass per-run starts ``q`` and parameter vectors ``p`` -- e.g. trocar
+        state`` with ``state = {'q': (n, nq), 'delta': (n, N), 'p': (n, 14 + 3 nq), 'k': int}``
+        (nq the robot's joints; z_0 = 0; pass per-run starts ``q`` and parameter vectors ``p`` -- e.g. trocar
         offsets -- to ``init``, not by editing the state afterwards).
     """
     f = step_function(problem)
@@ -98,21 +98,22 @@ def batched_step_function(problem: Problem, n: int, bound: float = 1.0, compile:
     d0 = initial_delta_function(problem).map(n)
     dt = problem.dt
     p_default = param_vector(problem)
+    nq = problem.robot.nq
 
     def init(q: np.ndarray | None = None, p: np.ndarray | None = None) -> dict:
         """Start state of the n runs.
 
-        Per-run q (n, 7) and parameter vectors p (n, 35) (default: the problem's);
+        Per-run q (n, nq) and parameter vectors p (n, 14 + 3 nq) (default: the problem's);
         delta_0 = W_0 z_0 - l_0 per run with z_0 = 0 (as the ``vprnn`` method).
         """
-        qs = np.tile(problem.q0, (n, 1)) if q is None else np.array(q, dtype=float).reshape(n, 7)
+        qs = np.tile(problem.q0, (n, 1)) if q is None else np.array(q, dtype=float).reshape(n, nq)
         ps = np.tile(p_default, (n, 1)) if p is None else np.array(p, dtype=float).reshape(n, -1)
         delta = np.asarray(d0(qs.T, 0.0, ps.T, np.zeros((Nz, n)))).T.copy()
         return {"q": qs, "delta": delta, "p": ps, "k": 0}
 
     def step(state: dict) -> dict:
         out = ff(state["q"].ravel(), state["delta"].ravel(), state["k"] * dt, state["p"].ravel(), lo, hi)
-        state["q"] = out["q_next"].reshape((7, n), order="F").T.copy()
+        state["q"] = out["q_next"].reshape((nq, n), order="F").T.copy()
         state["delta"] = out["delta_next"].reshape((Nz, n), order="F").T.copy()
         state["k"] += 1
         return state

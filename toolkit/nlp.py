@@ -62,7 +62,7 @@ Objective = Literal["mu", "logmu"]
 OBJECTIVES: tuple[str, ...] = ("mu", "logmu")
 SUCCESS = frozenset({"Solve_Succeeded", "Solved_To_Acceptable_Level"})
 DEFAULT_GRID_DT = 0.01  # [s], 100 Hz
-NQ = 7
+NQ = 7  # the paper's arms; every size below follows the problem's robot (robot.nq joints)
 
 # IPOPT settings of the trajectory NLP. constr_viol_tol is tightened from IPOPT's 1e-4 so
 # that "converged" means feasible to 1e-9 in the original (unscaled) constraints.
@@ -262,7 +262,7 @@ def ik_warm_start(problem: Problem, times: np.ndarray, stages: StageFunctions | 
     """
     st = stages or StageFunctions(problem)
     Xd = problem.trajectory.sample(times)
-    q = np.empty((len(times), NQ))
+    q = np.empty((len(times), problem.robot.nq))
     q[0] = problem.q0 if q_start is None else q_start
     for k in range(1, len(times)):
         q[k] = project_to_constraints(st, q[k - 1], Xd[k], problem.q_min, problem.q_max,
@@ -270,7 +270,8 @@ def ik_warm_start(problem: Problem, times: np.ndarray, stages: StageFunctions | 
     return q
 
 
-def resample_q(t_src: np.ndarray, q_src: np.ndarray, times: np.ndarray) -> np.ndarray:
+def resample_q(t_src: np.ndarray, q_src: np.ndarray, times: np.ndarray,
+               nq: int = NQ) -> np.ndarray:
     """Joint angles of a series at other times (per-joint linear interpolation; clamped ends).
 
     Raises:
@@ -278,14 +279,14 @@ def resample_q(t_src: np.ndarray, q_src: np.ndarray, times: np.ndarray) -> np.nd
     """
     t_src = np.asarray(t_src, dtype=float).ravel()
     q_src = np.asarray(q_src, dtype=float)
-    if q_src.ndim != 2 or q_src.shape != (len(t_src), NQ):
-        raise NLPError(f"warm start needs q of shape ({len(t_src)}, {NQ}), got {q_src.shape}")
+    if q_src.ndim != 2 or q_src.shape != (len(t_src), nq):
+        raise NLPError(f"warm start needs q of shape ({len(t_src)}, {nq}), got {q_src.shape}")
     if not (np.all(np.isfinite(q_src)) and np.all(np.isfinite(t_src))):
         raise NLPError("warm start contains NaN or inf")
-    return np.column_stack([np.interp(times, t_src, q_src[:, j]) for j in range(NQ)])
+    return np.column_stack([np.interp(times, t_src, q_src[:, j]) for j in range(nq)])
 
 
-def load_warm_start(source: Any, times: np.ndarray) -> tuple[np.ndarray, str]:
+def load_warm_start(source: Any, times: np.ndarray, nq: int = NQ) -> tuple[np.ndarray, str]:
     """A warm start on the grid from a run/reference file, a series dict, a result or an array.
 
     Args:
@@ -293,9 +294,10 @@ def load_warm_start(source: Any, times: np.ndarray) -> tuple[np.ndarray, str]:
             a mapping with ``t`` and ``q``; a :class:`ReferenceResult`; or an (N+1, 7) array
             already on the grid.
         times: the grid (N+1,).
+        nq: the robot's number of joints (the columns of q).
 
     Returns:
-        (N+1, 7) joint angles and a short description of the source.
+        (N+1, nq) joint angles and a short description of the source.
 
     Raises:
         NLPError: unreadable file or wrong shapes.
@@ -309,14 +311,14 @@ def load_warm_start(source: Any, times: np.ndarray) -> tuple[np.ndarray, str]:
             raise NLPError(f"cannot read warm-start file {source}: {e}") from e
         if "t" not in series or "q" not in series:
             raise NLPError(f"warm-start file {source} has no 't' and 'q' arrays")
-        return resample_q(series["t"], series["q"], times), f"file:{source}"
+        return resample_q(series["t"], series["q"], times, nq), f"file:{source}"
     if isinstance(source, ReferenceResult):
-        return resample_q(source.t, source.q, times), f"reference:{source.kind}"
+        return resample_q(source.t, source.q, times, nq), f"reference:{source.kind}"
     if isinstance(source, Mapping):
-        return resample_q(source["t"], source["q"], times), "series"
+        return resample_q(source["t"], source["q"], times, nq), "series"
     arr = np.asarray(source, dtype=float)
-    if arr.shape != (len(times), NQ):
-        raise NLPError(f"warm-start array must be ({len(times)}, {NQ}), got {arr.shape}")
+    if arr.shape != (len(times), nq):
+        raise NLPError(f"warm-start array must be ({len(times)}, {nq}), got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise NLPError("warm start contains NaN or inf")
     return arr.copy(), "array"
@@ -413,7 +415,8 @@ class TrajectoryNLP:
         self.scale = abs(phi0) if np.isfinite(phi0) and abs(phi0) > 1e-6 else 1.0
         self.phi0 = phi0
 
-        X = ca.MX.sym("x", NQ, N)
+        nq = self.nq = problem.robot.nq
+        X = ca.MX.sym("x", nq, N)
         Xd = ca.DM(problem.trajectory.sample(self.times[1:]).T)  # (3, N)
         res = st.eq.map(N, *map_args)(X, Xd)  # (5, N)
         phi = st.phi.map(N, *map_args)(X)  # (1, N)
@@ -425,9 +428,9 @@ class TrajectoryNLP:
         dq = problem.qd_max * self.grid_dt
         lbx = np.tile(problem.q_min, N)
         ubx = np.tile(problem.q_max, N)
-        lbx[:NQ] = np.maximum(problem.q_min, q0 - dq)
-        ubx[:NQ] = np.minimum(problem.q_max, q0 + dq)
-        if np.any(lbx[:NQ] > ubx[:NQ]):
+        lbx[:nq] = np.maximum(problem.q_min, q0 - dq)
+        ubx[:nq] = np.minimum(problem.q_max, q0 + dq)
+        if np.any(lbx[:nq] > ubx[:nq]):
             raise NLPError("q0 lies outside the position limits by more than one velocity step")
         self.lbx, self.ubx = lbx, ubx
         n_eq = 5 * N
@@ -455,7 +458,7 @@ class TrajectoryNLP:
             guess = ik_warm_start(problem, times, st)
             source = "ik-projection"
         else:
-            guess, source = load_warm_start(warm_start, times)
+            guess, source = load_warm_start(warm_start, times, self.nq)
         guess = np.clip(guess, problem.q_min, problem.q_max)
         t_warm = time.perf_counter() - w0
         x0 = guess[1:].ravel()  # row k = q_k; ravel of (N, 7) == vec of (7, N)
@@ -465,7 +468,7 @@ class TrajectoryNLP:
         t_proc = time.process_time() - p1
         stats = self.solver.stats()
         x = np.asarray(sol["x"]).ravel()
-        q = np.vstack([np.asarray(problem.q0, dtype=float), x.reshape(self.N, NQ)])
+        q = np.vstack([np.asarray(problem.q0, dtype=float), x.reshape(self.N, self.nq)])
         status = str(stats.get("return_status", "unknown"))
         if not np.all(np.isfinite(q)):
             status = f"{status} (non-finite iterate)"
@@ -486,7 +489,7 @@ class TrajectoryNLP:
             iterations=int(stats.get("iter_count", -1)), timings=timings, violation=viol,
             objective_value=_phi_sum(st, q),
             info={"warm_start": source, "ipopt": _jsonable_opts(self.ipopt_options),
-                  "n_variables": NQ * self.N, "n_constraints": int(len(self.lbg)),
+                  "n_variables": self.nq * self.N, "n_constraints": int(len(self.lbg)),
                   "objective_scale": self.scale, "threads": self.threads,
                   "q0_on_target": bool(_q0_residual(problem, st) <= 1e-9)},
         )
@@ -554,7 +557,7 @@ class PointwiseNLP:
         st = self.stages
         phi0 = float(st.phi(problem.q0))
         self.scale = abs(phi0) if np.isfinite(phi0) and abs(phi0) > 1e-6 else 1.0
-        q = ca.SX.sym("q", NQ)
+        q = ca.SX.sym("q", problem.robot.nq)
         xd = ca.SX.sym("X_d", 3)
         nlp = {"x": q, "p": xd, "f": -st.phi(q) / self.scale, "g": st.eq(q, xd)}
         self.ipopt_options = {**IPOPT_DEFAULTS, "max_iter": 100, **(ipopt_options or {})}
@@ -630,11 +633,11 @@ def pointwise_reference(problem: Problem, grid_dt: float | None = DEFAULT_GRID_D
         base_q = np.tile(np.asarray(problem.q0, dtype=float), (len(times), 1))
         source = "q0"
     else:
-        base_q, source = load_warm_start(base, times)
+        base_q, source = load_warm_start(base, times, problem.robot.nq)
     rng = np.random.default_rng(seed)
     Xd = problem.trajectory.sample(times)
     n = len(times)
-    q = np.empty((n, NQ))
+    q = np.empty((n, problem.robot.nq))
     tick_status = np.empty(n, dtype=object)
     n_feas = np.zeros(n, dtype=int)
     iters = 0
@@ -645,7 +648,7 @@ def pointwise_reference(problem: Problem, grid_dt: float | None = DEFAULT_GRID_D
         if prev is not None and starts > 1:
             cands.append(prev)
         while len(cands) < starts:
-            pert = base_q[k] + rng.normal(0.0, sigma, NQ)
+            pert = base_q[k] + rng.normal(0.0, sigma, problem.robot.nq)
             cands.append(np.clip(pert, problem.q_min, problem.q_max))
         best: tuple[float, np.ndarray, str] | None = None
         loose: tuple[float, np.ndarray, str] | None = None  # feasible, not converged
@@ -775,7 +778,7 @@ def _meta(problem: Problem, res: ReferenceResult, extra: dict[str, Any]) -> dict
         "kind": "reference",
         "reference": res.kind,
         "problem": problem.meta(),
-        "robot": problem.robot.name,
+        "robot": problem.robot.record(),
         "tool_length": problem.robot.tool_length,
         "rcm_form": "tangent",
         "objective": res.objective,

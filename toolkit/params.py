@@ -116,7 +116,9 @@ class Compliance:
     """Table I's torque-level compliance gains of the real robot's controller.
 
     K_X [N/m], D_X [N s/m]: tip (T1); K_N, D_N: RCM (T2) in the null space of T1;
-    K_N2 [N m/rad], K_D2 [N m s/rad]: joint level (T3) in the null space of both.
+    K_N2 [N m/rad], K_D2 [N m s/rad]: joint level (T3) in the null space of both; one per
+    joint: the defaults (Table I) are for 7-joint arms, another arm needs its own (the
+    dynamics layer refuses gains of the wrong length).
     """
 
     K_X: tuple[float, ...] = (3000.0, 3000.0, 3000.0)

@@ -342,6 +342,12 @@ _REQUIRED_HELP = {
     "trajectory": "a [trajectory] table with at least kind",
     "trajectory.kind": f"one of {', '.join(KINDS)}",
 }
+#: The paper (3-D) RCM form needs n >= 7 joints: its 3 RCM rows and the 3 tracking rows make
+#: A q_dot = b square on a 6-joint arm (rank 5 on the shaft, generically 6 off it), so no
+#: velocity is left for the manipulability objective. The tangent form (2 rows) needs n >= 6.
+PAPER_FORM_MIN_JOINTS = 7
+
+
 # ---------------------------------------------------------------------------- problem
 @dataclass
 class Problem:
@@ -351,12 +357,12 @@ class Problem:
         name: problem name.
         path: the file it came from (None when built in code).
         robot: the robot with its tool.
-        q0: (7,) initial joint angles [rad] (after perturbation).
+        q0: (n,) initial joint angles [rad] (after perturbation), n = ``robot.nq``.
         r_rcm: (3,) trocar point [m] (after perturbation).
         trajectory: desired tip path.
         duration: run length [s]; dt: tick [s].
         alpha: gain [1/s] of the position-limit bound ``alpha (q_lim - q)``.
-        q_min, q_max: (7,) position limits [rad]; qd_max: (7,) velocity limits [rad/s].
+        q_min, q_max: (n,) position limits [rad] (+-inf: none); qd_max: (n,) velocity limits [rad/s].
         qp_params: QP (22) weights, gains and beta (Table I VPRNN row + overrides).
         rnn_params: RNN of Jin et al. parameters (Table I RNN row + overrides).
         compliance: Table I's torque-level compliance gains (for the dynamics layer).
@@ -389,6 +395,13 @@ class Problem:
 
     def __post_init__(self) -> None:
         self.rcm_form = RcmForm.parse(self.rcm_form)
+        n = self.robot.nq
+        if self.rcm_form is RcmForm.PAPER and n < PAPER_FORM_MIN_JOINTS:
+            # 3 tracking + 3 RCM rows: square (rank 5 on the shaft) on 6 joints, no redundancy.
+            raise ProblemError(f"'paper' needs at least {PAPER_FORM_MIN_JOINTS} joints (3 tracking "
+                               f"+ 3 RCM rows leave no redundancy on the {n}-joint "
+                               f"{self.robot.name}); use 'tangent'", path=self.path,
+                               field="method.rcm_form")
         if self.q_min.size == 0:
             self.q_min = self.robot.q_min.copy()
         if self.q_max.size == 0:
@@ -410,11 +423,18 @@ class Problem:
         return replace(self, **changes)
 
     def meta(self) -> dict:
-        """JSON-serialisable description for run metadata and reports."""
+        """Strict-JSON description for run metadata and reports.
+
+        ``robot`` is the robot's full record (:meth:`toolkit.robot.Robot.record`: joint names
+        = the columns of q, absolute URDF path and SHA-256, lock values, tool frame), from
+        which :func:`toolkit.robot.robot_from_record` rebuilds it. ``q_min`` / ``q_max``
+        hold ``null`` where a joint has no position limit (continuous joints, -inf / +inf),
+        flagged by ``q_unbounded`` (n bools); :func:`limits_from_meta` reads them back.
+        """
         return {
             "name": self.name,
             "path": self.path,
-            "robot": self.robot.name,
+            "robot": self.robot.record(),
             "urdf": self.robot.urdf_path,
             "flange_frame": self.robot.flange_frame,
             "tool_length": self.robot.tool_length,
@@ -427,8 +447,10 @@ class Problem:
             "duration": self.duration,
             "dt": self.dt,
             "alpha": self.alpha,
-            "q_min": self.q_min.tolist(),
-            "q_max": self.q_max.tolist(),
+            "q_min": _json_limits(self.q_min),
+            "q_max": _json_limits(self.q_max),
+            "q_unbounded": [not (bool(np.isfinite(a)) and bool(np.isfinite(b)))
+                            for a, b in zip(self.q_min, self.q_max)],
             "qd_max": self.qd_max.tolist(),
             "qp_params": self.qp_params.as_dict(),
             "rnn_params": self.rnn_params.as_dict(),
@@ -436,6 +458,19 @@ class Problem:
             "rcm_form": self.rcm_form.value,
             "seed": self.seed,
         }
+
+
+def _json_limits(v: np.ndarray) -> list[float | None]:
+    """Position limits as strict JSON: a number, or ``None`` where the limit is infinite."""
+    return [float(x) if np.isfinite(x) else None for x in np.asarray(v, dtype=float)]
+
+
+def limits_from_meta(meta: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """``(q_min, q_max)`` of a :meth:`Problem.meta` (``null`` -> -inf / +inf, older files' inf too)."""
+    def read(key: str, inf: float) -> np.ndarray:
+        return np.array([inf if x is None else float(x) for x in meta[key]], dtype=float)
+
+    return read("q_min", -np.inf), read("q_max", np.inf)
 
 
 # ---------------------------------------------------------------------------- loading
@@ -626,8 +661,8 @@ def arm_reach(robot: Robot) -> tuple[np.ndarray, float]:
     The centre is the first point of the chain fixed in the world: the first joint's
     origin, moved to the second joint's origin when that offset lies along the first
     axis (the LWR4+ and Panda shoulders). The radius is the sum of the remaining link
-    offsets, the flange offset and the tool length (an upper bound, exact for a
-    straight arm).
+    offsets, the flange offset, the tool offset |tool_offset| (flange -> shaft start) and
+    the tool length (an upper bound, exact for a straight arm).
     """
     chain = robot.chain
     T0 = chain[0].placement
@@ -637,7 +672,8 @@ def arm_reach(robot: Robot) -> tuple[np.ndarray, float]:
     if np.linalg.norm(np.cross(t1, chain[0].axis)) < 1e-12:
         center = center + T0[:3, :3] @ t1
         lengths = lengths[1:]
-    radius = sum(lengths) + float(np.linalg.norm(robot.flange_placement[:3, 3])) + robot.tool_length
+    radius = (sum(lengths) + float(np.linalg.norm(robot.flange_placement[:3, 3]))
+              + float(np.linalg.norm(robot.tool_offset)) + robot.tool_length)
     return center, float(radius)
 
 
@@ -659,7 +695,7 @@ def problem_from_dict(raw: dict, path: str | None = None) -> Problem:
     from toolkit.kinematics import Kinematics
 
     k0 = Kinematics(robot).evaluate(q0)
-    r_rcm = _trocar(pf.trocar, robot, k0["tip"], k0["p_flange"], path)
+    r_rcm = _trocar(pf.trocar, robot, k0["tip"], k0["shaft_start"], path)
     trajectory = _trajectory(pf.trajectory, k0["tip"], path, pf.problem.duration)
     qp_params = _params(pf.params.qp, "vprnn", "params.qp", path)
     rnn_params = _params(pf.params.rnn, "rnn", "params.rnn", path)
@@ -817,9 +853,13 @@ def _start(pf: ProblemFile, q_min: np.ndarray, q_max: np.ndarray, nq: int,
     return q0
 
 
-def _trocar(tr: TrocarSection, robot: Robot, tip0: np.ndarray, flange0: np.ndarray,
+def _trocar(tr: TrocarSection, robot: Robot, tip0: np.ndarray, shaft0: np.ndarray,
             path: str | None) -> np.ndarray:
-    """``[trocar]``: a point, or a distance from the tip along the shaft at q0 (+ offset)."""
+    """``[trocar]``: a point, or a distance from the tip along the shaft at q0 (+ offset).
+
+    ``shaft0`` is the shaft start ``r_{m-1}`` at q0; the shaft runs from it to the tip along
+    the tool axis (``tip = r_{m-1} + L a``), so ``(tip - r_{m-1}) / L`` is the world tool axis.
+    """
     if (tr.point is None) == (tr.distance_from_tip is None):
         raise _fail("give exactly one of point = [x, y, z] or distance_from_tip", path, "trocar")
     if tr.point is not None:
@@ -829,7 +869,7 @@ def _trocar(tr: TrocarSection, robot: Robot, tip0: np.ndarray, flange0: np.ndarr
         if not (0 < s < robot.tool_length):
             raise _fail(f"must lie on the tool, strictly between 0 and tool_length = "
                         f"{robot.tool_length} m, got {s}", path, "trocar.distance_from_tip")
-        axis = (tip0 - flange0) / np.linalg.norm(tip0 - flange0)
+        axis = (tip0 - shaft0) / np.linalg.norm(tip0 - shaft0)
         r_rcm = tip0 - s * axis
     return r_rcm + np.asarray(tr.offset, dtype=float)
 

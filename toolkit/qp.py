@@ -8,12 +8,12 @@ is zero), and the joint-limit box of the paper's Omega set with its signs correc
 **Reduced convex form** (psi eliminated; what conventional solvers get), in qpsolvers'
 notation::
 
-    min 1/2 x^T P x + c^T x   s.t.  A x = b,  lb <= x <= ub,     x = q_dot (7,)
+    min 1/2 x^T P x + c^T x   s.t.  A x = b,  lb <= x <= ub,     x = q_dot (n,)
     P = h1 I + h2 J^T J + h3 J_rcm^T J_rcm
     c = -(h0 grad log mu + h2 J^T v_d + h3 J_rcm^T v_rcm)
     A = [J; J_rcm],  b = [v_d; v_rcm]
 
-**Paper form** (eq. 25): ``z = [q_dot (7), psi (9), lambda1 (3), lambda2 (n_rcm), lambda3 (9)]``
+**Paper form** (eq. 25): ``z = [q_dot (n), psi (9), lambda1 (3), lambda2 (n_rcm), lambda3 (9)]``
 and ``W z = l`` (no box: the paper's dynamics do not enforce Omega). With the ``paper`` RCM
 form W is singular on the shaft (DESIGN §2.2).
 
@@ -40,14 +40,16 @@ from toolkit.exceptions import OptionError
 from toolkit.fastpath import FastFunction, compiled, dense_function
 from toolkit.kinematics import Kinematics
 from toolkit.params import WEIGHT_KEYS, RcmForm, Weights
-from toolkit.problem import Problem
+from toolkit.problem import PAPER_FORM_MIN_JOINTS, Problem
 from toolkit.trajectories import Trajectory
 
+#: Joints of the paper's arms (LWR4+, Panda): the default of :func:`param_layout`. Every
+#: size below follows the robot's own number of joints n (``robot.nq``).
 NQ = 7
 
 
 class ParamLayout(NamedTuple):
-    """Slices of the parameter vector ``p`` (see :func:`param_vector`)."""
+    """Slices of the parameter vector ``p`` (see :func:`param_vector`), for n = 7 by default."""
 
     r_rcm: slice = slice(0, 3)
     center: slice = slice(3, 6)
@@ -59,12 +61,34 @@ class ParamLayout(NamedTuple):
     size: int = 35
 
 
-LAYOUT = ParamLayout()
+def param_layout(n: int) -> ParamLayout:
+    """The :class:`ParamLayout` of an n-joint robot (size 14 + 3 n)."""
+    return ParamLayout(q_min=slice(14, 14 + n), q_max=slice(14 + n, 14 + 2 * n),
+                       qd_max=slice(14 + 2 * n, 14 + 3 * n), size=14 + 3 * n)
+
+
+LAYOUT = param_layout(NQ)
+
+
+def check_rcm_form(n: int, form: RcmForm) -> None:
+    """Refuse the paper (3-D) RCM form on an arm it leaves without redundancy (n < 7).
+
+    The paper form adds 3 RCM rows to the 3 tracking rows: with n = 6 the equality system
+    A q_dot = b is square (6 rows, rank 5 on the shaft, generically 6 off it), so no
+    velocity is left for the manipulability objective and A is singular exactly where the
+    task is met. The tangent form (2 rows) leaves n - 5 >= 1 degrees of redundancy.
+
+    Raises:
+        OptionError: ``form`` is the paper form and n < 7.
+    """
+    if RcmForm.parse(form) is RcmForm.PAPER and n < PAPER_FORM_MIN_JOINTS:
+        raise OptionError(f"rcm_form = 'paper' needs at least 7 joints (3 tracking + 3 RCM rows "
+                          f"leave no redundancy on a {n}-joint arm); use rcm_form = 'tangent'")
 
 
 def param_vector(problem: Problem, weights: Weights | None = None,
                  r_rcm: np.ndarray | None = None) -> np.ndarray:
-    """The parameter vector p (35,) of a problem for the tick Function.
+    """The parameter vector p (14 + 3 n,) of a problem for the tick Function (n joints).
 
     Args:
         problem: the problem (trocar, path centre, limits, alpha).
@@ -73,42 +97,50 @@ def param_vector(problem: Problem, weights: Weights | None = None,
         r_rcm: trocar point override (3,).
     """
     w = problem.qp_params if weights is None else weights
-    p = np.zeros(LAYOUT.size)
-    p[LAYOUT.r_rcm] = problem.r_rcm if r_rcm is None else r_rcm
-    p[LAYOUT.center] = problem.trajectory.center
-    p[LAYOUT.weights] = w.vector()
-    p[LAYOUT.alpha] = problem.alpha
-    p[LAYOUT.q_min] = problem.q_min
-    p[LAYOUT.q_max] = problem.q_max
-    p[LAYOUT.qd_max] = problem.qd_max
+    lay = param_layout(problem.robot.nq)
+    p = np.zeros(lay.size)
+    p[lay.r_rcm] = problem.r_rcm if r_rcm is None else r_rcm
+    p[lay.center] = problem.trajectory.center
+    p[lay.weights] = w.vector()
+    p[lay.alpha] = problem.alpha
+    p[lay.q_min] = problem.q_min
+    p[lay.q_max] = problem.q_max
+    p[lay.qd_max] = problem.qd_max
     return p
 
 
 class TickSymbols:
     """Symbolic tick quantities for one robot, path shape and RCM form (CasADi SX).
 
-    Attributes are SX expressions of ``q`` (7,), ``t`` (), ``qdot`` (7,), ``p`` (35,):
-    ``X_d, Xd_dot, Xd_ddot`` (3,), ``v_d`` (3,), ``v_rcm`` (n_rcm,), ``P`` (7, 7), ``c`` (7,),
-    ``A`` (3 + n_rcm, 7), ``b`` (3 + n_rcm,), ``lb, ub`` (7,), ``W`` (N, N), ``l`` (N,),
-    ``W_dot`` (N, N), ``l_dot`` (N,), ``H_paper`` (16, 16) the (q_dot, psi) Hessian of (21),
-    with N = 28 + n_rcm.
+    Attributes are SX expressions of ``q`` (n,), ``t`` (), ``qdot`` (n,), ``p`` (14 + 3n,),
+    n the robot's joints (``nq``): ``X_d, Xd_dot, Xd_ddot`` (3,), ``v_d`` (3,), ``v_rcm``
+    (n_rcm,), ``P`` (n, n), ``c`` (n,), ``A`` (3 + n_rcm, n), ``b`` (3 + n_rcm,), ``lb, ub``
+    (n,), ``W`` (N, N), ``l`` (N,), ``W_dot`` (N, N), ``l_dot`` (N,), ``H_paper`` (n + 9,
+    n + 9) the (q_dot, psi) Hessian of (21), with N = n + 9 + 3 + n_rcm + 9.
+
+    Raises:
+        OptionError: the paper RCM form on an arm of fewer than 7 joints (:func:`check_rcm_form`).
     """
 
     def __init__(self, kin: Kinematics, trajectory: Trajectory,
                  rcm_form: RcmForm = RcmForm.TANGENT):
         rcm_form = RcmForm.parse(rcm_form)
+        nq = kin.nq
+        check_rcm_form(nq, rcm_form)
         self.kin = kin
         self.rcm_form = rcm_form
+        self.nq = nq
+        self.layout = lay = param_layout(nq)
         self.q = kin.q
         self.t = ca.SX.sym("t")
-        self.qdot = ca.SX.sym("qdot", NQ)
-        self.p = ca.SX.sym("p", LAYOUT.size)
+        self.qdot = ca.SX.sym("qdot", nq)
+        self.p = ca.SX.sym("p", lay.size)
         p = self.p
-        r_rcm = p[LAYOUT.r_rcm]
-        center = p[LAYOUT.center]
-        h0, h1, h2, h3, h4, k1, k2 = (p[LAYOUT.weights][i] for i in range(len(WEIGHT_KEYS)))
-        alpha = p[LAYOUT.alpha]
-        q_min, q_max, qd_max = p[LAYOUT.q_min], p[LAYOUT.q_max], p[LAYOUT.qd_max]
+        r_rcm = p[lay.r_rcm]
+        center = p[lay.center]
+        h0, h1, h2, h3, h4, k1, k2 = (p[lay.weights][i] for i in range(len(WEIGHT_KEYS)))
+        alpha = p[lay.alpha]
+        q_min, q_max, qd_max = p[lay.q_min], p[lay.q_max], p[lay.qd_max]
 
         # The path shape is fixed; its centre is a parameter.
         shape = Trajectory(trajectory.kind, np.zeros(3), trajectory.params)
@@ -132,7 +164,7 @@ class TickSymbols:
         self.grad_logmu = kin.grad_logmu
         self.shaft_distance = subst(kin.shaft_distance)
         self.shaft_abscissa = subst(kin.shaft_abscissa)
-        self.diamond = kin.diamond  # (7, 9)
+        self.diamond = kin.diamond  # (n, 9)
         self.psi_star = kin.psi
 
         # Feedback (20)
@@ -140,8 +172,8 @@ class TickSymbols:
         self.v_rcm = -k2 * self.e_rcm
 
         # Reduced convex QP
-        I7 = ca.SX.eye(NQ)
-        self.P = h1 * I7 + h2 * (J.T @ J) + h3 * (J_rcm.T @ J_rcm)
+        In = ca.SX.eye(nq)
+        self.P = h1 * In + h2 * (J.T @ J) + h3 * (J_rcm.T @ J_rcm)
         self.c = -(h0 * self.grad_logmu + h2 * (J.T @ self.v_d) + h3 * (J_rcm.T @ self.v_rcm))
         self.A = ca.vertcat(J, J_rcm)
         self.b = ca.vertcat(self.v_d, self.v_rcm)
@@ -157,14 +189,14 @@ class TickSymbols:
         w12 = -h0 * self.diamond
         w22 = h4 * (K @ K)
         Z = ca.SX.zeros
-        N = NQ + n * n + n + nr + n * n
+        N = nq + n * n + n + nr + n * n
         self.N = N
         rows = [
-            ca.horzcat(w11, w12, -J.T, -J_rcm.T, Z(NQ, n * n)),
+            ca.horzcat(w11, w12, -J.T, -J_rcm.T, Z(nq, n * n)),
             ca.horzcat(w12.T, w22, Z(n * n, n), Z(n * n, nr), -K),
             ca.horzcat(J, Z(n, n * n), Z(n, n), Z(n, nr), Z(n, n * n)),
             ca.horzcat(J_rcm, Z(nr, n * n), Z(nr, n), Z(nr, nr), Z(nr, n * n)),
-            ca.horzcat(Z(n * n, NQ), K, Z(n * n, n), Z(n * n, nr), Z(n * n, n * n)),
+            ca.horzcat(Z(n * n, nq), K, Z(n * n, n), Z(n * n, nr), Z(n * n, n * n)),
         ]
         self.W = ca.vertcat(*rows)
         l11 = h2 * (J.T @ self.v_d) + h3 * (J_rcm.T @ self.v_rcm)
@@ -182,11 +214,11 @@ class TickSymbols:
 
         # Index slices of z.
         self.z_slices = {
-            "qdot": slice(0, NQ),
-            "psi": slice(NQ, NQ + 9),
-            "lambda1": slice(NQ + 9, NQ + 12),
-            "lambda2": slice(NQ + 12, NQ + 12 + nr),
-            "lambda3": slice(NQ + 12 + nr, N),
+            "qdot": slice(0, nq),
+            "psi": slice(nq, nq + 9),
+            "lambda1": slice(nq + 9, nq + 12),
+            "lambda2": slice(nq + 12, nq + 12 + nr),
+            "lambda3": slice(nq + 12 + nr, N),
         }
 
     @property
@@ -242,8 +274,7 @@ def tick_symbols(problem: Problem, form: RcmForm | None = None) -> TickSymbols:
     """
     form = problem.rcm_form if form is None else RcmForm.parse(form)
     tr = problem.trajectory
-    key = (problem.robot.urdf_path, problem.robot.flange_frame, problem.robot.tool_length,
-           tr.kind, repr(sorted(tr.params.items())), form)
+    key = (problem.robot.cache_key, tr.kind, repr(sorted(tr.params.items())), form)
     if key not in _SYMBOL_CACHE:
         from toolkit.kinematics import Kinematics
 
@@ -259,7 +290,7 @@ class ReducedQP(NamedTuple):
     qpsolvers' ``q``). A NamedTuple, so ``P, c, A, b, lb, ub = qp`` unpacks it.
 
     Attributes:
-        P (7, 7), c (7,), A (m_eq, 7), b (m_eq,), lb (7,), ub (7,).
+        P (n, n), c (n,), A (m_eq, n), b (m_eq,), lb (n,), ub (n,); n the robot's joints.
     """
 
     P: np.ndarray
@@ -306,7 +337,7 @@ class TickQP:
     Attributes:
         qp: the reduced convex QP (also readable as ``P, c, A, b, lb, ub`` here).
         W (N, N), l (N,): the paper form (25); ``None`` when not built.
-        q (7,), t: the state; rcm_form: the RCM error form of the rows of A.
+        q (n,), t: the state; rcm_form: the RCM error form of the rows of A.
         info: per-tick quantities (tip, X_d, e_rcm, mu, grad_logmu, ...), numpy arrays.
     """
 
@@ -318,12 +349,12 @@ class TickQP:
     l: np.ndarray | None = None
     info: dict = field(default_factory=dict)
 
-    P = property(lambda self: self.qp.P, doc="(7, 7) Hessian of the reduced QP.")
-    c = property(lambda self: self.qp.c, doc="(7,) linear term (qpsolvers' q).")
-    A = property(lambda self: self.qp.A, doc="(m_eq, 7) equality matrix.")
+    P = property(lambda self: self.qp.P, doc="(n, n) Hessian of the reduced QP.")
+    c = property(lambda self: self.qp.c, doc="(n,) linear term (qpsolvers' q).")
+    A = property(lambda self: self.qp.A, doc="(m_eq, n) equality matrix.")
     b = property(lambda self: self.qp.b, doc="(m_eq,) equality right-hand side.")
-    lb = property(lambda self: self.qp.lb, doc="(7,) lower bound of the box.")
-    ub = property(lambda self: self.qp.ub, doc="(7,) upper bound of the box.")
+    lb = property(lambda self: self.qp.lb, doc="(n,) lower bound of the box.")
+    ub = property(lambda self: self.qp.ub, doc="(n,) upper bound of the box.")
 
     def problem(self) -> qpsolvers.Problem:
         """The reduced QP as a ``qpsolvers.Problem`` (:meth:`ReducedQP.problem`)."""
@@ -454,7 +485,7 @@ class TickQPBuilder:
         if self._f_flat is None:
             self._f_flat = FastFunction(self.sym.flat_qp_function(self.compile), compile=False)
         v = self._f_flat(q, t, self.p)["qp"].copy()
-        n, m = NQ, self.m_eq
+        n, m = self.sym.nq, self.m_eq
         i = 0
         P = v[i:i + n * n].reshape(n, n, order="F")
         i += n * n
@@ -472,7 +503,7 @@ class TickQPBuilder:
               qdot: np.ndarray | None = None) -> TickQP:
         """The tick QP at state (q, t); with ``paper=True`` also W, l, W_dot, l_dot, H_paper."""
         q = np.asarray(q, dtype=float)
-        qd = np.zeros(NQ) if qdot is None else np.asarray(qdot, dtype=float)
+        qd = np.zeros(self.sym.nq) if qdot is None else np.asarray(qdot, dtype=float)
         out = {k: _np(v) for k, v in self.f_qp(q=q, t=t, qdot=qd, p=self.p).items()}
         red = ReducedQP(P=out.pop("P"), c=out.pop("c"), A=np.atleast_2d(out.pop("A")),
                         b=out.pop("b"), lb=out.pop("lb"), ub=out.pop("ub"))
@@ -508,7 +539,7 @@ class QPTick:
                 "mu": sym.mu, "grad_logmu": sym.grad_logmu}
         f = dense_function(f"qp_tick_{sym.rcm_form}", sym.inputs, outs, ["q", "t", "qdot", "p"])
         self.fast = FastFunction(f, compile=compile)
-        self._zero = np.zeros(NQ)
+        self._zero = np.zeros(sym.nq)
 
     def __call__(self, q: np.ndarray, t: float) -> dict[str, np.ndarray]:
         """Evaluate at (q, t); returns views overwritten by the next call."""
@@ -549,7 +580,7 @@ class PaperTick:
         name = f"paper_tick_{sym.rcm_form}{'_d' if derivatives else ''}"
         f = dense_function(name, sym.inputs, outs, ["q", "t", "qdot", "p"])
         self.fast = FastFunction(f, compile=compile)
-        self._zero = np.zeros(NQ)
+        self._zero = np.zeros(sym.nq)
 
     def __call__(self, q: np.ndarray, t: float,
                  qdot: np.ndarray | None = None) -> dict[str, np.ndarray]:

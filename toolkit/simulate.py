@@ -178,7 +178,7 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         "problem": problem.meta(),
         "method": m.meta(),
         "rcm_form": problem.rcm_form.value,
-        "robot": problem.robot.name,
+        "robot": problem.robot.record(),
         "tool_length": problem.robot.tool_length,
         "fallback": None if fb is None else fb.name,
         "time_budget_us": time_budget_us,
@@ -216,13 +216,14 @@ def tick_conditions(problem: Problem, q: np.ndarray, qdot: np.ndarray, times: np
         _CONDITION_FNS[id(S)] = f
     n = len(q)
     p = param_vector(problem)
-    out = map_eval(f, [q.T, times.reshape(1, -1), np.zeros((7, n)), np.tile(p.reshape(-1, 1), (1, n))])
+    nq = S.nq
+    out = map_eval(f, [q.T, times.reshape(1, -1), np.zeros((nq, n)), np.tile(p.reshape(-1, 1), (1, n))])
     m_eq = S.A.shape[0]
-    A = np.asarray(out[0]).reshape(m_eq, 7, n, order="F").transpose(2, 0, 1)  # (n, m_eq, 7)
+    A = np.asarray(out[0]).reshape(m_eq, nq, n, order="F").transpose(2, 0, 1)  # (n, m_eq, nq)
     b = np.asarray(out[1]).T
     lb = np.asarray(out[2]).T
     ub = np.asarray(out[3]).T
-    J = np.asarray(out[4]).reshape(3, 7, n, order="F").transpose(2, 0, 1)  # (n, 3, 7)
+    J = np.asarray(out[4]).reshape(3, nq, n, order="F").transpose(2, 0, 1)  # (n, 3, nq)
     JJt = J @ J.transpose(0, 2, 1)
     with np.errstate(all="ignore"):
         cond = np.linalg.cond(JJt)

@@ -131,8 +131,12 @@ class ComplianceController:
         g = self.gains
         if len(g.K_X) != 3 or len(g.D_X) != 3 or len(g.K_N) != 3 or len(g.D_N) != 3:
             raise DynamicsError("K_X, D_X, K_N, D_N must have 3 entries")
-        if len(g.K_N2) != 7 or len(g.K_D2) != 7:
-            raise DynamicsError("K_N2, K_D2 must have 7 entries")
+        nj = dyn.robot.nq
+        if len(g.K_N2) != nj or len(g.K_D2) != nj:
+            # Table I's per-joint gains are for the 7-joint arms of the paper.
+            raise DynamicsError(f"compliance K_N2, K_D2 have {len(g.K_N2)}, {len(g.K_D2)} entries; the "
+                                f"{nj}-joint {dyn.robot.name} needs its own {nj} per-joint gains "
+                                "(Table I's are for 7-joint arms)")
         self.r_rcm = np.asarray(r_rcm, dtype=float).reshape(3)
         self.model = pin.Model(dyn.model)
         self.model.gravity = pin.Motion(np.array(GRAVITY if gravity else (0, 0, 0.0)), np.zeros(3))
@@ -142,26 +146,27 @@ class ComplianceController:
         k = self.kin
         self.n_rcm = 2 if self.rcm_form is RcmForm.TANGENT else 3
         e, Jr = k.e_rcm[self.rcm_form], k.J_rcm[self.rcm_form]
-        # One packed output: tip (3), vec(J) (21), e (n), vec(J_rcm) (7n) - column-major vec.
+        # One packed output: tip (3), vec(J) (3 nj), e (n), vec(J_rcm) (nj n) - column-major vec.
         self._f = ca.Function("dyn_ctrl", [k.q, k.r_rcm],
                               [ca.densify(ca.vertcat(k.tip, ca.vec(k.J), e, ca.vec(Jr)))])
         self._f_ref = ca.Function("dyn_ref", [k.q, k.r_rcm],
                                   [ca.densify(ca.vertcat(k.tip, ca.vec(k.J), e, ca.vec(Jr)))])
         # Zero-copy evaluation through CasADi buffers (one compiled call, no DM conversion).
-        self._q_in = np.zeros(7)
+        self.nj = nj
+        self._q_in = np.zeros(nj)
         self._r_in = self.r_rcm.copy()
-        self._out = np.zeros(24 + 8 * self.n_rcm)
+        self._out = np.zeros(3 + 3 * nj + (1 + nj) * self.n_rcm)
         self._buf, self._eval = self._f.buffer()
         self._buf.set_arg(0, memoryview(self._q_in))
         self._buf.set_arg(1, memoryview(self._r_in))
         self._buf.set_res(0, memoryview(self._out))
-        self._qr_in = np.zeros(7)
-        self._out_ref = np.zeros(24 + 8 * self.n_rcm)
+        self._qr_in = np.zeros(nj)
+        self._out_ref = np.zeros(3 + 3 * nj + (1 + nj) * self.n_rcm)
         self._buf_ref, self._eval_ref = self._f_ref.buffer()
         self._buf_ref.set_arg(0, memoryview(self._qr_in))
         self._buf_ref.set_arg(1, memoryview(self._r_in))
         self._buf_ref.set_res(0, memoryview(self._out_ref))
-        self._tril = np.tril_indices(7, -1)
+        self._tril = np.tril_indices(nj, -1)
         self.K_X = np.diag(g.K_X)
         self.D_X = np.diag(g.D_X)
         self.K_N = np.diag(g.K_N[: self.n_rcm])
@@ -172,15 +177,16 @@ class ComplianceController:
         self.last: dict[str, np.ndarray] = {}
 
     def kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Tip (3,), J_T (3, 7), e_rcm (n,), J_rcm (n, 7) at ``q`` (exact CasADi kinematics)."""
+        """Tip (3,), J_T (3, nj), e_rcm (n,), J_rcm (n, nj) at ``q`` (exact CasADi kinematics)."""
         self._q_in[:] = q
         self._eval()
         out = self._out.copy()
-        n = self.n_rcm
+        n, nj = self.n_rcm, self.nj
+        i = 3 + 3 * nj
         tip = out[:3]
-        J = out[3:24].reshape(7, 3).T
-        e = out[24:24 + n]
-        Jr = out[24 + n:].reshape(7, n).T
+        J = out[3:i].reshape(nj, 3).T
+        e = out[i:i + n]
+        Jr = out[i + n:].reshape(nj, n).T
         return tip, J, e, Jr
 
     def reference(self, q_ref: np.ndarray, qdot_ref: np.ndarray
@@ -189,10 +195,11 @@ class ComplianceController:
         self._qr_in[:] = q_ref
         self._eval_ref()
         out = self._out_ref
-        n = self.n_rcm
-        J = out[3:24].reshape(7, 3).T
-        Jr = out[24 + n:].reshape(7, n).T
-        return out[:3].copy(), J @ qdot_ref, out[24:24 + n].copy(), Jr @ qdot_ref
+        n, nj = self.n_rcm, self.nj
+        i = 3 + 3 * nj
+        J = out[3:i].reshape(nj, 3).T
+        Jr = out[i + n:].reshape(nj, n).T
+        return out[:3].copy(), J @ qdot_ref, out[i:i + n].copy(), Jr @ qdot_ref
 
     def gravity_torque(self, q: np.ndarray) -> np.ndarray:
         """g(q) (7,) of the controller's model [N m]."""

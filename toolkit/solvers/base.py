@@ -140,6 +140,7 @@ class Method:
     def __init__(self, problem: Problem, **options: Any):
         self.problem = problem
         self.options = options
+        self.nq = problem.robot.nq  # n joints: the length of q and of q_dot
 
     def reset(self, q0: np.ndarray) -> None:
         """Start a run at q0 (clears any warm start / network state)."""

@@ -182,7 +182,7 @@ def solve_w(W: np.ndarray, r: np.ndarray, form: RcmForm, singular: str, eps: flo
 def structured_solve(S: Any, rhs: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
     """q_dot, the task multipliers, psi and lambda3 of ``W z = rhs`` by the structure of (25).
 
-    Returns ``(q_dot (7,), [lambda1; lambda2] (m_eq,), psi (9,), lambda3 (9,))`` (tangent
+    Returns ``(q_dot (n,), [lambda1; lambda2] (m_eq,), psi (9,), lambda3 (9,))`` (tangent
     form; see :func:`structured_qdot`).
 
     lambda3 comes from the second block row
@@ -197,20 +197,22 @@ def structured_solve(S: Any, rhs: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
     psi = Kinv @ rhs[sl["lambda3"]]
     Psi = ca.reshape(psi, 3, 3)
     diamond_psi = ca.jtimes(ca.vec(S.J), S.q, ca.vec(Psi.T @ S.J), True)
-    r1 = rhs[0:7] + h0 * diamond_psi
+    n = S.nq
+    r1 = rhs[sl["qdot"]] + h0 * diamond_psi
     KKT = ca.vertcat(ca.horzcat(S.P, -S.A.T), ca.horzcat(S.A, ca.SX.zeros(n_eq, n_eq)))
-    sol = ca.solve(KKT, ca.vertcat(r1, rhs[16:16 + n_eq]))
-    qdot = sol[:7]
+    i1 = sl["lambda1"].start
+    sol = ca.solve(KKT, ca.vertcat(r1, rhs[i1:i1 + n_eq]))
+    qdot = sol[:n]
     h4 = S.p[10]
     Jdot = ca.jtimes(S.J, S.q, qdot)
     lam3 = -h0 * (Kinv @ ca.vec(S.J @ Jdot.T)) + h4 * (S.K @ psi) - Kinv @ rhs[sl["psi"]]
-    return qdot, sol[7:7 + n_eq], psi, lam3
+    return qdot, sol[n:n + n_eq], psi, lam3
 
 
 def structured_qdot(S: Any, rhs: ca.SX) -> ca.SX:
-    """q_dot (7,) of ``W z = rhs`` by the block structure of (25) (tangent form, W regular).
+    """q_dot (n,) of ``W z = rhs`` by the block structure of (25) (tangent form, W regular).
 
-    The product ``w12 psi = -h0 (J <> h) psi`` is formed without the (7, 9) matrix: row i of
+    The product ``w12 psi = -h0 (J <> h) psi`` is formed without the (n, 9) matrix: row i of
     ``(J <> h) psi`` is ``<dJ/dq_i, Psi^T J>`` with ``Psi = mat(psi)``, i.e. the vector-Jacobian
     product ``(d vec J / dq)^T vec(Psi^T J)`` (reverse-mode AD, exact); see
     :func:`structured_solve`, whose first output this is.
@@ -224,7 +226,7 @@ class FastVPRNNTick:
     Inputs ``(q, t, p, delta_prev, G, lo, hi)``: the closed-form update of delta over the
     integrated gain G (:func:`delta_update`), then ``W z = l + delta`` by
     the block structure of (25) (:func:`structured_solve`: psi from the last
-    block row, q_dot and the task multipliers from the (7 + m_eq) KKT system, lambda_3 from
+    block row, q_dot and the task multipliers from the (n + m_eq) KKT system, lambda_3 from
     the second block row), then the reduced QP's KKT residuals at q_dot with
     y = -[lambda1; lambda2] and the implied box duals
     (:func:`toolkit.kkt.implied_residuals_sx`). Outputs: ``delta``, ``qdot``, ``lam``,

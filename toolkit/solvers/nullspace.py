@@ -36,7 +36,7 @@ import numpy as np
 
 from toolkit.exceptions import OptionError
 from toolkit.problem import Problem
-from toolkit.qp import NQ, QPTick
+from toolkit.qp import QPTick
 from toolkit.solvers.base import Method, Status, TickSolution, check_options
 
 _DEFAULTS = {"k0": 1.0, "damping_eps": 0.02, "damping_max": 0.05,
@@ -108,9 +108,9 @@ class NullSpace(Method):
         lb, ub = d["lb"], d["ub"]
         t1 = time.perf_counter()
         eps, rmax = float(self.opts["damping_eps"]), float(self.opts["damping_max"])
-        I7 = np.eye(NQ)
+        In = np.eye(self.nq)
         J1d, s1, _ = damped_pinv(J1, eps, rmax)
-        N1 = I7 - np.linalg.pinv(J1) @ J1
+        N1 = In - np.linalg.pinv(J1) @ J1
         J2N1 = J2 @ N1
         J2d, s2, _ = damped_pinv(J2N1, eps, rmax)
         N12 = N1 - np.linalg.pinv(J2N1) @ J2N1
@@ -124,7 +124,7 @@ class NullSpace(Method):
                   "task1_residual": float(np.max(np.abs(J1 @ x - v1))),
                   "task2_residual": float(np.max(np.abs(J2 @ x - v2)))}
         if not np.all(np.isfinite(x)):
-            return TickSolution(x=np.zeros(NQ), status=Status.NAN, extras=extras)
+            return TickSolution(x=np.zeros(self.nq), status=Status.NAN, extras=extras)
         return TickSolution(x=x.copy(), status=Status.OK, build_time=t1 - t0, solve_time=t2 - t1,
                             extras=extras)
 

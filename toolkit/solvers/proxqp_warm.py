@@ -1,8 +1,8 @@
 """``proxqp-warm``: one persistent ProxSuite dense QP, updated in place and warm-started each tick.
 
-The QP object (n = 7, n_eq = 3 + n_rcm, n_in = 0) is created and ``init``-ed once at the first
+The QP object (n joints, n_eq = 3 + n_rcm, n_in = 0) is created and ``init``-ed once at the first
 tick after :meth:`reset`, with the joint-limit box through ProxSuite's dense box API
-(``box_constraints=True``, ProxSuite >= 0.6) or, when that is unavailable, as 7 inequality
+(``box_constraints=True``, ProxSuite >= 0.6) or, when that is unavailable, as n inequality
 rows ``lb <= I q_dot <= ub``. Every later tick calls ``update(H, g, A, b, l_box, u_box)``
 (the preconditioner is kept) and solves with
 ``InitialGuess.WARM_START_WITH_PREVIOUS_RESULT``. Default tolerances: ``eps_abs = 1e-9``,
@@ -133,7 +133,7 @@ class ProxqpWarm(QPMethod):
         m.update({"solver": "proxqp (dense, persistent)",
                   "solver_version": getattr(proxsuite, "__version__", None),
                   "settings": dict(self.settings, max_iter=self.max_iter),
-                  "box_handling": "dense box API" if self.use_box else "7 inequality rows",
+                  "box_handling": "dense box API" if self.use_box else f"{self.nq} inequality rows",
                   "initial_guess": ("WARM_START_WITH_PREVIOUS_RESULT" if self.warm_start
                                     else "NO_INITIAL_GUESS"),
                   "update_preconditioner": self.update_preconditioner})

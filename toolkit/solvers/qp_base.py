@@ -360,8 +360,8 @@ class QPMethod(Method):
                             0.0, extras)
         status = Status.NAN if "non-finite" in reason else Status.FAILED
         extras["reason"] = reason
-        return finalize(None, status, {}, None, None, None, self.fallback, self._prev, bt,
-                        0.0, extras)
+        prev = self._prev if self._prev is not None else np.zeros(self.nq)  # n-joint zeros
+        return finalize(None, status, {}, None, None, None, self.fallback, prev, bt, 0.0, extras)
 
     def _base_meta(self) -> dict[str, Any]:
         m = super().meta()

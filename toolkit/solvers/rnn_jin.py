@@ -43,7 +43,7 @@ import numpy as np
 from toolkit.exceptions import OptionError
 from toolkit.params import WEIGHT_KEYS
 from toolkit.problem import Problem
-from toolkit.qp import NQ, QPTick, ReducedQP
+from toolkit.qp import QPTick, ReducedQP
 from toolkit.solvers.base import Method, Status, TickSolution, check_options
 
 _DEFAULTS = {"beta": None, "lam": None, "substep_factor": 2.0,
@@ -90,7 +90,7 @@ class ProjectionRNN(Method):
 
     def reset(self, q0: np.ndarray) -> None:
         """Network state u = (x, y) = 0."""
-        self.x = np.zeros(NQ)
+        self.x = np.zeros(self.nq)
         self.y = np.zeros(self.n_eq)
         self.t_prev: float | None = None
 
@@ -128,7 +128,7 @@ class ProjectionRNN(Method):
         self.x, self.y, self.t_prev = x, y, t
         t2 = time.perf_counter()
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
-            return TickSolution(x=np.zeros(NQ), status=Status.NAN,
+            return TickSolution(x=np.zeros(self.nq), status=Status.NAN,
                                 extras={"error": "network state not finite"})
         fx, _ = self._field(x, y, P, c, A, b, lb, ub)
         extras = {"substeps": nsub, "fixed_point_residual": float(np.max(np.abs(fx))),

@@ -68,7 +68,7 @@ import numpy as np
 from toolkit.exceptions import OptionError
 from toolkit.params import WEIGHT_KEYS, RcmForm
 from toolkit.problem import Problem
-from toolkit.qp import NQ, PaperTick, ReducedQP
+from toolkit.qp import PaperTick, ReducedQP
 from toolkit.solvers.base import Method, Status, TickSolution, check_options
 from toolkit.solvers.network import Clock, FastVPRNNTick, delta_update, phi, solve_w
 
@@ -131,9 +131,9 @@ class _PaperNetwork(Method):
 
     def _finish(self, d: dict[str, np.ndarray], z: np.ndarray, extras: dict[str, Any],
                 t_build: float, t_solve: float, status: Status = Status.OK) -> TickSolution:
-        x = z[:NQ].copy()
+        x = z[:self.nq].copy()
         if not np.all(np.isfinite(z)):
-            return TickSolution(x=np.zeros(NQ), status=Status.NAN, build_time=t_build,
+            return TickSolution(x=np.zeros(self.nq), status=Status.NAN, build_time=t_build,
                                 solve_time=t_solve, extras={**extras, "error": "non-finite z"})
         sol = TickSolution(x=x, status=status, build_time=t_build, solve_time=t_solve,
                            extras=extras)
@@ -230,7 +230,7 @@ class VPRNN(_PaperNetwork):
                   "path": "fast"}
         if not (math.isfinite(V) and math.isfinite(float(x.sum() + lam.sum() + o["psi"].sum()
                                                           + o["lam3"].sum()))):
-            return TickSolution(x=np.zeros(NQ), status=Status.NAN, solve_time=t1 - t0,
+            return TickSolution(x=np.zeros(self.nq), status=Status.NAN, solve_time=t1 - t0,
                                 extras={**extras, "error": "non-finite z"})
         sol = TickSolution(x=x, status=Status.OK, solve_time=t1 - t0, extras=extras)
         if self.opts["kkt"]:
@@ -278,9 +278,9 @@ class VPRNNEuler(_PaperNetwork):
         t0 = time.perf_counter()
         z = self.z
         if not np.all(np.isfinite(z)):
-            return TickSolution(x=np.zeros(NQ), status=Status.NAN,
+            return TickSolution(x=np.zeros(self.nq), status=Status.NAN,
                                 extras={"error": "network state diverged to non-finite values"})
-        d = self.tick(q, t, z[:NQ])
+        d = self.tick(q, t, z[:self.nq])
         W, l, Wd, ld = d["W"], d["l"], d["W_dot"], d["l_dot"]  # noqa: E741
         t1 = time.perf_counter()
         delta = W @ z - l
@@ -336,7 +336,7 @@ class VPRNNBounded(VPRNN):
         y_v = -np.concatenate([self.z[self.sl["lambda1"]], self.z[self.sl["lambda2"]]])
         c_eff = -(P @ x + A.T @ y_v)
         b_eff = A @ x
-        clamped = np.zeros(NQ, dtype=bool)
+        clamped = np.zeros(self.nq, dtype=bool)
         xc = x.copy()
         y = y_v.copy()
         m_eq = A.shape[0]
@@ -418,17 +418,17 @@ class VPRNNOde(_PaperNetwork):
         tk = ca.SX.sym("tk")
         tau_k = ca.SX.sym("tau_k")
         tau_cap = ca.SX.sym("tau_cap")
-        qv = ca.SX.sym("qv", NQ)
+        qv = ca.SX.sym("qv", self.nq)
         zv = ca.SX.sym("zv", self.N)
         W, l, Wd, ld = ca.substitute(  # noqa: E741 - the paper's l
-            [sym.W, sym.l, sym.W_dot, sym.l_dot], [sym.q, sym.t, sym.qdot], [qv, tk + s, zv[:NQ]])
+            [sym.W, sym.l, sym.W_dot, sym.l_dot], [sym.q, sym.t, sym.qdot], [qv, tk + s, zv[:self.nq]])
         tau = ca.fmin(tau_k + s, tau_cap)
         ph = ca.fmin(ca.fmax(W @ zv - l, self.lo), self.hi)
         rhs = -Wd @ zv + ld - self.beta * ca.exp(tau) * ph
         zdot = ca.solve(W, rhs)  # tangent form: W is full rank
         x = ca.vertcat(qv, zv)
         par = ca.vertcat(tk, tau_k, tau_cap, sym.p)
-        dae = {"x": x, "p": par, "t": s, "ode": ca.vertcat(zv[:NQ], zdot)}
+        dae = {"x": x, "p": par, "t": s, "ode": ca.vertcat(zv[:self.nq], zdot)}
         iopts = {"abstol": float(self.opts["abstol"]), "reltol": float(self.opts["reltol"]),
                  "max_num_steps": int(self.opts["max_num_steps"])}
         self.chunk = int(self.opts["chunk"])
@@ -454,8 +454,8 @@ class VPRNNOde(_PaperNetwork):
         par = np.concatenate([[t, tau_k, tau_cap], self.tick.p])
         res = self.integrator(x0=np.concatenate([q, z]), p=par)
         xf = np.asarray(res["xf"])[:, :n]
-        Q = np.vstack([q, xf[:NQ].T])
-        Z = np.vstack([z, xf[NQ:].T])
+        Q = np.vstack([q, xf[:self.nq].T])
+        Z = np.vstack([z, xf[self.nq:].T])
         self._cache = (k, Q, Z)
 
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
@@ -484,12 +484,12 @@ class VPRNNOde(_PaperNetwork):
         xavg = (q_end - q) / self.dt
         V = 0.5 * float(delta @ delta)
         extras = {"delta": delta.copy(), "delta_norm": math.sqrt(2.0 * V), "V": V,
-                  "q_end": q_end.copy(), "qdot_start": z[:NQ].copy(), "integrated": integrated}
+                  "q_end": q_end.copy(), "qdot_start": z[:self.nq].copy(), "integrated": integrated}
         if not (np.all(np.isfinite(z_end)) and np.all(np.isfinite(q_end))):
             self._cache = None
-            return TickSolution(x=np.zeros(NQ), status=Status.NAN, extras=extras)
+            return TickSolution(x=np.zeros(self.nq), status=Status.NAN, extras=extras)
         self.z = z_end
-        return self._finish(d, np.concatenate([xavg, z[NQ:]]), extras, t1 - t0, t2 - t1)
+        return self._finish(d, np.concatenate([xavg, z[self.nq:]]), extras, t1 - t0, t2 - t1)
 
     def meta(self) -> dict[str, Any]:
         """As VPRNN, plus the integrator settings and the returned-velocity convention."""
