@@ -24,7 +24,7 @@ def _tiny_run(path: Path, n: int = 40) -> Path:
     tip = np.array([kin.evaluate(qk)["tip"] for qk in q])
     series = {"t": t, "q": q, "qdot": np.diff(q, axis=0) / p.dt, "tip": tip,
               "tip_des": p.trajectory.sample(t), "rcm_point": p.r_rcm}
-    meta = {"problem": p.meta(), "method": {"name": "synthetic"}, "robot": p.robot.name,
+    meta = {"problem": p.meta(), "method": {"name": "synthetic"}, "robot": p.robot.record(),
             "tool_length": p.robot.tool_length}
     save_series(path, series, meta)
     return path
@@ -36,11 +36,12 @@ def test_arm_points_match_kinematics():
     rng = np.random.default_rng(0)
     for _ in range(5):
         q = p.robot.random_configuration(rng)
-        pts, tip = arm_points(p.robot, q)
+        pts, shaft = arm_points(p.robot, q)
         out = kin.evaluate(q)
-        np.testing.assert_allclose(tip, out["tip"], atol=1e-12)
+        np.testing.assert_allclose(shaft[1], out["tip"], atol=1e-12)
+        np.testing.assert_allclose(shaft[0], out["shaft_start"], atol=1e-12)
         np.testing.assert_allclose(pts[-1], out["p_flange"], atol=1e-12)
-        assert pts.shape == (9, 3)
+        assert pts.shape == (9, 3)  # world origin, 7 joint origins, flange (n + 2)
 
 
 def test_animate_writes_gif_with_requested_frames(tmp_path: Path):
@@ -86,6 +87,8 @@ def test_bad_inputs(tmp_path: Path):
     bad["q"][2, 3] = np.nan
     with pytest.raises(AnimateError, match="NaN"):
         animate(bad, meta, tmp_path / "a.gif")
-    with pytest.raises(AnimateError, match="robot 'nosuch'"):
+    with pytest.raises(AnimateError, match="no robot record"):
         robot_from_meta({**meta, "robot": "nosuch", "problem": {}})
+    with pytest.raises(AnimateError, match="robot 'nosuch'.*lacks urdf_sha256"):
+        robot_from_meta({**meta, "robot": {"name": "nosuch", "urdf": "x.urdf"}})
     assert not (tmp_path / "a.gif").exists()
