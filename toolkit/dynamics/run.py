@@ -19,8 +19,10 @@ loop: each tick the method sees the state of the feedback policy and returns q̇
   path of the integrated model with the tool link; armature in its header comment and in
   ``armature``), controller, disturbances, feedback (:meth:`DynamicSetup.meta`).
 
-The integrated model is written under ``.rcmkit_cache/dynamics/`` in the working directory
-(and copied beside the run file by :meth:`toolkit.simulate.RunResult.save`).
+The integrated model is written into the user cache, ``dynamics/`` of
+:func:`toolkit.fastpath.cache_dir` (``RCMKIT_CACHE``, default ``~/.cache/rcmkit``), never into
+the working directory or site-packages, and copied beside the run file by
+:meth:`toolkit.simulate.RunResult.save`.
 
 A tick whose plant state leaves the position limits is never ``ok``/``optimal``: its status
 becomes ``out_of_limits``.
@@ -44,8 +46,10 @@ LIMIT_TOL = 1e-9
 
 
 def model_cache_dir() -> Path:
-    """Where dynamic runs write their integrated model: ``.rcmkit_cache/dynamics`` under the cwd."""
-    return Path.cwd() / ".rcmkit_cache" / "dynamics"
+    """Where dynamic runs write their integrated model: ``dynamics/`` of the user cache."""
+    from toolkit.fastpath import cache_dir
+
+    return cache_dir() / "dynamics"
 
 
 def run_dynamic(problem: Problem, command: Callable[[int, float, np.ndarray], np.ndarray],
