@@ -211,6 +211,7 @@ class TickSymbols:
         self.l_dot = ca.jtimes(self.l, self.q, self.qdot) + ca.jacobian(self.l, self.t)
 
         self._flat: dict[bool, ca.Function] = {}  # flat_qp_function's, by `compile`
+        self._conditions: ca.Function | None = None  # conditions_function's
 
         # Index slices of z.
         self.z_slices = {
@@ -256,6 +257,14 @@ class TickSymbols:
                 f = compiled(f)
             self._flat[compile] = f
         return self._flat[compile]
+
+    def conditions_function(self) -> ca.Function:
+        """``(q, t, qdot, p) -> A, b, lb, ub, J`` for the per-state tick conditions (built once)."""
+        if self._conditions is None:
+            self._conditions = self.function("tick_conditions", {"A": self.A, "b": self.b,
+                                                                 "lb": self.lb, "ub": self.ub,
+                                                                 "J": self.J})
+        return self._conditions
 
     def outputs_paper(self) -> dict[str, ca.SX]:
         """Paper form W z = l with its exact time derivatives."""

@@ -193,7 +193,7 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
     if regime == "dynamic":
         from toolkit.dynamics.run import run_dynamic
 
-        dyn_run = run_dynamic(problem, command, kin=getattr(m, "kin", None))
+        dyn_run = run_dynamic(problem, command)
         n = dyn_run.meta["ticks"]
         q = dyn_run.series["q"]
         qdot, status, kkt, tick_us, used_fb = qdot[:n], status[:n], kkt[:n], tick_us[:n], used_fb[:n]
@@ -201,7 +201,7 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
     else:
         for k in it:
             q[k + 1] = q[k] + dt * command(k, float(times[k]), q[k])
-    kin = Kinematics(problem.robot) if not hasattr(m, "kin") else m.kin
+    kin = Kinematics(problem.robot)
     tip_des = problem.trajectory.sample(times)
     met = state_metrics(kin, q, problem.r_rcm, tip_des)
     marg = limit_margins(q, qdot, problem.q_min, problem.q_max, problem.qd_max)
@@ -244,7 +244,6 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
     return RunResult(series=series, summary=summary, meta=meta)
 
 
-_CONDITION_FNS: dict[int, Any] = {}
 
 
 def tick_conditions(problem: Problem, q: np.ndarray, qdot: np.ndarray, times: np.ndarray,
@@ -263,10 +262,7 @@ def tick_conditions(problem: Problem, q: np.ndarray, qdot: np.ndarray, times: np
     from toolkit.qp import param_vector, tick_symbols
 
     S = tick_symbols(problem, RcmForm.TANGENT)
-    f = _CONDITION_FNS.get(id(S))
-    if f is None:
-        f = S.function("tick_conditions", {"A": S.A, "b": S.b, "lb": S.lb, "ub": S.ub, "J": S.J})
-        _CONDITION_FNS[id(S)] = f
+    f = S.conditions_function()
     n = len(q)
     p = param_vector(problem)
     nq = S.nq
