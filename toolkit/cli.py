@@ -1,6 +1,11 @@
 """Command-line interface ``rcmkit``.
 
-Exit codes: 0 success, 2 bad input (one-line message, no traceback), 1 internal error.
+Exit codes: 0 success, 2 bad input (one-line message, no traceback), 1 internal error,
+130 interrupted, 141 (128 + SIGPIPE, the shell's convention) when the reader of stdout went
+away (``rcmkit run ... --json | head -c 10``): rcmkit then stops quietly, without a message.
+Every output path (``--out``, ``--csv``) is validated before any computation starts.
+Problem overrides (``--set KEY=VALUE``, ``--duration``, ``--rcm-form``) go through
+:func:`toolkit.problem.load_problem` and are validated exactly like the file's values.
 Every subcommand's handler lives here: it parses its arguments, calls plain library
 functions (which return data and never print), prints and returns the exit code. The
 parser maps each subcommand to its handler (``set_defaults(handler=...)``); the library
@@ -10,7 +15,6 @@ modules are imported inside the handlers so ``rcmkit --help`` is fast.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -29,6 +33,23 @@ def _positive_int(s: str) -> int:
     if v <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
     return v
+
+
+def _jobs(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected -1 (all cores) or a positive integer, "
+                                         f"got '{s}'") from None
+    if v == 0 or v < -1:
+        raise argparse.ArgumentTypeError(f"expected -1 (all cores) or a positive integer, got {v}")
+    return v
+
+
+def _add_set(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a problem key (dotted TOML key, VALUE in TOML syntax, e.g. "
+                        "params.qp.h0=0); repeatable; validated like the file")
 
 
 def _positive_float(s: str) -> float:
@@ -67,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=_positive_float, help="override the problem duration [s]")
     r.add_argument("--rcm-form", choices=["tangent", "paper"], help="override the RCM error form")
     r.add_argument("--progress", action="store_true", help="show a progress bar")
+    r.add_argument("--stop-at-limit", action="store_true",
+                   help="stop the run at the first tick that leaves the robot's hard limits")
+    _add_set(r)
     r.set_defaults(handler=run_command)
 
     c = sub.add_parser("compare", help="run every available method on the identical problem")
@@ -75,6 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--duration", type=_positive_float, help="override the problem duration [s]")
     c.add_argument("--csv", help="write the comparison table here (default: compare_<problem>.csv)")
     c.add_argument("--json", action="store_true", help="print the rows as JSON")
+    _add_set(c)
     c.set_defaults(handler=compare_command)
 
     sub.add_parser("list", help="list methods and problems").set_defaults(handler=list_command)
@@ -90,6 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     ref.add_argument("--seed", type=int, default=0)
     ref.add_argument("--warm-start", help="run .npz file to warm-start from")
     ref.add_argument("--json", action="store_true", help="print the summary as JSON")
+    _add_set(ref)
     ref.set_defaults(handler=reference_command)
 
     e = sub.add_parser("export-qps", help="write a run's tick QPs as qpsolvers Problem files")
@@ -100,6 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--duration", type=_positive_float, help="override the problem duration [s]")
     e.add_argument("--solvers", help="comma-separated methods whose solutions are stored beside")
     e.add_argument("--rcm-form", choices=["tangent", "paper"])
+    e.add_argument("--replace", action="store_true",
+                   help="replace the contents of a non-empty --out folder")
+    _add_set(e)
     e.set_defaults(handler=export_qps_command)
 
     s = sub.add_parser("study", help="run a study and write reports/<name>/REPORT.md")
@@ -107,7 +136,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--rerun", action="store_true", help="recompute finished rows")
     s.add_argument("--quick", action="store_true", help="tiny sizes (for tests)")
     s.add_argument("--out", help="report directory (default reports/<name>)")
-    s.add_argument("--jobs", type=int, default=-1, help="parallel local processes (joblib)")
+    s.add_argument("--jobs", type=_jobs, default=-1,
+                   help="parallel local processes (joblib; -1: all cores)")
     s.add_argument("--scheduler", help="Dask scheduler address tcp://host:port")
     s.set_defaults(handler=study_command)
 
@@ -129,15 +159,60 @@ def build_parser() -> argparse.ArgumentParser:
 
 # ---------------------------------------------------------------------------- handlers
 def _problem(args: argparse.Namespace) -> Problem:
-    """The problem of ``args.problem``, with the ``--duration`` and ``--rcm-form`` overrides."""
+    """The problem of ``args.problem`` with its ``--set``, ``--duration``, ``--rcm-form``.
+
+    The overrides are applied to the file before validation, so a duration shorter than
+    dt, or one beyond the tick cap or the memory estimate, is refused like the file's own.
+    """
     from toolkit.problem import load_problem
 
-    problem = load_problem(args.problem)
+    overrides = list(getattr(args, "set", None) or [])
     if getattr(args, "duration", None):
-        problem = problem.with_(duration=args.duration)
+        overrides.append(f"problem.duration={float(args.duration)!r}")
     if getattr(args, "rcm_form", None):
-        problem = problem.with_(rcm_form=args.rcm_form)
-    return problem
+        overrides.append(f'method.rcm_form="{args.rcm_form}"')
+    return load_problem(args.problem, overrides=overrides or None)
+
+
+def _dumps(obj: object, **kwargs: object) -> str:
+    """Strict JSON (no NaN/Infinity: ``null`` plus ``non_finite_fields``)."""
+    from toolkit.runfile import dumps
+
+    return dumps(obj, **kwargs)
+
+
+def _check_methods(names: list[str] | None) -> None:
+    """Refuse an unknown method name before anything runs (exit 2).
+
+    Raises:
+        UnknownMethodError: a name that is no method (``qp-``/``cvxpy-`` names of solvers not
+            installed here pass: they get a ``not_installed`` row).
+        UsageError: an empty list.
+    """
+    if names is None:
+        return
+    from toolkit.exceptions import UnknownMethodError, UsageError
+    from toolkit.solvers import available_methods
+
+    if not names:
+        raise UsageError("--methods lists no method")
+    avail = available_methods()
+    for m in names:
+        # qp-<solver> / cvxpy-<SOLVER> of a solver missing here: a "not_installed" row
+        if m not in avail and not m.startswith(("qp-", "cvxpy-")):
+            raise UnknownMethodError(m, avail)
+
+
+def safe_name(name: str) -> str:
+    """``name`` usable as one file name: letters, digits, ``-`` and ``_`` only.
+
+    Separators, dots (so ``..``), spaces and anything else become ``_``; the result is never
+    empty, never absolute and never leaves the working directory.
+    """
+    import re
+
+    out = re.sub(r"[^A-Za-z0-9_-]+", "_", name).strip("_")
+    return out[:100] or "problem"
 
 
 def _names(csv_list: str | None) -> list[str] | None:
@@ -149,22 +224,29 @@ def _names(csv_list: str | None) -> list[str] | None:
 
 def run_command(args: argparse.Namespace) -> int:
     """``rcmkit run PROBLEM [--method M] [--json] [--out FILE] [--duration S] [--rcm-form F]``."""
+    from toolkit.runfile import check_output_file
     from toolkit.simulate import run
     from toolkit.solvers import make_method
 
+    if args.out is not None:
+        check_output_file(args.out, "--out")
     problem = _problem(args)
     method = make_method(args.method, problem)
-    res = run(problem, method, progress=args.progress)
-    if args.out:
+    res = run(problem, method, progress=args.progress,
+              stop_at_limit=bool(getattr(args, "stop_at_limit", False)))
+    if args.out is not None:
         res.save(args.out)
     if args.json:
-        print(json.dumps(res.summary))
+        print(_dumps(res.summary))
     else:
         s = res.summary
         print(f"{s['method']} on {s['problem']}: {s['ticks']} ticks, "
               f"tracking max {s['tracking_error_max_m']:.3e} m, RCM max {s['rcm_error_max_m']:.3e} m, "
               f"mu mean {s['manipulability_mean']:.4f}, tick median {s['tick_us_median']:.1f} us, "
-              f"status {s['status_counts']}")
+              f"status {s['status_counts']}"
+              + ("" if s["first_limit_violation_s"] is None else
+                 f"; hard limits first left at t = {s['first_limit_violation_s']:g} s"
+                 + (" (run stopped there)" if s.get("stopped_at_limit") else "")))
     return 0
 
 
@@ -185,13 +267,22 @@ def list_command(args: argparse.Namespace) -> int:
 def compare_command(args: argparse.Namespace) -> int:
     """``rcmkit compare``: run, print the table, write the CSV (and JSON with --json)."""
     from toolkit.compare import compare, format_table, write_csv
+    from toolkit.runfile import check_output_file
 
+    csv_arg = getattr(args, "csv", None)
+    if csv_arg is not None:
+        check_output_file(csv_arg, "--csv")
+    methods = _names(getattr(args, "methods", None))
+    if getattr(args, "methods", None) is not None:
+        _check_methods(methods or [])
     problem = _problem(args)
-    rows = compare(problem, _names(getattr(args, "methods", None)))
-    path = Path(args.csv) if getattr(args, "csv", None) else Path(f"compare_{problem.name}.csv")
+    # The default name comes from the problem file: sanitised, always in the working folder.
+    path = Path(csv_arg) if csv_arg is not None else Path(f"compare_{safe_name(problem.name)}.csv")
+    check_output_file(path, "--csv")
+    rows = compare(problem, methods)
     write_csv(rows, path)
     if getattr(args, "json", False):
-        print(json.dumps(rows, default=str))
+        print(_dumps(rows))
     else:
         print(f"{problem.name}: {problem.duration:g} s at dt = {problem.dt:g} s, "
               f"{len(rows)} methods")
@@ -212,7 +303,9 @@ def reference_command(args: argparse.Namespace) -> int:
     """
     from toolkit.exceptions import NLPError
     from toolkit.nlp import DEFAULT_GRID_DT, pointwise_reference, save_reference, trajectory_reference
+    from toolkit.runfile import check_output_file
 
+    check_output_file(args.out, "--out")
     problem = _problem(args)
     grid_dt = getattr(args, "grid_dt", None) or DEFAULT_GRID_DT
     objective = getattr(args, "objective", "mu") or "mu"
@@ -227,7 +320,7 @@ def reference_command(args: argparse.Namespace) -> int:
     save_reference(args.out, problem, res, {"command": "reference"})
     summary = res.summary()
     if getattr(args, "json", False):
-        print(json.dumps({"problem": problem.name, "out": str(args.out), **summary}, default=str))
+        print(_dumps({"problem": problem.name, "out": str(args.out), **summary}))
     else:
         print(f"reference ({res.kind}, objective {res.objective}) on {problem.name}: "
               f"status {res.status}, {res.iterations} iterations, "
@@ -246,11 +339,15 @@ def reference_command(args: argparse.Namespace) -> int:
 
 def export_qps_command(args: argparse.Namespace) -> int:
     """``rcmkit export-qps PROBLEM --out DIR [--every K] [--method M] [--solvers a,b]``."""
-    from toolkit.export import TEST_SET_FILE, export_qps
+    from toolkit.export import TEST_SET_FILE, check_export_dir, export_qps
 
-    problem = _problem(args)
+    replace = bool(getattr(args, "replace", False))
+    check_export_dir(args.out, replace)
     solvers = _names(args.solvers) or []
-    man = export_qps(problem, args.out, every=args.every, method=args.method, solvers=solvers)
+    _check_methods([args.method, *solvers])
+    problem = _problem(args)
+    man = export_qps(problem, args.out, every=args.every, method=args.method, solvers=solvers,
+                     replace=replace)
     n = len(man["ticks"])
     print(f"wrote {n} tick QPs of {problem.name} ({man['rcm_form']} form, driven by "
           f"{args.method}) to {args.out}; qpbenchmark test set {TEST_SET_FILE}")
@@ -269,9 +366,11 @@ def bench_command(args: argparse.Namespace) -> int:
     """``rcmkit bench [--json] [--ticks N] [--methods a,b] [--out FILE]``."""
     from toolkit.bench import bench
     from toolkit.exceptions import UnknownMethodError
-    from toolkit.runfile import atomic_write_bytes
+    from toolkit.runfile import atomic_write_bytes, check_output_file
     from toolkit.solvers import available_methods
 
+    if args.out is not None:
+        check_output_file(args.out, "--out")
     methods = _names(args.methods)
     if methods is not None:
         avail = available_methods()
@@ -279,7 +378,7 @@ def bench_command(args: argparse.Namespace) -> int:
             if m not in avail:
                 raise UnknownMethodError(m, avail)
     report = bench(ticks=args.ticks, methods=methods, progress=not args.json)
-    text = json.dumps(report, indent=2)
+    text = _dumps(report, indent=2)
     if args.out:
         atomic_write_bytes(args.out, lambda f: f.write(text.encode()))
     if args.json:
@@ -312,6 +411,9 @@ def animate_command(args: argparse.Namespace) -> int:
     out = Path(args.out) if getattr(args, "out", None) else run_file.with_suffix(".gif")
     if out.suffix.lower() != ".gif":
         raise AnimateError(f"--out must be a .gif file, got '{out}'")
+    from toolkit.runfile import check_output_file
+
+    check_output_file(out, "--out")
     series, meta = load_run(run_file)
     path = animate(series, meta, out, fps=int(args.fps), frames=int(args.frames))
     n = min(int(args.frames), len(series["q"]))
@@ -331,6 +433,17 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("rcmkit: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader of stdout went away (``| head``): not an error of rcmkit. Point stdout at
+        # /dev/null so the interpreter's final flush does not fail again, exit 141 quietly.
+        import os
+
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return 141
     except Exception as e:  # internal error: exit 1, traceback only with --debug
         if args.debug:
             raise

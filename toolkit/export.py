@@ -21,7 +21,9 @@ cold).
 
 from __future__ import annotations
 
-import json
+import os
+import shutil
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -31,7 +33,7 @@ import numpy as np
 from toolkit.exceptions import ExportError
 from toolkit.problem import Problem
 from toolkit.qp import TickQPBuilder
-from toolkit.runfile import json_default
+from toolkit.runfile import dumps
 from toolkit.solvers.base import TickSolution
 
 TEST_SET_FILE = "rcmkit_qps.py"
@@ -115,9 +117,35 @@ def save_solution(path: Path, sol: TickSolution, method: str) -> None:
     np.savez(path, **arrays)
 
 
+def check_export_dir(out: str | Path, replace: bool = False) -> Path:
+    """Validate the output folder of an export before anything is computed.
+
+    Raises:
+        ExportError: an empty path, a path that exists and is not a folder, a non-empty
+            folder without ``replace``, or a place where no folder can be created.
+    """
+    if str(out).strip() == "":
+        raise ExportError("--out must name a folder, got an empty path")
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ExportError(f"--out {out} exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()) and not replace:
+        raise ExportError(f"--out {out} is not empty; pass --replace to replace its contents")
+    parent = out.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ExportError(f"--out {out}: {parent} is a file, not a directory")
+    try:  # a real probe (permission bits say nothing for root or a read-only mount)
+        os.rmdir(tempfile.mkdtemp(dir=parent, prefix=".rcmkit-probe-"))
+    except OSError as e:
+        raise ExportError(f"--out {out}: cannot create a folder in {parent} ({e.strerror})") from None
+    return out
+
+
 def export_qps(problem: Problem, out: str | Path, every: int = 100,
                method: str = "proxqp-warm", solvers: list[str] | None = None,
-               progress: bool = False) -> dict[str, Any]:
+               progress: bool = False, replace: bool = False) -> dict[str, Any]:
     """Run ``method`` in closed loop and export every ``every``-th tick (see module docstring).
 
     Args:
@@ -127,27 +155,56 @@ def export_qps(problem: Problem, out: str | Path, every: int = 100,
         method: the method driving the closed loop.
         solvers: methods whose solutions are stored beside each exported QP.
         progress: progress bar for the run.
+        replace: replace the contents of a non-empty ``out`` (refused otherwise).
+
+    The export is atomic: every file is written into a temporary folder beside ``out``
+    (``.<name>.export-*``), which is renamed onto ``out`` at the end; an interrupted export
+    leaves ``out`` as it was, and a replaced folder never mixes stale files with new ones.
 
     Returns:
         The manifest (also written to ``out/manifest.json``).
 
     Raises:
-        ExportError: ``out`` exists and is not a directory, or ``every`` < 1.
+        ExportError: ``out`` is not a usable folder (:func:`check_export_dir`), or
+            ``every`` < 1.
         UnknownMethodError, SolverNotFound: a method name is not available.
     """
-    from toolkit.provenance import versions
-    from toolkit.simulate import run
     from toolkit.solvers import make_method
 
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ExportError(f"--out {out} exists and is not a directory")
+    final = check_export_dir(out, replace)
     if every < 1:
         raise ExportError(f"--every must be >= 1, got {every}")
     solvers = [s for s in (solvers or []) if s]
     driver = make_method(method, problem)
     others = {name: make_method(name, problem) for name in solvers}  # validates names early
-    out.mkdir(parents=True, exist_ok=True)
+    final.absolute().parent.mkdir(parents=True, exist_ok=True)
+    out = Path(tempfile.mkdtemp(dir=final.absolute().parent, prefix=f".{final.name}.export-"))
+    try:
+        manifest = _export_into(out, problem, every, method, solvers, driver, others, progress)
+        os.chmod(out, 0o755)  # mkdtemp creates 0700; an export is a shared folder
+        _swap_in(out, final)
+    except BaseException:
+        shutil.rmtree(out, ignore_errors=True)
+        raise
+    return manifest
+
+
+def _swap_in(tmp: Path, final: Path) -> None:
+    """Rename the finished folder ``tmp`` onto ``final`` (an old ``final`` is removed)."""
+    if final.exists():
+        old = Path(tempfile.mkdtemp(dir=tmp.parent, prefix=f".{final.name}.old-"))
+        os.replace(final, old / "x")
+        os.replace(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, final)
+
+
+def _export_into(out: Path, problem: Problem, every: int, method: str, solvers: list[str],
+                 driver: Any, others: dict[str, Any], progress: bool) -> dict[str, Any]:
+    """Run and write every file of the export into the (temporary) folder ``out``."""
+    from toolkit.provenance import versions
+    from toolkit.simulate import run
 
     kept: dict[int, TickSolution] = {}
 
@@ -200,7 +257,7 @@ def export_qps(problem: Problem, out: str | Path, every: int = 100,
         "versions": versions(),
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2, default=json_default) + "\n")
+    (out / "manifest.json").write_text(dumps(manifest, indent=2) + "\n")
     title = f"rcmkit tick QPs: {problem.name} ({builder.rcm_form} RCM form)"
     desc = (f"Reduced tick QPs (DESIGN 2.4) of a {problem.duration:g} s closed-loop run of "
             f"'{method}' on {problem.name}, every {every}-th tick; 7 variables, "

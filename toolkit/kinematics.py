@@ -8,7 +8,8 @@ offset in the flange frame (defaults ``a = +z``, ``o = 0``, the paper's tool):
 * flange pose ``T(q)`` (4, 4); shaft start ``r_{m-1} = p_flange + R_flange o`` (3,);
   tool tip ``f1(q) = r_m = r_{m-1} + L R_flange a`` (3,);
 * ``J_T = df1/dq`` (3, n) and the tensor ``h_i = dJ_T/dq_i`` (n matrices (3, n));
-* ``mu = sqrt(det(J_T J_T^T))`` and ``grad log mu`` by AD **and** by the paper's
+* ``mu = sqrt(max(det(J_T J_T^T), 0))`` and ``grad log mu`` (regularised by :data:`MU_EPS`,
+  finite at exact singularities) by AD **and** by the paper's
   construction ``(J_T <> h) psi`` of eqs. (16)-(18), ``psi = vec((J_T J_T^T)^-1)``;
 * the RCM error in two forms (DESIGN §2.2), for a trocar point ``r_rcm`` (3,):
   ``paper``: eq. (2), ``(r_rcm - r_{m-1}) x (r_m - r_{m-1}) / d`` with ``d = |r_m - r_{m-1}|``
@@ -34,6 +35,15 @@ import numpy as np
 
 from toolkit.params import RcmForm
 from toolkit.robot import Robot
+
+#: Regularisation of the manipulability term T3: ``log mu`` is taken as
+#: ``log(det(J J^T) + MU_EPS^2) / 2``, so ``grad log mu = grad det / (2 (det + MU_EPS^2))`` is
+#: finite everywhere (0 at an exact singularity, where ``grad det`` vanishes too) instead of
+#: 0/0. Away from singularities it is the exact gradient times ``det / (det + MU_EPS^2)``:
+#: a relative change of ``MU_EPS^2 / mu^2`` (about 1e-11 at paper_sinusoid's mu = 0.35).
+#: ``mu`` itself is unchanged (``sqrt(max(det, 0))``); the paper's construction
+#: ``grad_logmu_diamond`` keeps the exact inverse (it is the check of the AD gradient).
+MU_EPS = 1e-6
 
 
 def _rot_axis(axis: np.ndarray, angle: ca.SX) -> ca.SX:
@@ -147,8 +157,12 @@ class Kinematics:
         self.h = [ca.reshape(dvecJ[:, i], 3, self.nq) for i in range(self.nq)]
         self.JJt = self.J @ self.J.T
         self.det_JJt = ca.det(self.JJt)
-        self.mu = ca.sqrt(self.det_JJt)
-        self.logmu = 0.5 * ca.log(self.det_JJt)
+        # det(J J^T) >= 0 in exact arithmetic; at a singularity rounding can make it a tiny
+        # negative number, whose square root would be NaN: mu = sqrt(max(det, 0)).
+        det_pos = ca.fmax(self.det_JJt, 0.0)
+        self.mu = ca.sqrt(det_pos)
+        # Regularised log-manipulability (see MU_EPS): finite at an exact singularity.
+        self.logmu = 0.5 * ca.log(det_pos + MU_EPS**2)
         self.grad_logmu = ca.gradient(self.logmu, self.q)
         self.grad_mu = ca.gradient(self.mu, self.q)
         self.psi = ca.vec(ca.inv(self.JJt))

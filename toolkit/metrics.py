@@ -47,12 +47,35 @@ def limit_margins(q: np.ndarray, qdot: np.ndarray, q_min: np.ndarray, q_max: np.
     return {"position_margin": pos, "velocity_margin": vel}
 
 
+#: [rad, rad/s] A state or command beyond the robot's hard limits (q_min/q_max, qd_max) by
+#: more than this counts as leaving them (the same tolerance as the tick box check).
+HARD_LIMIT_TOL = 1e-6
+
+
+def first_limit_violation(t: np.ndarray, position_margin: np.ndarray,
+                          velocity_margin: np.ndarray, tol: float = HARD_LIMIT_TOL) -> float | None:
+    """Time [s] of the first state beyond q_min/q_max or command beyond qd_max (None: never).
+
+    ``position_margin`` has one entry per state (time ``t[k]``), ``velocity_margin`` one per
+    tick (the command sent at ``t[k]``).
+    """
+    pos = np.flatnonzero(np.asarray(position_margin) < -tol)
+    vel = np.flatnonzero(np.asarray(velocity_margin) < -tol)
+    firsts = [int(a[0]) for a in (pos, vel) if a.size]
+    return float(t[min(firsts)]) if firsts else None
+
+
 def _rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x)))) if x.size else float("nan")
 
 
 def summarize(series: dict[str, Any], problem_name: str, method: str, dt: float) -> dict[str, Any]:
-    """The run summary of DESIGN §5 from a run's time series (a dict of arrays)."""
+    """The run summary of DESIGN §5 from a run's time series (a dict of arrays).
+
+    ``first_limit_violation_s`` is the time of the first state beyond the robot's position
+    limits or command beyond its velocity limits (:func:`first_limit_violation`; None when
+    the run never leaves them): where the real robot would have stopped.
+    """
     t = series["t"]
     err = series["tracking_error"]
     rcm = series["rcm_error"]
@@ -81,6 +104,8 @@ def summarize(series: dict[str, Any], problem_name: str, method: str, dt: float)
         "joint_limit_violation_max_rad": float(max(0.0, -np.min(series["position_margin"]))),
         "velocity_limit_violation_max_rad_s": float(max(0.0, -np.min(series["velocity_margin"])))
         if len(series["velocity_margin"]) else 0.0,
+        "first_limit_violation_s": first_limit_violation(t, series["position_margin"],
+                                                         series["velocity_margin"]),
         "kkt_residual_max": float(np.max(kkt_f)) if kkt_f.size else None,
         "tick_us_median": float(np.median(tick_us)) if tick_us.size else None,
         "tick_us_p99": float(np.percentile(tick_us, 99)) if tick_us.size else None,

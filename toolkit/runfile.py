@@ -59,6 +59,37 @@ def atomic_write_bytes(path: str | Path, write: Callable[[Any], None], suffix: s
         os.fsync(f.fileno())
 
 
+def check_output_file(path: str | Path | None, what: str = "--out") -> Path:
+    """Validate a file the command will write, before anything is computed.
+
+    Refused: an empty path, a path that is a folder, a parent that is a file, and a place
+    where the file cannot be created (a probe file cannot be made in the nearest existing
+    parent: permissions, a read-only or virtual file system).
+
+    Raises:
+        UsageError: one line naming ``what`` and the path.
+    """
+    from toolkit.exceptions import UsageError
+
+    if path is None or str(path).strip() == "":
+        raise UsageError(f"{what} must name a file, got an empty path")
+    p = Path(path)
+    if p.is_dir():
+        raise UsageError(f"{what} {p} is a directory; give a file name")
+    parent = p.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise UsageError(f"{what} {p}: {parent} is a file, not a directory")
+    try:  # a real probe (permission bits say nothing for root or a read-only mount)
+        fd, probe = tempfile.mkstemp(dir=parent, prefix=".rcmkit-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise UsageError(f"{what} {p}: cannot write in {parent} ({e.strerror})") from None
+    return p
+
+
 # ---------------------------------------------------------------------------- time series
 def json_default(o: Any) -> Any:
     """``json.dumps`` default for run meta: arrays as lists, numpy scalars as numbers, else str."""
@@ -69,12 +100,55 @@ def json_default(o: Any) -> Any:
     return str(o)
 
 
+#: Key under which :func:`dumps` lists the fields whose number does not exist (NaN/inf).
+NON_FINITE_KEY = "non_finite_fields"
+
+
+def json_safe(obj: Any, where: str = "", found: list[str] | None = None) -> Any:
+    """``obj`` with every non-finite float (NaN, +-inf) replaced by None (JSON ``null``).
+
+    Arrays become lists and numpy scalars numbers; ``found`` collects the dotted paths of the
+    replaced figures (``summary.manipulability_mean``, ``rows.2.kkt_residual_max``).
+    """
+    if isinstance(obj, np.ndarray):
+        obj = obj.tolist()
+    elif isinstance(obj, (np.floating, np.integer, np.bool_)):
+        obj = obj.item()
+    if isinstance(obj, float):
+        if obj != obj or obj in (float("inf"), float("-inf")):
+            if found is not None:
+                found.append(where or "value")
+            return None
+        return obj
+    if isinstance(obj, dict):
+        return {k: json_safe(v, f"{where}.{k}" if where else str(k), found) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v, f"{where}.{i}" if where else str(i), found) for i, v in enumerate(obj)]
+    return obj
+
+
+def dumps(obj: Any, **kwargs: Any) -> str:
+    """Strictly valid JSON of ``obj`` (every writer and ``--json`` printer uses it).
+
+    Non-finite numbers become ``null`` (:func:`json_safe`); when ``obj`` is a dict and some
+    were replaced, it gains :data:`NON_FINITE_KEY`, the list of their dotted paths (the
+    flag that says the figure does not exist). Anything else that JSON lacks goes through
+    :func:`json_default`. ``allow_nan=False``: a NaN that slipped through would raise.
+    """
+    found: list[str] = []
+    clean = json_safe(obj, "", found)
+    if found and isinstance(clean, dict):
+        clean = {**clean, NON_FINITE_KEY: found}
+    kwargs.setdefault("default", json_default)
+    return json.dumps(clean, allow_nan=False, **kwargs)
+
+
 def save_series(path: str | Path, series: dict[str, Any], meta: dict, summary: dict | None = None) -> None:
     """Save a time series (dict of arrays) with ``meta`` (and ``summary``) as JSON strings."""
     arrays: dict[str, Any] = {k: np.asarray(v) for k, v in series.items()}
-    arrays["meta"] = np.asarray(json.dumps(meta, default=json_default))
+    arrays["meta"] = np.asarray(dumps(meta))
     if summary is not None:
-        arrays["summary"] = np.asarray(json.dumps(summary, default=json_default))
+        arrays["summary"] = np.asarray(dumps(summary))
     atomic_write_bytes(path, lambda f: np.savez(f, **arrays))
 
 

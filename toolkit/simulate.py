@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from toolkit.kinematics import Kinematics
-from toolkit.metrics import limit_margins, state_metrics, summarize
+from toolkit.metrics import HARD_LIMIT_TOL, limit_margins, state_metrics, summarize
 from toolkit.params import RcmForm
 from toolkit.problem import Problem
 from toolkit.provenance import machine, versions
@@ -63,7 +63,8 @@ NEAR_SINGULAR_COND = 1e4
 def run(problem: Problem, method: Method | str, progress: bool = False,
         on_tick: Callable[[int, TickSolution], None] | None = None, *,
         fallback: Method | str | None = None, time_budget_us: float | None = None,
-        check_feasibility: bool = True, **method_options: Any) -> RunResult:
+        check_feasibility: bool = True, stop_at_limit: bool = False,
+        **method_options: Any) -> RunResult:
     """Run ``method`` in closed loop on ``problem`` for ``problem.n_ticks`` ticks.
 
     Args:
@@ -82,6 +83,11 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
             ``timeout`` and its late command is discarded (fallback or zero).
         check_feasibility: after the run, check every tick's tasks for feasibility within
             the box (series ``tick_feasible``, summary ``infeasible_ticks``).
+        stop_at_limit: end the run after the first tick whose command exceeds the robot's
+            velocity limits or takes q beyond its position limits (by more than
+            :data:`toolkit.metrics.HARD_LIMIT_TOL`), as the real robot stops there; the
+            series holds every tick up to and including that one (summary
+            ``stopped_at_limit``; ``first_limit_violation_s`` is reported either way).
         **method_options: passed to the method factory when ``method`` is a name.
 
     Returns:
@@ -121,6 +127,7 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         it = tqdm(it, desc=f"{m.name} on {problem.name}", unit="tick", mininterval=0.5)
     clock = time.perf_counter
     zeros = np.zeros(nq)
+    stopped = False
     for k in it:
         qk = q[k]
         tk = float(times[k])
@@ -161,6 +168,14 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         q[k + 1] = q_next
         if on_tick is not None:
             on_tick(k, sol)
+        if stop_at_limit and (np.any(np.abs(x) > problem.qd_max + HARD_LIMIT_TOL)
+                              or np.any(q_next > problem.q_max + HARD_LIMIT_TOL)
+                              or np.any(q_next < problem.q_min - HARD_LIMIT_TOL)):
+            stopped = True
+            N = k + 1
+            times, q, qdot = times[:N + 1], q[:N + 1], qdot[:N]
+            status, kkt, tick_us, used_fb = status[:N], kkt[:N], tick_us[:N], used_fb[:N]
+            break
     kin = Kinematics(problem.robot) if not hasattr(m, "kin") else m.kin
     tip_des = problem.trajectory.sample(times)
     met = state_metrics(kin, q, problem.r_rcm, tip_des)
@@ -188,6 +203,8 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         "tick_errors": errors,
     }
     summary = summarize(series, problem.name, m.name, dt)
+    summary["stopped_at_limit"] = stopped
+    meta["stopped_at_limit"] = stopped
     return RunResult(series=series, summary=summary, meta=meta)
 
 

@@ -32,14 +32,47 @@ from toolkit.exceptions import OptionError
 from toolkit.kkt import residuals_np as kkt_residuals
 from toolkit.problem import Problem
 
-__all__ = ["Method", "Status", "TickSolution", "check_options", "kkt_residuals"]
+__all__ = ["LIMIT_TOL", "TASK_TOL", "Method", "Status", "TickSolution", "box_violation",
+           "check_options", "joint_box", "kkt_residuals"]
 
 
 class Status(str, Enum):
-    """Per-tick outcome of a method."""
+    """Per-tick outcome of a method: one meaning for every method.
+
+    ================ ======= ===============================================================
+    status           success meaning (every method)
+    ================ ======= ===============================================================
+    ``optimal``      yes     QP families: converged, KKT residuals within the profile's
+                             tolerance, command inside the joint-limit box
+    ``ok``           yes     methods without an optimality certificate (neural dynamics,
+                             null-space): the command meets the method's own tasks and lies
+                             inside the joint-limit box
+    ``inaccurate``   no      a command was returned but it does not meet the tasks/KKT
+                             conditions to tolerance (QP: residuals above tolerance or not
+                             certified; null-space: the box scaling or the damping leaves a
+                             task residual above :data:`TASK_TOL`); still the command sent
+    ``outside_limits`` no    the command leaves the tick's joint-limit box
+                             ``max(-qd_max, alpha (q_min - q)) <= q_dot <=
+                             min(qd_max, alpha (q_max - q))`` by more than :data:`LIMIT_TOL`
+                             (set by :meth:`Method.step` for every method, replacing
+                             ``optimal``/``ok``/``inaccurate``); still the command sent
+    ``infeasible``   no      the tick's constraints cannot all hold (empty box, or no q_dot
+                             in the box meets the equality tasks: checked with
+                             :mod:`toolkit.feasibility` whenever a QP solver fails); the
+                             command is the method's fallback
+    ``failed``       no      the method raised or returned no point, on a feasible tick
+    ``nan``          no      non-finite input or output; the command is q_dot = 0
+    ``timeout``      no      exceeded the per-tick time budget (``simulate.run``)
+    ``not_installed`` no     backend missing
+    ================ ======= ===============================================================
+
+    A status that already names a failure (``infeasible``, ``failed``, ``nan``, ...) is kept
+    even when the command is outside the box: the first reason is the one reported.
+    """
 
     OPTIMAL = "optimal"  # converged, residuals within the requested tolerance
     INACCURATE = "inaccurate"  # returned a point whose residuals exceed the tolerance
+    OUTSIDE_LIMITS = "outside_limits"  # the command leaves the joint-limit box
     INFEASIBLE = "infeasible"  # the tick's constraints cannot all hold (box vs equalities)
     FAILED = "failed"  # solver raised or returned no point / garbage
     NAN = "nan"  # non-finite input or output detected
@@ -52,6 +85,32 @@ class Status(str, Enum):
 
 
 SUCCESS_STATUSES = frozenset({Status.OPTIMAL, Status.OK})
+#: Statuses that :meth:`Method.step` turns into ``outside_limits`` when the command leaves
+#: the joint-limit box (the others already say why the tick is not a success).
+LIMIT_CHECKED = frozenset({Status.OPTIMAL, Status.OK, Status.INACCURATE})
+#: [rad/s] A command may leave the tick's joint-limit box by at most this much and keep its
+#: status (solvers stop at a tolerance: high_accuracy QPs stay within 1e-8 of the box).
+LIMIT_TOL = 1e-6
+#: [m/s] A task residual ``|J x - v|_inf`` above this makes a null-space tick ``inaccurate``
+#: (the feasibility tolerance of :mod:`toolkit.feasibility`).
+TASK_TOL = 1e-7
+
+
+def joint_box(problem: Problem, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The tick's joint-limit box (DESIGN §2.4) at ``q``: ``(lb, ub)`` (7,) [rad/s].
+
+    ``lb = max(-qd_max, alpha (q_min - q))``, ``ub = min(qd_max, alpha (q_max - q))``; empty
+    (some lb > ub) when q is already beyond a position limit.
+    """
+    a = problem.alpha
+    lb = np.maximum(-problem.qd_max, a * (problem.q_min - q))
+    ub = np.minimum(problem.qd_max, a * (problem.q_max - q))
+    return lb, ub
+
+
+def box_violation(x: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> float:
+    """How far [rad/s] ``x`` lies outside ``[lb, ub]`` (infinity norm; 0 inside)."""
+    return float(max(0.0, np.max(x - ub), np.max(lb - x)))
 
 
 @dataclass
@@ -151,7 +210,10 @@ class Method:
         error in ``extras["error"]`` and its traceback in ``extras["traceback"]``; a command
         that is not a finite (7,) vector is a ``nan`` tick with q_dot = 0 (the discarded
         command's duals and residuals are dropped; the command is kept in
-        ``extras["discarded_x"]``).
+        ``extras["discarded_x"]``). A finite command that leaves the tick's joint-limit box
+        (:func:`joint_box`) by more than :data:`LIMIT_TOL` turns ``optimal``, ``ok`` and
+        ``inaccurate`` into ``outside_limits`` (the violation in ``extras["box_violation"]``,
+        the method's own status in ``extras["method_status"]``); the command is unchanged.
         """
         nq = self.problem.robot.nq
         try:
@@ -167,6 +229,14 @@ class Method:
             sol.status = Status.NAN
             sol.y = sol.z_box = None
             sol.primal_residual = sol.dual_residual = sol.duality_gap = None
+            return sol
+        if sol.status in LIMIT_CHECKED:
+            lb, ub = joint_box(self.problem, q)
+            v = box_violation(x, lb, ub)
+            if v > LIMIT_TOL:
+                sol.extras["box_violation"] = v
+                sol.extras["method_status"] = str(sol.status)
+                sol.status = Status.OUTSIDE_LIMITS
         return sol
 
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:  # pragma: no cover

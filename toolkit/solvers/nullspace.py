@@ -23,6 +23,12 @@ direction (the tasks are then executed more slowly, not distorted). If 0 is itse
 the box (q already beyond a position limit) scaling cannot help and q_dot is clipped; the
 extras say so. Weights k1, k2 come from ``problem.qp_params``.
 
+**Status.** ``ok`` when the command meets both tasks, ``max(|J1 x - v1|, |J2 x - v2|) <=``
+:data:`toolkit.solvers.base.TASK_TOL` (1e-7 m/s); ``inaccurate`` when it does not: the box
+scaling slowed the tasks down (an infeasible tick: the tracking then lags, by centimetres on
+``infeasible_limits``), the damping near a singularity or incompatible tasks left a residual.
+A clipped command (0 outside the box) is flagged by :meth:`Method.step` like any other.
+
 No KKT residuals: this law does not solve the tick QP (has_kkt = False).
 """
 
@@ -37,7 +43,7 @@ import numpy as np
 from toolkit.exceptions import OptionError
 from toolkit.problem import Problem
 from toolkit.qp import NQ, QPTick
-from toolkit.solvers.base import Method, Status, TickSolution, check_options
+from toolkit.solvers.base import TASK_TOL, Method, Status, TickSolution, check_options
 
 _DEFAULTS = {"k0": 1.0, "damping_eps": 0.02, "damping_max": 0.05,
              "limits": "scale", "compile": True}
@@ -125,8 +131,9 @@ class NullSpace(Method):
                   "task2_residual": float(np.max(np.abs(J2 @ x - v2)))}
         if not np.all(np.isfinite(x)):
             return TickSolution(x=np.zeros(NQ), status=Status.NAN, extras=extras)
-        return TickSolution(x=x.copy(), status=Status.OK, build_time=t1 - t0, solve_time=t2 - t1,
-                            extras=extras)
+        met = max(extras["task1_residual"], extras["task2_residual"]) <= TASK_TOL
+        return TickSolution(x=x.copy(), status=Status.OK if met else Status.INACCURATE,
+                            build_time=t1 - t0, solve_time=t2 - t1, extras=extras)
 
     def meta(self) -> dict[str, Any]:
         """Gains, damping and the limits policy."""

@@ -31,8 +31,13 @@ Status of a tick (the same rule for every QP family, :func:`classify`):
   factor is an option, ``optimal_factor=``);
 * ``inaccurate``: a finite point whose residuals exceed that, or that the solver did not
   certify (it is still the commanded ``x``);
-* ``infeasible``: the box is empty (lb > ub) or the solver reports primal infeasibility;
-* ``failed``: the solver raised or returned no point; ``nan``: non-finite input or output.
+* ``infeasible``: the box is empty (lb > ub), the solver reports primal infeasibility, or
+  the solver failed (no point, a non-finite point, or an uncertified one) and
+  :func:`toolkit.feasibility.is_feasible` finds no q_dot in the box meeting ``A x = b``: one
+  name for one situation whatever the backend says;
+* ``failed``: the solver raised or returned no point on a feasible tick; ``nan``: non-finite
+  input or output.
+* a command outside the box becomes ``outside_limits`` in :meth:`Method.step` (all methods).
 
 On ``failed``/``infeasible``/``nan`` the commanded ``x`` is a finite fallback: the
 least-squares relaxation of the equality tasks within the box (``fallback="relax"``,
@@ -170,6 +175,19 @@ class BackendResult:
     setup_time: float = 0.0
 
 
+def _tasks_infeasible(data: ReducedQP, ev: dict[str, Any]) -> bool:
+    """Whether no q_dot in the tick's box meets ``A x = b`` (:mod:`toolkit.feasibility`)."""
+    from toolkit.feasibility import is_feasible
+
+    try:
+        infeasible = not is_feasible(data.A, data.b, data.lb, data.ub)
+    except Exception:  # noqa: BLE001 - no verdict: keep the solver's own status
+        return False
+    if infeasible:
+        ev["reason"] = f"tasks infeasible within the box ({ev.get('reason', 'solver failed')})"
+    return infeasible
+
+
 def classify(data: ReducedQP, x: np.ndarray | None, y: np.ndarray | None,
              z_box: np.ndarray | None, eps: float, factor: float = OPTIMAL_FACTOR,
              certified: bool = True, message: str = "") -> tuple[Status, dict[str, Any]]:
@@ -195,13 +213,14 @@ def classify(data: ReducedQP, x: np.ndarray | None, y: np.ndarray | None,
         return Status.INFEASIBLE, ev
     if x is None or np.shape(x) != data.lb.shape:
         ev["reason"] = "no point returned"
-        return (Status.INFEASIBLE if _looks_infeasible(message) else Status.FAILED), ev
+        infeasible = _looks_infeasible(message) or _tasks_infeasible(data, ev)
+        return (Status.INFEASIBLE if infeasible else Status.FAILED), ev
     if not np.isfinite(x).all():
         if not certified and _looks_infeasible(message):  # e.g. SCS: NaN point + infeasible
             ev["reason"] = "solver reports infeasibility (non-finite point)"
             return Status.INFEASIBLE, ev
         ev["reason"] = "non-finite point"
-        return Status.NAN, ev
+        return (Status.INFEASIBLE if _tasks_infeasible(data, ev) else Status.NAN), ev
     yy = None if y is None or not np.isfinite(y).all() else np.asarray(y, dtype=float)
     zz = None if z_box is None or not np.isfinite(z_box).all() else np.asarray(z_box, dtype=float)
     pr, du, gap = data.residuals(x, yy, zz)
@@ -214,6 +233,8 @@ def classify(data: ReducedQP, x: np.ndarray | None, y: np.ndarray | None,
         return Status.INFEASIBLE, ev
     if certified and max(pr, du, gap) <= tol:
         return Status.OPTIMAL, ev
+    if not certified and _tasks_infeasible(data, ev):
+        return Status.INFEASIBLE, ev
     ev["reason"] = ("solver did not certify the point" if not certified
                     else "KKT residuals above tolerance")
     return Status.INACCURATE, ev
