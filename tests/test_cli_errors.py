@@ -72,7 +72,10 @@ def _check_one_line_error(rc: int, err: str, word: str) -> None:
 def test_run_bad_problem_file(tmp_path: Path, capsys: pytest.CaptureFixture, case: str):
     f, word = _bad_files(tmp_path)[case]
     out = tmp_path / "run.npz"
-    rc = main(["run", str(f), "--method", "qp-proxqp", "--out", str(out), "--duration", "0.01"])
+    # --duration is validated with the file: the 3 m path is reachable for 10 ms, so that
+    # case keeps the file's own duration (it fails at loading, before any tick).
+    dur = [] if case == "unreachable" else ["--duration", "0.01"]
+    rc = main(["run", str(f), "--method", "qp-proxqp", "--out", str(out), *dur])
     cap = capsys.readouterr()
     _check_one_line_error(rc, cap.err, word)
     assert str(f) in cap.err

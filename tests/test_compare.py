@@ -27,17 +27,21 @@ def test_compare_rows_and_failures():
 
 def test_compare_command_writes_csv_and_json(tmp_path, capsys):
     out = tmp_path / "cmp.csv"
+    # An unknown method name is bad input: exit 2 before anything runs, no CSV.
     rc = main(["compare", "paper_sinusoid", "--duration", "0.01", "--methods", "vprnn,znn,nope",
+               "--csv", str(out)])
+    assert rc == 2 and not out.exists()
+    assert "nope" in capsys.readouterr().err
+    rc = main(["compare", "paper_sinusoid", "--duration", "0.01", "--methods", "vprnn,znn",
                "--csv", str(out)])
     assert rc == 0
     text = capsys.readouterr().out
     assert "znn" in text and str(out) in text
     with open(out) as f:
         rows = list(csv.DictReader(f))
-    assert [r["method"] for r in rows] == ["vprnn", "znn", "nope"]
+    assert [r["method"] for r in rows] == ["vprnn", "znn"]
     assert float(rows[0]["tracking_error_max_m"]) >= 0
     assert json.loads(rows[0]["status_counts"]) == {"ok": 10}
-    assert rows[2]["run_status"] == "unknown"
     rc = main(["compare", "paper_sinusoid", "--duration", "0.01", "--methods", "nullspace",
                "--csv", str(out), "--json"])
     assert rc == 0

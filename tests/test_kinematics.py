@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from toolkit.exceptions import ProblemError
-from toolkit.kinematics import Kinematics
+from toolkit.kinematics import MU_EPS, Kinematics
 from toolkit.robot import lwr4p, panda
 
 
@@ -73,7 +73,10 @@ def test_diamond_formula_equals_ad_gradient_of_log_mu(kin):
     for q in random_qs(kin.robot, 50, seed=6, margin=0.1):
         d = deriv(q=q, r_rcm=np.zeros(3))
         g_ad = np.array(d["grad_logmu"]).ravel()
-        g_paper = np.array(d["grad_logmu_diamond"]).ravel()
+        # The AD gradient is of the regularised log(det + MU_EPS^2) / 2: exactly the paper's
+        # gradient of log mu times det / (det + MU_EPS^2).
+        det = float(kin.evaluate(q)["mu"]) ** 2
+        g_paper = np.array(d["grad_logmu_diamond"]).ravel() * det / (det + MU_EPS**2)
         assert np.max(np.abs(g_ad - g_paper)) <= 1e-10 * max(1.0, np.max(np.abs(g_ad)))
 
 
