@@ -181,6 +181,14 @@ def check_run(series: dict[str, np.ndarray], meta: dict, name: str = "run",
                     f"(has {', '.join(sorted(series)) or 'nothing'})")
     if not isinstance(meta, dict) or "tool_length" not in meta or "robot" not in meta:
         raise error(f"{name}: not a run file, its meta lacks robot and tool_length")
+    if not isinstance(meta["robot"], str):
+        raise error(f"{name}: malformed meta: robot must be a name, got {type(meta['robot']).__name__}")
+    tool = meta["tool_length"]
+    if isinstance(tool, bool) or not isinstance(tool, (int, float)) or not 0 < tool < float("inf"):
+        raise error(f"{name}: malformed meta: tool_length must be a positive number of metres, "
+                    f"got {tool!r}"[:200])
+    if not isinstance(meta.get("problem") or {}, dict):
+        raise error(f"{name}: malformed meta: problem must be a table")
     q = np.asarray(series["q"])
     n = q.shape[0] if q.ndim == 2 else -1
     shapes = {"t": (n,), "tip": (n, 3), "tip_des": (n, 3), "rcm_point": (3,)}
