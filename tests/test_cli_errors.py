@@ -186,8 +186,6 @@ def test_bad_output_paths_refused_before_computing(tmp_path: Path, capsys, monke
     path = {"DIR": str(tmp_path), "FILE/x.npz": str(tmp_path / "FILE" / "x.npz")}.get(bad, bad)
     if cmd == "animate":
         path = path[:-4] + ".gif" if path.endswith(".npz") else path
-        if bad == "":
-            pytest.skip("animate defaults an empty --out to the run file's name")
         argv = ["animate", str(tmp_path / "r.npz"), "--out", path]
     elif cmd == "compare":
         argv = ["compare", "paper_sinusoid", "--duration", "0.01", "--csv", path]

@@ -408,7 +408,10 @@ def animate_command(args: argparse.Namespace) -> int:
     from toolkit.exceptions import AnimateError
 
     run_file = Path(args.run_file)
-    out = Path(args.out) if getattr(args, "out", None) else run_file.with_suffix(".gif")
+    out_arg = getattr(args, "out", None)
+    if out_arg is not None and not str(out_arg).strip():
+        raise AnimateError("--out must name a .gif file, got an empty path")
+    out = Path(out_arg) if out_arg is not None else run_file.with_suffix(".gif")
     if out.suffix.lower() != ".gif":
         raise AnimateError(f"--out must be a .gif file, got '{out}'")
     from toolkit.runfile import check_output_file
