@@ -8,6 +8,16 @@ them), on the same problems: tip path vs desired (Fig. 4), tracking error |E_end
 (Fig. 8), an animation, and a table of the paper's claims marked reproduced, refuted or
 conditional with the evidence.
 
+Both regimes run. The **kinematic** regime integrates each method's q̇ exactly (the ideal
+reference: methods solving the same tick QP tie there by construction). The **dynamic**
+regime is the paper's: the method's integrated command is the reference of the torque-level
+hierarchical compliance controller (Table I's halved gains, gravity compensation,
+dynamically consistent projectors) on the rigid-body LWR4+ (``toolkit.dynamics``), with an
+incision spring of 1000 N/m at the trocar (the abdominal wall's order of magnitude) so the
+incision force is reported. The claims table is judged in the dynamic regime; the kinematic
+verdicts are given beside it as the ideal reference. Dynamic runs: every method on
+``paper_sinusoid`` (the full 20 s), ``circle`` and ``random_start`` (the first 10 s).
+
 Run: ``rcmkit study paper`` (or ``python studies/paper.py``); ``--rerun`` recomputes.
 """
 
@@ -15,6 +25,7 @@ from __future__ import annotations
 
 import sys
 import time
+from itertools import cycle
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +33,15 @@ import numpy as np
 from toolkit.provenance import provenance
 from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
 from toolkit.runfile import load_series
-from toolkit.study import drop_stale_rows, run_task, study_dirs, study_parser, timing_text
+from toolkit.study import (
+    RNN_RCM_WEIGHTS,
+    drop_stale_rows,
+    extra_methods,
+    run_task,
+    study_dirs,
+    study_parser,
+    timing_text,
+)
 from toolkit.sweep import run_sweep
 
 METHODS = ["vprnn", "rnn-jin", "rnn-jin-rcm", "nullspace", "proxqp-warm"]
@@ -33,26 +52,82 @@ LABELS = {
     "nullspace": "null-space (task priority)",
     "proxqp-warm": "QP: ProxQP warm-started",
 }
-PROBLEMS = ["paper_sinusoid", "circle", "figure_eight", "butterfly", "random_start"]
+PROBLEMS = ["paper_sinusoid", "circle", "figure_eight", "butterfly", "recorded_suture", "random_start"]
 MAIN = "paper_sinusoid"
 TRACK_OK_M = 5e-3  # the paper: tracking errors within 5 mm
 RCM_OK_M = 15e-3  # the paper: RCM errors within 15 mm
 SETTLE_M = 1e-4  # convergence: error stays below 0.1 mm
-TASK_OK_M = 1e-3  # a run "keeps the tasks" when tracking and RCM stay within 1 mm after 1 s
+DYN_PROBLEMS = ["paper_sinusoid", "circle", "random_start"]
+DYN_DURATION = {"circle": 10.0, "random_start": 10.0}  # [s]; paper_sinusoid: its full 20 s
+INCISION_N_M = 1000.0  # [N/m] incision spring of the dynamic runs
+DYN = "__dynamic"  # key suffix of the dynamic-regime rows
 
 
-def tasks(quick: bool, cache: Path) -> list[tuple[str, dict]]:
+def tasks(quick: bool, cache: Path, extra: list[str] | None = None) -> list[tuple[str, dict]]:
     out = []
     probs = PROBLEMS[:1] + ["random_start"] if quick else PROBLEMS
     for prob in probs:
-        for m in METHODS:
+        for m in METHODS + list(extra or []):  # extra: --methods, in tables and figures
             key = f"{prob}__{m}"
             params = {"problem": prob, "method": m, "settle_threshold": SETTLE_M,
                       "series_path": str(cache / "series" / f"{key}.npz")}
+            if m == "rnn-jin-rcm":  # its RCM weights: the best of the baselines study
+                params["overrides"] = dict(RNN_RCM_WEIGHTS)
             if quick:
                 params["duration"] = 0.3
             out.append((key, params))
+    for prob in (DYN_PROBLEMS[:1] + ["random_start"] if quick else DYN_PROBLEMS):
+        for m in METHODS:
+            key = f"{prob}__{m}{DYN}"
+            params = {"problem": prob, "method": m, "settle_threshold": SETTLE_M,
+                      "regime": "dynamic",
+                      "dynamics": {"disturbances": {"incision_stiffness": INCISION_N_M}},
+                      "series_path": str(cache / "series" / f"{key}.npz")}
+            if quick:
+                params["duration"] = 0.3
+            elif prob in DYN_DURATION:
+                params["duration"] = DYN_DURATION[prob]
+            out.append((key, params))
     return out
+
+
+def split_regimes(rows: dict) -> tuple[dict, dict]:
+    """(kinematic rows, dynamic rows), both keyed ``problem__method``."""
+    kin = {k: r for k, r in rows.items() if not k.endswith(DYN)}
+    dyn = {k[: -len(DYN)]: r for k, r in rows.items() if k.endswith(DYN)}
+    return kin, dyn
+
+
+def regime_figures(kin: dict, dyn: dict, out: Path, prob: str) -> dict[str, Path]:
+    """Tracking and RCM error per method in both regimes, and the incision force (dynamic)."""
+    figs: dict[str, Path] = {}
+    dk = {m: _series(kin, prob, m) for m in METHODS}
+    dd = {m: _series(dyn, prob, m) for m in METHODS}
+    if not any(v is not None for v in dd.values()):
+        return figs
+    for key, ylabel, fname, bound in [
+            ("tracking_error", "tracking error |E_end| [m]", "regimes_tracking", TRACK_OK_M),
+            ("rcm_error", "RCM error |E_rcm| [m]", "regimes_rcm", RCM_OK_M)]:
+        fig, axes = new_figure(1, 2, width=12, height=4.2)
+        for ax, (title, data) in zip(axes, [("kinematic (ideal)", dk), ("dynamic (paper's)", dd)]):
+            for c, m in zip(COLORS, METHODS):
+                s = data.get(m)
+                if s is not None:
+                    ax.plot(s["t"], np.maximum(s[key], 1e-12), color=c, label=LABELS[m])
+            ax.axhline(bound, color="grey", ls=":", label=f"paper's {bound * 1e3:g} mm bound")
+            style_axes(ax, "time t [s]", ylabel, title=f"{title} - {prob}", logy=True, legend=False)
+        axes[0].legend(fontsize=7, loc="best")
+        figs[f"{ylabel} per method, kinematic vs dynamic regime ({prob})"] = save_figure(
+            fig, out / f"{fname}_{prob}.png")
+    fig, ax = new_figure(width=8, height=4.2)
+    for c, m in zip(COLORS, METHODS):
+        s = dd.get(m)
+        if s is not None and "incision_force" in s:
+            ax.plot(s["t"], np.linalg.norm(s["incision_force"], axis=1), color=c, label=LABELS[m])
+    style_axes(ax, "time t [s]", "incision force |f| [N]",
+               title=f"incision force, spring {INCISION_N_M:g} N/m - {prob} (dynamic)")
+    figs[f"incision force, dynamic regime ({prob})"] = save_figure(fig, out / f"incision_{prob}.png")
+    return figs
 
 
 def _series(rows: dict, prob: str, m: str) -> dict | None:
@@ -64,7 +139,8 @@ def _series(rows: dict, prob: str, m: str) -> dict | None:
 
 def figures(rows: dict, out: Path, prob: str, only: tuple[int, ...] = (4, 5, 6, 7, 8)) -> dict[str, Path]:
     figs: dict[str, Path] = {}
-    data = {m: _series(rows, prob, m) for m in METHODS}
+    methods = dict.fromkeys(r.params["method"] for r in rows.values())  # ours, then --methods
+    data = {m: _series(rows, prob, m) for m in methods}
     data = {m: s for m, s in data.items() if s is not None}
     if not data:
         return figs
@@ -83,8 +159,8 @@ def _fig4(data: dict, any_s: dict, out: Path, prob: str, figs: dict) -> None:
     des = any_s["tip_des"] * 1e3
     for ax, (i, j, lab) in zip(axes, [(0, 1, ("x [mm]", "y [mm]")), (0, 2, ("x [mm]", "z [mm]"))]):
         ax.plot(des[:, i], des[:, j], "k--", lw=2.2, label="desired X_d")
-        for c, (m, s) in zip(COLORS, data.items()):
-            ax.plot(s["tip"][:, i] * 1e3, s["tip"][:, j] * 1e3, color=c, lw=1.0, label=LABELS[m])
+        for c, (m, s) in zip(cycle(COLORS), data.items()):
+            ax.plot(s["tip"][:, i] * 1e3, s["tip"][:, j] * 1e3, color=c, lw=1.0, label=LABELS.get(m, m))
         style_axes(ax, lab[0], lab[1], legend=False)
         ax.set_aspect("equal", adjustable="datalim")
     axes[0].legend(fontsize=7, loc="best")
@@ -101,9 +177,9 @@ def _figs567(data: dict, out: Path, prob: str, only: tuple[int, ...], figs: dict
         if num not in only:
             continue
         fig, ax = new_figure(width=8, height=4.2)
-        for c, (m, s) in zip(COLORS, data.items()):
+        for c, (m, s) in zip(cycle(COLORS), data.items()):
             y = np.maximum(s[key], 1e-12) if logy else s[key]
-            ax.plot(s["t"], y, color=c, label=LABELS[m])
+            ax.plot(s["t"], y, color=c, label=LABELS.get(m, m))
         if key == "tracking_error":
             ax.axhline(TRACK_OK_M, color="grey", ls=":", label="paper's 5 mm bound")
         if key == "rcm_error":
@@ -120,162 +196,115 @@ def _fig8(s: dict, out: Path, prob: str, figs: dict) -> None:
     figs["Fig. 8: VPRNN joint angles"] = save_figure(fig, out / f"fig8_joints_{prob}.png")
 
 
-def _rank(values: dict[str, float], higher_better: bool) -> list[str]:
-    """Method names best first; non-finite values are left out."""
-    finite = {m: v for m, v in values.items() if v is not None and np.isfinite(v)}
-    return sorted(finite, key=lambda m: -finite[m] if higher_better else finite[m])
-
-
 def _first(*vals: float | None) -> float | None:
     """The first value that is not None (0.0 is a value)."""
     return next((v for v in vals if v is not None), None)
 
 
-def claims(rows: dict, probs: list[str], floors: dict[str, float]) -> list[dict]:
-    """The paper's claims, each marked reproduced / refuted / conditional with evidence.
+def claims(rows: dict, probs: list[str], floors: dict[str, float], dt: float = 1e-3) -> list[dict]:
+    """The paper's claims, each with a verdict of :mod:`toolkit.verdicts` and its condition.
 
-    ``floors``: problem -> tracking floor 1/2 dt |X_dd|_max / k1 [m] (0 for a missing problem).
+    ``floors``: problem -> tracking floor 1/2 dt |X_dd|_max / k1 [m] (0 for a missing
+    problem); ``dt``: the tick [s], the resolution of settle times. Every claim row has
+    ``claim``, ``verdict`` (reproduced / refuted / tie / conditional), ``condition`` (empty
+    unless conditional), ``resolution`` (how two figures are told apart) and ``evidence``.
     """
+    from toolkit.nlp import FEASIBLE_FLOOR_MULTIPLE
+    from toolkit.verdicts import compare, verdict_best, verdict_bound
+
     def res(prob: str, m: str) -> dict | None:
         r = rows.get(f"{prob}__{m}")
         return r.result if r is not None and r.ok else None
 
     out = []
     tracked = [p for p in probs if p != "random_start"]
-
     missing = [f"{p}/{m}" for p in probs for m in METHODS if res(p, m) is None]
+    missing_tracked = [x for x in missing if not x.startswith("random_start/")]
 
-    def keeps_tasks(r: dict) -> bool:
+    def keeps_tasks(r: dict, p: str) -> bool:
+        """The strict feasibility rule: errors after 1 s within 3 discretisation floors."""
         trk = _first(r.get("tracking_error_max_after_1s_m"), r["tracking_error_max_m"])
         rcm = _first(r.get("rcm_error_max_after_1s_m"), r["rcm_error_max_m"])
-        return trk is not None and rcm is not None and trk <= TASK_OK_M and rcm <= TASK_OK_M
+        bound = FEASIBLE_FLOOR_MULTIPLE * floors.get(p, 0.0)
+        return trk is not None and rcm is not None and trk <= bound and rcm <= bound
 
-    # 1. VPRNN best on all three tasks. Ties: within 1 % of the best, or (errors) within the
-    # closed loop's discretisation floor 1/2 dt |X_dd|_max / k, which no method can beat.
-    # Manipulability is compared only among runs that keep both equality tasks (a method
-    # that drops the RCM task can always reach a higher mu).
-    wins, losses, excluded = [], [], set()
+    def row(claim: str, v, resolution: str, extra: str = "") -> dict:  # noqa: ANN001 - Verdict
+        return {"claim": claim, "verdict": v.verdict, "condition": v.condition,
+                "resolution": resolution, "evidence": (extra + " " if extra else "") + v.evidence}
+
+    tasks3 = [("tracking", "tracking_error_rms_m", False), ("RCM", "rcm_error_rms_m", False),
+              ("manipulability", "manipulability_mean", True)]
+
+    def tol(task: str, p: str) -> dict:
+        if task == "tracking":
+            return {"abs_tol": floors.get(p, 0.0), "rel_tol": 0.01}
+        return {"rel_tol": 0.01}
+
+    res_text = ("tracking: the larger of 1 % and the discretisation floor 1/2 dt |X_dd| / k1; "
+                "RCM and manipulability: 1 % relative")
+    # 1. VPRNN best on all three tasks. Manipulability only among runs that keep both
+    # equality tasks within 3 floors after 1 s (a method that leaves them can beat mu*).
+    comps, excluded = [], set()
     for p in tracked:
-        rs = {m: res(p, m) for m in METHODS}
-        rs = {m: r for m, r in rs.items() if r is not None}
+        rs = {m: r for m in METHODS if (r := res(p, m)) is not None}
         if "vprnn" not in rs:
             continue
-        floor = floors.get(p, 0.0)
-        for task, key, hb in [("tracking", "tracking_error_rms_m", False),
-                              ("RCM", "rcm_error_rms_m", False),
-                              ("manipulability", "manipulability_mean", True)]:
+        for task, key, hb in tasks3:
             pool = rs
             if task == "manipulability":
-                pool = {m: r for m, r in rs.items() if keeps_tasks(r)}
-                excluded |= set(rs) - set(pool)
-                if "vprnn" not in pool:
-                    losses.append(f"{p}/{task}: VPRNN does not keep the tasks")
-                    continue
-            vals = {m: r[key] for m, r in pool.items() if r.get(key) is not None}
-            order = _rank(vals, hb)
-            if "vprnn" not in order:
-                losses.append(f"{p}/{task}: no finite VPRNN value")
-                continue
-            best = order[0]
-            gap = abs(vals["vprnn"] - vals[best])
-            # The discretisation floor is a tracking floor; RCM ties need the 1 % rule.
-            tie = gap <= 0.01 * abs(vals[best]) or (task == "tracking" and gap <= floor)
-            line = (f"{p}/{task}: best {best} ({vals[best]:.3g}), VPRNN {vals['vprnn']:.3g}")
-            (wins if best == "vprnn" or tie else losses).append(
-                line + ("" if best == "vprnn" else " (tie)" if tie else ""))
-    strict = [w for w in wins if not w.endswith("(tie)")]
-    if wins and not losses and strict and not missing:
-        verdict = "reproduced"
-    elif not wins:
-        verdict = "refuted"
-    else:
-        verdict = "conditional"  # losses, only ties, or missing runs
-    note = (f" Manipulability compared among runs keeping tracking and RCM within "
-            f"{TASK_OK_M * 1e3:g} mm after 1 s (excluded: {', '.join(sorted(excluded))})."
-            if excluded else "")
-    ties = [w for w in wins if w.endswith("(tie)")]
-    out.append({"claim": "VPRNN is best on tracking, RCM and manipulability (all three tasks)",
-                "verdict": verdict,
-                "evidence": ("" if not missing else f"Runs missing: {', '.join(missing)}. ")
-                            + "VPRNN best or tied (within 1 %, or for tracking within the "
-                            f"discretisation floor) in "
-                            f"{len(wins)} of {len(wins) + len(losses)} (problem, task) pairs, "
-                            f"{len(ties)} of them ties: " + "; ".join(ties[:6])
-                            + (" ..." if len(ties) > 6 else "") + ". Not best: "
-                            + ("; ".join(losses) if losses else "none") + "." + note})
-    # 2. Fastest convergence (random start). Ties: within 1 % or 10 ticks of the fastest.
+                pool = {m: r for m, r in rs.items() if keeps_tasks(r, p)}
+                excluded |= {f"{m} on {p}" for m in set(rs) - set(pool)}
+            c = compare({m: r.get(key) for m, r in pool.items()}, "vprnn", higher_better=hb,
+                        context=f"{p}/{task}", **tol(task, p))
+            if c is not None:
+                comps.append(c)
+    note = (f"Manipulability compared among runs keeping tracking and RCM within "
+            f"{FEASIBLE_FLOOR_MULTIPLE:g} discretisation floors after 1 s (excluded: "
+            f"{', '.join(sorted(excluded))})." if excluded else "")
+    out.append(row("VPRNN is best on tracking, RCM and manipulability (all three tasks)",
+                   verdict_best(comps, missing_tracked), res_text, note))
+    # 2. Fastest convergence (random start): settle times told apart by one tick.
     rs = {m: res("random_start", m) for m in METHODS}
     st = {m: max(_first(r["settle_time_tracking_s"], np.inf), _first(r["settle_time_rcm_s"], np.inf))
           for m, r in rs.items() if r is not None}
-    if "vprnn" not in st:
-        out.append({"claim": "VPRNN has the fastest convergence (random initial position)",
-                    "verdict": "not shown", "evidence": "the VPRNN run on random_start is missing"})
-    elif st:
-        order = sorted(st, key=lambda m: st[m])  # inf (never settles) sorts last
-        t_best = st[order[0]]
-        tol = max(0.01 * t_best, 0.01) if np.isfinite(t_best) else 0.0
-        fastest = [m for m in order if st[m] <= t_best + tol]
-        ev = ", ".join(f"{m} {st[m]:.3f} s" if np.isfinite(st[m]) else f"{m} never" for m in order)
-        if not np.isfinite(t_best):
-            verdict = "not shown"  # no method settles within the horizon
-        elif fastest == ["vprnn"]:
-            verdict = "reproduced"
-        elif "vprnn" in fastest:
-            verdict = "conditional"
-            ev += (f". VPRNN ties with {', '.join(m for m in fastest if m != 'vprnn')} (within "
-                   f"{tol * 1e3:.0f} ms): once delta has vanished (a few ms), the task errors "
-                   "converge at the rate of the feedback (20), k = 5, for every method that meets "
-                   "the equality tasks")
-        else:
-            verdict = "refuted"
-        out.append({"claim": "VPRNN has the fastest convergence (random initial position)",
-                    "verdict": verdict,
-                    "evidence": f"time until tracking and RCM errors stay below "
-                                f"{SETTLE_M * 1e3:g} mm: {ev}"})
-    # 3. Errors within 5 mm / 15 mm.
+    c = compare(st, "vprnn", higher_better=False, abs_tol=dt, context="random_start/settle time")
+    miss_rs = [x for x in missing if x.startswith("random_start/")]
+    v = verdict_best([c] if c is not None else [], miss_rs)
+    out.append(row("VPRNN has the fastest convergence (random initial position)", v,
+                   f"one tick ({dt * 1e3:g} ms)",
+                   f"Time until tracking and RCM errors stay below {SETTLE_M * 1e3:g} mm: "
+                   + ", ".join(f"{m} {t:.3f} s" if np.isfinite(t) else f"{m} never"
+                               for m, t in sorted(st.items(), key=lambda kv: kv[1])) + "."))
+    # 3. Errors within 5 mm / 15 mm (a bound: no resolution needed).
     for label, key, bound in [("tracking errors within 5 mm", "tracking_error_max_m", TRACK_OK_M),
                               ("RCM errors within 15 mm", "rcm_error_max_m", RCM_OK_M)]:
-        bad, worst, bad_methods = [], 0.0, set()
+        checks, detail = [], {}
         for p in tracked:
             for m in METHODS:
                 r = res(p, m)
                 if r is None:
                     continue
-                worst = max(worst, r[key])
-                if r[key] > bound:
-                    bad.append(f"{m} on {p}: {r[key] * 1e3:.2f} mm")
-                    bad_methods.add(m)
-        if not bad and missing:
-            verdict, ev = "conditional", f"worst {worst * 1e3:.3g} mm, but runs missing: {', '.join(missing)}"
-        elif not bad:
-            verdict, ev = "reproduced", f"worst {worst * 1e3:.3g} mm"
-        elif bad_methods == {"rnn-jin"}:
-            verdict = "conditional"
-            ev = ("holds for every method with the RCM task; rnn-jin (Jin et al. [11], which "
-                  "has no RCM task) exceeds it: " + "; ".join(bad))
-        else:
-            verdict, ev = "refuted", "exceeded by " + "; ".join(bad)
-        out.append({"claim": f"All methods keep {label}", "verdict": verdict, "evidence": ev})
+                checks.append((f"{m} on {p}", r[key] <= bound))
+                detail[f"{m} on {p}"] = f"{r[key] * 1e3:.2f} mm"
+        worst = max((r[key] for p in tracked for m in METHODS if (r := res(p, m)) is not None),
+                    default=float("nan"))
+        out.append(row(f"All methods keep {label}", verdict_bound(checks, missing_tracked, detail),
+                       "a bound (max over the run)", f"Worst {worst * 1e3:.3g} mm."))
     # 4. RNN (Jin) better than null-space on all three, for both RNN variants.
     for rnn in ("rnn-jin", "rnn-jin-rcm"):
-        better, worse = 0, []
+        comps = []
         for p in tracked:
             a, b = res(p, rnn), res(p, "nullspace")
             if a is None or b is None:
                 continue
-            for task, key, hb in [("tracking", "tracking_error_rms_m", False),
-                                  ("RCM", "rcm_error_rms_m", False),
-                                  ("manipulability", "manipulability_mean", True)]:
-                ok = a[key] > b[key] if hb else a[key] < b[key]
-                if ok:
-                    better += 1
-                else:
-                    worse.append(f"{p}/{task}: {a[key]:.3g} vs null-space {b[key]:.3g}")
-        out.append({"claim": f"The RNN of [11] ({rnn}) beats the null-space method on all three tasks",
-                    "verdict": ("reproduced" if not worse and better
-                                else ("refuted" if not better else "conditional")),
-                    "evidence": f"{rnn} better in {better} of {better + len(worse)}; not better: "
-                                + ("; ".join(worse) if worse else "none")})
+            for task, key, hb in tasks3:
+                c = compare({rnn: a[key], "nullspace": b[key]}, rnn, higher_better=hb,
+                            context=f"{p}/{task}", **tol(task, p))
+                if c is not None:
+                    comps.append(c)
+        miss = [x for x in missing_tracked if x.endswith(f"/{rnn}") or x.endswith("/nullspace")]
+        out.append(row(f"The RNN of [11] ({rnn}) beats the null-space method on all three tasks",
+                       verdict_best(comps, miss), res_text))
     return out
 
 
@@ -284,21 +313,28 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     out, cache = study_dirs("paper", args)
     t0 = time.perf_counter()
-    tl = tasks(args.quick, cache)
+    extra = extra_methods(args, METHODS)
+    tl = tasks(args.quick, cache, extra)
+    if args.regime:  # one regime only
+        tl = [(k, p) for k, p in tl if (p.get("regime") or "kinematic") == args.regime]
     drop_stale_rows(tl, cache)  # a row whose series file is gone is recomputed
     rows_list = run_sweep(tl, run_task, cache_dir=cache, jobs=args.jobs, scheduler=args.scheduler,
                           rerun=args.rerun, desc="paper study")
-    rows = {r.key: r for r in rows_list}
+    all_rows = {r.key: r for r in rows_list}
+    rows, dyn_rows = split_regimes(all_rows)
     from toolkit.problem import load_problem
 
     floors: dict[str, float] = {}  # problem -> tracking floor 1/2 dt |X_dd|_max / k1 [m]
     for prob in {p["problem"] for _, p in tl}:
         pr = load_problem(prob)
         floors[prob] = 0.5 * pr.dt * pr.trajectory.max_acceleration(pr.duration) / pr.qp_params.k1
-    probs = sorted({p["problem"] for _, p in tl}, key=PROBLEMS.index)
+    probs = sorted({p["problem"] for _, p in tl if not p.get("regime")}, key=PROBLEMS.index)
+    dyn_probs = sorted({p["problem"] for _, p in tl if p.get("regime") == "dynamic"},
+                       key=PROBLEMS.index)
     table = []
     for r in rows_list:
-        rec = {"problem": r.params["problem"], "method": r.params["method"], "status": r.status}
+        rec = {"problem": r.params["problem"], "method": r.params["method"],
+               "regime": r.params.get("regime") or "kinematic", "status": r.status}
         if r.ok:
             s = r.result
             rec.update({k: s[k] for k in (
@@ -308,6 +344,10 @@ def main(argv: list[str] | None = None) -> int:
                 "velocity_limit_violation_max_rad_s", "settle_time_tracking_s", "settle_time_rcm_s",
                 "tick_us_median", "tick_us_p99")})
             rec["statuses"] = ", ".join(f"{k}: {v}" for k, v in s["status_counts"].items())
+            if rec["regime"] == "dynamic":
+                rec.update({k: s.get(k) for k in (
+                    "tau_abs_max_nm", "saturated_ticks", "incision_force_max", "incision_force_rms",
+                    "ended_early", "real_time_factor")})
         else:
             rec["error"] = r.error
         table.append(rec)
@@ -330,29 +370,64 @@ def main(argv: list[str] | None = None) -> int:
         series, meta, _ = load_series(vs.params["series_path"])
         anim = animate(series, meta, out / f"animation_{MAIN}_vprnn.gif", fps=15,
                        frames=4 if args.quick else 60)
-    cl = claims(rows, probs, floors)
+    for cap, path in regime_figures(rows, dyn_rows, out, MAIN).items():
+        figs[cap] = path
+    dt_main = load_problem(MAIN).dt
+    cl_kin = claims(rows, probs, floors, dt=dt_main) if rows else []
+    cl = claims(dyn_rows, dyn_probs, floors, dt=dt_main) if dyn_rows else cl_kin
+    for c in cl:
+        ideal = next((k for k in cl_kin if k["claim"] == c["claim"]), None)
+        c["kinematic_verdict"] = ideal["verdict"] if ideal else "-"
+    dyn_main = [rec for rec in table if rec["problem"] == MAIN and rec["regime"] == "dynamic"]
+    dyn_text = "\n".join(
+        f"| {rec['method']} | {rec.get('tracking_error_max_m', float('nan')) * 1e3:.2f} | "
+        f"{rec.get('rcm_error_max_m', float('nan')) * 1e3:.2f} | "
+        f"{rec.get('tau_abs_max_nm', float('nan')):.1f} | {rec.get('saturated_ticks')} | "
+        f"{rec.get('incision_force_max', float('nan')):.2f} | "
+        f"{rec.get('incision_force_rms', float('nan')):.2f} |"
+        for rec in dyn_main if "tracking_error_max_m" in rec)
     elapsed = time.perf_counter() - t0
-    tab_claims = "\n".join(f"| {c['claim']} | **{c['verdict']}** | {c['evidence']} |" for c in cl)
+    tab_claims = "\n".join(f"| {c['claim']} | **{c['verdict']}** | {c['condition'] or '-'} | "
+                           f"{c['kinematic_verdict']} | {c['resolution']} | {c['evidence']} |"
+                           for c in cl)
     short = [rec for rec in table if rec["problem"] == MAIN]
     sections = [
         ("What this study does", __doc__.split("\n\n", 1)[1].strip()),
-        ("The paper's claims", "| claim | verdict | evidence |\n|---|---|---|\n" + tab_claims),
+        ("The paper's claims (judged in the dynamic regime)",
+         "| claim | verdict (dynamic) | condition | kinematic (ideal) | resolution | "
+         "evidence (dynamic) |\n|---|---|---|---|---|---|\n" + tab_claims),
+        (f"Dynamic regime on {MAIN}",
+         "| method | tracking max [mm] | RCM max [mm] | max abs tau [N m] | saturated ticks | "
+         "incision max [N] | incision rms [N] |\n|---|---|---|---|---|---|---|\n" + dyn_text
+         + "\n\nThe dynamic regime's controller is rcmkit's reconstruction (toolkit/dynamics/"
+           "controller.py); the joint armature and viscous friction are documented assumptions. "
+           "Each method plans on its own commanded state (feedback `reference`); the plant's "
+           "errors are the compliance controller's execution of that plan."),
         ("How to read it",
          "Errors are recomputed from the stored q(t) with the kinematics (tracking: |f1(q) - X_d|; "
-         "RCM: distance from the trocar point to the shaft line). The kinematic closed loop at "
-         "dt = 1 ms with the feedback (20), k = 5, leaves a tracking floor of about "
-         "1/2 dt |X_dd| / k (micrometres) whatever the solver: differences below it are not "
-         "differences between methods. `rnn-jin` has no RCM task (as in [11]), so its RCM error "
-         "grows; `rnn-jin-rcm` adds the task. `random_start` starts off the path and off the "
+         "RCM: distance from the trocar point to the shaft line). The simulator holds each tick's "
+         "q_dot constant over the tick (zero-order hold, dt = 1 ms) while X_d accelerates; with "
+         "the feedback (20), k = 5, that leaves a tracking floor of about 1/2 dt |X_dd| / k "
+         "(micrometres). The floor comes from the zero-order hold, not from the control law: "
+         "`vprnn-ode`, which integrates the same law continuously, stays at 2.8e-7 m where the "
+         "per-tick `vprnn` stays at 6.1e-6 m (paper_sinusoid, 5 s, max after 1 s; the "
+         "convergence study measures it). Differences below the floor are not differences "
+         "between methods; every comparison's resolution is in the claims table. "
+         "`rnn-jin` has no RCM task (as in [11]), so its RCM error "
+         "grows; `rnn-jin-rcm` adds the task, with h3 and k2 from the baselines study "
+         f"({', '.join(f'{k} = {v:g}' for k, v in RNN_RCM_WEIGHTS.items())}). "
+         "`random_start` starts off the path and off the "
          "trocar, which is where convergence rates differ."),
         ("Animation", f"![VPRNN on {MAIN}]({anim.name})" if anim else "not generated"),
         ("Timing", timing_text(rows_list, elapsed)),
     ]
     write_report(out, "Study: the paper's figures and claims", sections,
-                 tables={"results": table, "claims": cl, "results_main": short},
+                 tables={"results": table, "claims": cl, "claims_kinematic": cl_kin,
+                         "results_main": short},
                  figures={cap: p for cap, p in figs.items()},
-                 params={"methods": METHODS, "problems": probs, "settle_threshold_m": SETTLE_M,
-                         "quick": args.quick},
+                 params={"methods": METHODS + extra, "problems": probs, "dynamic_problems": dyn_probs,
+                         "dynamic_durations_s": DYN_DURATION, "incision_stiffness_n_m": INCISION_N_M,
+                         "settle_threshold_m": SETTLE_M, "quick": args.quick},
                  prov=provenance(elapsed_s=round(elapsed, 1)))
     print(f"paper study: {len(rows_list)} runs, report {out / 'REPORT.md'} ({elapsed:.1f} s)")
     return 0 if all(r.ok for r in rows_list) else 1

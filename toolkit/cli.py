@@ -88,6 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=_positive_float, help="override the problem duration [s]")
     r.add_argument("--rcm-form", choices=["tangent", "paper"], help="override the RCM error form")
     r.add_argument("--progress", action="store_true", help="show a progress bar")
+    r.add_argument("--regime", choices=["kinematic", "dynamic"],
+                   help="override the problem's [dynamics] regime")
     r.add_argument("--stop-at-limit", action="store_true",
                    help="stop the run at the first tick that leaves the robot's hard limits")
     _add_set(r)
@@ -99,6 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--duration", type=_positive_float, help="override the problem duration [s]")
     c.add_argument("--csv", help="write the comparison table here (default: compare_<problem>.csv)")
     c.add_argument("--json", action="store_true", help="print the rows as JSON")
+    c.add_argument("--regime", choices=["kinematic", "dynamic"],
+                   help="override the problem's [dynamics] regime")
     _add_set(c)
     c.set_defaults(handler=compare_command)
 
@@ -139,6 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--jobs", type=_jobs, default=-1,
                    help="parallel local processes (joblib; -1: all cores)")
     s.add_argument("--scheduler", help="Dask scheduler address tcp://host:port")
+    s.add_argument("--methods", help="extra methods a,b run beside the study's own (plugins too)")
+    s.add_argument("--regime", choices=["kinematic", "dynamic"],
+                   help="run the study's runs in this regime (default: the study's own choice)")
     s.set_defaults(handler=study_command)
 
     b = sub.add_parser("bench", help="tick-time benchmark of every method, in one run")
@@ -171,6 +178,8 @@ def _problem(args: argparse.Namespace) -> Problem:
         overrides.append(f"problem.duration={float(args.duration)!r}")
     if getattr(args, "rcm_form", None):
         overrides.append(f'method.rcm_form="{args.rcm_form}"')
+    if getattr(args, "regime", None):
+        overrides.append(f'dynamics.regime="{args.regime}"')
     return load_problem(args.problem, overrides=overrides or None)
 
 
@@ -232,6 +241,7 @@ def run_command(args: argparse.Namespace) -> int:
         check_output_file(args.out, "--out")
     problem = _problem(args)
     method = make_method(args.method, problem)
+    _plugin_warnings([args.method])
     res = run(problem, method, progress=args.progress,
               stop_at_limit=bool(getattr(args, "stop_at_limit", False)))
     if args.out is not None:
@@ -247,17 +257,38 @@ def run_command(args: argparse.Namespace) -> int:
               + ("" if s["first_limit_violation_s"] is None else
                  f"; hard limits first left at t = {s['first_limit_violation_s']:g} s"
                  + (" (run stopped there)" if s.get("stopped_at_limit") else "")))
+        if s.get("regime") == "dynamic":
+            print(f"dynamic regime: max |tau| {s['tau_abs_max_nm']:.2f} N m, saturated ticks "
+                  f"{s['saturated_ticks']}, incision force max {s['incision_force_max']:.3f} N "
+                  f"rms {s['incision_force_rms']:.3f} N"
+                  + (f"; ENDED EARLY: {s['end_reason']}" if s.get("ended_early") else ""))
     return 0
 
 
-def list_command(args: argparse.Namespace) -> int:
-    """``rcmkit list``: the registered methods and the shipped problems."""
-    from toolkit.problem import list_problems
-    from toolkit.solvers import available_methods
+def _plugin_warnings(names: list[str] | None = None) -> None:
+    """One stderr line per plugin problem (about ``names`` only, when given)."""
+    from toolkit.solvers import REGISTRY
 
+    for pp in REGISTRY.problems(names):
+        print(f"rcmkit: warning: {pp.line()}", file=sys.stderr)
+
+
+def list_command(args: argparse.Namespace) -> int:
+    """``rcmkit list``: the methods with their origin, and the shipped problems.
+
+    A broken plugin is one line on stderr (the exit code stays 0).
+    """
+    from toolkit.problem import list_problems
+    from toolkit.solvers import REGISTRY
+
+    entries = REGISTRY.entries()
+    width = max((len(n) for n in entries), default=0) + 2
+    kinds = {"builtin": "built-in", "plugin": "plugin", "runtime": "run time"}
     print("methods:")
-    for m in available_methods():
-        print(f"  {m}")
+    for name, e in entries.items():
+        origin = e.origin if e.kind == "runtime" else f"{kinds[e.kind]}: {e.origin}"
+        print(f"  {name:<{width}}{origin}")
+    _plugin_warnings()
     print("problems:")
     for name in list_problems():
         print(f"  {name}")
@@ -279,6 +310,7 @@ def compare_command(args: argparse.Namespace) -> int:
     # The default name comes from the problem file: sanitised, always in the working folder.
     path = Path(csv_arg) if csv_arg is not None else Path(f"compare_{safe_name(problem.name)}.csv")
     check_output_file(path, "--csv")
+    _plugin_warnings(methods)
     rows = compare(problem, methods)
     write_csv(rows, path)
     if getattr(args, "json", False):
@@ -393,6 +425,11 @@ def bench_command(args: argparse.Namespace) -> int:
                 print(f"{k:<22}{v['median_us']:>12.1f}{v['p99_us']:>12.1f}")
             else:
                 print(f"{k:<22}  {v.get('error')}")
+        dyn = report.get("dynamic", {})
+        if "loop" in dyn:
+            print(f"dynamic regime ({dyn['simulated_s']:g} s at 1 kHz): real-time factor "
+                  f"{dyn['loop']['real_time_factor']:.2f}x plant + controller, "
+                  f"{dyn['vprnn']['real_time_factor']:.2f}x with VPRNN")
         for t in report["targets"]:
             print(f"[{'x' if t['met'] else ' '}] {t['target']}: {t['note']}")
     return 0

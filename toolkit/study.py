@@ -20,7 +20,13 @@ from types import ModuleType
 from toolkit.exceptions import StudyError
 from toolkit.resources import checkout_root, studies_dir
 
-STUDIES = ("paper", "solvers", "optimality", "convergence", "robustness")
+STUDIES = ("paper", "solvers", "optimality", "convergence", "robustness", "horizon", "pareto",
+           "baselines")
+
+#: rnn-jin-rcm's RCM weights (Table I's RNN row gives no h3, k2), as dotted problem keys:
+#: the best setting of the ``baselines`` study's sensitivity sweep (its report is the
+#: evidence); used by the ``paper``, ``optimality`` and ``pareto`` studies.
+RNN_RCM_WEIGHTS: dict[str, float] = {"params.rnn.h3": 100.0, "params.rnn.k2": 5.0}
 
 
 def load_study(name: str) -> ModuleType:
@@ -71,6 +77,10 @@ def study_argv(args: argparse.Namespace) -> list[str]:
         argv += ["--jobs", str(args.jobs)]
     if args.scheduler:
         argv += ["--scheduler", args.scheduler]
+    if getattr(args, "methods", None):
+        argv += ["--methods", args.methods]
+    if getattr(args, "regime", None):
+        argv += ["--regime", args.regime]
     return argv
 
 
@@ -94,7 +104,40 @@ def study_parser(name: str, description: str) -> argparse.ArgumentParser:
                                  f"cache ./.rcmkit_cache/studies/{name})")
     p.add_argument("--jobs", type=int, default=-1, help="local processes (joblib; -1: all cores)")
     p.add_argument("--scheduler", help="Dask scheduler address tcp://host:port")
+    p.add_argument("--methods", type=method_list, default=[], metavar="A,B",
+                   help="extra methods (see `rcmkit list`; plugins included) run beside the "
+                        "study's own, in the same tables and figures")
+    p.add_argument("--regime", choices=["kinematic", "dynamic"],
+                   help="regime of the study's runs (run_task param 'regime'; default: the study's)")
     return p
+
+
+def method_list(text: str) -> list[str]:
+    """``"a, b,c"`` -> ``["a", "b", "c"]`` (empty items dropped, order kept, no repeats)."""
+    return list(dict.fromkeys(m.strip() for m in text.split(",") if m.strip()))
+
+
+def extra_methods(args: argparse.Namespace, base: list[str]) -> list[str]:
+    """The ``--methods`` names that are not already in the study's list ``base``, checked.
+
+    A study appends them to its own methods: they run on the same problems and appear in
+    the same tables and figures (a study's claims stay about its own methods). Worker
+    processes find plugin methods through the installed entry points; a method registered
+    at run time with :func:`toolkit.register_method` is seen by ``--jobs 1`` runs only.
+
+    Raises:
+        StudyError: a name that is not an available method (one line, with the valid names).
+    """
+    from toolkit.solvers import REGISTRY
+
+    names = list(getattr(args, "methods", None) or [])
+    avail = REGISTRY.names()
+    for m in names:
+        if m not in avail:
+            broken = [p for p in REGISTRY.problems([m]) if p.blocks]
+            why = broken[0].line() if broken else f"available: {', '.join(avail)}"
+            raise StudyError(f"--methods: unknown method '{m}'; {why}")
+    return [m for m in names if m not in base]
 
 
 def study_dirs(name: str, args: argparse.Namespace) -> tuple[Path, Path]:
@@ -158,12 +201,16 @@ def _merge(base: dict, changes: dict) -> dict:
 def run_task(params: dict) -> dict:
     """One closed-loop run for a sweep: load, adjust, run, save the series, summarise.
 
-    Params: ``problem`` (name or path), ``method``, optional ``duration`` [s], ``rcm_form``,
+    Params: ``problem`` (name or path), ``overrides`` (dotted TOML keys and values applied to
+    the file before validation, :func:`toolkit.problem.load_problem`: e.g.
+    ``{"params.qp.h0": 0.0}``), ``method``, optional ``duration`` [s], ``rcm_form``,
     ``options`` (method options), ``problem_changes`` (``Problem.with_`` keyword arguments:
     lists become arrays), ``series_path`` (where to save the time series; optional),
     ``settle_threshold`` [m] (default 1e-4), ``toml_changes`` (nested changes to the problem
     file's dict, re-validated: e.g. ``{"perturbation": {"seed": 3}}``), ``record`` (names of
-    per-tick ``TickSolution.extras`` scalars to store in the series as ``extra_<name>``).
+    per-tick ``TickSolution.extras`` scalars to store in the series as ``extra_<name>``),
+    ``regime`` (``kinematic`` or ``dynamic``; default the problem's), ``dynamics``
+    (``DynamicsSettings.with_`` changes, e.g. ``{"disturbances": {"sensor_noise": 1e-4}}``).
 
     Returns:
         The run summary plus ``settle_time_tracking_s``, ``settle_time_rcm_s`` (None when
@@ -177,7 +224,7 @@ def run_task(params: dict) -> dict:
     from toolkit.simulate import run
 
     t0 = time.perf_counter()
-    problem = load_problem(params["problem"])
+    problem = load_problem(params["problem"], params.get("overrides"))
     changes = dict(params.get("problem_changes") or {})
     for k, v in list(changes.items()):
         if isinstance(v, list):
@@ -191,6 +238,11 @@ def run_task(params: dict) -> dict:
 
         raw = _merge(problem.source, params["toml_changes"])
         problem = problem_from_dict(raw, path=problem.path)
+    if params.get("regime") or params.get("dynamics"):
+        dyn = dict(params.get("dynamics") or {})
+        if params.get("regime"):
+            dyn["regime"] = params["regime"]
+        changes["dynamics"] = problem.dynamics.with_(**dyn)
     if changes:
         problem = problem.with_(**changes)
     record = list(params.get("record") or [])
@@ -223,7 +275,8 @@ def run_task(params: dict) -> dict:
 def reference_task(params: dict) -> dict:
     """The offline NLP reference of a problem for a sweep (saved as a series file).
 
-    Params: ``problem``, optional ``duration``, ``grid_dt`` (default 0.01 s), ``objective``
+    Params: ``problem``, ``overrides`` (as :func:`run_task`), optional ``duration``,
+    ``grid_dt`` (default 0.01 s), ``objective``
     (``mu``), ``kind`` (``trajectory`` or ``pointwise``), ``starts``, ``seed``,
     ``series_path``.
 
@@ -236,7 +289,7 @@ def reference_task(params: dict) -> dict:
     from toolkit.problem import load_problem
 
     t0 = time.perf_counter()
-    problem = load_problem(params["problem"])
+    problem = load_problem(params["problem"], params.get("overrides"))
     if params.get("duration"):
         problem = problem.with_(duration=float(params["duration"]))
     grid = float(params.get("grid_dt", nlp.DEFAULT_GRID_DT))
@@ -272,4 +325,41 @@ def timing_text(rows: list, elapsed: float) -> str:  # noqa: ANN001 - SweepRow l
             f"computed, {cached} reused from the cache; `--rerun` recomputes them all). "
             f"Compute time of all {len(rows)} rows when they were computed: {compute:.1f} s "
             f"(sum over tasks; with 2 local processes the fresh study takes about half of it, "
-            f"plus figures).")
+            f"plus figures).\n\n" + rows_provenance_text(rows))
+
+
+def row_groups(rows: list) -> list[dict]:  # noqa: ANN001 - SweepRow list
+    """The rows grouped by the commit that computed them, with their dates.
+
+    Returns:
+        One dict per commit (``None``: rows whose cache file predates the commit field, or
+        computed outside a checkout): ``commit``, ``rows`` (count), ``first``/``last``
+        (earliest and latest ``finished`` date), ``keys`` (the row keys, sorted), in order
+        of the first date.
+    """
+    groups: dict[str | None, dict] = {}
+    for r in rows:
+        if not getattr(r, "ok", True):
+            continue
+        c = getattr(r, "commit", None)
+        g = groups.setdefault(c, {"commit": c, "rows": 0, "first": None, "last": None, "keys": []})
+        g["rows"] += 1
+        g["keys"].append(r.key)
+        f = getattr(r, "finished", None)
+        if f:
+            g["first"] = f if g["first"] is None else min(g["first"], f)
+            g["last"] = f if g["last"] is None else max(g["last"], f)
+    for g in groups.values():
+        g["keys"].sort()
+    return sorted(groups.values(), key=lambda g: g["first"] or "")
+
+
+def rows_provenance_text(rows: list) -> str:  # noqa: ANN001 - SweepRow list
+    """Which commit computed which rows, and when: one line per row group."""
+    lines = ["Row provenance (the code commit that computed each group of rows, and when):"]
+    for g in row_groups(rows):
+        commit = g["commit"] or "unknown (older cache file or no checkout)"
+        when = (g["first"] if g["first"] == g["last"] else f"{g['first']} .. {g['last']}") or "?"
+        keys = ", ".join(g["keys"][:4]) + (f", ... ({g['rows']} rows)" if g["rows"] > 4 else "")
+        lines.append(f"- `{commit}`: {g['rows']} rows, computed {when} ({keys})")
+    return "\n".join(lines)
