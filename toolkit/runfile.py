@@ -181,8 +181,9 @@ def check_run(series: dict[str, np.ndarray], meta: dict, name: str = "run",
                     f"(has {', '.join(sorted(series)) or 'nothing'})")
     if not isinstance(meta, dict) or "tool_length" not in meta or "robot" not in meta:
         raise error(f"{name}: not a run file, its meta lacks robot and tool_length")
-    if not isinstance(meta["robot"], str):
-        raise error(f"{name}: malformed meta: robot must be a name, got {type(meta['robot']).__name__}")
+    if not isinstance(meta["robot"], (str, dict)):
+        raise error(f"{name}: malformed meta: robot must be a robot record (a table) or a name, "
+                    f"got {type(meta['robot']).__name__}")
     tool = meta["tool_length"]
     if isinstance(tool, bool) or not isinstance(tool, (int, float)) or not 0 < tool < float("inf"):
         raise error(f"{name}: malformed meta: tool_length must be a positive number of metres, "
