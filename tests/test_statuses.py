@@ -37,11 +37,21 @@ def _strict_loads(text: str):
 
 
 def _success_outside_box(problem, res) -> list[int]:
-    """Ticks called ok/optimal whose stored command leaves the box at the stored state."""
+    """Ticks called ok/optimal whose command leaves the box at the state the method saw.
+
+    Kinematic regime: the stored q and q_dot. Dynamic regime: the command is ``qdot_ref`` and
+    the method saw ``q_ref`` (feedback ``reference``) or ``q_measured`` (``measured``).
+    """
+    ser = res.series
+    if "qdot_ref" in ser:
+        seen = ser["q_measured"] if res.meta["dynamics"]["feedback"] == "measured" else ser["q_ref"]
+        cmd = ser["qdot_ref"]
+    else:
+        seen, cmd = ser["q"], ser["qdot"]
     bad = []
-    for k, s in enumerate(res.series["status"]):
-        lb, ub = joint_box(problem, res.series["q"][k])
-        x = res.series["qdot"][k]
+    for k, s in enumerate(ser["status"]):
+        lb, ub = joint_box(problem, seen[k])
+        x = cmd[k]
         if s in SUCCESS and (np.any(x > ub + LIMIT_TOL) or np.any(x < lb - LIMIT_TOL)):
             bad.append(k)
     return bad

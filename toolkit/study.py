@@ -102,7 +102,9 @@ def study_parser(name: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="tiny sizes (tests, smoke runs)")
     p.add_argument("--out", help=f"report folder, its cache in OUT/.cache (default ./reports/{name}, "
                                  f"cache ./.rcmkit_cache/studies/{name})")
-    p.add_argument("--jobs", type=int, default=-1, help="local processes (joblib; -1: all cores)")
+    from toolkit.cli import _jobs  # -1 or a positive integer (0 would make joblib raise)
+
+    p.add_argument("--jobs", type=_jobs, default=-1, help="local processes (joblib; -1: all cores)")
     p.add_argument("--scheduler", help="Dask scheduler address tcp://host:port")
     p.add_argument("--methods", type=method_list, default=[], metavar="A,B",
                    help="extra methods (see `rcmkit list`; plugins included) run beside the "

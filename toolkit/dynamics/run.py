@@ -23,7 +23,7 @@ The integrated model is written under ``.rcmkit_cache/dynamics/`` in the working
 (and copied beside the run file by :meth:`toolkit.simulate.RunResult.save`).
 
 A tick whose plant state leaves the position limits is never ``ok``/``optimal``: its status
-becomes ``out_of_limits``.
+becomes ``outside_limits`` (the name the command-box check of ``Method.step`` uses).
 """
 
 from __future__ import annotations
@@ -86,5 +86,5 @@ def dynamic_series(series: dict[str, np.ndarray], run: DynamicRun, problem: Prob
     status = np.asarray(series["status"]).astype(object)
     for k in np.nonzero(out)[0]:
         if status[k] in ("ok", "optimal"):
-            status[k] = "out_of_limits"
+            status[k] = "outside_limits"  # Status.OUTSIDE_LIMITS: one name for every limit case
     series["status"] = status.astype(str)

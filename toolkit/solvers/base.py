@@ -55,7 +55,9 @@ class Status(str, Enum):
                              ``max(-qd_max, alpha (q_min - q)) <= q_dot <=
                              min(qd_max, alpha (q_max - q))`` by more than :data:`LIMIT_TOL`
                              (set by :meth:`Method.step` for every method, replacing
-                             ``optimal``/``ok``/``inaccurate``); still the command sent
+                             ``optimal``/``ok``/``inaccurate``); still the command sent.
+                             Dynamic regime: also a tick after which the plant's state is
+                             beyond a position limit (:mod:`toolkit.dynamics.run`)
     ``infeasible``   no      the tick's constraints cannot all hold (empty box, or no q_dot
                              in the box meets the equality tasks: checked with
                              :mod:`toolkit.feasibility` whenever a QP solver fails); the
