@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from toolkit.kinematics import Kinematics
-from toolkit.metrics import limit_margins, state_metrics, summarize
+from toolkit.metrics import HARD_LIMIT_TOL, limit_margins, state_metrics, summarize
 from toolkit.params import RcmForm
 from toolkit.problem import Problem
 from toolkit.provenance import machine, versions
@@ -78,7 +78,7 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         on_tick: Callable[[int, TickSolution], None] | None = None, *,
         fallback: Method | str | None = None, time_budget_us: float | None = None,
         check_feasibility: bool = True, regime: str | None = None,
-        **method_options: Any) -> RunResult:
+        stop_at_limit: bool = False, **method_options: Any) -> RunResult:
     """Run ``method`` in closed loop on ``problem`` for ``problem.n_ticks`` ticks.
 
     Args:
@@ -102,6 +102,12 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
             problem's ``[dynamics] regime``. Both regimes call the method the same way; in the
             dynamic one ``q``, ``qdot`` are the plant's true state and the series gain
             ``q_ref``, ``qdot_ref``, ``q_measured``, ``tau`` ... (see ``dynamic_series``).
+        stop_at_limit: end the run after the first tick whose command exceeds the robot's
+            velocity limits or takes q beyond its position limits (by more than
+            :data:`toolkit.metrics.HARD_LIMIT_TOL`), as the real robot stops there; the
+            series holds every tick up to and including that one (summary
+            ``stopped_at_limit``; ``first_limit_violation_s`` is reported either way).
+            Kinematic regime only (the dynamic regime has its own end-early rules).
         **method_options: passed to the method factory when ``method`` is a name.
 
     Returns:
@@ -124,6 +130,9 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
     regime = regime or problem.dynamics.regime
     if regime not in ("kinematic", "dynamic"):
         raise ProblemError(f"unknown regime '{regime}'; allowed: kinematic, dynamic",
+                           path=problem.path, field="dynamics.regime")
+    if stop_at_limit and regime == "dynamic":
+        raise ProblemError("stop_at_limit (--stop-at-limit) is for the kinematic regime",
                            path=problem.path, field="dynamics.regime")
     m = make_method(method, problem, **method_options) if isinstance(method, str) else method
     fb = make_method(fallback, problem) if isinstance(fallback, str) else fallback
@@ -190,6 +199,7 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         return x
 
     dyn_run = None
+    stopped = False
     if regime == "dynamic":
         from toolkit.dynamics.run import run_dynamic
 
@@ -200,7 +210,16 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         times = times[:n + 1]
     else:
         for k in it:
-            q[k + 1] = q[k] + dt * command(k, float(times[k]), q[k])
+            x = command(k, float(times[k]), q[k])
+            q[k + 1] = q[k] + dt * x
+            if stop_at_limit and (np.any(np.abs(x) > problem.qd_max + HARD_LIMIT_TOL)
+                                  or np.any(q[k + 1] > problem.q_max + HARD_LIMIT_TOL)
+                                  or np.any(q[k + 1] < problem.q_min - HARD_LIMIT_TOL)):
+                stopped = True
+                n = k + 1
+                q, qdot, status, kkt = q[:n + 1], qdot[:n], status[:n], kkt[:n]
+                tick_us, used_fb, times = tick_us[:n], used_fb[:n], times[:n + 1]
+                break
     kin = Kinematics(problem.robot)
     tip_des = problem.trajectory.sample(times)
     met = state_metrics(kin, q, problem.r_rcm, tip_des)
@@ -236,6 +255,7 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         meta["dynamics"] = dyn_run.meta
     summary = summarize(series, problem.name, m.name, dt)
     summary["regime"] = regime
+    summary["stopped_at_limit"] = meta["stopped_at_limit"] = stopped
     if dyn_run is not None:
         summary.update(dyn_run.summary())
         summary["ended_early"] = dyn_run.meta["ended_early"]
