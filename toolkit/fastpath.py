@@ -36,6 +36,11 @@ log = logging.getLogger(__name__)
 
 _COMPILED: dict[str, ca.Function] = {}
 
+#: How many :class:`FastFunction` objects were made and how many compilations ran (or were
+#: loaded from the disk cache) in this process: the structural evidence that a method's
+#: set-up (``Method.prepare``) did all one-off work before the first tick.
+STATS = {"fast_functions": 0, "compiled_loads": 0}
+
 
 def cache_dir() -> Path:
     """Folder of the compiled-Function cache."""
@@ -102,6 +107,7 @@ def compiled(f: ca.Function, flags: str = "-O1") -> ca.Function:
         log.warning("loading %s failed (%s); using the CasADi VM", so, e)
         return f
     _COMPILED[key] = fc
+    STATS["compiled_loads"] += 1
     return fc
 
 
@@ -140,7 +146,9 @@ class FastFunction:
         for i, r in enumerate(self.raw):
             self._buf.set_res(i, memoryview(r))  # type: ignore[arg-type]
         self.names_in = [f.name_in(i) for i in range(f.n_in())]
+        self.names_out = [f.name_out(i) for i in range(f.n_out())]
         self.out: dict[str, np.ndarray] = {}
+        STATS["fast_functions"] += 1
         for i, r in enumerate(self.raw):
             n1, n2 = f.size_out(i)
             if n1 * n2 == 1:
@@ -150,6 +158,32 @@ class FastFunction:
             else:
                 view = r.reshape((n1, n2), order="F")
             self.out[f.name_out(i)] = view
+
+    def raw_out(self, name: str) -> np.ndarray:
+        """The flat (column-major) buffer of output ``name``: the memory the views share."""
+        return self.raw[self.names_out.index(name)]
+
+    def bind_input(self, i: int, array: np.ndarray) -> None:
+        """Read input ``i`` from ``array`` itself (e.g. another FastFunction's ``raw_out``).
+
+        No copy is made at call time: the Function reads whatever ``array`` holds when it
+        runs (:meth:`run`). ``array`` must be a contiguous float64 vector of the input's size.
+
+        Raises:
+            OptionError: wrong size, dtype or layout.
+        """
+        n = self.clear.nnz_in(i)
+        if array.dtype != np.float64 or array.ndim != 1 or array.size != n \
+                or not array.flags["C_CONTIGUOUS"]:
+            raise OptionError(f"input {self.names_in[i]} of {self.clear.name()} needs a "
+                              f"contiguous float64 vector of {n}")
+        self.inputs[i] = array
+        self._buf.set_arg(i, memoryview(array))  # type: ignore[arg-type]
+
+    def run(self) -> dict[str, np.ndarray]:
+        """Evaluate on the current contents of the input buffers (no copies)."""
+        self._eval()
+        return self.out
 
     def __call__(self, *args: Any) -> dict[str, np.ndarray]:
         """Evaluate at positional inputs; returns the output views."""

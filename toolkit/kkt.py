@@ -26,6 +26,7 @@ and to ``qpsolvers.Solution``'s own residuals.
 
 from __future__ import annotations
 
+import math
 from functools import cache
 from typing import TYPE_CHECKING, Any
 
@@ -107,6 +108,51 @@ def residuals(qp: ReducedQP, x: np.ndarray, y: np.ndarray | None = None,
     o = residuals_function(n, m)(P.ravel(order="F"), c, A.ravel(order="F"), b, lb, ub, x,
                                  0.0 if y is None else y, 0.0 if z_box is None else z_box)
     return float(o["primal"]), float(o["dual"]), float(o["gap"])
+
+
+class BoundResiduals:
+    """The compiled residuals reading the QP from persistent buffers (no copies of the QP).
+
+    ``fast`` is the :class:`toolkit.fastpath.FastFunction` of a :class:`toolkit.qp.QPBuffers`
+    (outputs P, c, A, b, lb, ub); this Function's QP inputs are bound to those output
+    buffers, so a call copies only (x, y, z) in and runs :func:`residuals_sx` compiled, plus
+    ``sum(x) + sum(y) + sum(z)`` (finite exactly when every entry is: NaN and inf propagate
+    through a sum) so that one scalar test replaces the per-vector finiteness checks.
+    """
+
+    def __init__(self, fast: FastFunction, n: int, m: int):
+        from toolkit.fastpath import FastFunction, dense_function
+
+        P, A = ca.SX.sym("P", n, n), ca.SX.sym("A", m, n)
+        c, lb, ub, x, z = (ca.SX.sym(k, n) for k in ("c", "lb", "ub", "x", "z"))
+        b, y = ca.SX.sym("b", m), ca.SX.sym("y", m)
+        primal, dual, gap = residuals_sx(P, c, A, b, lb, ub, x, y, z)
+        f = dense_function(f"qp_kkt_bound_{n}_{m}", [P, c, A, b, lb, ub, x, y, z],
+                           {"primal": primal, "dual": dual, "gap": gap,
+                            "finite": ca.sum1(x) + ca.sum1(y) + ca.sum1(z)},
+                           ["P", "c", "A", "b", "lb", "ub", "x", "y", "z"])
+        self.fast = FastFunction(f)
+        for i, k in enumerate(("P", "c", "A", "b", "lb", "ub")):
+            self.fast.bind_input(i, fast.raw_out(k))
+        self._x, self._y, self._z = self.fast.inputs[6:9]
+        self._eval = self.fast._eval
+        o = self.fast.out
+        self._p, self._d, self._g, self._f = o["primal"], o["dual"], o["gap"], o["finite"]
+
+    def __call__(self, x: np.ndarray, y: np.ndarray | None,
+                 z_box: np.ndarray | None) -> tuple[float, float, float]:
+        """(primal, dual, gap) of the buffered QP at (x, y, z_box); missing duals are zero."""
+        self._x[:] = x
+        self._y[:] = 0.0 if y is None else y
+        self._z[:] = 0.0 if z_box is None else z_box
+        self._eval()
+        return float(self._p), float(self._d), float(self._g)
+
+    def checked(self, x: np.ndarray, y: np.ndarray,
+                z_box: np.ndarray) -> tuple[float, float, float] | None:
+        """As ``__call__`` when x, y, z_box are all finite; None when any entry is not."""
+        r = self(x, y, z_box)
+        return r if math.isfinite(self._f) else None
 
 
 # ---------------------------------------------------------------------------- numpy

@@ -26,6 +26,7 @@ the total time derivatives ``W_dot = dW/dq qdot`` and ``l_dot = dl/dq qdot + dl/
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -483,6 +484,67 @@ class TickQPBuilder:
             qp.l = po.pop("l")
             qp.info.update(po)
         return qp
+
+
+# ---------------------------------------------------------------------------- QP buffers
+class QPBuffers:
+    """The reduced QP of a tick written by one compiled call into persistent arrays.
+
+    One CasADi Function of ``(q, t, p)`` (compiled and cached, :class:`toolkit.fastpath.
+    FastFunction`) whose outputs are the reduced QP (P, c, A, b, lb, ub), a check vector
+    ``[sum of every entry, min(ub - lb)]`` (so finiteness and an empty box are two scalar
+    tests) and any solver-specific layouts ``extra`` (e.g. DAQP's stacked bounds, quadprog's
+    constraint matrix), so a solver is called on these arrays as they are. ``qp`` is a
+    :class:`ReducedQP` of views into the buffers: every call overwrites it (copy what you
+    keep). Nothing is allocated per call; ``p`` is written once.
+
+    Args:
+        problem: the scenario (robot, path, RCM form).
+        weights: weight set (default ``problem.qp_params``).
+        extra: name -> function of the :class:`TickSymbols` giving a further SX output.
+        compile: compile the Function (cached) when a C compiler exists.
+    """
+
+    def __init__(self, problem: Problem, weights: Weights | None = None,
+                 extra: dict[str, Callable[[TickSymbols], ca.SX]] | None = None,
+                 compile: bool = True):
+        sym = tick_symbols(problem)
+        self.n = problem.robot.nq
+        self.m_eq = int(sym.A.shape[0])
+        allv = ca.vertcat(ca.vec(sym.P), sym.c, ca.vec(sym.A), sym.b, sym.lb, sym.ub)
+        outs: dict[str, ca.SX] = {"P": sym.P, "c": sym.c, "A": sym.A, "b": sym.b,
+                                  "lb": sym.lb, "ub": sym.ub,
+                                  "check": ca.vertcat(ca.sum1(allv), ca.mmin(sym.ub - sym.lb))}
+        for k, fn in (extra or {}).items():
+            outs[k] = fn(sym)
+        name = f"tick_qp_buf_{sym.rcm_form}" + "".join(f"_{k}" for k in sorted(extra or {}))
+        f = dense_function(name, [sym.q, sym.t, sym.p], outs, ["q", "t", "p"])
+        self.fast = FastFunction(f, compile=compile)
+        self.fast.inputs[2][:] = param_vector(problem, weights)
+        self._q, self._t = self.fast.inputs[0], self.fast.inputs[1]
+        self._eval = self.fast._eval
+        o = self.fast.out
+        self.out = o
+        self.qp = ReducedQP(o["P"], o["c"], o["A"], o["b"], o["lb"], o["ub"])
+        self.check = o["check"]
+
+    def __call__(self, q: np.ndarray, t: float) -> ReducedQP:
+        """Write the QP at (q, t) into the buffers; returns :attr:`qp` (views)."""
+        self._q[:] = q
+        self._t[0] = t
+        self._eval()
+        return self.qp
+
+    def usable(self) -> str:
+        """'' when the last call's data are finite with a non-empty box, else the reason."""
+        s, gap = self.check[0], self.check[1]
+        if math.isfinite(s) and gap >= 0.0:
+            return ""
+        d = self.qp
+        if (d.lb > d.ub).any():
+            return "empty joint-limit box (lb > ub)"
+        bad = [k for k, v in d._asdict().items() if not np.isfinite(v).all()]
+        return f"non-finite QP data ({', '.join(bad)})" if bad else ""
 
 
 # ---------------------------------------------------------------------------- fused ticks

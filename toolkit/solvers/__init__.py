@@ -25,6 +25,7 @@ FAMILIES = (
     "toolkit.solvers.rnn_jin",
     "toolkit.solvers.nullspace",
     "toolkit.solvers.proxqp_warm",
+    "toolkit.solvers.direct",
     "toolkit.solvers.qpsolvers_backend",
     "toolkit.solvers.cvxpy_backend",
 )

@@ -144,6 +144,32 @@ class Method:
     def reset(self, q0: np.ndarray) -> None:
         """Start a run at q0 (clears any warm start / network state)."""
 
+    #: whether :meth:`prepare` has run
+    prepared: bool = False
+
+    def prepare(self) -> None:
+        """Do every one-off piece of work before t = 0 (the simulator calls it before the loop).
+
+        Compilation, loading of compiled code, solver set-up and first calls belong here, not
+        in the first tick; the simulator times this call and reports it as ``setup_s``.
+        Idempotent. Subclasses extend :meth:`_prepare`.
+        """
+        if self.prepared:
+            return
+        self.prepared = True
+        self._prepare()
+
+    def _prepare(self) -> None:
+        """Default set-up: one dry tick at the start state (q0, t0), then a reset.
+
+        Whatever a method builds lazily at its first tick (compiled Functions, buffers) is
+        built here; the simulator resets the method again before its first real tick.
+        """
+        q0 = np.array(self.problem.q0, dtype=float)
+        self.reset(q0.copy())
+        self.step(0, float(self.problem.times()[0]), q0)
+        self.reset(q0.copy())
+
     def step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         """Joint velocity for tick ``k`` at time ``t`` [s] and configuration ``q`` (7,).
 
@@ -161,7 +187,9 @@ class Method:
                                 extras={"error": f"{type(e).__name__}: {e}",
                                         "traceback": traceback.format_exc(limit=3)})
         x = sol.x
-        if x is None or np.shape(x) != (nq,) or not np.all(np.isfinite(x)):
+        # a finite sum means every entry is finite (NaN and inf propagate through a sum)
+        if x is None or np.shape(x) != (nq,) or not (math.isfinite(x.sum())
+                                                     or np.all(np.isfinite(x))):
             sol.extras["discarded_x"] = x
             sol.x = np.zeros(nq)
             sol.status = Status.NAN

@@ -93,6 +93,7 @@ class CvxpyMethod(QPMethod):
 
     family = "cvxpy"
     extra_options = ("solver_options",)
+    buffered = False  # parameter values may keep a reference to the arrays they are given
 
     def __init__(self, problem: Problem, solver: str, solver_options: dict | None = None,
                  **options: Any):

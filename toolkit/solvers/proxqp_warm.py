@@ -1,10 +1,12 @@
 """``proxqp-warm``: one persistent ProxSuite dense QP, updated in place and warm-started each tick.
 
-The QP object (n = 7, n_eq = 3 + n_rcm, n_in = 0) is created and ``init``-ed once at the first
-tick after :meth:`reset`, with the joint-limit box through ProxSuite's dense box API
-(``box_constraints=True``, ProxSuite >= 0.6) or, when that is unavailable, as 7 inequality
+The QP object (n = the robot's joints, n_eq = 3 + n_rcm, n_in = 0) is created and
+``init``-ed at :meth:`reset` on the QP of the start state (before t = 0; the simulator calls
+:meth:`~toolkit.solvers.base.Method.prepare` and ``reset`` before its loop), with the
+joint-limit box through ProxSuite's dense box API (``box_constraints=True``, ProxSuite >= 0.6) or, when that is unavailable, as n inequality
 rows ``lb <= I q_dot <= ub``. Every later tick calls ``update(H, g, A, b, l_box, u_box)``
-(the preconditioner is kept) and solves with
+on the persistent QP buffers of :class:`toolkit.qp.QPBuffers` (one compiled call writes
+them; no Python-level rebuild; the preconditioner is kept) and solves with
 ``InitialGuess.WARM_START_WITH_PREVIOUS_RESULT``. Default tolerances: ``eps_abs = 1e-9``,
 ``eps_rel = 0``, duality gap checked at the same absolute tolerance (qpbenchmark's
 high_accuracy settings for proxqp). This module only translates; status, residuals and
@@ -71,11 +73,21 @@ class ProxqpWarm(QPMethod):
         self.warm_start = bool(warm_start)
         self.use_box = box_api != "rows" and (box_api == "box" or _has_box_api())
         self._qp: Any = None
+        self._fresh = False  # the QP was init-ed on the start state and not solved yet
 
     def reset(self, q0: np.ndarray) -> None:
-        """Drop the persistent QP (it is re-initialised at the next tick)."""
+        """Create and ``init`` a fresh persistent QP on the start state's QP (no warm start).
+
+        The start time is the problem's first tick time; a start state whose QP is unusable
+        leaves the QP to be created at the first usable tick.
+        """
         super().reset(q0)
         self._qp = None
+        t0 = float(self.problem.times()[0])
+        data, _, reason = self._build(t0, np.asarray(q0, dtype=float))
+        if not reason and data is not None:
+            self._qp = self._new_qp(data)
+            self._fresh = True
 
     def _new_qp(self, data: ReducedQP) -> Any:
         # Settings go in before init: setting initial_guess after init and then solving
@@ -95,10 +107,11 @@ class ProxqpWarm(QPMethod):
             qp.init(data.P, data.c, data.A, data.b, None, None, None, data.lb, data.ub)
         else:
             qp.init(data.P, data.c, data.A, data.b, np.eye(n), data.lb, data.ub)
+        self.builds += 1
         return qp
 
     def _tick_extras(self) -> dict[str, Any]:
-        return {"solver": "proxqp", "warm": self._qp is not None}
+        return {"solver": "proxqp", "warm": self._qp is not None and not self._fresh}
 
     def _forget(self) -> None:
         self._qp = None  # its state may be poisoned: do not warm start from it
@@ -115,6 +128,7 @@ class ProxqpWarm(QPMethod):
             self._qp.update(data.P, data.c, data.A, data.b, None, data.lb, data.ub,
                             update_preconditioner=self.update_preconditioner)
         self._qp.solve()
+        self._fresh = False
         st = time.perf_counter() - t0
         r = self._qp.results
         info = r.info
@@ -133,7 +147,7 @@ class ProxqpWarm(QPMethod):
         m.update({"solver": "proxqp (dense, persistent)",
                   "solver_version": getattr(proxsuite, "__version__", None),
                   "settings": dict(self.settings, max_iter=self.max_iter),
-                  "box_handling": "dense box API" if self.use_box else "7 inequality rows",
+                  "box_handling": "dense box API" if self.use_box else f"{self.n} inequality rows",
                   "initial_guess": ("WARM_START_WITH_PREVIOUS_RESULT" if self.warm_start
                                     else "NO_INITIAL_GUESS"),
                   "update_preconditioner": self.update_preconditioner})

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,7 +52,8 @@ import numpy as np
 
 from toolkit.exceptions import OptionError
 from toolkit.problem import Problem
-from toolkit.qp import ReducedQP, TickQPBuilder
+from toolkit.kkt import BoundResiduals
+from toolkit.qp import QPBuffers, ReducedQP, TickQPBuilder
 from toolkit.solvers.base import Method, Status, TickSolution
 
 #: Validation tolerance of each profile (qpbenchmark ``TestSet.define_tolerances``).
@@ -172,7 +174,9 @@ class BackendResult:
 
 def classify(data: ReducedQP, x: np.ndarray | None, y: np.ndarray | None,
              z_box: np.ndarray | None, eps: float, factor: float = OPTIMAL_FACTOR,
-             certified: bool = True, message: str = "") -> tuple[Status, dict[str, Any]]:
+             certified: bool = True, message: str = "",
+             residuals: Callable[..., tuple[float, float, float]] | None = None,
+             ) -> tuple[Status, dict[str, Any]]:
     """Status and residual evidence of a returned point (the rule in the module docstring).
 
     Args:
@@ -184,11 +188,30 @@ def classify(data: ReducedQP, x: np.ndarray | None, y: np.ndarray | None,
         factor: ``optimal`` needs every residual <= ``factor * eps``.
         certified: whether the solver itself reported success.
         message: the solver's status text (searched for "infeasible").
+        residuals: ``(x, y, z_box) -> (primal, dual, gap)`` of ``data`` (the buffered path's
+            compiled :class:`toolkit.kkt.BoundResiduals`); default ``data.residuals``.
 
     Returns:
         (status, evidence) with ``primal``, ``dual``, ``gap`` (None when no point).
     """
-    ev: dict[str, Any] = {"primal": None, "dual": None, "gap": None, "tol": factor * eps}
+    tol = factor * eps
+    if isinstance(residuals, BoundResiduals) and y is not None and z_box is not None \
+            and x is not None and np.shape(x) == data.lb.shape:
+        # Buffered path: the box was checked when the data were written (QPBuffers.usable)
+        # and one compiled call gives the residuals and whether x, y, z_box are finite.
+        r = residuals.checked(x, y, z_box)
+        if r is not None:
+            pr, du, gap = r
+            ev = {"primal": pr, "dual": du, "gap": gap, "tol": tol}
+            if not certified and _looks_infeasible(message):
+                ev["reason"] = "solver reports infeasibility"
+                return Status.INFEASIBLE, ev
+            if certified and max(pr, du, gap) <= tol:
+                return Status.OPTIMAL, ev
+            ev["reason"] = ("solver did not certify the point" if not certified
+                            else "KKT residuals above tolerance")
+            return Status.INACCURATE, ev
+    ev = {"primal": None, "dual": None, "gap": None, "tol": tol}
     if (data.lb > data.ub).any():
         ev["reason"] = "empty joint-limit box (lb > ub)"
         ev["box_overlap_min"] = float(np.min(data.ub - data.lb))
@@ -204,11 +227,10 @@ def classify(data: ReducedQP, x: np.ndarray | None, y: np.ndarray | None,
         return Status.NAN, ev
     yy = None if y is None or not np.isfinite(y).all() else np.asarray(y, dtype=float)
     zz = None if z_box is None or not np.isfinite(z_box).all() else np.asarray(z_box, dtype=float)
-    pr, du, gap = data.residuals(x, yy, zz)
+    pr, du, gap = (data.residuals if residuals is None else residuals)(x, yy, zz)
     ev.update(primal=pr, dual=du, gap=gap)
     if yy is None or zz is None:
         ev["duals_missing"] = True
-    tol = factor * eps
     if not certified and _looks_infeasible(message):
         ev["reason"] = "solver reports infeasibility"
         return Status.INFEASIBLE, ev
@@ -260,12 +282,24 @@ class QPMethod(Method):
     Subclasses set ``extra_options`` (option names they add; anything else is rejected with
     :class:`OptionError`) and implement :meth:`_solve`; :meth:`_tick_extras` and
     :meth:`_forget` are optional hooks.
+
+    **Buffered path** (``buffered = True``, the default): one compiled call writes the tick's
+    QP into persistent arrays (:class:`toolkit.qp.QPBuffers`, plus the family's
+    ``layouts``: solver-specific arrays such as stacked bounds), ``_solve`` gets the
+    :class:`ReducedQP` of views into them, and the residuals are the compiled KKT Function
+    reading the same buffers (:class:`toolkit.kkt.BoundResiduals`). Nothing is rebuilt in
+    Python per tick. :meth:`prepare` builds the buffers and runs one dry tick;
+    ``builds`` counts buffer and solver set-ups (structural evidence for tests).
     """
 
     has_kkt = True
     family = "qp"
     #: option names a subclass adds (anything else is rejected with OptionError)
     extra_options: tuple[str, ...] = ()
+    #: use the buffered path (False: a fresh ReducedQP per tick, for backends that keep arrays)
+    buffered = True
+    #: solver-specific outputs of the buffered QP call: name -> f(TickSymbols) -> SX
+    layouts: dict[str, Callable[..., Any]] = {}
 
     def __init__(self, problem: Problem,
                  tolerance: str = DEFAULT_PROFILE, optimal_factor: float = OPTIMAL_FACTOR,
@@ -289,6 +323,24 @@ class QPMethod(Method):
         self.n = problem.robot.nq
         self.m_eq = self.builder.m_eq
         self._prev: np.ndarray | None = None
+        self.qpbuf: QPBuffers | None = None
+        self._kkt: BoundResiduals | None = None
+        #: buffer and solver set-ups so far (each one-off piece of work counts one)
+        self.builds = 0
+
+    def _setup_buffers(self) -> QPBuffers:
+        """Build the persistent QP buffers and the bound KKT Function (once)."""
+        if self.qpbuf is None:
+            self.qpbuf = QPBuffers(self.problem, extra=self.layouts, compile=self.builder.compile)
+            self._kkt = BoundResiduals(self.qpbuf.fast, self.n, self.m_eq)
+            self.builds += 1
+        return self.qpbuf
+
+    def _prepare(self) -> None:
+        """Build the buffers (buffered path), then the dry tick of :meth:`Method._prepare`."""
+        if self.buffered:
+            self._setup_buffers()
+        super()._prepare()
 
     def reset(self, q0: np.ndarray) -> None:
         """Forget the previous command."""
@@ -324,7 +376,8 @@ class QPMethod(Method):
                 res = BackendResult(None, None, None, certified=False, message=message,
                                     solve_time=time.perf_counter() - t0)
             status, ev = classify(data, res.x, res.y, res.z_box, self.eps, self.optimal_factor,
-                                  certified=res.certified, message=res.message)
+                                  certified=res.certified, message=res.message,
+                                  residuals=self._kkt if data is self._buf_qp() else None)
             sol = finalize(data, status, ev, res.x, res.y, res.z_box, self.fallback,
                            self._prev, bt + res.setup_time, res.solve_time, extras)
         if sol.status not in (Status.OPTIMAL, Status.INACCURATE):
@@ -335,8 +388,15 @@ class QPMethod(Method):
     def _build(self, t: float, q: np.ndarray) -> tuple[ReducedQP | None, float, str]:
         """Reduced QP at (q, t), its build time, and a non-empty reason if it is unusable."""
         t0 = time.perf_counter()
-        if not (np.isfinite(q).all() and math.isfinite(t)):
+        if not (math.isfinite(t) and (math.isfinite(q.sum()) or np.isfinite(q).all())):
             return None, time.perf_counter() - t0, "non-finite state"
+        if self.buffered:
+            buf = self.qpbuf if self.qpbuf is not None else self._setup_buffers()
+            try:
+                data = buf(q, t)
+            except Exception as e:  # CasADi evaluation error
+                return None, time.perf_counter() - t0, f"build failed: {type(e).__name__}: {e}"
+            return data, time.perf_counter() - t0, buf.usable()
         try:
             data = self.builder.reduced(q, t)
         except Exception as e:  # CasADi evaluation error
@@ -350,6 +410,23 @@ class QPMethod(Method):
             if bad:
                 return data, bt, f"non-finite QP data ({', '.join(bad)})"
         return data, bt, ""
+
+    def _buf_qp(self) -> ReducedQP | None:
+        return None if self.qpbuf is None else self.qpbuf.qp
+
+    def floor_calls(self, q: np.ndarray, t: float) -> dict[str, Callable[[], Any]]:
+        """Zero-argument calls of the tick's parts on the data at (q, t), for the bench floors.
+
+        ``qp_data``: the fused compiled call writing the QP (kinematics included);
+        ``solve``: the family's :meth:`_solve` on those same data (translation + solver).
+        """
+        data, _, reason = self._build(t, q)
+        if reason or data is None:
+            return {}
+        buf = self.qpbuf
+        return {"qp_data": (lambda: buf(q, t)) if buf is not None
+                else (lambda: self.builder.reduced(q, t)),
+                "solve": lambda: self._solve(data, {})}
 
     def _unusable(self, data: ReducedQP | None, reason: str, bt: float,
                   extras: dict[str, Any]) -> TickSolution:
