@@ -93,3 +93,56 @@ def test_vprnn_fast_path_matches_the_clear_numpy_path(problem):
                                atol=1e-8)
     for key in ("tracking_error_max_m", "rcm_error_max_m", "manipulability_mean"):
         assert fast.summary[key] == pytest.approx(clear.summary[key], rel=1e-9, abs=1e-12)
+
+
+def test_qp_buffers_write_the_clear_qp_in_place(problem):
+    """QPBuffers: one compiled call writes the clear builder's QP into the same arrays."""
+    from toolkit.qp import QPBuffers, TickQPBuilder
+
+    buf = QPBuffers(problem)
+    B = TickQPBuilder(problem)
+    rng = np.random.default_rng(3)
+    ids = [id(a) for a in buf.qp]
+    for _ in range(5):
+        q = problem.robot.random_configuration(rng, 0.2)
+        t = float(rng.uniform(0, 20))
+        d = buf(q, t)
+        assert d is buf.qp and [id(a) for a in d] == ids  # persistent, not rebuilt
+        clear = B.build(q, t).qp
+        for a, b in zip(d, clear):
+            assert np.allclose(a, b, rtol=1e-12, atol=1e-12)
+        assert buf.usable() == ""
+        assert np.isclose(buf.check[0], sum(float(np.sum(a)) for a in clear), rtol=1e-12)
+
+
+def test_bound_input_reads_the_other_buffer_without_copy():
+    from toolkit.exceptions import OptionError
+
+    x = ca.SX.sym("x", 3)
+    f1 = FastFunction(dense_function("bind_src", [x], {"y": 2 * x}, ["x"]), compile=False)
+    f2 = FastFunction(dense_function("bind_dst", [x], {"s": ca.sum1(x)}, ["x"]), compile=False)
+    f2.bind_input(0, f1.raw_out("y"))
+    f1(np.array([1.0, 2.0, 3.0]))
+    assert float(f2.run()["s"]) == 12.0
+    f1(np.array([0.0, 0.0, 1.0]))
+    assert float(f2.run()["s"]) == 2.0
+    with pytest.raises(OptionError):
+        f2.bind_input(0, np.zeros(4))
+
+
+def test_bound_residuals_equal_numpy_residuals(problem):
+    from toolkit.kkt import BoundResiduals, residuals_np
+    from toolkit.qp import QPBuffers
+
+    buf = QPBuffers(problem)
+    n, m = buf.n, buf.m_eq
+    kk = BoundResiduals(buf.fast, n, m)
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        d = buf(problem.robot.random_configuration(rng, 0.2), float(rng.uniform(0, 20)))
+        x, y, z = rng.normal(size=n), rng.normal(size=m), rng.normal(size=n)
+        r = kk.checked(x, y, z)
+        assert r is not None
+        assert np.allclose(r, residuals_np(*d, x, y, z), rtol=1e-12, atol=1e-14)
+        x[1] = np.nan
+        assert kk.checked(x, y, z) is None  # a non-finite point is never given residuals

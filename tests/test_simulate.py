@@ -143,3 +143,23 @@ def test_simulator_catches_exceptions_and_nan():
     assert st[1] == "failed" and st[2] == "nan"
     assert np.all(np.isfinite(res.series["q"]))
     assert "RuntimeError: boom" in next(iter(res.meta["tick_errors"]))
+
+
+def test_summary_reports_setup_tail_and_deadline_misses():
+    """Set-up is timed before t = 0 (prepare), the tail is in the summary, and deadline
+    misses are counted from the tick times against the given deadline."""
+    from toolkit.solvers import make_method
+
+    pr = base_problem().with_(duration=0.03)
+    m = make_method("daqp-direct", pr)
+    res = run(pr, m, check_feasibility=False)
+    s = res.summary
+    assert m.prepared
+    for k in ("setup_s", "tick_us_max", "tick_us_p999", "deadline_us", "deadline_misses"):
+        assert k in s, k
+    assert s["setup_s"] > 0 and s["deadline_us"] == pytest.approx(pr.dt * 1e6)
+    tu = res.series["tick_us"]
+    assert s["tick_us_max"] == pytest.approx(tu.max())
+    assert s["deadline_misses"] == int(np.sum(tu > pr.dt * 1e6))
+    r0 = run(pr, make_method("daqp-direct", pr), check_feasibility=False, deadline_us=0.0)
+    assert r0.summary["deadline_misses"] == r0.summary["ticks"]  # every tick takes > 0 us

@@ -26,8 +26,10 @@ from toolkit.qp import TickQPBuilder
 from toolkit.solvers import Status, available_methods, make_method
 from toolkit.solvers.qp_base import TOLERANCES, classify, solver_settings
 
+FAST_METHODS = [m for m in ("daqp-direct", "quadprog-direct", "proxqp-warm")
+                if m in available_methods()]
 QP_METHODS = [m for m in available_methods()
-              if m.startswith(("qp-", "cvxpy-")) or m == "proxqp-warm"]
+              if m.startswith(("qp-", "cvxpy-")) or m in FAST_METHODS]
 
 # Whether each solver, at high_accuracy, is `optimal` (all three KKT residuals <= 1e-8) on
 # every one of the 60 trajectory ticks + 12 random configurations (tangent RCM form).
@@ -36,6 +38,8 @@ QP_METHODS = [m for m in available_methods()
 # interface forwards no duality-gap tolerance, so its gap stays ~1e-7.
 PASS_HIGH_ACCURACY = {
     "proxqp-warm": True,
+    "daqp-direct": True,
+    "quadprog-direct": True,
     "qp-clarabel": True,
     "qp-daqp": True,
     "qp-highs": False,
@@ -61,6 +65,8 @@ PASS_HIGH_ACCURACY = {
 # iterations) on 1 of 4 other draws (seed 1): it is the borderline one.
 PAPER_FORM_COPES = {
     "proxqp-warm": True,
+    "daqp-direct": True,
+    "quadprog-direct": True,
     "qp-clarabel": True,
     "qp-daqp": True,
     "qp-highs": False,
@@ -436,3 +442,91 @@ def test_cvxpy_problem_is_dpp_and_compiled_once():
         m.step(k, *states[k])
     assert m.prob._cache.param_prog is cache  # canonicalised once, parameters only
     assert m.n_solves == 4
+
+
+# ------------------------------------------------------------------ fast path (buffered)
+HIGH_ACCURACY = TOLERANCES["high_accuracy"]  # qpbenchmark's high-accuracy tolerance, 1e-9
+
+
+@pytest.mark.parametrize("name", FAST_METHODS)
+def test_fast_methods_meet_high_accuracy_and_agree(name, tangent_groups):
+    """Over a short closed-loop run and random tick states, each fast-path method meets
+    qpbenchmark's high-accuracy residuals (1e-9, recomputed independently by
+    qpsolvers.Solution from its x, y, z_box) on every tick and gives qp-proxqp's and
+    qp-daqp's q_dot."""
+    from toolkit.simulate import run
+
+    pr, _ = tangent_groups[0]
+    res = run(pr.with_(duration=40 * pr.dt), name, check_feasibility=False)
+    assert set(res.summary["status_counts"]) == {"optimal"}
+    assert np.nanmax(res.series["kkt_residual"]) <= HIGH_ACCURACY
+    for g, (prob, states) in enumerate(tangent_groups):
+        B = TickQPBuilder(prob)
+        fast = make_method(name, prob)
+        refs = [make_method(r, prob) for r in ("qp-proxqp", "qp-daqp")]
+        fast.prepare()
+        for m in [fast, *refs]:
+            m.reset(states[0][1])
+        for k, (t, q) in enumerate(states):
+            s = fast.step(k, t, q)
+            assert s.status == Status.OPTIMAL, (name, g, k, s.extras)
+            d = B.reduced(q, t)
+            r = qpsolvers_residuals(d, s.x, s.y, s.z_box)
+            assert max(r) <= HIGH_ACCURACY, (name, g, k, r)
+            assert np.allclose(r, (s.primal_residual, s.dual_residual, s.duality_gap),
+                               rtol=1e-6, atol=1e-13)
+            for ref in refs:
+                sr = ref.step(k, t, q)
+                assert sr.status == Status.OPTIMAL
+                assert np.max(np.abs(s.x - sr.x)) <= AGREE_TOL, (name, ref.name, g, k)
+
+
+@pytest.mark.parametrize("name", FAST_METHODS)
+def test_prepare_does_every_one_off_build(name):
+    """After prepare() and reset(), a run's ticks build nothing: no buffer or solver set-up
+    (the method's own counter) and no new compiled or buffered CasADi Function."""
+    from toolkit import fastpath
+
+    pr = base_problem().with_(duration=0.05)
+    m = make_method(name, pr)
+    assert m.builds == 0 and not m.prepared
+    m.prepare()
+    assert m.prepared and m.qpbuf is not None and m._kkt is not None
+    m.reset(pr.q0.copy())
+    builds = m.builds
+    stats = dict(fastpath.STATS)
+    q = pr.q0.copy()
+    for k, t in enumerate(pr.times()[:30]):
+        s = m.step(k, float(t), q)
+        assert s.status == Status.OPTIMAL
+        q = q + pr.dt * s.x
+    assert m.builds == builds
+    assert fastpath.STATS == stats
+
+
+def test_buffered_path_matches_clear_path():
+    """The QP the buffered path hands to the solver is the clear builder's QP."""
+    pr, states = trajectory_states(60)
+    m = make_method("daqp-direct", pr)
+    m.prepare()
+    B = TickQPBuilder(pr)
+    for t, q in states[::10]:
+        data, _, reason = m._build(t, q)
+        assert reason == "" and data is m.qpbuf.qp
+        clear = B.build(q, t).qp
+        for a, b in zip(data, clear):
+            assert np.allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_buffered_path_reports_nonfinite_and_empty_box():
+    pr = base_problem()
+    m = make_method("daqp-direct", pr)
+    m.prepare()
+    bad = pr.q0.copy()
+    bad[2] = np.inf
+    assert m.step(0, 0.0, bad).status == Status.NAN
+    far = pr.q_max + 0.5  # beyond every upper limit: alpha (q_max - q) < -qd_max
+    s = m.step(0, 0.0, far)
+    assert s.status == Status.INFEASIBLE and np.all(np.isfinite(s.x))
+    assert "empty joint-limit box" in s.extras["reason"]
+    assert m.step(1, 0.0, pr.q0).status == Status.OPTIMAL  # the next usable tick recovers

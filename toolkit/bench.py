@@ -1,12 +1,22 @@
 """``rcmkit bench``: per-method tick times on the default problem, in one process and one run.
 
-Reports, from a single run on this machine: per method the median and p99 tick time [us]
-over ``--ticks`` ticks (>= 5000 by default) of ``problems/paper_sinusoid.toml``; the bare
-floor (one fused kinematics call and one empty CasADi call, compiled and buffered, and the
-same through the CasADi VM with numpy conversion); ratios between methods; the throughput of
-batched VPRNN runs advanced together through CasADi ``map``; and each issue-7 target with
-how far the measurement is from it. Timed assertions never appear in tests: this is where
-speed is measured.
+Reports, from a single run on this machine (``problems/paper_sinusoid.toml``, ``--ticks``
+ticks, 5000 by default):
+
+* per method: median, p99, p99.9 and max tick time [us], the one-off set-up before t = 0
+  (``setup_s``: ``Method.prepare`` and ``reset``, timed by the simulator: compilation,
+  loading, solver set-up and first calls are there, never in a tick), deadline misses at
+  the problem's dt, and for every QP method its **floors**: the fused compiled call that
+  writes the QP (kinematics included, ``qp_data_us``) and the family's solver call on the
+  same data (``solve_us``), with the overhead ``median - floors`` and its ratio;
+* the bare floor (fused kinematics and an empty CasADi call, compiled and VM);
+* ratios between methods (every method over the fastest box-enforcing QP method, and each
+  qpsolvers per-call method over the same solver on the fast path);
+* the throughput of batched VPRNN runs advanced together through CasADi ``map``;
+* the trajectory reference's time, and every target with how far the measurement is.
+
+The JSON is a stable contract (README, "Benchmark"). Timed assertions never appear in
+tests: this is where speed is measured.
 """
 
 from __future__ import annotations
@@ -23,16 +33,20 @@ from toolkit.problem import load_problem
 from toolkit.provenance import machine, versions
 from toolkit.simulate import run
 
+#: qpsolvers per-call method -> the same solver on the fast path
+SAME_SOLVER = {"qp-daqp": "daqp-direct", "qp-quadprog": "quadprog-direct",
+               "qp-proxqp": "proxqp-warm"}
+
 TARGETS: list[tuple[str, str, Any, float]] = [
-    # (description, kind, key(s), bound)
-    ("proxqp-warm full tick median <= 30 us", "median", "proxqp-warm", 30.0),
-    ("proxqp-warm p99 <= 100 us", "p99", "proxqp-warm", 100.0),
-    ("vprnn full tick median <= 30 us", "median", "vprnn", 30.0),
-    ("vprnn p99 <= 100 us", "p99", "vprnn", 100.0),
-    ("cvxpy-proxqp / proxqp-warm >= 40", "ratio_ge", ("cvxpy-proxqp", "proxqp-warm"), 40.0),
-    ("qp-proxqp / proxqp-warm >= 3", "ratio_ge", ("qp-proxqp", "proxqp-warm"), 3.0),
-    ("batched vprnn at N = 1000 <= 3 us per run-tick", "batched", 1000, 3.0),
-    ("trajectory reference, 20 s at 100 Hz, <= 60 s", "reference", None, 60.0),
+    # (description, kind, key(s), bound); "fastest-qp" is the fastest box-enforcing QP method
+    ("fastest box-enforcing QP method, median <= 20 us", "median", "fastest-qp", 20.0),
+    ("fastest box-enforcing QP method, p99 <= 60 us", "p99", "fastest-qp", 60.0),
+    ("vprnn full tick median <= 10 us", "median", "vprnn", 10.0),
+    ("vprnn-bounded full tick median <= 15 us", "median", "vprnn-bounded", 15.0),
+    ("fastest cvxpy (DPP) method / fastest QP >= 40", "ratio_ge", ("fastest-cvxpy", "fastest-qp"), 40.0),
+    *[(f"{a} / {b} >= 3", "ratio_ge", (a, b), 3.0) for a, b in SAME_SOLVER.items()],
+    ("batched vprnn at N = 1000, one core, <= 2 us per run-tick", "batched", 1000, 2.0),
+    ("trajectory reference, 20 s at 100 Hz, <= 3 s", "reference", None, 3.0),
 ]
 
 
@@ -66,9 +80,19 @@ def floor(problem: Any, n: int = 5000) -> dict[str, float]:
     return res
 
 
+def _floor_us(fn: Any, n: int) -> float:
+    fn()
+    return float(np.median(_time_calls(fn, n)))
+
+
 def bench_methods(problem: Any, ticks: int, methods: list[str], progress: bool = True) -> dict[str, Any]:
-    """Tick-time median/p99 [us] of each method over ``ticks`` closed-loop ticks."""
+    """Tick-time statistics [us], set-up [s] and (QP methods) floors of each method.
+
+    Each method runs once, ``ticks`` closed-loop ticks; its set-up (``prepare`` + ``reset``)
+    is timed by the simulator before t = 0 and excluded from the tick times.
+    """
     from toolkit.solvers import make_method
+    from toolkit.solvers.qp_base import QPMethod
 
     prob = problem.with_(duration=ticks * problem.dt)
     out: dict[str, Any] = {}
@@ -80,29 +104,71 @@ def bench_methods(problem: Any, ticks: int, methods: list[str], progress: bool =
     for name in it:
         try:
             m = make_method(name, prob)
-            # Warm-up (compilation, first-call allocations) is outside the measurement.
-            run(prob.with_(duration=20 * prob.dt), m, check_feasibility=False)
             res = run(prob, m, check_feasibility=False)
         except Exception as e:  # a method that cannot run is reported, not fatal
             out[name] = {"error": f"{type(e).__name__}: {e}"}
             continue
         tu = res.series["tick_us"]
-        out[name] = {
+        sm = res.summary
+        entry: dict[str, Any] = {
             "median_us": float(np.median(tu)),
             "p99_us": float(np.percentile(tu, 99)),
+            "p999_us": sm["tick_us_p999"],
+            "max_us": sm["tick_us_max"],
+            "setup_s": sm["setup_s"],
+            "deadline_misses": sm["deadline_misses"],
             "ticks": int(len(tu)),
-            "status_counts": res.summary["status_counts"],
-            "tracking_error_max_m": res.summary["tracking_error_max_m"],
+            "box": isinstance(m, QPMethod),
+            "family": getattr(m, "family", None),
+            "status_counts": sm["status_counts"],
+            "kkt_residual_max": sm["kkt_residual_max"],
+            "tracking_error_max_m": sm["tracking_error_max_m"],
         }
+        if isinstance(m, QPMethod):
+            k = len(tu) // 2
+            calls = m.floor_calls(res.series["q"][k], float(res.series["t"][k]))
+            if calls:
+                n = min(2000, max(200, ticks))
+                f = {"qp_data_us": _floor_us(calls["qp_data"], n),
+                     "solve_us": _floor_us(calls["solve"], n)}
+                entry["floor"] = f
+                base = f["qp_data_us"] + f["solve_us"]
+                entry["overhead_us"] = entry["median_us"] - base
+                entry["overhead_ratio"] = entry["median_us"] / base if base > 0 else None
+        out[name] = entry
     return out
 
 
-def ratios(methods: dict[str, Any], base: str = "proxqp-warm") -> dict[str, float]:
-    """Median tick time of every method divided by ``base``'s."""
-    if base not in methods or "median_us" not in methods[base]:
-        return {}
+def fastest(methods: dict[str, Any], family_prefix: str | None = None,
+            box: bool | None = None) -> str | None:
+    """The method with the smallest median among those matching (box-enforcing / name prefix)."""
+    cands = [(v["median_us"], k) for k, v in methods.items() if "median_us" in v
+             and (box is None or v.get("box") == box)
+             and (family_prefix is None or k.startswith(family_prefix))]
+    return min(cands)[1] if cands else None
+
+
+def ratios(methods: dict[str, Any], base: str | None = None) -> dict[str, float]:
+    """Median of every method over ``base``'s (default: the fastest box-enforcing QP
+    method), and of each qpsolvers per-call method over the same solver on the fast path."""
+    base = base or fastest(methods, box=True)
+    out: dict[str, float] = {}
+    if base is None or "median_us" not in methods.get(base, {}):
+        return out
     b = methods[base]["median_us"]
-    return {f"{k}/{base}": v["median_us"] / b for k, v in methods.items() if "median_us" in v}
+    out.update({f"{k}/{base}": v["median_us"] / b for k, v in methods.items() if "median_us" in v})
+    for a, f in SAME_SOLVER.items():
+        if "median_us" in methods.get(a, {}) and "median_us" in methods.get(f, {}):
+            out[f"{a}/{f}"] = methods[a]["median_us"] / methods[f]["median_us"]
+    return out
+
+
+def _resolve(meth: dict[str, Any], key: str) -> str | None:
+    if key == "fastest-qp":
+        return fastest(meth, box=True)
+    if key == "fastest-cvxpy":
+        return fastest(meth, family_prefix="cvxpy-")
+    return key
 
 
 def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
@@ -111,11 +177,15 @@ def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
     meth = report["methods"]
     for desc, kind, key, bound in TARGETS:
         val = None
-        if kind in ("median", "p99") and key in meth and f"{kind}_us" in meth[key]:
-            val = meth[key][f"{kind}_us"]
-            met = val <= bound
+        who = None
+        if kind in ("median", "p99"):
+            who = _resolve(meth, key)
+            if who in meth and f"{kind}_us" in meth[who]:
+                val = meth[who][f"{kind}_us"]
+                met = val <= bound
         elif kind == "ratio_ge":
-            a, b = key
+            a, b = (_resolve(meth, k) for k in key)
+            who = f"{a}/{b}"
             if a in meth and b in meth and "median_us" in meth[a] and "median_us" in meth[b]:
                 val = meth[a]["median_us"] / meth[b]["median_us"]
                 met = val >= bound
@@ -124,12 +194,10 @@ def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
             if "t_wall_total" in ref:
                 val = ref["t_wall_total"]
                 met = val <= bound and ref.get("status") == "Solve_Succeeded"
-        elif kind == "batched":
+        elif kind == "batched":  # one core: the serial map
             bt = report.get("batched", {}).get("vprnn", {})
-            cands = [bt[k]["us_per_run_tick"] for k in (str(key), f"openmp_{key}")
-                     if k in bt and "us_per_run_tick" in bt[k]]
-            if cands:
-                val = min(cands)
+            if str(key) in bt and "us_per_run_tick" in bt[str(key)]:
+                val = bt[str(key)]["us_per_run_tick"]
                 met = val <= bound
         if val is None:
             out.append({"target": desc, "measured": None, "met": False, "note": "not measured"})
@@ -138,7 +206,15 @@ def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
         note = "met" if met else (
             f"missed by {val - bound:.1f} {unit} ({val / bound:.2f}x)" if kind != "ratio_ge"
             else f"missed: ratio {val:.1f} < {bound:g}")
-        out.append({"target": desc, "measured": val, "met": bool(met), "note": note})
+        fl = meth.get(who, {}).get("floor") if kind in ("median", "p99") else None
+        if not met and fl:
+            note += (f"; bounded by: QP data call {fl['qp_data_us']:.1f} us + solver call "
+                     f"{fl['solve_us']:.1f} us, the rest ({meth[who]['overhead_us']:.1f} us at "
+                     "the median) Python glue, classification and the simulator loop")
+        row = {"target": desc, "measured": val, "met": bool(met), "note": note}
+        if who is not None:
+            row["method"] = who
+        out.append(row)
     return out
 
 
@@ -190,6 +266,7 @@ def bench(ticks: int = 5000, methods: list[str] | None = None, progress: bool = 
         "floor": floor(problem),
         "methods": bench_methods(problem, ticks, names, progress),
     }
+    report["fastest_qp"] = fastest(report["methods"], box=True)
     report["ratios"] = ratios(report["methods"])
     if batched:
         report["batched"] = bench_batched(problem)

@@ -116,6 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--ticks", type=_positive_int, default=5000)
     b.add_argument("--methods", help="comma-separated subset")
     b.add_argument("--out", help="also write the JSON here")
+    b.add_argument("--no-batched", action="store_true", help="skip the batched VPRNN runs")
+    b.add_argument("--no-reference", action="store_true", help="skip the trajectory reference")
     b.set_defaults(handler=bench_command)
 
     a = sub.add_parser("animate", help="GIF of the arm, tool, trocar and paths of a run file")
@@ -278,7 +280,8 @@ def bench_command(args: argparse.Namespace) -> int:
         for m in methods:
             if m not in avail:
                 raise UnknownMethodError(m, avail)
-    report = bench(ticks=args.ticks, methods=methods, progress=not args.json)
+    report = bench(ticks=args.ticks, methods=methods, progress=not args.json,
+                   batched=not args.no_batched, reference=not args.no_reference)
     text = json.dumps(report, indent=2)
     if args.out:
         atomic_write_bytes(args.out, lambda f: f.write(text.encode()))
@@ -288,12 +291,20 @@ def bench_command(args: argparse.Namespace) -> int:
         print(f"machine: {report['machine']['cpu']} ({report['machine']['cores']} cores)")
         print("floor [us]: " + ", ".join(f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}"
                                          for k, v in report["floor"].items()))
-        print(f"{'method':<22}{'median us':>12}{'p99 us':>12}")
+        print(f"{'method':<22}{'median us':>10}{'p99 us':>10}{'max us':>10}{'setup s':>9}"
+              f"{'QP data':>9}{'solver':>9}{'overhead':>10}")
         for k, v in report["methods"].items():
             if "median_us" in v:
-                print(f"{k:<22}{v['median_us']:>12.1f}{v['p99_us']:>12.1f}")
+                fl = v.get("floor") or {}
+                extra = (f"{fl['qp_data_us']:>9.1f}{fl['solve_us']:>9.1f}"
+                         f"{v['overhead_us']:>7.1f} ({v['overhead_ratio']:.1f}x)") if fl else ""
+                print(f"{k:<22}{v['median_us']:>10.1f}{v['p99_us']:>10.1f}{v['max_us']:>10.0f}"
+                      f"{v['setup_s']:>9.3f}{extra}")
             else:
                 print(f"{k:<22}  {v.get('error')}")
+        print("ratios: " + ", ".join(f"{k} {v:.1f}" for k, v in report["ratios"].items()
+                                     if k.split("/")[1] != report.get("fastest_qp")
+                                     or k.startswith(("cvxpy-", "qp-"))))
         for t in report["targets"]:
             print(f"[{'x' if t['met'] else ' '}] {t['target']}: {t['note']}")
     return 0

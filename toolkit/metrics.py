@@ -51,8 +51,14 @@ def _rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x)))) if x.size else float("nan")
 
 
-def summarize(series: dict[str, Any], problem_name: str, method: str, dt: float) -> dict[str, Any]:
-    """The run summary of DESIGN §5 from a run's time series (a dict of arrays)."""
+def summarize(series: dict[str, Any], problem_name: str, method: str, dt: float,
+              setup_s: float | None = None, deadline_us: float | None = None) -> dict[str, Any]:
+    """The run summary of DESIGN §5 from a run's time series (a dict of arrays).
+
+    ``setup_s`` is the method's one-off set-up before t = 0 (``Method.prepare`` and
+    ``reset``, timed by the simulator); ``deadline_misses`` counts ticks slower than
+    ``deadline_us`` (default: dt).
+    """
     t = series["t"]
     err = series["tracking_error"]
     rcm = series["rcm_error"]
@@ -84,6 +90,12 @@ def summarize(series: dict[str, Any], problem_name: str, method: str, dt: float)
         "kkt_residual_max": float(np.max(kkt_f)) if kkt_f.size else None,
         "tick_us_median": float(np.median(tick_us)) if tick_us.size else None,
         "tick_us_p99": float(np.percentile(tick_us, 99)) if tick_us.size else None,
+        "tick_us_p999": float(np.percentile(tick_us, 99.9)) if tick_us.size else None,
+        "tick_us_max": float(np.max(tick_us)) if tick_us.size else None,
+        "setup_s": None if setup_s is None else float(setup_s),
+        "deadline_us": float(dt * 1e6 if deadline_us is None else deadline_us),
+        "deadline_misses": int(np.sum(tick_us > (dt * 1e6 if deadline_us is None
+                                                 else deadline_us))),
         "status_counts": counts,
         "infeasible_ticks": int(np.sum(~np.asarray(series["tick_feasible"], dtype=bool)))
         if "tick_feasible" in series else None,

@@ -63,7 +63,8 @@ NEAR_SINGULAR_COND = 1e4
 def run(problem: Problem, method: Method | str, progress: bool = False,
         on_tick: Callable[[int, TickSolution], None] | None = None, *,
         fallback: Method | str | None = None, time_budget_us: float | None = None,
-        check_feasibility: bool = True, **method_options: Any) -> RunResult:
+        check_feasibility: bool = True, deadline_us: float | None = None,
+        **method_options: Any) -> RunResult:
     """Run ``method`` in closed loop on ``problem`` for ``problem.n_ticks`` ticks.
 
     Args:
@@ -82,6 +83,9 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
             ``timeout`` and its late command is discarded (fallback or zero).
         check_feasibility: after the run, check every tick's tasks for feasibility within
             the box (series ``tick_feasible``, summary ``infeasible_ticks``).
+        deadline_us: a tick slower than this [us] counts in the summary's
+            ``deadline_misses`` (default: the problem's dt; the command is still used, unlike
+            ``time_budget_us``).
         **method_options: passed to the method factory when ``method`` is a name.
 
     Returns:
@@ -111,9 +115,16 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
     used_fb = np.zeros(N, dtype=bool)
     errors: dict[str, int] = {}
     q[0] = problem.q0
+    # Every one-off piece of work (compilation, loading, solver set-up, first calls) is done
+    # before t = 0 and reported as setup_s, never hidden in the first tick.
+    t_setup = time.perf_counter()
+    m.prepare()
+    if fb is not None:
+        fb.prepare()
     m.reset(problem.q0.copy())
     if fb is not None:
         fb.reset(problem.q0.copy())
+    setup_s = time.perf_counter() - t_setup
     it = range(N)
     if progress:
         from tqdm import tqdm
@@ -187,7 +198,8 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "tick_errors": errors,
     }
-    summary = summarize(series, problem.name, m.name, dt)
+    summary = summarize(series, problem.name, m.name, dt, setup_s=setup_s,
+                        deadline_us=dt * 1e6 if deadline_us is None else deadline_us)
     return RunResult(series=series, summary=summary, meta=meta)
 
 
