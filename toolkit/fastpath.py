@@ -64,23 +64,31 @@ def compile_enabled() -> bool:
 def function_key(f: ca.Function, flags: str) -> str:
     """Stable hash of a Function (its serialisation), the CasADi version and compiler flags."""
     h = hashlib.sha256()
-    h.update(f.serialize().encode() if isinstance(f.serialize(), str) else f.serialize())
+    ser = f.serialize()  # once: large Functions take ~0.1 s to serialise
+    h.update(ser.encode() if isinstance(ser, str) else ser)
     h.update(ca.__version__.encode())
     h.update(flags.encode())
     return h.hexdigest()[:24]
 
 
-def compiled(f: ca.Function, flags: str = "-O1") -> ca.Function:
+def is_cached(f: ca.Function, flags: str = "-O1", key: str | None = None) -> bool:
+    """Whether :func:`compiled` would load ``f`` from the disk cache (no compilation)."""
+    key = key or function_key(f, flags)
+    return key in _COMPILED or (cache_dir() / f"{f.name()}_{key}.so").is_file()
+
+
+def compiled(f: ca.Function, flags: str = "-O1", key: str | None = None) -> ca.Function:
     """A compiled equivalent of ``f`` (cached), or ``f`` itself if compilation is unavailable.
 
     Args:
         f: the CasADi Function (SX or MX).
         flags: compiler optimisation flags (-O1 compiles ~2x faster than -O2 and runs
             within ~5% of it on the tick Functions).
+        key: :func:`function_key` of ``(f, flags)`` when already computed.
     """
     if not compile_enabled():
         return f
-    key = function_key(f, flags)
+    key = key or function_key(f, flags)
     if key in _COMPILED:
         return _COMPILED[key]
     d = cache_dir()

@@ -54,6 +54,7 @@ import casadi as ca
 import numpy as np
 
 from toolkit.exceptions import NLPError
+from toolkit.fastpath import compile_enabled, compiled, function_key, is_cached
 from toolkit.kinematics import Kinematics
 from toolkit.params import RcmForm
 from toolkit.problem import Problem
@@ -221,6 +222,19 @@ class StageFunctions:
         phi = k.mu if objective == "mu" else k.logmu
         self.phi = ca.Function("stage_phi", [k.q], [phi], ["q"], ["phi"])
         self.grad_mu = ca.Function("stage_grad_mu", [k.q], [k.grad_mu], ["q"], ["grad_mu"])
+        self._eq_jac_fast: Any = None
+
+    @property
+    def eq_jac_fast(self) -> Any:
+        """``eq_jac`` compiled and buffered (:class:`toolkit.fastpath.FastFunction`), built once."""
+        if self._eq_jac_fast is None:
+            from toolkit.fastpath import FastFunction
+
+            ins = self.eq_jac.sx_in()
+            self._eq_jac_fast = FastFunction(ca.Function(
+                "stage_eq_jac_dense", ins, [ca.densify(v) for v in self.eq_jac.call(ins)],
+                ["q", "X_d"], ["res", "A"]))
+        return self._eq_jac_fast
 
 
 def project_to_constraints(st: StageFunctions, q: np.ndarray, X_d: np.ndarray,
@@ -235,9 +249,10 @@ def project_to_constraints(st: StageFunctions, q: np.ndarray, X_d: np.ndarray,
         The projected q (7,) and whether the residual reached ``tol``.
     """
     cur = np.asarray(q, dtype=float).copy()
+    f = st.eq_jac_fast
     for _ in range(max_newton):
-        r, A = st.eq_jac(cur, X_d)
-        r = np.asarray(r).ravel()
+        o = f(cur, X_d)  # views, read before the next call
+        r, A = o["res"], o["A"]
         if not np.all(np.isfinite(r)):
             return cur, False
         if np.max(np.abs(r)) <= tol:
@@ -387,6 +402,10 @@ class TrajectoryNLP:
         stages: reuse these stage Functions.
         threads: evaluate the mapped stage Functions (and their derivatives) on this many
             threads (CasADi ``map(N, "thread", threads)``); 1 = serial.
+        compile: compile IPOPT's derivative oracles (gradient, constraint Jacobian, exact
+            Hessian of the Lagrangian) to C, cached on disk by :mod:`toolkit.fastpath`
+            (``t_compile`` in the timings; ``compile_cached`` says whether they were loaded
+            from the cache). False: the CasADi VM.
 
     Raises:
         NLPError: bad objective or grid, or CasADi/IPOPT could not build the solver.
@@ -394,7 +413,7 @@ class TrajectoryNLP:
 
     def __init__(self, problem: Problem, grid_dt: float | None = DEFAULT_GRID_DT,
                  objective: str = "mu", ipopt_options: dict[str, Any] | None = None,
-                 stages: StageFunctions | None = None, threads: int = 1):
+                 stages: StageFunctions | None = None, threads: int = 1, compile: bool = True):
         _check_objective(objective)
         if int(threads) < 1:
             raise NLPError(f"threads must be at least 1, got {threads}")
@@ -414,7 +433,10 @@ class TrajectoryNLP:
         self.phi0 = phi0
 
         X = ca.MX.sym("x", NQ, N)
-        Xd = ca.DM(problem.trajectory.sample(self.times[1:]).T)  # (3, N)
+        # The targets are a parameter of the NLP (not constants in it), so its compiled
+        # derivative oracles serve every path with the same grid length and robot.
+        Xd = ca.MX.sym("X_d", 3, N)
+        self.p_targets = problem.trajectory.sample(self.times[1:]).T.ravel(order="F")  # vec (3, N)
         res = st.eq.map(N, *map_args)(X, Xd)  # (5, N)
         phi = st.phi.map(N, *map_args)(X)  # (1, N)
         f = -ca.sum2(phi) / (N * self.scale)
@@ -434,12 +456,32 @@ class TrajectoryNLP:
         self.lbg = np.concatenate([np.zeros(n_eq), -np.tile(dq, N - 1)])
         self.ubg = np.concatenate([np.zeros(n_eq), np.tile(dq, N - 1)])
         self.ipopt_options = {**IPOPT_DEFAULTS, **(ipopt_options or {})}
-        opts = {"ipopt": self.ipopt_options, "print_time": False, "error_on_fail": False}
+        opts: dict[str, Any] = {"ipopt": self.ipopt_options, "print_time": False,
+                                "error_on_fail": False}
+        nlp = {"x": ca.vec(X), "f": f, "g": g, "p": ca.vec(Xd)}
         try:
-            self.solver = ca.nlpsol("rcm_reference", "ipopt",
-                                    {"x": ca.vec(X), "f": f, "g": g}, opts)
+            self.solver = ca.nlpsol("rcm_reference", "ipopt", nlp, opts)
         except RuntimeError as e:
             raise NLPError(f"cannot build the IPOPT solver: {str(e).splitlines()[0]}") from e
+        # The derivative oracles (gradient, constraint Jacobian, exact Hessian of the
+        # Lagrangian: CasADi's own AD Functions of this NLP) compiled to C and cached on disk
+        # (toolkit.fastpath): IPOPT otherwise spends most of its time evaluating them in the
+        # CasADi VM. Same Functions, same numbers; falls back to the VM without a compiler.
+        self.compile = bool(compile) and compile_enabled()
+        self.t_compile = 0.0
+        self.compile_cached: bool | None = None
+        if self.compile:
+            t1 = time.perf_counter()
+            oracles = {k: self.solver.get_function(f"nlp_{k}") for k in ("grad_f", "jac_g", "hess_l")}
+            keys = {k: function_key(v, "-O1") for k, v in oracles.items()}
+            self.compile_cached = all(is_cached(v, key=keys[k]) for k, v in oracles.items())
+            fast = {k: compiled(v, key=keys[k]) for k, v in oracles.items()}
+            if self.ipopt_options.get("hessian_approximation") != "exact":
+                fast.pop("hess_l")
+            self.solver = ca.nlpsol("rcm_reference", "ipopt", nlp, {
+                **opts, "grad_f": fast["grad_f"], "jac_g": fast["jac_g"],
+                **({"hess_lag": fast["hess_l"]} if "hess_l" in fast else {})})
+            self.t_compile = time.perf_counter() - t1
         self.threads = int(threads)
         self.t_build = time.perf_counter() - t0
 
@@ -460,7 +502,8 @@ class TrajectoryNLP:
         t_warm = time.perf_counter() - w0
         x0 = guess[1:].ravel()  # row k = q_k; ravel of (N, 7) == vec of (7, N)
         w1, p1 = time.perf_counter(), time.process_time()
-        sol = self.solver(x0=x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
+        sol = self.solver(x0=x0, p=self.p_targets, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg,
+                          ubg=self.ubg)
         t_solve = time.perf_counter() - w1
         t_proc = time.process_time() - p1
         stats = self.solver.stats()
@@ -473,7 +516,8 @@ class TrajectoryNLP:
         met = _metrics(problem, st, q, times)
         viol = constraint_violation(problem, q, times, st, self.grid_dt, first=1)
         timings = {
-            "t_build": self.t_build, "t_warm_start": t_warm, "t_solve": t_solve,
+            "t_build": self.t_build, "t_compile": self.t_compile, "t_warm_start": t_warm,
+            "t_solve": t_solve,
             "t_wall_total": self.t_build + t_warm + t_solve, "t_proc": t_proc,
             "t_eval_functions": float(sum(v for k, v in stats.items()
                                           if k.startswith("t_wall_nlp_"))),
@@ -486,6 +530,7 @@ class TrajectoryNLP:
             iterations=int(stats.get("iter_count", -1)), timings=timings, violation=viol,
             objective_value=_phi_sum(st, q),
             info={"warm_start": source, "ipopt": _jsonable_opts(self.ipopt_options),
+                  "compiled_oracles": self.compile, "compile_cached": self.compile_cached,
                   "n_variables": NQ * self.N, "n_constraints": int(len(self.lbg)),
                   "objective_scale": self.scale, "threads": self.threads,
                   "q0_on_target": bool(_q0_residual(problem, st) <= 1e-9)},
@@ -833,6 +878,7 @@ def benchmark_reference(problem: str | Problem = "paper_sinusoid",
         "points": int(len(res.t)), "objective": objective, "threads": threads,
         "status": res.status,
         "iterations": res.iterations, **res.timings,
+        "compile_cached": res.info.get("compile_cached"),
         "constraint_violation": res.violation["max"],
         "manipulability_mean": float(np.mean(res.manipulability)),
     }
