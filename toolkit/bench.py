@@ -149,8 +149,11 @@ def fastest(methods: dict[str, Any], family_prefix: str | None = None,
 
 
 def ratios(methods: dict[str, Any], base: str | None = None) -> dict[str, float]:
-    """Median of every method over ``base``'s (default: the fastest box-enforcing QP
-    method), and of each qpsolvers per-call method over the same solver on the fast path."""
+    """Median ratios: every method over ``base`` and each qpsolvers method over its fast path.
+
+    ``base`` defaults to the fastest box-enforcing QP method; the fast-path pairs are
+    :data:`SAME_SOLVER`.
+    """
     base = base or fastest(methods, box=True)
     out: dict[str, float] = {}
     if base is None or "median_us" not in methods.get(base, {}):

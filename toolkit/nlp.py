@@ -436,10 +436,12 @@ class TrajectoryNLP:
         # The targets are a parameter of the NLP (not constants in it), so its compiled
         # derivative oracles serve every path with the same grid length and robot.
         Xd = ca.MX.sym("X_d", 3, N)
-        self.p_targets = problem.trajectory.sample(self.times[1:]).T.ravel(order="F")  # vec (3, N)
+        self.p_targets = np.append(problem.trajectory.sample(self.times[1:]).T.ravel(order="F"),
+                                   1.0 / (N * self.scale))  # [vec X_d (3, N); w]
         res = st.eq.map(N, *map_args)(X, Xd)  # (5, N)
         phi = st.phi.map(N, *map_args)(X)  # (1, N)
-        f = -ca.sum2(phi) / (N * self.scale)
+        w = ca.MX.sym("w")  # 1 / (N scale): a parameter too, for the same reason
+        f = -ca.sum2(phi) * w
         g_parts = [ca.vec(res)]
         if N > 1:
             g_parts.append(ca.vec(X[:, 1:] - X[:, :-1]))
@@ -458,7 +460,7 @@ class TrajectoryNLP:
         self.ipopt_options = {**IPOPT_DEFAULTS, **(ipopt_options or {})}
         opts: dict[str, Any] = {"ipopt": self.ipopt_options, "print_time": False,
                                 "error_on_fail": False}
-        nlp = {"x": ca.vec(X), "f": f, "g": g, "p": ca.vec(Xd)}
+        nlp = {"x": ca.vec(X), "f": f, "g": g, "p": ca.vertcat(ca.vec(Xd), w)}
         try:
             self.solver = ca.nlpsol("rcm_reference", "ipopt", nlp, opts)
         except RuntimeError as e:

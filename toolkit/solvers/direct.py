@@ -28,7 +28,6 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from toolkit.exceptions import OptionError
 from toolkit.problem import Problem
 from toolkit.qp import ReducedQP
 from toolkit.solvers.base import Method

@@ -3,9 +3,9 @@
 The QP object (n = the robot's joints, n_eq = 3 + n_rcm, n_in = 0) is created and
 ``init``-ed at :meth:`reset` on the QP of the start state (before t = 0; the simulator calls
 :meth:`~toolkit.solvers.base.Method.prepare` and ``reset`` before its loop), with the
-joint-limit box through ProxSuite's dense box API (``box_constraints=True``, ProxSuite >= 0.6) or, when that is unavailable, as n inequality
-rows ``lb <= I q_dot <= ub``. Every later tick calls ``update(H, g, A, b, l_box, u_box)``
-on the persistent QP buffers of :class:`toolkit.qp.QPBuffers` (one compiled call writes
+joint-limit box through ProxSuite's dense box API (``box_constraints=True``, ProxSuite
+>= 0.6) or, when that is unavailable, as n inequality rows ``lb <= I q_dot <= ub``.
+Every later tick calls ``update(H, g, A, b, l_box, u_box)`` on the persistent QP buffers of :class:`toolkit.qp.QPBuffers` (one compiled call writes
 them; no Python-level rebuild; the preconditioner is kept) and solves with
 ``InitialGuess.WARM_START_WITH_PREVIOUS_RESULT``. Default tolerances: ``eps_abs = 1e-9``,
 ``eps_rel = 0``, duality gap checked at the same absolute tolerance (qpbenchmark's

@@ -51,8 +51,8 @@ from typing import Any
 import numpy as np
 
 from toolkit.exceptions import OptionError
-from toolkit.problem import Problem
 from toolkit.kkt import BoundResiduals
+from toolkit.problem import Problem
 from toolkit.qp import QPBuffers, ReducedQP, TickQPBuilder
 from toolkit.solvers.base import Method, Status, TickSolution
 
@@ -202,7 +202,7 @@ def classify(data: ReducedQP, x: np.ndarray | None, y: np.ndarray | None,
         r = residuals.checked(x, y, z_box)
         if r is not None:
             pr, du, gap = r
-            ev = {"primal": pr, "dual": du, "gap": gap, "tol": tol}
+            ev: dict[str, Any] = {"primal": pr, "dual": du, "gap": gap, "tol": tol}
             if not certified and _looks_infeasible(message):
                 ev["reason"] = "solver reports infeasibility"
                 return Status.INFEASIBLE, ev

@@ -317,13 +317,18 @@ class VPRNNBounded(VPRNN):
 
     name = "vprnn-bounded"
     extra_defaults = {"max_clamps": 7}
+    _qpbuf: Any = None
 
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         sol = super()._step(k, t, q)
         if sol.status is not Status.OK:
             return sol
-        d = self.tick(q, t)  # cheap; the views were overwritten by nothing since, but be safe
-        P, c, A, b, lb, ub = (np.array(d[key]) for key in ("P", "c", "A", "b", "lb", "ub"))
+        if self._qpbuf is None:  # the reduced QP alone: one small compiled call into buffers
+            from toolkit.qp import QPBuffers
+
+            self._qpbuf = QPBuffers(self.problem, compile=bool(self.opts["compile"]))
+            self._qpbuf.fast.inputs[2][:] = self.tick.p  # the network's own weights
+        P, c, A, b, lb, ub = self._qpbuf(q, t)  # views, overwritten only by the next tick
         x = sol.x
         tol = 1e-12
         viol = np.maximum(x - ub, lb - x)
