@@ -67,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=_positive_float, help="override the problem duration [s]")
     r.add_argument("--rcm-form", choices=["tangent", "paper"], help="override the RCM error form")
     r.add_argument("--progress", action="store_true", help="show a progress bar")
+    r.add_argument("--regime", choices=["kinematic", "dynamic"],
+                   help="override the problem's [dynamics] regime")
     r.set_defaults(handler=run_command)
 
     c = sub.add_parser("compare", help="run every available method on the identical problem")
@@ -75,6 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--duration", type=_positive_float, help="override the problem duration [s]")
     c.add_argument("--csv", help="write the comparison table here (default: compare_<problem>.csv)")
     c.add_argument("--json", action="store_true", help="print the rows as JSON")
+    c.add_argument("--regime", choices=["kinematic", "dynamic"],
+                   help="override the problem's [dynamics] regime")
     c.set_defaults(handler=compare_command)
 
     sub.add_parser("list", help="list methods and problems").set_defaults(handler=list_command)
@@ -109,6 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="report directory (default reports/<name>)")
     s.add_argument("--jobs", type=int, default=-1, help="parallel local processes (joblib)")
     s.add_argument("--scheduler", help="Dask scheduler address tcp://host:port")
+    s.add_argument("--methods", help="extra methods a,b run beside the study's own (plugins too)")
+    s.add_argument("--regime", choices=["kinematic", "dynamic"],
+                   help="run the study's runs in this regime (default: the study's own choice)")
     s.set_defaults(handler=study_command)
 
     b = sub.add_parser("bench", help="tick-time benchmark of every method, in one run")
@@ -139,6 +146,8 @@ def _problem(args: argparse.Namespace) -> Problem:
         problem = problem.with_(duration=args.duration)
     if getattr(args, "rcm_form", None):
         problem = problem.with_(rcm_form=args.rcm_form)
+    if getattr(args, "regime", None):
+        problem = problem.with_(dynamics=problem.dynamics.with_(regime=args.regime))
     return problem
 
 
@@ -156,6 +165,7 @@ def run_command(args: argparse.Namespace) -> int:
 
     problem = _problem(args)
     method = make_method(args.method, problem)
+    _plugin_warnings([args.method])
     res = run(problem, method, progress=args.progress)
     if args.out:
         res.save(args.out)
@@ -167,17 +177,38 @@ def run_command(args: argparse.Namespace) -> int:
               f"tracking max {s['tracking_error_max_m']:.3e} m, RCM max {s['rcm_error_max_m']:.3e} m, "
               f"mu mean {s['manipulability_mean']:.4f}, tick median {s['tick_us_median']:.1f} us, "
               f"status {s['status_counts']}")
+        if s.get("regime") == "dynamic":
+            print(f"dynamic regime: max |tau| {s['tau_abs_max_nm']:.2f} N m, saturated ticks "
+                  f"{s['saturated_ticks']}, incision force max {s['incision_force_max']:.3f} N "
+                  f"rms {s['incision_force_rms']:.3f} N"
+                  + (f"; ENDED EARLY: {s['end_reason']}" if s.get("ended_early") else ""))
     return 0
 
 
-def list_command(args: argparse.Namespace) -> int:
-    """``rcmkit list``: the registered methods and the shipped problems."""
-    from toolkit.problem import list_problems
-    from toolkit.solvers import available_methods
+def _plugin_warnings(names: list[str] | None = None) -> None:
+    """One stderr line per plugin problem (about ``names`` only, when given)."""
+    from toolkit.solvers import REGISTRY
 
+    for pp in REGISTRY.problems(names):
+        print(f"rcmkit: warning: {pp.line()}", file=sys.stderr)
+
+
+def list_command(args: argparse.Namespace) -> int:
+    """``rcmkit list``: the methods with their origin, and the shipped problems.
+
+    A broken plugin is one line on stderr (the exit code stays 0).
+    """
+    from toolkit.problem import list_problems
+    from toolkit.solvers import REGISTRY
+
+    entries = REGISTRY.entries()
+    width = max((len(n) for n in entries), default=0) + 2
+    kinds = {"builtin": "built-in", "plugin": "plugin", "runtime": "run time"}
     print("methods:")
-    for m in available_methods():
-        print(f"  {m}")
+    for name, e in entries.items():
+        origin = e.origin if e.kind == "runtime" else f"{kinds[e.kind]}: {e.origin}"
+        print(f"  {name:<{width}}{origin}")
+    _plugin_warnings()
     print("problems:")
     for name in list_problems():
         print(f"  {name}")
@@ -189,7 +220,9 @@ def compare_command(args: argparse.Namespace) -> int:
     from toolkit.compare import compare, format_table, write_csv
 
     problem = _problem(args)
-    rows = compare(problem, _names(getattr(args, "methods", None)))
+    names = _names(getattr(args, "methods", None))
+    _plugin_warnings(names)
+    rows = compare(problem, names)
     path = Path(args.csv) if getattr(args, "csv", None) else Path(f"compare_{problem.name}.csv")
     write_csv(rows, path)
     if getattr(args, "json", False):
@@ -305,6 +338,11 @@ def bench_command(args: argparse.Namespace) -> int:
         print("ratios: " + ", ".join(f"{k} {v:.1f}" for k, v in report["ratios"].items()
                                      if k.split("/")[1] != report.get("fastest_qp")
                                      or k.startswith(("cvxpy-", "qp-"))))
+        dyn = report.get("dynamic", {})
+        if "loop" in dyn:
+            print(f"dynamic regime ({dyn['simulated_s']:g} s at 1 kHz): real-time factor "
+                  f"{dyn['loop']['real_time_factor']:.2f}x plant + controller, "
+                  f"{dyn['vprnn']['real_time_factor']:.2f}x with VPRNN")
         for t in report["targets"]:
             print(f"[{'x' if t['met'] else ' '}] {t['target']}: {t['note']}")
     return 0

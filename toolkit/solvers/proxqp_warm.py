@@ -1,12 +1,13 @@
 """``proxqp-warm``: one persistent ProxSuite dense QP, updated in place and warm-started each tick.
 
-The QP object (n = the robot's joints, n_eq = 3 + n_rcm, n_in = 0) is created and
-``init``-ed at :meth:`reset` on the QP of the start state (before t = 0; the simulator calls
+The QP object (n joints, n_eq = 3 + n_rcm, n_in = 0) is created and ``init``-ed at
+:meth:`reset` on the QP of the start state (before t = 0; the simulator calls
 :meth:`~toolkit.solvers.base.Method.prepare` and ``reset`` before its loop), with the
 joint-limit box through ProxSuite's dense box API (``box_constraints=True``, ProxSuite
 >= 0.6) or, when that is unavailable, as n inequality rows ``lb <= I q_dot <= ub``.
-Every later tick calls ``update(H, g, A, b, l_box, u_box)`` on the persistent QP buffers of :class:`toolkit.qp.QPBuffers` (one compiled call writes
-them; no Python-level rebuild; the preconditioner is kept) and solves with
+Every later tick calls ``update(H, g, A, b, l_box, u_box)`` on the persistent QP buffers
+of :class:`toolkit.qp.QPBuffers` (one compiled call writes them; no Python-level rebuild;
+the preconditioner is kept) and solves with
 ``InitialGuess.WARM_START_WITH_PREVIOUS_RESULT``. Default tolerances: ``eps_abs = 1e-9``,
 ``eps_rel = 0``, duality gap checked at the same absolute tolerance (qpbenchmark's
 high_accuracy settings for proxqp). This module only translates; status, residuals and
@@ -147,7 +148,7 @@ class ProxqpWarm(QPMethod):
         m.update({"solver": "proxqp (dense, persistent)",
                   "solver_version": getattr(proxsuite, "__version__", None),
                   "settings": dict(self.settings, max_iter=self.max_iter),
-                  "box_handling": "dense box API" if self.use_box else f"{self.n} inequality rows",
+                  "box_handling": "dense box API" if self.use_box else f"{self.nq} inequality rows",
                   "initial_guess": ("WARM_START_WITH_PREVIOUS_RESULT" if self.warm_start
                                     else "NO_INITIAL_GUESS"),
                   "update_preconditioner": self.update_preconditioner})
