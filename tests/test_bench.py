@@ -22,10 +22,9 @@ METHOD_KEYS = {"median_us", "p99_us", "p999_us", "max_us", "setup_s", "deadline_
 def report(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "bench.json"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    r = subprocess.run([sys.executable, "-m", "toolkit", "bench", "--json", "--ticks", "30",
-                        "--methods", ",".join(METHODS), "--no-batched", "--no-reference",
-                        "--out", str(out)], capture_output=True, text=True, cwd=ROOT, env=env,
-                       timeout=600)
+    cmd = [sys.executable, "-m", "toolkit", "bench", "--json", "--ticks", "30", "--methods",
+           ",".join(METHODS), "--no-batched", "--no-reference", "--no-dynamic", "--out", str(out)]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     rep = json.loads(r.stdout)
     assert json.loads(out.read_text()) == rep
@@ -53,7 +52,8 @@ def test_bench_json_schema(report):
     assert "floor" not in report["methods"]["vprnn"]
     assert report["fastest_qp"] in ("daqp-direct", "qp-daqp")
     assert "qp-daqp/daqp-direct" in report["ratios"]
-    assert len(report["targets"]) == len(TARGETS)
+    assert [t["target"] for t in report["targets"]] == [t[0] for t in TARGETS]
+    assert "batched" not in report and "reference" not in report and "dynamic" not in report
     for t in report["targets"]:
         assert {"target", "measured", "met", "note"} <= set(t)
         if t["measured"] is None:

@@ -125,6 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", help="also write the JSON here")
     b.add_argument("--no-batched", action="store_true", help="skip the batched VPRNN runs")
     b.add_argument("--no-reference", action="store_true", help="skip the trajectory reference")
+    b.add_argument("--no-dynamic", action="store_true", help="skip the dynamic-regime run")
     b.set_defaults(handler=bench_command)
 
     a = sub.add_parser("animate", help="GIF of the arm, tool, trocar and paths of a run file")
@@ -314,7 +315,8 @@ def bench_command(args: argparse.Namespace) -> int:
             if m not in avail:
                 raise UnknownMethodError(m, avail)
     report = bench(ticks=args.ticks, methods=methods, progress=not args.json,
-                   batched=not args.no_batched, reference=not args.no_reference)
+                   batched=not args.no_batched, reference=not args.no_reference,
+                   dynamic=not args.no_dynamic)
     text = json.dumps(report, indent=2)
     if args.out:
         atomic_write_bytes(args.out, lambda f: f.write(text.encode()))
