@@ -147,6 +147,10 @@ class Method:
 
     #: whether :meth:`prepare` has run
     prepared: bool = False
+    #: whether the default :meth:`_prepare` runs one dry tick (the built-in families, whose
+    #: compiled code is built or loaded at their first call, set it; a method with side
+    #: effects per tick leaves it False and does its one-off work in ``__init__``/``_prepare``)
+    dry_tick: ClassVar[bool] = False
 
     def prepare(self) -> None:
         """Do every one-off piece of work before t = 0 (the simulator calls it before the loop).
@@ -161,11 +165,13 @@ class Method:
         self._prepare()
 
     def _prepare(self) -> None:
-        """Default set-up: one dry tick at the start state (q0, t0), then a reset.
+        """Default set-up: with ``dry_tick``, one dry tick at the start state (q0, t0), then a reset.
 
         Whatever a method builds lazily at its first tick (compiled Functions, buffers) is
         built here; the simulator resets the method again before its first real tick.
         """
+        if not self.dry_tick:
+            return
         q0 = np.array(self.problem.q0, dtype=float)
         self.reset(q0.copy())
         self.step(0, float(self.problem.times()[0]), q0)

@@ -387,6 +387,8 @@ class Mpc(Method):
     ``clipped`` (how far qd_0 was clipped into Omega, inf-norm).
     """
 
+    dry_tick = True  # prepare() runs one tick before t = 0 (compiled code built or loaded)
+
     name = "mpc"
     has_kkt = True
     rti = False

@@ -88,6 +88,8 @@ class NullSpace(Method):
     and J2 N1), ``task1_residual``, ``task2_residual``.
     """
 
+    dry_tick = True  # prepare() runs one tick before t = 0 (compiled code built or loaded)
+
     name = "nullspace"
     has_kkt = False
 

@@ -292,6 +292,8 @@ class QPMethod(Method):
     ``builds`` counts buffer and solver set-ups (structural evidence for tests).
     """
 
+    dry_tick = True  # prepare() runs one tick before t = 0 (compiled code built or loaded)
+
     has_kkt = True
     family = "qp"
     #: option names a subclass adds (anything else is rejected with OptionError)

@@ -59,6 +59,8 @@ class ProjectionRNN(Method):
     Extras: ``substeps``, ``fixed_point_residual`` ``|P_Omega(r) - x|_inf``, ``eq_residual``.
     """
 
+    dry_tick = True  # prepare() runs one tick before t = 0 (compiled code built or loaded)
+
     name = "rnn-jin"
     has_kkt = True
     with_rcm = False

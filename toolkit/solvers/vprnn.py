@@ -86,6 +86,8 @@ _COMMON = {
 class _PaperNetwork(Method):
     """Common set-up of the networks on the paper form W z = l."""
 
+    dry_tick = True  # prepare() runs one tick before t = 0 (compiled code built or loaded)
+
     has_kkt = True
     extra_defaults: dict[str, Any] = {}
     derivatives = False
@@ -228,8 +230,8 @@ class VPRNN(_PaperNetwork):
         V = 0.5 * float(delta @ delta)
         extras = {"delta": delta, "delta_norm": math.sqrt(2.0 * V), "V": V, "gain": G,
                   "path": "fast"}
-        if not (math.isfinite(V) and math.isfinite(float(x.sum() + lam.sum() + o["psi"].sum()
-                                                          + o["lam3"].sum()))):
+        # z now holds every block (q_dot, psi, lambda1..3): one sum is finite iff all are
+        if not (math.isfinite(V) and math.isfinite(float(z.sum()))):
             return TickSolution(x=np.zeros(self.nq), status=Status.NAN, solve_time=t1 - t0,
                                 extras={**extras, "error": "non-finite z"})
         sol = TickSolution(x=x, status=Status.OK, solve_time=t1 - t0, extras=extras)
