@@ -146,3 +146,20 @@ def test_bound_residuals_equal_numpy_residuals(problem):
         assert np.allclose(r, residuals_np(*d, x, y, z), rtol=1e-12, atol=1e-14)
         x[1] = np.nan
         assert kk.checked(x, y, z) is None  # a non-finite point is never given residuals
+
+
+@pytest.mark.parametrize("name", ["vprnn", "vprnn-bounded", "nullspace"])
+def test_prepare_leaves_nothing_to_build_in_the_ticks(problem, name):
+    """After prepare() and reset(), no tick creates or compiles a CasADi Function."""
+    from toolkit import fastpath
+    from toolkit.solvers import make_method
+
+    pr = problem.with_(duration=0.03)
+    m = make_method(name, pr)
+    m.prepare()
+    m.reset(pr.q0.copy())
+    stats = dict(fastpath.STATS)
+    q = pr.q0.copy()
+    for k, t in enumerate(pr.times()[:20]):
+        q = q + pr.dt * m.step(k, float(t), q).x
+    assert fastpath.STATS == stats
