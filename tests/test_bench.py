@@ -48,8 +48,8 @@ def test_bench_json_schema(report):
         assert {"qp_data_us", "solve_us"} == set(v["floor"])
         assert v["overhead_us"] == pytest.approx(
             v["median_us"] - v["floor"]["qp_data_us"] - v["floor"]["solve_us"])
-    assert report["methods"]["vprnn"]["box"] is False
-    assert "floor" not in report["methods"]["vprnn"]
+    v = report["methods"]["vprnn"]
+    assert v["box"] is False and set(v["floor"]) == {"compiled_tick_us"}
     assert report["fastest_qp"] in ("daqp-direct", "qp-daqp")
     assert "qp-daqp/daqp-direct" in report["ratios"]
     assert [t["target"] for t in report["targets"]] == [t[0] for t in TARGETS]

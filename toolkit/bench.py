@@ -6,9 +6,10 @@ ticks, 5000 by default):
 * per method: median, p99, p99.9 and max tick time [us], the one-off set-up before t = 0
   (``setup_s``: ``Method.prepare`` and ``reset``, timed by the simulator: compilation,
   loading, solver set-up and first calls are there, never in a tick), deadline misses at
-  the problem's dt, and for every QP method its **floors**: the fused compiled call that
-  writes the QP (kinematics included, ``qp_data_us``) and the family's solver call on the
-  same data (``solve_us``), with the overhead ``median - floors`` and its ratio;
+  the problem's dt, and its **floors** (``Method.floor_calls``): for every QP method the
+  fused compiled call that writes the QP (kinematics included, ``qp_data_us``) and the
+  family's solver call on the same data (``solve_us``); for VPRNN its one compiled tick
+  call (``compiled_tick_us``); with the overhead ``median - floors`` and its ratio;
 * the bare floor (fused kinematics and an empty CasADi call, compiled and VM);
 * ratios between methods (every method over the fastest box-enforcing QP method, and each
   qpsolvers per-call method over the same solver on the fast path);
@@ -124,17 +125,15 @@ def bench_methods(problem: Any, ticks: int, methods: list[str], progress: bool =
             "kkt_residual_max": sm["kkt_residual_max"],
             "tracking_error_max_m": sm["tracking_error_max_m"],
         }
-        if isinstance(m, QPMethod):
-            k = len(tu) // 2
-            calls = m.floor_calls(res.series["q"][k], float(res.series["t"][k]))
-            if calls:
-                n = min(2000, max(200, ticks))
-                f = {"qp_data_us": _floor_us(calls["qp_data"], n),
-                     "solve_us": _floor_us(calls["solve"], n)}
-                entry["floor"] = f
-                base = f["qp_data_us"] + f["solve_us"]
-                entry["overhead_us"] = entry["median_us"] - base
-                entry["overhead_ratio"] = entry["median_us"] / base if base > 0 else None
+        k = len(tu) // 2
+        calls = m.floor_calls(res.series["q"][k], float(res.series["t"][k]))
+        if calls:
+            n = min(2000, max(200, ticks))
+            f = {f"{c}_us": _floor_us(fn, n) for c, fn in calls.items()}
+            entry["floor"] = f
+            base = sum(f.values())
+            entry["overhead_us"] = entry["median_us"] - base
+            entry["overhead_ratio"] = entry["median_us"] / base if base > 0 else None
         out[name] = entry
     return out
 
@@ -211,9 +210,10 @@ def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
             else f"missed: ratio {val:.1f} < {bound:g}")
         fl = meth.get(who, {}).get("floor") if kind in ("median", "p99") else None
         if not met and fl:
-            note += (f"; bounded by: QP data call {fl['qp_data_us']:.1f} us + solver call "
-                     f"{fl['solve_us']:.1f} us, the rest ({meth[who]['overhead_us']:.1f} us at "
-                     "the median) Python glue, classification and the simulator loop")
+            parts = " + ".join(f"{k[:-3].replace('_', ' ')} {v:.1f} us" for k, v in fl.items())
+            note += (f"; bounded by: {parts} (compiled/solver calls), the rest "
+                     f"({meth[who]['overhead_us']:.1f} us at the median) Python around them "
+                     "and the simulator loop")
         row = {"target": desc, "measured": val, "met": bool(met), "note": note}
         if who is not None:
             row["method"] = who

@@ -327,12 +327,12 @@ def bench_command(args: argparse.Namespace) -> int:
         print("floor [us]: " + ", ".join(f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}"
                                          for k, v in report["floor"].items()))
         print(f"{'method':<22}{'median us':>10}{'p99 us':>10}{'max us':>10}{'setup s':>9}"
-              f"{'QP data':>9}{'solver':>9}{'overhead':>10}")
+              "   floors us (QP data + solver | compiled tick) and overhead")
         for k, v in report["methods"].items():
             if "median_us" in v:
                 fl = v.get("floor") or {}
-                extra = (f"{fl['qp_data_us']:>9.1f}{fl['solve_us']:>9.1f}"
-                         f"{v['overhead_us']:>7.1f} ({v['overhead_ratio']:.1f}x)") if fl else ""
+                extra = ("   " + " + ".join(f"{x:.1f}" for x in fl.values())
+                         + f"; {v['overhead_us']:.1f} ({v['overhead_ratio']:.1f}x)") if fl else ""
                 print(f"{k:<22}{v['median_us']:>10.1f}{v['p99_us']:>10.1f}{v['max_us']:>10.0f}"
                       f"{v['setup_s']:>9.3f}{extra}")
             else:

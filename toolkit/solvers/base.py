@@ -204,6 +204,14 @@ class Method:
             sol.primal_residual = sol.dual_residual = sol.duality_gap = None
         return sol
 
+    def floor_calls(self, q: np.ndarray, t: float) -> dict[str, Any]:
+        """Zero-argument calls of the tick's compiled parts at (q, t), for the bench floors.
+
+        ``{}`` (the default): none; ``rcmkit bench`` times each call and reports the tick's
+        overhead over their sum.
+        """
+        return {}
+
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:  # pragma: no cover
         """The method's tick (may raise; :meth:`step` guards it)."""
         raise NotImplementedError

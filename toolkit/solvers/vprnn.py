@@ -208,6 +208,14 @@ class VPRNN(_PaperNetwork):
             return self._step_fast(fast, t, q)
         return self._step_clear(k, t, q)
 
+    def floor_calls(self, q: np.ndarray, t: float) -> dict[str, Any]:
+        """The bench floor: the one compiled call of the fast tick at (q, t)."""
+        fast = self._fast_tick()
+        if fast is None or self.delta is None or self.t_prev is None:
+            return {}
+        d, G = self.delta.copy(), self._gain(self.t_prev, t)
+        return {"compiled_tick": lambda: fast(q, t, d, G, self.lo, self.hi)}
+
     def _step_fast(self, fast: FastVPRNNTick, t: float, q: np.ndarray) -> TickSolution:
         """Fast path: one compiled call (closed form, structured solve, KKT residuals)."""
         t0 = time.perf_counter()
@@ -320,6 +328,14 @@ class VPRNNBounded(VPRNN):
     name = "vprnn-bounded"
     extra_defaults = {"max_clamps": 7}
     _qpbuf: Any = None
+
+    def floor_calls(self, q: np.ndarray, t: float) -> dict[str, Any]:
+        """VPRNN's compiled tick and the reduced-QP call (the bench floors)."""
+        calls = super().floor_calls(q, t)
+        if calls and self._qpbuf is not None:
+            buf = self._qpbuf
+            calls["qp_data"] = lambda: buf(q, t)
+        return calls
 
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         sol = super()._step(k, t, q)
