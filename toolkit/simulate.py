@@ -78,7 +78,8 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         on_tick: Callable[[int, TickSolution], None] | None = None, *,
         fallback: Method | str | None = None, time_budget_us: float | None = None,
         check_feasibility: bool = True, regime: str | None = None,
-        stop_at_limit: bool = False, **method_options: Any) -> RunResult:
+        stop_at_limit: bool = False, deadline_us: float | None = None,
+        **method_options: Any) -> RunResult:
     """Run ``method`` in closed loop on ``problem`` for ``problem.n_ticks`` ticks.
 
     Args:
@@ -108,6 +109,9 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
             series holds every tick up to and including that one (summary
             ``stopped_at_limit``; ``first_limit_violation_s`` is reported either way).
             Kinematic regime only (the dynamic regime has its own end-early rules).
+        deadline_us: a tick slower than this [us] counts in the summary's
+            ``deadline_misses`` (default: the problem's dt; the command is still used, unlike
+            ``time_budget_us``).
         **method_options: passed to the method factory when ``method`` is a name.
 
     Returns:
@@ -148,9 +152,16 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
     used_fb = np.zeros(N, dtype=bool)
     errors: dict[str, int] = {}
     q[0] = problem.q0
+    # Every one-off piece of work (compilation, loading, solver set-up, first calls) is done
+    # before t = 0 and reported as setup_s, never hidden in the first tick.
+    t_setup = time.perf_counter()
+    m.prepare()
+    if fb is not None:
+        fb.prepare()
     m.reset(problem.q0.copy())
     if fb is not None:
         fb.reset(problem.q0.copy())
+    setup_s = time.perf_counter() - t_setup
     it = range(N)
     if progress:
         from tqdm import tqdm
@@ -253,7 +264,8 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
     }
     if dyn_run is not None:
         meta["dynamics"] = dyn_run.meta
-    summary = summarize(series, problem.name, m.name, dt)
+    summary = summarize(series, problem.name, m.name, dt, setup_s=setup_s,
+                        deadline_us=dt * 1e6 if deadline_us is None else deadline_us)
     summary["regime"] = regime
     summary["stopped_at_limit"] = meta["stopped_at_limit"] = stopped
     if dyn_run is not None:

@@ -206,6 +206,38 @@ class Method:
     def reset(self, q0: np.ndarray) -> None:
         """Start a run at q0 (clears any warm start / network state)."""
 
+    #: whether :meth:`prepare` has run
+    prepared: bool = False
+    #: whether the default :meth:`_prepare` runs one dry tick (the built-in families, whose
+    #: compiled code is built or loaded at their first call, set it; a method with side
+    #: effects per tick leaves it False and does its one-off work in ``__init__``/``_prepare``)
+    dry_tick: ClassVar[bool] = False
+
+    def prepare(self) -> None:
+        """Do every one-off piece of work before t = 0 (the simulator calls it before the loop).
+
+        Compilation, loading of compiled code, solver set-up and first calls belong here, not
+        in the first tick; the simulator times this call and reports it as ``setup_s``.
+        Idempotent. Subclasses extend :meth:`_prepare`.
+        """
+        if self.prepared:
+            return
+        self.prepared = True
+        self._prepare()
+
+    def _prepare(self) -> None:
+        """Default set-up: with ``dry_tick``, one dry tick at the start state (q0, t0), then a reset.
+
+        Whatever a method builds lazily at its first tick (compiled Functions, buffers) is
+        built here; the simulator resets the method again before its first real tick.
+        """
+        if not self.dry_tick:
+            return
+        q0 = np.array(self.problem.q0, dtype=float)
+        self.reset(q0.copy())
+        self.step(0, float(self.problem.times()[0]), q0)
+        self.reset(q0.copy())
+
     def step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         """Joint velocity for tick ``k`` at time ``t`` [s] and configuration ``q`` (7,).
 
@@ -226,7 +258,9 @@ class Method:
                                 extras={"error": f"{type(e).__name__}: {e}",
                                         "traceback": traceback.format_exc(limit=3)})
         x = sol.x
-        if x is None or np.shape(x) != (nq,) or not np.all(np.isfinite(x)):
+        # a finite sum means every entry is finite (NaN and inf propagate through a sum)
+        if x is None or np.shape(x) != (nq,) or not (math.isfinite(x.sum())
+                                                     or np.all(np.isfinite(x))):
             sol.extras["discarded_x"] = x
             sol.x = np.zeros(nq)
             sol.status = Status.NAN
@@ -241,6 +275,14 @@ class Method:
                 sol.extras["method_status"] = str(sol.status)
                 sol.status = Status.OUTSIDE_LIMITS
         return sol
+
+    def floor_calls(self, q: np.ndarray, t: float) -> dict[str, Any]:
+        """Zero-argument calls of the tick's compiled parts at (q, t), for the bench floors.
+
+        ``{}`` (the default): none; ``rcmkit bench`` times each call and reports the tick's
+        overhead over their sum.
+        """
+        return {}
 
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:  # pragma: no cover
         """The method's tick (may raise; :meth:`step` guards it)."""

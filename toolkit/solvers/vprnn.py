@@ -86,6 +86,8 @@ _COMMON = {
 class _PaperNetwork(Method):
     """Common set-up of the networks on the paper form W z = l."""
 
+    dry_tick = True  # prepare() runs one tick before t = 0 (compiled code built or loaded)
+
     has_kkt = True
     extra_defaults: dict[str, Any] = {}
     derivatives = False
@@ -206,6 +208,14 @@ class VPRNN(_PaperNetwork):
             return self._step_fast(fast, t, q)
         return self._step_clear(k, t, q)
 
+    def floor_calls(self, q: np.ndarray, t: float) -> dict[str, Any]:
+        """The bench floor: the one compiled call of the fast tick at (q, t)."""
+        fast = self._fast_tick()
+        if fast is None or self.delta is None or self.t_prev is None:
+            return {}
+        d, G = self.delta.copy(), self._gain(self.t_prev, t)
+        return {"compiled_tick": lambda: fast(q, t, d, G, self.lo, self.hi)}
+
     def _step_fast(self, fast: FastVPRNNTick, t: float, q: np.ndarray) -> TickSolution:
         """Fast path: one compiled call (closed form, structured solve, KKT residuals)."""
         t0 = time.perf_counter()
@@ -228,8 +238,8 @@ class VPRNN(_PaperNetwork):
         V = 0.5 * float(delta @ delta)
         extras = {"delta": delta, "delta_norm": math.sqrt(2.0 * V), "V": V, "gain": G,
                   "path": "fast"}
-        if not (math.isfinite(V) and math.isfinite(float(x.sum() + lam.sum() + o["psi"].sum()
-                                                          + o["lam3"].sum()))):
+        # z now holds every block (q_dot, psi, lambda1..3): one sum is finite iff all are
+        if not (math.isfinite(V) and math.isfinite(float(z.sum()))):
             return TickSolution(x=np.zeros(self.nq), status=Status.NAN, solve_time=t1 - t0,
                                 extras={**extras, "error": "non-finite z"})
         sol = TickSolution(x=x, status=Status.OK, solve_time=t1 - t0, extras=extras)
@@ -317,13 +327,26 @@ class VPRNNBounded(VPRNN):
 
     name = "vprnn-bounded"
     extra_defaults = {"max_clamps": 7}
+    _qpbuf: Any = None
+
+    def floor_calls(self, q: np.ndarray, t: float) -> dict[str, Any]:
+        """VPRNN's compiled tick and the reduced-QP call (the bench floors)."""
+        calls = super().floor_calls(q, t)
+        if calls and self._qpbuf is not None:
+            buf = self._qpbuf
+            calls["qp_data"] = lambda: buf(q, t)
+        return calls
 
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         sol = super()._step(k, t, q)
         if sol.status is not Status.OK:
             return sol
-        d = self.tick(q, t)  # cheap; the views were overwritten by nothing since, but be safe
-        P, c, A, b, lb, ub = (np.array(d[key]) for key in ("P", "c", "A", "b", "lb", "ub"))
+        if self._qpbuf is None:  # the reduced QP alone: one small compiled call into buffers
+            from toolkit.qp import QPBuffers
+
+            self._qpbuf = QPBuffers(self.problem, compile=bool(self.opts["compile"]))
+            self._qpbuf.fast.inputs[2][:] = self.tick.p  # the network's own weights
+        P, c, A, b, lb, ub = self._qpbuf(q, t)  # views, overwritten only by the next tick
         x = sol.x
         tol = 1e-12
         viol = np.maximum(x - ub, lb - x)
