@@ -15,7 +15,9 @@ the null-space controller track to <= 1e-5 m with the RCM at <= 1e-5 m (kinemati
 first-order integration over 1 ms ticks: measured 1.4-3.7 um); the VPRNN family and the
 ZNN start from z = 0 with the transient of (27) (measured 4-6.5e-5 m tracking) -> <= 1e-4 m,
 RCM <= 1e-5 m; the GNN and the RNNs of Jin et al. are mm-level (measured up to 4.7 mm
-tracking and 7.9 mm RCM) -> <= 1e-2 m. No tick may leave the joint limits.
+tracking and 7.9 mm RCM) -> <= 1e-2 m; the MPC family meets the tasks exactly only at its
+stage points (every 10 ticks) and drifts between them (measured up to 0.12 mm tracking on
+Tiago) -> <= 1e-3 m. No tick may leave the joint limits.
 """
 
 from __future__ import annotations
@@ -57,6 +59,7 @@ BASE = tomllib.loads((PROBLEMS_DIR / "paper_sinusoid.toml").read_text())
 QP_LIKE = 1e-5
 VPRNN_TRACK = 1e-4
 MM_LEVEL = 1e-2
+MPC_STAGE = 1e-3
 FAST = ["vprnn", "znn", "gnn", "rnn-jin", "rnn-jin-rcm", "nullspace", "proxqp-warm", "qp-daqp",
         "qp-quadprog"]
 
@@ -137,6 +140,8 @@ def bounds(method: str) -> tuple[float, float]:
         return MM_LEVEL, MM_LEVEL
     if method.startswith("vprnn") or method == "znn":
         return VPRNN_TRACK, QP_LIKE
+    if method.startswith("mpc"):
+        return MPC_STAGE, MPC_STAGE
     return QP_LIKE, QP_LIKE
 
 
@@ -165,20 +170,9 @@ def test_methods_on_other_arms(arm, method, monkeypatch):
     check_run(arm, method)
 
 
-#: Methods still written for 7 joints (``NQ = 7`` in toolkit/solvers/mpc.py, merged after this
-#: work began): expected to fail on the other arms until they follow ``robot.nq``.
-SEVEN_ONLY = {"mpc", "mpc-rti"}
-
-
-def _every(m: str):
-    if m in SEVEN_ONLY:
-        return pytest.param(m, marks=pytest.mark.xfail(reason="7-joint only (NQ = 7)", strict=False))
-    return m
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("arm", list(ARMS))
-@pytest.mark.parametrize("method", [_every(m) for m in available_methods() if m not in FAST])
+@pytest.mark.parametrize("method", [m for m in available_methods() if m not in FAST])
 def test_every_method_on_other_arms(arm, method, monkeypatch):
     monkeypatch.setenv("RCMKIT_COMPILE", "0")
     check_run(arm, method)

@@ -314,6 +314,13 @@ def bench(ticks: int = 5000, methods: list[str] | None = None, progress: bool = 
     if dynamic:
         report["dynamic"] = bench_dynamic()
     report["targets"] = check_targets(report)
+    rti = report["methods"].get("mpc-rti", {})
+    if "median_us" in rti:  # N = 10 stages, one SQP iteration per tick (issue 14's target)
+        med = rti["median_us"]
+        report["targets"].append({"target": "mpc-rti (N = 10) tick <= 1000 us median",
+                                  "measured": med, "met": bool(med <= 1000.0),
+                                  "note": "met" if med <= 1000.0 else
+                                  f"missed by {med - 1000.0:.0f} us ({med / 1000.0:.2f}x)"})
     dyn = report.get("dynamic", {})
     if "vprnn" in dyn:
         f = dyn["vprnn"]["real_time_factor"]

@@ -13,8 +13,8 @@ reference, so N = infinity *is* the trajectory reference)::
           max(-qd_max, alpha (q_min - q)) <= qd_0 <= min(qd_max, alpha (q_max - q))
 
 plus ``sum_i sum_j r_j qd_{i,j}^2 / N`` in the scaled objective, ``r = qd_reg`` (default
-1e-3 on joint 7 only, 0 elsewhere): for a straight tool the last joint (the roll about the
-shaft) moves neither the tip, nor the shaft line, nor mu, so without it q_7 of the plan is
+1e-3 on the last joint only, 0 elsewhere): for a straight tool the last joint (the roll about
+the shaft) moves neither the tip, nor the shaft line, nor mu, so without it q_n of the plan is
 not unique (a flat direction of the NLP -- the offline reference has it too, and there the
 solver picks any roll); the term picks the slowest roll, leaves mu untouched, and lets the
 RTI's Newton steps converge (with 1e-6 on all joints, 25 iterations were not enough).
@@ -28,7 +28,7 @@ constraint puts the command qd_0 inside the tick box Omega of the other methods 
 §2.4). The command is ``qd_0``. Because the tip must be on X_d(t + h) after one stage, the
 plan acts as a dead-beat feedback with gain 1/h on the tracking and RCM errors.
 
-**Variables** ``w = [q_0, qd_0, q_1, qd_1, ..., qd_{N-1}, q_N]`` (7 + 14 N) and constraints
+**Variables** ``w = [q_0, qd_0, q_1, qd_1, ..., qd_{N-1}, q_N]`` (n + 2 n N) and constraints
 ``g = [dyn_0, dyn_1, eq_1, ..., dyn_{N-1}, eq_{N-1}, eq_N]`` are ordered stage by stage, so
 fatrop and HPIPM detect the optimal-control structure automatically. The only NLP
 parameter is the current time t; the measured q enters as the bounds of q_0. The NLP is an
@@ -88,7 +88,6 @@ from toolkit.nlp import IPOPT_DEFAULTS, OBJECTIVES, StageFunctions, project_to_c
 from toolkit.problem import Problem
 from toolkit.solvers.base import Method, Status, TickSolution, check_options
 
-NQ = 7
 _N_EQ = 5  # tip (3) + tangent RCM (2)
 
 #: Stage length of the default horizon grid, as a multiple of the problem's tick dt.
@@ -102,7 +101,7 @@ _DEFAULTS: dict[str, Any] = {
     "solver": None,  # mpc: "fatrop" | "ipopt" (None: fatrop if available); mpc-rti: QP solver
     "solver_options": None,  # dict passed to the solver (its own option names)
     "tol": None,  # mpc: solver tolerance (1e-8); mpc-rti: sqpmethod tol_pr/tol_du (1e-6)
-    "qd_reg": None,  # velocity regularisation weights (7,) or a float; None: 1e-3 on joint 7
+    "qd_reg": None,  # velocity regularisation weights (n,) or a float; None: 1e-3 on the last joint
     "compile": True,  # JIT-compile the stage Function and its derivatives (needs a C compiler)
 }
 
@@ -139,7 +138,7 @@ _STAGE_CACHE: dict[str, ca.Function] = {}
 
 def stage_function(problem: Problem, objective: str = "mu",
                    compile: bool = True) -> tuple[ca.Function, bool]:
-    """``(q (7,), t) -> (res (5,), phi)``: the offline stage residual and objective at time t.
+    """``(q (n,), t) -> (res (5,), phi)``: the offline stage residual and objective at time t.
 
     ``res = [f1(q) - X_d(t); E_rcm^tangent(q)]`` and ``phi`` are those of
     :class:`toolkit.nlp.StageFunctions` with the target ``X_d(t)`` of the problem's
@@ -153,7 +152,7 @@ def stage_function(problem: Problem, objective: str = "mu",
     from toolkit.fastpath import compile_enabled, compiler
 
     st = StageFunctions(problem, objective)
-    q = ca.SX.sym("q", NQ)
+    q = ca.SX.sym("q", problem.robot.nq)
     t = ca.SX.sym("t")
     res = st.eq(q, problem.trajectory.expr(t))
     f = ca.Function("mpc_stage", [q, t], [res, st.phi(q)], ["q", "t"], ["res", "phi"])
@@ -176,7 +175,7 @@ class Plan:
 
     Attributes:
         t0: time of the measured state q[0] [s]; h: stage length [s].
-        q: (N+1, 7) planned states [rad]; qdot: (N, 7) planned velocities [rad/s].
+        q: (N+1, n) planned states [rad]; qdot: (N, n) planned velocities [rad/s].
         w, lam_g, lam_x: the NLP's primal point and multipliers (for the warm start).
         status: the solve's :class:`Status`; return_status: the solver's own word.
     """
@@ -213,11 +212,16 @@ class HorizonNLP:
             raise OptionError(f"stage_dt must be a positive number of seconds, got {h!r}")
         if objective not in OBJECTIVES:
             raise OptionError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
-        reg = np.array([0, 0, 0, 0, 0, 0, 1e-3]) if qd_reg is None else qd_reg
+        nq = problem.robot.nq
+        if qd_reg is None:  # the last joint (the tool's roll) only
+            reg = np.zeros(nq)
+            reg[-1] = 1e-3
+        else:
+            reg = qd_reg
         try:
-            reg = np.broadcast_to(np.asarray(reg, dtype=float), (NQ,)).copy()
+            reg = np.broadcast_to(np.asarray(reg, dtype=float), (nq,)).copy()
         except (TypeError, ValueError) as e:
-            raise OptionError(f"qd_reg must be a number or 7 numbers, got {qd_reg!r}") from e
+            raise OptionError(f"qd_reg must be a number or {nq} numbers, got {qd_reg!r}") from e
         if not (np.all(np.isfinite(reg)) and np.all(reg >= 0)):
             raise OptionError(f"qd_reg must be non-negative, got {qd_reg!r}")
         self.problem, self.N, self.h, self.objective = problem, int(N), float(h), objective
@@ -227,9 +231,9 @@ class HorizonNLP:
         phi0 = float(StageFunctions(problem, objective).phi(problem.q0))
         self.scale = abs(phi0) if np.isfinite(phi0) and abs(phi0) > 1e-6 else 1.0
         tp = ca.MX.sym("t")
-        Qs = [ca.MX.sym(f"q{i}", NQ) for i in range(N + 1)]
-        Us = [ca.MX.sym(f"qd{i}", NQ) for i in range(N)]
-        Q = ca.horzcat(*Qs[1:])  # (7, N)
+        Qs = [ca.MX.sym(f"q{i}", nq) for i in range(N + 1)]
+        Us = [ca.MX.sym(f"qd{i}", nq) for i in range(N)]
+        Q = ca.horzcat(*Qs[1:])  # (n, N)
         times = tp + self.h * ca.DM(np.arange(1, N + 1)).T  # (1, N)
         res, phi = self.stage.map(N)(Q, times)  # (5, N), (1, N)
         w, g = [Qs[0]], []
@@ -246,19 +250,20 @@ class HorizonNLP:
                       + ca.sum2(ca.DM(reg).T @ (U * U)) / N)
         self.g_sym = ca.vertcat(*g)
         self.nlp = {"x": self.w_sym, "p": self.p_sym, "f": self.f_sym, "g": self.g_sym}
-        self.nw, self.ng = 7 + 14 * N, 12 * N
+        n2 = 2 * nq
+        self.nw, self.ng = nq + n2 * N, (nq + _N_EQ) * N
         # index maps
-        self.iq = np.array([np.arange(14 * i, 14 * i + 7) for i in range(N + 1)])  # (N+1, 7)
-        self.iu = np.array([np.arange(14 * i + 7, 14 * i + 14) for i in range(N)])  # (N, 7)
+        self.iq = np.array([np.arange(n2 * i, n2 * i + nq) for i in range(N + 1)])  # (N+1, n)
+        self.iu = np.array([np.arange(n2 * i + nq, n2 * i + n2) for i in range(N)])  # (N, n)
         idyn, ieq, pos = [], [], 0
         for i in range(N):
-            idyn.append(np.arange(pos, pos + 7))
-            pos += 7
+            idyn.append(np.arange(pos, pos + nq))
+            pos += nq
             if i > 0:
-                ieq.append(np.arange(pos, pos + 5))
-                pos += 5
-        ieq.append(np.arange(pos, pos + 5))
-        self.idyn, self.ieq = np.array(idyn), np.array(ieq)  # (N, 7), (N, 5)
+                ieq.append(np.arange(pos, pos + _N_EQ))
+                pos += _N_EQ
+        ieq.append(np.arange(pos, pos + _N_EQ))
+        self.idyn, self.ieq = np.array(idyn), np.array(ieq)  # (N, n), (N, 5)
         # KKT check: the stage values and the stage adjoint (the compiled derivative the
         # NLP uses), mapped; the linear dynamics terms are added in numpy.
         self._stage_map = self.stage.map(N)
@@ -291,7 +296,7 @@ class HorizonNLP:
         return lbx, ubx
 
     def pack(self, Q: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """The NLP point from states (N+1, 7) and controls (N, 7)."""
+        """The NLP point from states (N+1, n) and controls (N, n)."""
         w = np.empty(self.nw)
         w[self.iq] = Q
         w[self.iu] = U
@@ -301,7 +306,7 @@ class HorizonNLP:
         """A pointwise-feasible w: each q_i is the projection of q_{i-1} onto the tasks at t + i h."""
         pb = self.problem
         st = StageFunctions(pb, self.objective)
-        Q = np.empty((self.N + 1, NQ))
+        Q = np.empty((self.N + 1, pb.robot.nq))
         Q[0] = q
         Xd = pb.trajectory.sample(t + self.h * np.arange(self.N + 1))
         for i in range(1, self.N + 1):
@@ -309,7 +314,7 @@ class HorizonNLP:
         return self.pack(Q, self.controls(Q))
 
     def controls(self, Q: np.ndarray) -> np.ndarray:
-        """State differences / h, clipped to the velocity bounds, (N, 7)."""
+        """State differences / h, clipped to the velocity bounds, (N, n)."""
         qd = self.problem.qd_max
         return np.clip(np.diff(Q, axis=0) / self.h, -qd, qd)
 
@@ -344,8 +349,8 @@ class HorizonNLP:
         is assembled per stage: ``grad_{q_i} = -grad phi_i / (N s) + J_i' lam_eq,i +
         lam_dyn,i-1 - lam_dyn,i + lam_x``, ``grad_{qd_i} = -h lam_dyn,i + lam_x``.
         """
-        Q, U = w[self.iq], w[self.iu]  # (N+1, 7), (N, 7)
-        ld, le = lam_g[self.idyn], lam_g[self.ieq]  # (N, 7), (N, 5)
+        Q, U = w[self.iq], w[self.iu]  # (N+1, n), (N, n)
+        ld, le = lam_g[self.idyn], lam_g[self.ieq]  # (N, n), (N, 5)
         times = (t + self._times_rel).reshape(1, -1)
         res, phi = self._stage_map(Q[1:].T, times)
         adj_q = np.asarray(self._adj_map(Q[1:].T, times, res, phi, le.T, self._wphi)[0]).T
@@ -381,7 +386,7 @@ class Mpc(Method):
     Options: ``N`` stages (10); ``stage_dt`` [s] (None: 10 dt); ``replan`` ticks between
     solves (1); ``objective`` ``mu``/``logmu``; ``solver`` ``fatrop``/``ipopt`` (None:
     fatrop if available); ``solver_options`` (the solver's own options); ``tol`` (1e-8);
-    ``qd_reg`` (None: 1e-3 on joint 7); ``compile`` (True).
+    ``qd_reg`` (None: 1e-3 on the last joint); ``compile`` (True).
     Extras: ``replanned``, ``iterations``, ``return_status`` (the solver's own, as a string),
     ``unified_status`` (CasADi's), ``solver``, ``t_solve``,
     ``clipped`` (how far qd_0 was clipped into Omega, inf-norm).
@@ -463,7 +468,7 @@ class Mpc(Method):
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         q = np.asarray(q, dtype=float)
         if not np.all(np.isfinite(q)):
-            return TickSolution(x=np.zeros(NQ), status=Status.NAN, extras={"error": "non-finite q"})
+            return TickSolution(x=np.zeros(self.nq), status=Status.NAN, extras={"error": "non-finite q"})
         nlp = self.nlp
         t0 = time.perf_counter()
         due = self.plan is None or k - self._k_plan >= self.replan or k < self._k_plan
@@ -493,7 +498,7 @@ class Mpc(Method):
                   "solver": self.solver_name,
                   "t_solve": t_solve, "clipped": float(np.max(np.abs(x - raw)))}
         if plan.status is Status.NAN:
-            return TickSolution(x=np.zeros(NQ), status=Status.NAN, extras=extras)
+            return TickSolution(x=np.zeros(self.nq), status=Status.NAN, extras=extras)
         return TickSolution(x=x, status=plan.status, build_time=t1 - t0,
                             solve_time=time.perf_counter() - t1, primal_residual=pr,
                             dual_residual=du, duality_gap=gap, extras=extras)
