@@ -10,6 +10,7 @@ import pytest
 import qpsolvers
 
 from toolkit.cli import main
+from toolkit.problem import load_problem
 from toolkit.qp import TickQP
 
 
@@ -80,3 +81,29 @@ def test_bad_inputs_exit_2(tmp_path, capsys):
                  "0.01", "--solvers", "qp-nosuch"]) == 2
     assert main(["export-qps", "paper_sinusoid", "--out", str(tmp_path / "o"), "--duration",
                  "0.01", "--method", "nosuch"]) == 2
+
+
+def test_stale_temporaries_of_a_killed_export_are_removed(tmp_path):
+    """Regression: an export killed mid-way left .<name>.export-* / .<name>.old-* folders."""
+    from toolkit.export import export_qps
+
+    out = tmp_path / "qps"
+    for stale in (tmp_path / ".qps.export-abc", tmp_path / ".qps.old-def"):
+        stale.mkdir()
+        (stale / "tick_00000.npz").write_text("half")
+    export_qps(load_problem("paper_sinusoid").with_(duration=0.02), out, every=10)
+    assert (out / "manifest.json").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".qps.")) == [".qps.lock"]
+
+
+def test_second_export_to_the_same_target_is_refused(tmp_path):
+    import fcntl
+
+    from toolkit.exceptions import ExportError
+    from toolkit.export import export_qps
+
+    with open(tmp_path / ".qps.lock", "a+") as f:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(ExportError, match="another export"):
+            export_qps(load_problem("paper_sinusoid").with_(duration=0.02), tmp_path / "qps", every=10)
+    assert not (tmp_path / "qps").exists()

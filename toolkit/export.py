@@ -21,10 +21,13 @@ cold).
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
 import shutil
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +50,8 @@ Run it unchanged with qpbenchmark:
     python {fname} run --author NAME          # results in results/rcmkit_qps.csv
 """
 
+import contextlib
+import fcntl
 import os
 from typing import Iterator
 
@@ -177,16 +182,40 @@ def export_qps(problem: Problem, out: str | Path, every: int = 100,
     solvers = [s for s in (solvers or []) if s]
     driver = make_method(method, problem)
     others = {name: make_method(name, problem) for name in solvers}  # validates names early
-    final.absolute().parent.mkdir(parents=True, exist_ok=True)
-    out = Path(tempfile.mkdtemp(dir=final.absolute().parent, prefix=f".{final.name}.export-"))
-    try:
-        manifest = _export_into(out, problem, every, method, solvers, driver, others, progress)
-        os.chmod(out, 0o755)  # mkdtemp creates 0700; an export is a shared folder
-        _swap_in(out, final)
-    except BaseException:
-        shutil.rmtree(out, ignore_errors=True)
-        raise
+    parent = final.absolute().parent
+    parent.mkdir(parents=True, exist_ok=True)
+    with _export_lock(parent, final.name):
+        out = Path(tempfile.mkdtemp(dir=parent, prefix=f".{final.name}.export-"))
+        try:
+            manifest = _export_into(out, problem, every, method, solvers, driver, others, progress)
+            os.chmod(out, 0o755)  # mkdtemp creates 0700; an export is a shared folder
+            _swap_in(out, final)
+        except BaseException:
+            shutil.rmtree(out, ignore_errors=True)
+            raise
     return manifest
+
+
+@contextlib.contextmanager
+def _export_lock(parent: Path, name: str) -> Iterator[None]:
+    """Hold ``.<name>.lock`` beside the target for one export; remove stale temporaries.
+
+    With the lock held no other export of this target runs, so the temporary folders
+    ``.<name>.export-*`` and ``.<name>.old-*`` left by an export that was killed are stale
+    and removed. A second export of the same target meanwhile stops with an ExportError.
+    """
+    f = open(parent / f".{name}.lock", "a+", encoding="ascii")  # noqa: SIM115 - held throughout
+    try:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise ExportError(f"another export to {parent / name} is running; wait for it to "
+                              "finish") from None
+        for stale in [*parent.glob(f".{name}.export-*"), *parent.glob(f".{name}.old-*")]:
+            shutil.rmtree(stale, ignore_errors=True)
+        yield
+    finally:
+        f.close()
 
 
 def _swap_in(tmp: Path, final: Path) -> None:
