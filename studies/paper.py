@@ -201,13 +201,18 @@ def _first(*vals: float | None) -> float | None:
     return next((v for v in vals if v is not None), None)
 
 
-def claims(rows: dict, probs: list[str], floors: dict[str, float], dt: float = 1e-3) -> list[dict]:
+def claims(rows: dict, probs: list[str], floors: dict[str, float], dt: float = 1e-3,
+           keep_bounds: tuple[float, float] | None = None) -> list[dict]:
     """The paper's claims, each with a verdict of :mod:`toolkit.verdicts` and its condition.
 
     ``floors``: problem -> tracking floor 1/2 dt |X_dd|_max / k1 [m] (0 for a missing
     problem); ``dt``: the tick [s], the resolution of settle times. Every claim row has
     ``claim``, ``verdict`` (reproduced / refuted / tie / conditional), ``condition`` (empty
     unless conditional), ``resolution`` (how two figures are told apart) and ``evidence``.
+    ``keep_bounds``: (tracking, RCM) bounds [m] under which a run "keeps the tasks" for the
+    manipulability comparison; None: the strict kinematic rule, 3 discretisation floors after
+    1 s. The dynamic regime, whose errors are the compliance controller's (mm), passes the
+    paper's own 5 mm / 15 mm.
     """
     from toolkit.nlp import FEASIBLE_FLOOR_MULTIPLE
     from toolkit.verdicts import compare, verdict_best, verdict_bound
@@ -225,8 +230,11 @@ def claims(rows: dict, probs: list[str], floors: dict[str, float], dt: float = 1
         """The strict feasibility rule: errors after 1 s within 3 discretisation floors."""
         trk = _first(r.get("tracking_error_max_after_1s_m"), r["tracking_error_max_m"])
         rcm = _first(r.get("rcm_error_max_after_1s_m"), r["rcm_error_max_m"])
-        bound = FEASIBLE_FLOOR_MULTIPLE * floors.get(p, 0.0)
-        return trk is not None and rcm is not None and trk <= bound and rcm <= bound
+        if keep_bounds is not None:
+            bt, br = keep_bounds
+        else:
+            bt = br = FEASIBLE_FLOOR_MULTIPLE * floors.get(p, 0.0)
+        return trk is not None and rcm is not None and trk <= bt and rcm <= br
 
     def row(claim: str, v, resolution: str, extra: str = "") -> dict:  # noqa: ANN001 - Verdict
         return {"claim": claim, "verdict": v.verdict, "condition": v.condition,
@@ -258,16 +266,19 @@ def claims(rows: dict, probs: list[str], floors: dict[str, float], dt: float = 1
                         context=f"{p}/{task}", **tol(task, p))
             if c is not None:
                 comps.append(c)
-    note = (f"Manipulability compared among runs keeping tracking and RCM within "
-            f"{FEASIBLE_FLOOR_MULTIPLE:g} discretisation floors after 1 s (excluded: "
-            f"{', '.join(sorted(excluded))})." if excluded else "")
+    within = (f"{keep_bounds[0] * 1e3:g} mm / {keep_bounds[1] * 1e3:g} mm" if keep_bounds
+              else f"{FEASIBLE_FLOOR_MULTIPLE:g} discretisation floors")
+    note = (f"Manipulability compared among runs keeping tracking and RCM within {within} "
+            f"after 1 s (excluded: {', '.join(sorted(excluded))})." if excluded else "")
     out.append(row("VPRNN is best on tracking, RCM and manipulability (all three tasks)",
                    verdict_best(comps, missing_tracked), res_text, note))
     # 2. Fastest convergence (random start): settle times told apart by one tick.
     rs = {m: res("random_start", m) for m in METHODS}
     st = {m: max(_first(r["settle_time_tracking_s"], np.inf), _first(r["settle_time_rcm_s"], np.inf))
           for m, r in rs.items() if r is not None}
-    c = compare(st, "vprnn", higher_better=False, abs_tol=dt, context="random_start/settle time")
+    # settle times are tick multiples computed in floating point: one tick plus round-off
+    c = compare(st, "vprnn", higher_better=False, abs_tol=dt * (1 + 1e-6),
+                context="random_start/settle time")
     miss_rs = [x for x in missing if x.startswith("random_start/")]
     v = verdict_best([c] if c is not None else [], miss_rs)
     out.append(row("VPRNN has the fastest convergence (random initial position)", v,
@@ -374,7 +385,8 @@ def main(argv: list[str] | None = None) -> int:
         figs[cap] = path
     dt_main = load_problem(MAIN).dt
     cl_kin = claims(rows, probs, floors, dt=dt_main) if rows else []
-    cl = claims(dyn_rows, dyn_probs, floors, dt=dt_main) if dyn_rows else cl_kin
+    cl = (claims(dyn_rows, dyn_probs, floors, dt=dt_main, keep_bounds=(TRACK_OK_M, RCM_OK_M))
+          if dyn_rows else cl_kin)
     for c in cl:
         ideal = next((k for k in cl_kin if k["claim"] == c["claim"]), None)
         c["kinematic_verdict"] = ideal["verdict"] if ideal else "-"

@@ -189,3 +189,16 @@ def test_vprnn_dynamic_regime_tracking_within_5mm_on_the_default_problem():
     assert not s["ended_early"] and s["saturated_ticks"] == 0
     assert s["tracking_error_max_m"] <= 5e-3
     assert s["rcm_error_max_m"] < 20e-3
+
+
+@pytest.mark.slow
+def test_vprnn_within_the_papers_bounds_on_the_shipped_dynamic_problem():
+    # paper_sinusoid_dynamic: the same task with the incision spring (1000 N/m) the instrument
+    # passes through in surgery. Measured: tracking 2.4 mm, RCM 9.3 mm over the 20 s: the
+    # paper's 5 mm / 15 mm hold there (without the spring the RCM reaches about 17 mm, above).
+    res = run(load_problem("paper_sinusoid_dynamic"), "vprnn", check_feasibility=False)
+    s = res.summary
+    assert not s["ended_early"] and s["saturated_ticks"] == 0
+    assert s["tracking_error_max_m"] <= 5e-3
+    assert s["rcm_error_max_m"] <= 15e-3
+    assert 0 < s["incision_force_max"] < 1000.0 * 15e-3 * 1.01  # k * RCM distance
