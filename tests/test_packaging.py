@@ -273,3 +273,20 @@ def test_wheel_install_runs_list_named_problem_and_study(tmp_path):
     assert sorted(p.name for p in empty.iterdir()) == []  # nothing written to the working directory
     site = Path(where[0]).parent
     assert not (site / "reports").exists() and not (site.parent / "reports").exists()
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="git is not installed")
+def test_git_commit_dirty_ignores_the_generated_reports(tmp_path):
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-c", "commit.gpgsign=false"]
+    repo = tmp_path / "repo"
+    (repo / "reports").mkdir(parents=True)
+    (repo / "code.py").write_text("a = 1\n")
+    (repo / "reports" / "r.md").write_text("old\n")
+    subprocess.run(["git", "init", "-q", str(repo)], check=True)
+    subprocess.run([*git, "-C", str(repo), "add", "."], check=True)
+    subprocess.run([*git, "-C", str(repo), "commit", "-qm", "x"], check=True)
+    assert not provenance.git_commit(repo).endswith("+dirty")
+    (repo / "reports" / "r.md").write_text("regenerated\n")  # a study rewrote a report
+    assert not provenance.git_commit(repo).endswith("+dirty")
+    (repo / "code.py").write_text("a = 2\n")
+    assert provenance.git_commit(repo).endswith("+dirty")

@@ -57,6 +57,9 @@ def _git(args: Sequence[str], cwd: Path) -> str | None:
 def git_commit(repo: str | Path | None = None) -> str | None:
     """The git commit the rcmkit code comes from (``+dirty`` if modified), or None.
 
+    ``+dirty`` marks uncommitted changes to tracked files outside ``reports/`` (the
+    generated reports, which the studies themselves rewrite, do not count).
+
     Without ``repo``: the checkout that holds this very module, i.e. an editable install or
     a source tree on ``sys.path``. A regular install (site-packages) is no checkout, and
     neither is a package that merely sits below an unrelated or ignored folder of one (a
@@ -76,7 +79,12 @@ def git_commit(repo: str | Path | None = None) -> str | None:
     head = _git(["rev-parse", "HEAD"], where)
     if not head:
         return None
-    dirty = _git(["status", "--porcelain", "--untracked-files=no"], where)
+    # Dirty means changed code or data, not the generated reports: a run of several studies
+    # rewrites the committed reports/ one after the other, and the later ones are still
+    # computed by the clean commit.
+    top = _git(["rev-parse", "--show-toplevel"], where)
+    dirty = _git(["status", "--porcelain", "--untracked-files=no", "--", ".",
+                  ":(exclude)reports"], Path(top) if top else where)
     return head + ("+dirty" if dirty else "")
 
 
