@@ -93,7 +93,7 @@ def test_stale_temporaries_of_a_killed_export_are_removed(tmp_path):
         (stale / "tick_00000.npz").write_text("half")
     export_qps(load_problem("paper_sinusoid").with_(duration=0.02), out, every=10)
     assert (out / "manifest.json").is_file()
-    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".qps.")) == [".qps.lock"]
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".qps.")]
 
 
 def test_second_export_to_the_same_target_is_refused(tmp_path):

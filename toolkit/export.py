@@ -204,17 +204,23 @@ def _export_lock(parent: Path, name: str) -> Iterator[None]:
     ``.<name>.export-*`` and ``.<name>.old-*`` left by an export that was killed are stale
     and removed. A second export of the same target meanwhile stops with an ExportError.
     """
-    f = open(parent / f".{name}.lock", "a+", encoding="ascii")  # noqa: SIM115 - held throughout
+    lock = parent / f".{name}.lock"
+    f = open(lock, "a+", encoding="ascii")  # noqa: SIM115 - held throughout
+    held = False
     try:
         try:
             fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             raise ExportError(f"another export to {parent / name} is running; wait for it to "
                               "finish") from None
+        held = True
         for stale in [*parent.glob(f".{name}.export-*"), *parent.glob(f".{name}.old-*")]:
             shutil.rmtree(stale, ignore_errors=True)
         yield
     finally:
+        if held:  # removed while still held: a concurrent export fails at once, never waits
+            with contextlib.suppress(OSError):
+                lock.unlink()
         f.close()
 
 
