@@ -162,8 +162,8 @@ def verdict_best(comparisons: Sequence[Comparison], missing: Sequence[str] = ())
             parts.append(f"beaten on {_join(by[Outcome.LOSS])}")
         verdict, cond = "conditional", "; ".join(parts)
     verdict, cond = _with_missing(verdict, cond, missing)
-    counts = ", ".join(f"{len(by[o])} {o.value}{'s' if len(by[o]) != 1 else ''}"
-                       for o in Outcome)
+    plural = {Outcome.WIN: "wins", Outcome.TIE: "ties", Outcome.LOSS: "losses"}
+    counts = ", ".join(f"{len(by[o])} {o.value if len(by[o]) == 1 else plural[o]}" for o in Outcome)
     evidence = f"{counts} of {n} comparisons: " + "; ".join(c.describe() for c in comps)
     return Verdict(verdict, cond, evidence)
 
