@@ -220,3 +220,19 @@ def test_dumps_replaces_non_finite_numbers_by_null_with_a_flag():
     assert data["d"]["e"] is None and data["f"] == [None, 1.0]
     assert data[NON_FINITE_KEY] == ["a", "b.1", "d.e", "f.0"]
     assert NON_FINITE_KEY not in _strict_loads(dumps({"a": 1.0}))
+
+
+def test_the_guards_box_check_equals_the_box_definition():
+    """Method.step's precomputed per-joint check is box_violation(x, *joint_box(problem, q))."""
+    from toolkit.problem import load_problem
+    from toolkit.solvers import make_method
+    from toolkit.solvers.base import box_violation, joint_box
+
+    p = load_problem("paper_sinusoid")
+    m = make_method("vprnn", p)
+    rng = np.random.default_rng(7)
+    for _ in range(2000):
+        q = rng.uniform(p.q_min - 0.1, p.q_max + 0.1)  # also beyond the limits (empty box)
+        x = rng.normal(0.0, 2.0, p.robot.nq)
+        ref = box_violation(x, *joint_box(p, q))
+        assert m._box_violation(x, q) == pytest.approx(ref, rel=1e-12, abs=1e-12)

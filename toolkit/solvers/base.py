@@ -202,6 +202,12 @@ class Method:
         self.problem = problem
         self.options = options
         self.nq = problem.robot.nq  # n joints: the length of q and of q_dot
+        # the joint-limit box's constants per joint, for the status check of every tick (step)
+        a = float(problem.alpha)
+        self._alpha = a
+        self._box = list(zip(np.asarray(problem.qd_max, dtype=float).tolist(),
+                             (a * np.asarray(problem.q_min, dtype=float)).tolist(),
+                             (a * np.asarray(problem.q_max, dtype=float)).tolist()))
 
     def reset(self, q0: np.ndarray) -> None:
         """Start a run at q0 (clears any warm start / network state)."""
@@ -268,13 +274,26 @@ class Method:
             sol.primal_residual = sol.dual_residual = sol.duality_gap = None
             return sol
         if sol.status in LIMIT_CHECKED:
-            lb, ub = joint_box(self.problem, q)
-            v = box_violation(x, lb, ub)
+            v = self._box_violation(x, q)
             if v > LIMIT_TOL:
                 sol.extras["box_violation"] = v
                 sol.extras["method_status"] = str(sol.status)
                 sol.status = Status.OUTSIDE_LIMITS
         return sol
+
+    def _box_violation(self, x: np.ndarray, q: np.ndarray) -> float:
+        """``box_violation(x, *joint_box(problem, q))`` with the box's constants precomputed.
+
+        Per joint ``max(|x| - qd_max, x - (alpha q_max - alpha q), (alpha q_min - alpha q) - x)``,
+        in plain floats: on 7 joints about 2 us, a quarter of the same in numpy.
+        """
+        a, v = self._alpha, 0.0
+        for xi, qi, (qd, lo, hi) in zip(x.tolist(), np.asarray(q).tolist(), self._box):
+            aq = a * qi
+            w = max(abs(xi) - qd, xi + aq - hi, lo - aq - xi)
+            if w > v:
+                v = w
+        return v
 
     def floor_calls(self, q: np.ndarray, t: float) -> dict[str, Any]:
         """Zero-argument calls of the tick's compiled parts at (q, t), for the bench floors.
