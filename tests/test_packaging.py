@@ -264,6 +264,11 @@ def test_wheel_install_runs_list_named_problem_and_study(tmp_path):
     summary = json.loads(out)
     assert summary["problem"] == "paper_sinusoid" and summary["method"] == "vprnn"
     assert summary["ticks"] >= 1000 and summary["tracking_error_max_m"] < 1e-2
+    # a shipped problem with a data file beside it, and the dynamic regime's subpackage
+    for args in (["recorded_suture", "--duration", "0.2"],
+                 ["paper_sinusoid", "--regime", "dynamic", "--duration", "0.2"]):
+        out = _run([rcmkit, "run", *args, "--method", "vprnn", "--json"], cwd=empty, env=env).stdout
+        assert json.loads(out)["ticks"] == 200, args
 
     dest = tmp_path / "report"
     _run([rcmkit, "study", "paper", "--quick", "--out", str(dest)], cwd=empty, env=env, timeout=1800)
@@ -290,3 +295,21 @@ def test_git_commit_dirty_ignores_the_generated_reports(tmp_path):
     assert not provenance.git_commit(repo).endswith("+dirty")
     (repo / "code.py").write_text("a = 2\n")
     assert provenance.git_commit(repo).endswith("+dirty")
+
+
+def test_every_subpackage_and_problem_data_file_is_packaged():
+    """Regression: toolkit.dynamics and problems/data/ were left out of the wheel."""
+    import fnmatch
+
+    root = Path(__file__).resolve().parent.parent
+    tool = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    declared = set(tool["packages"])
+    found = {".".join(p.relative_to(root).parent.parts) for p in (root / "toolkit").rglob("__init__.py")}
+    assert found <= declared, f"subpackages not in [tool.setuptools] packages: {found - declared}"
+    patterns = tool["package-data"]["toolkit.problems"]
+    for f in (root / "problems").rglob("*"):
+        if not f.is_file() or "__pycache__" in f.parts or f.name == "__init__.py":
+            continue
+        rel = f.relative_to(root / "problems").as_posix()
+        shipped = any(fnmatch.fnmatch(rel, pat) for pat in patterns)
+        assert shipped, f"problems/{rel} is not shipped (package-data of toolkit.problems: {patterns})"
