@@ -36,7 +36,7 @@ import numpy as np
 from toolkit.exceptions import ExportError
 from toolkit.problem import Problem
 from toolkit.qp import TickQPBuilder
-from toolkit.runfile import dumps
+from toolkit.runfile import dumps, writable_parent
 from toolkit.solvers.base import TickSolution
 
 TEST_SET_FILE = "rcmkit_qps.py"
@@ -136,15 +136,9 @@ def check_export_dir(out: str | Path, replace: bool = False) -> Path:
         raise ExportError(f"--out {out} exists and is not a directory")
     if out.is_dir() and any(out.iterdir()) and not replace:
         raise ExportError(f"--out {out} is not empty; pass --replace to replace its contents")
-    parent = out.absolute().parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        raise ExportError(f"--out {out}: {parent} is a file, not a directory")
-    try:  # a real probe (permission bits say nothing for root or a read-only mount)
-        os.rmdir(tempfile.mkdtemp(dir=parent, prefix=".rcmkit-probe-"))
-    except OSError as e:
-        raise ExportError(f"--out {out}: cannot create a folder in {parent} ({e.strerror})") from None
+    problem = writable_parent(out)
+    if problem is not None:
+        raise ExportError(f"--out {out}: {problem}")
     return out
 
 

@@ -35,6 +35,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
+from toolkit.dynamics.plant import Disturbances
 from toolkit.dynamics.settings import DynamicsSettings
 from toolkit.exceptions import ProblemError, RobotError
 from toolkit.params import PARAM_KEYS, PRESETS, Compliance, RcmForm, Weights, preset
@@ -326,6 +327,10 @@ class PerturbationSection(_Strict):
     trocar_noise: Num = 0.0
 
 
+_DYNAMICS = DynamicsSettings()
+_DISTURBANCES = Disturbances()
+
+
 class DisturbancesSection(_Strict):
     """``[dynamics.disturbances]``: each off by default (see :class:`toolkit.dynamics.Disturbances`).
 
@@ -334,12 +339,13 @@ class DisturbancesSection(_Strict):
     ``delay_ticks`` control delay; ``mass_scale`` the controller model's masses times this.
     """
 
-    incision_stiffness: Num = 0.0
-    tip_force: Vec3 = [0.0, 0.0, 0.0]
-    sensor_noise: Num = 0.0
-    noise_seed: Seed = 0
-    delay_ticks: Int = 0
-    mass_scale: Num = 1.0
+    # defaults are those of the plant's own Disturbances (one source)
+    incision_stiffness: Num = _DISTURBANCES.incision_stiffness
+    tip_force: Vec3 = list(_DISTURBANCES.tip_force)
+    sensor_noise: Num = _DISTURBANCES.sensor_noise
+    noise_seed: Seed = _DISTURBANCES.noise_seed
+    delay_ticks: Int = _DISTURBANCES.delay_ticks
+    mass_scale: Num = _DISTURBANCES.mass_scale
 
 
 class GainsSection(_Strict):
@@ -356,18 +362,19 @@ class GainsSection(_Strict):
 class DynamicsSection(_Strict):
     """``[dynamics]``: the regime and the dynamic regime's set-up (:mod:`toolkit.dynamics.settings`)."""
 
-    regime: Str = "kinematic"
-    feedback: Str = "reference"
-    mode: Str = "hierarchy"
-    projector: Str = "dynamic"
-    physics_dt: Num = 2.0e-4
-    integrator: Str = "semi-implicit-euler"
-    gravity: Bool = True
+    # defaults are those of DynamicsSettings (one source); None: the settings' per-joint default
+    regime: Str = _DYNAMICS.regime
+    feedback: Str = _DYNAMICS.feedback
+    mode: Str = _DYNAMICS.mode
+    projector: Str = _DYNAMICS.projector
+    physics_dt: Num = _DYNAMICS.physics_dt
+    integrator: Str = _DYNAMICS.integrator
+    gravity: Bool = _DYNAMICS.gravity
     friction_viscous: Vec | None = None
-    saturate: Bool = True
+    saturate: Bool = _DYNAMICS.saturate
     tool_mass: Num | None = None
     armature: Vec | None = None
-    rcm_reference: Str = "reference"
+    rcm_reference: Str = _DYNAMICS.rcm_reference
     gains: GainsSection = GainsSection()
     disturbances: DisturbancesSection = DisturbancesSection()
 

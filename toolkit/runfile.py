@@ -76,18 +76,28 @@ def check_output_file(path: str | Path | None, what: str = "--out") -> Path:
     p = Path(path)
     if p.is_dir():
         raise UsageError(f"{what} {p} is a directory; give a file name")
-    parent = p.absolute().parent
+    problem = writable_parent(p)
+    if problem is not None:
+        raise UsageError(f"{what} {p}: {problem}")
+    return p
+
+
+def writable_parent(path: Path) -> str | None:
+    """Why nothing can be created at ``path`` (None: something can), probed for real.
+
+    The nearest existing parent must be a folder in which a probe folder can be made and
+    removed (permission bits say nothing for root or on a read-only mount).
+    """
+    parent = path.absolute().parent
     while not parent.exists():
         parent = parent.parent
     if not parent.is_dir():
-        raise UsageError(f"{what} {p}: {parent} is a file, not a directory")
-    try:  # a real probe (permission bits say nothing for root or a read-only mount)
-        fd, probe = tempfile.mkstemp(dir=parent, prefix=".rcmkit-probe-")
-        os.close(fd)
-        os.unlink(probe)
+        return f"{parent} is a file, not a directory"
+    try:
+        os.rmdir(tempfile.mkdtemp(dir=parent, prefix=".rcmkit-probe-"))
     except OSError as e:
-        raise UsageError(f"{what} {p}: cannot write in {parent} ({e.strerror})") from None
-    return p
+        return f"cannot write in {parent} ({e.strerror})"
+    return None
 
 
 # ---------------------------------------------------------------------------- time series

@@ -186,14 +186,10 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
             # Without a fallback method the method's own finite fallback command stands
             # (zeros for a raise or a non-finite command).
             if fb is not None:
-                try:
-                    fs = fb.step(k, tk, qk)
-                    t1 = clock()  # the fallback's time counts in the tick
-                    if fs.x is not None and np.shape(fs.x) == (nq,) and np.all(np.isfinite(fs.x)):
-                        x = fs.x
-                        used_fb[k] = True
-                except Exception:  # noqa: BLE001 - a failing fallback leaves the zero command
-                    pass
+                # Method.step never raises and always returns a finite (n,) command
+                x = fb.step(k, tk, qk).x
+                t1 = clock()  # the fallback's time counts in the tick
+                used_fb[k] = True
         if not np.all(np.isfinite(qk + dt * x)):  # overflow of a finite but absurd command
             sol.status = Status.NAN
             x = zeros

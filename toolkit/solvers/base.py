@@ -285,7 +285,8 @@ class Method:
         """``box_violation(x, *joint_box(problem, q))`` with the box's constants precomputed.
 
         Per joint ``max(|x| - qd_max, x - (alpha q_max - alpha q), (alpha q_min - alpha q) - x)``,
-        in plain floats: on 7 joints about 2 us, a quarter of the same in numpy.
+        in plain floats: for a handful of joints faster than the same in numpy (small-array
+        call overhead).
         """
         a, v = self._alpha, 0.0
         for xi, qi, (qd, lo, hi) in zip(x.tolist(), np.asarray(q).tolist(), self._box):
