@@ -14,7 +14,8 @@ mapped, compiled Function. One run-tick is the VPRNN exact discrete scheme:
    run's start).
 
 The closed-form update and the structured solve are those of the ``vprnn`` method's fast
-tick (:mod:`toolkit.solvers.network`).
+tick (:mod:`toolkit.solvers.network`), with its default variable damping at singularities
+of J_T (inactive unless J_T's singular-value estimate is below 0.01 m).
 
 Only the ``tangent`` RCM form is batched (W is regular); the per-run results equal those
 of the ``vprnn`` method with the same options (a test holds them together).
@@ -32,7 +33,7 @@ from toolkit.fastpath import FastFunction, dense_function
 from toolkit.params import RcmForm
 from toolkit.problem import Problem
 from toolkit.qp import param_vector, tick_symbols
-from toolkit.solvers.network import delta_update, structured_qdot
+from toolkit.solvers.network import damping_rho2, delta_update, structured_qdot
 
 
 def step_function(problem: Problem) -> ca.Function:
@@ -45,7 +46,8 @@ def step_function(problem: Problem) -> ca.Function:
     hi = ca.SX.sym("hi", S.N)
     beta = float(problem.qp_params.beta)
     dt = problem.dt
-    qdot = structured_qdot(S, S.l + delta)
+    rho2 = damping_rho2(S.kin.JJt, det=S.kin.det_JJt)  # the vprnn method's default damping
+    qdot = structured_qdot(S, S.l + delta, rho2)
     q_next = S.q + dt * qdot
     E = beta * ca.exp(S.t) * ca.expm1(dt)
     delta_next = delta_update(delta, E, lo, hi)

@@ -11,9 +11,27 @@ Used by the VPRNN family (:mod:`toolkit.solvers.vprnn`), the baselines
   holds the two equal); :func:`phi` is the saturation (28);
 * :func:`solve_w`: ``W z = r`` for the tangent form (LU) or the singular paper form
   (minimum-norm least squares or Tikhonov);
+* the variable damping of the ``J J^T`` inversions at singularities of J_T
+  (:func:`damping_rho2`, :func:`damp_w`, :func:`damped_w_sx`): exactly inactive away from
+  them (see "Singular states" below);
 * :func:`structured_solve` / :func:`structured_qdot`: ``W z = r`` in SX by the block
   structure of (25) (tangent form);
 * :class:`FastVPRNNTick`: a whole exact-scheme VPRNN tick as one compiled call.
+
+**Singular states.** (25) inverts ``J J^T`` twice: in ``K = I_3 kron J J^T`` (psi, whose
+equilibrium ``vec((J J^T)^-1)`` gives ``(J <> h) psi = grad log mu``) and, through the
+tracking rows ``J q_dot = v_d``, in the KKT block of q_dot. At a singularity of J_T (arm
+and tool stretched, q4 = q6 = 0 on the LWR4+) both are singular: unregularised, the
+commands stay finite but reach 1e3-1e9 rad/s (1.4 m tracking errors in 0.3 s). The networks
+therefore use the variable damping of Maciejewski & Klein (as the null-space law's damped
+inverses), switched by a singular-value estimate that the compiled tick computes in a few
+products (:func:`singular_value_sq`, no SVD): ``J J^T -> J J^T + rho^2 I`` in K and soft
+tracking rows ``J q_dot + rho^2 lambda_1 = v_d + delta_3`` (damped least squares; the RCM
+rows stay hard), ``rho^2 = (1 - s^2 / eps^2) rho_max^2`` below ``s = eps`` (default
+:data:`DAMPING_EPS` = 0.01 m, :data:`DAMPING_MAX` = 0.05 m) and exactly 0 above, where
+the law is the paper's bit for bit. With damping psi's equilibrium is
+``vec((J J^T + rho^2 I)^-1)``, i.e. ``(J <> h) psi`` is the gradient of the damped
+``log det(J J^T + rho^2 I) / 2`` at fixed rho: bounded at the singularity.
 """
 
 from __future__ import annotations
@@ -169,7 +187,8 @@ def solve_w(W: np.ndarray, r: np.ndarray, form: RcmForm, singular: str, eps: flo
     """Solve ``W z = r``.
 
     LU for the full-rank tangent form; for the paper form minimum-norm least squares
-    (``lstsq``) or Tikhonov ``(W^T W + eps I) z = W^T r`` (``tikhonov``).
+    (``lstsq``) or Tikhonov ``(W^T W + eps I) z = W^T r`` (``tikhonov``). ``W`` is the
+    (damped, :func:`damp_w`) matrix of the network's law.
     """
     if form is RcmForm.TANGENT:
         return np.linalg.solve(W, r)
@@ -178,8 +197,94 @@ def solve_w(W: np.ndarray, r: np.ndarray, form: RcmForm, singular: str, eps: flo
     return np.linalg.solve(W.T @ W + eps * np.eye(W.shape[0]), W.T @ r)
 
 
+# ---------------------------------------------------------------------------- damping
+#: Defaults of the networks' variable damping (:func:`damping_rho2`): threshold [m] on the
+#: singular-value estimate of J_T and largest damping [m]. Every shipped problem stays above
+#: the threshold over its whole run (smallest estimate 0.0136 m, on near_singular), so the
+#: damping is inactive there and the networks keep the paper's law to the bit.
+DAMPING_EPS = 0.01
+DAMPING_MAX = 0.001
 
-def structured_solve(S: Any, rhs: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+
+def singular_value_sq(M: Any, det: Any = None) -> Any:
+    """``det(M) / c2(M)``: an estimate of the smallest eigenvalue of the 3x3 ``M = J J^T``.
+
+    ``c2`` is the sum of the principal 2x2 minors (``l1 l2 + l1 l3 + l2 l3`` of the
+    eigenvalues), so ``det / c2 = l1 l2 l3 / c2`` lies in ``[l_min / 3, l_min]``: no SVD, a
+    few products, smooth (numpy (3, 3) or CasADi SX). Guarded: ``max(det, 0) / max(c2,
+    1e-300)``; ``det`` an already built ``det(M)`` (SX) to reuse.
+    """
+    c2 = (M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0] + M[0, 0] * M[2, 2] - M[0, 2] * M[2, 0]
+          + M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1])
+    if isinstance(M, (ca.SX, ca.MX)):
+        return ca.fmax(ca.det(M) if det is None else det, 0.0) / ca.fmax(c2, 1e-300)
+    return max(float(np.linalg.det(M)), 0.0) / max(float(c2), 1e-300)
+
+
+def damping_rho2(M: Any, eps: float = DAMPING_EPS, rho_max: float = DAMPING_MAX,
+                 det: Any = None) -> Any:
+    """Variable damping (Maciejewski & Klein) of the networks' ``J J^T`` inversions.
+
+    ``rho^2 = (1 - s^2 / eps^2) rho_max^2`` when the singular-value estimate
+    ``s^2 = det(J J^T) / c2(J J^T)`` (:func:`singular_value_sq`) is below ``eps^2``, else
+    exactly 0 (the law is then the paper's, bit for bit). Continuous at ``s = eps``.
+    ``M = J J^T`` (numpy (3, 3) or SX; ``det`` its determinant to reuse); returns a float or SX.
+    """
+    s2 = singular_value_sq(M, det)
+    e2, r2 = float(eps) ** 2, float(rho_max) ** 2
+    if isinstance(s2, (ca.SX, ca.MX)):
+        return ca.if_else(s2 < e2, r2 * (1.0 - s2 / e2), 0.0)
+    return r2 * (1.0 - s2 / e2) if s2 < e2 else 0.0
+
+
+def damp_w(W: np.ndarray, rho2: float, sl: dict[str, slice], h4: float) -> np.ndarray:
+    """The damped paper form (numpy): ``J J^T -> J J^T + rho^2 I`` and soft tracking rows.
+
+    In (25) every ``K = I_3 kron J J^T`` becomes ``K_rho = K + rho^2 I_9`` (block rows 2 and 5:
+    ``h4 K K``, ``-K``, ``K``) and the tracking rows ``J q_dot = v_d + delta_3`` become
+    ``J q_dot + rho^2 lambda_1 = v_d + delta_3`` (damped least squares: the tracking task
+    is traded against ``|lambda_1|``; the RCM rows stay hard). ``rho2 = 0`` returns W itself.
+    The compiled tick applies the same law by the block structure (:func:`structured_solve`).
+    """
+    if rho2 == 0.0:
+        return W
+    W = W.copy()
+    ps, l1, l3 = sl["psi"], sl["lambda1"], sl["lambda3"]
+    K = W[l3, ps].copy()
+    I9 = np.eye(K.shape[0])
+    W[ps, ps] += h4 * (2.0 * rho2 * K + rho2 * rho2 * I9)
+    W[ps, l3] -= rho2 * I9
+    W[l3, ps] += rho2 * I9
+    W[l1, l1] += rho2 * np.eye(l1.stop - l1.start)
+    return W
+
+
+def damp_w_dot(W_dot: np.ndarray, rho2: float, sl: dict[str, slice], h4: float) -> np.ndarray:
+    """``d/dt`` of :func:`damp_w`'s matrix with ``rho^2`` held constant over the tick."""
+    if rho2 == 0.0:
+        return W_dot
+    W_dot = W_dot.copy()
+    ps, l3 = sl["psi"], sl["lambda3"]
+    W_dot[ps, ps] += 2.0 * h4 * rho2 * W_dot[l3, ps]
+    return W_dot
+
+
+def damped_w_sx(S: Any, rho2: ca.SX) -> ca.SX:
+    """:func:`damp_w` in SX on the tick symbols (its time derivative then by AD)."""
+    sl = S.z_slices
+    W = ca.SX(S.W)
+    ps, l1, l3 = sl["psi"], sl["lambda1"], sl["lambda3"]
+    h4 = S.p[S.layout.weights][4]
+    I9 = ca.SX.eye(9)
+    W[ps, ps] = W[ps, ps] + h4 * (2.0 * rho2 * S.K + rho2 * rho2 * I9)
+    W[ps, l3] = W[ps, l3] - rho2 * I9
+    W[l3, ps] = W[l3, ps] + rho2 * I9
+    W[l1, l1] = W[l1, l1] + rho2 * ca.SX.eye(l1.stop - l1.start)
+    return W
+
+
+def structured_solve(S: Any, rhs: ca.SX, rho2: ca.SX | None = None
+                     ) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
     """q_dot, the task multipliers, psi and lambda3 of ``W z = rhs`` by the structure of (25).
 
     Returns ``(q_dot (n,), [lambda1; lambda2] (m_eq,), psi (9,), lambda3 (9,))`` (tangent
@@ -189,35 +294,52 @@ def structured_solve(S: Any, rhs: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
     ``-h0 (J <> h)^T q_dot + h4 K K psi - K lambda3 = rhs_2`` (rhs_2 = l_12 + delta_2) with
     ``(J <> h)^T q_dot = vec(J J_dot^T)``, ``J_dot = dJ/dq q_dot`` (forward-mode AD) and
     ``K^-1 = I_3 kron (J J^T)^-1``.
+
+    With ``rho2`` (SX, :func:`damping_rho2`) the damped law of :func:`damp_w`: ``J J^T + rho^2
+    I`` in K and ``rho^2 I`` in the tracking rows of the KKT block; ``None`` builds the
+    undamped expression (the paper's law).
     """
     n_eq = S.A.shape[0]
     sl = S.z_slices
     h0 = S.p[6]
-    Kinv = ca.kron(ca.SX.eye(3), ca.inv(S.kin.JJt))
+    I3 = ca.SX.eye(3)
+    if rho2 is None:
+        JJt, K = S.kin.JJt, S.K
+    else:
+        JJt = S.kin.JJt + rho2 * I3
+        K = ca.kron(I3, JJt)
+    Kinv = ca.kron(I3, ca.inv(JJt))
     psi = Kinv @ rhs[sl["lambda3"]]
     Psi = ca.reshape(psi, 3, 3)
     diamond_psi = ca.jtimes(ca.vec(S.J), S.q, ca.vec(Psi.T @ S.J), True)
     n = S.nq
     r1 = rhs[sl["qdot"]] + h0 * diamond_psi
-    KKT = ca.vertcat(ca.horzcat(S.P, -S.A.T), ca.horzcat(S.A, ca.SX.zeros(n_eq, n_eq)))
     i1 = sl["lambda1"].start
-    sol = ca.solve(KKT, ca.vertcat(r1, rhs[i1:i1 + n_eq]))
+    r = ca.vertcat(r1, rhs[i1:i1 + n_eq])
+    KKT = ca.vertcat(ca.horzcat(S.P, -S.A.T), ca.horzcat(S.A, ca.SX.zeros(n_eq, n_eq)))
+    sol = ca.solve(KKT, r)
+    if rho2 is not None:
+        # The damped KKT block has another sparsity (so another elimination order); selecting
+        # between the two solves keeps the undamped ticks bit for bit the paper's law.
+        D = ca.diag(ca.vertcat(rho2 * ca.SX.ones(3), ca.SX(n_eq - 3, 1)))
+        KKT_d = ca.vertcat(ca.horzcat(S.P, -S.A.T), ca.horzcat(S.A, D))
+        sol = ca.if_else(rho2 > 0, ca.solve(KKT_d, r), sol)
     qdot = sol[:n]
     h4 = S.p[10]
     Jdot = ca.jtimes(S.J, S.q, qdot)
-    lam3 = -h0 * (Kinv @ ca.vec(S.J @ Jdot.T)) + h4 * (S.K @ psi) - Kinv @ rhs[sl["psi"]]
+    lam3 = -h0 * (Kinv @ ca.vec(S.J @ Jdot.T)) + h4 * (K @ psi) - Kinv @ rhs[sl["psi"]]
     return qdot, sol[n:n + n_eq], psi, lam3
 
 
-def structured_qdot(S: Any, rhs: ca.SX) -> ca.SX:
+def structured_qdot(S: Any, rhs: ca.SX, rho2: ca.SX | None = None) -> ca.SX:
     """q_dot (n,) of ``W z = rhs`` by the block structure of (25) (tangent form, W regular).
 
     The product ``w12 psi = -h0 (J <> h) psi`` is formed without the (n, 9) matrix: row i of
     ``(J <> h) psi`` is ``<dJ/dq_i, Psi^T J>`` with ``Psi = mat(psi)``, i.e. the vector-Jacobian
     product ``(d vec J / dq)^T vec(Psi^T J)`` (reverse-mode AD, exact); see
-    :func:`structured_solve`, whose first output this is.
+    :func:`structured_solve`, whose first output this is (``rho2``: the damped law).
     """
-    return structured_solve(S, rhs)[0]
+    return structured_solve(S, rhs, rho2)[0]
 
 
 class FastVPRNNTick:
@@ -234,9 +356,15 @@ class FastVPRNNTick:
 
     The clear path (:class:`toolkit.qp.PaperTick` + ``numpy.linalg.solve`` of the dense W)
     computes the same quantities; a test holds them together to the conditioning of W.
+
+    The law is the damped one of :func:`damp_w` with ``rho^2 = damping_rho2(J J^T,
+    damping_eps, damping_max)`` computed inside the call (a few products, no SVD): exactly
+    the paper's law while the singular-value estimate of J_T is above ``damping_eps``;
+    ``damping_max = 0`` builds the undamped expression.
     """
 
-    def __init__(self, problem: Problem, weights: Weights | None = None, compile: bool = True):
+    def __init__(self, problem: Problem, weights: Weights | None = None, compile: bool = True,
+                 damping_eps: float = DAMPING_EPS, damping_max: float = DAMPING_MAX):
         S = tick_symbols(problem, RcmForm.TANGENT)
         self.N = S.N
         self.p = param_vector(problem, weights)
@@ -245,7 +373,9 @@ class FastVPRNNTick:
         lo = ca.SX.sym("lo")
         hi = ca.SX.sym("hi")
         delta = delta_update(dprev, G, lo, hi)
-        qdot, lam, psi, lam3 = structured_solve(S, S.l + delta)
+        rho2 = (damping_rho2(S.kin.JJt, damping_eps, damping_max, S.kin.det_JJt)
+                if damping_max > 0 else None)
+        qdot, lam, psi, lam3 = structured_solve(S, S.l + delta, rho2)
         pr, du, gap, zb = implied_residuals_sx(S.P, S.c, S.A, S.b, S.lb, S.ub, qdot, -lam)
         f = dense_function("vprnn_fast_tick", [S.q, S.t, S.p, dprev, G, lo, hi],
                            {"delta": delta, "qdot": qdot, "lam": lam, "psi": psi, "lam3": lam3,

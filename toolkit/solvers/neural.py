@@ -84,7 +84,8 @@ class GNN(_PaperNetwork):
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         t0 = time.perf_counter()
         d = self.tick(q, t)
-        W, l = d["W"], d["l"]  # noqa: E741 - the paper's l
+        W, rho2 = self._damped(d["W"])
+        l = d["l"]  # noqa: E741 - the paper's l
         t1 = time.perf_counter()
         z = self.z
         if self.t_prev is not None and t > self.t_prev:
@@ -106,7 +107,7 @@ class GNN(_PaperNetwork):
         delta = W @ z - l
         t2 = time.perf_counter()
         V2 = 0.5 * float(delta @ delta)
-        extras = {"delta": delta, "delta_norm": math.sqrt(2.0 * V2), "V": V2}
+        extras = {"delta": delta, "delta_norm": math.sqrt(2.0 * V2), "V": V2, "rho2": rho2}
         return self._finish(d, z, extras, t1 - t0, t2 - t1)
 
     def meta(self) -> dict[str, Any]:

@@ -8,13 +8,36 @@ The classical two-task priority law (Nakamura; Siciliano & Slotine) with the fee
 * task 2 RCM: ``J2 = J_rcm`` (tangent form by default, (2, 7)), ``v2 = v_rcm = -k2 E_rcm``;
 * ``N1 = I - J1+ J1`` and ``N12 = N1 - (J2 N1)+ (J2 N1)``, the projectors onto null(J1) and
   null(J1) ∩ null(J2) (exact Moore-Penrose pseudo-inverses);
-* ``grad mu = mu grad log mu`` (exact AD), gain ``k0`` (default 1.0; the paper gives none).
+* ``grad mu = max(mu, MU_EPS) grad log mu`` (exact AD of the regularised log mu of
+  :mod:`toolkit.kinematics`), gain ``k0`` (default 1.0; the paper gives none).
+
+**Manipulability term at singularities.** ``mu grad log mu`` is ``grad mu`` times
+``mu^2 / (mu^2 + MU_EPS^2)``: it vanishes quadratically as mu -> 0, so from a (numerically)
+exact singularity (mu ~ 1e-8) the term that should push the arm out is ~1e-4 of its size
+elsewhere and the arm stays singular (mu 1e-8 -> 7e-6 in 0.3 s on near_singular with
+q4 = q6 = 0). The factor ``max(mu, mu_floor)`` with ``mu_floor = MU_EPS`` (1e-6) makes the term
+``MU_EPS mu grad mu / (mu^2 + MU_EPS^2)`` below the floor: linear in mu (the arm leaves
+exponentially, at a rate ~ |grad mu|^2 / MU_EPS), never larger than ``|grad mu| / 2``, and
+continuous at mu = MU_EPS. For mu >= MU_EPS it is the previous term bit for bit (every
+shipped problem: mu >= 0.02).
 
 **Damping near singularities:** the inverses ``J1#`` and ``(J2 N1)#`` are damped least-squares
 inverses ``J^T (J J^T + rho^2 I)^-1`` with the variable damping of Maciejewski & Klein:
 ``rho^2 = (1 - (s_min / eps)^2) rho_max^2`` when the smallest singular value s_min < eps,
 else 0 (defaults eps = 0.02, rho_max = 0.05). Away from singularities the law is the exact
 task-priority solution (both tasks held exactly when compatible).
+
+**Damped projectors at a singularity.** With exact projectors the manipulability term can
+never leave a singularity of J1: the direction that leaves it (the right singular vector
+v of J1's smallest singular value s) is excluded from null(J1) as soon as s > 0, and it is
+the damped task 1 that should move along it, by ``s / (s^2 + rho^2) -> 0``. So when s is
+below ``projector_eps`` (default 0.01, below ``damping_eps``; every shipped problem stays
+above it: smallest 0.0136 on near_singular) the projector uses the damped inverse,
+``N1 = I - J1#_p J1`` with ``rho_p^2 = (1 - (s / projector_eps)^2) rho_max^2``, which keeps
+v in the projector's range in proportion to ``rho_p^2 / (s^2 + rho_p^2)`` and equals the exact
+projector at ``s = projector_eps`` (continuous); the same for ``(J2 N1)``. Near the
+singularity the manipulability term then also disturbs the tasks (by ``s`` times itself):
+these ticks are ``inaccurate``.
 
 **Limits: uniform scaling.** If q_dot leaves the joint-limit box Omega
 ``max(-qd_max, alpha (q_min - q)) <= q_dot <= min(qd_max, alpha (q_max - q))``, the whole
@@ -41,11 +64,12 @@ from typing import Any
 import numpy as np
 
 from toolkit.exceptions import OptionError
+from toolkit.kinematics import MU_EPS
 from toolkit.problem import Problem
 from toolkit.qp import QPTick
 from toolkit.solvers.base import TASK_TOL, Method, Status, TickSolution, check_options
 
-_DEFAULTS = {"k0": 1.0, "damping_eps": 0.02, "damping_max": 0.05,
+_DEFAULTS = {"k0": 1.0, "damping_eps": 0.02, "damping_max": 0.05, "projector_eps": 0.01,
              "limits": "scale", "compile": True}
 
 
@@ -89,7 +113,8 @@ class NullSpace(Method):
     """Task-priority controller (see the module docstring).
 
     Options: ``k0`` manipulability gain (1.0), ``damping_eps``
-    (0.02), ``damping_max`` (0.05), ``limits`` (``scale`` or ``none``), ``compile``.
+    (0.02), ``damping_max`` (0.05), ``projector_eps`` (0.01: projectors damped below it),
+    ``limits`` (``scale`` or ``none``), ``compile``.
     Extras: ``scale``, ``clipped``, ``s_min_1``, ``s_min_2`` (smallest singular values of J1
     and J2 N1), ``task1_residual``, ``task2_residual``.
     """
@@ -108,20 +133,29 @@ class NullSpace(Method):
         self.rcm_form = problem.rcm_form
         self.tick = QPTick(problem, problem.qp_params, compile=opts["compile"])
 
+    @staticmethod
+    def _proj_inv(J: np.ndarray, smin: float, peps: float, rmax: float) -> np.ndarray:
+        """The inverse of a null-space projector ``I - J# J``: exact above ``peps``, damped below."""
+        if smin < peps:
+            return damped_pinv(J, peps, rmax)[0]
+        return np.linalg.pinv(J)
+
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         t0 = time.perf_counter()
         d = self.tick(q, t)
         J1, J2, v1, v2 = d["J"], d["J_rcm"], d["v_d"], d["v_rcm"]
-        grad_mu = float(d["mu"]) * d["grad_logmu"]
+        # max(mu, MU_EPS): the manipulability term does not vanish at a singularity (module doc)
+        grad_mu = max(float(d["mu"]), MU_EPS) * d["grad_logmu"]
         lb, ub = d["lb"], d["ub"]
         t1 = time.perf_counter()
         eps, rmax = float(self.opts["damping_eps"]), float(self.opts["damping_max"])
         In = np.eye(self.nq)
+        peps = float(self.opts["projector_eps"])
         J1d, s1, _ = damped_pinv(J1, eps, rmax)
-        N1 = In - np.linalg.pinv(J1) @ J1
+        N1 = In - self._proj_inv(J1, s1, peps, rmax) @ J1
         J2N1 = J2 @ N1
         J2d, s2, _ = damped_pinv(J2N1, eps, rmax)
-        N12 = N1 - np.linalg.pinv(J2N1) @ J2N1
+        N12 = N1 - self._proj_inv(J2N1, s2, peps, rmax) @ J2N1
         x1 = J1d @ v1
         x = x1 + N1 @ (J2d @ (v2 - J2 @ x1)) + N12 @ (float(self.opts["k0"]) * grad_mu)
         scale, clipped = 1.0, False
@@ -144,9 +178,14 @@ class NullSpace(Method):
             "rcm_form": self.rcm_form.value,
             "k0": self.opts["k0"], "k1": self.problem.qp_params.k1,
             "k2": self.problem.qp_params.k2,
+            "manipulability_term": "k0 N12 max(mu, MU_EPS) grad log mu (regularised log mu; "
+                                   f"MU_EPS = {MU_EPS:g})",
             "damping": {"eps": self.opts["damping_eps"], "rho_max": self.opts["damping_max"],
                         "law": "rho^2 = (1 - (s_min/eps)^2) rho_max^2 if s_min < eps "
-                               "(J1#, (J2 N1)#)"},
+                               "(J1#, (J2 N1)#)",
+                        "projector_eps": self.opts["projector_eps"],
+                        "projectors": "exact I - J+ J; damped (same law with projector_eps) "
+                                      "while s_min < projector_eps"},
             "limits_policy": "uniform scaling of the whole q_dot into Omega (keeps direction); "
                              "clip only if 0 is outside Omega" if self.opts["limits"] == "scale"
             else "none (limits not enforced)",

@@ -70,7 +70,19 @@ from toolkit.params import WEIGHT_KEYS, RcmForm
 from toolkit.problem import Problem
 from toolkit.qp import PaperTick, ReducedQP
 from toolkit.solvers.base import Method, Status, TickSolution, check_options
-from toolkit.solvers.network import Clock, FastVPRNNTick, delta_update, phi, solve_w
+from toolkit.solvers.network import (
+    DAMPING_EPS,
+    DAMPING_MAX,
+    Clock,
+    FastVPRNNTick,
+    damp_w,
+    damp_w_dot,
+    damped_w_sx,
+    damping_rho2,
+    delta_update,
+    phi,
+    solve_w,
+)
 
 SINGULAR_MODES = ("lstsq", "tikhonov")
 
@@ -80,6 +92,7 @@ _COMMON = {
     "beta": None, "delta_lo": -1.0, "delta_hi": 1.0, "clock": "run",
     "t_cap": 5.0, "reset_period": 1.0, "z0": None, "singular": "lstsq", "tikhonov_eps": 1e-9,
     "kkt": True, "compile": True, "fast": True,
+    "damping_eps": DAMPING_EPS, "damping_max": DAMPING_MAX,
 }
 
 
@@ -106,10 +119,15 @@ class _PaperNetwork(Method):
         if not (self.lo < 0.0 < self.hi):
             raise OptionError("saturation bounds need delta_lo < 0 < delta_hi")
         self.clock = Clock(opts["clock"], opts["t_cap"], opts["reset_period"])
+        self.damping_eps = float(opts["damping_eps"])
+        self.damping_max = float(opts["damping_max"])
+        if not (self.damping_eps > 0 and self.damping_max >= 0):
+            raise OptionError("damping_eps must be positive and damping_max non-negative [m]")
         self.tick = PaperTick(problem, derivatives=self.derivatives,
                               compile=opts["compile"])
         self.N = self.tick.N
         self.sl = self.tick.sym.z_slices
+        self._h4 = float(self.tick.p[self.tick.sym.layout.weights][4])
         self.dt = problem.dt
         self.reset(problem.q0)
 
@@ -130,6 +148,18 @@ class _PaperNetwork(Method):
 
     def _solve(self, W: np.ndarray, r: np.ndarray) -> np.ndarray:
         return solve_w(W, r, self.rcm_form, self.opts["singular"], self.opts["tikhonov_eps"])
+
+    def _damped(self, W: np.ndarray) -> tuple[np.ndarray, float]:
+        """The damped W of the network's law (:func:`~toolkit.solvers.network.damp_w`) and rho^2.
+
+        ``rho^2 = 0`` (W itself, not a copy) while J_T's singular-value estimate is above
+        ``damping_eps``, i.e. everywhere but near a singularity.
+        """
+        if self.damping_max == 0.0 or not np.all(np.isfinite(W)):
+            return W, 0.0
+        l3, ps = self.sl["lambda3"], self.sl["psi"]
+        rho2 = damping_rho2(W[l3, ps][:3, :3], self.damping_eps, self.damping_max)
+        return damp_w(W, rho2, self.sl, self._h4), rho2
 
     def _finish(self, d: dict[str, np.ndarray], z: np.ndarray, extras: dict[str, Any],
                 t_build: float, t_solve: float, status: Status = Status.OK) -> TickSolution:
@@ -160,6 +190,12 @@ class _PaperNetwork(Method):
             "weights": {k: getattr(self.problem.qp_params, k) for k in WEIGHT_KEYS},
             "beta": self.beta, "delta_lo": self.lo, "delta_hi": self.hi,
             "singular_W": sing,
+            "singular_J": {
+                "damping_eps": self.damping_eps, "damping_max": self.damping_max,
+                "law": "J J^T -> J J^T + rho^2 I in K and J q_dot + rho^2 lambda1 = v_d + "
+                       "delta3 (tracking rows), rho^2 = (1 - s^2/eps^2) rho_max^2 if s < eps "
+                       "else 0, s^2 = det(J J^T) / c2(J J^T) (estimate of sigma_min(J_T)^2)"
+                       if self.damping_max > 0 else "none (damping_max = 0: the paper's law)"},
             "clock_policy": self.clock.meta(self.beta, self.dt, self.problem.duration),
             "z0": "zeros" if self.opts["z0"] is None else "given",
             "kkt": "reduced-QP residuals at q_dot, y = -[lambda1; lambda2], implied box duals"
@@ -199,7 +235,9 @@ class VPRNN(_PaperNetwork):
         if not (self.opts["fast"] and self.rcm_form is RcmForm.TANGENT):
             return None
         if self._fast is None:
-            self._fast = FastVPRNNTick(self.problem, compile=self.opts["compile"])
+            self._fast = FastVPRNNTick(self.problem, compile=self.opts["compile"],
+                                       damping_eps=self.damping_eps,
+                                       damping_max=self.damping_max)
         return self._fast
 
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
@@ -255,7 +293,8 @@ class VPRNN(_PaperNetwork):
         """Clear path: the paper form's dense W z = l + delta with numpy."""
         t0 = time.perf_counter()
         d = self.tick(q, t)
-        W, l = d["W"], d["l"]  # noqa: E741 - the paper's l
+        W, rho2 = self._damped(d["W"])
+        l = d["l"]  # noqa: E741 - the paper's l
         t1 = time.perf_counter()
         if self.delta is None or self.t_prev is None:
             delta = W @ self.z - l
@@ -268,7 +307,7 @@ class VPRNN(_PaperNetwork):
         self.delta, self.t_prev, self.z = delta, t, z
         V = 0.5 * float(delta @ delta)
         extras = {"delta": delta.copy(), "delta_norm": math.sqrt(2.0 * V), "V": V, "gain": G,
-                  "solve_residual": float(np.linalg.norm(W @ z - l - delta))}
+                  "solve_residual": float(np.linalg.norm(W @ z - l - delta)), "rho2": rho2}
         return self._finish(d, z, extras, t1 - t0, t2 - t1)
 
 
@@ -291,7 +330,9 @@ class VPRNNEuler(_PaperNetwork):
             return TickSolution(x=np.zeros(self.nq), status=Status.NAN,
                                 extras={"error": "network state diverged to non-finite values"})
         d = self.tick(q, t, z[:self.nq])
-        W, l, Wd, ld = d["W"], d["l"], d["W_dot"], d["l_dot"]  # noqa: E741
+        W, rho2 = self._damped(d["W"])
+        l, ld = d["l"], d["l_dot"]  # noqa: E741
+        Wd = damp_w_dot(d["W_dot"], rho2, self.sl, self._h4)
         t1 = time.perf_counter()
         delta = W @ z - l
         gain = self.beta * math.exp(self.clock.tau(t))
@@ -303,7 +344,7 @@ class VPRNNEuler(_PaperNetwork):
             V = 0.5 * float(delta @ delta)
         extras = {"delta": delta.copy(),
                   "delta_norm": math.sqrt(2.0 * V) if math.isfinite(V) else V,
-                  "V": V, "stability_factor": gain * self.dt}
+                  "V": V, "stability_factor": gain * self.dt, "rho2": rho2}
         err = float(np.max(np.abs(delta))) if np.all(np.isfinite(delta)) else float("inf")
         status = Status.OK if err <= self.opts["ok_tol"] else Status.INACCURATE
         return self._finish(d, z, extras, t1 - t0, t2 - t1, status)
@@ -443,8 +484,14 @@ class VPRNNOde(_PaperNetwork):
         tau_cap = ca.SX.sym("tau_cap")
         qv = ca.SX.sym("qv", self.nq)
         zv = ca.SX.sym("zv", self.N)
+        if self.damping_max > 0:  # the damped law; its W_dot by forward-mode AD (rho^2 included)
+            rho2 = damping_rho2(sym.kin.JJt, self.damping_eps, self.damping_max)
+            Wsym = damped_w_sx(sym, rho2)
+            Wdsym = ca.reshape(ca.jtimes(ca.vec(Wsym), sym.q, sym.qdot), self.N, self.N)
+        else:
+            Wsym, Wdsym = sym.W, sym.W_dot
         W, l, Wd, ld = ca.substitute(  # noqa: E741 - the paper's l
-            [sym.W, sym.l, sym.W_dot, sym.l_dot], [sym.q, sym.t, sym.qdot], [qv, tk + s, zv[:self.nq]])
+            [Wsym, sym.l, Wdsym, sym.l_dot], [sym.q, sym.t, sym.qdot], [qv, tk + s, zv[:self.nq]])
         tau = ca.fmin(tau_k + s, tau_cap)
         ph = ca.fmin(ca.fmax(W @ zv - l, self.lo), self.hi)
         rhs = -Wd @ zv + ld - self.beta * ca.exp(tau) * ph
@@ -494,7 +541,7 @@ class VPRNNOde(_PaperNetwork):
             z = c[2][i]
         else:
             z = self.z if c is None or not (0 <= k - c[0] < len(c[2])) else c[2][k - c[0]]
-        delta = d["W"] @ z - d["l"]
+        delta = self._damped(d["W"])[0] @ z - d["l"]
         t1 = time.perf_counter()
         integrated = i < 0
         if integrated:
