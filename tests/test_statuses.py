@@ -191,10 +191,9 @@ def test_exact_singular_start_does_not_freeze(method):
     assert np.all(np.isfinite(res.series["qdot"]))
     assert np.max(np.abs(res.series["q"][-1] - res.series["q"][0])) > 1e-5  # not frozen
     assert mu[-1] > 100 * mu[0]
-    if method != "nullspace":
-        # The QPs leave the singularity (mu 1e-8 -> 8e-3 in 0.3 s). The null-space law's T3
-        # term k0 grad mu vanishes at mu = 0, so it creeps away only with its tasks.
-        assert mu[-1] > 1e-3
+    # All three leave the singularity (QPs mu 1e-8 -> 8e-3 in 0.3 s; nullspace 1.6e-2 with its
+    # T3 term max(mu, MU_EPS) grad log mu and damped projectors, see tests/test_singular.py).
+    assert mu[-1] > 1e-3
 
 
 def test_singular_run_json_and_run_file_are_strict(tmp_path, capsys):

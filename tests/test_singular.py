@@ -1,0 +1,151 @@
+"""Exact singularities (issue 17): damped networks, a null-space law that leaves, no NaN mu.
+
+From near_singular's start with the arm and tool straight (q4 = q6 = 0: sigma_min(J_T) ~ 1e-16,
+mu ~ 1e-8, which is the rounding floor of det(J J^T)) every network method and ``nullspace``
+returns finite commands inside the box, mu and log mu stay finite and mu leaves the
+singularity within a stated time; away from singularities the damping is exactly inactive.
+
+Numbers measured on this start over 0.3 s (the bounds below carry a margin of 1.5-3x):
+vprnn / znn / vprnn-bounded / vprnn-euler mu > 1e-3 after 0.147 s, |q_dot| <= 1.2 rad/s,
+tracking <= 0.55 mm (the 2 cm retraction starts at rest), RCM <= 2.5 um; gnn mu = 2.9e-4 at
+0.3 s (1e-3 after 0.45 s); nullspace mu > 1e-3 after 0.02 s, tracking 0.87 mm, RCM 0.64 mm;
+rnn-jin(-rcm) mu > 1e-3 after 5 ms with 7-8 mm tracking transients (rnn-jin has no RCM task:
+1.5 cm RCM error).
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from toolkit.kinematics import MU_EPS, Kinematics
+from toolkit.problem import load_problem
+from toolkit.simulate import run
+from toolkit.solvers import make_method
+from toolkit.solvers.base import LIMIT_TOL, joint_box
+from toolkit.solvers.network import (
+    DAMPING_EPS,
+    FastVPRNNTick,
+    damp_w,
+    damping_rho2,
+    singular_value_sq,
+)
+
+SINGULAR_Q0 = [0.3, 1.3, 0.2, 0.0, -0.2, 0.0, 0.1]
+
+#: method, options, time [s] by which mu > 1e-3 (None: mu_min at 0.3 s instead), mu_min at
+#: 0.3 s, tracking bound [m], RCM bound [m], |q_dot| bound [rad/s]
+CASES = [
+    ("vprnn", {}, 0.25, 5e-3, 1.5e-3, 1e-5, 3.0),
+    ("vprnn", {"fast": False}, 0.25, 5e-3, 1.5e-3, 1e-5, 3.0),
+    ("znn", {}, 0.25, 5e-3, 1.5e-3, 1e-5, 3.0),
+    ("vprnn-bounded", {}, 0.25, 5e-3, 1.5e-3, 1e-5, 3.0),
+    ("vprnn-euler", {}, 0.25, 5e-3, 1.5e-3, 1e-5, 3.0),
+    ("gnn", {}, None, 1e-4, 1.5e-3, 1e-5, 1.0),
+    ("nullspace", {}, 0.05, 5e-3, 2e-3, 2e-3, 1.0),
+    ("rnn-jin", {}, 0.02, 2e-2, 2e-2, 3e-2, 5.0),
+    ("rnn-jin-rcm", {}, 0.02, 2e-2, 2e-2, 2e-2, 5.0),
+]
+
+
+def _singular_problem(duration: float = 0.3):
+    return load_problem("near_singular", {"problem.duration": duration, "start.q0": SINGULAR_Q0})
+
+
+@pytest.mark.parametrize("method,opts,t_leave,mu_min,track,rcm,qd", CASES,
+                         ids=[c[0] + ("-clear" if c[1] else "") for c in CASES])
+def test_exact_singular_start_is_left_with_finite_commands(method, opts, t_leave, mu_min, track,
+                                                            rcm, qd):
+    pr = _singular_problem()
+    res = run(pr, method, check_feasibility=False, **opts)
+    ser = res.series
+    mu, t = ser["manipulability"], ser["t"]
+    assert mu[0] < 1e-7  # it starts singular
+    assert np.all(np.isfinite(mu)) and np.all(mu >= 0)
+    kin = Kinematics(pr.robot)
+    logmu = ca.Function("logmu", [kin.q], [kin.logmu])
+    assert all(np.isfinite(float(logmu(q))) for q in ser["q"][::10])
+    assert np.all(np.isfinite(ser["qdot"])) and np.max(np.abs(ser["qdot"])) <= qd
+    counts = res.summary["status_counts"]
+    assert counts.get("nan", 0) == 0 and counts.get("outside_limits", 0) == 0, counts
+    for k, s in enumerate(ser["status"]):  # never ok and outside the box
+        lb, ub = joint_box(pr, ser["q"][k])
+        assert not (s == "ok" and (np.any(ser["qdot"][k] > ub + LIMIT_TOL)
+                                   or np.any(ser["qdot"][k] < lb - LIMIT_TOL)))
+    if t_leave is not None:
+        assert np.any(mu > 1e-3) and t[int(np.argmax(mu > 1e-3))] <= t_leave
+    assert mu[-1] > mu_min
+    assert np.max(ser["tracking_error"]) <= track
+    assert np.max(ser["rcm_error"]) <= rcm
+
+
+def test_vprnn_tracks_again_after_leaving_the_singularity():
+    res = run(_singular_problem(1.0), "vprnn", check_feasibility=False)
+    # measured: 1.6e-5 m tracking and mu = 0.072 at 1 s
+    assert res.series["tracking_error"][-1] < 1e-4
+    assert res.series["manipulability"][-1] > 0.03
+    assert res.summary["status_counts"] == {"ok": 1000}
+
+
+def test_fast_and_clear_paths_agree_on_the_damped_law():
+    pr = _singular_problem()
+    q = np.array(SINGULAR_Q0)
+    q[3] = 1e-4  # damped: sigma_min(J_T) ~ 2e-5 m
+    m = make_method("vprnn", pr, fast=False)
+    d = m.tick(q, 0.1)
+    W, rho2 = m._damped(d["W"])
+    assert rho2 > 0.9 * m.damping_max**2
+    delta = 1e-3 * np.arange(m.N) / m.N
+    z = np.linalg.solve(W, d["l"] + delta)
+    fast = FastVPRNNTick(pr)
+    o = fast(q, 0.1, delta, 0.0, -1.0, 1.0)
+    np.testing.assert_allclose(o["qdot"], z[:7], rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(o["lam"], z[m.sl["lambda1"].start:m.sl["lambda2"].stop],
+                               rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(o["psi"], z[m.sl["psi"]], rtol=1e-7)
+
+
+def test_damping_is_inactive_away_from_singularities():
+    pr = load_problem("paper_sinusoid")
+    rng = np.random.default_rng(0)
+    undamped = FastVPRNNTick(pr, damping_max=0.0)
+    damped = FastVPRNNTick(pr)
+    m = make_method("vprnn", pr, fast=False)
+    for _ in range(5):
+        q = pr.q0 + rng.uniform(-0.2, 0.2, 7)
+        d = rng.normal(0.0, 0.1, undamped.N)
+        a = {k: v.copy() for k, v in undamped(q, 0.3, d, 0.7, -1.0, 1.0).items()}
+        b = damped(q, 0.3, d, 0.7, -1.0, 1.0)
+        for k in a:  # bit for bit the paper's law
+            np.testing.assert_array_equal(a[k], b[k])
+        W = m.tick(q, 0.3)["W"]
+        Wd, rho2 = m._damped(W)
+        assert rho2 == 0.0 and Wd is W
+    # nullspace: max(mu, MU_EPS) is mu on a regular state (mu = 0.35 >> 1e-6)
+    q = pr.q0
+    assert float(Kinematics(pr.robot).evaluate(q)["mu"]) > 1e3 * MU_EPS
+    a = make_method("nullspace", pr).step(0, 0.1, q)
+    assert a.extras["s_min_1"] > make_method("nullspace", pr).opts["projector_eps"]
+
+
+def test_singular_value_estimate_brackets_the_smallest_eigenvalue():
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        J = rng.normal(size=(3, 7)) * rng.uniform(1e-4, 1.0, (3, 1))
+        M = J @ J.T
+        lam = np.linalg.eigvalsh(M)[0]
+        s2 = singular_value_sq(M)
+        assert lam / 3 * (1 - 1e-9) <= s2 <= lam * (1 + 1e-9)
+    M = np.diag([2.0, 1.0, 0.0])
+    assert damping_rho2(M, DAMPING_EPS, 0.05) == pytest.approx(0.05**2)
+    assert damping_rho2(np.diag([2.0, 1.0, (2 * DAMPING_EPS) ** 2]), DAMPING_EPS, 0.05) == 0.0
+    W = np.eye(4)
+    assert damp_w(W, 0.0, {}, 1.0) is W
+    # the SX form equals the numpy form
+    Ms = ca.SX.sym("M", 3, 3)
+    f = ca.Function("r", [Ms], [damping_rho2(Ms, 0.02, 0.05)])
+    for _ in range(20):
+        J = rng.normal(size=(3, 7)) * np.array([[1.0], [1.0], [rng.uniform(0, 0.03)]])
+        M = J @ J.T
+        assert float(f(M)) == pytest.approx(damping_rho2(M, 0.02, 0.05), rel=1e-9, abs=1e-15)
