@@ -8,7 +8,7 @@ singularity within a stated time; away from singularities the damping is exactly
 Numbers measured on this start over 0.3 s (the bounds below carry a margin of 1.5-3x):
 vprnn / znn / vprnn-bounded / vprnn-euler mu > 1e-3 after 0.147 s, |q_dot| <= 1.2 rad/s,
 tracking <= 0.55 mm (the 2 cm retraction starts at rest), RCM <= 2.5 um; gnn mu = 2.9e-4 at
-0.3 s (1e-3 after 0.45 s); nullspace mu > 1e-3 after 0.02 s, tracking 0.87 mm, RCM 0.64 mm;
+0.3 s (1e-3 after 0.45 s); nullspace mu > 1e-3 after 0.019 s, tracking 0.85 mm, RCM 0.62 mm;
 rnn-jin(-rcm) mu > 1e-3 after 5 ms with 7-8 mm tracking transients (rnn-jin has no RCM task:
 1.5 cm RCM error).
 """
@@ -31,6 +31,7 @@ from toolkit.solvers.network import (
     damping_rho2,
     singular_value_sq,
 )
+from toolkit.solvers.nullspace import damped_pinv, scale_into_box
 
 SINGULAR_Q0 = [0.3, 1.3, 0.2, 0.0, -0.2, 0.0, 0.1]
 
@@ -122,11 +123,36 @@ def test_damping_is_inactive_away_from_singularities():
         W = m.tick(q, 0.3)["W"]
         Wd, rho2 = m._damped(W)
         assert rho2 == 0.0 and Wd is W
-    # nullspace: max(mu, MU_EPS) is mu on a regular state (mu = 0.35 >> 1e-6)
-    q = pr.q0
-    assert float(Kinematics(pr.robot).evaluate(q)["mu"]) > 1e3 * MU_EPS
-    a = make_method("nullspace", pr).step(0, 0.1, q)
-    assert a.extras["s_min_1"] > make_method("nullspace", pr).opts["projector_eps"]
+
+
+def _nullspace_undamped_law(m, q, t):
+    """The null-space law before the singular-state changes: k0 mu grad log mu, exact projectors."""
+    d = m.tick(q, t)
+    J1, J2, v1, v2 = d["J"], d["J_rcm"], d["v_d"], d["v_rcm"]
+    eps, rmax = m.opts["damping_eps"], m.opts["damping_max"]
+    J1d = damped_pinv(J1, eps, rmax)[0]
+    N1 = np.eye(7) - np.linalg.pinv(J1) @ J1
+    J2N1 = J2 @ N1
+    J2d = damped_pinv(J2N1, eps, rmax)[0]
+    N12 = N1 - np.linalg.pinv(J2N1) @ J2N1
+    x1 = J1d @ v1
+    x = x1 + N1 @ (J2d @ (v2 - J2 @ x1)) + N12 @ (m.opts["k0"] * float(d["mu"]) * d["grad_logmu"])
+    return scale_into_box(x, d["lb"], d["ub"])[0]
+
+
+@pytest.mark.parametrize("name", ["paper_sinusoid", "near_singular"])
+def test_nullspace_law_is_unchanged_away_from_singularities(name):
+    """mu >= MU_EPS and sigma_min >= projector_eps: bit for bit the previous law (near_singular's
+    sigma_min = 0.0136 m is inside nullspace's task damping but above projector_eps)."""
+    pr = load_problem(name)
+    m = make_method("nullspace", pr)
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        q = pr.q0 + rng.uniform(-0.003, 0.003, 7)
+        sol = m.step(0, 0.4, q)
+        assert float(m.tick(q, 0.4)["mu"]) > 1e3 * MU_EPS
+        assert sol.extras["s_min_1"] > m.opts["projector_eps"]
+        np.testing.assert_array_equal(sol.x, _nullspace_undamped_law(m, q, 0.4))
 
 
 def test_singular_value_estimate_brackets_the_smallest_eigenvalue():

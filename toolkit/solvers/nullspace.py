@@ -14,12 +14,13 @@ The classical two-task priority law (Nakamura; Siciliano & Slotine) with the fee
 **Manipulability term at singularities.** ``mu grad log mu`` is ``grad mu`` times
 ``mu^2 / (mu^2 + MU_EPS^2)``: it vanishes quadratically as mu -> 0, so from a (numerically)
 exact singularity (mu ~ 1e-8) the term that should push the arm out is ~1e-4 of its size
-elsewhere and the arm stays singular (mu 1e-8 -> 7e-6 in 0.3 s on near_singular with
-q4 = q6 = 0). The factor ``max(mu, mu_floor)`` with ``mu_floor = MU_EPS`` (1e-6) makes the term
+elsewhere. The factor ``max(mu, mu_floor)`` with ``mu_floor = MU_EPS`` (1e-6) makes the term
 ``MU_EPS mu grad mu / (mu^2 + MU_EPS^2)`` below the floor: linear in mu (the arm leaves
 exponentially, at a rate ~ |grad mu|^2 / MU_EPS), never larger than ``|grad mu| / 2``, and
 continuous at mu = MU_EPS. For mu >= MU_EPS it is the previous term bit for bit (every
-shipped problem: mu >= 0.02).
+shipped problem: mu >= 0.02). With the damped projectors below, the arm leaves the exact
+singularity of near_singular with q4 = q6 = 0 in 0.019 s (mu > 1e-3; before: mu 1e-8 ->
+7e-6 in 0.3 s), with tracking / RCM errors of 0.85 / 0.62 mm in the first 0.3 s.
 
 **Damping near singularities:** the inverses ``J1#`` and ``(J2 N1)#`` are damped least-squares
 inverses ``J^T (J J^T + rho^2 I)^-1`` with the variable damping of Maciejewski & Klein:
@@ -35,7 +36,11 @@ below ``projector_eps`` (default 0.01, below ``damping_eps``; every shipped prob
 above it: smallest 0.0136 on near_singular) the projector uses the damped inverse,
 ``N1 = I - J1#_p J1`` with ``rho_p^2 = (1 - (s / projector_eps)^2) rho_max^2``, which keeps
 v in the projector's range in proportion to ``rho_p^2 / (s^2 + rho_p^2)`` and equals the exact
-projector at ``s = projector_eps`` (continuous); the same for ``(J2 N1)``. Near the
+projector at ``s = projector_eps`` (continuous). While N1 is damped, ``N12`` uses the same
+law on ``J2 N1`` (damped below ``projector_eps``); otherwise both are exact, whatever the
+conditioning of ``J2 N1`` (near_singular has it below 0.01 with J1 regular: unchanged).
+(Keeping N12 exact with a damped N1 was tried: the escape took 0.095 s instead of 0.02 s
+and left 1.5 cm tracking and 1.3 cm RCM errors after 1 s instead of 2.2 / 3.1 mm.) Near the
 singularity the manipulability term then also disturbs the tasks (by ``s`` times itself):
 these ticks are ``inaccurate``.
 
@@ -152,10 +157,12 @@ class NullSpace(Method):
         In = np.eye(self.nq)
         peps = float(self.opts["projector_eps"])
         J1d, s1, _ = damped_pinv(J1, eps, rmax)
-        N1 = In - self._proj_inv(J1, s1, peps, rmax) @ J1
+        near = s1 < peps  # J1 near a singularity: damped projectors (module doc)
+        N1 = In - (damped_pinv(J1, peps, rmax)[0] if near else np.linalg.pinv(J1)) @ J1
         J2N1 = J2 @ N1
         J2d, s2, _ = damped_pinv(J2N1, eps, rmax)
-        N12 = N1 - self._proj_inv(J2N1, s2, peps, rmax) @ J2N1
+        N12 = N1 - (self._proj_inv(J2N1, s2, peps, rmax) if near
+                    else np.linalg.pinv(J2N1)) @ J2N1
         x1 = J1d @ v1
         x = x1 + N1 @ (J2d @ (v2 - J2 @ x1)) + N12 @ (float(self.opts["k0"]) * grad_mu)
         scale, clipped = 1.0, False
@@ -184,8 +191,8 @@ class NullSpace(Method):
                         "law": "rho^2 = (1 - (s_min/eps)^2) rho_max^2 if s_min < eps "
                                "(J1#, (J2 N1)#)",
                         "projector_eps": self.opts["projector_eps"],
-                        "projectors": "exact I - J+ J; damped (same law with projector_eps) "
-                                      "while s_min < projector_eps"},
+                        "projectors": "exact I - J+ J; while s_min(J1) < projector_eps "
+                                      "N1 and N12 damped (same law with projector_eps)"},
             "limits_policy": "uniform scaling of the whole q_dot into Omega (keeps direction); "
                              "clip only if 0 is outside Omega" if self.opts["limits"] == "scale"
             else "none (limits not enforced)",
