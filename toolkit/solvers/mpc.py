@@ -136,36 +136,100 @@ def map_status(stats: dict[str, Any]) -> Status:
 _STAGE_CACHE: dict[str, ca.Function] = {}
 
 
-def stage_function(problem: Problem, objective: str = "mu",
-                   compile: bool = True) -> tuple[ca.Function, bool]:
+def stage_function(problem: Problem, objective: str = "mu") -> ca.Function:
     """``(q (n,), t) -> (res (5,), phi)``: the offline stage residual and objective at time t.
 
     ``res = [f1(q) - X_d(t); E_rcm^tangent(q)]`` and ``phi`` are those of
     :class:`toolkit.nlp.StageFunctions` with the target ``X_d(t)`` of the problem's
-    trajectory. Cached per process by the Function's content; with ``compile`` the Function
-    is JIT-compiled (and so are the derivatives CasADi derives from it), when a C compiler
-    exists and ``RCMKIT_COMPILE`` is not 0.
-
-    Returns:
-        The Function and whether it is compiled.
+    trajectory. An SX Function, cached per process by its content; what is compiled is the
+    NLP's oracles built from it (:func:`compiled_nlpsol`).
     """
-    from toolkit.fastpath import compile_enabled, compiler
-
     st = StageFunctions(problem, objective)
     q = ca.SX.sym("q", problem.robot.nq)
     t = ca.SX.sym("t")
     res = st.eq(q, problem.trajectory.expr(t))
     f = ca.Function("mpc_stage", [q, t], [res, st.phi(q)], ["q", "t"], ["res", "phi"])
-    do_compile = bool(compile) and compile_enabled()
-    key = hashlib.sha256(f.serialize().encode()).hexdigest()[:24] + ("-jit" if do_compile else "")
-    if key not in _STAGE_CACHE:
-        if do_compile:
-            opts = {"jit": True, "compiler": "shell",
-                    "jit_options": {"flags": ["-O1"], "verbose": False, "compiler": compiler()}}
-            f = ca.Function("mpc_stage", [q, t], [res, st.phi(q)], ["q", "t"], ["res", "phi"],
-                            opts)
-        _STAGE_CACHE[key] = f
-    return _STAGE_CACHE[key], do_compile
+    key = hashlib.sha256(f.serialize().encode()).hexdigest()[:24]
+    return _STAGE_CACHE.setdefault(key, f)
+
+
+def compiled_nlpsol(name: str, plugin: str, nlp: dict, opts: dict,
+                    compile: bool) -> tuple[ca.Function, bool | None]:
+    """``casadi.nlpsol`` with its oracle Functions compiled to C and cached on disk.
+
+    The solver is built once as CasADi would build it; each oracle it made (``nlp_jac_fg``,
+    ``nlp_hess_l``, ... : CasADi's own AD Functions of this NLP) is compiled by
+    :func:`toolkit.fastpath.compiled` (a shared library keyed by a hash of the Function's
+    serialisation, the CasADi version and the compiler flags: the problem, N, the stage
+    length, the robot, the objective and the regularisation are all in it), and the solver is
+    rebuilt with those in its Function cache (CasADi's ``cache`` option), so it evaluates
+    the compiled code. The solver object itself is not cached (HPIPM cannot be
+    deserialised); building it takes milliseconds. Without a compiler, or with
+    ``compile=False``, the solver evaluates its oracles in the CasADi VM.
+
+    Returns:
+        The solver and whether every oracle was already on disk (None: not compiled).
+
+    Raises:
+        OptionError: CasADi could not build the solver.
+    """
+    from toolkit.fastpath import compile_enabled, compiled, function_key, is_cached
+
+    solver = _nlpsol(name, plugin, nlp, opts)
+    if not (compile and compile_enabled()):
+        return solver, None
+    oracles = {n: solver.get_function(n) for n in solver.get_function()}
+    keys = {n: function_key(f, "-O1") for n, f in oracles.items()}
+    cached = all(is_cached(f, key=keys[n]) for n, f in oracles.items())
+    fast = {n: compiled(f, key=keys[n]) for n, f in oracles.items()}
+    if all(fast[n] is oracles[n] for n in oracles):  # compilation failed: the VM
+        return solver, None
+    return _nlpsol(name, plugin, nlp, {**opts, "cache": fast}), cached
+
+
+class BufferedSolver:
+    """An nlpsol called through preallocated numpy buffers (no conversion, no allocation).
+
+    Inputs ``x0, p, lbx, ubx, lbg, ubg`` and the multipliers' warm start ``lam0 = [lam_x0;
+    lam_g0]`` are arrays the caller fills in place; :meth:`solve` evaluates and leaves the
+    solution in ``x, f, g`` and ``lam = [lam_x; lam_g]`` (overwritten by the next solve).
+    :meth:`stats` is the solver's ``stats()`` of the last evaluation; calling the object
+    with keywords is the plain (clear) CasADi call.
+    """
+
+    def __init__(self, function: ca.Function):
+        self.function = function
+        nw, ng = function.nnz_in("x0"), function.nnz_in("lbg")
+        self.nw, self.ng = nw, ng
+        self._buf, self._eval = function.buffer()
+        self.x0, self.p = np.zeros(nw), np.zeros(function.nnz_in("p"))
+        self.lbx, self.ubx = np.zeros(nw), np.zeros(nw)
+        self.lbg, self.ubg = np.zeros(ng), np.zeros(ng)
+        self.lam0 = np.zeros(nw + ng)
+        self.x, self.f, self.g = np.zeros(nw), np.zeros(1), np.zeros(ng)
+        self.lam = np.zeros(nw + ng)
+        self.lam_p = np.zeros(function.nnz_out("lam_p"))
+        ins = {"x0": self.x0, "p": self.p, "lbx": self.lbx, "ubx": self.ubx, "lbg": self.lbg,
+               "ubg": self.ubg, "lam_x0": self.lam0[:nw], "lam_g0": self.lam0[nw:]}
+        outs = {"x": self.x, "f": self.f, "g": self.g, "lam_x": self.lam[:nw],
+                "lam_g": self.lam[nw:], "lam_p": self.lam_p}
+        for i in range(function.n_in()):
+            self._buf.set_arg(i, memoryview(ins[function.name_in(i)]))  # type: ignore[arg-type]
+        for i in range(function.n_out()):
+            self._buf.set_res(i, memoryview(outs[function.name_out(i)]))  # type: ignore[arg-type]
+
+    def solve(self) -> dict[str, Any]:
+        """Solve at the current input buffers; returns the solver's stats."""
+        self._eval()
+        return self._buf.stats()
+
+    def stats(self) -> dict[str, Any]:
+        """The solver's ``stats()`` of the last buffered evaluation."""
+        return self._buf.stats()
+
+    def __call__(self, **kwargs: Any) -> dict[str, Any]:
+        """The plain CasADi call (keywords as ``casadi.nlpsol``'s)."""
+        return self.function(**kwargs)
 
 
 # ---------------------------------------------------------------------------- the horizon NLP
@@ -176,7 +240,8 @@ class Plan:
     Attributes:
         t0: time of the measured state q[0] [s]; h: stage length [s].
         q: (N+1, n) planned states [rad]; qdot: (N, n) planned velocities [rad/s].
-        w, lam_g, lam_x: the NLP's primal point and multipliers (for the warm start).
+        w, lam_g, lam_x: the NLP's primal point and multipliers (for the warm start);
+            ``lam = [lam_x; lam_g]`` (lam_x and lam_g are views of it).
         status: the solve's :class:`Status`; return_status: the solver's own word.
     """
 
@@ -189,6 +254,7 @@ class Plan:
     lam_x: np.ndarray
     status: Status
     return_status: str
+    lam: np.ndarray | None = None
 
 
 class HorizonNLP:
@@ -198,7 +264,7 @@ class HorizonNLP:
         problem: the scenario.
         N: number of stages (>= 1); h: stage length [s].
         objective: ``mu`` or ``logmu``.
-        compile: JIT-compile the stage Function.
+        compile: compile the residual Function (and, in the methods, the solvers' oracles).
 
     Raises:
         OptionError: bad N, h or objective.
@@ -206,6 +272,8 @@ class HorizonNLP:
 
     def __init__(self, problem: Problem, N: int, h: float, objective: str = "mu",
                  compile: bool = True, qd_reg: Any = None):
+        from toolkit.fastpath import compile_enabled
+
         if int(N) != N or int(N) < 1:
             raise OptionError(f"N must be a positive integer, got {N!r}")
         if not (isinstance(h, (int, float)) and math.isfinite(h) and h > 0):
@@ -226,8 +294,9 @@ class HorizonNLP:
             raise OptionError(f"qd_reg must be non-negative, got {qd_reg!r}")
         self.problem, self.N, self.h, self.objective = problem, int(N), float(h), objective
         self.qd_reg = reg
+        self.compiled = bool(compile) and compile_enabled()
         N = self.N
-        self.stage, self.compiled = stage_function(problem, objective, compile)
+        self.stage = stage_function(problem, objective)
         phi0 = float(StageFunctions(problem, objective).phi(problem.q0))
         self.scale = abs(phi0) if np.isfinite(phi0) and abs(phi0) > 1e-6 else 1.0
         tp = ca.MX.sym("t")
@@ -264,12 +333,12 @@ class HorizonNLP:
                 pos += _N_EQ
         ieq.append(np.arange(pos, pos + _N_EQ))
         self.idyn, self.ieq = np.array(idyn), np.array(ieq)  # (N, n), (N, 5)
-        # KKT check: the stage values and the stage adjoint (the compiled derivative the
-        # NLP uses), mapped; the linear dynamics terms are added in numpy.
-        self._stage_map = self.stage.map(N)
-        self._adj_map = self.stage.reverse(1).map(N)
-        self._times_rel = self.h * np.arange(1, N + 1)
-        self._wphi = np.full((1, N), -1.0 / (N * self.scale))
+        # the multipliers lam = [lam_x; lam_g] by rows of the shift: the states' bound
+        # multipliers (N+1 rows), and per stage [controls' bounds, dynamics, tasks] (N rows)
+        self.lam_rows_q = self.iq  # (N+1, n)
+        self.lam_rows_u = np.hstack([self.iu, self.nw + self.idyn, self.nw + self.ieq])  # (N, 2n+5)
+        self._ar = np.arange(N + 1, dtype=float)
+        self._neg_qd_max = -np.asarray(problem.qd_max, dtype=float)
         # constant bounds; q_0 and qd_0 are set per tick
         pb = problem
         self.lbx = np.empty(self.nw)
@@ -278,6 +347,34 @@ class HorizonNLP:
         self.ubx[self.iq] = pb.q_max
         self.lbx[self.iu] = -pb.qd_max
         self.ubx[self.iu] = pb.qd_max
+        self.post_function = self._post_function()
+        self._post: Any = None
+
+    def _post_function(self) -> ca.Function:
+        """``(w, t, lam_g, lam_x, lbx, ubx) -> (x, clipped, primal, dual, compl)`` of one solve.
+
+        ``x``: the command qd_0 clipped into [lbx, ubx] of qd_0 (the tick box Omega) and
+        ``clipped`` how far (inf-norm); the KKT residuals of the scaled NLP with the
+        Lagrangian gradient ``grad f + J_g' lam_g + lam_x`` by CasADi's AD of the NLP itself
+        (CasADi's sign convention): primal = max(|g|_inf, bound violation), dual = its
+        inf-norm, compl = ``max_i |lam_x,i| * slack_i`` (slack to the bound lam_x,i pushes on).
+        """
+        nw, ng, nq = self.nw, self.ng, self.problem.robot.nq
+        w, t = self.w_sym, self.p_sym
+        lg, lx = ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nw)
+        lb, ub = ca.MX.sym("lbx", nw), ca.MX.sym("ubx", nw)
+        g = self.g_sym
+        grad = ca.gradient(self.f_sym + ca.dot(lg, g), w) + lx
+        primal = ca.fmax(ca.mmax(ca.fabs(g)),
+                         ca.fmax(ca.mmax(ca.fmax(w - ub, 0)), ca.mmax(ca.fmax(lb - w, 0))))
+        slack = ca.if_else(lx > 0, ub - w, w - lb)
+        u0 = w[nq:2 * nq]
+        x = ca.fmin(ca.fmax(u0, lb[nq:2 * nq]), ub[nq:2 * nq])
+        outs = [x, ca.mmax(ca.fabs(x - u0)), primal, ca.mmax(ca.fabs(grad)),
+                ca.mmax(ca.fabs(lx) * ca.fabs(slack))]
+        return ca.Function("mpc_post", [w, t, lg, lx, lb, ub], [ca.densify(o) for o in outs],
+                           ["w", "t", "lam_g", "lam_x", "lbx", "ubx"],
+                           ["x", "clipped", "primal", "dual", "compl"])
 
     def box(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The tick box Omega at q: ``max(-qd_max, alpha (q_min - q)) <= qd <= min(...)``."""
@@ -288,12 +385,19 @@ class HorizonNLP:
     def bounds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """lbx, ubx with q_0 = q and qd_0 in Omega(q)."""
         lbx, ubx = self.lbx.copy(), self.ubx.copy()
-        lbx[self.iq[0]] = q
-        ubx[self.iq[0]] = q
-        lb, ub = self.box(q)
-        lbx[self.iu[0]] = lb
-        ubx[self.iu[0]] = ub
+        self.set_bounds(q, lbx, ubx)
         return lbx, ubx
+
+    def set_bounds(self, q: np.ndarray, lbx: np.ndarray, ubx: np.ndarray) -> None:
+        """Write q_0 = q and qd_0 in Omega(q) into lbx, ubx (whose other entries are constant)."""
+        n, pb = self.problem.robot.nq, self.problem
+        lbx[:n] = q
+        ubx[:n] = q
+        lu, uu = lbx[n:2 * n], ubx[n:2 * n]
+        np.multiply(pb.alpha, pb.q_min - q, out=lu)
+        np.maximum(lu, -pb.qd_max, out=lu)
+        np.multiply(pb.alpha, pb.q_max - q, out=uu)
+        np.minimum(uu, pb.qd_max, out=uu)
 
     def pack(self, Q: np.ndarray, U: np.ndarray) -> np.ndarray:
         """The NLP point from states (N+1, n) and controls (N, n)."""
@@ -318,65 +422,83 @@ class HorizonNLP:
         qd = self.problem.qd_max
         return np.clip(np.diff(Q, axis=0) / self.h, -qd, qd)
 
-    def shifted(self, plan: Plan, q: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Warm start (w, lam_g, lam_x) from ``plan`` shifted to time t with q_0 = q."""
-        pb, N = self.problem, self.N
+    def shift_into(self, plan: Plan, q: np.ndarray, t: float, w: np.ndarray, lam: np.ndarray,
+                   lbx: np.ndarray, ubx: np.ndarray) -> None:
+        """Write the warm start from ``plan`` shifted to time t with q_0 = q, and the bounds.
+
+        ``w`` (nw,), ``lam = [lam_x; lam_g]`` (nw + ng,), ``lbx, ubx`` (nw,) are overwritten
+        (lbx, ubx only at q_0 and qd_0: their other entries must hold :attr:`lbx`/:attr:`ubx`).
+        """
+        pb, N, n = self.problem, self.N, self.problem.robot.nq
         s = (t - plan.t0) / self.h
-        x = np.arange(N + 1) + s
-        i0 = np.clip(np.floor(x).astype(int), 0, N - 1)
+        x = self._ar + s
+        i0 = np.floor(x).astype(np.intp)
+        np.minimum(i0, N - 1, out=i0)
+        np.maximum(i0, 0, out=i0)
         fr = (x - i0)[:, None]
         Qp = plan.q
         Q = Qp[i0] * (1 - fr) + Qp[i0 + 1] * fr  # linear; past the end: last velocity
-        Q = np.clip(Q, pb.q_min, pb.q_max)
+        # np.clip's semantics (max, then min), without its per-call overhead
+        np.maximum(Q, pb.q_min, out=Q)
+        np.minimum(Q, pb.q_max, out=Q)
         Q[0] = q
-        U = self.controls(Q)
-        lb, ub = self.box(q)
-        U[0] = np.clip(U[0], lb, ub)
-        w = self.pack(Q, U)
-        lam_x = np.zeros(self.nw)
-        lam_x[self.iq] = _shift_rows(plan.lam_x[self.iq], s)
-        lam_x[self.iu] = _shift_rows(plan.lam_x[self.iu], s)
-        lam_g = np.zeros(self.ng)
-        lam_g[self.idyn] = _shift_rows(plan.lam_g[self.idyn], s)
-        lam_g[self.ieq] = _shift_rows(plan.lam_g[self.ieq], s)
-        return w, lam_g, lam_x
+        U = np.diff(Q, axis=0)
+        U /= self.h
+        np.maximum(U, self._neg_qd_max, out=U)
+        np.minimum(U, pb.qd_max, out=U)
+        self.set_bounds(q, lbx, ubx)
+        np.maximum(U[0], lbx[n:2 * n], out=U[0])
+        np.minimum(U[0], ubx[n:2 * n], out=U[0])
+        w[self.iq] = Q
+        w[self.iu] = U
+        lp = plan.lam if plan.lam is not None else np.concatenate([plan.lam_x, plan.lam_g])
+        for rows in (self.lam_rows_q, self.lam_rows_u):  # N+1 and N rows
+            j0, j1, f = _shift_weights(self._ar[:rows.shape[0]], s)
+            lam[rows] = lp[rows[j0]] * (1 - f) + lp[rows[j1]] * f
+
+    def shifted(self, plan: Plan, q: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Warm start (w, lam_g, lam_x) from ``plan`` shifted to time t with q_0 = q."""
+        w, lam = np.empty(self.nw), np.empty(self.nw + self.ng)
+        lbx, ubx = self.lbx.copy(), self.ubx.copy()
+        self.shift_into(plan, np.asarray(q, float), float(t), w, lam, lbx, ubx)
+        return w, lam[self.nw:], lam[:self.nw]
 
     def residuals(self, w: np.ndarray, t: float, lam_g: np.ndarray, lam_x: np.ndarray,
                   lbx: np.ndarray, ubx: np.ndarray) -> tuple[float, float, float]:
         """(primal, dual, complementarity) of the scaled NLP at (w, lam_g, lam_x).
 
-        The Lagrangian gradient ``grad f + J_g' lam_g + lam_x`` (CasADi's sign convention)
-        is assembled per stage: ``grad_{q_i} = -grad phi_i / (N s) + J_i' lam_eq,i +
-        lam_dyn,i-1 - lam_dyn,i + lam_x``, ``grad_{qd_i} = -h lam_dyn,i + lam_x``.
+        One call of the compiled :meth:`_post_function` (the Lagrangian gradient
+        ``grad f + J_g' lam_g + lam_x`` by CasADi's AD of this NLP).
         """
-        Q, U = w[self.iq], w[self.iu]  # (N+1, n), (N, n)
-        ld, le = lam_g[self.idyn], lam_g[self.ieq]  # (N, n), (N, 5)
-        times = (t + self._times_rel).reshape(1, -1)
-        res, phi = self._stage_map(Q[1:].T, times)
-        adj_q = np.asarray(self._adj_map(Q[1:].T, times, res, phi, le.T, self._wphi)[0]).T
-        res = np.asarray(res)
-        dyn = Q[1:] - Q[:-1] - self.h * U
-        gq = lam_x[self.iq].copy()
-        gq[1:] += adj_q + ld
-        gq[:-1] -= ld
-        gu = lam_x[self.iu] - self.h * ld + (2.0 / self.N) * self.qd_reg * U
-        primal = max(float(np.max(np.abs(dyn))), float(np.max(np.abs(res))),
-                     float(np.max(np.maximum(w - ubx, 0.0))),
-                     float(np.max(np.maximum(lbx - w, 0.0))))
-        dual = max(float(np.max(np.abs(gq))), float(np.max(np.abs(gu))))
-        slack = np.where(lam_x > 0, ubx - w, w - lbx)
-        compl = float(np.max(np.abs(lam_x) * np.abs(slack)))
-        return primal, dual, compl
+        if self._post is None:
+            from toolkit.fastpath import FastFunction
+
+            self._post = FastFunction(self.post_function, compile=self.compiled)
+        o = self._post(w, t, lam_g, lam_x, lbx, ubx)
+        return float(o["primal"]), float(o["dual"]), float(o["compl"])
+
+
+def _shift_weights(rows: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row indices and weight of row ``k + s`` of ``K = len(rows)`` rows (linear, clamped).
+
+    ``rows`` is ``arange(K)`` as floats. Row k of the resampled ``A`` is
+    ``A[j0] * (1 - f) + A[j1] * f``.
+    """
+    K = rows.shape[0]
+    x = rows + s
+    np.maximum(x, 0, out=x)
+    np.minimum(x, K - 1, out=x)
+    j0 = x.astype(np.intp)  # x >= 0: truncation is the floor
+    np.minimum(j0, max(K - 2, 0), out=j0)
+    j1 = j0 + 1
+    np.minimum(j1, K - 1, out=j1)
+    return j0, j1, (x - j0)[:, None]
 
 
 def _shift_rows(A: np.ndarray, s: float) -> np.ndarray:
     """Rows of ``A`` (K, n) resampled at row index ``k + s`` (linear, clamped at the end)."""
-    K = A.shape[0]
-    x = np.clip(np.arange(K) + s, 0, K - 1)
-    i0 = np.clip(np.floor(x).astype(int), 0, max(K - 2, 0))
-    i1 = np.minimum(i0 + 1, K - 1)
-    fr = (x - i0)[:, None]
-    return A[i0] * (1 - fr) + A[i1] * fr
+    j0, j1, f = _shift_weights(np.arange(A.shape[0], dtype=float), s)
+    return A[j0] * (1 - f) + A[j1] * f
 
 
 # ---------------------------------------------------------------------------- the method
@@ -386,10 +508,15 @@ class Mpc(Method):
     Options: ``N`` stages (10); ``stage_dt`` [s] (None: 10 dt); ``replan`` ticks between
     solves (1); ``objective`` ``mu``/``logmu``; ``solver`` ``fatrop``/``ipopt`` (None:
     fatrop if available); ``solver_options`` (the solver's own options); ``tol`` (1e-8);
-    ``qd_reg`` (None: 1e-3 on the last joint); ``compile`` (True).
+    ``qd_reg`` (None: 1e-3 on the last joint); ``compile`` (True: the solvers' oracles and
+    the residual Function compiled to C, cached on disk).
     Extras: ``replanned``, ``iterations``, ``return_status`` (the solver's own, as a string),
     ``unified_status`` (CasADi's), ``solver``, ``t_solve``,
     ``clipped`` (how far qd_0 was clipped into Omega, inf-norm).
+
+    The solvers are built (oracles compiled or loaded from the disk cache) by
+    :meth:`prepare`, or at the first :meth:`reset` / tick without it; ``t_build`` and the
+    bench's ``setup_s`` include it.
     """
 
     dry_tick = True  # prepare() runs one tick before t = 0 (compiled code built or loaded)
@@ -411,59 +538,101 @@ class Mpc(Method):
         t0 = time.perf_counter()
         self.nlp = HorizonNLP(problem, opts["N"], h, opts["objective"], bool(opts["compile"]),
                               opts["qd_reg"])
-        self.solver_name, self.solver = self._build_solver()
+        self.solver_name = self._check_solver()
         self.t_build = time.perf_counter() - t0
+        self.compile_cached: bool | None = None
+        self.solver: BufferedSolver | None = None
         self.plan: Plan | None = None
         self._k_plan = -1
 
     # -- solver construction
-    def _build_solver(self) -> tuple[str, ca.Function]:
-        o = self.opts
-        name = o["solver"] or ("fatrop" if ca.has_nlpsol("fatrop") else "ipopt")
+    def _check_solver(self) -> str:
+        """The solver's name; raises OptionError if this CasADi build lacks it."""
+        name = self.opts["solver"] or ("fatrop" if ca.has_nlpsol("fatrop") else "ipopt")
+        if name not in ("fatrop", "ipopt"):
+            raise OptionError(f"solver of method '{self.name}' must be 'fatrop' or 'ipopt', got {name!r}")
+        if name == "fatrop" and not ca.has_nlpsol("fatrop"):
+            raise OptionError("this CasADi build has no fatrop; use solver='ipopt'")
+        return name
+
+    def _build_solver(self) -> tuple[ca.Function, bool | None]:
+        o, name = self.opts, self.solver_name
         tol = 1e-8 if o["tol"] is None else float(o["tol"])
         user = dict(o["solver_options"] or {})
         base = {"print_time": False, "error_on_fail": False}
         if name == "ipopt":
             sopts = {**base, "ipopt": {**IPOPT_DEFAULTS, "tol": tol, **user}}
-        elif name == "fatrop":
-            if not ca.has_nlpsol("fatrop"):
-                raise OptionError("this CasADi build has no fatrop; use solver='ipopt'")
+        else:
             sopts = {**base, "structure_detection": "auto", "equality": [True] * self.nlp.ng,
                      "fatrop": {"print_level": 0, "tol": tol, "max_iter": 500, **user}}
-        else:
-            raise OptionError(f"solver of method '{self.name}' must be 'fatrop' or 'ipopt', got {name!r}")
-        return name, _nlpsol(f"mpc_{name}", name, self.nlp.nlp, sopts)
+        return compiled_nlpsol(f"mpc_{name}", name, self.nlp.nlp, sopts, self.nlp.compiled)
+
+    def build(self) -> None:
+        """Build the solver (its oracles compiled or loaded from the disk cache) and buffers.
+
+        Idempotent; :meth:`prepare` calls it, and so does the first reset or tick without it.
+
+        Raises:
+            OptionError: CasADi could not build the solver.
+        """
+        if self.solver is not None:
+            return
+        from toolkit.fastpath import FastFunction
+
+        t0 = time.perf_counter()
+        fn, self.compile_cached = self._build_solver()
+        s = BufferedSolver(fn)
+        nlp, nw = self.nlp, self.nlp.nw
+        s.lbx[:], s.ubx[:] = nlp.lbx, nlp.ubx
+        post = FastFunction(nlp.post_function, compile=nlp.compiled)
+        for i, a in enumerate((s.x, s.p, s.lam[nw:], s.lam[:nw], s.lbx, s.ubx)):
+            post.bind_input(i, a)
+        self._post = post
+        self._post_out = post.out
+        self.solver = s
+        self.t_build += time.perf_counter() - t0
+
+    def _prepare(self) -> None:
+        self.build()
+        super()._prepare()
 
     # -- run
     def reset(self, q0: np.ndarray) -> None:
         """Forget the plan; the next tick solves from the pointwise-feasible guess."""
+        self.build()
         self.plan = None
         self._k_plan = -1
 
-    def _solve(self, q: np.ndarray, t: float, x0: np.ndarray, lam_g0: np.ndarray | None,
-               lam_x0: np.ndarray | None) -> tuple[Plan, dict[str, Any], tuple[float, float, float],
-                                                   float]:
-        nlp = self.nlp
-        lbx, ubx = nlp.bounds(q)
-        kw: dict[str, Any] = {}
-        if lam_g0 is not None:
-            kw = {"lam_g0": lam_g0, "lam_x0": lam_x0}
+    def _warm(self, q: np.ndarray, t: float) -> None:
+        """Fill the solver's input buffers at (q, t): the shifted plan, or the initial guess."""
+        s = self.solver
+        assert s is not None
+        s.p[0] = t
+        if self.plan is None:
+            s.x0[:] = self.nlp.initial_guess(q, t)
+            s.lam0[:] = 0.0
+            self.nlp.set_bounds(q, s.lbx, s.ubx)
+        else:
+            self.nlp.shift_into(self.plan, q, t, s.x0, s.lam0, s.lbx, s.ubx)
+
+    def _solve(self, t: float) -> tuple[Plan, dict[str, Any], float]:
+        """Solve at the filled input buffers; the plan, the stats and the solve time [s]."""
+        s, nlp = self.solver, self.nlp
+        assert s is not None
         t1 = time.perf_counter()
-        sol = self.solver(x0=x0, p=t, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0, **kw)
+        stats = s.solve()
         t_solve = time.perf_counter() - t1
-        stats = self.solver.stats()
-        w = np.asarray(sol["x"]).ravel()
-        lam_g = np.asarray(sol["lam_g"]).ravel()
-        lam_x = np.asarray(sol["lam_x"]).ravel()
         status = map_status(stats)
-        if not (np.all(np.isfinite(w)) and np.all(np.isfinite(lam_g)) and np.all(np.isfinite(lam_x))):
+        if not math.isfinite(float(np.sum(s.x)) + float(np.sum(s.lam))):
             status = Status.NAN
-            w, lam_g, lam_x = x0, np.zeros(nlp.ng), np.zeros(nlp.nw)
-        res = nlp.residuals(w, t, lam_g, lam_x, lbx, ubx)
-        plan = Plan(t0=float(t), h=nlp.h, q=w[nlp.iq].copy(), qdot=w[nlp.iu].copy(), w=w,
-                    lam_g=lam_g, lam_x=lam_x, status=status,
-                    return_status=str(stats.get("return_status", "unknown")))
-        return plan, stats, res, t_solve
+            s.x[:] = s.x0
+            s.lam[:] = 0.0
+        self._post.run()  # the command and the residuals, from the solver's output buffers
+        w, lam = s.x.copy(), s.lam.copy()
+        plan = Plan(t0=float(t), h=nlp.h, q=w[nlp.iq], qdot=w[nlp.iu], w=w,
+                    lam_g=lam[nlp.nw:], lam_x=lam[:nlp.nw], status=status,
+                    return_status=str(stats.get("return_status", "unknown")), lam=lam)
+        return plan, stats, t_solve
 
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         q = np.asarray(q, dtype=float)
@@ -482,29 +651,23 @@ class Mpc(Method):
                                 extras={"replanned": False, "stage": j,
                                         "return_status": self.plan.return_status,
                                         "clipped": float(np.max(np.abs(x - raw)))})
-        if self.plan is None:
-            x0, lg, lx = self._first_guess(q, t), None, None
-        else:
-            x0, lg, lx = nlp.shifted(self.plan, q, t)
+        self.build()
+        self._warm(q, t)
         t1 = time.perf_counter()
-        plan, stats, (pr, du, gap), t_solve = self._solve(q, t, x0, lg, lx)
+        plan, stats, t_solve = self._solve(t)
         self.plan, self._k_plan = plan, k
-        lb, ub = nlp.box(q)
-        raw = plan.qdot[0]
-        x = np.clip(raw, lb, ub)
+        o = self._post_out
         extras = {"replanned": True, "iterations": int(stats.get("iter_count", -1)),
                   "return_status": plan.return_status,
                   "unified_status": str(stats.get("unified_return_status", "")),
                   "solver": self.solver_name,
-                  "t_solve": t_solve, "clipped": float(np.max(np.abs(x - raw)))}
+                  "t_solve": t_solve, "clipped": float(o["clipped"])}
         if plan.status is Status.NAN:
             return TickSolution(x=np.zeros(self.nq), status=Status.NAN, extras=extras)
-        return TickSolution(x=x, status=plan.status, build_time=t1 - t0,
-                            solve_time=time.perf_counter() - t1, primal_residual=pr,
-                            dual_residual=du, duality_gap=gap, extras=extras)
-
-    def _first_guess(self, q: np.ndarray, t: float) -> np.ndarray:
-        return self.nlp.initial_guess(q, t)
+        return TickSolution(x=o["x"].copy(), status=plan.status, build_time=t1 - t0,
+                            solve_time=time.perf_counter() - t1, primal_residual=float(o["primal"]),
+                            dual_residual=float(o["dual"]), duality_gap=float(o["compl"]),
+                            extras=extras)
 
     def solve_at(self, q: np.ndarray, t: float, iterations: int = 1) -> list[Plan]:
         """Solve ``iterations`` times at a fixed (q, t), each from the previous plan (tests, studies).
@@ -512,15 +675,27 @@ class Mpc(Method):
         Returns:
             The plans, in order (the first from the current plan if any, else the initial guess).
         """
+        self.build()
         out = []
         for _ in range(iterations):
-            if self.plan is None:
-                x0, lg, lx = self._first_guess(q, t), None, None
-            else:
-                x0, lg, lx = self.nlp.shifted(self.plan, q, t)
-            self.plan = self._solve(np.asarray(q, float), float(t), x0, lg, lx)[0]
+            self._warm(np.asarray(q, float), float(t))
+            self.plan = self._solve(float(t))[0]
             out.append(self.plan)
         return out
+
+    def floor_calls(self, q: np.ndarray, t: float) -> dict[str, Any]:
+        """The bench floors at (q, t) from the current plan: the solver call and the residuals."""
+        if self.plan is None or self.solver is None:
+            return {}
+        self._warm(np.asarray(q, float), float(t))
+        s, post, x0, lam0 = self.solver, self._post, self.solver.x0.copy(), self.solver.lam0.copy()
+
+        def solver_call() -> None:  # always from the same warm start
+            s.x0[:] = x0
+            s.lam0[:] = lam0
+            s.solve()
+
+        return {"solver": solver_call, "residuals": post.run}
 
     def meta(self) -> dict[str, Any]:
         """Horizon, stage length, replanning, solver and build time."""
@@ -530,7 +705,7 @@ class Mpc(Method):
                   "replan": self.replan, "objective": self.nlp.objective,
                   "qd_reg": self.nlp.qd_reg.tolist(),
                   "solver": self.solver_name, "t_build": self.t_build,
-                  "compiled": self.nlp.compiled,
+                  "compiled": self.nlp.compiled, "compile_cached": self.compile_cached,
                   "rcm_form": "tangent", "enforces_limits": True})
         return m
 
@@ -553,11 +728,15 @@ class MpcRti(Mpc):
     name = "mpc-rti"
     rti = True
 
-    def _build_solver(self) -> tuple[str, ca.Function]:
-        o = self.opts
-        qp = o["solver"] or ("hpipm" if ca.has_conic("hpipm") else "qrqp")
+    def _check_solver(self) -> str:
+        qp = self.opts["solver"] or ("hpipm" if ca.has_conic("hpipm") else "qrqp")
         if not ca.has_conic(qp):
             raise OptionError(f"this CasADi build has no QP solver {qp!r}")
+        self.qp_solver = qp
+        return f"sqpmethod+{qp}"
+
+    def _build_solver(self) -> tuple[ca.Function, bool | None]:
+        o, qp = self.opts, self.qp_solver
         tol = 1e-6 if o["tol"] is None else float(o["tol"])
         qp_opts: dict[str, Any] = {"error_on_fail": False}
         if qp == "qrqp":
@@ -571,10 +750,13 @@ class MpcRti(Mpc):
                  "convexify_strategy": "eigen-clip", "tol_pr": tol, "tol_du": tol,
                  "print_header": False, "print_iteration": False, "print_status": False,
                  **(o["solver_options"] or {})}
-        self._init_solver = _nlpsol("mpc_rti_init", "ipopt", self.nlp.nlp,
-                                    {"print_time": False, "error_on_fail": False,
-                                     "ipopt": dict(IPOPT_DEFAULTS)})
-        return f"sqpmethod+{qp}", _nlpsol("mpc_rti", "sqpmethod", self.nlp.nlp, sopts)
+        self._init_solver, init_cached = compiled_nlpsol(
+            "mpc_rti_init", "ipopt", self.nlp.nlp,
+            {"print_time": False, "error_on_fail": False, "ipopt": dict(IPOPT_DEFAULTS)},
+            self.nlp.compiled)
+        fn, cached = compiled_nlpsol("mpc_rti", "sqpmethod", self.nlp.nlp, sopts,
+                                     self.nlp.compiled)
+        return fn, (None if cached is None or init_cached is None else cached and init_cached)
 
     def reset(self, q0: np.ndarray) -> None:
         """Converge the first plan at t = 0 from q0 (IPOPT), before the run starts."""
@@ -587,10 +769,12 @@ class MpcRti(Mpc):
         if not np.all(np.isfinite(w)):
             return  # the first tick starts from the projection guess
         st = self._init_solver.stats()
+        lam_x, lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
+        lam = np.concatenate([lam_x, lam_g])
         self.plan = Plan(t0=0.0, h=self.nlp.h, q=w[self.nlp.iq].copy(), qdot=w[self.nlp.iu].copy(),
-                         w=w, lam_g=np.asarray(sol["lam_g"]).ravel(),
-                         lam_x=np.asarray(sol["lam_x"]).ravel(), status=map_status(st),
-                         return_status=str(st.get("return_status", "unknown")))
+                         w=w, lam_g=lam[self.nlp.nw:], lam_x=lam[:self.nlp.nw],
+                         status=map_status(st),
+                         return_status=str(st.get("return_status", "unknown")), lam=lam)
         self._k_plan = -self.replan  # the first tick re-solves (one iteration) from this plan
 
 
