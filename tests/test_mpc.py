@@ -172,3 +172,60 @@ def test_compiled_rti_tick_is_fast():
     assert b["mpc-rti"]["median_us"] < 3000, b  # goal 1 ms; loose against a busy machine
     assert set(b["mpc-rti"]["statuses"]) <= {"optimal", "inaccurate"}
     assert set(b["mpc"]["statuses"]) == {"optimal"}
+
+
+@pytest.mark.slow
+def test_second_construction_loads_the_compiled_oracles_from_the_disk_cache(tmp_path, monkeypatch):
+    from toolkit import fastpath
+
+    if not fastpath.compile_enabled():
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("RCMKIT_CACHE", str(tmp_path))
+    monkeypatch.setattr(fastpath, "_COMPILED", {})
+    pr = _problem(duration=0.02)
+    first = Mpc(pr, N=1, solver="ipopt")
+    first.prepare()
+    assert first.compile_cached is False and first.meta()["compiled"]
+    ra = run(pr, first, check_feasibility=False)  # (also compiles the run's metrics Function)
+    files = sorted(p.name for p in tmp_path.glob("*.so"))
+    oracles = first.solver.function.get_function()
+    # every oracle of the solver and the residual Function have a library on disk
+    assert len(files) >= len(oracles) + 1
+    assert all(first.solver.function.get_function(n).class_name() == "External" for n in oracles)
+
+    monkeypatch.setattr(fastpath, "_COMPILED", {})  # as a new process: nothing loaded
+
+    def no_compiler(*args, **kwargs):
+        raise AssertionError(f"compiled again: {args}")
+
+    monkeypatch.setattr(fastpath.subprocess, "run", no_compiler)
+    second = Mpc(pr, N=1, solver="ipopt")
+    second.prepare()
+    assert second.compile_cached is True
+    assert sorted(p.name for p in tmp_path.glob("*.so")) == files
+    assert all(second.solver.function.get_function(n).class_name() == "External" for n in oracles)
+    rb = run(pr, second, check_feasibility=False)
+    assert np.array_equal(ra.series["q"], rb.series["q"])
+    assert list(ra.series["status"]) == list(rb.series["status"])
+
+
+def test_buffered_tick_matches_the_plain_solver_call():
+    # the buffered path (shift in place, solver buffers, compiled residual call) gives the
+    # plan and residuals the plain CasADi call and HorizonNLP.residuals give
+    pr = _problem(duration=0.02)
+    m = MpcRti(pr, N=3, compile=False)
+    r = run(pr, m, check_feasibility=False)
+    q, t = r.series["q"][-1], float(r.series["t"][-1]) + pr.dt
+    plan0 = m.plan
+    x0, lg, lx = m.nlp.shifted(plan0, q, t)
+    lbx, ubx = m.nlp.bounds(q)
+    sol = m.solver(x0=x0, p=t, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0, lam_g0=lg, lam_x0=lx)
+    w = np.asarray(sol["x"]).ravel()
+    res = m.nlp.residuals(w, t, np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel(),
+                          lbx, ubx)
+    tick = m.step(pr.n_ticks, t, q)
+    assert np.max(np.abs(m.plan.w - w)) <= 1e-12
+    assert np.max(np.abs(tick.x - np.clip(w[m.nlp.iu[0]], *m.nlp.box(q)))) <= 1e-12
+    got = (tick.primal_residual, tick.dual_residual, tick.duality_gap)
+    assert np.allclose(got, res, rtol=1e-9, atol=1e-14), (got, res)
+    assert tick.extras["return_status"] == str(m.solver.stats()["return_status"])
