@@ -33,9 +33,22 @@ plan acts as a dead-beat feedback with gain 1/h on the tracking and RCM errors.
 fatrop and HPIPM detect the optimal-control structure automatically. The only NLP
 parameter is the current time t; the measured q enters as the bounds of q_0. The NLP is an
 MX graph calling one per-stage SX Function ``(q, t) -> (residual (5,), phi)`` mapped over
-the horizon; that Function (and, through CasADi's derivative cache, its derivatives) is
-JIT-compiled once per process and problem and shared by every horizon and both modes, so
-the set-up cost is paid in ``__init__``, never in a tick.
+the horizon.
+
+**Compiled and cached** (:func:`compiled_nlpsol`). Each solver's oracle Functions (CasADi's
+own AD of this NLP: ``nlp_jac_fg``, ``nlp_hess_l``, ``nlp_grad``, ... ) are generated as C,
+compiled and cached on disk by :mod:`toolkit.fastpath` (keyed by a hash of the Function's
+serialisation, i.e. by the problem, N, stage_dt, the robot record, the objective and
+``qd_reg``, and by the CasADi version and compiler flags) and handed back to the solver
+through CasADi's ``cache`` option: the first process on a machine compiles (about 20-30 s
+per (problem, N) and mode), later ones load the libraries (well under a second). The solver
+objects are rebuilt per process (milliseconds; HPIPM cannot be deserialised). All of it
+happens in :meth:`Mpc.prepare` (``setup_s``), never in a tick.
+
+**The tick's fast path.** The warm start is shifted in place into the solver's
+preallocated input buffers (numpy), the solver is called through CasADi's buffer API
+(:class:`BufferedSolver`: no conversion, no allocation), and one compiled call reads its
+output buffers and returns the command (qd_0 clipped into Omega) and the KKT residuals.
 
 **Two solve modes.**
 
@@ -63,7 +76,7 @@ plan's status and no residuals (extras ``replanned = False``).
 ``infeasible``, anything else -> ``failed``. An RTI tick is ``optimal`` only when the
 iterate after its one step already meets ``tol`` (``sqpmethod`` checks this), otherwise
 ``inaccurate``. The KKT residuals of the (scaled) NLP at the returned point are recomputed
-with one mapped call of the compiled stage adjoint (:meth:`HorizonNLP.residuals`):
+by the compiled post-solve call (CasADi's AD of the NLP's Lagrangian; :meth:`HorizonNLP.residuals`):
 primal = max(|g|_inf, bound violation), dual = ``|grad f + J_g' lam_g + lam_x|_inf``
 (stationarity), gap = complementarity ``max_i |lam_x,i| * slack_i`` (the constraints g are all equalities).
 
@@ -102,7 +115,7 @@ _DEFAULTS: dict[str, Any] = {
     "solver_options": None,  # dict passed to the solver (its own option names)
     "tol": None,  # mpc: solver tolerance (1e-8); mpc-rti: sqpmethod tol_pr/tol_du (1e-6)
     "qd_reg": None,  # velocity regularisation weights (n,) or a float; None: 1e-3 on the last joint
-    "compile": True,  # JIT-compile the stage Function and its derivatives (needs a C compiler)
+    "compile": True,  # compile the solvers' oracles to C, cached on disk (needs a C compiler)
 }
 
 _UNIFIED = {
@@ -793,7 +806,7 @@ def bench_mpc(problem: str | Problem = "paper_sinusoid", N: int = 10, duration: 
         N: stages.
         duration: run length of the RTI run [s].
         converged_duration: run length of the converged run [s].
-        compile: JIT-compile the stage Function.
+        compile: compile the solvers' oracles (cached on disk).
 
     Returns:
         Per mode: ``median_us``, ``p99_us``, ``max_us``, ``ticks``, ``statuses`` (counts),
