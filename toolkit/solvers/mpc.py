@@ -697,10 +697,17 @@ class Mpc(Method):
         return out
 
     def floor_calls(self, q: np.ndarray, t: float) -> dict[str, Any]:
-        """The bench floors at (q, t) from the current plan: the solver call and the residuals."""
-        if self.plan is None or self.solver is None:
+        """The bench floors of a typical solve tick at (q, t): the solver call and the post call.
+
+        A plan is made at (q, t) (converged: one solve; RTI: iterated to convergence), then
+        the inputs of the next tick are prepared (the plan shifted by one tick dt, q advanced
+        by its command); the ``solver`` floor re-solves from that same warm start each call.
+        """
+        if self.solver is None:
             return {}
-        self._warm(np.asarray(q, float), float(t))
+        q, t, dt = np.asarray(q, float), float(t), self.problem.dt
+        plan = self.solve_at(q, t, iterations=10 if self.rti else 1)[-1]
+        self._warm(q + dt * plan.qdot[0], t + dt)
         s, post, x0, lam0 = self.solver, self._post, self.solver.x0.copy(), self.solver.lam0.copy()
 
         def solver_call() -> None:  # always from the same warm start
