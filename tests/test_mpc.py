@@ -165,11 +165,13 @@ def test_registered():
 
 
 @pytest.mark.slow
-def test_compiled_rti_tick_is_fast():
+def test_bench_mpc_reports_both_modes():
+    # speed is measured by `rcmkit bench`, never asserted here
     from toolkit.solvers.mpc import bench_mpc
 
     b = bench_mpc(N=10, duration=1.0, converged_duration=0.1)
-    assert b["mpc-rti"]["median_us"] < 3000, b  # goal 1 ms; loose against a busy machine
+    for mode in ("mpc-rti", "mpc"):
+        assert np.isfinite(b[mode]["median_us"]) and b[mode]["ticks"] > 0
     assert set(b["mpc-rti"]["statuses"]) <= {"optimal", "inaccurate"}
     assert set(b["mpc"]["statuses"]) == {"optimal"}
 
