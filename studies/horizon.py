@@ -19,7 +19,9 @@ under the compliance controller, incision spring 1000 N/m, as in the paper study
 controller tracks; the gap is that of the plant's true configuration against the same
 (kinematic) trajectory optimum. Three more rows (``mpc``, ``mpc-rti`` at N = 10 and the tick
 QP) use ``feedback = "measured"``: the methods see the plant's measured state, and the NMPC
-re-plans from it every 10 ticks and follows its plan open loop in between.
+re-plans from it every 10 ticks and follows its plan open loop in between. ``bad_ticks``
+counts the ticks whose status is neither optimal, ok nor inaccurate (failed, infeasible,
+nan, outside_limits); the figure prints it beside such points.
 
 Run: ``rcmkit study horizon`` (``--rerun`` recomputes, ``--quick`` for a smoke run,
 ``--regime kinematic|dynamic`` for one regime's rows only).
@@ -133,6 +135,8 @@ def main(argv: list[str] | None = None) -> int:
                         "rcm_error_max_m": res["rcm_error_max_m"],
                         "plan_tracking_error_max_m": (float(np.max(s["tracking_error_plan"]))
                                                       if "tracking_error_plan" in s else None),
+                        "bad_ticks": int(sum(c for a, c in zip(st, cnt)
+                                             if a not in ("optimal", "ok", "inaccurate"))),
                         "statuses": ", ".join(f"{a}:{b}" for a, b in zip(st, cnt))})
         else:
             rec["error"] = r.error
@@ -163,7 +167,8 @@ def main(argv: list[str] | None = None) -> int:
                     ax.plot(x, y, marker=marker, ls=ls, color=c, label=label,
                             mfc=c if regime == reg else "none")
                     for t, xi, yi in zip(pts, x, y):
-                        ax.annotate(f"N={t['N']}", (xi, yi), textcoords="offset points",
+                        bad = f", {t['bad_ticks']} bad ticks" if t["bad_ticks"] else ""
+                        ax.annotate(f"N={t['N']}{bad}", (xi, yi), textcoords="offset points",
                                     xytext=(4, 4), fontsize=8, color=c)
                 for t in (t for t in ok if t["problem"] == prob and t["regime"] == regime
                           and t["method"] == GREEDY):
