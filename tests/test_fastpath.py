@@ -163,3 +163,72 @@ def test_prepare_leaves_nothing_to_build_in_the_ticks(problem, name):
     for k, t in enumerate(pr.times()[:20]):
         q = q + pr.dt * m.step(k, float(t), q).x
     assert fastpath.STATS == stats
+
+
+@pytest.mark.parametrize("name", ["paper_sinusoid", "infeasible_limits"])
+def test_vprnn_compiled_checks_equal_the_guards_own(name):
+    """The fast tick's box violation and |A x - b| equal Method.step's and numpy's, per tick.
+
+    ``infeasible_limits`` makes vprnn (which ignores the box) leave it, so the compared
+    violations are not all zero; the status the guard gives follows from the same figure.
+    """
+    from toolkit.qp import QPBuffers
+    from toolkit.solvers import make_method
+    from toolkit.solvers.base import LIMIT_TOL, Status, box_violation, joint_box
+
+    prob = load_problem(name).with_(duration=1.0)
+    m = make_method("vprnn", prob)
+    m.prepare()
+    m.reset(np.array(prob.q0, dtype=float))
+    qpb = QPBuffers(prob)
+    qpb.fast.inputs[2][:] = m.tick.p
+    q = np.array(prob.q0, dtype=float)
+    seen_outside = 0
+    for k, t in enumerate(prob.times()[:-1]):
+        sol = m.step(k, float(t), q)
+        if k > 0:
+            assert sol.extras["path"] == "fast"
+            v = box_violation(sol.x, *joint_box(prob, q))
+            assert sol.box_violation == pytest.approx(v, rel=1e-12, abs=1e-14)
+            assert (sol.status is Status.OUTSIDE_LIMITS) == (v > LIMIT_TOL)
+            seen_outside += v > LIMIT_TOL
+            P, c, A, b, lb, ub = qpb(q, float(t))
+            assert sol.extras["eq_residual"] == pytest.approx(
+                float(np.max(np.abs(A @ sol.x - b))), rel=1e-9, abs=1e-13)
+        q = q + prob.dt * sol.x
+    if name == "infeasible_limits":
+        assert seen_outside > 0
+
+
+def test_vprnn_fast_tick_non_finite_state_is_a_nan_tick(problem):
+    """A NaN in the network state makes the compiled check sum non-finite: a nan tick, x = 0."""
+    from toolkit.solvers import make_method
+    from toolkit.solvers.base import Status
+
+    m = make_method("vprnn", problem)
+    m.prepare()
+    q = np.array(problem.q0, dtype=float)
+    m.reset(q)
+    m.step(0, 0.0, q)
+    ok = m.step(1, problem.dt, q)
+    assert ok.status is Status.OK and ok.extras["path"] == "fast"
+    m.delta = m.delta.copy()
+    m.delta[3] = np.nan
+    bad = m.step(2, 2 * problem.dt, q)
+    assert bad.status is Status.NAN
+    assert np.all(bad.x == 0) and bad.box_violation is None
+    assert bad.kkt_residual is None
+
+
+def test_a_precomputed_nan_box_violation_is_a_nan_tick(problem):
+    """Method.step trusts a method's own box figure only when it is finite."""
+    from toolkit.solvers.base import Method, Status, TickSolution
+
+    class Lying(Method):
+        name = "lying"
+
+        def _step(self, k, t, q):
+            return TickSolution(x=np.ones(self.nq), box_violation=float("nan"))
+
+    sol = Lying(problem).step(0, 0.0, np.array(problem.q0, dtype=float))
+    assert sol.status is Status.NAN and np.all(sol.x == 0)

@@ -130,6 +130,11 @@ class TickSolution:
         primal_residual, dual_residual, duality_gap: KKT residuals of the reduced QP as
             qpsolvers/qpbenchmark define them (infinity norms), or None.
         extras: method-specific evidence (iterations, solver messages, delta, ...).
+        box_violation: [rad/s] ``box_violation(x, *joint_box(problem, q))`` when the method's
+            own compiled tick computed it together with x (same formula, held equal by a
+            test), with NaN for a non-finite x; :meth:`Method.step` then uses it instead of
+            recomputing. None (the default): :meth:`Method.step` checks x itself. A method
+            that changes ``x`` after setting it must reset it to None.
     """
 
     x: np.ndarray
@@ -142,6 +147,7 @@ class TickSolution:
     dual_residual: float | None = None
     duality_gap: float | None = None
     extras: dict[str, Any] = field(default_factory=dict)
+    box_violation: float | None = None
 
     @property
     def found(self) -> bool:
@@ -255,30 +261,41 @@ class Method:
         (:func:`joint_box`) by more than :data:`LIMIT_TOL` turns ``optimal``, ``ok`` and
         ``inaccurate`` into ``outside_limits`` (the violation in ``extras["box_violation"]``,
         the method's own status in ``extras["method_status"]``); the command is unchanged.
+        When the method's compiled tick already computed the violation
+        (``sol.box_violation``), that figure is used (NaN there is a ``nan`` tick).
         """
-        nq = self.problem.robot.nq
         try:
             sol = self._step(k, t, q)
         except Exception as e:  # noqa: BLE001 - a tick fault is a status, not a crash
-            return TickSolution(x=np.zeros(nq), status=Status.FAILED,
+            return TickSolution(x=np.zeros(self.nq), status=Status.FAILED,
                                 extras={"error": f"{type(e).__name__}: {e}",
                                         "traceback": traceback.format_exc(limit=3)})
         x = sol.x
-        # a finite sum means every entry is finite (NaN and inf propagate through a sum)
-        if x is None or np.shape(x) != (nq,) or not (math.isfinite(x.sum())
-                                                     or np.all(np.isfinite(x))):
-            sol.extras["discarded_x"] = x
-            sol.x = np.zeros(nq)
-            sol.status = Status.NAN
-            sol.y = sol.z_box = None
-            sol.primal_residual = sol.dual_residual = sol.duality_gap = None
-            return sol
+        v = sol.box_violation  # the method's compiled check of this x, or None
+        if v is None:
+            # a finite sum means every entry is finite (NaN and inf propagate through a sum)
+            if x is None or np.shape(x) != (self.nq,) or not (math.isfinite(x.sum())
+                                                              or np.all(np.isfinite(x))):
+                return self._discard(sol)
+        elif not math.isfinite(v) or np.shape(x) != (self.nq,):
+            return self._discard(sol)
         if sol.status in LIMIT_CHECKED:
-            v = self._box_violation(x, q)
+            if v is None:
+                v = self._box_violation(x, q)
             if v > LIMIT_TOL:
                 sol.extras["box_violation"] = v
                 sol.extras["method_status"] = str(sol.status)
                 sol.status = Status.OUTSIDE_LIMITS
+        return sol
+
+    def _discard(self, sol: TickSolution) -> TickSolution:
+        """A ``nan`` tick: the non-finite or misshapen command replaced by zeros, no residuals."""
+        sol.extras["discarded_x"] = sol.x
+        sol.x = np.zeros(self.nq)
+        sol.status = Status.NAN
+        sol.y = sol.z_box = None
+        sol.primal_residual = sol.dual_residual = sol.duality_gap = None
+        sol.box_violation = None
         return sol
 
     def _box_violation(self, x: np.ndarray, q: np.ndarray) -> float:

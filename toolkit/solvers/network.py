@@ -230,7 +230,12 @@ class FastVPRNNTick:
     the second block row), then the reduced QP's KKT residuals at q_dot with
     y = -[lambda1; lambda2] and the implied box duals
     (:func:`toolkit.kkt.implied_residuals_sx`). Outputs: ``delta``, ``qdot``, ``lam``,
-    ``psi``, ``lam3``, ``primal``, ``dual``, ``gap``, ``z_box``.
+    ``psi``, ``lam3``, ``primal``, ``dual``, ``gap``, ``z_box``; ``z`` (the blocks in the
+    order of ``z_slices``), ``V`` = 1/2 delta^T delta, ``chk`` = sum(z) + V (finite iff every
+    entry of z and delta is: NaN and inf propagate through the sum), ``box_viol`` (how far
+    q_dot lies outside the tick's joint-limit box, :func:`toolkit.solvers.base.box_violation`'s
+    formula on the same lb, ub) and ``eq_res`` = ``|A q_dot - b|_inf``: the per-tick checks
+    computed in the same call, so the Python around it only reads scalars.
 
     The clear path (:class:`toolkit.qp.PaperTick` + ``numpy.linalg.solve`` of the dense W)
     computes the same quantities; a test holds them together to the conditioning of W.
@@ -247,13 +252,31 @@ class FastVPRNNTick:
         delta = delta_update(dprev, G, lo, hi)
         qdot, lam, psi, lam3 = structured_solve(S, S.l + delta)
         pr, du, gap, zb = implied_residuals_sx(S.P, S.c, S.A, S.b, S.lb, S.ub, qdot, -lam)
+        z = ca.vertcat(qdot, psi, lam, lam3)  # the order of S.z_slices
+        V = 0.5 * ca.dot(delta, delta)
         f = dense_function("vprnn_fast_tick", [S.q, S.t, S.p, dprev, G, lo, hi],
                            {"delta": delta, "qdot": qdot, "lam": lam, "psi": psi, "lam3": lam3,
-                            "primal": pr, "dual": du, "gap": gap, "z_box": zb},
+                            "primal": pr, "dual": du, "gap": gap, "z_box": zb,
+                            "z": z, "V": V,
+                            # NaN and inf propagate through a sum (fmax would drop a NaN)
+                            "chk": ca.sum1(z) + V,
+                            "box_viol": ca.fmax(0, ca.fmax(ca.mmax(qdot - S.ub),
+                                                           ca.mmax(S.lb - qdot))),
+                            "eq_res": ca.norm_inf(S.A @ qdot - S.b)},
                            ["q", "t", "p", "delta_prev", "G", "lo", "hi"])
         self.fast = FastFunction(f, compile=compile)
+        ins = self.fast.inputs
+        ins[2][:] = self.p  # the weights are fixed for the tick's lifetime: written once
+        self._q, self._t, self._d, self._G, self._lo, self._hi = (ins[0], ins[1], ins[3], ins[4],
+                                                                  ins[5], ins[6])
 
     def __call__(self, q: np.ndarray, t: float, delta_prev: np.ndarray, G: float, lo: float,
                  hi: float) -> dict[str, np.ndarray]:
         """One tick; the returned arrays are views overwritten by the next call."""
-        return self.fast(q, t, self.p, delta_prev, G, lo, hi)
+        self._q[:] = q
+        self._t[0] = t
+        self._d[:] = delta_prev
+        self._G[0] = G
+        self._lo[0] = lo
+        self._hi[0] = hi
+        return self.fast.run()

@@ -217,38 +217,37 @@ class VPRNN(_PaperNetwork):
         return {"compiled_tick": lambda: fast(q, t, d, G, self.lo, self.hi)}
 
     def _step_fast(self, fast: FastVPRNNTick, t: float, q: np.ndarray) -> TickSolution:
-        """Fast path: one compiled call (closed form, structured solve, KKT residuals)."""
+        """Fast path: one compiled call (closed form, structured solve, KKT residuals, checks).
+
+        The call also returns z in its block order, V, the finiteness check sum(z) + V, the
+        joint-box violation and ``|A q_dot - b|``: the Python here only copies and reads
+        scalars.
+        """
         t0 = time.perf_counter()
         G = self._gain(self.t_prev, t)  # type: ignore[arg-type]
-        assert self.delta is not None
         o = fast(q, t, self.delta, G, self.lo, self.hi)
         t1 = time.perf_counter()
-        delta = o["delta"].copy()
-        x = o["qdot"].copy()
-        self.delta, self.t_prev = delta, t
+        self.delta = delta = o["delta"].copy()
+        self.t_prev = t
         z = self.z
-        z[self.sl["qdot"]] = x
-        z[self.sl["psi"]] = o["psi"]
-        n1 = self.sl["lambda1"]
-        n2 = self.sl["lambda2"]
-        lam = o["lam"]
-        z[n1] = lam[:3]
-        z[n2] = lam[3:]
-        z[self.sl["lambda3"]] = o["lam3"]
-        V = 0.5 * float(delta @ delta)
+        z[:] = o["z"]
+        V = float(o["V"])
         extras = {"delta": delta, "delta_norm": math.sqrt(2.0 * V), "V": V, "gain": G,
                   "path": "fast"}
-        # z now holds every block (q_dot, psi, lambda1..3): one sum is finite iff all are
-        if not (math.isfinite(V) and math.isfinite(float(z.sum()))):
+        # chk = sum(z) + V is finite iff every block of z and delta is
+        if not math.isfinite(float(o["chk"])):
+            extras["error"] = "non-finite z"
             return TickSolution(x=np.zeros(self.nq), status=Status.NAN, solve_time=t1 - t0,
-                                extras={**extras, "error": "non-finite z"})
-        sol = TickSolution(x=x, status=Status.OK, solve_time=t1 - t0, extras=extras)
+                                extras=extras)
+        sol = TickSolution(x=z[:self.nq].copy(), status=Status.OK, solve_time=t1 - t0,
+                           extras=extras, box_violation=float(o["box_viol"]))
         if self.opts["kkt"]:
-            sol.y = -lam.copy()
+            sol.y = -o["lam"]
             sol.z_box = o["z_box"].copy()
             sol.primal_residual = float(o["primal"])
             sol.dual_residual = float(o["dual"])
             sol.duality_gap = float(o["gap"])
+        extras["eq_residual"] = float(o["eq_res"])
         return sol
 
     def _step_clear(self, k: int, t: float, q: np.ndarray) -> TickSolution:
@@ -329,14 +328,6 @@ class VPRNNBounded(VPRNN):
     extra_defaults = {"max_clamps": 7}
     _qpbuf: Any = None
 
-    def floor_calls(self, q: np.ndarray, t: float) -> dict[str, Any]:
-        """VPRNN's compiled tick and the reduced-QP call (the bench floors)."""
-        calls = super().floor_calls(q, t)
-        if calls and self._qpbuf is not None:
-            buf = self._qpbuf
-            calls["qp_data"] = lambda: buf(q, t)
-        return calls
-
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         sol = super()._step(k, t, q)
         if sol.status is not Status.OK:
@@ -346,13 +337,18 @@ class VPRNNBounded(VPRNN):
 
             self._qpbuf = QPBuffers(self.problem, compile=bool(self.opts["compile"]))
             self._qpbuf.fast.inputs[2][:] = self.tick.p  # the network's own weights
-        P, c, A, b, lb, ub = self._qpbuf(q, t)  # views, overwritten only by the next tick
         x = sol.x
         tol = 1e-12
+        v = sol.box_violation  # the compiled tick's check (fast path), else computed here
+        if v is not None and v <= tol:
+            sol.extras["n_clamped"] = 0  # eq_residual: the compiled tick's |A x - b|
+            return sol
+        P, c, A, b, lb, ub = self._qpbuf(q, t)  # views, overwritten only by the next tick
         viol = np.maximum(x - ub, lb - x)
         if np.all(viol <= tol):
             sol.extras.update(n_clamped=0, eq_residual=float(np.max(np.abs(A @ x - b))))
             return sol
+        sol.box_violation = None  # x changes below: Method.step checks the corrected one
         t0 = time.perf_counter()
         # The network's current linear system is the KKT system of the reduced QP with the
         # shifted data c_eff, b_eff for which (x_v, y_v) is exact (= c, b once delta = 0).
