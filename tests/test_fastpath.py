@@ -232,3 +232,24 @@ def test_a_precomputed_nan_box_violation_is_a_nan_tick(problem):
 
     sol = Lying(problem).step(0, 0.0, np.array(problem.q0, dtype=float))
     assert sol.status is Status.NAN and np.all(sol.x == 0)
+
+
+def test_bound_residuals_box_violation_is_the_guards(problem):
+    """The buffered KKT call's box violation equals box_violation on the tick's box."""
+    from toolkit.kkt import BoundResiduals
+    from toolkit.qp import QPBuffers
+    from toolkit.solvers.base import box_violation, joint_box
+
+    qpb = QPBuffers(problem)
+    kkt = BoundResiduals(qpb.fast, qpb.n, qpb.m_eq)
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        q = problem.robot.random_configuration(rng, 0.3)
+        qpb(q, float(rng.uniform(0, 5)))
+        x = rng.normal(scale=1.5, size=qpb.n)
+        assert kkt.checked(x, np.zeros(qpb.m_eq), np.zeros(qpb.n)) is not None
+        assert kkt.box_violation == pytest.approx(box_violation(x, *joint_box(problem, q)),
+                                                  rel=1e-12, abs=1e-14)
+    x[2] = np.nan
+    assert kkt.checked(x, np.zeros(qpb.m_eq), np.zeros(qpb.n)) is None
+    assert kkt.box_violation is None

@@ -117,8 +117,14 @@ class BoundResiduals:
     (outputs P, c, A, b, lb, ub); this Function's QP inputs are bound to those output
     buffers, so a call copies only (x, y, z) in and runs :func:`residuals_sx` compiled, plus
     ``sum(x) + sum(y) + sum(z)`` (finite exactly when every entry is: NaN and inf propagate
-    through a sum) so that one scalar test replaces the per-vector finiteness checks.
+    through a sum) so that one scalar test replaces the per-vector finiteness checks, and
+    how far x lies outside the buffered box ``[lb, ub]`` (the joint-limit box of the tick,
+    :func:`toolkit.solvers.base.box_violation`'s formula): after a :meth:`checked` call with
+    finite arguments it is :attr:`box_violation`, else None.
     """
+
+    #: [rad/s] box violation of the x of the last :meth:`checked` call (None: not finite)
+    box_violation: float | None = None
 
     def __init__(self, fast: FastFunction, n: int, m: int):
         from toolkit.fastpath import FastFunction, dense_function
@@ -129,7 +135,8 @@ class BoundResiduals:
         primal, dual, gap = residuals_sx(P, c, A, b, lb, ub, x, y, z)
         f = dense_function(f"qp_kkt_bound_{n}_{m}", [P, c, A, b, lb, ub, x, y, z],
                            {"primal": primal, "dual": dual, "gap": gap,
-                            "finite": ca.sum1(x) + ca.sum1(y) + ca.sum1(z)},
+                            "finite": ca.sum1(x) + ca.sum1(y) + ca.sum1(z),
+                            "box_viol": ca.fmax(0, ca.fmax(ca.mmax(x - ub), ca.mmax(lb - x)))},
                            ["P", "c", "A", "b", "lb", "ub", "x", "y", "z"])
         self.fast = FastFunction(f)
         for i, k in enumerate(("P", "c", "A", "b", "lb", "ub")):
@@ -138,6 +145,7 @@ class BoundResiduals:
         self._eval = self.fast._eval
         o = self.fast.out
         self._p, self._d, self._g, self._f = o["primal"], o["dual"], o["gap"], o["finite"]
+        self._bv = o["box_viol"]
 
     def __call__(self, x: np.ndarray, y: np.ndarray | None,
                  z_box: np.ndarray | None) -> tuple[float, float, float]:
@@ -150,9 +158,16 @@ class BoundResiduals:
 
     def checked(self, x: np.ndarray, y: np.ndarray,
                 z_box: np.ndarray) -> tuple[float, float, float] | None:
-        """As ``__call__`` when x, y, z_box are all finite; None when any entry is not."""
+        """As ``__call__`` when x, y, z_box are all finite; None when any entry is not.
+
+        Also sets :attr:`box_violation` (None when an entry is not finite).
+        """
         r = self(x, y, z_box)
-        return r if math.isfinite(self._f) else None
+        if math.isfinite(self._f):
+            self.box_violation = float(self._bv)
+            return r
+        self.box_violation = None
+        return None
 
 
 # ---------------------------------------------------------------------------- numpy

@@ -188,7 +188,9 @@ def structured_solve(S: Any, rhs: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
     lambda3 comes from the second block row
     ``-h0 (J <> h)^T q_dot + h4 K K psi - K lambda3 = rhs_2`` (rhs_2 = l_12 + delta_2) with
     ``(J <> h)^T q_dot = vec(J J_dot^T)``, ``J_dot = dJ/dq q_dot`` (forward-mode AD) and
-    ``K^-1 = I_3 kron (J J^T)^-1``.
+    ``K^-1 = I_3 kron (J J^T)^-1``. q_dot and the task multipliers come from the KKT system
+    of the first, third and fourth block rows, solved through its Schur complement
+    ``A A^T`` (see the comment in the body).
     """
     n_eq = S.A.shape[0]
     sl = S.z_slices
@@ -197,16 +199,25 @@ def structured_solve(S: Any, rhs: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
     psi = Kinv @ rhs[sl["lambda3"]]
     Psi = ca.reshape(psi, 3, 3)
     diamond_psi = ca.jtimes(ca.vec(S.J), S.q, ca.vec(Psi.T @ S.J), True)
-    n = S.nq
     r1 = rhs[sl["qdot"]] + h0 * diamond_psi
-    KKT = ca.vertcat(ca.horzcat(S.P, -S.A.T), ca.horzcat(S.A, ca.SX.zeros(n_eq, n_eq)))
     i1 = sl["lambda1"].start
-    sol = ca.solve(KKT, ca.vertcat(r1, rhs[i1:i1 + n_eq]))
-    qdot = sol[:n]
+    rb = rhs[i1:i1 + n_eq]
+    # The (n + m_eq) KKT system [[P, -A^T], [A, 0]] [q_dot; lambda] = [r1; rb] by its Schur
+    # complement: P = h1 I + A^T D A with D = diag(h2 I_3, h3 I_nr) (the reduced QP's Hessian,
+    # qp.py), so with A q_dot = rb the first row reads h1 q_dot - A^T (lambda - D rb) = r1:
+    # m = (A A^T)^-1 (h1 rb - A r1), q_dot = (r1 + A^T m) / h1, lambda = m + D rb.
+    # Exact (h1 > 0 is validated); an (m_eq, m_eq) solve instead of an (n + m_eq) one: fewer
+    # operations, and more accurate than the symbolic solve of the whole KKT matrix, whose
+    # condition number is about that of A A^T times (|P| / h1).
+    h1, h2, h3 = S.p[7], S.p[8], S.p[9]
+    A = S.A
+    m = ca.solve(A @ A.T, h1 * rb - A @ r1)
+    qdot = (r1 + A.T @ m) / h1
+    lam = m + ca.vertcat(h2 * rb[:3], h3 * rb[3:])
     h4 = S.p[10]
     Jdot = ca.jtimes(S.J, S.q, qdot)
     lam3 = -h0 * (Kinv @ ca.vec(S.J @ Jdot.T)) + h4 * (S.K @ psi) - Kinv @ rhs[sl["psi"]]
-    return qdot, sol[n:n + n_eq], psi, lam3
+    return qdot, lam, psi, lam3
 
 
 def structured_qdot(S: Any, rhs: ca.SX) -> ca.SX:

@@ -149,6 +149,11 @@ def fallback_x(kind: str, prev: np.ndarray | None, lb: np.ndarray | None,
     return np.zeros(7 if prev is None else prev.shape[0])
 
 
+def _finite_state(q: np.ndarray, t: float) -> bool:
+    """Whether t and every entry of q are finite."""
+    return math.isfinite(t) and bool(math.isfinite(q.sum()) or np.isfinite(q).all())
+
+
 def _looks_infeasible(text: str) -> bool:
     t = text.lower()
     return ("infeas" in t and "dual infeas" not in t) or "inconsistent" in t
@@ -262,6 +267,9 @@ def classify(data: ReducedQP, x: np.ndarray | None, y: np.ndarray | None,
     return Status.INACCURATE, ev
 
 
+_RESIDUAL_KEYS = frozenset(("primal", "dual", "gap"))
+
+
 def finalize(data: ReducedQP | None, status: Status, ev: dict[str, Any], x: np.ndarray | None,
              y: np.ndarray | None, z_box: np.ndarray | None, fallback: str,
              prev: np.ndarray | None, build_time: float, solve_time: float,
@@ -275,7 +283,9 @@ def finalize(data: ReducedQP | None, status: Status, ev: dict[str, Any], x: np.n
         extras["fallback"] = fallback
     else:
         x_cmd = np.array(x, dtype=float)
-    extras.update({k: v for k, v in ev.items() if k not in ("primal", "dual", "gap")})
+    for k, v in ev.items():
+        if k not in _RESIDUAL_KEYS:
+            extras[k] = v
     if not usable and ev.get("primal") is not None:
         # The residuals describe the discarded point, not the command: kept as evidence only.
         extras["discarded_point_residuals"] = {k: ev.get(k) for k in ("primal", "dual", "gap")}
@@ -398,11 +408,18 @@ class QPMethod(Method):
                 extras["error"] = message[:300]
                 res = BackendResult(None, None, None, certified=False, message=message,
                                     solve_time=time.perf_counter() - t0)
+            kkt = self._kkt if data is self._buf_qp() else None
+            if kkt is not None:
+                kkt.box_violation = None
             status, ev = classify(data, res.x, res.y, res.z_box, self.eps, self.optimal_factor,
                                   certified=res.certified, message=res.message,
-                                  residuals=self._kkt if data is self._buf_qp() else None)
+                                  residuals=kkt)
             sol = finalize(data, status, ev, res.x, res.y, res.z_box, self.fallback,
                            self._prev, bt + res.setup_time, res.solve_time, extras)
+            if kkt is not None and status in (Status.OPTIMAL, Status.INACCURATE):
+                # the command is the solver's point, whose box violation the compiled
+                # residual call has just computed on the tick's box (Method.step uses it)
+                sol.box_violation = kkt.box_violation
         if sol.status not in (Status.OPTIMAL, Status.INACCURATE):
             self._forget()
         self._prev = sol.x.copy()
@@ -411,15 +428,22 @@ class QPMethod(Method):
     def _build(self, t: float, q: np.ndarray) -> tuple[ReducedQP | None, float, str]:
         """Reduced QP at (q, t), its build time, and a non-empty reason if it is unusable."""
         t0 = time.perf_counter()
-        if not (math.isfinite(t) and (math.isfinite(q.sum()) or np.isfinite(q).all())):
-            return None, time.perf_counter() - t0, "non-finite state"
         if self.buffered:
+            # A non-finite q or t makes the box or the task data non-finite, which the
+            # buffered call's own check sees: the state is looked at only when that fails.
             buf = self.qpbuf if self.qpbuf is not None else self._setup_buffers()
             try:
                 data = buf(q, t)
             except Exception as e:  # CasADi evaluation error
+                if not _finite_state(q, t):
+                    return None, time.perf_counter() - t0, "non-finite state"
                 return None, time.perf_counter() - t0, f"build failed: {type(e).__name__}: {e}"
-            return data, time.perf_counter() - t0, buf.usable()
+            reason = buf.usable()
+            if reason and not _finite_state(q, t):
+                return None, time.perf_counter() - t0, "non-finite state"
+            return data, time.perf_counter() - t0, reason
+        if not _finite_state(q, t):
+            return None, time.perf_counter() - t0, "non-finite state"
         try:
             data = self.builder.reduced(q, t)
         except Exception as e:  # CasADi evaluation error

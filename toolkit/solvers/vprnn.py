@@ -225,7 +225,7 @@ class VPRNN(_PaperNetwork):
         """
         t0 = time.perf_counter()
         G = self._gain(self.t_prev, t)  # type: ignore[arg-type]
-        o = fast(q, t, self.delta, G, self.lo, self.hi)
+        o = fast(q, t, self.delta, G, self.lo, self.hi)  # type: ignore[arg-type]
         t1 = time.perf_counter()
         self.delta = delta = o["delta"].copy()
         self.t_prev = t
