@@ -6,9 +6,12 @@ constraint, position limits and the velocity bound between grid points, from the
 as the online runs (DESIGN §2.7). Each online method runs on the identical problem; its
 optimality gap (mu*(t) - mu(t)) / mu*(t) is computed on the reference grid (100 Hz). A gap
 is only meaningful for runs that keep the equality tasks: a run counts only if its tracking
-and RCM errors after the first second stay within 3 discretisation floors 1/2 dt max|X_dd| /
-k1 (``toolkit.nlp.gap_feasibility``; runs beyond it may beat mu* by leaving the
-constraints), and every gap is reported with that violation (in floors) beside it.
+and RCM errors after the first second stay within 3 times their discretisation floors: the
+zero-order-hold floors 1/2 dt |a_tip - X_dd| / k1 and 1/2 dt |a_rcm| / k2 of the trajectory
+optimum's own motion (``toolkit.nlp.reference_floors``, DESIGN §2.4; one yardstick per
+problem for every method). Runs beyond it may beat mu* by leaving the constraints; every
+gap is reported with that violation (in floors) beside it, and the path-only figure
+1/2 dt max|X_dd| / k1 beside the floors.
 A pointwise reference (each time alone, multi-start) on a coarser grid checks that the
 trajectory optimum is not a poor local optimum: pointwise mu >= trajectory mu at every time.
 
@@ -24,7 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-from toolkit.nlp import FEASIBLE_FLOOR_MULTIPLE, discretisation_floor, gap_feasibility, optimality_gap
+from toolkit.nlp import (
+    FEASIBLE_FLOOR_MULTIPLE,
+    discretisation_floor,
+    gap_feasibility,
+    optimality_gap,
+    reference_floors,
+)
 from toolkit.provenance import provenance
 from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
 from toolkit.runfile import load_series
@@ -95,7 +104,11 @@ def main(argv: list[str] | None = None) -> int:
         ref = series[f"{prob}__reference"]
         from toolkit.problem import load_problem
 
-        floor = discretisation_floor(load_problem(prob))
+        pr = load_problem(prob)
+        path_floor = discretisation_floor(pr)
+        # errors after 1 s against floors after 1 s; a quick run shorter than that compares
+        # whole-run errors with whole-run floors
+        floors = reference_floors(pr, ref, after=1.0 if ref["t"][-1] >= 1.0 else 0.0)
         for r in rows:
             if r.params.get("task") != "run" or r.params["problem"] != prob:
                 continue
@@ -107,10 +120,11 @@ def main(argv: list[str] | None = None) -> int:
                 rcm = res["rcm_error_max_after_1s_m"]
                 if trk is None:  # horizon shorter than 1 s (quick runs)
                     trk, rcm = res["tracking_error_max_m"], res["rcm_error_max_m"]
-                fz = gap_feasibility(trk, rcm, floor)
+                fz = gap_feasibility(trk, rcm, floors)
                 rec.update({"gap_mean": g["mean"], "violation_floors": fz["violation_floors"],
                             "feasible": fz["feasible"], "gap_p95": g["p95"], "gap_max": g["max"],
-                            "gap_min": g["min"], "floor_m": floor,
+                            "gap_min": g["min"], "tracking_floor_m": floors.tracking,
+                            "rcm_floor_m": floors.rcm, "path_floor_m": path_floor,
                             "tracking_error_max_after_1s_m": trk, "rcm_error_max_after_1s_m": rcm,
                             "manipulability_mean": res["manipulability_mean"]})
             else:

@@ -819,7 +819,7 @@ def optimality_gap(run_series: Any, reference_series: Any) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------------- reference files
 #: A run's gap counts only when its tracking and RCM errors after 1 s stay within this
-#: multiple of the discretisation floor (:func:`discretisation_floor`).
+#: multiple of their discretisation floors (:func:`reference_floors`).
 FEASIBLE_FLOOR_MULTIPLE = 3.0
 
 
@@ -835,21 +835,103 @@ def discretisation_floor(problem: Problem) -> float:
     return 0.5 * problem.dt * acc / float(problem.qp_params.k1)
 
 
-def gap_feasibility(tracking_after_1s: float | None, rcm_after_1s: float | None, floor: float,
+@dataclass(frozen=True)
+class ZohFloors:
+    """The zero-order-hold floors of the two equality tasks [m] (:func:`zoh_floors`)."""
+
+    tracking: float
+    rcm: float
+
+
+def zoh_floors(problem: Problem, t: np.ndarray, q: np.ndarray, qdot: np.ndarray,
+               after: float = 1.0) -> ZohFloors:
+    """The closed loop's discretisation floors of tracking and RCM along a motion [m].
+
+    **Derivation.** A kinematic loop holds q_dot = u over a tick of length dt; the feedback
+    (20) makes ``J u = dX_d/dt - k1 e``. Over the tick the tip moves with acceleration
+    ``a_tip = d/dt (J u) = (dJ/dq u) u`` while the target accelerates by ``X_dd``, so
+    ``e_{k+1} = (1 - k1 dt) e_k + 1/2 dt^2 (a_tip - X_dd) + O(dt^3)``: the steady error is
+    ``1/2 dt |a_tip - X_dd| / k1``. The RCM error's target is 0 and its in-tick
+    acceleration ``a_rcm = (dJ_rcm/dq u) u``, so its floor is ``1/2 dt |a_rcm| / k2``.
+    ``a_tip - X_dd = -J q_ddot`` on a motion that follows the path: the floor comes from
+    the joints' acceleration, not from the path's alone, and it can be several times
+    :func:`discretisation_floor`'s ``1/2 dt |X_dd| / k1`` (about 3.9x on ``circle``).
+    Both accelerations are exact (forward-mode AD of the tangent-form tip and RCM error).
+
+    Args:
+        problem: the scenario (dt, k1, k2, path, trocar).
+        t: (M,) times [s].
+        q: (M, n) joint angles [rad].
+        qdot: (M, n) joint velocities [rad/s] held at those states.
+        after: only times >= ``after`` [s] count (the start transient is excluded), as for
+            the errors the floors are compared with.
+
+    Returns:
+        the largest floor of each task over those times.
+
+    Raises:
+        NLPError: no time at or after ``after``.
+    """
+    from toolkit.fastpath import map_eval
+    from toolkit.qp import param_vector, tick_symbols
+
+    t = np.asarray(t, dtype=float).ravel()
+    keep = t >= after - 1e-12
+    if not keep.any():
+        raise NLPError(f"no state at or after t = {after:g} s for the discretisation floors")
+    S = tick_symbols(problem, RcmForm.TANGENT)
+    u = S.qdot
+    a_tip = ca.jtimes(ca.jtimes(S.tip, S.q, u), S.q, u)
+    X_dd = ca.jacobian(S.Xd_dot, S.t)
+    a_rcm = ca.jtimes(ca.jtimes(S.e_rcm, S.q, u), S.q, u)
+    f = ca.Function("zoh_accelerations", [S.q, S.t, u, S.p],
+                    [ca.norm_2(a_tip - X_dd), ca.norm_2(a_rcm)])
+    M = int(keep.sum())
+    pv = np.tile(param_vector(problem), (M, 1))
+    a, b = map_eval(f, [np.asarray(q, dtype=float)[keep].T, t[keep][None, :],
+                        np.asarray(qdot, dtype=float)[keep].T, pv.T])
+    w = problem.qp_params
+    half = 0.5 * float(problem.dt)
+    return ZohFloors(tracking=half * float(np.max(a)) / float(w.k1),
+                     rcm=half * float(np.max(b)) / float(w.k2 if w.k2 is not None else w.k1))
+
+
+def reference_floors(problem: Problem, ref: Mapping[str, Any], after: float = 1.0) -> ZohFloors:
+    """:func:`zoh_floors` along the trajectory optimum: the same yardstick for every method.
+
+    The reference's q is piecewise linear on its grid (its velocity bound is written on
+    ``(q_{k+1} - q_k) / dt_g``): each interval's velocity is held at the interval's midpoint
+    state. A method's own motion gives a floor within a few tens of per cent of this one
+    (it follows the same path); a yardstick computed from a method's own motion would
+    grow with a diverging run and excuse it.
+    """
+    t = np.asarray(ref["t"], dtype=float)
+    q = np.asarray(ref["q"], dtype=float)
+    if len(t) < 2:
+        raise NLPError("the reference needs at least two grid points for the floors")
+    u = np.diff(q, axis=0) / np.diff(t)[:, None]
+    return zoh_floors(problem, 0.5 * (t[1:] + t[:-1]), 0.5 * (q[1:] + q[:-1]), u, after)
+
+
+def gap_feasibility(tracking_after_1s: float | None, rcm_after_1s: float | None,
+                    floor: float | ZohFloors,
                     multiple: float = FEASIBLE_FLOOR_MULTIPLE) -> dict[str, Any]:
     """The strict rule under which a run's optimality gap counts.
 
     A run counts (``feasible``) only if its tracking and RCM errors after 1 s are both at
-    most ``multiple * floor`` (default 3x the discretisation floor): a run that leaves the
-    equality tasks can beat mu* by leaving them, so its gap means nothing. ``violation``
-    is ``max(tracking, rcm) / floor`` (how many floors the worse error is), reported beside
-    every gap; None errors (no data after 1 s) are not feasible.
+    most ``multiple`` times their floor (default 3): a run that leaves the equality tasks
+    can beat mu* by leaving them, so its gap means nothing. ``floor`` is a
+    :class:`ZohFloors` (one floor per task, :func:`reference_floors`) or one number for
+    both tasks (:func:`discretisation_floor`). ``violation_floors`` is the larger of
+    ``error / floor`` over the two tasks (how many floors the worse error is), reported
+    beside every gap; None errors (no data after 1 s) are not feasible.
     """
-    if tracking_after_1s is None or rcm_after_1s is None or not floor > 0:
-        return {"feasible": False, "violation_floors": None, "feasible_bound_m": multiple * floor}
-    worst = max(float(tracking_after_1s), float(rcm_after_1s))
-    return {"feasible": bool(worst <= multiple * floor), "violation_floors": worst / floor,
-            "feasible_bound_m": multiple * floor}
+    ft, fr = (floor.tracking, floor.rcm) if isinstance(floor, ZohFloors) else (floor, floor)
+    bound = {"feasible_bound_tracking_m": multiple * ft, "feasible_bound_rcm_m": multiple * fr}
+    if tracking_after_1s is None or rcm_after_1s is None or not (ft > 0 and fr > 0):
+        return {"feasible": False, "violation_floors": None, **bound}
+    worst = max(float(tracking_after_1s) / ft, float(rcm_after_1s) / fr)
+    return {"feasible": bool(worst <= multiple), "violation_floors": worst, **bound}
 
 
 def _meta(problem: Problem, res: ReferenceResult, extra: dict[str, Any]) -> dict[str, Any]:
