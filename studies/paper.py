@@ -1,7 +1,8 @@
 """Study `paper`: the paper's Figs. 4-8 on rcmkit's problems, and its claims checked.
 
 For VPRNN, the RNN of Jin et al. (with and without the RCM task), the null-space
-controller and the best QP solver (``proxqp-warm``: the persistent warm-started ProxSuite
+controller (its manipulability gain matched to the QP's, ``k0 = (h0/h1) / mu(q0)``: the
+paper gives none) and the best QP solver (``proxqp-warm``: the persistent warm-started ProxSuite
 QP, which reaches the same optimum as every high-accuracy QP solver and is the fastest of
 them), on the same problems: tip path vs desired (Fig. 4), tracking error |E_end|(t)
 (Fig. 5), RCM error |E_rcm|(t) (Fig. 6), manipulability mu(t) (Fig. 7), VPRNN joint angles
@@ -30,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from toolkit.nlp import ZohFloors
 from toolkit.provenance import provenance
 from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
 from toolkit.runfile import load_series
@@ -37,6 +39,7 @@ from toolkit.study import (
     RNN_RCM_WEIGHTS,
     drop_stale_rows,
     extra_methods,
+    matched_nullspace_k0,
     run_task,
     study_dirs,
     study_parser,
@@ -61,6 +64,7 @@ DYN_PROBLEMS = ["paper_sinusoid", "circle", "random_start"]
 DYN_DURATION = {"circle": 10.0, "random_start": 10.0}  # [s]; paper_sinusoid: its full 20 s
 INCISION_N_M = 1000.0  # [N/m] incision spring of the dynamic runs
 DYN = "__dynamic"  # key suffix of the dynamic-regime rows
+NO_FLOORS = ZohFloors(tracking=0.0, rcm=0.0)
 
 
 def tasks(quick: bool, cache: Path, extra: list[str] | None = None) -> list[tuple[str, dict]]:
@@ -73,6 +77,8 @@ def tasks(quick: bool, cache: Path, extra: list[str] | None = None) -> list[tupl
                       "series_path": str(cache / "series" / f"{key}.npz")}
             if m == "rnn-jin-rcm":  # its RCM weights: the best of the baselines study
                 params["overrides"] = dict(RNN_RCM_WEIGHTS)
+            if m == "nullspace":  # the paper gives no k0: matched to the QP's T3 gain
+                params["options"] = {"k0": matched_nullspace_k0(prob)}
             if quick:
                 params["duration"] = 0.3
             out.append((key, params))
@@ -83,6 +89,8 @@ def tasks(quick: bool, cache: Path, extra: list[str] | None = None) -> list[tupl
                       "regime": "dynamic",
                       "dynamics": {"disturbances": {"incision_stiffness": INCISION_N_M}},
                       "series_path": str(cache / "series" / f"{key}.npz")}
+            if m == "nullspace":
+                params["options"] = {"k0": matched_nullspace_k0(prob)}
             if quick:
                 params["duration"] = 0.3
             elif prob in DYN_DURATION:
@@ -128,6 +136,22 @@ def regime_figures(kin: dict, dyn: dict, out: Path, prob: str) -> dict[str, Path
                title=f"incision force, spring {INCISION_N_M:g} N/m - {prob} (dynamic)")
     figs[f"incision force, dynamic regime ({prob})"] = save_figure(fig, out / f"incision_{prob}.png")
     return figs
+
+
+def task_floors(problem, vprnn: dict | None) -> ZohFloors:  # noqa: ANN001 - Problem
+    """The kinematic loop's tracking and RCM floors on ``problem`` [m] (DESIGN §2.4).
+
+    The zero-order-hold floors along VPRNN's kinematic run (``toolkit.nlp.zoh_floors``,
+    after 1 s); without that run (or for a run shorter than 1 s), the path-only figure
+    1/2 dt max|X_dd| / k1 for both tasks.
+    """
+    from toolkit.nlp import discretisation_floor, zoh_floors
+
+    if vprnn is not None and len(vprnn["t"]) > 1 and vprnn["t"][-1] >= 1.0:
+        n = len(vprnn["qdot"])
+        return zoh_floors(problem, vprnn["t"][:n], vprnn["q"][:n], vprnn["qdot"])
+    f = discretisation_floor(problem)
+    return ZohFloors(tracking=f, rcm=f)
 
 
 def _series(rows: dict, prob: str, m: str) -> dict | None:
@@ -201,12 +225,13 @@ def _first(*vals: float | None) -> float | None:
     return next((v for v in vals if v is not None), None)
 
 
-def claims(rows: dict, probs: list[str], floors: dict[str, float], dt: float = 1e-3,
+def claims(rows: dict, probs: list[str], floors: dict[str, ZohFloors], dt: float = 1e-3,
            keep_bounds: tuple[float, float] | None = None) -> list[dict]:
     """The paper's claims, each with a verdict of :mod:`toolkit.verdicts` and its condition.
 
-    ``floors``: problem -> tracking floor 1/2 dt |X_dd|_max / k1 [m] (0 for a missing
-    problem); ``dt``: the tick [s], the resolution of settle times. Every claim row has
+    ``floors``: problem -> the kinematic loop's tracking and RCM floors [m]
+    (:func:`task_floors`; 0 for a missing problem); ``dt``: the tick [s], the resolution of
+    settle times. Every claim row has
     ``claim``, ``verdict`` (reproduced / refuted / tie / conditional), ``condition`` (empty
     unless conditional), ``resolution`` (how two figures are told apart) and ``evidence``.
     ``keep_bounds``: (tracking, RCM) bounds [m] under which a run "keeps the tasks" for the
@@ -233,7 +258,8 @@ def claims(rows: dict, probs: list[str], floors: dict[str, float], dt: float = 1
         if keep_bounds is not None:
             bt, br = keep_bounds
         else:
-            bt = br = FEASIBLE_FLOOR_MULTIPLE * floors.get(p, 0.0)
+            f = floors.get(p, NO_FLOORS)
+            bt, br = FEASIBLE_FLOOR_MULTIPLE * f.tracking, FEASIBLE_FLOOR_MULTIPLE * f.rcm
         return trk is not None and rcm is not None and trk <= bt and rcm <= br
 
     def row(claim: str, v, resolution: str, extra: str = "") -> dict:  # noqa: ANN001 - Verdict
@@ -244,12 +270,16 @@ def claims(rows: dict, probs: list[str], floors: dict[str, float], dt: float = 1
               ("manipulability", "manipulability_mean", True)]
 
     def tol(task: str, p: str) -> dict:
+        f = floors.get(p, NO_FLOORS)
         if task == "tracking":
-            return {"abs_tol": floors.get(p, 0.0), "rel_tol": 0.01}
+            return {"abs_tol": f.tracking, "rel_tol": 0.01}
+        if task == "RCM":
+            return {"abs_tol": f.rcm, "rel_tol": 0.01}
         return {"rel_tol": 0.01}
 
-    res_text = ("tracking: the larger of 1 % and the discretisation floor 1/2 dt |X_dd| / k1; "
-                "RCM and manipulability: 1 % relative")
+    res_text = ("tracking and RCM: the larger of 1 % and the task's discretisation floor "
+                "(1/2 dt |a_tip - X_dd| / k1, 1/2 dt |a_rcm| / k2 along VPRNN's kinematic run); "
+                "manipulability: 1 % relative")
     # 1. VPRNN best on all three tasks. Manipulability only among runs that keep both
     # equality tasks within 3 floors after 1 s (a method that leaves them can beat mu*).
     comps, excluded = [], set()
@@ -335,10 +365,8 @@ def main(argv: list[str] | None = None) -> int:
     rows, dyn_rows = split_regimes(all_rows)
     from toolkit.problem import load_problem
 
-    floors: dict[str, float] = {}  # problem -> tracking floor 1/2 dt |X_dd|_max / k1 [m]
-    for prob in {p["problem"] for _, p in tl}:
-        pr = load_problem(prob)
-        floors[prob] = 0.5 * pr.dt * pr.trajectory.max_acceleration(pr.duration) / pr.qp_params.k1
+    floors = {prob: task_floors(load_problem(prob), _series(rows, prob, "vprnn"))
+              for prob in {p["problem"] for _, p in tl}}
     probs = sorted({p["problem"] for _, p in tl if not p.get("regime")}, key=PROBLEMS.index)
     dyn_probs = sorted({p["problem"] for _, p in tl if p.get("regime") == "dynamic"},
                        key=PROBLEMS.index)
@@ -419,8 +447,10 @@ def main(argv: list[str] | None = None) -> int:
          "Errors are recomputed from the stored q(t) with the kinematics (tracking: |f1(q) - X_d|; "
          "RCM: distance from the trocar point to the shaft line). The simulator holds each tick's "
          "q_dot constant over the tick (zero-order hold, dt = 1 ms) while X_d accelerates; with "
-         "the feedback (20), k = 5, that leaves a tracking floor of about 1/2 dt |X_dd| / k "
-         "(micrometres). The floor comes from the zero-order hold, not from the control law: "
+         "the feedback (20), k = 5, that leaves floors of 1/2 dt |a_tip - X_dd| / k1 (tracking) "
+         "and 1/2 dt |a_rcm| / k2 (RCM), a the in-tick accelerations of the tip and of the RCM "
+         "error (micrometres; DESIGN §2.4). The floor comes from the zero-order hold, not from "
+         "the control law: "
          "`vprnn-ode`, which integrates the same law continuously, stays at 2.8e-7 m where the "
          "per-tick `vprnn` stays at 6.1e-6 m (paper_sinusoid, 5 s, max after 1 s; the "
          "convergence study measures it). Differences below the floor are not differences "
@@ -428,6 +458,9 @@ def main(argv: list[str] | None = None) -> int:
          "`rnn-jin` has no RCM task (as in [11]), so its RCM error "
          "grows; `rnn-jin-rcm` adds the task, with h3 and k2 from the baselines study "
          f"({', '.join(f'{k} = {v:g}' for k, v in RNN_RCM_WEIGHTS.items())}). "
+         "The paper gives no gain for the null-space method's manipulability term: `nullspace` "
+         "runs at the QP's T3 gain, k0 = (h0/h1) / mu(q0) (DESIGN §2.9; its default k0 = 1 "
+         "moves about 34 times more in the null space). "
          "`random_start` starts off the path and off the "
          "trocar, which is where convergence rates differ."),
         ("Animation", f"![VPRNN on {MAIN}]({anim.name})" if anim else "not generated"),

@@ -83,8 +83,12 @@ def test_paper_claims_verdicts_and_conditions_on_a_synthetic_table():
             "rnn-jin-rcm": _res(5e-4, 5e-4, 0.345, 3.0), "nullspace": _res(7e-5, 5e-7, 0.3401, 1.0005),
             "proxqp-warm": _res(6.01e-6, 1.2e-6, 0.3399, 1.0)}
     rows = {f"{p}__{m}": _row(r) for p in ("paper_sinusoid", "random_start") for m, r in base.items()}
+    from toolkit.nlp import ZohFloors
+
+    # per-task floors: tracking 5 um; RCM 0.4 um (RCM figures below differ by 0.2-0.5 um)
+    fl = ZohFloors(tracking=floor, rcm=4e-7)
     cl = {c["claim"]: c for c in mod.claims(rows, ["paper_sinusoid", "random_start"],
-                                            {"paper_sinusoid": floor, "random_start": floor})}
+                                            {"paper_sinusoid": fl, "random_start": fl})}
     assert all(set(c) >= {"claim", "verdict", "condition", "resolution", "evidence"} for c in cl.values())
     best = cl["VPRNN is best on tracking, RCM and manipulability (all three tasks)"]
     # tracking: vprnn 6e-6 vs proxqp 6.01e-6 (within the floor) -> tie; RCM: nullspace 5e-7

@@ -29,6 +29,32 @@ STUDIES = ("paper", "solvers", "optimality", "convergence", "robustness", "horiz
 RNN_RCM_WEIGHTS: dict[str, float] = {"params.rnn.h3": 100.0, "params.rnn.k2": 5.0}
 
 
+def start_manipulability(problem_name: str) -> float:
+    """mu(q0) of a shipped problem (or file): the null-space gain's matching point."""
+    from toolkit.kinematics import Kinematics
+    from toolkit.problem import load_problem
+
+    pr = load_problem(problem_name)
+    out = Kinematics(pr.robot).fused("tangent")(q=pr.q0, r_rcm=[0.0, 0.0, 0.0])
+    return float(out["mu"])
+
+
+def matched_nullspace_k0(problem_name: str, ratio: float | None = None) -> float:
+    """``nullspace``'s k0 at T3 gain ``ratio`` (DESIGN §2.9): ``k0 = ratio / mu(q0)``.
+
+    The null-space term ``N12 k0 grad mu = k0 mu N grad log mu`` is the QP's
+    ``(h0/h1) N grad log mu`` with the state-dependent gain ``k0 mu``, matched at the start
+    configuration (mu varies by a few per cent along the shipped paths). ``ratio`` None:
+    the problem's own QP weights, h0/h1 (Table I's VPRNN row: 0.01).
+    """
+    from toolkit.problem import load_problem
+
+    if ratio is None:
+        w = load_problem(problem_name).qp_params
+        ratio = float(w.h0) / float(w.h1)
+    return float(ratio) / start_manipulability(problem_name)
+
+
 def load_study(name: str) -> ModuleType:
     """Import the study ``name`` (``toolkit.studies.<name>``) as a module.
 
