@@ -173,6 +173,22 @@ def _resolve(meth: dict[str, Any], key: str) -> str | None:
     return key
 
 
+def _same_solver_bound(per_call: dict[str, Any], fast: dict[str, Any]) -> str:
+    """What bounds a per-call / fast-path ratio: the shared part of both ticks, measured.
+
+    Both methods read the same compiled QP data and pay the same status, residual and
+    guard work; only the solver call differs. With s_a, s_b the solver-call floors and o
+    the fast path's overhead, the tick ratio is at most (s_a + data + o) / (s_b + data + o).
+    """
+    fa, fb = per_call.get("floor") or {}, fast.get("floor") or {}
+    if "solve_us" not in fa or "solve_us" not in fb:
+        return ""
+    return (f"; bounded by the shared part of both ticks (QP data "
+            f"{fb.get('qp_data_us', 0.0):.1f} us + overhead {fast.get('overhead_us', 0.0):.1f} us "
+            f"on the fast path): the solver calls alone are {fa['solve_us']:.1f} vs "
+            f"{fb['solve_us']:.1f} us, ratio {fa['solve_us'] / fb['solve_us']:.1f}")
+
+
 def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
     """Each target with the measured value, met or not, and by how much."""
     out = []
@@ -208,6 +224,8 @@ def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
         note = "met" if met else (
             f"missed by {val - bound:.1f} {unit} ({val / bound:.2f}x)" if kind != "ratio_ge"
             else f"missed: ratio {val:.1f} < {bound:g}")
+        if not met and kind == "ratio_ge" and key[0] in SAME_SOLVER:
+            note += _same_solver_bound(meth[a], meth[b])
         fl = meth.get(who, {}).get("floor") if kind in ("median", "p99") else None
         if not met and fl:
             parts = " + ".join(f"{k[:-3].replace('_', ' ')} {v:.1f} us" for k, v in fl.items())
