@@ -175,3 +175,17 @@ def test_singular_value_estimate_brackets_the_smallest_eigenvalue():
         J = rng.normal(size=(3, 7)) * np.array([[1.0], [1.0], [rng.uniform(0, 0.03)]])
         M = J @ J.T
         assert float(f(M)) == pytest.approx(damping_rho2(M, 0.02, 0.05), rel=1e-9, abs=1e-15)
+
+
+@pytest.mark.slow
+def test_vprnn_ode_integrates_from_the_exact_singularity():
+    """CVODES on the damped (29) (damping_max 0.05 for this method): 300 ticks in ~5 s.
+
+    Measured: all ok, mu 1e-8 -> 5.2e-5 in 0.3 s, |q_dot| <= 9.5e-4 rad/s, tracking 0.70 mm
+    (the retraction not yet followed: the larger damping escapes more slowly)."""
+    res = run(_singular_problem(), "vprnn-ode", check_feasibility=False)
+    mu = res.series["manipulability"]
+    assert res.summary["status_counts"] == {"ok": 300}
+    assert np.all(np.isfinite(mu)) and mu[-1] > 1e-5
+    assert np.all(np.isfinite(res.series["qdot"])) and np.max(np.abs(res.series["qdot"])) < 0.01
+    assert np.max(res.series["tracking_error"]) < 1.5e-3

@@ -458,13 +458,18 @@ class VPRNNOde(_PaperNetwork):
     Tangent RCM form only: with the paper form W is singular, l leaves range(W) off the shaft
     and (29) has no solution (tried with Tikhonov-regularised normal equations: CVODES
     stalls at mxstep), so construction raises :class:`OptionError`. Options as
-    :class:`VPRNN` plus ``abstol`` (1e-10), ``reltol`` (1e-8), ``max_num_steps`` (100000), ``chunk`` (100).
+    :class:`VPRNN` plus ``abstol`` (1e-10), ``reltol`` (1e-8), ``max_num_steps`` (100000), ``chunk`` (100);
+    ``damping_max`` defaults to 0.05 here (see ``extra_defaults``).
     Extras: ``delta`` (W z - l at the tick), ``delta_norm``, ``V``, ``q_end`` (integrator's q
     at the tick end), ``integrated`` (whether this tick ran the integrator).
     """
 
     name = "vprnn-ode"
-    extra_defaults = {"abstol": 1e-10, "reltol": 1e-8, "max_num_steps": 100000, "chunk": 100}
+    #: damping_max 0.05 m (not the exact scheme's 0.001): with 0.001 the damped (29) is so
+    #: stiff at an exact singularity that CVODES stops at mxstep 2 ms into the run and every
+    #: later tick fails the same way; with 0.05 it integrates (the escape is slower).
+    extra_defaults = {"abstol": 1e-10, "reltol": 1e-8, "max_num_steps": 100000, "chunk": 100,
+                      "damping_max": 0.05}
 
     def __init__(self, problem: Problem, **options: Any):
         if problem.rcm_form is not RcmForm.TANGENT:
