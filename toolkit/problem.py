@@ -766,7 +766,7 @@ def problem_from_dict(raw: dict, path: str | None = None) -> Problem:
     rnn_params = _params(pf.params.rnn, "rnn", "params.rnn", path)
     q0, r_rcm = _perturb(pf.perturbation, q0, r_rcm, q_min, q_max)
     _check_periods(trajectory, pf.problem.dt, path)
-    dynamics, compliance = _dynamics(pf.dynamics, pf.problem.dt, robot.nq, path)
+    dynamics, compliance = _dynamics(pf.dynamics, pf.problem.dt, robot, path)
 
     problem = Problem(
         name=pf.problem.name,
@@ -1114,10 +1114,21 @@ def _params(block: ParamsBlock, default: str, fld: str, path: str | None) -> Wei
     return w
 
 
-def _dynamics(ds: DynamicsSection, dt: float, nq: int, path: str | None
+def _dynamics(ds: DynamicsSection, dt: float, robot: Robot, path: str | None
               ) -> tuple[DynamicsSettings, Compliance]:
-    """``[dynamics]``: known names, a physics step dividing dt, non-negative physics values."""
+    """``[dynamics]``: known names, a physics step dividing dt, non-negative physics values.
+
+    Per-joint values have the arm's n entries; the friction and armature defaults are the
+    arm's (:func:`toolkit.dynamics.plant.default_friction_viscous`,
+    :func:`toolkit.dynamics.model.default_armature`). The dynamic regime needs a URDF with
+    inertials and effort limits and, on an arm without 7 joints, its own K_N2 and K_D2.
+    """
     from toolkit.dynamics import settings as st
+    from toolkit.dynamics.model import check_dynamics_ready, default_armature
+    from toolkit.dynamics.plant import default_friction_viscous
+    from toolkit.exceptions import DynamicsError
+
+    nq = robot.nq
 
     for key, allowed in (("regime", st.REGIMES), ("feedback", st.FEEDBACKS), ("mode", st.MODES),
                          ("projector", st.PROJECTORS), ("integrator", st.INTEGRATORS),
@@ -1142,18 +1153,26 @@ def _dynamics(ds: DynamicsSection, dt: float, nq: int, path: str | None
         return float(v)
 
     d = st.DynamicsSettings()
-    fv = d.friction_viscous if ds.friction_viscous is None else nonneg(
+    fv = default_friction_viscous(robot) if ds.friction_viscous is None else nonneg(
         ds.friction_viscous, "dynamics.friction_viscous", nq)
-    arm = d.armature if ds.armature is None else nonneg(ds.armature, "dynamics.armature", nq)
+    arm = default_armature(robot) if ds.armature is None else nonneg(ds.armature, "dynamics.armature", nq)
     tool_mass = d.tool_mass if ds.tool_mass is None else nonneg(ds.tool_mass, "dynamics.tool_mass")
     g = ds.gains
     gains = {}
     for key in ("K_X", "D_X", "K_N", "D_N", "K_N2", "K_D2"):
         if getattr(g, key) is not None:
             gains[key] = nonneg(getattr(g, key), f"dynamics.gains.{key}", 3 if len(key) == 3 else nq)
-    if ds.regime == "dynamic" and nq != 7:
-        raise _fail(f"the dynamic regime needs a 7-joint arm (the controller and plant are the "
-                    f"LWR4+'s), this robot has {nq}", path, "dynamics.regime")
+    if ds.regime == "dynamic":
+        try:
+            check_dynamics_ready(robot)
+        except DynamicsError as e:
+            raise _fail(str(e), path, "dynamics.regime") from None
+        n_table = len(Compliance().K_N2)
+        missing = [k for k in ("K_N2", "K_D2") if k not in gains]
+        if nq != n_table and missing:
+            raise _fail(f"this {nq}-joint arm needs its own per-joint {' and '.join(missing)} "
+                        f"({nq} values each; Table I's are for {n_table}-joint arms)", path,
+                        f"dynamics.gains.{missing[0]}")
     db = ds.disturbances
     pre = "dynamics.disturbances."
     nonneg(db.incision_stiffness, pre + "incision_stiffness")

@@ -108,7 +108,12 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
             :data:`toolkit.metrics.HARD_LIMIT_TOL`), as the real robot stops there; the
             series holds every tick up to and including that one (summary
             ``stopped_at_limit``; ``first_limit_violation_s`` is reported either way).
-            Kinematic regime only (the dynamic regime has its own end-early rules).
+            In the dynamic regime the hard limits are those of the plant's true state: the
+            run ends after the first tick whose resulting q leaves q_min/q_max or whose q̇
+            leaves qd_max (:func:`toolkit.dynamics.run.limit_stop`; the method's command is
+            a reference there, not what the joints do). Either way the series are cut after
+            that tick and ``meta`` / the summary give ``stopped_at_tick`` (the last tick run)
+            and ``stop_reason``.
         deadline_us: a tick slower than this [us] counts in the summary's
             ``deadline_misses`` (default: the problem's dt; the command is still used, unlike
             ``time_budget_us``).
@@ -134,9 +139,6 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
     regime = regime or problem.dynamics.regime
     if regime not in ("kinematic", "dynamic"):
         raise ProblemError(f"unknown regime '{regime}'; allowed: kinematic, dynamic",
-                           path=problem.path, field="dynamics.regime")
-    if stop_at_limit and regime == "dynamic":
-        raise ProblemError("stop_at_limit (--stop-at-limit) is for the kinematic regime",
                            path=problem.path, field="dynamics.regime")
     m = make_method(method, problem, **method_options) if isinstance(method, str) else method
     fb = make_method(fallback, problem) if isinstance(fallback, str) else fallback
@@ -207,11 +209,14 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
 
     dyn_run = None
     stopped = False
+    stop_reason: str | None = None
     if regime == "dynamic":
         from toolkit.dynamics.run import run_dynamic
 
-        dyn_run = run_dynamic(problem, command)
+        dyn_run = run_dynamic(problem, command, stop_at_limit=stop_at_limit)
         n = dyn_run.meta["ticks"]
+        stopped = bool(dyn_run.meta["stopped"])
+        stop_reason = dyn_run.meta["stop_reason"]
         q = dyn_run.series["q"]
         qdot, status, kkt, tick_us, used_fb = qdot[:n], status[:n], kkt[:n], tick_us[:n], used_fb[:n]
         times = times[:n + 1]
@@ -223,6 +228,7 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
                                   or np.any(q[k + 1] > problem.q_max + HARD_LIMIT_TOL)
                                   or np.any(q[k + 1] < problem.q_min - HARD_LIMIT_TOL)):
                 stopped = True
+                stop_reason = "the command or the state it reached left the robot's hard limits"
                 n = k + 1
                 q, qdot, status, kkt = q[:n + 1], qdot[:n], status[:n], kkt[:n]
                 tick_us, used_fb, times = tick_us[:n], used_fb[:n], times[:n + 1]
@@ -264,6 +270,8 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
                         deadline_us=dt * 1e6 if deadline_us is None else deadline_us)
     summary["regime"] = regime
     summary["stopped_at_limit"] = meta["stopped_at_limit"] = stopped
+    summary["stopped_at_tick"] = meta["stopped_at_tick"] = len(qdot) - 1 if stopped else None
+    summary["stop_reason"] = meta["stop_reason"] = stop_reason
     if dyn_run is not None:
         summary.update(dyn_run.summary())
         summary["ended_early"] = dyn_run.meta["ended_early"]

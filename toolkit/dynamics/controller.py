@@ -48,6 +48,11 @@ model mismatch. No J-dot or Coriolis feed-forward is used (none is in the law ab
 **Joint-impedance mode** (as the FRI joint-impedance mode):
 ``tau = g(q) + K_N2 (q_ref - q) + K_D2 (qdot_ref - qdot)``.
 
+**Any serial arm.** Nothing in the law is specific to the LWR4+ but Table I's gains. The
+Cartesian gains (K_X, D_X, K_N, D_N) carry over to any arm as they are; the joint-level K_N2,
+K_D2 are per joint, so an arm without 7 joints must give its own n values in
+``[dynamics.gains]`` (the problem file refuses the dynamic regime otherwise).
+
 Kinematic quantities (tip, J_T, e_rcm, J_rcm) come from the toolkit's exact CasADi kinematics
 (:class:`toolkit.kinematics.Kinematics`), in one compiled Function called once per tick at q and
 once at q_ref; M, g from Pinocchio (CRBA, RNEA-based gravity) on the controller's model.
@@ -136,7 +141,7 @@ class ComplianceController:
             # Table I's per-joint gains are for the 7-joint arms of the paper.
             raise DynamicsError(f"compliance K_N2, K_D2 have {len(g.K_N2)}, {len(g.K_D2)} entries; the "
                                 f"{nj}-joint {dyn.robot.name} needs its own {nj} per-joint gains "
-                                "(Table I's are for 7-joint arms)")
+                                "([dynamics.gains] K_N2, K_D2; Table I's are for 7-joint arms)")
         self.r_rcm = np.asarray(r_rcm, dtype=float).reshape(3)
         self.model = pin.Model(dyn.model)
         self.model.gravity = pin.Motion(np.array(GRAVITY if gravity else (0, 0, 0.0)), np.zeros(3))
@@ -202,18 +207,18 @@ class ComplianceController:
         return out[:3].copy(), J @ qdot_ref, out[i:i + n].copy(), Jr @ qdot_ref
 
     def gravity_torque(self, q: np.ndarray) -> np.ndarray:
-        """g(q) (7,) of the controller's model [N m]."""
-        return self._pin.computeGeneralizedGravity(self.model, self.data, q).copy()
+        """g(q) (n,) of the controller's model [N m] (q: joint angles)."""
+        return self._pin.computeGeneralizedGravity(self.model, self.data, self.dyn.configuration(q)).copy()
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
-        """M(q) (7, 7) of the controller's model (CRBA, symmetrised)."""
-        M = self._pin.crba(self.model, self.data, q).copy()
+        """M(q) (n, n) of the controller's model (CRBA, symmetrised)."""
+        M = self._pin.crba(self.model, self.data, self.dyn.configuration(q)).copy()
         M[self._tril] = M.T[self._tril]
         return M
 
     def inverse_mass_matrix(self, q: np.ndarray) -> np.ndarray:
-        """M(q)^-1 (7, 7) of the controller's model (Pinocchio's computeMinverse, symmetrised)."""
-        Mi = self._pin.computeMinverse(self.model, self.data, q).copy()
+        """M(q)^-1 (n, n) of the controller's model (Pinocchio's computeMinverse, symmetrised)."""
+        Mi = self._pin.computeMinverse(self.model, self.data, self.dyn.configuration(q)).copy()
         Mi[self._tril] = Mi.T[self._tril]
         return Mi
 
@@ -232,7 +237,7 @@ class ComplianceController:
 
     def torque(self, q: np.ndarray, qdot: np.ndarray, q_ref: np.ndarray,
                qdot_ref: np.ndarray) -> np.ndarray:
-        """Commanded joint torque (7,) [N m] (before saturation) for the measured (q, qdot)."""
+        """Commanded joint torque (n,) [N m] (before saturation) for the measured (q, qdot)."""
         g = self.gravity_torque(q)
         if self.mode is ControlMode.JOINT_IMPEDANCE:
             tau3 = self.K_N2 * (q_ref - q) + self.K_D2 * (qdot_ref - qdot)

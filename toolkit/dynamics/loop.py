@@ -26,14 +26,16 @@ from typing import Any
 import numpy as np
 
 from toolkit.dynamics.controller import ComplianceController, ControlMode, Projector
-from toolkit.dynamics.model import DEFAULT_ARMATURE, DEFAULT_TOOL_MASS, DynamicsModel, build_dynamics_model
-from toolkit.dynamics.plant import Disturbances, Plant, PlantConfig
+from toolkit.dynamics.model import DEFAULT_TOOL_MASS, DynamicsModel, build_dynamics_model
+from toolkit.dynamics.plant import Disturbances, Plant, PlantConfig, default_friction_viscous
 from toolkit.exceptions import DynamicsError
 from toolkit.kinematics import Kinematics
 from toolkit.params import Compliance, RcmForm
 from toolkit.robot import Robot
 
 MethodStep = Callable[[int, float, np.ndarray], Any]
+#: ``stop(q, v)`` after a tick, on the plant's true state: a reason to end the run there, or None.
+StopRule = Callable[[np.ndarray, np.ndarray], str | None]
 
 
 @dataclass
@@ -41,9 +43,10 @@ class DynamicRun:
     """Arrays of a dynamic-regime run (see the module docstring for the row conventions).
 
     Attributes:
-        series: ``t`` (N+1,), ``q``, ``qdot`` (N+1, 7) true plant state, ``q_ref`` (N+1, 7),
-            ``q_measured`` (N, 7), ``qdot_ref`` (N, 7), ``tau`` (N, 7) applied [N m],
-            ``tau_cmd`` (N, 7) commanded, ``saturated`` (N, 7) bool, ``incision_force`` (N+1, 3) [N].
+        series: ``t`` (N+1,), ``q``, ``qdot`` (N+1, n) true plant state (joint angles),
+            ``q_ref`` (N+1, n), ``q_measured`` (N, n), ``qdot_ref`` (N, n), ``tau`` (N, n)
+            applied [N m], ``tau_cmd`` (N, n) commanded, ``saturated`` (N, n) bool,
+            ``incision_force`` (N+1, 3) [N].
         meta: the ``dynamics`` meta object (physics, model, tool, disturbances, controller).
         wall_time: [s] spent in the loop.
     """
@@ -97,15 +100,22 @@ def build_setup(
     config: PlantConfig | None = None, disturbances: Disturbances | None = None,
     gains: Compliance | None = None, mode: ControlMode | str = ControlMode.HIERARCHY,
     projector: Projector | str = Projector.DYNAMIC, tool_mass: float = DEFAULT_TOOL_MASS,
-    armature: tuple[float, ...] | None = DEFAULT_ARMATURE, kin: Kinematics | None = None,
+    armature: tuple[float, ...] | str | None = "default", kin: Kinematics | None = None,
     urdf_dir: str | None = None, rcm_reference: str = "reference",
 ) -> DynamicSetup:
     """Plant (nominal model) + controller (model with ``disturbances.mass_scale``), and the URDF.
 
+    ``config`` None: :class:`PlantConfig` defaults with the arm's default friction
+    (:func:`toolkit.dynamics.plant.default_friction_viscous`); ``armature`` ``"default"``:
+    :func:`toolkit.dynamics.model.default_armature`.
+
     Raises:
-        DynamicsError: bad settings (see :class:`PlantConfig`, :class:`Disturbances`).
+        DynamicsError: bad settings (see :class:`PlantConfig`, :class:`Disturbances`), or a
+            URDF without inertials or torque limits.
     """
-    config = (config or PlantConfig()).validated()
+    if config is None:
+        config = PlantConfig(friction_viscous=default_friction_viscous(robot))
+    config = config.validated(robot.nq)
     disturbances = (disturbances or Disturbances()).validated()
     nominal = build_dynamics_model(robot, tool_mass=tool_mass, armature=armature)
     urdf = str(nominal.write_urdf(urdf_dir))
@@ -118,10 +128,11 @@ def build_setup(
 
 
 def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray, ticks: int,
-                    qdot0: np.ndarray | None = None, feedback: str = "reference") -> DynamicRun:
+                    qdot0: np.ndarray | None = None, feedback: str = "reference",
+                    stop: StopRule | None = None) -> DynamicRun:
     """Run ``ticks`` control ticks from (q0, qdot0) and return the arrays.
 
-    ``method_step(k, t, q_seen)`` returns the commanded joint velocity (7,) or an object with
+    ``method_step(k, t, q_seen)`` returns the commanded joint velocity (n,) or an object with
     an ``x`` attribute (a :class:`toolkit.solvers.base.TickSolution`). ``feedback`` says what the
     method sees (:mod:`toolkit.dynamics.settings`): ``reference`` (default, its own integrated
     command q_ref, streamed as the compliance controller's reference; the plant follows) or
@@ -130,6 +141,13 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
     A run that cannot go on (the controller raises, or the plant state is not finite) ends
     cleanly at the last finite state: the series are cut there, and ``meta`` gets
     ``ended_early = True``, ``end_tick`` (the tick that failed) and ``end_reason``.
+
+    ``stop(q, v)``, if given, is asked after every tick with the plant's new true state; a
+    reason (a string) ends the run there: that tick and the state it reached are the last
+    rows (N = k + 1 ticks, N + 1 states), and ``meta`` gets ``stopped = True``,
+    ``stop_tick`` (k, the last tick run), ``stop_time_s`` (t of the state that left the
+    limits, (k + 1) dt) and ``stop_reason``. The run is then not ``ended_early`` (it did
+    not fail; it was stopped).
 
     Raises:
         DynamicsError: ``ticks`` < 0 or an unknown ``feedback``.
@@ -161,6 +179,7 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
     noise = dist.sensor_noise
     incision = plant.k_inc > 0
     end_reason: str | None = None
+    stop_reason: str | None = None
     n = ticks
     start = time.perf_counter()
     for k in range(ticks):
@@ -192,6 +211,11 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
             end_reason, n = f"the plant state is not finite after tick {k} (diverged)", k
             break
         TAU[k], SAT[k] = res.tau, res.saturated
+        if stop is not None:
+            stop_reason = stop(plant.q, plant.v)
+            if stop_reason is not None:
+                n = k + 1
+                break
     Q[n], V[n], QR[n] = plant.q, plant.v, q_ref
     if incision:
         FINC[n] = plant.incision_force(plant.q)[0]
@@ -205,6 +229,10 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
     meta["ended_early"] = end_reason is not None
     meta["end_tick"] = None if end_reason is None else int(n)
     meta["end_reason"] = end_reason
+    meta["stopped"] = stop_reason is not None
+    meta["stop_tick"] = None if stop_reason is None else int(n - 1)
+    meta["stop_time_s"] = None if stop_reason is None else float(n * dt)
+    meta["stop_reason"] = stop_reason
     meta["method_feedback"] = feedback
     meta["wall_time_s"] = wall
     meta["real_time_factor"] = (n * dt / wall) if wall > 0 else None

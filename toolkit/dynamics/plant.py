@@ -9,14 +9,20 @@ solved for q'' by ABA (``pin.aba``, the armature included) with
 
 * ``tau_sat = clip(tau, -tau_max, tau_max)`` (URDF ``effort``); joints with |tau| > tau_max are
   reported as saturated for that tick;
-* ``F_v`` the viscous joint friction [N m s/rad] (:data:`DEFAULT_FRICTION_VISCOUS`, an assumed
-  order of magnitude, not an identified set);
+* ``F_v`` the viscous joint friction [N m s/rad] (:data:`DEFAULT_FRICTION_VISCOUS` on 7-joint
+  arms, an assumed order of magnitude, not an identified set; on other arms the same scaled by
+  each joint's effort limit, :func:`default_friction_viscous`);
 * gravity ``(0, 0, -9.81) m/s^2`` in the world frame unless ``gravity=False``;
 * external forces (each off by default, :class:`Disturbances`), re-evaluated every sub-step and
   passed to ABA as spatial forces on the last body: the **incision** spring, a lateral spring of
   stiffness ``k`` [N/m] at the trocar ``r_rcm`` acting on the shaft point nearest the trocar,
-  ``f = k (r_rcm - foot)``, ``foot = p_flange + s z_flange``, ``s = clip((r_rcm - p_flange).z, 0, L)``
-  (the material point at abscissa s takes the force); and a constant world force at the tool tip.
+  ``f = k (r_rcm - foot)``, ``foot = o + s a``, ``s = clip((r_rcm - o).a, 0, L)`` with ``o`` the
+  shaft start and ``a`` the tool axis in the world (the flange's z axis and origin with the
+  default tool frame; the material point at abscissa s takes the force); and a constant world
+  force at the tool tip.
+
+The state is the chain's joint angles (continuous joints included, :mod:`toolkit.dynamics.model`);
+Pinocchio is called on :meth:`toolkit.dynamics.model.DynamicsModel.configuration`.
 
 Integrators (``integrator``):
 
@@ -33,12 +39,24 @@ from typing import Any
 
 import numpy as np
 
-from toolkit.dynamics.model import DynamicsModel
+from toolkit.dynamics.model import _REF_EFFORT, DynamicsModel, effort_limits
 from toolkit.exceptions import DynamicsError
+from toolkit.robot import Robot
 
 GRAVITY = (0.0, 0.0, -9.81)  # m/s^2, world frame
 #: Assumed viscous joint friction [N m s/rad] (order of magnitude of LWR identifications).
 DEFAULT_FRICTION_VISCOUS = (0.5, 0.5, 0.3, 0.3, 0.2, 0.1, 0.1)
+
+
+def default_friction_viscous(robot: Robot) -> tuple[float, ...]:
+    """Default viscous friction (n,) [N m s/rad] of ``robot``.
+
+    :data:`DEFAULT_FRICTION_VISCOUS` on 7-joint arms, else ``0.5 N m s/rad * tau_max / 176 N m``
+    per joint (the LWR4+'s joint 1 as the unit).
+    """
+    if robot.nq == len(DEFAULT_FRICTION_VISCOUS):
+        return DEFAULT_FRICTION_VISCOUS
+    return tuple(float(DEFAULT_FRICTION_VISCOUS[0] * t / _REF_EFFORT) for t in effort_limits(robot))
 
 
 class Integrator(str, Enum):
@@ -60,7 +78,7 @@ class PlantConfig:
         physics_dt: physics sub-step [s]; ``control_dt / physics_dt`` must be an integer.
         integrator: :class:`Integrator` value.
         gravity: gravity on (world -z, 9.81 m/s^2).
-        friction_viscous: (7,) viscous friction coefficients [N m s/rad].
+        friction_viscous: (n,) viscous friction coefficients [N m s/rad] (n joints of the arm).
         saturate: clip torques at the URDF effort limits.
     """
 
@@ -76,8 +94,8 @@ class PlantConfig:
         """Physics sub-steps per control tick."""
         return int(round(self.control_dt / self.physics_dt))
 
-    def validated(self) -> PlantConfig:
-        """This config with the integrator parsed.
+    def validated(self, n: int | None = None) -> PlantConfig:
+        """This config with the integrator parsed (``n``: the arm's joint count, checked when given).
 
         Raises:
             DynamicsError: non-positive steps, a tick that is not a whole number of sub-steps,
@@ -85,8 +103,8 @@ class PlantConfig:
         """
         if not (self.control_dt > 0 and self.physics_dt > 0):
             raise DynamicsError("control_dt and physics_dt must be > 0 s")
-        n = self.control_dt / self.physics_dt
-        if abs(n - round(n)) > 1e-9 * max(1.0, n) or round(n) < 1:
+        ratio = self.control_dt / self.physics_dt
+        if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
             raise DynamicsError(
                 f"control_dt ({self.control_dt} s) must be a whole multiple of physics_dt "
                 f"({self.physics_dt} s)")
@@ -97,8 +115,9 @@ class PlantConfig:
                 f"unknown integrator '{self.integrator}'; available: "
                 f"{', '.join(i.value for i in Integrator)}") from None
         fv = tuple(float(f) for f in self.friction_viscous)
-        if len(fv) != 7 or not all(np.isfinite(f) and f >= 0 for f in fv):
-            raise DynamicsError(f"friction_viscous must be 7 values >= 0, got {self.friction_viscous!r}")
+        nj = len(fv) if n is None else n
+        if len(fv) != nj or not all(np.isfinite(f) and f >= 0 for f in fv):
+            raise DynamicsError(f"friction_viscous must be {nj} values >= 0, got {self.friction_viscous!r}")
         return PlantConfig(self.control_dt, self.physics_dt, integ, bool(self.gravity), fv,
                            bool(self.saturate))
 
@@ -171,8 +190,8 @@ class PlantStep:
     """What one control tick did.
 
     Attributes:
-        tau: (7,) torque applied over the tick (after saturation) [N m].
-        saturated: (7,) bool, joints whose command exceeded the limit.
+        tau: (n,) torque applied over the tick (after saturation) [N m].
+        saturated: (n,) bool, joints whose command exceeded the limit.
     """
 
     tau: np.ndarray
@@ -198,10 +217,11 @@ class Plant:
     def __post_init__(self) -> None:
         import pinocchio as pin
 
-        self.config = self.config.validated()
         self.disturbances = self.disturbances.validated()
         self._pin = pin
         self.model = pin.Model(self.dyn.model)
+        self.config = self.config.validated(self.model.nv)
+        self._cfg = self.dyn.configuration
         self.model.gravity = pin.Motion(np.array(GRAVITY if self.config.gravity else (0, 0, 0.0)),
                                         np.zeros(3))
         self.data = self.model.createData()
@@ -224,11 +244,14 @@ class Plant:
         fp = self.dyn.robot.flange_placement
         self._R_fl = fp[:3, :3].copy()  # flange axes in the last joint frame
         self._p_fl = fp[:3, 3].copy()
+        # shaft start and unit tool axis in the last joint frame
+        self._o = self._p_fl + self._R_fl @ np.asarray(self.dyn.robot.tool_offset, dtype=float)
+        self._a = self._R_fl @ np.asarray(self.dyn.robot.tool_axis, dtype=float)
         self.L = self.dyn.robot.tool_length
         self._fext = pin.StdVec_Force()
         for _ in range(self.model.njoints):
             self._fext.append(pin.Force.Zero())
-        self.q = pin.neutral(self.model)
+        self.q = np.zeros(self.nv)
         self.v = np.zeros(self.nv)
         self.t = 0.0
 
@@ -244,18 +267,19 @@ class Plant:
         pin = self._pin
         q = self.q if q is None else q
         v = self.v if v is None else v
-        M = pin.crba(self.model, self._kdata, q)
+        x = self._cfg(q)
+        M = pin.crba(self.model, self._kdata, x)
         M = np.triu(M) + np.triu(M, 1).T
-        return float(0.5 * v @ M @ v + pin.computePotentialEnergy(self.model, self._kdata, q))
+        return float(0.5 * v @ M @ v + pin.computePotentialEnergy(self.model, self._kdata, x))
 
     # ------------------------------------------------------------------ external forces
     def shaft_geometry(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Last-joint pose (R (3,3), p (3,)), flange z axis (3,) and flange origin, for ``q``."""
+        """Last-joint pose (R (3,3), p (3,)), tool axis (3,) and shaft start (3,) in the world."""
         pin = self._pin
-        pin.forwardKinematics(self.model, self._kdata, q)
+        pin.forwardKinematics(self.model, self._kdata, self._cfg(q))
         oMi = self._kdata.oMi[self.last]
         R, p = oMi.rotation, oMi.translation
-        return R, p, R @ self._R_fl, p + R @ self._p_fl
+        return R, p, R @ self._a, p + R @ self._o
 
     def incision_force(self, q: np.ndarray) -> tuple[np.ndarray, float]:
         """Incision spring force on the shaft (3,) [N, world] and the foot abscissa s [m].
@@ -264,8 +288,7 @@ class Plant:
         """
         if self.k_inc <= 0:
             return np.zeros(3), 0.0
-        _, _, Rf, pf = self.shaft_geometry(q)
-        z = Rf[:, 2]
+        _, _, z, pf = self.shaft_geometry(q)
         s = float(np.clip((self._r - pf) @ z, 0.0, self.L))
         foot = pf + s * z
         return self.k_inc * (self._r - foot), s
@@ -273,20 +296,19 @@ class Plant:
     def _external(self, q: np.ndarray) -> Any:
         """Spatial force on the last body (local frame) for ABA, from the active disturbances."""
         pin = self._pin
-        R, p, Rf, pf = self.shaft_geometry(q)
-        z = Rf[:, 2]
+        R, p, z, pf = self.shaft_geometry(q)
         f_lin = np.zeros(3)
         torque = np.zeros(3)
         if self.k_inc > 0:
             s = float(np.clip((self._r - pf) @ z, 0.0, self.L))
             f = self.k_inc * (self._r - (pf + s * z))
             fl = R.T @ f
-            point = self._p_fl + self._R_fl[:, 2] * s
+            point = self._o + self._a * s
             f_lin += fl
             torque += np.cross(point, fl)
         if np.any(self.f_tip):
             fl = R.T @ self.f_tip
-            point = self._p_fl + self._R_fl[:, 2] * self.L
+            point = self._o + self._a * self.L
             f_lin += fl
             torque += np.cross(point, fl)
         self._fext[self.last] = pin.Force(f_lin, torque)
@@ -296,11 +318,11 @@ class Plant:
     def _accel(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> np.ndarray:
         tau_net = tau - self.fv * v
         if self.has_fext:
-            return self._pin.aba(self.model, self.data, q, v, tau_net, self._external(q))
-        return self._pin.aba(self.model, self.data, q, v, tau_net)
+            return self._pin.aba(self.model, self.data, self._cfg(q), v, tau_net, self._external(q))
+        return self._pin.aba(self.model, self.data, self._cfg(q), v, tau_net)
 
     def saturate(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Clipped torque and the (7,) bool mask of saturated joints."""
+        """Clipped torque and the (n,) bool mask of saturated joints."""
         tau = np.asarray(tau, dtype=float)
         if not self.config.saturate:
             return tau.copy(), np.zeros(self.nv, dtype=bool)
@@ -308,12 +330,12 @@ class Plant:
         return np.clip(tau, -self.tau_max, self.tau_max), sat
 
     def step(self, tau: np.ndarray) -> PlantStep:
-        """Advance one control tick with ``tau`` (7,) [N m] held constant (after saturation)."""
+        """Advance one control tick with ``tau`` (n,) [N m] held constant (after saturation)."""
         tau_a, sat = self.saturate(tau)
         q, v, h = self.q, self.v, self.h
         pin, model, data = self._pin, self.model, self.data
         if self.config.integrator is Integrator.SEMI_IMPLICIT_EULER:
-            if not self.has_fext:
+            if not self.has_fext and not self.dyn.has_continuous:
                 fv = self.fv
                 for _ in range(self.n_sub):
                     a = pin.aba(model, data, q, v, tau_a - fv * v)

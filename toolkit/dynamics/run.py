@@ -13,8 +13,9 @@ loop: each tick the method sees the state of the feedback policy and returns q̇
   command;
 * ``tau`` (N, 7): the actuator torque applied over each tick (zero-order hold, after
   saturation) [N m]; ``tau_cmd`` the controller's command; ``saturated`` (N, 7);
-* ``incision_force`` (N+1, 3) [N]; ``tracking_error_plan``, ``rcm_error_plan`` (N+1,): the
-  errors of the plan q_ref (what the kinematic regime would show);
+* ``incision_force`` (N+1, 3) [N]; ``tracking_error_plan``, ``rcm_error_plan``,
+  ``manipulability_plan`` (N+1,): the errors and manipulability of the plan q_ref (what the
+  kinematic regime would show);
 * ``meta["dynamics"]``: physics_dt, integrator, gravity, friction_viscous, urdf (absolute
   path of the integrated model with the tool link; armature in its header comment and in
   ``armature``), controller, disturbances, feedback (:meth:`DynamicSetup.meta`).
@@ -52,9 +53,38 @@ def model_cache_dir() -> Path:
     return cache_dir() / "dynamics"
 
 
+def limit_stop(problem: Problem, tol: float | None = None) -> Callable[[np.ndarray, np.ndarray], str | None]:
+    """The dynamic regime's hard-limit stop rule (``--stop-at-limit``) on the plant's true state.
+
+    The real robot stops when its measured joints leave their limits, so here the rule looks
+    at the plant's true q and q̇ after each tick (not the method's command, which in this
+    regime is a reference): a reason when some ``q`` is beyond ``q_min``/``q_max`` or some
+    ``|q̇|`` beyond ``qd_max`` by more than ``tol`` (default
+    :data:`toolkit.metrics.HARD_LIMIT_TOL`, the kinematic rule's tolerance), else None.
+    """
+    from toolkit.metrics import HARD_LIMIT_TOL
+
+    tol = HARD_LIMIT_TOL if tol is None else float(tol)
+    lo, hi, vmax = problem.q_min - tol, problem.q_max + tol, problem.qd_max + tol
+
+    def stop(q: np.ndarray, v: np.ndarray) -> str | None:
+        if np.any(q < lo) or np.any(q > hi):
+            j = int(np.argmax(np.maximum(lo - q, q - hi)))
+            return f"joint {j + 1} position {q[j]:.6g} rad left its limits"
+        if np.any(np.abs(v) > vmax):
+            j = int(np.argmax(np.abs(v) - vmax))
+            return f"joint {j + 1} velocity {v[j]:.6g} rad/s left its limit"
+        return None
+
+    return stop
+
+
 def run_dynamic(problem: Problem, command: Callable[[int, float, np.ndarray], np.ndarray],
-                kin: Any = None) -> DynamicRun:
+                kin: Any = None, stop_at_limit: bool = False) -> DynamicRun:
     """Run ``problem`` in the dynamic regime; ``command(k, t, q_seen)`` is the method's tick.
+
+    ``stop_at_limit``: end the run after the first tick whose plant state leaves the
+    position or velocity limits (:func:`limit_stop`).
 
     Raises:
         DynamicsError: settings the plant or controller refuses (before the first tick).
@@ -65,7 +95,8 @@ def run_dynamic(problem: Problem, command: Callable[[int, float, np.ndarray], np
         config=d.plant_config(problem.dt), disturbances=d.disturbances, gains=problem.compliance,
         mode=d.mode, projector=d.projector, tool_mass=d.tool_mass, armature=tuple(d.armature),
         kin=kin, urdf_dir=str(model_cache_dir()), rcm_reference=d.rcm_reference)
-    run = run_closed_loop(setup, command, problem.q0, problem.n_ticks, feedback=d.feedback)
+    run = run_closed_loop(setup, command, problem.q0, problem.n_ticks, feedback=d.feedback,
+                          stop=limit_stop(problem) if stop_at_limit else None)
     run.meta["feedback"] = d.feedback
     run.meta["regime"] = "dynamic"
     return run
@@ -85,6 +116,7 @@ def dynamic_series(series: dict[str, np.ndarray], run: DynamicRun, problem: Prob
     plan = state_metrics(Kinematics(problem.robot), s["q_ref"], problem.r_rcm, series["tip_des"])
     series["tracking_error_plan"] = plan["tracking_error"]
     series["rcm_error_plan"] = plan["rcm_error"]
+    series["manipulability_plan"] = plan["manipulability"]
     q = s["q"][1:]
     out = np.any((q < problem.q_min - LIMIT_TOL) | (q > problem.q_max + LIMIT_TOL), axis=1)
     status = np.asarray(series["status"]).astype(object)

@@ -49,9 +49,12 @@ class DynamicsSettings:
         projector: null-space projectors of the hierarchy, ``dynamic`` or ``plain``.
         physics_dt: physics sub-step [s]; integrator: ``semi-implicit-euler`` or ``rk4``.
         gravity: gravity on (and compensated by the controller).
-        friction_viscous: (7,) viscous joint friction [N m s/rad].
+        friction_viscous: (n,) viscous joint friction [N m s/rad] (the defaults here are the
+            7-joint ones; a problem file on another arm gets
+            :func:`toolkit.dynamics.plant.default_friction_viscous`).
         saturate: clip torques at the URDF effort limits.
-        tool_mass: [kg]; armature: (7,) reflected rotor inertia [kg m^2].
+        tool_mass: [kg]; armature: (n,) reflected rotor inertia [kg m^2] (7-joint default here;
+            other arms: :func:`toolkit.dynamics.model.default_armature`).
         rcm_reference: the RCM task's reference, ``reference`` (the RCM error of q_ref) or
             ``zero``.
         disturbances: :class:`toolkit.dynamics.plant.Disturbances` (all off by default).
