@@ -31,6 +31,47 @@ def test_quick_study_writes_a_report(name, tmp_path):
         with open(c) as f:
             rows = list(csv.DictReader(f))
         assert rows, f"{c.name} is empty"
+    if name == "pareto":  # one quick run serves both tests
+        _check_pareto_dynamic_rows(mod, out)
+
+
+def _check_pareto_dynamic_rows(mod, out: Path) -> None:
+    """The pareto study's dynamic rows exist, obey the dynamic rule recomputed from their own
+    series, and their plan is the kinematic run of the same method and gain."""
+    from toolkit.nlp import discretisation_floor
+    from toolkit.problem import load_problem
+    from toolkit.runfile import load_series
+
+    with open(out / "pareto.csv") as f:
+        rows = list(csv.DictReader(f))
+    dyn = [r for r in rows if r["regime"] == "dynamic"]
+    kin = {(r["method"], r["ratio_r"]): r for r in rows
+           if r["regime"] == "kinematic" and r["problem"] == "paper_sinusoid"}
+    assert dyn and {r["problem"] for r in dyn} == set(mod.DYNAMIC_PROBLEMS)
+    assert {(r["method"], r["ratio_r"]) for r in dyn} == set(kin)  # the same sweep
+    assert (out / "pareto_paper_sinusoid_dynamic.png").is_file()
+    floor = discretisation_floor(load_problem("paper_sinusoid"))
+    t_bound, r_bound = mod.PAPER_BOUNDS_M
+    for r in dyn:
+        assert r["status"] == "ok"
+        key = f"paper_sinusoid__{r['method']}__r={float(r['ratio_r']):g}{mod.DYN}"
+        s, meta, _ = load_series(out / ".cache" / "series" / f"{key}.npz")
+        assert meta["regime"] == "dynamic" and "tau" in s
+        assert meta["dynamics"]["disturbances"]["incision_stiffness"] == mod.INCISION_N_M
+        sel = s["t"] >= 1.0 if s["t"][-1] >= 1.0 else np.ones(len(s["t"]), dtype=bool)
+        plan = max(s["tracking_error_plan"][sel].max(), s["rcm_error_plan"][sel].max()) / floor
+        trk, rcm = s["tracking_error"][sel].max(), s["rcm_error"][sel].max()
+        paper = max(trk / t_bound, rcm / r_bound)
+        assert float(r["violation_floors"]) == pytest.approx(plan, rel=1e-9)
+        assert float(r["violation_paper_bounds"]) == pytest.approx(paper, rel=1e-9)
+        assert (r["feasible"] == "True") == (plan <= 3.0 and paper <= 1.0)
+        # feedback "reference": the plan is the kinematic loop of the same method and gain
+        kr = kin[(r["method"], r["ratio_r"])]
+        ks, _, _ = load_series(out / ".cache" / "series" / f"{key[: -len(mod.DYN)]}.npz")
+        np.testing.assert_allclose(s["q_ref"], ks["q"], rtol=0, atol=1e-12)
+        assert float(r["plan_gap_mean_pct"]) == pytest.approx(float(kr["gap_mean_pct"]), abs=1e-9)
+        # the executed motion is not the plan: mm-level controller errors
+        assert trk > 1e-4 and trk > 10 * float(kr["tracking_after_1s_m"])
 
 
 def test_quick_study_resumes_from_its_cache(tmp_path):
