@@ -48,6 +48,22 @@ model mismatch. No J-dot or Coriolis feed-forward is used (none is in the law ab
 **Joint-impedance mode** (as the FRI joint-impedance mode):
 ``tau = g(q) + K_N2 (q_ref - q) + K_D2 (qdot_ref - qdot)``.
 
+**What sets the RCM error without the incision spring.** On ``paper_sinusoid`` in the dynamic
+regime with no spring, ``vprnn``'s RCM error reaches 17.1 mm (tracking 0.5 mm) while its plan
+stays within 5 um. Checked against the plant's own equation of motion (the torque terms of a
+saved run mapped into the RCM rows of the hierarchy's task space, ``Lambda_12 J_12 M^-1 tau``):
+at the peaks, inertia ``M qdd`` gives 6.5-9.7 N, friction ``F_v qd`` 2.9-6.5 N and Coriolis
+0.7 N, together the 13.7 N of ``K_N |e_rcm|``. The plant moves more than its plan: the
+compliance law leaves the arm's self-motion to the weak joint-level term, so the joints take
+the M-weighted (minimum kinetic energy) motion of the task forces, not the plan's (joint 7:
+plan at rest, plant up to 1.1 rad/s; ``|q - q_ref|`` up to 0.32 rad). The figure is thus set by
+the assumed armature and friction and by this reconstruction, not by a sign or reference
+error: the RCM setpoint (``rcm_reference = zero`` vs ``reference``), gravity on/off and the
+projector (plain: 18.4 mm) barely change it; without the joint-level term it is 18.3 mm;
+without friction the loop is unstable. Table I's damping values are absolute (N s/m, N m s/rad):
+KUKA's own Cartesian and joint impedance modes take a damping *ratio* in [0.1, 1], which the
+values 30, 10 and 6 ... 1 cannot be.
+
 **Any serial arm.** Nothing in the law is specific to the LWR4+ but Table I's gains. The
 Cartesian gains (K_X, D_X, K_N, D_N) carry over to any arm as they are; the joint-level K_N2,
 K_D2 are per joint, so an arm without 7 joints must give its own n values in
