@@ -47,7 +47,8 @@ the paper's own bounds, tracking within 5 mm and RCM within 15 mm after 1 s
 (of the plan, in floors) and ``violation_paper_bounds`` (max(tracking/5 mm, RCM/15 mm) of the
 plant; at most 1 passes).
 
-Run: ``rcmkit study pareto`` (``--rerun`` recomputes, ``--quick`` for a smoke run).
+Run: ``rcmkit study pareto`` (``--rerun`` recomputes, ``--quick`` for a smoke run, ``--regime
+kinematic|dynamic`` for one regime only).
 """
 
 from __future__ import annotations
