@@ -188,7 +188,9 @@ def structured_solve(S: Any, rhs: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
     lambda3 comes from the second block row
     ``-h0 (J <> h)^T q_dot + h4 K K psi - K lambda3 = rhs_2`` (rhs_2 = l_12 + delta_2) with
     ``(J <> h)^T q_dot = vec(J J_dot^T)``, ``J_dot = dJ/dq q_dot`` (forward-mode AD) and
-    ``K^-1 = I_3 kron (J J^T)^-1``.
+    ``K^-1 = I_3 kron (J J^T)^-1``. q_dot and the task multipliers come from the KKT system
+    of the first, third and fourth block rows, solved through its Schur complement
+    ``A A^T`` (see the comment in the body).
     """
     n_eq = S.A.shape[0]
     sl = S.z_slices
@@ -197,16 +199,25 @@ def structured_solve(S: Any, rhs: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
     psi = Kinv @ rhs[sl["lambda3"]]
     Psi = ca.reshape(psi, 3, 3)
     diamond_psi = ca.jtimes(ca.vec(S.J), S.q, ca.vec(Psi.T @ S.J), True)
-    n = S.nq
     r1 = rhs[sl["qdot"]] + h0 * diamond_psi
-    KKT = ca.vertcat(ca.horzcat(S.P, -S.A.T), ca.horzcat(S.A, ca.SX.zeros(n_eq, n_eq)))
     i1 = sl["lambda1"].start
-    sol = ca.solve(KKT, ca.vertcat(r1, rhs[i1:i1 + n_eq]))
-    qdot = sol[:n]
+    rb = rhs[i1:i1 + n_eq]
+    # The (n + m_eq) KKT system [[P, -A^T], [A, 0]] [q_dot; lambda] = [r1; rb] by its Schur
+    # complement: P = h1 I + A^T D A with D = diag(h2 I_3, h3 I_nr) (the reduced QP's Hessian,
+    # qp.py), so with A q_dot = rb the first row reads h1 q_dot - A^T (lambda - D rb) = r1:
+    # m = (A A^T)^-1 (h1 rb - A r1), q_dot = (r1 + A^T m) / h1, lambda = m + D rb.
+    # Exact (h1 > 0 is validated); an (m_eq, m_eq) solve instead of an (n + m_eq) one: fewer
+    # operations, and more accurate than the symbolic solve of the whole KKT matrix, whose
+    # condition number is about that of A A^T times (|P| / h1).
+    h1, h2, h3 = S.p[7], S.p[8], S.p[9]
+    A = S.A
+    m = ca.solve(A @ A.T, h1 * rb - A @ r1)
+    qdot = (r1 + A.T @ m) / h1
+    lam = m + ca.vertcat(h2 * rb[:3], h3 * rb[3:])
     h4 = S.p[10]
     Jdot = ca.jtimes(S.J, S.q, qdot)
     lam3 = -h0 * (Kinv @ ca.vec(S.J @ Jdot.T)) + h4 * (S.K @ psi) - Kinv @ rhs[sl["psi"]]
-    return qdot, sol[n:n + n_eq], psi, lam3
+    return qdot, lam, psi, lam3
 
 
 def structured_qdot(S: Any, rhs: ca.SX) -> ca.SX:
@@ -230,7 +241,12 @@ class FastVPRNNTick:
     the second block row), then the reduced QP's KKT residuals at q_dot with
     y = -[lambda1; lambda2] and the implied box duals
     (:func:`toolkit.kkt.implied_residuals_sx`). Outputs: ``delta``, ``qdot``, ``lam``,
-    ``psi``, ``lam3``, ``primal``, ``dual``, ``gap``, ``z_box``.
+    ``psi``, ``lam3``, ``primal``, ``dual``, ``gap``, ``z_box``; ``z`` (the blocks in the
+    order of ``z_slices``), ``V`` = 1/2 delta^T delta, ``chk`` = sum(z) + V (finite iff every
+    entry of z and delta is: NaN and inf propagate through the sum), ``box_viol`` (how far
+    q_dot lies outside the tick's joint-limit box, :func:`toolkit.solvers.base.box_violation`'s
+    formula on the same lb, ub) and ``eq_res`` = ``|A q_dot - b|_inf``: the per-tick checks
+    computed in the same call, so the Python around it only reads scalars.
 
     The clear path (:class:`toolkit.qp.PaperTick` + ``numpy.linalg.solve`` of the dense W)
     computes the same quantities; a test holds them together to the conditioning of W.
@@ -247,13 +263,31 @@ class FastVPRNNTick:
         delta = delta_update(dprev, G, lo, hi)
         qdot, lam, psi, lam3 = structured_solve(S, S.l + delta)
         pr, du, gap, zb = implied_residuals_sx(S.P, S.c, S.A, S.b, S.lb, S.ub, qdot, -lam)
+        z = ca.vertcat(qdot, psi, lam, lam3)  # the order of S.z_slices
+        V = 0.5 * ca.dot(delta, delta)
         f = dense_function("vprnn_fast_tick", [S.q, S.t, S.p, dprev, G, lo, hi],
                            {"delta": delta, "qdot": qdot, "lam": lam, "psi": psi, "lam3": lam3,
-                            "primal": pr, "dual": du, "gap": gap, "z_box": zb},
+                            "primal": pr, "dual": du, "gap": gap, "z_box": zb,
+                            "z": z, "V": V,
+                            # NaN and inf propagate through a sum (fmax would drop a NaN)
+                            "chk": ca.sum1(z) + V,
+                            "box_viol": ca.fmax(0, ca.fmax(ca.mmax(qdot - S.ub),
+                                                           ca.mmax(S.lb - qdot))),
+                            "eq_res": ca.norm_inf(S.A @ qdot - S.b)},
                            ["q", "t", "p", "delta_prev", "G", "lo", "hi"])
         self.fast = FastFunction(f, compile=compile)
+        ins = self.fast.inputs
+        ins[2][:] = self.p  # the weights are fixed for the tick's lifetime: written once
+        self._q, self._t, self._d, self._G, self._lo, self._hi = (ins[0], ins[1], ins[3], ins[4],
+                                                                  ins[5], ins[6])
 
     def __call__(self, q: np.ndarray, t: float, delta_prev: np.ndarray, G: float, lo: float,
                  hi: float) -> dict[str, np.ndarray]:
         """One tick; the returned arrays are views overwritten by the next call."""
-        return self.fast(q, t, self.p, delta_prev, G, lo, hi)
+        self._q[:] = q
+        self._t[0] = t
+        self._d[:] = delta_prev
+        self._G[0] = G
+        self._lo[0] = lo
+        self._hi[0] = hi
+        return self.fast.run()
