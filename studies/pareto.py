@@ -17,9 +17,11 @@ maps it onto each method's own parameter:
 Each run (``DURATION`` = 5 s, the problems' dt = 1 ms) is compared with the trajectory
 optimum of the same problem and horizon (offline NLP, computed once per problem and cached):
 the mean optimality gap (mu* - mu)/mu* and, beside it, the tracking and RCM errors after
-1 s in units of the discretisation floor 1/2 dt max|X_dd| / k1. A gap counts only when
-both errors stay within 3 floors (``toolkit.nlp.gap_feasibility``). Methods are compared
-at **matched gain** (the same r) and at **matched accuracy** (the smallest gap each method
+1 s in units of their discretisation floors: the zero-order-hold floors
+1/2 dt |a_tip - X_dd| / k1 and 1/2 dt |a_rcm| / k2 along the trajectory optimum's motion
+(``toolkit.nlp.reference_floors``, one yardstick per problem for every method; the path-only
+1/2 dt max|X_dd| / k1 beside them). A gap counts only when both errors stay within 3 of
+their floors (``toolkit.nlp.gap_feasibility``). Methods are compared at **matched gain** (the same r) and at **matched accuracy** (the smallest gap each method
 reaches while within 3 floors). ``rnn-jin`` (no RCM task) and ``gnn``/``znn`` are left
 out: the first is never feasible, ``znn`` is ``vprnn`` with a constant gain (identical
 answers at the tick instants once delta has vanished).
@@ -34,8 +36,8 @@ controller on the rigid-body LWR4+; the gap and the errors are those of the plan
 Same horizon and trajectory optimum as the kinematic rows (the problem is the same; only the
 execution differs).
 
-**Feasibility rule in the dynamic regime.** The discretisation floor 1/2 dt max|X_dd| / k1
-(about 5 um) is a property of the kinematic loop (a zero-order hold of q_dot); the plant's
+**Feasibility rule in the dynamic regime.** The discretisation floors (micrometres) are a
+property of the kinematic loop (a zero-order hold of q_dot); the plant's
 errors are the compliance controller's (millimetres: K_X = 3000 N/m against the arm's
 inertial and incision forces), so a floor multiple would exclude every dynamic run and say
 nothing about the method. A dynamic run counts when (a) its **plan** q_ref -- the integral of
@@ -59,7 +61,7 @@ from pathlib import Path
 
 import numpy as np
 
-from toolkit.nlp import discretisation_floor, gap_feasibility, optimality_gap
+from toolkit.nlp import ZohFloors, discretisation_floor, gap_feasibility, optimality_gap, reference_floors
 from toolkit.provenance import provenance
 from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
 from toolkit.runfile import load_series
@@ -148,7 +150,8 @@ def regime_of(row) -> str:  # noqa: ANN001 - SweepRow
     return str(row.params.get("regime") or "kinematic")
 
 
-def dynamic_feasibility(plan_trk: float, plan_rcm: float, trk: float, rcm: float, floor: float,
+def dynamic_feasibility(plan_trk: float, plan_rcm: float, trk: float, rcm: float,
+                        floor: float | ZohFloors,
                         multiple: float) -> dict:
     """The dynamic regime's rule (module docstring): plan within ``multiple`` floors after 1 s
     and the plant within the paper's 5 mm / 15 mm after 1 s."""
@@ -171,7 +174,10 @@ def analyse(rows: list, probs: list[str]) -> list[dict]:
             continue
         ref = load_series(rr.params["series_path"])[0]
         pr = load_problem(prob)
-        floor = discretisation_floor(pr)
+        path_floor = discretisation_floor(pr)
+        # errors after 1 s against floors after 1 s; a quick run shorter than that compares
+        # whole-run errors with whole-run floors
+        floors = reference_floors(pr, ref, after=1.0 if ref["t"][-1] >= 1.0 else 0.0)
         mu0 = _mu0(prob)
         for r in rows:
             if r.params.get("task") != "run" or r.params["problem"] != prob:
@@ -196,19 +202,20 @@ def analyse(rows: list, probs: list[str]) -> list[dict]:
                 pg = optimality_gap({"t": series["t"], "manipulability": series["manipulability_plan"]}, ref)
                 ptrk = _after_1s(series["t"], series["tracking_error_plan"])
                 prcm = _after_1s(series["t"], series["rcm_error_plan"])
-                fz = dynamic_feasibility(ptrk, prcm, trk, rcm, floor, FEASIBLE_FLOOR_MULTIPLE)
+                fz = dynamic_feasibility(ptrk, prcm, trk, rcm, floors, FEASIBLE_FLOOR_MULTIPLE)
                 rule = (f"plan within {FEASIBLE_FLOOR_MULTIPLE:g} floors and plant within "
                         f"{PAPER_BOUNDS_M[0] * 1e3:g} mm / {PAPER_BOUNDS_M[1] * 1e3:g} mm after 1 s")
             else:
                 ptrk, prcm = trk, rcm  # the kinematic run is its own plan
-                fz = gap_feasibility(trk, rcm, floor)
+                fz = gap_feasibility(trk, rcm, floors)
                 fz["violation_paper_bounds"] = max(trk / PAPER_BOUNDS_M[0], rcm / PAPER_BOUNDS_M[1])
                 rule = f"within {FEASIBLE_FLOOR_MULTIPLE:g} floors after 1 s"
             rec.update({"gap_mean_pct": 100 * g["mean"], "gap_max_pct": 100 * g["max"],
                         "plan_gap_mean_pct": 100 * pg["mean"],
                         "tracking_after_1s_m": trk, "rcm_after_1s_m": rcm,
                         "plan_tracking_after_1s_m": ptrk, "plan_rcm_after_1s_m": prcm,
-                        "floor_m": floor, "violation_floors": fz["violation_floors"],
+                        "tracking_floor_m": floors.tracking, "rcm_floor_m": floors.rcm,
+                        "path_floor_m": path_floor, "violation_floors": fz["violation_floors"],
                         "violation_paper_bounds": fz["violation_paper_bounds"],
                         "feasible": fz["feasible"], "rule": rule,
                         "mu_mean": res["manipulability_mean"],
@@ -275,7 +282,8 @@ def figures(recs: list[dict], out: Path, multiple: float) -> dict[str, Path]:
             if not pts:
                 continue
             for ax, key in zip(axes, ("tracking_after_1s_m", "rcm_after_1s_m")):
-                x = np.array([r[key] * 1e3 if dyn else r[key] / r["floor_m"] for r in pts])
+                fkey = "tracking_floor_m" if key.startswith("tracking") else "rcm_floor_m"
+                x = np.array([r[key] * 1e3 if dyn else r[key] / r[fkey] for r in pts])
                 y = np.array([r["gap_mean_pct"] for r in pts])
                 ax.plot(x, y, "-", color=c, lw=1.0, label=m)
                 plan_ok = np.array([(r["violation_floors"] or np.inf) <= multiple for r in pts])
@@ -291,7 +299,7 @@ def figures(recs: list[dict], out: Path, multiple: float) -> dict[str, Path]:
                 xl = f"plant's {what} error max after 1 s [mm] (hollow: plan beyond {multiple:g} floors)"
             else:
                 ax.axvline(multiple, color="grey", ls=":", label=f"feasibility bound ({multiple:g} floors)")
-                xl = f"{what} error max after 1 s [floors 1/2 dt |X_dd| / k1]"
+                xl = f"{what} error max after 1 s [its zero-order-hold floors]"
             if not dyn:  # floors span decades; the plant's mm do not
                 ax.set_xscale("log")
             style_axes(ax, xl, "mean optimality gap (mu* - mu)/mu* [%]",
@@ -352,7 +360,8 @@ def main(argv: list[str] | None = None) -> int:
         ("Matched gain and matched accuracy", summary_text(gain, acc)),
         ("How to read it",
          "Each curve is one method, its points the T3 gains r of the grid. Kinematic figures: "
-         "errors in floors (1 floor = 1/2 dt max|X_dd| / k1, about 5 um here); points right of "
+         "errors in floors (each task's zero-order-hold floor along the trajectory optimum, "
+         "micrometres; ``tracking_floor_m``, ``rcm_floor_m`` in the table); points right of "
          f"the dotted line leave the equality tasks by more than {FEASIBLE_FLOOR_MULTIPLE:g} floors "
          "and their gaps do not count. Dynamic figures: the plant's errors in mm with the "
          "paper's 5 mm / 15 mm as dotted lines; a hollow marker is a run whose plan (the "

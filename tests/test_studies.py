@@ -38,7 +38,7 @@ def test_quick_study_writes_a_report(name, tmp_path):
 def _check_pareto_dynamic_rows(mod, out: Path) -> None:
     """The pareto study's dynamic rows exist, obey the dynamic rule recomputed from their own
     series, and their plan is the kinematic run of the same method and gain."""
-    from toolkit.nlp import discretisation_floor
+    from toolkit.nlp import reference_floors
     from toolkit.problem import load_problem
     from toolkit.runfile import load_series
 
@@ -50,7 +50,10 @@ def _check_pareto_dynamic_rows(mod, out: Path) -> None:
     assert dyn and {r["problem"] for r in dyn} == set(mod.DYNAMIC_PROBLEMS)
     assert {(r["method"], r["ratio_r"]) for r in dyn} == set(kin)  # the same sweep
     assert (out / "pareto_paper_sinusoid_dynamic.png").is_file()
-    floor = discretisation_floor(load_problem("paper_sinusoid"))
+    ref, _, _ = load_series(out / ".cache" / "series" / "paper_sinusoid__reference.npz")
+    floors = reference_floors(load_problem("paper_sinusoid"), ref,
+                              after=1.0 if ref["t"][-1] >= 1.0 else 0.0)
+    assert float(dyn[0]["tracking_floor_m"]) == pytest.approx(floors.tracking, rel=1e-9)
     t_bound, r_bound = mod.PAPER_BOUNDS_M
     for r in dyn:
         assert r["status"] == "ok"
@@ -59,7 +62,8 @@ def _check_pareto_dynamic_rows(mod, out: Path) -> None:
         assert meta["regime"] == "dynamic" and "tau" in s
         assert meta["dynamics"]["disturbances"]["incision_stiffness"] == mod.INCISION_N_M
         sel = s["t"] >= 1.0 if s["t"][-1] >= 1.0 else np.ones(len(s["t"]), dtype=bool)
-        plan = max(s["tracking_error_plan"][sel].max(), s["rcm_error_plan"][sel].max()) / floor
+        plan = max(s["tracking_error_plan"][sel].max() / floors.tracking,
+                   s["rcm_error_plan"][sel].max() / floors.rcm)
         trk, rcm = s["tracking_error"][sel].max(), s["rcm_error"][sel].max()
         paper = max(trk / t_bound, rcm / r_bound)
         assert float(r["violation_floors"]) == pytest.approx(plan, rel=1e-9)
