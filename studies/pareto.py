@@ -21,8 +21,9 @@ the mean optimality gap (mu* - mu)/mu* and, beside it, the tracking and RCM erro
 1/2 dt |a_tip - X_dd| / k1 and 1/2 dt |a_rcm| / k2 along the trajectory optimum's motion
 (``toolkit.nlp.reference_floors``, one yardstick per problem for every method; the path-only
 1/2 dt max|X_dd| / k1 beside them). A gap counts only when both errors stay within 3 of
-their floors (``toolkit.nlp.gap_feasibility``). Methods are compared at **matched gain** (the same r) and at **matched accuracy** (the smallest gap each method
-reaches while within 3 floors). ``rnn-jin`` (no RCM task) and ``gnn``/``znn`` are left
+their floors (``toolkit.nlp.gap_feasibility``). Methods are compared at **matched gain**
+(the same r) and at **matched accuracy** (the smallest gap each method reaches while
+within 3 floors). ``rnn-jin`` (no RCM task) and ``gnn``/``znn`` are left
 out: the first is never feasible, ``znn`` is ``vprnn`` with a constant gain (identical
 answers at the tick instants once delta has vanished).
 
