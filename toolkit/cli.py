@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from toolkit.exceptions import RcmkitError
+from toolkit.study import STUDIES
 
 if TYPE_CHECKING:
     from toolkit.problem import Problem
@@ -136,7 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(handler=export_qps_command)
 
     s = sub.add_parser("study", help="run a study and write reports/<name>/REPORT.md")
-    s.add_argument("name", help="paper, solvers, optimality, convergence, robustness")
+    s.add_argument("name", help=", ".join(STUDIES))
     s.add_argument("--rerun", action="store_true", help="recompute finished rows")
     s.add_argument("--quick", action="store_true", help="tiny sizes (for tests)")
     s.add_argument("--out", help="report directory (default reports/<name>)")
