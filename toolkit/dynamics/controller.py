@@ -48,6 +48,27 @@ model mismatch. No J-dot or Coriolis feed-forward is used (none is in the law ab
 **Joint-impedance mode** (as the FRI joint-impedance mode):
 ``tau = g(q) + K_N2 (q_ref - q) + K_D2 (qdot_ref - qdot)``.
 
+**What sets the RCM error without the incision spring.** On ``paper_sinusoid`` in the dynamic
+regime with no spring, ``vprnn``'s RCM error reaches 17.1 mm (tracking 0.5 mm) while its plan
+stays within 5 um. Checked against the plant's own equation of motion (the torque terms of a
+saved run mapped into the RCM rows of the hierarchy's task space, ``Lambda_12 J_12 M^-1 tau``):
+at the peaks, inertia ``M qdd`` gives 6.5-9.7 N, friction ``F_v qd`` 2.9-6.5 N and Coriolis
+0.7 N, together the 13.7 N of ``K_N |e_rcm|``. The plant moves more than its plan: the
+compliance law leaves the arm's self-motion to the weak joint-level term, so the joints take
+the M-weighted (minimum kinetic energy) motion of the task forces, not the plan's (joint 7:
+plan at rest, plant up to 1.1 rad/s; ``|q - q_ref|`` up to 0.32 rad). The figure is thus set by
+the assumed armature and friction and by this reconstruction, not by a sign or reference
+error: the RCM setpoint (``rcm_reference = zero`` vs ``reference``), gravity on/off and the
+projector (plain: 18.4 mm) barely change it; without the joint-level term it is 18.3 mm;
+without friction the loop is unstable. Table I's damping values are absolute (N s/m, N m s/rad):
+KUKA's own Cartesian and joint impedance modes take a damping *ratio* in [0.1, 1], which the
+values 30, 10 and 6 ... 1 cannot be.
+
+**Any serial arm.** Nothing in the law is specific to the LWR4+ but Table I's gains. The
+Cartesian gains (K_X, D_X, K_N, D_N) carry over to any arm as they are; the joint-level K_N2,
+K_D2 are per joint, so an arm without 7 joints must give its own n values in
+``[dynamics.gains]`` (the problem file refuses the dynamic regime otherwise).
+
 Kinematic quantities (tip, J_T, e_rcm, J_rcm) come from the toolkit's exact CasADi kinematics
 (:class:`toolkit.kinematics.Kinematics`), in one compiled Function called once per tick at q and
 once at q_ref; M, g from Pinocchio (CRBA, RNEA-based gravity) on the controller's model.
@@ -136,7 +157,7 @@ class ComplianceController:
             # Table I's per-joint gains are for the 7-joint arms of the paper.
             raise DynamicsError(f"compliance K_N2, K_D2 have {len(g.K_N2)}, {len(g.K_D2)} entries; the "
                                 f"{nj}-joint {dyn.robot.name} needs its own {nj} per-joint gains "
-                                "(Table I's are for 7-joint arms)")
+                                "([dynamics.gains] K_N2, K_D2; Table I's are for 7-joint arms)")
         self.r_rcm = np.asarray(r_rcm, dtype=float).reshape(3)
         self.model = pin.Model(dyn.model)
         self.model.gravity = pin.Motion(np.array(GRAVITY if gravity else (0, 0, 0.0)), np.zeros(3))
@@ -202,18 +223,18 @@ class ComplianceController:
         return out[:3].copy(), J @ qdot_ref, out[i:i + n].copy(), Jr @ qdot_ref
 
     def gravity_torque(self, q: np.ndarray) -> np.ndarray:
-        """g(q) (7,) of the controller's model [N m]."""
-        return self._pin.computeGeneralizedGravity(self.model, self.data, q).copy()
+        """g(q) (n,) of the controller's model [N m] (q: joint angles)."""
+        return self._pin.computeGeneralizedGravity(self.model, self.data, self.dyn.configuration(q)).copy()
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
-        """M(q) (7, 7) of the controller's model (CRBA, symmetrised)."""
-        M = self._pin.crba(self.model, self.data, q).copy()
+        """M(q) (n, n) of the controller's model (CRBA, symmetrised)."""
+        M = self._pin.crba(self.model, self.data, self.dyn.configuration(q)).copy()
         M[self._tril] = M.T[self._tril]
         return M
 
     def inverse_mass_matrix(self, q: np.ndarray) -> np.ndarray:
-        """M(q)^-1 (7, 7) of the controller's model (Pinocchio's computeMinverse, symmetrised)."""
-        Mi = self._pin.computeMinverse(self.model, self.data, q).copy()
+        """M(q)^-1 (n, n) of the controller's model (Pinocchio's computeMinverse, symmetrised)."""
+        Mi = self._pin.computeMinverse(self.model, self.data, self.dyn.configuration(q)).copy()
         Mi[self._tril] = Mi.T[self._tril]
         return Mi
 
@@ -232,7 +253,7 @@ class ComplianceController:
 
     def torque(self, q: np.ndarray, qdot: np.ndarray, q_ref: np.ndarray,
                qdot_ref: np.ndarray) -> np.ndarray:
-        """Commanded joint torque (7,) [N m] (before saturation) for the measured (q, qdot)."""
+        """Commanded joint torque (n,) [N m] (before saturation) for the measured (q, qdot)."""
         g = self.gravity_torque(q)
         if self.mode is ControlMode.JOINT_IMPEDANCE:
             tau3 = self.K_N2 * (q_ref - q) + self.K_D2 * (qdot_ref - qdot)
