@@ -28,8 +28,8 @@ inverses), switched by a singular-value estimate that the compiled tick computes
 products (:func:`singular_value_sq`, no SVD): ``J J^T -> J J^T + rho^2 I`` in K and soft
 tracking rows ``J q_dot + rho^2 lambda_1 = v_d + delta_3`` (damped least squares; the RCM
 rows stay hard), ``rho^2 = (1 - s^2 / eps^2) rho_max^2`` below ``s = eps`` (default
-:data:`DAMPING_EPS` = 0.01 m, :data:`DAMPING_MAX` = 0.05 m) and exactly 0 above, where
-the law is the paper's bit for bit. With damping psi's equilibrium is
+:data:`DAMPING_EPS` = 0.01 m, :data:`DAMPING_MAX` = 0.001 m; 0.05 m for ``vprnn-ode``)
+and exactly 0 above, where the law is the paper's bit for bit. With damping psi's equilibrium is
 ``vec((J J^T + rho^2 I)^-1)``, i.e. ``(J <> h) psi`` is the gradient of the damped
 ``log det(J J^T + rho^2 I) / 2`` at fixed rho: bounded at the singularity.
 """
