@@ -66,7 +66,15 @@ from toolkit.nlp import ZohFloors, discretisation_floor, gap_feasibility, optima
 from toolkit.provenance import provenance
 from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
 from toolkit.runfile import load_series
-from toolkit.study import RNN_RCM_WEIGHTS, drop_stale_rows, study_dirs, study_parser, sweep_task, timing_text
+from toolkit.study import (
+    RNN_RCM_WEIGHTS,
+    drop_stale_rows,
+    start_manipulability,
+    study_dirs,
+    study_parser,
+    sweep_task,
+    timing_text,
+)
 from toolkit.sweep import run_sweep
 
 PROBLEMS = ["paper_sinusoid", "circle"]
@@ -81,16 +89,6 @@ INCISION_N_M = 1000.0  # [N/m] the paper study's / paper_sinusoid_dynamic's inci
 PAPER_BOUNDS_M = (5e-3, 15e-3)  # the paper: tracking within 5 mm, RCM within 15 mm
 DYN = "__dynamic"  # key suffix of the dynamic-regime rows
 RNN_RCM = RNN_RCM_WEIGHTS  # rnn-jin-rcm's h3, k2: the best of the baselines study
-
-
-def _mu0(problem_name: str) -> float:
-    """Manipulability at the problem's start configuration."""
-    from toolkit.kinematics import Kinematics
-    from toolkit.problem import load_problem
-
-    pr = load_problem(problem_name)
-    out = Kinematics(pr.robot).fused("tangent")(q=pr.q0, r_rcm=np.zeros(3))
-    return float(out["mu"])
 
 
 def gain_setting(method: str, ratio: float, mu0: float, h1_qp: float, h1_rnn: float
@@ -119,7 +117,7 @@ def tasks(quick: bool, cache: Path, regimes: tuple[str, ...] = REGIMES) -> list[
         if not any(g == "kinematic" or prob in DYNAMIC_PROBLEMS for g in regimes):
             continue  # no run of this problem in the chosen regimes
         pr = load_problem(prob)
-        mu0 = _mu0(prob)
+        mu0 = start_manipulability(prob)
         key = f"{prob}__reference"
         out.append((key, {"task": "reference", "problem": prob, "duration": dur,
                           "grid_dt": GRID_DT, "series_path": str(cache / "series" / f"{key}.npz")}))
@@ -179,7 +177,7 @@ def analyse(rows: list, probs: list[str]) -> list[dict]:
         # errors after 1 s against floors after 1 s; a quick run shorter than that compares
         # whole-run errors with whole-run floors
         floors = reference_floors(pr, ref, after=1.0 if ref["t"][-1] >= 1.0 else 0.0)
-        mu0 = _mu0(prob)
+        mu0 = start_manipulability(prob)
         for r in rows:
             if r.params.get("task") != "run" or r.params["problem"] != prob:
                 continue

@@ -134,3 +134,37 @@ def qpsolvers_residuals(qp, x, y=None, z_box=None):
     sol.y = np.zeros(qp.A.shape[0]) if y is None else np.asarray(y, dtype=float)
     sol.z_box = np.zeros(sol.x.shape) if z_box is None else np.asarray(z_box, dtype=float)
     return sol.primal_residual(), sol.dual_residual(), sol.duality_gap()
+
+
+def set_joint(model, x: np.ndarray, name: str, value: float) -> None:
+    """Put joint ``name``'s angle ``value`` into a Pinocchio configuration ``x`` in place.
+
+    A continuous joint (nq = 2) takes ``[cos, sin]``; any other one the angle itself. For
+    the independent models the tests build from a freshly parsed URDF.
+    """
+    import math
+
+    j = model.getJointId(name)
+    iq = model.idx_qs[j]
+    if model.nqs[j] == 2:
+        x[iq], x[iq + 1] = math.cos(value), math.sin(value)
+    else:
+        x[iq] = value
+
+
+def problem_toml(d: dict) -> str:
+    """A problem dict as TOML (sections of scalars, strings, arrays and one level of sub-tables).
+
+    Strings, numbers and arrays of numbers written as JSON are valid TOML.
+    """
+    import json
+
+    lines = []
+    for sec, body in d.items():
+        lines.append(f"[{sec}]")
+        subs = {k: v for k, v in body.items() if isinstance(v, dict)}
+        lines += [f"{k} = {json.dumps(v)}" for k, v in body.items() if k not in subs]
+        for k, v in subs.items():
+            lines.append(f"[{sec}.{k}]")
+            lines += [f"{kk} = {json.dumps(vv)}" for kk, vv in v.items()]
+    return "\n".join(lines) + "\n"

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import copy
 import json
-import math
 import shutil
 import tomllib
 from pathlib import Path
@@ -33,6 +32,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from problems import problem_toml, set_joint
 from toolkit.animate import animate, load_run, robot_from_meta
 from toolkit.exceptions import AnimateError, DynamicsError, OptionError, ProblemError
 from toolkit.problem import PROBLEMS_DIR, arm_reach, limits_from_meta, problem_from_dict
@@ -105,12 +105,7 @@ class Independent:
             self._put(self.x0, name, value)
 
     def _put(self, x, name, value):
-        j = self.model.getJointId(name)
-        iq = self.model.idx_qs[j]
-        if self.model.nqs[j] == 2:
-            x[iq], x[iq + 1] = math.cos(value), math.sin(value)
-        else:
-            x[iq] = value
+        set_joint(self.model, x, name, value)
 
     def shaft(self, q):
         x = self.x0.copy()
@@ -211,26 +206,10 @@ def test_cli_paper_form_on_six_joints_exits_2(tmp_path, capsys):
 
     f = tmp_path / "ur5.toml"
     d = arm_dict("ur5")
-    f.write_text(_toml(d))
+    f.write_text(problem_toml(d))
     assert main(["run", str(f), "--method", "qp-daqp", "--rcm-form", "paper", "--duration", "0.01"]) == 2
     err = capsys.readouterr().err.strip()
     assert "at least 7 joints" in err and len(err.splitlines()) == 1
-
-
-def _toml(d: dict) -> str:
-    """A problem dict as TOML (sections of scalars, strings, arrays and sub-tables)."""
-    def val(v):
-        return json.dumps(v)  # strings, numbers and arrays of numbers are valid TOML as JSON
-
-    lines = []
-    for sec, body in d.items():
-        lines.append(f"[{sec}]")
-        subs = {k: v for k, v in body.items() if isinstance(v, dict)}
-        lines += [f"{k} = {val(v)}" for k, v in body.items() if k not in subs]
-        for k, v in subs.items():
-            lines.append(f"[{sec}.{k}]")
-            lines += [f"{kk} = {val(vv)}" for kk, vv in v.items()]
-    return "\n".join(lines) + "\n"
 
 
 # ---------------------------------------------------------------------------- NLP, batch

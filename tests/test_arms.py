@@ -20,6 +20,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from problems import set_joint
 from toolkit.exceptions import ProblemError, RobotError
 from toolkit.kinematics import Kinematics
 from toolkit.problem import PROBLEMS_DIR, problem_from_dict
@@ -47,18 +48,10 @@ def independent(urdf: Path, flange: str, joint_names, q, lock=None, tool_length=
     full = pin.buildModelFromUrdf(str(urdf))
     x = pin.neutral(full)
 
-    def put(name, value):
-        j = full.getJointId(name)
-        iq = full.idx_qs[j]
-        if full.nqs[j] == 2:
-            x[iq], x[iq + 1] = math.cos(value), math.sin(value)
-        else:
-            x[iq] = value
-
     for name, value in (lock or {}).items():
-        put(name, value)
+        set_joint(full, x, name, value)
     for name, value in zip(joint_names, q, strict=True):
-        put(name, value)
+        set_joint(full, x, name, value)
     fid = full.getFrameId(flange)
     f = full.frames[fid]
     a = np.asarray(tool_axis, dtype=float)

@@ -5,8 +5,6 @@ continuous), both from example-robot-data, checked against freshly parsed Pinocc
 from __future__ import annotations
 
 import copy
-import json
-import math
 import re
 import tomllib
 
@@ -14,6 +12,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from problems import problem_toml, set_joint
 from toolkit.cli import main
 from toolkit.dynamics import Plant, build_dynamics_model, build_setup, run_closed_loop
 from toolkit.dynamics.model import default_armature
@@ -38,12 +37,7 @@ def _fresh(urdf, names, q):
     full = pin.buildModelFromUrdf(str(urdf))
     x = pin.neutral(full)
     for name, value in zip(names, q, strict=True):
-        j = full.getJointId(name)
-        iq = full.idx_qs[j]
-        if full.nqs[j] == 2:
-            x[iq], x[iq + 1] = math.cos(value), math.sin(value)
-        else:
-            x[iq] = value
+        set_joint(full, x, name, value)
     cols = [full.idx_vs[full.getJointId(n)] for n in names]
     return full, x, cols
 
@@ -126,22 +120,9 @@ def test_a_short_dynamic_vprnn_run_on_another_arm(arm):
     assert res.meta["dynamics"]["friction_viscous"] == list(pr.dynamics.friction_viscous)
 
 
-def _toml(d: dict) -> str:
-    """A problem dict as TOML (sections of scalars, strings, arrays and sub-tables)."""
-    lines = []
-    for sec, body in d.items():
-        lines.append(f"[{sec}]")
-        subs = {k: v for k, v in body.items() if isinstance(v, dict)}
-        lines += [f"{k} = {json.dumps(v)}" for k, v in body.items() if k not in subs]
-        for k, v in subs.items():
-            lines.append(f"[{sec}.{k}]")
-            lines += [f"{kk} = {json.dumps(vv)}" for kk, vv in v.items()]
-    return "\n".join(lines) + "\n"
-
-
 def _cli_error(tmp_path, capsys, d: dict) -> str:
     f = tmp_path / "arm.toml"
-    f.write_text(_toml(d))
+    f.write_text(problem_toml(d))
     assert main(["run", str(f), "--duration", "0.01"]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "Traceback" not in err
