@@ -16,7 +16,7 @@ def test_zoh_floor_predicts_the_measured_errors(name):
 
     The floors come from the in-tick accelerations by AD alone; the errors from the
     simulated loop. The first-order error dynamics (rate k) lag and smooth the forcing, so
-    the largest error sits a little below the largest floor (measured: 0.84-0.98). A wrong
+    the largest error sits a little below the largest floor. A wrong
     derivation (e.g. the path's acceleration alone) misses the circle's tracking error by a
     factor of about 3.6.
     """

@@ -855,7 +855,8 @@ def zoh_floors(problem: Problem, t: np.ndarray, q: np.ndarray, qdot: np.ndarray,
     acceleration ``a_rcm = (dJ_rcm/dq u) u``, so its floor is ``1/2 dt |a_rcm| / k2``.
     ``a_tip - X_dd = -J q_ddot`` on a motion that follows the path: the floor comes from
     the joints' acceleration, not from the path's alone, and it can be several times
-    :func:`discretisation_floor`'s ``1/2 dt |X_dd| / k1`` (about 3.9x on ``circle``).
+    :func:`discretisation_floor`'s ``1/2 dt |X_dd| / k1`` (an exact method's
+    tracking error on ``circle`` is about 3.6 times the latter).
     Both accelerations are exact (forward-mode AD of the tangent-form tip and RCM error).
 
     Args:
