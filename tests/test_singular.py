@@ -101,10 +101,11 @@ def test_fast_and_clear_paths_agree_on_the_damped_law():
     z = np.linalg.solve(W, d["l"] + delta)
     fast = FastVPRNNTick(pr)
     o = fast(q, 0.1, delta, 0.0, -1.0, 1.0)
-    np.testing.assert_allclose(o["qdot"], z[:7], rtol=1e-7, atol=1e-9)
-    np.testing.assert_allclose(o["lam"], z[m.sl["lambda1"].start:m.sl["lambda2"].stop],
-                               rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(o["psi"], z[m.sl["psi"]], rtol=1e-7)
+    zf = o["z"]
+    np.testing.assert_allclose(zf[:7], z[:7], rtol=1e-7, atol=1e-9)
+    lam = slice(m.sl["lambda1"].start, m.sl["lambda2"].stop)
+    np.testing.assert_allclose(zf[lam], z[lam], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(zf[m.sl["psi"]], z[m.sl["psi"]], rtol=1e-7)
 
 
 def test_damping_is_inactive_away_from_singularities():

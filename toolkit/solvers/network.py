@@ -369,13 +369,14 @@ class FastVPRNNTick:
     block row, q_dot and the task multipliers from the (n + m_eq) KKT system, lambda_3 from
     the second block row), then the reduced QP's KKT residuals at q_dot with
     y = -[lambda1; lambda2] and the implied box duals
-    (:func:`toolkit.kkt.implied_residuals_sx`). Outputs: ``delta``, ``qdot``, ``lam``,
-    ``psi``, ``lam3``, ``primal``, ``dual``, ``gap``, ``z_box``; ``z`` (the blocks in the
-    order of ``z_slices``), ``V`` = 1/2 delta^T delta, ``chk`` = sum(z) + V (finite iff every
-    entry of z and delta is: NaN and inf propagate through the sum), ``box_viol`` (how far
-    q_dot lies outside the tick's joint-limit box, :func:`toolkit.solvers.base.box_violation`'s
-    formula on the same lb, ub) and ``eq_res`` = ``|A q_dot - b|_inf``: the per-tick checks
-    computed in the same call, so the Python around it only reads scalars.
+    (:func:`toolkit.kkt.implied_residuals_sx`). Outputs: ``delta``, ``z`` (q_dot, psi,
+    lambda1, lambda2, lambda3 in the order of ``z_slices``: read the blocks as views of
+    it), ``primal``, ``dual``, ``gap``, ``z_box``, ``V`` = 1/2 delta^T delta,
+    ``chk`` = sum(z) + V (finite iff every entry of z and delta is: NaN and inf propagate
+    through the sum), ``box_viol`` (how far q_dot lies outside the tick's joint-limit box:
+    :func:`toolkit.solvers.base.box_violation`'s formula on the same lb, ub) and
+    ``eq_res`` = ``|A q_dot - b|_inf``: the per-tick checks computed in the same call, so
+    the Python around it only reads scalars.
 
     The clear path (:class:`toolkit.qp.PaperTick` + ``numpy.linalg.solve`` of the dense W)
     computes the same quantities; a test holds them together to the conditioning of W.
@@ -403,9 +404,8 @@ class FastVPRNNTick:
         z = ca.vertcat(qdot, psi, lam, lam3)  # the order of S.z_slices
         V = 0.5 * ca.dot(delta, delta)
         f = dense_function("vprnn_fast_tick", [S.q, S.t, S.p, dprev, G, lo, hi],
-                           {"delta": delta, "qdot": qdot, "lam": lam, "psi": psi, "lam3": lam3,
+                           {"delta": delta, "z": z, "V": V,
                             "primal": pr, "dual": du, "gap": gap, "z_box": zb,
-                            "z": z, "V": V,
                             # NaN and inf propagate through a sum (fmax would drop a NaN)
                             "chk": ca.sum1(z) + V,
                             "box_viol": ca.fmax(0, ca.fmax(ca.mmax(qdot - S.ub),

@@ -227,6 +227,7 @@ class VPRNN(_PaperNetwork):
     def __init__(self, problem: Problem, **options: Any):
         super().__init__(problem, **options)
         self._fast: FastVPRNNTick | None = None  # the compiled tick, built at first use
+        self._lam = slice(self.sl["lambda1"].start, self.sl["lambda2"].stop)  # z's task duals
 
     def _gain(self, t1: float, t2: float) -> float:
         return self.beta * self.clock.integral(t1, t2)
@@ -280,7 +281,7 @@ class VPRNN(_PaperNetwork):
         sol = TickSolution(x=z[:self.nq].copy(), status=Status.OK, solve_time=t1 - t0,
                            extras=extras, box_violation=float(o["box_viol"]))
         if self.opts["kkt"]:
-            sol.y = -o["lam"]
+            sol.y = -z[self._lam]  # [lambda1; lambda2]: qpsolvers' y = -lambda
             sol.z_box = o["z_box"].copy()
             sol.primal_residual = float(o["primal"])
             sol.dual_residual = float(o["dual"])
