@@ -37,7 +37,10 @@ def main(path: str = "reports/bench/bench.json") -> int:
     """Print the table, floors and targets of the bench file at ``path``."""
     b = json.loads(Path(path).read_text())
     m = b["methods"]
-    out = [f"(one run, {b['machine']['date']}, {b['ticks']} ticks of `{b['problem']}` per method)",
+    commit = b["machine"].get("git_commit")
+    at = f", commit `{commit[:7]}`" if commit else ""
+    out = [f"(one run, {b['machine']['date']}{at}, {b['ticks']} ticks of `{b['problem']}` per "
+           "method)",
            "",
            "| method | median [µs] | p99 [µs] | max [µs] | setup [s] | floors: QP data + solver [µs] "
            "| overhead [µs] |",

@@ -35,6 +35,9 @@ def test_bench_json_schema(report):
     assert {"machine", "problem", "ticks", "floor", "methods", "ratios", "targets",
             "fastest_qp"} <= set(report)
     assert report["ticks"] == 30
+    # provenance: the commit measured (the test runs in this checkout)
+    assert {"cpu", "cores", "versions", "date", "git_commit"} <= set(report["machine"])
+    assert report["machine"]["git_commit"]
     assert {"fused_kinematics_fast_us", "empty_call_fast_us"} <= set(report["floor"])
     assert set(report["methods"]) == set(METHODS)
     for name, v in report["methods"].items():

@@ -31,7 +31,7 @@ import numpy as np
 from toolkit.fastpath import FastFunction, dense_function
 from toolkit.kinematics import Kinematics
 from toolkit.problem import load_problem
-from toolkit.provenance import machine, versions
+from toolkit.provenance import git_commit, machine, versions
 from toolkit.simulate import run
 
 #: qpsolvers per-call method -> the same solver on the fast path
@@ -312,7 +312,7 @@ def bench(ticks: int = 5000, methods: list[str] | None = None, progress: bool = 
     names = methods or available_methods()
     report: dict[str, Any] = {
         "machine": {**machine(), "versions": versions(),
-                    "date": time.strftime("%Y-%m-%dT%H:%M:%S%z")},
+                    "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "git_commit": git_commit()},
         "problem": problem.name,
         "ticks": ticks,
         "floor": floor(problem),
