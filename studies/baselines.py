@@ -7,7 +7,7 @@
   bounded by 2 / |P|_F, so h3 = 100 takes ~50 s of compute per 5 s run and h3 = 1000 ~10x
   that): the grid stops at 100. The best setting is the one with the smallest worse
   error (max of tracking and RCM error after 1 s); ties within 1 % go to the smaller
-  settle time. It is :data:`toolkit.study.RNN_RCM_WEIGHTS`, used by the ``paper`` and
+  settle time. It is :data:`toolkit.experiments.study.RNN_RCM_WEIGHTS`, used by the ``paper`` and
   ``pareto`` studies; this report is its evidence.
 * ``gnn``: ``dz/dt = -gamma W^T (W z - l)``: its slowest mode decays at
   gamma sigma_min(W)^2, and sigma_min(W) ~ 1e-4 here. The study sweeps gamma over ``GAMMAS``
@@ -15,7 +15,7 @@
   dt), the slowest mode decaying e^-5 per tick), which the other studies use.
 
 Problem ``paper_sinusoid`` over ``DURATION`` = 5 s; errors are also given in units of the
-discretisation floor 1/2 dt max|X_dd| / k1 (:func:`toolkit.nlp.discretisation_floor`).
+discretisation floor 1/2 dt max|X_dd| / k1 (:func:`toolkit.reference.discretisation_floor`).
 
 Run: ``rcmkit study baselines`` (``--rerun`` recomputes, ``--quick`` for a smoke run).
 """
@@ -27,11 +27,11 @@ import time
 
 import numpy as np
 
-from toolkit.nlp import discretisation_floor
-from toolkit.provenance import provenance
-from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
-from toolkit.study import RNN_RCM_WEIGHTS, run_task, study_dirs, study_parser, timing_text
-from toolkit.sweep import run_sweep
+from toolkit.core.provenance import provenance
+from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
+from toolkit.experiments.study import RNN_RCM_WEIGHTS, run_task, study_dirs, study_parser, timing_text
+from toolkit.experiments.sweep import run_sweep
+from toolkit.reference import discretisation_floor
 
 PROBLEM = "paper_sinusoid"
 DURATION = 5.0
@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
         agree = best["h3"] == used["h3"] and best["k2"] == used["k2"]
         best_line = (f"best rnn-jin-rcm setting: h3 = {best['h3']:g}, k2 = {best['k2']:g} (worse error "
                      f"{best['worse_error_floors']:.3g} floors, settles in {best['settle_s']} s). "
-                     f"Used by the other studies (toolkit.study.RNN_RCM_WEIGHTS): h3 = {used['h3']:g}, "
+                     f"Used by the other studies (toolkit.experiments.study.RNN_RCM_WEIGHTS): h3 = {used['h3']:g}, "
                      f"k2 = {used['k2']:g} - " + ("the same." if agree else
                                                    "DIFFERENT: update RNN_RCM_WEIGHTS."))
     gnn = [r for r in recs if r["method"] == "gnn" and r["status"] == "ok"]

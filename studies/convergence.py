@@ -31,11 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-from toolkit.provenance import provenance
-from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
-from toolkit.runfile import load_series
-from toolkit.study import drop_stale_rows, run_task, study_dirs, study_parser, timing_text
-from toolkit.sweep import run_sweep
+from toolkit.core.provenance import provenance
+from toolkit.core.runfile import load_series
+from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
+from toolkit.experiments.study import drop_stale_rows, run_task, study_dirs, study_parser, timing_text
+from toolkit.experiments.sweep import run_sweep
 
 NETWORKS = ["vprnn", "vprnn-ode", "vprnn-euler", "znn", "gnn"]
 BETAS = [10.0, 100.0, 1e3, 1e4]
@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = study_parser("convergence", __doc__.splitlines()[0])
     args = ap.parse_args(argv)
     if args.methods:  # this study is about the networks' own error delta
-        from toolkit.exceptions import StudyError
+        from toolkit.core.exceptions import StudyError
 
         raise StudyError("the convergence study measures the neural networks' delta = W z - l; "
                          "--methods applies to paper, optimality, robustness and solvers")
@@ -207,8 +207,8 @@ def main(argv: list[str] | None = None) -> int:
     figs["beta sweep: tracking settle time"] = save_figure(fig, out / "beta_sweep.png")
 
     # Part 3: Euler failure time.
-    from toolkit.nlp import discretisation_floor
     from toolkit.problem import load_problem
+    from toolkit.reference import discretisation_floor
 
     floor = discretisation_floor(load_problem("paper_sinusoid"))
     euler_rows = []

@@ -8,7 +8,7 @@ optimality gap (mu*(t) - mu(t)) / mu*(t) is computed on the reference grid (100 
 is only meaningful for runs that keep the equality tasks: a run counts only if its tracking
 and RCM errors after the first second stay within 3 times their discretisation floors: the
 zero-order-hold floors 1/2 dt |a_tip - X_dd| / k1 and 1/2 dt |a_rcm| / k2 of the trajectory
-optimum's own motion (``toolkit.nlp.reference_floors``, DESIGN §2.4; one yardstick per
+optimum's own motion (``toolkit.reference.reference_floors``, DESIGN §2.4; one yardstick per
 problem for every method). Runs beyond it may beat mu* by leaving the constraints; every
 gap is reported with that violation (in floors) beside it, and the path-only figure
 1/2 dt max|X_dd| / k1 beside the floors.
@@ -27,17 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from toolkit.nlp import (
-    FEASIBLE_FLOOR_MULTIPLE,
-    discretisation_floor,
-    gap_feasibility,
-    optimality_gap,
-    reference_floors,
-)
-from toolkit.provenance import provenance
-from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
-from toolkit.runfile import load_series
-from toolkit.study import (
+from toolkit.core.provenance import provenance
+from toolkit.core.runfile import load_series
+from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
+from toolkit.experiments.study import (
     RNN_RCM_WEIGHTS,
     drop_stale_rows,
     extra_methods,
@@ -46,7 +39,14 @@ from toolkit.study import (
     sweep_task,
     timing_text,
 )
-from toolkit.sweep import run_sweep
+from toolkit.experiments.sweep import run_sweep
+from toolkit.reference import (
+    FEASIBLE_FLOOR_MULTIPLE,
+    discretisation_floor,
+    gap_feasibility,
+    optimality_gap,
+    reference_floors,
+)
 
 PROBLEMS = ["paper_sinusoid", "circle", "figure_eight", "butterfly"]
 METHODS = ["vprnn", "vprnn-bounded", "znn", "gnn", "rnn-jin", "rnn-jin-rcm", "nullspace",

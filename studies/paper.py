@@ -13,7 +13,7 @@ Both regimes run. The **kinematic** regime integrates each method's q̇ exactly 
 reference: methods solving the same tick QP tie there by construction). The **dynamic**
 regime is the paper's: the method's integrated command is the reference of the torque-level
 hierarchical compliance controller (Table I's halved gains, gravity compensation,
-dynamically consistent projectors) on the rigid-body LWR4+ (``toolkit.dynamics``), with an
+dynamically consistent projectors) on the rigid-body LWR4+ (``toolkit.sim.dynamics``), with an
 incision spring of 1000 N/m at the trocar (the abdominal wall's order of magnitude) so the
 incision force is reported. The claims table is judged in the dynamic regime; the kinematic
 verdicts are given beside it as the ideal reference. Dynamic runs: every method on
@@ -34,11 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
-from toolkit.nlp import ZohFloors
-from toolkit.provenance import provenance
-from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
-from toolkit.runfile import load_series
-from toolkit.study import (
+from toolkit.core.provenance import provenance
+from toolkit.core.runfile import load_series
+from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
+from toolkit.experiments.study import (
     RNN_RCM_WEIGHTS,
     drop_stale_rows,
     extra_methods,
@@ -48,7 +47,8 @@ from toolkit.study import (
     study_parser,
     timing_text,
 )
-from toolkit.sweep import run_sweep
+from toolkit.experiments.sweep import run_sweep
+from toolkit.reference import ZohFloors
 
 METHODS = ["vprnn", "rnn-jin", "rnn-jin-rcm", "nullspace", "proxqp-warm"]
 LABELS = {
@@ -68,7 +68,7 @@ DYN_DURATION = {"circle": 10.0, "random_start": 10.0}  # [s]; paper_sinusoid: it
 INCISION_N_M = 1000.0  # [N/m] incision spring of the dynamic runs
 DYN = "__dynamic"  # key suffix of the dynamic-regime rows
 #: The controller assumptions the paper does not state, varied for VPRNN on MAIN (full 20 s):
-#: (incision spring [N/m], feed-forward of the reference's dynamics, see toolkit.dynamics.controller)
+#: (incision spring [N/m], feed-forward of the reference's dynamics, see toolkit.sim.dynamics.controller)
 CONTROLLER_VARIANTS = [(0.0, "none"), (0.0, "rigid-body"), (0.0, "rigid-body+friction"),
                        (INCISION_N_M, "none"), (INCISION_N_M, "rigid-body")]
 VARIANT = "__controller_"  # key infix of the controller-assumption rows
@@ -171,11 +171,11 @@ def regime_figures(kin: dict, dyn: dict, out: Path, prob: str) -> dict[str, Path
 def task_floors(problem, vprnn: dict | None) -> ZohFloors:  # noqa: ANN001 - Problem
     """The kinematic loop's tracking and RCM floors on ``problem`` [m] (DESIGN §2.4).
 
-    The zero-order-hold floors along VPRNN's kinematic run (``toolkit.nlp.zoh_floors``,
+    The zero-order-hold floors along VPRNN's kinematic run (``toolkit.reference.zoh_floors``,
     after 1 s); without that run (or for a run shorter than 1 s), the path-only figure
     1/2 dt max|X_dd| / k1 for both tasks.
     """
-    from toolkit.nlp import discretisation_floor, zoh_floors
+    from toolkit.reference import discretisation_floor, zoh_floors
 
     if vprnn is not None and len(vprnn["t"]) > 1 and vprnn["t"][-1] >= 1.0:
         n = len(vprnn["qdot"])
@@ -257,7 +257,7 @@ def _first(*vals: float | None) -> float | None:
 
 def claims(rows: dict, probs: list[str], floors: dict[str, ZohFloors], dt: float = 1e-3,
            keep_bounds: tuple[float, float] | None = None) -> list[dict]:
-    """The paper's claims, each with a verdict of :mod:`toolkit.verdicts` and its condition.
+    """The paper's claims, each with a verdict of :mod:`toolkit.analysis.verdicts` and its condition.
 
     ``floors``: problem -> the kinematic loop's tracking and RCM floors [m]
     (:func:`task_floors`; 0 for a missing problem); ``dt``: the tick [s], the resolution of
@@ -269,8 +269,8 @@ def claims(rows: dict, probs: list[str], floors: dict[str, ZohFloors], dt: float
     1 s. The dynamic regime, whose errors are the compliance controller's (mm), passes the
     paper's own 5 mm / 15 mm.
     """
-    from toolkit.nlp import FEASIBLE_FLOOR_MULTIPLE
-    from toolkit.verdicts import compare, verdict_best, verdict_bound
+    from toolkit.analysis.verdicts import compare, verdict_best, verdict_bound
+    from toolkit.reference import FEASIBLE_FLOOR_MULTIPLE
 
     def res(prob: str, m: str) -> dict | None:
         r = rows.get(f"{prob}__{m}")
@@ -435,7 +435,7 @@ def main(argv: list[str] | None = None) -> int:
     anim = None
     vs = rows.get(f"{MAIN}__vprnn")
     if vs is not None and vs.ok:
-        from toolkit.animate import animate
+        from toolkit.apps.animate import animate
 
         series, meta, _ = load_series(vs.params["series_path"])
         anim = animate(series, meta, out / f"animation_{MAIN}_vprnn.gif", fps=15,

@@ -19,9 +19,9 @@ optimum of the same problem and horizon (offline NLP, computed once per problem 
 the mean optimality gap (mu* - mu)/mu* and, beside it, the tracking and RCM errors after
 1 s in units of their discretisation floors: the zero-order-hold floors
 1/2 dt |a_tip - X_dd| / k1 and 1/2 dt |a_rcm| / k2 along the trajectory optimum's motion
-(``toolkit.nlp.reference_floors``, one yardstick per problem for every method; the path-only
+(``toolkit.reference.reference_floors``, one yardstick per problem for every method; the path-only
 1/2 dt max|X_dd| / k1 beside them). A gap counts only when both errors stay within 3 of
-their floors (``toolkit.nlp.gap_feasibility``). Methods are compared at **matched gain**
+their floors (``toolkit.reference.gap_feasibility``). Methods are compared at **matched gain**
 (the same r) and at **matched accuracy** (the smallest gap each method reaches while
 within 3 floors). ``rnn-jin`` (no RCM task) and ``gnn``/``znn`` are left
 out: the first is never feasible, ``znn`` is ``vprnn`` with a constant gain (identical
@@ -62,11 +62,10 @@ from pathlib import Path
 
 import numpy as np
 
-from toolkit.nlp import ZohFloors, discretisation_floor, gap_feasibility, optimality_gap, reference_floors
-from toolkit.provenance import provenance
-from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
-from toolkit.runfile import load_series
-from toolkit.study import (
+from toolkit.core.provenance import provenance
+from toolkit.core.runfile import load_series
+from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
+from toolkit.experiments.study import (
     RNN_RCM_WEIGHTS,
     drop_stale_rows,
     start_manipulability,
@@ -75,7 +74,14 @@ from toolkit.study import (
     sweep_task,
     timing_text,
 )
-from toolkit.sweep import run_sweep
+from toolkit.experiments.sweep import run_sweep
+from toolkit.reference import (
+    ZohFloors,
+    discretisation_floor,
+    gap_feasibility,
+    optimality_gap,
+    reference_floors,
+)
 
 PROBLEMS = ["paper_sinusoid", "circle"]
 METHODS = ["vprnn", "vprnn-bounded", "proxqp-warm", "qp-daqp", "nullspace", "rnn-jin-rcm"]
@@ -162,8 +168,8 @@ def dynamic_feasibility(plan_trk: float, plan_rcm: float, trk: float, rcm: float
 
 def analyse(rows: list, probs: list[str]) -> list[dict]:
     """One record per run: regime, gain, gap, errors after 1 s, floors, feasibility."""
-    from toolkit.nlp import FEASIBLE_FLOOR_MULTIPLE
     from toolkit.problem import load_problem
+    from toolkit.reference import FEASIBLE_FLOOR_MULTIPLE
 
     by = {r.key: r for r in rows}
     recs = []
@@ -338,7 +344,7 @@ def summary_text(gain: list[dict], acc: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from toolkit.nlp import FEASIBLE_FLOOR_MULTIPLE
+    from toolkit.reference import FEASIBLE_FLOOR_MULTIPLE
 
     ap = study_parser("pareto", __doc__.splitlines()[0])
     args = ap.parse_args(argv)

@@ -19,7 +19,7 @@ the stored states, whatever the method reports) and of near-singular states
 (cond(J J^T) > 1e4).
 
 In the **dynamic regime** (the rigid-body LWR4+ under the Table I compliance controller,
-``toolkit.dynamics``) VPRNN runs ``paper_sinusoid`` for 5 s nominally and with one disturbance
+``toolkit.sim.dynamics``) VPRNN runs ``paper_sinusoid`` for 5 s nominally and with one disturbance
 at a time: joint-position sensor noise (std 1e-4 rad), a control delay of 2 ticks, model
 mismatch (the controller's masses x 1.2) and the ``measured`` feedback policy (the method sees
 the sensor's q instead of its own commanded state; without anything pulling the plan back
@@ -36,10 +36,10 @@ import time
 
 import numpy as np
 
-from toolkit.provenance import provenance
-from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
-from toolkit.study import extra_methods, run_task, study_dirs, study_parser, timing_text
-from toolkit.sweep import run_sweep
+from toolkit.core.provenance import provenance
+from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
+from toolkit.experiments.study import extra_methods, run_task, study_dirs, study_parser, timing_text
+from toolkit.experiments.sweep import run_sweep
 
 METHODS = ["vprnn", "vprnn-bounded", "znn", "gnn", "rnn-jin-rcm", "nullspace", "proxqp-warm",
            "qp-daqp"]

@@ -33,10 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
-from toolkit.provenance import provenance
-from toolkit.report import COLORS, new_figure, save_figure, style_axes, write_report
-from toolkit.study import extra_methods, study_dirs, study_parser, timing_text
-from toolkit.sweep import run_sweep
+from toolkit.core.provenance import provenance
+from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
+from toolkit.experiments.study import extra_methods, study_dirs, study_parser, timing_text
+from toolkit.experiments.sweep import run_sweep
 
 PROBLEMS = ["paper_sinusoid", "circle", "figure_eight", "butterfly"]
 PROFILES = ["default", "low_accuracy", "mid_accuracy", "high_accuracy"]
@@ -53,10 +53,10 @@ def make_states(prob: str, duration: float, every: int, path: Path) -> None:
     """Reference closed loop; keep every ``every``-th state and its high-accuracy optimum."""
     import qpsolvers
 
+    from toolkit.core.runfile import atomic_write_bytes
     from toolkit.problem import load_problem
-    from toolkit.qp import TickQPBuilder
-    from toolkit.runfile import atomic_write_bytes
-    from toolkit.simulate import run
+    from toolkit.sim.loop import run
+    from toolkit.tickqp import TickQPBuilder
 
     p = load_problem(prob).with_(duration=duration)
     res = run(p, "proxqp-warm", check_feasibility=False)
@@ -74,11 +74,11 @@ def make_states(prob: str, duration: float, every: int, path: Path) -> None:
 
 def replay_task(params: dict) -> dict:
     """Replay one method on the stored states of every problem; statistics per tick."""
-    from toolkit.kinematics import Kinematics  # noqa: F401 - warm the import in workers
+    from toolkit.methods.base import Status, kkt_residuals
+    from toolkit.methods.registry import make_method
+    from toolkit.model.kinematics import Kinematics  # noqa: F401 - warm the import in workers
     from toolkit.problem import load_problem
-    from toolkit.qp import TickQPBuilder
-    from toolkit.solvers import make_method
-    from toolkit.solvers.base import Status, kkt_residuals
+    from toolkit.tickqp import TickQPBuilder
 
     eps = EPS[params["profile"]]
     opts = dict(params.get("options") or {})
@@ -127,7 +127,7 @@ def replay_task(params: dict) -> dict:
 
 def tasks(quick: bool, cache: Path, states: dict[str, str],
           extra: list[str] | None = None) -> list[tuple[str, dict]]:
-    from toolkit.solvers import available_methods
+    from toolkit.methods.registry import available_methods
 
     avail = available_methods()
     qp = [m for m in avail if m.startswith(("qp-", "cvxpy-")) or m == "proxqp-warm"]
@@ -156,7 +156,7 @@ def tasks(quick: bool, cache: Path, states: dict[str, str],
 
 def run_qpbenchmark(cache: Path, out: Path, quick: bool) -> str:
     """Export tick QPs and run qpbenchmark on them; copy its report beside ours."""
-    from toolkit.export import export_qps
+    from toolkit.apps.export import export_qps
     from toolkit.problem import load_problem
 
     qdir = cache / "export"

@@ -9,9 +9,9 @@ from functools import cache
 
 import numpy as np
 
-from toolkit.kinematics import Kinematics
+from toolkit.model.kinematics import Kinematics
+from toolkit.model.trajectories import Trajectory
 from toolkit.problem import Problem, load_problem
-from toolkit.trajectories import Trajectory
 
 
 @cache
@@ -24,7 +24,7 @@ def base_problem(rcm_form: str = "tangent") -> Problem:
 def trajectory_states(n: int = 60, rcm_form: str = "tangent", method: str = "proxqp-warm"
                       ) -> tuple[Problem, tuple[tuple[float, np.ndarray], ...]]:
     """The first ``n`` states (t_k, q_k) of a closed-loop run of ``method`` on paper_sinusoid."""
-    from toolkit.simulate import run
+    from toolkit.sim.loop import run
 
     pr = base_problem(rcm_form)
     pr = pr.with_(duration=n * pr.dt)
@@ -74,7 +74,7 @@ def is_feasible(problem: Problem, t: float, q: np.ndarray, margin: float = 1e-6)
     """Whether the tick QP at (q, t) has a point with A x = b strictly inside the box (LP)."""
     from scipy.optimize import linprog
 
-    from toolkit.qp import TickQPBuilder
+    from toolkit.tickqp import TickQPBuilder
 
     d = TickQPBuilder(problem).reduced(q, t)
     if np.any(d.ub - d.lb < 2 * margin):
@@ -124,7 +124,7 @@ def random_configurations(n_problems: int = 3, per_problem: int = 4, seed: int =
 def qpsolvers_residuals(qp, x, y=None, z_box=None):
     """(primal, dual, gap) of a ReducedQP at (x, y, z_box) by ``qpsolvers.Solution`` itself.
 
-    The independent reference for :mod:`toolkit.kkt` (missing duals are zero).
+    The independent reference for :mod:`toolkit.tickqp.residuals` (missing duals are zero).
     """
     import qpsolvers
 

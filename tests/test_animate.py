@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from toolkit.animate import AnimateError, animate, arm_points, load_run, robot_from_meta
-from toolkit.cli import main
-from toolkit.kinematics import Kinematics
+from toolkit.apps.animate import AnimateError, animate, arm_points, load_run, robot_from_meta
+from toolkit.apps.cli import main
+from toolkit.core.runfile import save_series
+from toolkit.model.kinematics import Kinematics
 from toolkit.problem import load_problem
-from toolkit.runfile import save_series
 
 
 def _tiny_run(path: Path, n: int = 40) -> Path:

@@ -1,4 +1,4 @@
-"""n >= 6 joints everywhere (issue 15): every method, the NLP, batched runs and animate on arms
+"""n >= 6 joints everywhere: every method, the NLP, batched runs and animate on arms
 other than the paper's, each recomputed independently with Pinocchio from the URDF.
 
 Arms: the UR5 (6 revolute joints), the Kinova j2s6s200 (6 joints, 4 of them continuous) and
@@ -33,13 +33,13 @@ import pinocchio as pin
 import pytest
 
 from problems import problem_toml, set_joint
-from toolkit.animate import animate, load_run, robot_from_meta
-from toolkit.exceptions import AnimateError, DynamicsError, OptionError, ProblemError
+from toolkit.apps.animate import animate, load_run, robot_from_meta
+from toolkit.core.exceptions import AnimateError, DynamicsError, OptionError, ProblemError
+from toolkit.methods.registry import available_methods
+from toolkit.model.robot import example_robot_data_dir
 from toolkit.problem import PROBLEMS_DIR, arm_reach, limits_from_meta, problem_from_dict
-from toolkit.qp import tick_symbols
-from toolkit.robot import example_robot_data_dir
-from toolkit.simulate import run
-from toolkit.solvers import available_methods
+from toolkit.sim.loop import run
+from toolkit.tickqp import tick_symbols
 
 ERD = example_robot_data_dir()
 UR5 = ERD / "ur_description" / "urdf" / "ur5_robot.urdf"
@@ -191,8 +191,8 @@ def test_paper_form_refused_on_six_joints():
     with pytest.raises(ProblemError, match="no redundancy on the 6-joint"):
         arm_problem("ur5").with_(rcm_form="paper")
     # The toolkit's own symbol builder refuses it too (a Problem built around the check).
-    from toolkit.kinematics import Kinematics
-    from toolkit.qp import TickSymbols
+    from toolkit.model.kinematics import Kinematics
+    from toolkit.tickqp import TickSymbols
 
     with pytest.raises(OptionError, match="at least 7 joints"):
         TickSymbols(Kinematics(arm_problem("ur5").robot), arm_problem("ur5").trajectory, "paper")
@@ -202,7 +202,7 @@ def test_paper_form_refused_on_six_joints():
 
 
 def test_cli_paper_form_on_six_joints_exits_2(tmp_path, capsys):
-    from toolkit.cli import main
+    from toolkit.apps.cli import main
 
     f = tmp_path / "ur5.toml"
     d = arm_dict("ur5")
@@ -214,7 +214,7 @@ def test_cli_paper_form_on_six_joints_exits_2(tmp_path, capsys):
 
 # ---------------------------------------------------------------------------- NLP, batch
 def test_trajectory_nlp_on_ur5():
-    from toolkit.nlp import trajectory_reference
+    from toolkit.reference import trajectory_reference
 
     p = arm_problem("ur5").with_(duration=0.05)
     res = trajectory_reference(p, grid_dt=0.01)
@@ -228,7 +228,7 @@ def test_trajectory_nlp_on_ur5():
 
 
 def test_batched_vprnn_on_ur5_equals_the_method(monkeypatch):
-    from toolkit.batch import batched_step_function
+    from toolkit.methods.neural.batch import batched_step_function
 
     monkeypatch.setenv("RCMKIT_COMPILE", "0")
     p = arm_problem("ur5").with_(duration=0.03)
@@ -272,7 +272,7 @@ def test_animate_ur5_run_and_sha_refusal(tmp_path, monkeypatch):
     with Image.open(gif) as im:
         assert im.n_frames == 3
     # The arm polyline has n + 2 points; the shaft runs from the shaft start to the tip.
-    from toolkit.animate import arm_points
+    from toolkit.apps.animate import arm_points
 
     robot = robot_from_meta(meta)
     pts, shaft = arm_points(robot, series["q"][-1])
@@ -353,8 +353,8 @@ def test_tick_symbols_key_separates_lock_and_tool():
 
 
 def test_compliance_gains_must_match_the_joints():
-    from toolkit.dynamics.controller import ComplianceController
-    from toolkit.dynamics.model import build_dynamics_model
+    from toolkit.model.rigid_body import build_dynamics_model
+    from toolkit.sim.dynamics.controller import ComplianceController
 
     p = arm_problem("ur5")
     dyn = build_dynamics_model(p.robot, armature=None)

@@ -1,4 +1,4 @@
-"""Any serial arm (issue 15): real arms and synthetic URDFs, each against an independent Pinocchio model.
+"""Any serial arm: real arms and synthetic URDFs, each against an independent Pinocchio model.
 
 The independent recomputation never uses rcmkit's reduced model: it parses the URDF again
 with Pinocchio, builds the *full* configuration from the joint angles (``[cos, sin]`` for a
@@ -21,10 +21,9 @@ import pinocchio as pin
 import pytest
 
 from problems import set_joint
-from toolkit.exceptions import ProblemError, RobotError
-from toolkit.kinematics import Kinematics
-from toolkit.problem import PROBLEMS_DIR, problem_from_dict
-from toolkit.robot import (
+from toolkit.core.exceptions import ProblemError, RobotError
+from toolkit.model.kinematics import Kinematics
+from toolkit.model.robot import (
     MIN_JOINTS,
     TOOL_TIP_FRAME,
     example_robot_data_dir,
@@ -33,6 +32,7 @@ from toolkit.robot import (
     robot_from_record,
     tangent_axes,
 )
+from toolkit.problem import PROBLEMS_DIR, problem_from_dict
 
 ERD = example_robot_data_dir()
 UR5 = ERD / "ur_description" / "urdf" / "ur5_robot.urdf"

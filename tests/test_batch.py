@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from toolkit.batch import batched_step_function, initial_delta_function
+from toolkit.methods.neural.batch import batched_step_function, initial_delta_function
+from toolkit.methods.neural.network import delta_update
 from toolkit.problem import load_problem
-from toolkit.qp import TickQPBuilder, param_vector
-from toolkit.solvers.network import delta_update
+from toolkit.tickqp import TickQPBuilder, param_vector
 
 
 @pytest.mark.parametrize("d1", [0.3, -0.3, 2.0, -2.0, 1.05, -1.05, 50.0])
@@ -72,7 +72,7 @@ def test_batched_runs_match_a_per_tick_loop_with_dense_solves(problem):
 
 
 def test_batched_run_equals_the_vprnn_method(problem):
-    from toolkit.simulate import run
+    from toolkit.sim.loop import run
 
     p = problem.with_(duration=0.05)
     step, init = batched_step_function(p, 2)
@@ -87,7 +87,7 @@ def test_batched_run_equals_the_vprnn_method(problem):
 
 
 def test_batched_perturbed_starts_equal_vprnn_from_those_starts(problem):
-    from toolkit.simulate import run
+    from toolkit.sim.loop import run
 
     p = problem.with_(duration=0.03)
     rng = np.random.default_rng(5)

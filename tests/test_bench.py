@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from toolkit.bench import SAME_SOLVER, TARGETS, check_targets, fastest, ratios
+from toolkit.apps.bench import SAME_SOLVER, TARGETS, check_targets, fastest, ratios
 
 ROOT = Path(__file__).resolve().parents[1]
 METHODS = ["daqp-direct", "qp-daqp", "vprnn"]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from toolkit.cli import main
+from toolkit.apps.cli import main
 from toolkit.problem import PROBLEMS_DIR
 
 GOOD = PROBLEMS_DIR / "paper_sinusoid.toml"
@@ -123,7 +123,7 @@ def test_unknown_method(tmp_path: Path, capsys: pytest.CaptureFixture):
 
 
 def test_unknown_method_suggests_nearest(tmp_path: Path, capsys: pytest.CaptureFixture):
-    from toolkit.solvers import available_methods
+    from toolkit.methods.registry import available_methods
 
     names = [n for n in available_methods() if not n.startswith(("qp-", "cvxpy-"))]
     if not names:
@@ -154,7 +154,7 @@ def test_animate_not_a_run_file(tmp_path: Path, capsys: pytest.CaptureFixture):
 
 
 def test_unknown_qp_method_typo_suggests_nearest(tmp_path: Path, capsys: pytest.CaptureFixture):
-    from toolkit.solvers import available_methods
+    from toolkit.methods.registry import available_methods
 
     if "qp-proxqp" not in available_methods():
         pytest.skip("qp-proxqp not available")
@@ -162,19 +162,19 @@ def test_unknown_qp_method_typo_suggests_nearest(tmp_path: Path, capsys: pytest.
     _check_one_line_error(rc, capsys.readouterr().err, "did you mean 'qp-proxqp'")
 
 
-# ----------------------------------------------------------------------------- issue 17
+# ----------------------------------------------------------------------------- hostile inputs
 def _no_compute(monkeypatch: pytest.MonkeyPatch) -> None:
     """Make any computation fail loudly: output checks must refuse before it starts."""
-    import toolkit.bench
-    import toolkit.nlp
-    import toolkit.simulate
+    import toolkit.apps.bench
+    import toolkit.reference
+    import toolkit.sim.loop
 
     def boom(*a, **k):
         raise AssertionError("computation started before the output path was validated")
 
-    monkeypatch.setattr(toolkit.simulate, "run", boom)
-    monkeypatch.setattr(toolkit.nlp, "trajectory_reference", boom)
-    monkeypatch.setattr(toolkit.bench, "bench", boom)
+    monkeypatch.setattr(toolkit.sim.loop, "run", boom)
+    monkeypatch.setattr(toolkit.reference, "trajectory_reference", boom)
+    monkeypatch.setattr(toolkit.apps.bench, "bench", boom)
 
 
 @pytest.mark.parametrize("bad", ["", "DIR", "FILE/x.npz", "/proc/rcmkit_x.npz"])
@@ -227,7 +227,7 @@ def test_bad_cli_input_exits_2(tmp_path: Path, capsys, monkeypatch, argv: list[s
     monkeypatch.chdir(tmp_path)
     try:
         rc = main(argv)
-    except SystemExit as e:  # argparse's own one-line error (toolkit.cli._Parser)
+    except SystemExit as e:  # argparse's own one-line error (toolkit.apps.cli._Parser)
         rc = int(e.code or 0)
     _check_one_line_error(rc, capsys.readouterr().err, word)
     assert list(tmp_path.iterdir()) == []
@@ -267,7 +267,7 @@ def test_compare_default_csv_name_is_sanitised(tmp_path: Path, capsys, monkeypat
     assert rc == 0, capsys.readouterr().err
     assert sorted(p.name for p in work.iterdir()) == ["compare_x_pwned.csv", "p.toml"]
     assert not list(tmp_path.rglob("pwned*"))
-    from toolkit.cli import safe_name
+    from toolkit.apps.cli import safe_name
 
     for name in ("/etc/passwd", "..", "a\\b", "../x", "", "é ü"):
         s = safe_name(name)
@@ -329,14 +329,14 @@ def test_export_qps_refuses_non_empty_folder_and_replaces_atomically(tmp_path: P
     _check_one_line_error(rc, capsys.readouterr().err, "--replace")
     assert sorted(p.name for p in out.iterdir()) == ["tick_99999.npz"]
     # an interrupted export leaves the folder as it was and no temporary behind
-    import toolkit.export
+    import toolkit.apps.export
 
     def boom(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(toolkit.export, "_export_into", boom)
+    monkeypatch.setattr(toolkit.apps.export, "_export_into", boom)
     with pytest.raises(KeyboardInterrupt):
-        toolkit.export.export_qps(__import__("toolkit.problem").problem.load_problem(
+        toolkit.apps.export.export_qps(__import__("toolkit.problem").problem.load_problem(
             "paper_sinusoid", {"problem.duration": 0.02}), out, every=10, method="qp-daqp",
             replace=True)
     monkeypatch.undo()

@@ -6,8 +6,8 @@ import csv
 import json
 
 from problems import base_problem
-from toolkit.cli import main
-from toolkit.compare import compare, format_table
+from toolkit.apps.cli import main
+from toolkit.apps.compare import compare, format_table
 
 
 def test_compare_rows_and_failures():

@@ -9,7 +9,9 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from toolkit.dynamics import (
+from toolkit.core.exceptions import DynamicsError
+from toolkit.model.robot import load_robot, lwr4p, panda
+from toolkit.sim.dynamics import (
     Disturbances,
     Plant,
     PlantConfig,
@@ -17,8 +19,6 @@ from toolkit.dynamics import (
     build_setup,
     run_closed_loop,
 )
-from toolkit.exceptions import DynamicsError
-from toolkit.robot import load_robot, lwr4p, panda
 
 Q_TEST = np.array([0.3, 0.7, 0.2, -1.3, -0.2, 1.1, 0.1])
 # Masses of the ISIR lwr_description (kuka-isir/rtt_lwr, lwr.urdf.xacro @ de7c1f5f): base, links 1..7.

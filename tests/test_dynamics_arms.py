@@ -1,4 +1,4 @@
-"""The dynamic regime on arms other than the LWR4+ (issue 12: "URDF robots with inertials get
+"""The dynamic regime on arms other than the LWR4+ ("URDF robots with inertials get
 dynamics the same way"): the UR5 (6 revolute joints) and the Kinova j2s6s200 (6 joints, 4 of them
 continuous), both from example-robot-data, checked against freshly parsed Pinocchio models."""
 
@@ -13,13 +13,13 @@ import pinocchio as pin
 import pytest
 
 from problems import problem_toml, set_joint
-from toolkit.cli import main
-from toolkit.dynamics import Plant, build_dynamics_model, build_setup, run_closed_loop
-from toolkit.dynamics.model import default_armature
-from toolkit.exceptions import DynamicsError
+from toolkit.apps.cli import main
+from toolkit.core.exceptions import DynamicsError
+from toolkit.model.rigid_body import default_armature
+from toolkit.model.robot import example_robot_data_dir, load_robot
 from toolkit.problem import PROBLEMS_DIR, problem_from_dict
-from toolkit.robot import example_robot_data_dir, load_robot
-from toolkit.simulate import run
+from toolkit.sim.dynamics import Plant, build_dynamics_model, build_setup, run_closed_loop
+from toolkit.sim.loop import run
 
 ERD = example_robot_data_dir()
 UR5 = ERD / "ur_description" / "urdf" / "ur5_robot.urdf"

@@ -6,11 +6,11 @@ import json
 
 import numpy as np
 
-from toolkit.cli import main
-from toolkit.metrics import HARD_LIMIT_TOL
+from toolkit.apps.cli import main
+from toolkit.core.runfile import check_run, load_series
+from toolkit.model.metrics import HARD_LIMIT_TOL
 from toolkit.problem import load_problem
-from toolkit.runfile import check_run, load_series
-from toolkit.simulate import run
+from toolkit.sim.loop import run
 
 
 def _first_plant_violation(pr, q: np.ndarray, v: np.ndarray) -> int | None:

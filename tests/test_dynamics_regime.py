@@ -11,11 +11,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from toolkit.cli import main
-from toolkit.exceptions import ProblemError
+from toolkit.apps.cli import main
+from toolkit.core.exceptions import ProblemError
+from toolkit.core.runfile import load_series
 from toolkit.problem import load_problem, problem_from_dict
-from toolkit.runfile import load_series
-from toolkit.simulate import run
+from toolkit.sim.loop import run
 
 
 @pytest.fixture(scope="module")
@@ -180,7 +180,7 @@ def test_vprnn_dynamic_regime_tracking_within_5mm_on_the_default_problem():
     # The paper claims 5 mm tracking and 15 mm RCM. With rcmkit's reconstruction of its
     # controller (Table I's halved gains, no re-tuning) the tracking bound holds with margin;
     # the RCM maximum measured on paper_sinusoid is about 17 mm (over 15 mm: see the report of
-    # issue 12), so only the bound that holds is asserted, with the RCM figure checked finite
+    # DYNAMICS.md), so only the bound that holds is asserted, with the RCM figure checked finite
     # and below the 20 mm it is known to stay within.
     pr = load_problem("paper_sinusoid")
     pr = pr.with_(dynamics=pr.dynamics.with_(regime="dynamic"))

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import qpsolvers
 
-from toolkit.cli import main
+from toolkit.apps.cli import main
 from toolkit.problem import load_problem
-from toolkit.qp import TickQP
+from toolkit.tickqp import TickQP
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +85,7 @@ def test_bad_inputs_exit_2(tmp_path, capsys):
 
 def test_stale_temporaries_of_a_killed_export_are_removed(tmp_path):
     """Regression: an export killed mid-way left .<name>.export-* / .<name>.old-* folders."""
-    from toolkit.export import export_qps
+    from toolkit.apps.export import export_qps
 
     out = tmp_path / "qps"
     for stale in (tmp_path / ".qps.export-abc", tmp_path / ".qps.old-def"):
@@ -99,8 +99,8 @@ def test_stale_temporaries_of_a_killed_export_are_removed(tmp_path):
 def test_second_export_to_the_same_target_is_refused(tmp_path):
     import fcntl
 
-    from toolkit.exceptions import ExportError
-    from toolkit.export import export_qps
+    from toolkit.apps.export import export_qps
+    from toolkit.core.exceptions import ExportError
 
     with open(tmp_path / ".qps.lock", "a+") as f:
         fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -6,9 +6,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from toolkit.fastpath import FastFunction, compile_enabled, dense_function
+from toolkit.core.cache import FastFunction, compile_enabled, dense_function
 from toolkit.problem import load_problem
-from toolkit.qp import param_vector, tick_symbols
+from toolkit.tickqp import param_vector, tick_symbols
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +62,7 @@ def test_vm_fallback_when_compilation_disabled(monkeypatch, problem):
 
 
 def test_vprnn_fast_tick_compiled_equals_vm(problem):
-    from toolkit.solvers.network import FastVPRNNTick
+    from toolkit.methods.neural.network import FastVPRNNTick
 
     ft = FastVPRNNTick(problem, compile=True)
     if not ft.fast.is_compiled:
@@ -81,7 +81,7 @@ def test_vprnn_fast_tick_compiled_equals_vm(problem):
 
 def test_vprnn_fast_path_matches_the_clear_numpy_path(problem):
     """The structured compiled solve and numpy's dense LU of W agree to W's conditioning."""
-    from toolkit.simulate import run
+    from toolkit.sim.loop import run
 
     p = problem.with_(duration=1.0)
     fast = run(p, "vprnn", check_feasibility=False)
@@ -97,7 +97,7 @@ def test_vprnn_fast_path_matches_the_clear_numpy_path(problem):
 
 def test_qp_buffers_write_the_clear_qp_in_place(problem):
     """QPBuffers: one compiled call writes the clear builder's QP into the same arrays."""
-    from toolkit.qp import QPBuffers, TickQPBuilder
+    from toolkit.tickqp import QPBuffers, TickQPBuilder
 
     buf = QPBuffers(problem)
     B = TickQPBuilder(problem)
@@ -116,7 +116,7 @@ def test_qp_buffers_write_the_clear_qp_in_place(problem):
 
 
 def test_bound_input_reads_the_other_buffer_without_copy():
-    from toolkit.exceptions import OptionError
+    from toolkit.core.exceptions import OptionError
 
     x = ca.SX.sym("x", 3)
     f1 = FastFunction(dense_function("bind_src", [x], {"y": 2 * x}, ["x"]), compile=False)
@@ -131,8 +131,8 @@ def test_bound_input_reads_the_other_buffer_without_copy():
 
 
 def test_bound_residuals_equal_numpy_residuals(problem):
-    from toolkit.kkt import BoundResiduals, residuals_np
-    from toolkit.qp import QPBuffers
+    from toolkit.tickqp import QPBuffers
+    from toolkit.tickqp.residuals import BoundResiduals, residuals_np
 
     buf = QPBuffers(problem)
     n, m = buf.n, buf.m_eq
@@ -151,8 +151,8 @@ def test_bound_residuals_equal_numpy_residuals(problem):
 @pytest.mark.parametrize("name", ["vprnn", "vprnn-bounded", "nullspace"])
 def test_prepare_leaves_nothing_to_build_in_the_ticks(problem, name):
     """After prepare() and reset(), no tick creates or compiles a CasADi Function."""
-    from toolkit import fastpath
-    from toolkit.solvers import make_method
+    from toolkit.core import cache as fastpath
+    from toolkit.methods.registry import make_method
 
     pr = problem.with_(duration=0.03)
     m = make_method(name, pr)
@@ -172,9 +172,9 @@ def test_vprnn_compiled_checks_equal_the_guards_own(name):
     ``infeasible_limits`` makes vprnn (which ignores the box) leave it, so the compared
     violations are not all zero; the status the guard gives follows from the same figure.
     """
-    from toolkit.qp import QPBuffers
-    from toolkit.solvers import make_method
-    from toolkit.solvers.base import LIMIT_TOL, Status, box_violation, joint_box
+    from toolkit.methods.base import LIMIT_TOL, Status, box_violation, joint_box
+    from toolkit.methods.registry import make_method
+    from toolkit.tickqp import QPBuffers
 
     prob = load_problem(name).with_(duration=1.0)
     m = make_method("vprnn", prob)
@@ -202,8 +202,8 @@ def test_vprnn_compiled_checks_equal_the_guards_own(name):
 
 def test_vprnn_fast_tick_non_finite_state_is_a_nan_tick(problem):
     """A NaN in the network state makes the compiled check sum non-finite: a nan tick, x = 0."""
-    from toolkit.solvers import make_method
-    from toolkit.solvers.base import Status
+    from toolkit.methods.base import Status
+    from toolkit.methods.registry import make_method
 
     m = make_method("vprnn", problem)
     m.prepare()
@@ -222,7 +222,7 @@ def test_vprnn_fast_tick_non_finite_state_is_a_nan_tick(problem):
 
 def test_a_precomputed_nan_box_violation_is_a_nan_tick(problem):
     """Method.step trusts a method's own box figure only when it is finite."""
-    from toolkit.solvers.base import Method, Status, TickSolution
+    from toolkit.methods.base import Method, Status, TickSolution
 
     class Lying(Method):
         name = "lying"
@@ -236,9 +236,9 @@ def test_a_precomputed_nan_box_violation_is_a_nan_tick(problem):
 
 def test_bound_residuals_box_violation_is_the_guards(problem):
     """The buffered KKT call's box violation equals box_violation on the tick's box."""
-    from toolkit.kkt import BoundResiduals
-    from toolkit.qp import QPBuffers
-    from toolkit.solvers.base import box_violation, joint_box
+    from toolkit.methods.base import box_violation, joint_box
+    from toolkit.tickqp import QPBuffers
+    from toolkit.tickqp.residuals import BoundResiduals
 
     qpb = QPBuffers(problem)
     kkt = BoundResiduals(qpb.fast, qpb.n, qpb.m_eq)

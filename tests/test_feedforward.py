@@ -10,13 +10,13 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from toolkit.cli import main
-from toolkit.dynamics import Disturbances, PlantConfig, build_setup
-from toolkit.dynamics.plant import DEFAULT_FRICTION_VISCOUS
-from toolkit.exceptions import DynamicsError, ProblemError
+from toolkit.apps.cli import main
+from toolkit.core.exceptions import DynamicsError, ProblemError
+from toolkit.model.rigid_body import DEFAULT_FRICTION_VISCOUS
+from toolkit.model.robot import lwr4p
 from toolkit.problem import load_problem, problem_from_dict
-from toolkit.robot import lwr4p
-from toolkit.simulate import run
+from toolkit.sim.dynamics import Disturbances, PlantConfig, build_setup
+from toolkit.sim.loop import run
 
 SETTINGS = ("none", "rigid-body", "rigid-body+friction")
 
@@ -174,7 +174,7 @@ def test_rigid_body_feedforward_lowers_the_rcm_maximum(runs):
 
 
 def test_meta_records_the_feedforward(runs, tmp_path):
-    from toolkit.runfile import load_series
+    from toolkit.core.runfile import load_series
 
     for ff in SETTINGS:
         meta = runs[ff].meta
@@ -214,7 +214,7 @@ def test_cli_bad_feedforward_exits_2_with_one_line(command, capsys):
 
 
 def test_cli_set_feedforward_runs(tmp_path, capsys):
-    from toolkit.runfile import load_series
+    from toolkit.core.runfile import load_series
 
     out = tmp_path / "r.npz"
     assert main(["run", "paper_sinusoid", "--regime", "dynamic", "--duration", "0.05", "--json",

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from toolkit.nlp import ZohFloors, discretisation_floor, gap_feasibility, reference_floors, zoh_floors
 from toolkit.problem import load_problem
-from toolkit.simulate import run
+from toolkit.reference import ZohFloors, discretisation_floor, gap_feasibility, reference_floors, zoh_floors
+from toolkit.sim.loop import run
 
 
 @pytest.mark.parametrize("name", ["paper_sinusoid", "circle"])

@@ -6,9 +6,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from toolkit.exceptions import ProblemError
-from toolkit.kinematics import MU_EPS, Kinematics
-from toolkit.robot import lwr4p, panda
+from toolkit.core.exceptions import ProblemError
+from toolkit.model.kinematics import MU_EPS, Kinematics
+from toolkit.model.robot import lwr4p, panda
 
 
 @pytest.fixture(scope="module", params=["lwr4p", "panda"])
@@ -166,7 +166,7 @@ def test_paper_rcm_rows_are_rank_deficient_everywhere(lwr):
 
 
 def test_default_tool_shaft_starts_at_the_flange_origin(kin):
-    """Issue 15: with tool_axis +z and no offset, shaft_start is p_flange and tip is p + L z."""
+    """With tool_axis +z and no offset, shaft_start is p_flange and tip is p + L z."""
     assert kin.shaft_start is kin.p_flange
     for q in random_qs(kin.robot, 5, seed=15):
         out = kin.evaluate(q)

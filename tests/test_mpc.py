@@ -1,16 +1,16 @@
-"""Receding-horizon NMPC (toolkit.solvers.mpc): constraints, statuses, horizon vs optimum, RTI."""
+"""Receding-horizon NMPC (toolkit.methods.mpc): constraints, statuses, horizon vs optimum, RTI."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from toolkit.exceptions import OptionError
-from toolkit.nlp import optimality_gap, trajectory_reference
+from toolkit.core.exceptions import OptionError
+from toolkit.methods.mpc import Mpc, MpcRti, map_status
+from toolkit.methods.registry import Status, make_method
 from toolkit.problem import load_problem
-from toolkit.simulate import run
-from toolkit.solvers import Status, make_method
-from toolkit.solvers.mpc import Mpc, MpcRti, map_status
+from toolkit.reference import optimality_gap, trajectory_reference
+from toolkit.sim.loop import run
 
 TOL_EQ = 1e-7  # [m] equality residual of a converged plan (solver tolerance 1e-8, scaled)
 
@@ -159,7 +159,7 @@ def test_unknown_and_bad_options_rejected():
 
 
 def test_registered():
-    from toolkit.solvers import available_methods
+    from toolkit.methods.registry import available_methods
 
     assert {"mpc", "mpc-rti"} <= set(available_methods())
 
@@ -167,7 +167,7 @@ def test_registered():
 @pytest.mark.slow
 def test_bench_mpc_reports_both_modes():
     # speed is measured by `rcmkit bench`, never asserted here
-    from toolkit.solvers.mpc import bench_mpc
+    from toolkit.apps.bench import bench_mpc
 
     b = bench_mpc(N=10, duration=1.0, converged_duration=0.1)
     for mode in ("mpc-rti", "mpc"):
@@ -178,7 +178,7 @@ def test_bench_mpc_reports_both_modes():
 
 @pytest.mark.slow
 def test_second_construction_loads_the_compiled_oracles_from_the_disk_cache(tmp_path, monkeypatch):
-    from toolkit import fastpath
+    from toolkit.core import cache as fastpath
 
     if not fastpath.compile_enabled():
         pytest.skip("no C compiler")

@@ -10,12 +10,12 @@ import qpsolvers
 from scipy.integrate import solve_ivp
 
 from problems import base_problem
-from toolkit.exceptions import OptionError
-from toolkit.qp import TickQPBuilder
-from toolkit.simulate import run
-from toolkit.solvers import make_method
-from toolkit.solvers.network import delta_update
-from toolkit.trajectories import Trajectory
+from toolkit.core.exceptions import OptionError
+from toolkit.methods.neural.network import delta_update
+from toolkit.methods.registry import make_method
+from toolkit.model.trajectories import Trajectory
+from toolkit.sim.loop import run
+from toolkit.tickqp import TickQPBuilder
 
 
 def _collect(problem, method, **options):

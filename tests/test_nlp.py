@@ -1,4 +1,4 @@
-"""Tests of the offline NLP references (toolkit.nlp): IPOPT status, feasibility recomputed
+"""Tests of the offline NLP references (toolkit.reference): IPOPT status, feasibility recomputed
 independently (Pinocchio), optimality against online methods, pointwise upper bound and
 first-order optimality checked without IPOPT, optimality gap, and the CLI."""
 
@@ -12,14 +12,15 @@ import numpy as np
 import pytest
 import qpsolvers
 
-from toolkit import cli, nlp
-from toolkit.exceptions import NLPError
+from toolkit import reference as nlp
+from toolkit.apps import cli
+from toolkit.core.exceptions import NLPError
+from toolkit.core.runfile import load_series
+from toolkit.methods.base import Method, Status, TickSolution
+from toolkit.methods.registry import available_methods
 from toolkit.problem import load_problem
-from toolkit.qp import TickQPBuilder
-from toolkit.runfile import load_series
-from toolkit.simulate import run
-from toolkit.solvers import available_methods
-from toolkit.solvers.base import Method, Status, TickSolution
+from toolkit.sim.loop import run
+from toolkit.tickqp import TickQPBuilder
 
 FEASIBLE_RUN_TOL = 1e-3  # [m] runs whose tracking/RCM error exceed this are not comparable
 

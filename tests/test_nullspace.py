@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from problems import base_problem
-from toolkit.exceptions import OptionError
-from toolkit.qp import TickQPBuilder
-from toolkit.simulate import run
-from toolkit.solvers import make_method
-from toolkit.solvers.nullspace import damped_pinv, scale_into_box
+from toolkit.core.exceptions import OptionError
+from toolkit.methods.nullspace import damped_pinv, scale_into_box
+from toolkit.methods.registry import make_method
+from toolkit.sim.loop import run
+from toolkit.tickqp import TickQPBuilder
 
 
 def _state(pr):

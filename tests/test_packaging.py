@@ -1,6 +1,6 @@
 """The install is real: dependencies declared, shipped files found through the package.
 
-Issue 11: a non-editable ``pip install .`` once gave an ``rcmkit`` whose named problems and
+A non-editable ``pip install .`` once gave an ``rcmkit`` whose named problems and
 studies were looked up in the source tree, and pandas, tabulate, scipy and cycler were imported
 but not declared.
 """
@@ -23,9 +23,9 @@ from pathlib import Path
 
 import pytest
 
-from toolkit import provenance
+from toolkit.core import provenance
+from toolkit.experiments.study import STUDIES, StudyError, load_study, study_dirs
 from toolkit.problem import PROBLEMS_DIR, list_problems, problem_path
-from toolkit.study import STUDIES, StudyError, load_study, study_dirs
 
 ROOT = Path(__file__).resolve().parent.parent
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
@@ -298,7 +298,7 @@ def test_git_commit_dirty_ignores_the_generated_reports(tmp_path):
 
 
 def test_every_subpackage_and_problem_data_file_is_packaged():
-    """Regression: toolkit.dynamics and problems/data/ were left out of the wheel."""
+    """Regression: toolkit.sim.dynamics and problems/data/ were left out of the wheel."""
     import fnmatch
 
     root = Path(__file__).resolve().parent.parent

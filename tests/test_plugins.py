@@ -16,20 +16,20 @@ import numpy as np
 import pytest
 
 import toolkit
-import toolkit.solvers as solvers
+import toolkit.methods.registry as solvers
 from problems import base_problem
-from toolkit.cli import main as cli_main
-from toolkit.exceptions import OptionError, PluginError, StudyError, UnknownMethodError
-from toolkit.solvers import MethodRegistry
-from toolkit.solvers.base import Method, Status, TickSolution
-from toolkit.study import extra_methods, study_parser
+from toolkit.apps.cli import main as cli_main
+from toolkit.core.exceptions import OptionError, PluginError, StudyError, UnknownMethodError
+from toolkit.experiments.study import extra_methods, study_parser
+from toolkit.methods.base import Method, Status, TickSolution
+from toolkit.methods.registry import MethodRegistry
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "examples" / "rcmkit-dls"
 
 PLUGIN_MODULE = '''
 import numpy as np
-from toolkit.solvers.base import Method, Status, TickSolution, check_options
+from toolkit.methods.base import Method, Status, TickSolution, check_options
 
 
 class Hold(Method):
@@ -128,7 +128,7 @@ def test_entry_points_from_package_metadata(plugin_site):
     assert solvers.make_method("fake-anon", pr).name == "fake-anon"  # named as asked for
     with pytest.raises(OptionError, match="no option"):  # the plugin's own error, unchanged
         solvers.make_method("fake-hold", pr, nope=1)
-    from toolkit.simulate import run
+    from toolkit.sim.loop import run
 
     res = run(pr, "fake-fam-a")
     assert res.summary["method"] == "fake-fam-a"
@@ -144,7 +144,7 @@ def test_broken_plugins_are_one_line_each_and_break_nothing_else(plugin_site):
     assert imp.line().startswith("plugin zbrokenplug 0.0.1 (entry point broken-import")
     assert "no methods today" in probs[("broken-family",)].line()
     clash = probs[("vprnn",)]
-    assert not clash.blocks and "clashes with the builtin method from toolkit.solvers.vprnn" in clash.line()
+    assert not clash.blocks and "clashes with the builtin method from toolkit.methods.neural.vprnn" in clash.line()
     assert "clashes with the plugin method from fakeplug 1.2.3" in probs[("fake-hold",)].line()
     for p in probs.values():
         assert "\n" not in p.line()
@@ -153,18 +153,18 @@ def test_broken_plugins_are_one_line_each_and_break_nothing_else(plugin_site):
         solvers.make_method("broken-import", pr)
     with pytest.raises(PluginError, match="fake-raising.*failed to build: RuntimeError: cannot build$"):
         solvers.make_method("fake-raising", pr)
-    with pytest.raises(PluginError, match="returned int, not a toolkit.solvers.base.Method"):
+    with pytest.raises(PluginError, match="returned int, not a toolkit.methods.base.Method"):
         solvers.make_method("fake-notmethod", pr)
     with pytest.raises(UnknownMethodError):
         solvers.make_method("no-such-method-anywhere", pr)
-    assert type(solvers.make_method("vprnn", pr)).__module__ == "toolkit.solvers.vprnn"
+    assert type(solvers.make_method("vprnn", pr)).__module__ == "toolkit.methods.neural.vprnn"
 
 
 def test_list_shows_origins_and_broken_plugins_on_stderr(plugin_site, capsys):
     assert cli_main(["list"]) == 0
     out, err = capsys.readouterr()
     lines = {ln.split()[0]: ln for ln in out.splitlines() if ln.startswith("  ")}
-    assert "built-in: toolkit.solvers.vprnn" in lines["vprnn"]
+    assert "built-in: toolkit.methods.neural.vprnn" in lines["vprnn"]
     assert "plugin: fakeplug 1.2.3 (entry point fake-hold = fakeplug_mod:Hold)" in lines["fake-hold"]
     assert "broken-import" not in lines
     err_lines = err.strip().splitlines()
@@ -198,7 +198,7 @@ def test_register_method(fresh_registry, capsys):
     assert e.kind == "runtime" and "still" in solvers.available_methods()
     assert solvers.make_method("still", pr).name == "still"
     toolkit.register_method("still", lambda problem, **o: Still(problem, **o))  # cell re-run
-    from toolkit.simulate import run
+    from toolkit.sim.loop import run
 
     assert run(pr, "still").summary["status_counts"] == {"ok": pr.n_ticks}
     assert len(calls) == pr.n_ticks
@@ -225,7 +225,7 @@ def test_example_plugin_runs_through_register_method(fresh_registry, monkeypatch
 
     assert len((EXAMPLE / "rcmkit_dls.py").read_text().splitlines()) < 80
     toolkit.register_method("dls", rcmkit_dls.DLS)
-    from toolkit.simulate import run
+    from toolkit.sim.loop import run
 
     pr = base_problem().with_(duration=0.2)
     s = run(pr, "dls").summary
@@ -242,8 +242,8 @@ def test_studies_take_extra_methods(fresh_registry, tmp_path):
     assert ap.parse_args([]).methods == []
     with pytest.raises(StudyError, match="unknown method 'nope'"):
         extra_methods(ap.parse_args(["--methods", "nope"]), [])
-    from toolkit.cli import build_parser
-    from toolkit.study import load_study, study_argv
+    from toolkit.apps.cli import build_parser
+    from toolkit.experiments.study import load_study, study_argv
 
     ns = build_parser().parse_args(["study", "paper", "--quick", "--methods", "dls,vprnn"])
     assert study_argv(ns)[-2:] == ["--methods", "dls,vprnn"]
@@ -263,7 +263,7 @@ def test_paper_study_shows_a_registered_method(fresh_registry, tmp_path, monkeyp
     import rcmkit_dls
 
     toolkit.register_method("dls", rcmkit_dls.DLS)
-    from toolkit.study import load_study
+    from toolkit.experiments.study import load_study
 
     out = tmp_path / "paper"
     assert load_study("paper").main(["--quick", "--out", str(out), "--jobs", "1",

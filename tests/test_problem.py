@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from toolkit.exceptions import ProblemError
-from toolkit.kinematics import Kinematics
+from toolkit.core.exceptions import ProblemError
+from toolkit.model.kinematics import Kinematics
 from toolkit.problem import (
     PROBLEMS_DIR,
     arm_reach,
@@ -335,7 +335,7 @@ def test_near_singular_is_near_singular():
 def test_infeasible_limits_tick0_needs_more_than_the_box():
     from scipy.optimize import linprog
 
-    from toolkit.qp import TickQPBuilder
+    from toolkit.tickqp import TickQPBuilder
 
     p = load_problem("infeasible_limits")
     qp = TickQPBuilder(p).build(p.q0, 0.0)
@@ -378,7 +378,7 @@ def test_shipped_problem_tick0_is_feasible(name: str):
     """Some q_dot inside the joint-limit box meets both equality tasks at tick 0 (LP)."""
     from scipy.optimize import linprog
 
-    from toolkit.qp import TickQPBuilder
+    from toolkit.tickqp import TickQPBuilder
 
     p = load_problem(name)
     qp = TickQPBuilder(p).build(p.q0, 0.0)
@@ -395,7 +395,7 @@ def test_shipped_problem_tick0_is_feasible(name: str):
 # ---------------------------------------------------------------------------- recorded paths
 def test_recorded_suture_loads_on_target_with_provenance():
     """The shipped recorded problem: starts on target, records its data file and hash."""
-    from toolkit.trajectories import file_sha256
+    from toolkit.model.trajectories import file_sha256
 
     p = load_problem("recorded_suture")
     assert p.trajectory.kind == "recorded" and p.duration <= p.trajectory.span
@@ -410,7 +410,7 @@ def test_recorded_suture_loads_on_target_with_provenance():
 def test_recorded_suture_tick0_is_feasible():
     from scipy.optimize import linprog
 
-    from toolkit.qp import TickQPBuilder
+    from toolkit.tickqp import TickQPBuilder
 
     p = load_problem("recorded_suture")
     qp = TickQPBuilder(p).build(p.q0, 0.0)

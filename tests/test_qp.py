@@ -7,8 +7,8 @@ import pytest
 import qpsolvers
 
 from problems import base_problem, problem_at, random_configurations, trajectory_states
-from toolkit.qp import TickQP, TickQPBuilder
-from toolkit.solvers import Status, make_method
+from toolkit.methods.registry import Status, make_method
+from toolkit.tickqp import TickQP, TickQPBuilder
 
 
 def _reduced_optimum(pr, t, q):

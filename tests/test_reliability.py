@@ -14,14 +14,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from toolkit.exceptions import ProblemError
-from toolkit.feasibility import is_feasible, relaxed_velocity
+from toolkit.core.exceptions import ProblemError
+from toolkit.methods.base import Method, Status, TickSolution
+from toolkit.methods.qp.base import QPMethod
+from toolkit.methods.registry import available_methods, make_method
 from toolkit.problem import load_problem
-from toolkit.qp import TickQPBuilder
-from toolkit.simulate import run
-from toolkit.solvers import available_methods, make_method
-from toolkit.solvers.base import Method, Status, TickSolution
-from toolkit.solvers.qp_base import QPMethod
+from toolkit.sim.loop import run
+from toolkit.tickqp import TickQPBuilder
+from toolkit.tickqp.feasibility import is_feasible, relaxed_velocity
 
 
 @pytest.fixture(scope="module")

@@ -10,8 +10,8 @@ import pandas as pd
 import pytest
 from PIL import Image
 
-from toolkit.provenance import git_commit, provenance
-from toolkit.report import (
+from toolkit.core.provenance import git_commit, provenance
+from toolkit.experiments.report import (
     ReportError,
     format_value,
     markdown_table,
@@ -21,7 +21,7 @@ from toolkit.report import (
     write_csv,
     write_report,
 )
-from toolkit.sweep import Task, demo_task, run_sweep, task_seed, to_records
+from toolkit.experiments.sweep import Task, demo_task, run_sweep, task_seed, to_records
 
 
 def test_provenance_fields():

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from toolkit.exceptions import RobotError
-from toolkit.robot import load_robot, lwr4p, lwr4p_urdf_path, panda, robot_by_name
+from toolkit.core.exceptions import RobotError
+from toolkit.model.robot import load_robot, lwr4p, lwr4p_urdf_path, panda, robot_by_name
 
 ALPHA = [np.pi / 2, -np.pi / 2, -np.pi / 2, np.pi / 2, np.pi / 2, -np.pi / 2, 0.0]
 D = [0.3105, 0.0, 0.40, 0.0, 0.39, 0.0, 0.078]
@@ -71,7 +71,7 @@ def test_unknown_frame_lists_valid_frames():
 
 
 def test_wrong_joint_count():
-    # The chain to link 5 has only 5 joints (issue 15: n >= 6 joints are accepted).
+    # The chain to link 5 has only 5 joints (n >= 6 joints are accepted).
     with pytest.raises(RobotError, match="has 5 joints .*at least 6"):
         load_robot(lwr4p_urdf_path(), "lwr_link_5")
 

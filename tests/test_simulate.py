@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from problems import base_problem
-from toolkit.qp import TickQPBuilder
-from toolkit.runfile import load_series, save_series
-from toolkit.simulate import run
-from toolkit.solvers import available_methods
-from toolkit.solvers.base import Method, TickSolution
+from toolkit.core.runfile import load_series, save_series
+from toolkit.methods.base import Method, TickSolution
+from toolkit.methods.registry import available_methods
+from toolkit.sim.loop import run
+from toolkit.tickqp import TickQPBuilder
 
 SUMMARY_KEYS = (
     "problem", "method", "ticks", "tracking_error_max_m", "tracking_error_rms_m",
@@ -148,7 +148,7 @@ def test_simulator_catches_exceptions_and_nan():
 def test_summary_reports_setup_tail_and_deadline_misses():
     """Set-up is timed before t = 0 (prepare), the tail is in the summary, and deadline
     misses are counted from the tick times against the given deadline."""
-    from toolkit.solvers import make_method
+    from toolkit.methods.registry import make_method
 
     pr = base_problem().with_(duration=0.03)
     m = make_method("daqp-direct", pr)

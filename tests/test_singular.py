@@ -1,4 +1,4 @@
-"""Exact singularities (issue 17): damped networks, a null-space law that leaves, no NaN mu.
+"""Exact singularities: damped networks, a null-space law that leaves, no NaN mu.
 
 From near_singular's start with the arm and tool straight (q4 = q6 = 0: sigma_min(J_T) ~ 1e-16,
 mu ~ 1e-8, which is the rounding floor of det(J J^T)) every network method and ``nullspace``
@@ -19,19 +19,19 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from toolkit.kinematics import MU_EPS, Kinematics
-from toolkit.problem import load_problem
-from toolkit.simulate import run
-from toolkit.solvers import make_method
-from toolkit.solvers.base import LIMIT_TOL, joint_box
-from toolkit.solvers.network import (
+from toolkit.methods.base import LIMIT_TOL, joint_box
+from toolkit.methods.neural.network import (
     DAMPING_EPS,
     FastVPRNNTick,
     damp_w,
     damping_rho2,
     singular_value_sq,
 )
-from toolkit.solvers.nullspace import damped_pinv, scale_into_box
+from toolkit.methods.nullspace import damped_pinv, scale_into_box
+from toolkit.methods.registry import make_method
+from toolkit.model.kinematics import MU_EPS, Kinematics
+from toolkit.problem import load_problem
+from toolkit.sim.loop import run
 
 SINGULAR_Q0 = [0.3, 1.3, 0.2, 0.0, -0.2, 0.0, 0.1]
 

@@ -21,10 +21,10 @@ from problems import (
     random_configurations,
     trajectory_states,
 )
-from toolkit import kkt
-from toolkit.qp import TickQPBuilder
-from toolkit.solvers import Status, available_methods, make_method
-from toolkit.solvers.qp_base import TOLERANCES, classify, solver_settings
+from toolkit.methods.qp.base import TOLERANCES, classify, solver_settings
+from toolkit.methods.registry import Status, available_methods, make_method
+from toolkit.tickqp import TickQPBuilder
+from toolkit.tickqp import residuals as kkt
 
 FAST_METHODS = [m for m in ("daqp-direct", "quadprog-direct", "proxqp-warm")
                 if m in available_methods()]
@@ -170,7 +170,7 @@ def test_duals_follow_qpsolvers_signs(high_accuracy_results, tangent_groups):
 def test_kkt_residuals_equal_qpsolvers_solution():
     """kkt.residuals (compiled SX), kkt.residuals_np and qpsolvers.Solution agree."""
     rng = np.random.default_rng(3)
-    from toolkit.qp import ReducedQP
+    from toolkit.tickqp import ReducedQP
 
     for _ in range(20):
         M = rng.normal(size=(7, 7))
@@ -454,7 +454,7 @@ def test_fast_methods_meet_high_accuracy_and_agree(name, tangent_groups):
     qpbenchmark's high-accuracy residuals (1e-9, recomputed independently by
     qpsolvers.Solution from its x, y, z_box) on every tick and gives qp-proxqp's and
     qp-daqp's q_dot."""
-    from toolkit.simulate import run
+    from toolkit.sim.loop import run
 
     pr, _ = tangent_groups[0]
     res = run(pr.with_(duration=40 * pr.dt), name, check_feasibility=False)
@@ -485,7 +485,7 @@ def test_fast_methods_meet_high_accuracy_and_agree(name, tangent_groups):
 def test_prepare_does_every_one_off_build(name):
     """After prepare() and reset(), a run's ticks build nothing: no buffer or solver set-up
     (the method's own counter) and no new compiled or buffered CasADi Function."""
-    from toolkit import fastpath
+    from toolkit.core import cache as fastpath
 
     pr = base_problem().with_(duration=0.05)
     m = make_method(name, pr)

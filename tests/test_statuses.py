@@ -1,4 +1,4 @@
-"""One status table for every method; limits, singular states and strict JSON (issue 17).
+"""One status table for every method; limits, singular states and strict JSON.
 
 * a tick whose command leaves the joint-limit box is never ``ok``/``optimal`` (one guard,
   :meth:`Method.step`), checked here as a property over every shipped problem and method;
@@ -18,12 +18,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from toolkit.kinematics import Kinematics
+from toolkit.core.runfile import NON_FINITE_KEY, dumps, load_series
+from toolkit.methods.base import LIMIT_TOL, TASK_TOL, Method, Status, TickSolution, joint_box
+from toolkit.methods.registry import available_methods
+from toolkit.model.kinematics import Kinematics
 from toolkit.problem import list_problems, load_problem
-from toolkit.runfile import NON_FINITE_KEY, dumps, load_series
-from toolkit.simulate import run
-from toolkit.solvers import available_methods
-from toolkit.solvers.base import LIMIT_TOL, TASK_TOL, Method, Status, TickSolution, joint_box
+from toolkit.sim.loop import run
 
 SUCCESS = {"ok", "optimal"}
 #: the exactly singular start: near_singular's q0 with the arm and tool straight
@@ -197,7 +197,7 @@ def test_exact_singular_start_does_not_freeze(method):
 
 
 def test_singular_run_json_and_run_file_are_strict(tmp_path, capsys):
-    from toolkit.cli import main
+    from toolkit.apps.cli import main
 
     out = tmp_path / "run.npz"
     rc = main(["run", "near_singular", "--method", "vprnn", "--duration", "0.02", "--json",
@@ -223,9 +223,9 @@ def test_dumps_replaces_non_finite_numbers_by_null_with_a_flag():
 
 def test_the_guards_box_check_equals_the_box_definition():
     """Method.step's precomputed per-joint check is box_violation(x, *joint_box(problem, q))."""
+    from toolkit.methods.base import box_violation, joint_box
+    from toolkit.methods.registry import make_method
     from toolkit.problem import load_problem
-    from toolkit.solvers import make_method
-    from toolkit.solvers.base import box_violation, joint_box
 
     p = load_problem("paper_sinusoid")
     m = make_method("vprnn", p)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from toolkit.study import STUDIES, StudyError, load_study
+from toolkit.experiments.study import STUDIES, StudyError, load_study
 
 
 @pytest.mark.parametrize("name", [s for s in STUDIES if s != "solvers"] + ["solvers"])
@@ -38,9 +38,9 @@ def test_quick_study_writes_a_report(name, tmp_path):
 def _check_pareto_dynamic_rows(mod, out: Path) -> None:
     """The pareto study's dynamic rows exist, obey the dynamic rule recomputed from their own
     series, and their plan is the kinematic run of the same method and gain."""
-    from toolkit.nlp import reference_floors
+    from toolkit.core.runfile import load_series
     from toolkit.problem import load_problem
-    from toolkit.runfile import load_series
+    from toolkit.reference import reference_floors
 
     with open(out / "pareto.csv") as f:
         rows = list(csv.DictReader(f))
@@ -107,7 +107,7 @@ def test_study_runs_as_a_script(tmp_path):
 
 
 def _row(result: dict):
-    from toolkit.sweep import SweepRow
+    from toolkit.experiments.sweep import SweepRow
 
     return SweepRow(key="k", params={}, result=result)
 
@@ -128,7 +128,7 @@ def test_paper_claims_verdicts_and_conditions_on_a_synthetic_table():
             "rnn-jin-rcm": _res(5e-4, 5e-4, 0.345, 3.0), "nullspace": _res(7e-5, 5e-7, 0.3401, 1.0005),
             "proxqp-warm": _res(6.01e-6, 1.2e-6, 0.3399, 1.0)}
     rows = {f"{p}__{m}": _row(r) for p in ("paper_sinusoid", "random_start") for m, r in base.items()}
-    from toolkit.nlp import ZohFloors
+    from toolkit.reference import ZohFloors
 
     # per-task floors: tracking 5 um; RCM 0.4 um (RCM figures below differ by 0.2-0.5 um)
     fl = ZohFloors(tracking=floor, rcm=4e-7)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from toolkit.sweep import (
+from toolkit.experiments.sweep import (
     SweepError,
     Task,
     demo_task,
@@ -33,7 +33,7 @@ def test_task_seed_is_stable():
     assert task_seed("a", 0) == task_seed("a", 0)
     assert task_seed("a", 0) != task_seed("a", 1) != task_seed("b", 0)
     # Pinned value: sha256-based, independent of PYTHONHASHSEED and of the process.
-    out = subprocess.run([sys.executable, "-c", "from toolkit.sweep import task_seed; "
+    out = subprocess.run([sys.executable, "-c", "from toolkit.experiments.sweep import task_seed; "
                           "print(task_seed('a', 0))"], capture_output=True, text=True,
                          env={**os.environ, "PYTHONHASHSEED": "123"}, check=True)
     assert int(out.stdout) == task_seed("a", 0)
@@ -97,7 +97,7 @@ def test_interrupted_sweep_resumes_without_loss_or_duplicates(tmp_path: Path):
 def test_sigkill_mid_sweep_then_resume(tmp_path: Path):
     cache = tmp_path / "cache"
     script = textwrap.dedent(f"""
-        from toolkit.sweep import Task, demo_task, run_sweep, task_seed
+        from toolkit.experiments.sweep import Task, demo_task, run_sweep, task_seed
         tasks = [Task(f"seed={{i}}", {{"seed": task_seed(f"seed={{i}}", 7), "n": 500,
                                       "sleep": 0.25}}) for i in range(10)]
         run_sweep(tasks, demo_task, cache_dir={str(cache)!r}, jobs=1, progress=False)
@@ -199,7 +199,7 @@ def test_dask_local_cluster_matches_local(tmp_path: Path):
     assert [r.result for r in rows] == [r.result for r in local]
 
 
-# ---------------------------------------------------------------------------- issue 17
+# ---------------------------------------------------------------------------- hostile caches
 def _alive(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/status").read_text()
@@ -216,7 +216,7 @@ def test_workers_die_with_their_parent(tmp_path: Path):
     script = textwrap.dedent(f"""
         import os, time
         from pathlib import Path
-        from toolkit.sweep import run_sweep
+        from toolkit.experiments.sweep import run_sweep
         def slow(params):
             Path({str(pids)!r}, str(os.getpid())).touch()
             time.sleep(30)
@@ -250,7 +250,7 @@ def test_workers_die_with_their_parent(tmp_path: Path):
 
 
 def test_second_sweep_on_a_folder_is_refused(tmp_path: Path):
-    from toolkit.sweep import cache_lock
+    from toolkit.experiments.sweep import cache_lock
 
     cache = tmp_path / "cache"
     cache.mkdir()
@@ -266,7 +266,7 @@ def test_lock_held_by_another_process_exits_2(tmp_path: Path):
     holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
         import time
         from pathlib import Path
-        from toolkit.sweep import cache_lock
+        from toolkit.experiments.sweep import cache_lock
         with cache_lock(Path({str(cache)!r})):
             Path({str(cache)!r}, "held").touch()
             time.sleep(30)
@@ -295,8 +295,8 @@ def test_stale_temporaries_are_cleaned(tmp_path: Path):
 
 def test_rows_record_the_computing_commit_and_older_files_still_load(tmp_path: Path):
     """Each cached row names the commit and date that computed it; a file without it loads."""
-    from toolkit.provenance import git_commit
-    from toolkit.study import row_groups, rows_provenance_text
+    from toolkit.core.provenance import git_commit
+    from toolkit.experiments.study import row_groups, rows_provenance_text
 
     tasks = _tasks(3)
     rows = run_sweep(tasks, demo_task, cache_dir=tmp_path, jobs=1, progress=False)

@@ -22,7 +22,7 @@ from functools import cache
 import pytest
 
 from tests.problems import base_problem
-from toolkit.simulate import run
+from toolkit.sim.loop import run
 
 DURATION = 1.0
 #: method -> (how its T3 weight is set, required relative rise of mean mu)

@@ -14,9 +14,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from toolkit.exceptions import ProblemError
+from toolkit.core.exceptions import ProblemError
+from toolkit.model.trajectories import Trajectory, file_sha256, fit_spline, knot_grid, read_samples
 from toolkit.problem import PROBLEMS_DIR, load_problem, problem_from_dict
-from toolkit.trajectories import Trajectory, file_sha256, fit_spline, knot_grid, read_samples
 
 BASE = tomllib.loads((PROBLEMS_DIR / "paper_sinusoid.toml").read_text())
 TIP0 = problem_from_dict(copy.deepcopy(BASE)).trajectory.center  # the sinusoid starts at the tip
@@ -312,7 +312,7 @@ def test_unreachable_recording_is_refused_at_load(tmp_path):
 # ---------------------------------------------------------------------------- closed loop
 def test_short_recorded_run_stays_within_bounds():
     """vprnn on the shipped recorded problem for 0.5 s: tracking <= 5 mm, RCM <= 15 mm."""
-    from toolkit.simulate import run
+    from toolkit.sim.loop import run
 
     p = load_problem("problems/recorded_suture.toml").with_(duration=0.5)
     s = run(p, "vprnn").summary

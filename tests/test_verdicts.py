@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from toolkit.verdicts import VERDICTS, Outcome, compare, verdict_best, verdict_bound
+from toolkit.analysis.verdicts import VERDICTS, Outcome, compare, verdict_best, verdict_bound
 
 
 def test_compare_win_tie_loss_lower_better():

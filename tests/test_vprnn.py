@@ -11,12 +11,12 @@ import qpsolvers
 from scipy.integrate import solve_ivp
 
 from problems import base_problem, qpsolvers_residuals
-from toolkit import kkt
-from toolkit.exceptions import OptionError
-from toolkit.qp import PaperTick, ReducedQP, TickQPBuilder, tick_symbols
-from toolkit.simulate import run
-from toolkit.solvers import available_methods, make_method
-from toolkit.solvers.network import Clock, delta_update, phi
+from toolkit.core.exceptions import OptionError
+from toolkit.methods.neural.network import Clock, delta_update, phi
+from toolkit.methods.registry import available_methods, make_method
+from toolkit.sim.loop import run
+from toolkit.tickqp import PaperTick, ReducedQP, TickQPBuilder, tick_symbols
+from toolkit.tickqp import residuals as kkt
 
 
 def _collect(problem, method):

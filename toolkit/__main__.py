@@ -2,6 +2,6 @@
 
 import sys
 
-from toolkit.cli import main
+from toolkit.apps.cli import main
 
 sys.exit(main())

@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
+from toolkit.methods.base import Method, Status, TickSolution, check_options
 from toolkit.problem import Problem
-from toolkit.qp import QPTick
-from toolkit.solvers.base import Method, Status, TickSolution, check_options
+from toolkit.tickqp import QPTick
 
 
 class DLS(Method):

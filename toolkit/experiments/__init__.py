@@ -1,0 +1,1 @@
+"""Layer 8, many runs: resumable sweeps, the studies' shared helpers, report writing."""

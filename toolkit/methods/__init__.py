@@ -1,0 +1,2 @@
+"""Layer 5, the online methods: one interface (:mod:`toolkit.methods.base`), the registry
+(:mod:`toolkit.methods.registry`), and one sub-package or module per family."""

@@ -1,0 +1,326 @@
+"""Registry of online methods: the built-in families, installed plugins, run-time registrations.
+
+Three sources, one :class:`MethodRegistry`:
+
+* **built-in families**: each module of :data:`FAMILIES` defines ``methods() -> dict[str,
+  factory]`` with ``factory(problem, **options) -> Method``. A family whose backend is
+  missing is skipped (import guarded), and asking for one of its names raises
+  :class:`SolverNotFound` with the ``pip install`` hint.
+* **plugins**: entry points of the group ``rcmkit.methods`` (:data:`ENTRY_POINT_GROUP`) of
+  any installed distribution. An entry point's object is either a factory (the method
+  takes the entry point's name) or a family (a module, or an object, with ``methods()``).
+* **run time**: :func:`register_method` (scripts, notebooks; this process only).
+
+A broken plugin (its import fails, its ``methods()`` raises or returns no dict, a name
+clashes with a built-in or an earlier plugin) does not break the others: it is kept as a
+:class:`PluginProblem`, shown by ``rcmkit list`` (on stderr) and raised by
+:func:`make_method` only when that plugin's method is asked for. The contract a method
+answers is written down in ``docs/METHODS.md``.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+import importlib.metadata as md
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from types import ModuleType
+from typing import Any
+
+from toolkit.core.exceptions import PluginError, SolverNotFound, UnknownMethodError
+from toolkit.methods.base import Method, Status, TickSolution
+from toolkit.problem import Problem
+
+__all__ = ["ENTRY_POINT_GROUP", "FAMILIES", "Method", "MethodEntry", "MethodRegistry",
+           "PluginProblem", "REGISTRY", "Status", "TickSolution", "available_methods",
+           "make_method", "register_method", "registry"]
+
+#: Family modules, in the order `rcmkit list` shows them.
+FAMILIES = (
+    "toolkit.methods.neural.vprnn",
+    "toolkit.methods.neural.baselines",
+    "toolkit.methods.neural.rnn_jin",
+    "toolkit.methods.nullspace",
+    "toolkit.methods.qp.proxqp_warm",
+    "toolkit.methods.qp.direct",
+    "toolkit.methods.qp.qpsolvers_backend",
+    "toolkit.methods.qp.cvxpy_backend",
+    "toolkit.methods.mpc",  # receding-horizon NMPC
+)
+#: The entry-point group plugins declare their methods in.
+ENTRY_POINT_GROUP = "rcmkit.methods"
+
+Factory = Callable[..., Method]
+
+
+@dataclass(frozen=True)
+class MethodEntry:
+    """One registered method.
+
+    Attributes:
+        name: the method name (``--method NAME``).
+        factory: ``factory(problem, **options) -> Method``.
+        kind: ``builtin``, ``plugin`` or ``runtime``.
+        origin: where it comes from, e.g. ``toolkit.methods.neural.vprnn``, ``rcmkit-dls 0.1.0
+            (entry point dls = rcmkit_dls:DLS)``, ``registered at run time``.
+    """
+
+    name: str
+    factory: Factory
+    kind: str
+    origin: str
+
+
+@dataclass(frozen=True)
+class PluginProblem:
+    """A plugin entry point (or one name of it) that could not be registered.
+
+    Attributes:
+        names: the method names it would have provided (the entry point's name when its
+            object could not be loaded).
+        origin: distribution, version and entry point.
+        message: what went wrong (one line).
+        blocks: whether asking for ``names`` fails (False for a name clash: the earlier
+            method of that name stays usable).
+    """
+
+    names: tuple[str, ...]
+    origin: str
+    message: str
+    blocks: bool = True
+
+    def line(self) -> str:
+        """The one-line report."""
+        return f"plugin {self.origin}: {self.message}"
+
+
+def _one_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0]}" if text else type(e).__name__
+
+
+def _dist_label(ep: md.EntryPoint) -> str:
+    dist = getattr(ep, "dist", None)
+    head = f"{dist.name} {dist.version}" if dist is not None else "(unknown distribution)"
+    return f"{head} (entry point {ep.name} = {ep.value})"
+
+
+class MethodRegistry:
+    """Name -> :class:`MethodEntry` for every method, with the plugins' problems.
+
+    Loaded lazily on first use (built-ins first, then plugins in distribution-name order);
+    :meth:`reload` reads the families and the entry points again (run-time registrations
+    are kept).
+
+    Args:
+        families: built-in family modules.
+        group: the entry-point group of plugins (None: no plugins).
+    """
+
+    def __init__(self, families: Iterable[str] = FAMILIES, group: str | None = ENTRY_POINT_GROUP):
+        self.families = tuple(families)
+        self.group = group
+        self._entries: dict[str, MethodEntry] | None = None
+        self._runtime: dict[str, MethodEntry] = {}
+        self._problems: list[PluginProblem] = []
+        self._missing: dict[str, str] = {}  # family module -> import error (backend missing)
+
+    # ------------------------------------------------------------------ loading
+    def reload(self) -> None:
+        """Forget the loaded families and plugins; the next use reads them again."""
+        self._entries = None
+
+    def _load(self) -> dict[str, MethodEntry]:
+        if self._entries is not None:
+            return self._entries
+        entries: dict[str, MethodEntry] = {}
+        self._problems = []
+        self._missing = {}
+        for mod_name in self.families:
+            try:
+                mod = importlib.import_module(mod_name)
+            except ModuleNotFoundError as e:
+                if e.name != mod_name:
+                    self._missing[mod_name] = str(e)
+                continue
+            for name, fac in mod.methods().items():
+                entries[name] = MethodEntry(name, fac, "builtin", mod_name)
+        if self.group is not None:
+            self._load_plugins(entries)
+        entries.update(self._runtime)  # run-time registrations shadow (replace=True)
+        self._entries = entries
+        return entries
+
+    def _load_plugins(self, entries: dict[str, MethodEntry]) -> None:
+        assert self.group is not None
+        eps = sorted(md.entry_points(group=self.group),
+                     key=lambda ep: (getattr(getattr(ep, "dist", None), "name", "") or "", ep.name))
+        for ep in eps:
+            origin = _dist_label(ep)
+            try:
+                obj = ep.load()
+            except Exception as e:  # noqa: BLE001 - a broken plugin must not break the others
+                self._problems.append(PluginProblem((ep.name,), origin, f"cannot load: {_one_line(e)}"))
+                continue
+            is_method_class = isinstance(obj, type) and issubclass(obj, Method)
+            if isinstance(obj, ModuleType) or (callable(getattr(obj, "methods", None))
+                                               and not is_method_class):
+                try:
+                    found = obj.methods()
+                    if not isinstance(found, dict):
+                        raise TypeError(f"methods() returned {type(found).__name__}, not a dict")
+                except Exception as e:  # noqa: BLE001
+                    self._problems.append(PluginProblem((ep.name,), origin,
+                                                        f"methods() failed: {_one_line(e)}"))
+                    continue
+            elif callable(obj):
+                found = {ep.name: obj}
+            else:
+                self._problems.append(PluginProblem((ep.name,), origin,
+                                                    f"{type(obj).__name__} object is neither a "
+                                                    "method factory nor a family with methods()"))
+                continue
+            for name, fac in found.items():
+                if not isinstance(name, str) or not callable(fac):
+                    self._problems.append(PluginProblem((str(name),), origin,
+                                                        f"method '{name}' has no callable factory"))
+                elif name in entries:
+                    prev = entries[name]
+                    self._problems.append(PluginProblem(
+                        (name,), origin, f"method '{name}' clashes with the {prev.kind} method "
+                        f"from {prev.origin}; ignored", blocks=False))
+                else:
+                    entries[name] = MethodEntry(name, fac, "plugin", origin)
+
+    # ------------------------------------------------------------------ queries
+    def entries(self) -> dict[str, MethodEntry]:
+        """Every usable method, in `rcmkit list` order (a copy)."""
+        return dict(self._load())
+
+    def names(self) -> list[str]:
+        """Names of the methods that can run here."""
+        return list(self._load())
+
+    def problems(self, names: Iterable[str] | None = None) -> list[PluginProblem]:
+        """The plugins' problems (only those concerning ``names`` when given)."""
+        self._load()
+        if names is None:
+            return list(self._problems)
+        wanted = set(names)
+        return [p for p in self._problems if wanted & set(p.names)]
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._load()
+
+    # ------------------------------------------------------------------ changes
+    def register(self, name: str, factory: Factory, *, replace: bool = False) -> MethodEntry:
+        """Register ``factory`` under ``name`` for this process.
+
+        Registering a name again at run time replaces the earlier run-time registration
+        (re-running a notebook cell); a built-in or plugin name needs ``replace=True``.
+
+        Raises:
+            PluginError: not a name, not callable, or a built-in / plugin name without
+                ``replace``.
+        """
+        if not isinstance(name, str) or not name.strip() or "," in name or name != name.strip():
+            raise PluginError(f"a method name must be a non-empty string without commas or "
+                              f"surrounding spaces, got {name!r}")
+        if not callable(factory):
+            raise PluginError(f"the factory of method '{name}' is not callable "
+                              f"({type(factory).__name__})")
+        current = self._load().get(name)
+        if current is not None and current.kind != "runtime" and not replace:
+            raise PluginError(f"method '{name}' already exists ({current.kind}, from "
+                              f"{current.origin}); pass replace=True to shadow it")
+        entry = MethodEntry(name, factory, "runtime", "registered at run time")
+        self._runtime[name] = entry
+        self._load()[name] = entry
+        return entry
+
+    def unregister(self, name: str) -> None:
+        """Drop a run-time registration (a shadowed built-in or plugin comes back).
+
+        Raises:
+            PluginError: ``name`` was not registered at run time.
+        """
+        if name not in self._runtime:
+            raise PluginError(f"method '{name}' was not registered at run time")
+        del self._runtime[name]
+        self.reload()
+
+    # ------------------------------------------------------------------ use
+    def make(self, name: str, problem: Problem, **options: Any) -> Method:
+        """Instantiate method ``name`` for ``problem``.
+
+        Raises:
+            UnknownMethodError: no such method (message lists the available ones).
+            SolverNotFound: the method's backend is not installed.
+            PluginError: the plugin providing ``name`` is broken, its factory raised
+                (not an :class:`~toolkit.core.exceptions.RcmkitError`) or returned no Method.
+        """
+        reg = self._load()
+        entry = reg.get(name)
+        if entry is None:
+            blocking = [p for p in self.problems([name]) if p.blocks]
+            if blocking:
+                raise PluginError(blocking[0].line())
+            if difflib.get_close_matches(name, list(reg), n=1, cutoff=0.8):
+                raise UnknownMethodError(name, list(reg))
+            if name.startswith(("qp-", "cvxpy-")):
+                raise SolverNotFound(
+                    f"method '{name}' needs a solver that is not installed here "
+                    f"(pip install 'qpsolvers[open_source_solvers]' cvxpy); available: {', '.join(reg)}"
+                )
+            raise UnknownMethodError(name, list(reg))
+        if entry.kind == "builtin":
+            return entry.factory(problem, **options)
+        from toolkit.core.exceptions import RcmkitError
+
+        try:
+            method = entry.factory(problem, **options)
+        except RcmkitError:
+            raise  # the plugin's own one-line error (e.g. OptionError from check_options)
+        except Exception as e:  # noqa: BLE001 - a plugin's fault is reported in one line
+            raise PluginError(f"method '{name}' from {entry.origin} failed to build: "
+                              f"{_one_line(e)}") from e
+        if not isinstance(method, Method):
+            raise PluginError(f"method '{name}' from {entry.origin} returned "
+                              f"{type(method).__name__}, not a toolkit.methods.base.Method")
+        if method.name != name:  # tables and run files name a method as it was asked for
+            setattr(method, "name", name)  # noqa: B010 - an instance attribute over the ClassVar
+        return method
+
+
+#: The registry of this process (``rcmkit`` and every study use it).
+REGISTRY = MethodRegistry()
+
+
+def registry() -> dict[str, Factory]:
+    """Name -> factory for every available method (a copy)."""
+    return {name: e.factory for name, e in REGISTRY.entries().items()}
+
+
+def available_methods() -> list[str]:
+    """Names of the methods that can run here."""
+    return REGISTRY.names()
+
+
+def make_method(name: str, problem: Problem, **options: Any) -> Method:
+    """Instantiate method ``name`` for ``problem`` (see :meth:`MethodRegistry.make`)."""
+    return REGISTRY.make(name, problem, **options)
+
+
+def register_method(name: str, factory: Factory, *, replace: bool = False) -> MethodEntry:
+    """Register ``factory(problem, **options) -> Method`` as method ``name`` in this process.
+
+    The method is then known to :func:`make_method`, :func:`toolkit.sim.loop.run`,
+    :func:`toolkit.apps.compare.compare` and ``rcmkit list`` in this process. Worker processes
+    of a parallel sweep do not see it: for a method the studies run, install a plugin (see
+    ``docs/METHODS.md``).
+
+    Raises:
+        PluginError: see :meth:`MethodRegistry.register`.
+    """
+    return REGISTRY.register(name, factory, replace=replace)

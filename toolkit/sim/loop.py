@@ -1,0 +1,323 @@
+"""Kinematic closed-loop simulator: each tick a method returns q_dot and q integrates.
+
+``q_{k+1} = q_k + dt * q_dot_k`` at the problem's tick dt (default 1 ms = the 1 kHz FRI
+rate). A run stores the states q_0..q_N (N = ticks), the commands q_dot_0..q_dot_{N-1},
+the desired tip, the trocar point, the per-state metrics recomputed from q with the
+kinematics (tip, tracking error, RCM distance, manipulability, limit margins) and the
+per-tick solver status, KKT residual and tick time. The time series is written as an
+``.npz`` run file (:mod:`toolkit.core.runfile`) with a ``meta`` JSON string.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from toolkit.core.params import RcmForm
+from toolkit.core.provenance import machine, versions
+from toolkit.core.runfile import save_series
+from toolkit.methods.base import Method, Status, TickSolution
+from toolkit.model.kinematics import Kinematics
+from toolkit.model.metrics import HARD_LIMIT_TOL, limit_margins, state_metrics, summarize
+from toolkit.problem import Problem
+
+SERIES_KEYS = (
+    "t", "q", "qdot", "tip", "tip_des", "rcm_point", "tracking_error", "rcm_error",
+    "manipulability", "position_margin", "velocity_margin", "status", "kkt_residual", "tick_us",
+    "fallback_used", "jjt_cond", "near_singular", "tick_feasible",
+)
+
+
+@dataclass
+class RunResult:
+    """A finished closed-loop run.
+
+    Attributes:
+        series: the time series (see :data:`SERIES_KEYS`); state arrays have N + 1 rows,
+            per-tick arrays (qdot, status, kkt_residual, tick_us) have N.
+        summary: the DESIGN §5 summary.
+        meta: robot, tool length, RCM form, method parameters, versions.
+    """
+
+    series: dict[str, np.ndarray]
+    summary: dict[str, Any]
+    meta: dict[str, Any]
+
+    def save(self, path: str | Path) -> None:
+        """Write the time series and meta to ``path`` (.npz), atomically.
+
+        A dynamic-regime run also writes the integrated model beside it (``<stem>.urdf``) and
+        records that absolute path as ``meta["dynamics"]["urdf"]``.
+        """
+        dyn = self.meta.get("dynamics")
+        if dyn and dyn.get("urdf"):
+            import shutil
+
+            src = Path(dyn["urdf"])
+            dst = Path(path).with_suffix(".urdf").resolve()
+            if src.resolve() != dst and src.is_file():
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(src, dst)
+                dyn["urdf"] = str(dst)
+        save_series(path, self.series, self.meta, self.summary)
+
+
+#: Statuses after which the simulator's fallback method (if any) supplies the command.
+FALLBACK_STATUSES = frozenset({Status.FAILED, Status.NAN, Status.TIMEOUT})
+#: cond(J J^T) above this flags a state as near-singular (cond(J) > 100).
+NEAR_SINGULAR_COND = 1e4
+
+
+def run(problem: Problem, method: Method | str, progress: bool = False,
+        on_tick: Callable[[int, TickSolution], None] | None = None, *,
+        fallback: Method | str | None = None, time_budget_us: float | None = None,
+        check_feasibility: bool = True, regime: str | None = None,
+        stop_at_limit: bool = False, deadline_us: float | None = None,
+        **method_options: Any) -> RunResult:
+    """Run ``method`` in closed loop on ``problem`` for ``problem.n_ticks`` ticks.
+
+    Args:
+        problem: the scenario.
+        method: a :class:`Method` or a registered method name.
+        progress: show a progress bar.
+        on_tick: optional callback ``(k, solution)`` after each tick.
+        fallback: a method (or name) that supplies the command on ticks whose status is
+            ``failed``, ``nan`` or ``timeout`` (its time counts in the tick). It is stepped on
+            those ticks only, so prefer a stateless one (a QP solver, not a neural network,
+            whose state would integrate over the gap). Without one, a failed tick commands the
+            method's own finite fallback (QP methods: the least-squares relaxation within the
+            box), and a tick that raised, returned a non-finite command or timed out commands
+            q_dot = 0 (the arm holds still: the safe stop of a velocity-controlled robot).
+        time_budget_us: per-tick budget [us]; a tick that takes longer gets status
+            ``timeout`` and its late command is discarded (fallback or zero).
+        check_feasibility: after the run, check every tick's tasks for feasibility within
+            the box (series ``tick_feasible``, summary ``infeasible_ticks``).
+        regime: ``kinematic`` (q_dot integrated exactly) or ``dynamic`` (the rigid-body plant
+            under the compliance controller, :mod:`toolkit.sim.dynamics.run`); default the
+            problem's ``[dynamics] regime``. Both regimes call the method the same way; in the
+            dynamic one ``q``, ``qdot`` are the plant's true state and the series gain
+            ``q_ref``, ``qdot_ref``, ``q_measured``, ``tau`` ... (see ``dynamic_series``).
+        stop_at_limit: end the run after the first tick whose command exceeds the robot's
+            velocity limits or takes q beyond its position limits (by more than
+            :data:`toolkit.model.metrics.HARD_LIMIT_TOL`), as the real robot stops there; the
+            series holds every tick up to and including that one (summary
+            ``stopped_at_limit``; ``first_limit_violation_s`` is reported either way).
+            In the dynamic regime the hard limits are those of the plant's true state: the
+            run ends after the first tick whose resulting q leaves q_min/q_max or whose q̇
+            leaves qd_max (:func:`toolkit.sim.dynamics.run.limit_stop`; the method's command is
+            a reference there, not what the joints do). Either way the series are cut after
+            that tick and ``meta`` / the summary give ``stopped_at_tick`` (the last tick run)
+            and ``stop_reason``.
+        deadline_us: a tick slower than this [us] counts in the summary's
+            ``deadline_misses`` (default: the problem's dt; the command is still used, unlike
+            ``time_budget_us``).
+        **method_options: passed to the method factory when ``method`` is a name.
+
+    Returns:
+        The :class:`RunResult`. A method that raises inside a tick gets status ``failed`` for
+        that tick and the run goes on; a non-finite q_dot gets status ``nan``. No NaN or inf
+        ever enters q or q_dot.
+
+    Raises:
+        ProblemError: a non-finite start q0 or trocar point (the run does not start), or an
+            unknown regime.
+        DynamicsError: dynamic-regime settings the plant refuses (before the first tick). A
+            controller failure or a diverging plant ends the run early and cleanly
+            (``summary["ended_early"]``, the series cut at the last finite state).
+    """
+    from toolkit.core.exceptions import ProblemError
+    from toolkit.methods.registry import make_method
+
+    if not (np.all(np.isfinite(problem.q0)) and np.all(np.isfinite(problem.r_rcm))):
+        raise ProblemError("q0 and the trocar point must be finite", path=problem.path, field="start")
+    regime = regime or problem.dynamics.regime
+    if regime not in ("kinematic", "dynamic"):
+        raise ProblemError(f"unknown regime '{regime}'; allowed: kinematic, dynamic",
+                           path=problem.path, field="dynamics.regime")
+    m = make_method(method, problem, **method_options) if isinstance(method, str) else method
+    fb = make_method(fallback, problem) if isinstance(fallback, str) else fallback
+    nq = problem.robot.nq
+    N = problem.n_ticks
+    dt = problem.dt
+    times = problem.times()
+    q = np.empty((N + 1, nq))
+    qdot = np.zeros((N, nq))
+    status = np.empty(N, dtype=object)
+    kkt = np.full(N, np.nan)
+    tick_us = np.zeros(N)
+    used_fb = np.zeros(N, dtype=bool)
+    errors: dict[str, int] = {}
+    q[0] = problem.q0
+    # Every one-off piece of work (compilation, loading, solver set-up, first calls) is done
+    # before t = 0 and reported as setup_s, never hidden in the first tick.
+    t_setup = time.perf_counter()
+    m.prepare()
+    if fb is not None:
+        fb.prepare()
+    m.reset(problem.q0.copy())
+    if fb is not None:
+        fb.reset(problem.q0.copy())
+    setup_s = time.perf_counter() - t_setup
+    it = range(N)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc=f"{m.name} on {problem.name}", unit="tick", mininterval=0.5)
+    clock = time.perf_counter
+    zeros = np.zeros(nq)
+
+    def command(k: int, tk: float, qk: np.ndarray) -> np.ndarray:
+        """Tick k's command from the method (statuses, budget, fallback), recorded in the series."""
+        t0 = clock()
+        sol = m.step(k, tk, qk)  # never raises; x is finite (Method.step)
+        t1 = clock()
+        if "traceback" in sol.extras:  # the method raised inside the tick
+            errors.setdefault(sol.extras["error"][:200], k)
+        x = sol.x
+        if time_budget_us is not None and (t1 - t0) * 1e6 > time_budget_us:
+            sol.status = Status.TIMEOUT
+        if sol.status is Status.TIMEOUT:
+            x = zeros  # a late command is discarded
+        if sol.status in FALLBACK_STATUSES:
+            # Without a fallback method the method's own finite fallback command stands
+            # (zeros for a raise or a non-finite command).
+            if fb is not None:
+                # Method.step never raises and always returns a finite (n,) command
+                x = fb.step(k, tk, qk).x
+                t1 = clock()  # the fallback's time counts in the tick
+                used_fb[k] = True
+        if not np.all(np.isfinite(qk + dt * x)):  # overflow of a finite but absurd command
+            sol.status = Status.NAN
+            x = zeros
+        qdot[k] = x
+        status[k] = str(sol.status)
+        r = sol.kkt_residual
+        # A residual describes the method's own point: recorded only when that point is the
+        # command actually sent (not after a timeout, a NaN, an overflow or a fallback).
+        if r is not None and math.isfinite(r) and x is sol.x:
+            kkt[k] = r
+        tick_us[k] = (t1 - t0) * 1e6
+        if on_tick is not None:
+            on_tick(k, sol)
+        return x
+
+    dyn_run = None
+    stopped = False
+    stop_reason: str | None = None
+    if regime == "dynamic":
+        from toolkit.sim.dynamics.run import run_dynamic
+
+        dyn_run = run_dynamic(problem, command, stop_at_limit=stop_at_limit)
+        n = dyn_run.meta["ticks"]
+        stopped = bool(dyn_run.meta["stopped"])
+        stop_reason = dyn_run.meta["stop_reason"]
+        q = dyn_run.series["q"]
+        qdot, status, kkt, tick_us, used_fb = qdot[:n], status[:n], kkt[:n], tick_us[:n], used_fb[:n]
+        times = times[:n + 1]
+    else:
+        for k in it:
+            x = command(k, float(times[k]), q[k])
+            q[k + 1] = q[k] + dt * x
+            if stop_at_limit and (np.any(np.abs(x) > problem.qd_max + HARD_LIMIT_TOL)
+                                  or np.any(q[k + 1] > problem.q_max + HARD_LIMIT_TOL)
+                                  or np.any(q[k + 1] < problem.q_min - HARD_LIMIT_TOL)):
+                stopped = True
+                stop_reason = "the command or the state it reached left the robot's hard limits"
+                n = k + 1
+                q, qdot, status, kkt = q[:n + 1], qdot[:n], status[:n], kkt[:n]
+                tick_us, used_fb, times = tick_us[:n], used_fb[:n], times[:n + 1]
+                break
+    kin = Kinematics(problem.robot)
+    tip_des = problem.trajectory.sample(times)
+    met = state_metrics(kin, q, problem.r_rcm, tip_des)
+    marg = limit_margins(q, qdot, problem.q_min, problem.q_max, problem.qd_max)
+    series = {
+        "t": times, "q": q, "qdot": qdot, "tip": met["tip"], "tip_des": tip_des,
+        "rcm_point": np.asarray(problem.r_rcm, dtype=float),
+        "tracking_error": met["tracking_error"], "rcm_error": met["rcm_error"],
+        "manipulability": met["manipulability"], **marg,
+        "status": status.astype(str), "kkt_residual": kkt, "tick_us": tick_us,
+        "fallback_used": used_fb,
+    }
+    series.update(tick_conditions(problem, q, qdot, times, check_feasibility))
+    if dyn_run is not None:
+        from toolkit.sim.dynamics.run import dynamic_series
+
+        dynamic_series(series, dyn_run, problem)
+    meta = {
+        "problem": problem.meta(),
+        "method": m.meta(),
+        "rcm_form": problem.rcm_form.value,
+        "robot": problem.robot.record(),
+        "tool_length": problem.robot.tool_length,
+        "fallback": None if fb is None else fb.name,
+        "time_budget_us": time_budget_us,
+        "versions": versions(),
+        "machine": machine(),
+        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "tick_errors": errors,
+        "regime": regime,
+    }
+    if dyn_run is not None:
+        meta["dynamics"] = dyn_run.meta
+    summary = summarize(series, problem.name, m.name, dt, setup_s=setup_s,
+                        deadline_us=dt * 1e6 if deadline_us is None else deadline_us)
+    summary["regime"] = regime
+    summary["stopped_at_limit"] = meta["stopped_at_limit"] = stopped
+    summary["stopped_at_tick"] = meta["stopped_at_tick"] = len(qdot) - 1 if stopped else None
+    summary["stop_reason"] = meta["stop_reason"] = stop_reason
+    if dyn_run is not None:
+        summary.update(dyn_run.summary())
+        summary["ended_early"] = dyn_run.meta["ended_early"]
+        summary["end_reason"] = dyn_run.meta["end_reason"]
+        summary["real_time_factor"] = dyn_run.meta["real_time_factor"]
+    return RunResult(series=series, summary=summary, meta=meta)
+
+
+
+
+def tick_conditions(problem: Problem, q: np.ndarray, qdot: np.ndarray, times: np.ndarray,
+                    check_feasibility: bool = True) -> dict[str, np.ndarray]:
+    """Per-state conditioning and per-tick feasibility, from the stored q (one batched call).
+
+    * ``jjt_cond`` (N + 1,): condition number of J J^T; ``near_singular`` where it exceeds
+      :data:`NEAR_SINGULAR_COND`.
+    * ``tick_feasible`` (N,): whether some q_dot satisfies the tick's tracking and RCM tasks
+      inside the joint-limit box (tangent RCM form). The commanded q_dot is tried first as a
+      certificate; only ticks it does not certify get the least-squares check of
+      :func:`toolkit.tickqp.feasibility.is_feasible`.
+    """
+    from toolkit.core.cache import map_eval
+    from toolkit.tickqp import param_vector, tick_symbols
+    from toolkit.tickqp.feasibility import is_feasible
+
+    S = tick_symbols(problem, RcmForm.TANGENT)
+    f = S.conditions_function()
+    n = len(q)
+    p = param_vector(problem)
+    nq = S.nq
+    out = map_eval(f, [q.T, times.reshape(1, -1), np.zeros((nq, n)), np.tile(p.reshape(-1, 1), (1, n))])
+    m_eq = S.A.shape[0]
+    A = np.asarray(out[0]).reshape(m_eq, nq, n, order="F").transpose(2, 0, 1)  # (n, m_eq, nq)
+    b = np.asarray(out[1]).T
+    lb = np.asarray(out[2]).T
+    ub = np.asarray(out[3]).T
+    J = np.asarray(out[4]).reshape(3, nq, n, order="F").transpose(2, 0, 1)  # (n, 3, nq)
+    JJt = J @ J.transpose(0, 2, 1)
+    with np.errstate(all="ignore"):
+        cond = np.linalg.cond(JJt)
+    cond = np.where(np.isfinite(cond), cond, 1e300)
+    res: dict[str, np.ndarray] = {"jjt_cond": cond, "near_singular": cond > NEAR_SINGULAR_COND}
+    if check_feasibility:
+        N = len(qdot)
+        feas = np.ones(N, dtype=bool)
+        for k in range(N):
+            feas[k] = is_feasible(A[k], b[k], lb[k], ub[k], x=qdot[k])
+        res["tick_feasible"] = feas
+    return res
