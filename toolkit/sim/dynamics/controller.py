@@ -1,7 +1,7 @@
 r"""rcmkit's reconstruction of the paper's experiment controller (torque level, per tick).
 
 The paper runs the online method's joint motion on a KUKA LWR4+ under a hierarchical
-Cartesian compliance controller with gravity compensation, with the gains of Table I halved
+Cartesian compliance controller with gravity compensation, with Table I's compliance gains
 (DESIGN §9 states them; :class:`toolkit.core.params.Compliance` holds them). The paper does not give
 the control law in full; this is rcmkit's reconstruction, after the task-hierarchy impedance
 controllers of the DLR/KUKA light-weight arms (Ott et al., "Cartesian impedance control of
@@ -54,7 +54,7 @@ add a model term ``f_dynamics(q, qdot, qddot)`` (Schreiber et al., "The Fast Res
 Interface for the KUKA Lightweight Robot", 2010) whose content the paper does not state, and
 the LWR's joint-torque loop also suppresses motor friction; whether the paper's robot fed the
 reference's dynamics forward is unknown, so rcmkit offers it and reports the sensitivity
-(below). In both modes, ``g(q)`` in the law is replaced by
+(docs/DYNAMICS.md). In both modes, ``g(q)`` in the law is replaced by
 
 * ``rigid-body``: ``M(q) qdd_ref + C(q, qdot) qdot + g(q)``, one ``pin.rnea(q, qdot, qdd_ref)``
   call (armature included) on the controller's model, so under model mismatch the scaled
@@ -64,61 +64,9 @@ reference's dynamics forward is unknown, so rcmkit offers it and reports the sen
   velocity.
 
 The term is added in joint space, unprojected (a joint-space feed-forward, as f_dynamics),
-after the hierarchy. ``qdd_ref(k) = (qdot_ref(k) - qdot_ref(k-1)) / dt`` is the per-tick jump
-of the method's piecewise-constant command over the tick, i.e. the discrete reference's own
-acceleration (not a derivative of a model function), with ``qdot_ref(-1) = qdot(0)``: the
-reference starts from the plant's state, as ``q_ref(0) = q(0)``. For VPRNN from rest the first
-command is the rest velocity, so ``qdd_ref(0) = 0``; a method whose first command is not (the
-null-space law starts at up to 0.6 rad/s on ``paper_sinusoid``) would otherwise keep an
-uncompensated velocity step that only the weak joint-level term removes (measured:
-``|q - q_ref|`` 0.12 rad and RCM 6.4 mm over 20 s instead of 0.9 mrad and 0.06 mm). The
-**Coriolis term takes the measured velocity** ``qdot`` (the plant's, as the damping terms):
-with the controller's model equal to the plant's the velocity-product torques then cancel
-exactly, and the joint error obeys ``M(q) (qdd - qdd_ref) = tau_fb - F_v qdot`` (rigid-body)
-or ``... - F_v (qdot - qdot_ref)`` (rigid-body+friction), ``tau_fb`` the compliance terms: an
-error dynamics with no velocity product in it. The reference velocity instead,
-``C(q, qdot_ref) qdot_ref``, changes little here (vprnn, ``paper_sinusoid``, rigid-body: RCM
-11.07 mm against 11.47 mm, measured once with that variant of the law; the Coriolis torque
-is small on this path). The feed-forward's
-start is a one-tick spike: VPRNN's command jumps by up to 0.39 rad/s in its first ticks,
-giving 91 N m at tick 1 (37-39 N m at most after 0.1 s, against 40.5 N m with ``none``); the
-null-space law's step from rest gives 160 N m at tick 0 (joint 2, limit 176). With ``none``
-the law calls Pinocchio's generalized gravity as before; the feed-forward replaces that call
-by one RNEA call (no extra call; the loop-alone real-time factor was the same within 2 %,
-interleaved medians).
-
-**What sets the RCM error without the incision spring.** On ``paper_sinusoid`` in the dynamic
-regime with no spring, ``vprnn``'s RCM error reaches 17.1 mm (tracking 0.5 mm) while its plan
-stays within 5 um. Checked against the plant's own equation of motion (the torque terms of a
-saved run mapped into the RCM rows of the hierarchy's task space, ``Lambda_12 J_12 M^-1 tau``):
-at the peaks, inertia ``M qdd`` gives 6.5-9.7 N, friction ``F_v qd`` 2.9-6.5 N and Coriolis
-0.7 N, together the 13.7 N of ``K_N |e_rcm|``. The plant moves more than its plan: the
-compliance law leaves the arm's self-motion to the weak joint-level term, so the joints take
-the M-weighted (minimum kinetic energy) motion of the task forces, not the plan's (joint 7:
-plan at rest, plant up to 1.1 rad/s; ``|q - q_ref|`` up to 0.32 rad). The figure is thus set by
-the assumed armature and friction and by this reconstruction, not by a sign or reference
-error: the RCM setpoint (``rcm_reference = zero`` vs ``reference``), gravity on/off and the
-projector (plain: 18.4 mm) barely change it; without the joint-level term it is 18.3 mm;
-without friction the loop is unstable. Table I's damping values are absolute (N s/m, N m s/rad):
-KUKA's own Cartesian and joint impedance modes take a damping *ratio* in [0.1, 1], which the
-values 30, 10 and 6 ... 1 cannot be.
-
-What each feed-forward term contributes (vprnn, ``paper_sinusoid``, 20 s, dynamic regime, no
-spring, defaults otherwise; RCM max / tracking max; the three settings are reproduced by the
-``paper`` study's controller table, the single-term rows were measured once by adding each
-term alone to the law and are no setting): gravity only (``none``) 17.14 / 0.49 mm;
-adding the Coriolis term alone 17.28 / 0.49 mm; the friction term alone 13.76 / 0.40 mm; the
-inertia term alone 11.63 / 0.21 mm; inertia + Coriolis (``rigid-body``) 11.47 / 0.23 mm;
-Coriolis + friction 12.61 / 0.40 mm; inertia + friction 0.91 / 0.07 mm; all three
-(``rigid-body+friction``) 0.061 / 0.071 mm, with ``|q - q_ref|`` 0.9 mrad (0.32 rad without):
-the plant then follows the plan, and the errors are the plan's (RCM plan 5 um) plus the start
-transient. No term alone closes the gap: inertia and friction do together, as the force balance
-above says. With the incision spring (``paper_sinusoid_dynamic``): 9.34 / 2.40 mm (``none``),
-5.39 / 1.37 mm (``rigid-body``), 0.032 / 0.071 mm (``rigid-body+friction``). The plan, and so
-the method's ranking, does not depend on the setting (with feedback ``reference`` the method
-sees its own plan): on ``paper_sinusoid`` the null-space law gives 17.25 mm (``none``) and
-11.51 mm (``rigid-body``) against VPRNN's 17.14 and 11.47 mm, ``rnn-jin`` (no RCM task, its
-plan's RCM error is 36 mm) 36.7 and 36.1 mm. None of the runs saturated.
+after the hierarchy, with ``qdd_ref(k) = (qdot_ref(k) - qdot_ref(k-1)) / dt`` (the discrete
+reference's own acceleration, ``qdot_ref(-1) = qdot(0)``) and the measured velocity in the
+Coriolis term. What each term contributes, measured: docs/DYNAMICS.md.
 
 **Any serial arm.** Nothing in the law is specific to the LWR4+ but Table I's gains. The
 Cartesian gains (K_X, D_X, K_N, D_N) carry over to any arm as they are; the joint-level K_N2,
