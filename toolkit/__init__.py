@@ -1,26 +1,61 @@
-"""rcmkit: RCM-constrained manipulability control of a 7-DoF surgical arm, on identical QPs.
+"""rcmkit: RCM-constrained manipulability control of a surgical arm, on identical problems.
 
-Import name ``toolkit``; console script ``rcmkit``. Your own method: subclass
-:class:`toolkit.methods.base.Method` and :func:`register_method` it, or ship it as a plugin
-in the entry-point group ``rcmkit.methods`` (``docs/METHODS.md``).
+Import name ``toolkit``; console script ``rcmkit``. This module is the public API: plugins,
+notebooks and the examples import from here only (deeper paths are the package's own
+layout and may move)::
+
+    from toolkit import Method, Status, TickSolution, check_options, register_method
+    from toolkit import load_problem, make_method, run
+
+Your own method: subclass :class:`Method` and :func:`register_method` it, or ship it as a
+plugin in the entry-point group ``rcmkit.methods`` (``docs/METHODS.md``).
 """
 
 from __future__ import annotations
 
+import importlib
 from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__", "register_method"]
+#: public name -> the module that defines it (imported on first use: ``import toolkit`` and
+#: ``rcmkit --help`` do not import CasADi, Pinocchio or the solvers)
+_PUBLIC = {
+    "Method": "toolkit.methods.base",
+    "TickSolution": "toolkit.methods.base",
+    "Status": "toolkit.methods.base",
+    "check_options": "toolkit.methods.base",
+    "joint_box": "toolkit.methods.base",
+    "register_method": "toolkit.methods.registry",
+    "make_method": "toolkit.methods.registry",
+    "available_methods": "toolkit.methods.registry",
+    "Problem": "toolkit.problem",
+    "load_problem": "toolkit.problem",
+    "run": "toolkit.sim.loop",
+    "RunResult": "toolkit.sim.loop",
+    "load_run": "toolkit.core.runfile",
+    "RcmkitError": "toolkit.core.exceptions",
+}
+
+__all__ = ["__version__", *sorted(_PUBLIC)]
 
 if TYPE_CHECKING:
-    from toolkit.methods.registry import register_method
+    from toolkit.core.exceptions import RcmkitError
+    from toolkit.core.runfile import load_run
+    from toolkit.methods.base import Method, Status, TickSolution, check_options, joint_box
+    from toolkit.methods.registry import available_methods, make_method, register_method
+    from toolkit.problem import Problem, load_problem
+    from toolkit.sim.loop import RunResult, run
 
 
 def __getattr__(name: str) -> Any:
-    # Lazy: ``import toolkit`` (and ``rcmkit --help``) does not import CasADi and the solvers.
-    if name == "register_method":
-        from toolkit.methods.registry import register_method
+    module = _PUBLIC.get(name)
+    if module is None:
+        raise AttributeError(f"module 'toolkit' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
 
-        return register_method
-    raise AttributeError(f"module 'toolkit' has no attribute {name!r}")
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_PUBLIC))

@@ -17,8 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from toolkit.methods.base import Method, Status, TickSolution, check_options
-from toolkit.problem import Problem
+from toolkit import Method, Problem, Status, TickSolution, check_options
 from toolkit.tickqp import QPTick
 
 
