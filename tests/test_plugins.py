@@ -137,7 +137,7 @@ def test_entry_points_from_package_metadata(plugin_site):
 
 
 def test_broken_plugins_are_one_line_each_and_break_nothing_else(plugin_site):
-    probs = {p.names: p for p in plugin_site.problems()}
+    probs = {p.names: p for p in plugin_site.failures()}
     assert set(probs) == {("broken-import",), ("broken-family",), ("vprnn",), ("fake-hold",)}
     imp = probs[("broken-import",)]
     assert imp.blocks and "cannot load: ModuleNotFoundError" in imp.line()

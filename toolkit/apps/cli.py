@@ -262,7 +262,7 @@ def _plugin_warnings(names: list[str] | None = None) -> None:
     """One stderr line per plugin problem (about ``names`` only, when given)."""
     from toolkit.methods.registry import REGISTRY
 
-    for pp in REGISTRY.problems(names):
+    for pp in REGISTRY.failures(names):
         print(f"rcmkit: warning: {pp.line()}", file=sys.stderr)
 
 

@@ -173,7 +173,7 @@ def extra_methods(args: argparse.Namespace, base: list[str]) -> list[str]:
     avail = REGISTRY.names()
     for m in names:
         if m not in avail:
-            broken = [p for p in REGISTRY.problems([m]) if p.blocks]
+            broken = [p for p in REGISTRY.failures([m]) if p.blocks]
             why = broken[0].line() if broken else f"available: {', '.join(avail)}"
             raise StudyError(f"--methods: unknown method '{m}'; {why}")
     return [m for m in names if m not in base]

@@ -13,7 +13,7 @@ Three sources, one :class:`MethodRegistry`:
 
 A broken plugin (its import fails, its ``methods()`` raises or returns no dict, a name
 clashes with a built-in or an earlier plugin) does not break the others: it is kept as a
-:class:`PluginProblem`, shown by ``rcmkit list`` (on stderr) and raised by
+:class:`PluginFailure`, shown by ``rcmkit list`` (on stderr) and raised by
 :func:`make_method` only when that plugin's method is asked for. The contract a method
 answers is written down in ``docs/METHODS.md``.
 """
@@ -33,7 +33,7 @@ from toolkit.methods.base import Method, Status, TickSolution
 from toolkit.problem import Problem
 
 __all__ = ["ENTRY_POINT_GROUP", "FAMILIES", "Method", "MethodEntry", "MethodRegistry",
-           "PluginProblem", "REGISTRY", "Status", "TickSolution", "available_methods",
+           "PluginFailure", "REGISTRY", "Status", "TickSolution", "available_methods",
            "make_method", "register_method", "registry"]
 
 #: Family modules, in the order `rcmkit list` shows them.
@@ -73,7 +73,7 @@ class MethodEntry:
 
 
 @dataclass(frozen=True)
-class PluginProblem:
+class PluginFailure:
     """A plugin entry point (or one name of it) that could not be registered.
 
     Attributes:
@@ -107,7 +107,7 @@ def _dist_label(ep: md.EntryPoint) -> str:
 
 
 class MethodRegistry:
-    """Name -> :class:`MethodEntry` for every method, with the plugins' problems.
+    """Name -> :class:`MethodEntry` for every method, with the plugins' failures.
 
     Loaded lazily on first use (built-ins first, then plugins in distribution-name order);
     :meth:`reload` reads the families and the entry points again (run-time registrations
@@ -123,7 +123,7 @@ class MethodRegistry:
         self.group = group
         self._entries: dict[str, MethodEntry] | None = None
         self._runtime: dict[str, MethodEntry] = {}
-        self._problems: list[PluginProblem] = []
+        self._failures: list[PluginFailure] = []
         self._missing: dict[str, str] = {}  # family module -> import error (backend missing)
 
     # ------------------------------------------------------------------ loading
@@ -135,7 +135,7 @@ class MethodRegistry:
         if self._entries is not None:
             return self._entries
         entries: dict[str, MethodEntry] = {}
-        self._problems = []
+        self._failures = []
         self._missing = {}
         for mod_name in self.families:
             try:
@@ -161,7 +161,7 @@ class MethodRegistry:
             try:
                 obj = ep.load()
             except Exception as e:  # noqa: BLE001 - a broken plugin must not break the others
-                self._problems.append(PluginProblem((ep.name,), origin, f"cannot load: {_one_line(e)}"))
+                self._failures.append(PluginFailure((ep.name,), origin, f"cannot load: {_one_line(e)}"))
                 continue
             is_method_class = isinstance(obj, type) and issubclass(obj, Method)
             if isinstance(obj, ModuleType) or (callable(getattr(obj, "methods", None))
@@ -171,23 +171,23 @@ class MethodRegistry:
                     if not isinstance(found, dict):
                         raise TypeError(f"methods() returned {type(found).__name__}, not a dict")
                 except Exception as e:  # noqa: BLE001
-                    self._problems.append(PluginProblem((ep.name,), origin,
+                    self._failures.append(PluginFailure((ep.name,), origin,
                                                         f"methods() failed: {_one_line(e)}"))
                     continue
             elif callable(obj):
                 found = {ep.name: obj}
             else:
-                self._problems.append(PluginProblem((ep.name,), origin,
+                self._failures.append(PluginFailure((ep.name,), origin,
                                                     f"{type(obj).__name__} object is neither a "
                                                     "method factory nor a family with methods()"))
                 continue
             for name, fac in found.items():
                 if not isinstance(name, str) or not callable(fac):
-                    self._problems.append(PluginProblem((str(name),), origin,
+                    self._failures.append(PluginFailure((str(name),), origin,
                                                         f"method '{name}' has no callable factory"))
                 elif name in entries:
                     prev = entries[name]
-                    self._problems.append(PluginProblem(
+                    self._failures.append(PluginFailure(
                         (name,), origin, f"method '{name}' clashes with the {prev.kind} method "
                         f"from {prev.origin}; ignored", blocks=False))
                 else:
@@ -202,13 +202,13 @@ class MethodRegistry:
         """Names of the methods that can run here."""
         return list(self._load())
 
-    def problems(self, names: Iterable[str] | None = None) -> list[PluginProblem]:
-        """The plugins' problems (only those concerning ``names`` when given)."""
+    def failures(self, names: Iterable[str] | None = None) -> list[PluginFailure]:
+        """The plugins' failures (only those concerning ``names`` when given)."""
         self._load()
         if names is None:
-            return list(self._problems)
+            return list(self._failures)
         wanted = set(names)
-        return [p for p in self._problems if wanted & set(p.names)]
+        return [p for p in self._failures if wanted & set(p.names)]
 
     def __contains__(self, name: object) -> bool:
         return name in self._load()
@@ -263,7 +263,7 @@ class MethodRegistry:
         reg = self._load()
         entry = reg.get(name)
         if entry is None:
-            blocking = [p for p in self.problems([name]) if p.blocks]
+            blocking = [p for p in self.failures([name]) if p.blocks]
             if blocking:
                 raise PluginError(blocking[0].line())
             if difflib.get_close_matches(name, list(reg), n=1, cutoff=0.8):
