@@ -296,7 +296,7 @@ def test_bad_tool_frame(tmp_path):
     urdf = synthetic_urdf(tmp_path, revolute(7))
     with pytest.raises(RobotError, match="tool_axis must be a non-zero vector"):
         load_robot(urdf, "flange", tool_axis=[0.0, 0.0, 0.0])
-    with pytest.raises(RobotError, match="tool_offset must be 3 finite numbers"):
+    with pytest.raises(RobotError, match="tool_offset element 1 must be finite"):
         load_robot(urdf, "flange", tool_offset=[0.0, np.nan, 0.0])
 
 

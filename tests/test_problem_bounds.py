@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from toolkit import problem as problem_mod
+from toolkit.problem import checks
 from toolkit.core.exceptions import ProblemError, RcmkitError
 from toolkit.problem import apply_overrides, load_problem, parse_override, problem_from_dict
 
@@ -49,10 +50,10 @@ def test_shipped_problems_within_bounds():
 
 
 def test_memory_estimate_refuses_what_the_machine_lacks(monkeypatch):
-    monkeypatch.setattr(problem_mod, "available_memory", lambda: 2**20)  # 1 MiB
+    monkeypatch.setattr(checks, "available_memory", lambda: 2**20)  # 1 MiB
     with pytest.raises(ProblemError, match=r"problem\.duration: a run of .* GiB of memory"):
         problem_from_dict(BASE)
-    monkeypatch.setattr(problem_mod, "available_memory", lambda: None)  # unknown: no check
+    monkeypatch.setattr(checks, "available_memory", lambda: None)  # unknown: no check
     problem_from_dict(BASE)
 
 

@@ -20,7 +20,15 @@ class UsageError(RcmkitError):
 
 
 class RobotError(RcmkitError):
-    """A robot description cannot be used (missing file, unknown frame, wrong joint count)."""
+    """A robot description cannot be used (missing file, unknown frame, wrong joint count).
+
+    ``key`` names the argument (a problem's ``[robot]`` key) at fault where there is one,
+    e.g. ``"lock"``, ``"tool_axis"``, ``"flange_frame"``; else None.
+    """
+
+    def __init__(self, message: str, *, key: str | None = None):
+        self.key = key
+        super().__init__(message)
 
 
 class ProblemError(RcmkitError, ValueError):

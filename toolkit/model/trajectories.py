@@ -31,7 +31,6 @@ Kinds (parameters in [m], [s], [rad]):
 from __future__ import annotations
 
 import csv
-import hashlib
 import math
 import zipfile
 from dataclasses import dataclass, field
@@ -41,6 +40,7 @@ import casadi as ca
 import numpy as np
 
 from toolkit.core.exceptions import ProblemError
+from toolkit.core.files import file_sha256
 
 KINDS = ("hold", "sinusoid", "circle", "figure_eight", "butterfly", "recorded")
 
@@ -58,11 +58,6 @@ SPAN_TOL = 1.0e-9
 
 
 # ---------------------------------------------------------------------------- recorded paths
-def file_sha256(file: str | Path) -> str:
-    """SHA-256 (hex) of a file's bytes."""
-    return hashlib.sha256(Path(file).read_bytes()).hexdigest()
-
-
 def _bad(file: Path, cause: str, where: str | None, fld: str = "trajectory.file") -> ProblemError:
     return ProblemError(f"{file}: {cause}", path=where, field=fld)
 
