@@ -21,7 +21,7 @@ import numpy as np
 
 from toolkit.core.params import RcmForm
 from toolkit.core.provenance import machine, versions
-from toolkit.core.runfile import save_series
+from toolkit.core.runfile import check_derived_file, copy_file_atomic, derived_path, save_series
 from toolkit.methods.base import Method, Status, TickSolution
 from toolkit.model.kinematics import Kinematics
 from toolkit.model.metrics import HARD_LIMIT_TOL, limit_margins, state_metrics, summarize
@@ -52,20 +52,28 @@ class RunResult:
     def save(self, path: str | Path) -> None:
         """Write the time series and meta to ``path`` (.npz), atomically.
 
-        A dynamic-regime run also writes the integrated model beside it (``<stem>.urdf``) and
-        records that absolute path as ``meta["dynamics"]["urdf"]``.
+        A dynamic-regime run also writes the integrated model beside it
+        (:func:`toolkit.core.runfile.derived_path` ``(path, ".urdf")``: ``<stem>.urdf``) and
+        records that absolute path as ``meta["dynamics"]["urdf"]``. That file is replaced only
+        when rcmkit wrote it (:data:`MODEL_SIGNATURE`), never through a link, atomically.
+
+        Raises:
+            UsageError: the model's place holds a file that is not rcmkit's, or a link.
         """
         dyn = self.meta.get("dynamics")
         if dyn and dyn.get("urdf"):
-            import shutil
-
             src = Path(dyn["urdf"])
-            dst = Path(path).with_suffix(".urdf").resolve()
-            if src.resolve() != dst and src.is_file():
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(src, dst)
-                dyn["urdf"] = str(dst)
+            dst = derived_path(path, ".urdf")
+            if src.is_file() and src.absolute() != dst.absolute():
+                check_derived_file(dst, str(path), MODEL_SIGNATURE)
+                copy_file_atomic(src, dst)
+                dyn["urdf"] = str(dst.absolute())
         save_series(path, self.series, self.meta, self.summary)
+
+
+#: The first bytes of the dynamic-regime model rcmkit writes (its header comment): the mark
+#: by which :meth:`RunResult.save` knows an existing ``<stem>.urdf`` is its own to replace.
+MODEL_SIGNATURE = b"<!-- rcmkit dynamic-regime model:"
 
 
 #: Statuses after which the simulator's fallback method (if any) supplies the command.

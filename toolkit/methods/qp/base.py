@@ -125,28 +125,37 @@ def check_profile(profile: str) -> str:
 
 
 def fallback_x(kind: str, prev: np.ndarray | None, lb: np.ndarray | None,
-               ub: np.ndarray | None, data: ReducedQP | None = None) -> np.ndarray:
-    """The finite command of a failed tick.
+               ub: np.ndarray | None, data: ReducedQP | None = None,
+               n: int | None = None) -> np.ndarray:
+    """The finite command (``n`` joints) of a failed tick.
 
     ``relax`` (default): the least-squares relaxation of the equality tasks within the box
     (:func:`toolkit.tickqp.feasibility.relaxed_velocity`), the closest the arm can come to the task
     velocities without leaving its limits; ``zeros``: hold still; ``hold``: the previous
     command clipped to the box. ``relax`` falls back to ``zeros`` when the tick has no finite
-    QP data.
+    QP data, and ``hold`` to ``zeros`` before the first command. ``n`` (the arm's joints)
+    defaults to the size of ``lb``, then of ``prev``.
+
+    Raises:
+        ValueError: ``n`` not given and neither ``lb`` nor ``prev`` tells it.
     """
+    if n is None:
+        n = lb.size if lb is not None else (prev.size if prev is not None else None)
+        if n is None:
+            raise ValueError("fallback_x needs the number of joints n")
     if kind == "relax" and data is not None and all(np.isfinite(v).all() for v in data):
         from toolkit.tickqp.feasibility import relaxed_velocity
 
         x, _ = relaxed_velocity(data.A, data.b, data.lb, data.ub)
         if np.all(np.isfinite(x)):
             return x
-    if kind == "hold" and prev is not None and np.all(np.isfinite(prev)):
+    if kind == "hold" and prev is not None and prev.shape == (n,) and np.all(np.isfinite(prev)):
         x = prev.copy()
         if lb is not None and ub is not None and np.all(np.isfinite(lb)) \
                 and np.all(np.isfinite(ub)) and np.all(lb <= ub):
             x = np.clip(x, lb, ub)
         return x
-    return np.zeros(7 if prev is None else prev.shape[0])
+    return np.zeros(n)
 
 
 def _finite_state(q: np.ndarray, t: float) -> bool:
@@ -273,13 +282,13 @@ _RESIDUAL_KEYS = frozenset(("primal", "dual", "gap"))
 def finalize(data: ReducedQP | None, status: Status, ev: dict[str, Any], x: np.ndarray | None,
              y: np.ndarray | None, z_box: np.ndarray | None, fallback: str,
              prev: np.ndarray | None, build_time: float, solve_time: float,
-             extras: dict[str, Any]) -> TickSolution:
-    """Assemble the :class:`TickSolution` of a QP tick (fallback x when no usable point)."""
+             extras: dict[str, Any], n: int | None = None) -> TickSolution:
+    """Assemble the :class:`TickSolution` of a QP tick (an ``n``-joint fallback x if unusable)."""
     usable = status in (Status.OPTIMAL, Status.INACCURATE)
     if not usable:
         lb = None if data is None else data.lb
         ub = None if data is None else data.ub
-        x_cmd = fallback_x(fallback, prev, lb, ub, data)
+        x_cmd = fallback_x(fallback, prev, lb, ub, data, n=n)
         extras["fallback"] = fallback
     else:
         x_cmd = np.array(x, dtype=float)
@@ -415,7 +424,7 @@ class QPMethod(Method):
                                   certified=res.certified, message=res.message,
                                   residuals=kkt)
             sol = finalize(data, status, ev, res.x, res.y, res.z_box, self.fallback,
-                           self._prev, bt + res.setup_time, res.solve_time, extras)
+                           self._prev, bt + res.setup_time, res.solve_time, extras, n=self.nq)
             if kkt is not None and status in (Status.OPTIMAL, Status.INACCURATE):
                 # the command is the solver's point, whose box violation the compiled
                 # residual call has just computed on the tick's box (Method.step uses it)
@@ -481,11 +490,11 @@ class QPMethod(Method):
             assert data is not None
             status, ev = classify(data, None, None, None, self.eps, self.optimal_factor)
             return finalize(data, status, ev, None, None, None, self.fallback, self._prev, bt,
-                            0.0, extras)
+                            0.0, extras, n=self.nq)
         status = Status.NAN if "non-finite" in reason else Status.FAILED
         extras["reason"] = reason
-        prev = self._prev if self._prev is not None else np.zeros(self.nq)  # n-joint zeros
-        return finalize(None, status, {}, None, None, None, self.fallback, prev, bt, 0.0, extras)
+        return finalize(None, status, {}, None, None, None, self.fallback, self._prev, bt, 0.0,
+                        extras, n=self.nq)
 
     def _base_meta(self) -> dict[str, Any]:
         m = super().meta()

@@ -88,12 +88,20 @@ class DaqpDirect(QPMethod):
         return buf.qp.P, buf.qp.c, A, o.raw_out("bu"), o.raw_out("bl")
 
     def reset(self, q0: np.ndarray) -> None:
-        """Set up a fresh ``daqp.Model`` on the start state's QP (workspace allocated once)."""
+        """Set up a fresh ``daqp.Model`` on the start state's QP (workspace allocated once).
+
+        A start state DAQP cannot set up (e.g. a singular one: linearly dependent equality
+        rows, exit flag -6) leaves the model to the first tick, where a failed set-up is that
+        tick's status (``failed``, or ``infeasible`` when no q_dot in the box meets the tasks).
+        """
         super().reset(q0)
         self._model = None
         data, _, reason = self._build(float(self.problem.times()[0]), np.asarray(q0, dtype=float))
         if not reason and data is not None:
-            self._new_model()
+            try:
+                self._new_model()
+            except RuntimeError:
+                self._model = None
 
     def _new_model(self) -> None:
         P, c, A, bu, bl = self._arrays()
