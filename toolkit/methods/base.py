@@ -14,8 +14,8 @@ is not a finite (7,) vector becomes a ``nan`` tick with q_dot = 0. A failing tic
 always finite (zeros unless the method supplies its own fallback), so no NaN enters the
 integration. The QP families share one ``_step`` (:class:`toolkit.methods.qp.base.QPMethod`).
 
-The KKT residuals of the reduced QP are :mod:`toolkit.tickqp.residuals`'s (``kkt_residuals`` here is
-:func:`toolkit.tickqp.residuals.residuals_np`, kept under its old name).
+The KKT residuals of the reduced QP are :mod:`toolkit.tickqp.reduced`'s (``kkt_residuals`` here is
+:func:`toolkit.tickqp.reduced.residuals_np`, kept under its old name).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import numpy as np
 
 from toolkit.core.exceptions import OptionError
 from toolkit.problem import Problem
-from toolkit.tickqp.residuals import residuals_np as kkt_residuals
+from toolkit.tickqp.reduced import residuals_np as kkt_residuals
 
 __all__ = ["LIMIT_TOL", "TASK_TOL", "Method", "Status", "TickSolution", "box_violation",
            "check_options", "joint_box", "kkt_residuals"]

@@ -874,13 +874,13 @@ def zoh_floors(problem: Problem, t: np.ndarray, q: np.ndarray, qdot: np.ndarray,
         NLPError: no time at or after ``after``.
     """
     from toolkit.core.cache import map_eval
-    from toolkit.tickqp import param_vector, tick_symbols
+    from toolkit.tickqp import param_vector, tick_qp_symbols
 
     t = np.asarray(t, dtype=float).ravel()
     keep = t >= after - 1e-12
     if not keep.any():
         raise NLPError(f"no state at or after t = {after:g} s for the discretisation floors")
-    S = tick_symbols(problem, RcmForm.TANGENT)
+    S = tick_qp_symbols(problem, RcmForm.TANGENT)
     u = S.qdot
     a_tip = ca.jtimes(ca.jtimes(S.tip, S.q, u), S.q, u)
     X_dd = ca.jacobian(S.Xd_dot, S.t)

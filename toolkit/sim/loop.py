@@ -302,10 +302,10 @@ def tick_conditions(problem: Problem, q: np.ndarray, qdot: np.ndarray, times: np
       :func:`toolkit.tickqp.feasibility.is_feasible`.
     """
     from toolkit.core.cache import map_eval
-    from toolkit.tickqp import param_vector, tick_symbols
+    from toolkit.tickqp import param_vector, tick_qp_symbols
     from toolkit.tickqp.feasibility import is_feasible
 
-    S = tick_symbols(problem, RcmForm.TANGENT)
+    S = tick_qp_symbols(problem, RcmForm.TANGENT)
     f = S.conditions_function()
     n = len(q)
     p = param_vector(problem)

@@ -1,7 +1,7 @@
 """Active-set QP solvers called directly on the buffered tick QP: ``daqp-direct``, ``quadprog-direct``.
 
 The reduced tick QP is written by one compiled call into persistent arrays
-(:class:`toolkit.tickqp.QPBuffers`) in the layout each solver takes, so a tick is that call, the
+(:class:`toolkit.tickqp.ReducedQPEvaluator`) in the layout each solver takes, so a tick is that call, the
 solver call on those arrays, and the compiled KKT residuals on the same buffers
 (:class:`toolkit.methods.qp.base.QPMethod`'s buffered path). No ``qpsolvers.Problem`` or
 stacked matrix is built in Python per tick. The sign conventions of the duals are
