@@ -41,6 +41,7 @@ from toolkit.model.rigid_body import (
 )
 from toolkit.model.robot import Robot
 from toolkit.problem.dynamics import Disturbances, PlantConfig
+from toolkit.sim.dynamics.compiled import BACKENDS, CompiledTick, backend_default, unsupported
 from toolkit.sim.dynamics.controller import ComplianceController, ControlMode, Feedforward, Projector
 from toolkit.sim.dynamics.plant import Plant
 
@@ -146,7 +147,7 @@ def build_setup(
 
 def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray, ticks: int,
                     qdot0: np.ndarray | None = None, feedback: str = "reference",
-                    stop: StopRule | None = None) -> DynamicRun:
+                    stop: StopRule | None = None, backend: str | None = None) -> DynamicRun:
     """Run ``ticks`` control ticks from (q0, qdot0) and return the arrays.
 
     ``method_step(k, t, q_seen)`` returns the commanded joint velocity (n,) or an object with
@@ -166,8 +167,13 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
     limits, (k + 1) dt) and ``stop_reason``. The run is then not ``ended_early`` (it did
     not fail; it was stopped).
 
+    ``backend``: ``compiled`` (default, or ``RCMKIT_DYNAMICS``) runs each tick (controller and
+    sub-steps) as one compiled Function (:mod:`toolkit.sim.dynamics.compiled`, the same law and
+    plant to round-off) wherever it exists, else the Pinocchio path; ``pinocchio`` always the
+    latter. ``meta["backend"]`` says which ran.
+
     Raises:
-        DynamicsError: ``ticks`` < 0 or an unknown ``feedback``.
+        DynamicsError: ``ticks`` < 0, an unknown ``feedback`` or ``backend``.
     """
     import time
 
@@ -175,7 +181,12 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
         raise DynamicsError("ticks must be >= 0")
     if feedback not in ("measured", "reference"):
         raise DynamicsError(f"feedback must be 'measured' or 'reference', got {feedback!r}")
+    backend = backend or backend_default()
+    if backend not in BACKENDS:
+        raise DynamicsError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     plant, ctrl, dist = setup.plant, setup.controller, setup.disturbances
+    fast = CompiledTick(ctrl, plant) if backend == "compiled" and unsupported(ctrl, plant) is None else None
+    forces = plant if fast is None else fast
     dt = plant.config.control_dt
     nq = plant.nv
     q0 = np.asarray(q0, dtype=float)
@@ -206,7 +217,7 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
         q, v = plant.q, plant.v
         Q[k], V[k], QR[k] = q, v, q_ref
         if incision:
-            FINC[k] = plant.incision_force(q)[0]
+            FINC[k] = forces.incision_force(q)[0]
         q_meas = q + rng.normal(0.0, noise, nq) if noise > 0 else q.copy()
         QM[k] = q_meas
         out = method_step(k, float(t[k]), q_meas if feedback == "measured" else q_ref.copy())
@@ -216,7 +227,10 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
             qdd_ref = (qd_ref - qd_prev) / dt
             qd_prev = QDR[k]
         try:
-            tau_cmd = ctrl.torque(q_meas, v, q_ref, qd_ref, qdd_ref)
+            if fast is None:
+                tau_cmd = ctrl.torque(q_meas, v, q_ref, qd_ref, qdd_ref)
+            else:  # the whole tick, sub-steps included; advance() below applies it
+                tau_cmd = fast.command(q_meas, q_ref, qd_ref, qdd_ref, pending[0] if pending else None)
             if not np.all(np.isfinite(tau_cmd)):
                 raise DynamicsError("the controller's torque is not finite")
         except (DynamicsError, np.linalg.LinAlgError, ValueError) as e:
@@ -228,7 +242,7 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
             pending.append(tau_cmd)
             tau_cmd = pending.popleft()
         q_prev, v_prev = plant.q, plant.v
-        res = plant.step(tau_cmd)
+        res = plant.step(tau_cmd) if fast is None else fast.advance()
         if not (np.all(np.isfinite(plant.q)) and np.all(np.isfinite(plant.v))):
             plant.q, plant.v = q_prev, v_prev
             end_reason, n = f"the plant state is not finite after tick {k} (diverged)", k
@@ -241,7 +255,7 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
                 break
     Q[n], V[n], QR[n] = plant.q, plant.v, q_ref
     if incision:
-        FINC[n] = plant.incision_force(plant.q)[0]
+        FINC[n] = forces.incision_force(plant.q)[0]
     wall = time.perf_counter() - start
     series = {"t": t[:n + 1], "q": Q[:n + 1], "qdot": V[:n + 1], "q_ref": QR[:n + 1],
               "q_measured": QM[:n], "qdot_ref": QDR[:n], "tau": TAU[:n], "tau_cmd": TAUC[:n],
@@ -257,6 +271,7 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
     meta["stop_time_s"] = None if stop_reason is None else float(n * dt)
     meta["stop_reason"] = stop_reason
     meta["method_feedback"] = feedback
+    meta["backend"] = "pinocchio" if fast is None else "compiled"
     meta["wall_time_s"] = wall
     meta["real_time_factor"] = (n * dt / wall) if wall > 0 else None
     run = DynamicRun(series, meta, wall)
