@@ -147,7 +147,8 @@ def build_setup(
 
 def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray, ticks: int,
                     qdot0: np.ndarray | None = None, feedback: str = "reference",
-                    stop: StopRule | None = None, backend: str | None = None) -> DynamicRun:
+                    stop: StopRule | None = None, backend: str | None = None,
+                    torque: bool = False) -> DynamicRun:
     """Run ``ticks`` control ticks from (q0, qdot0) and return the arrays.
 
     ``method_step(k, t, q_seen)`` returns the commanded joint velocity (n,) or an object with
@@ -155,6 +156,9 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
     method sees (:mod:`toolkit.problem.dynamics`): ``reference`` (default, its own integrated
     command q_ref, streamed as the compliance controller's reference; the plant follows) or
     ``measured`` (the sensor's q; unstable with Table I's gains, see the settings module).
+    ``torque``: ``method_step(k, t, q_meas, v)`` returns the joint torque itself (a torque
+    method), sent to the plant without the controller; ``q_ref`` and ``qdot_ref`` are then
+    not recorded (the method has no joint plan), ``feedback`` does not apply.
 
     A run that cannot go on (the controller raises, or the plant state is not finite) ends
     cleanly at the last finite state: the series are cut there, and ``meta`` gets
@@ -220,6 +224,31 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
             FINC[k] = forces.incision_force(q)[0]
         q_meas = q + rng.normal(0.0, noise, nq) if noise > 0 else q.copy()
         QM[k] = q_meas
+        if torque:
+            tau_cmd = np.asarray(getattr(out := method_step(k, float(t[k]), q_meas, v.copy()), "x", out),
+                                 dtype=float)
+            TAUC[k] = tau_cmd
+            QDR[k] = 0.0
+            if dist.delay_ticks:
+                pending.append(tau_cmd)
+                tau_cmd = pending.popleft()
+            q_prev, v_prev = plant.q, plant.v
+            if fast is None:
+                res = plant.step(tau_cmd)
+            else:  # the compiled tick applies tau_in (its controller output is unused)
+                fast.step(q_meas, q_meas, np.zeros(nq), None, tau_cmd)
+                res = fast.advance()
+            if not (np.all(np.isfinite(plant.q)) and np.all(np.isfinite(plant.v))):
+                plant.q, plant.v = q_prev, v_prev
+                end_reason, n = f"the plant state is not finite after tick {k} (diverged)", k
+                break
+            TAU[k], SAT[k] = res.tau, res.saturated
+            if stop is not None:
+                stop_reason = stop(plant.q, plant.v)
+                if stop_reason is not None:
+                    n = k + 1
+                    break
+            continue
         out = method_step(k, float(t[k]), q_meas if feedback == "measured" else q_ref.copy())
         qd_ref = np.asarray(getattr(out, "x", out), dtype=float)
         QDR[k] = qd_ref
@@ -260,6 +289,8 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
     series = {"t": t[:n + 1], "q": Q[:n + 1], "qdot": V[:n + 1], "q_ref": QR[:n + 1],
               "q_measured": QM[:n], "qdot_ref": QDR[:n], "tau": TAU[:n], "tau_cmd": TAUC[:n],
               "saturated": SAT[:n], "incision_force": FINC[:n + 1]}
+    if torque:
+        del series["q_ref"], series["qdot_ref"]
     meta = setup.meta()
     meta["ticks"] = int(n)
     meta["ticks_requested"] = int(ticks)
