@@ -260,7 +260,7 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
                 tau_cmd = ctrl.torque(q_meas, v, q_ref, qd_ref, qdd_ref)
             else:  # the whole tick, sub-steps included; advance() below applies it
                 tau_cmd = fast.command(q_meas, q_ref, qd_ref, qdd_ref, pending[0] if pending else None)
-            if not np.all(np.isfinite(tau_cmd)):
+            if not np.isfinite(tau_cmd).all():
                 raise DynamicsError("the controller's torque is not finite")
         except (DynamicsError, np.linalg.LinAlgError, ValueError) as e:
             end_reason, n = f"controller failed at tick {k}: {e}", k
@@ -272,7 +272,7 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
             tau_cmd = pending.popleft()
         q_prev, v_prev = plant.q, plant.v
         res = plant.step(tau_cmd) if fast is None else fast.advance()
-        if not (np.all(np.isfinite(plant.q)) and np.all(np.isfinite(plant.v))):
+        if not (np.isfinite(plant.q).all() and np.isfinite(plant.v).all()):
             plant.q, plant.v = q_prev, v_prev
             end_reason, n = f"the plant state is not finite after tick {k} (diverged)", k
             break
