@@ -206,3 +206,20 @@ def test_the_paper_rcm_form_keeps_the_pinocchio_path(dyn_problem):
     assert r.meta["backend"] == "pinocchio"
     with pytest.raises(Exception, match="backend"):
         run_closed_loop(s, lambda k, t, q: np.zeros(7), pr.q0, 2, backend="fast")
+
+
+def test_bench_dynamic_reports_both_paths_and_the_floors():
+    from toolkit.apps.bench import bench_dynamic
+
+    rep = bench_dynamic(duration=0.05)
+    assert "error" not in rep, rep.get("error")
+    assert rep["loop"]["backend"] == "compiled" and rep["loop_pinocchio"]["backend"] == "pinocchio"
+    assert rep["vprnn"]["backend"] == "compiled"
+    f = rep["floors"]
+    for key in ("pinocchio_aba_us", "pinocchio_crba_us", "compiled_controller_us", "compiled_tick_us"):
+        assert f[key] > 0
+    assert f["substeps"] == 5 and f["compiled"] is True
+    for name in ("loop", "loop_pinocchio", "vprnn"):
+        assert rep[name]["us_per_tick"] > 0 and rep[name]["cpu_us_per_tick"] > 0
+        assert rep[name]["ended_early"] is False
+    assert rep["loop_overhead_us"] == pytest.approx(rep["loop"]["us_per_tick"] - f["compiled_tick_us"])

@@ -381,7 +381,9 @@ def bench_dynamic(duration: float = 20.0) -> dict[str, Any]:
     kinematic run) on the default backend (the compiled tick, :mod:`toolkit.sim.dynamics.compiled`);
     ``loop_pinocchio``: the same on the Pinocchio path; ``vprnn``: the whole closed loop with
     VPRNN (``simulate.run``). Factor = simulated time / wall time of the loop (> 1: faster than
-    real time); ``us_per_tick`` its wall time per control tick; ``run_wall_s`` the whole call
+    real time); ``us_per_tick`` its wall time per control tick, ``cpu_us_per_tick`` and
+    ``cpu_real_time_factor`` the same from the process's CPU time in the loop (what a loaded
+    machine inflates least; the targets use wall time); ``run_wall_s`` the whole call
     (set-up, compiled code loaded from the cache: a warm-up run compiles it first). ``floors``:
     :func:`dynamic_floors`; ``loop_overhead_us`` = the loop's tick - the compiled tick call (the
     Python of the loop: recording, the method's callback, copies, checks).
@@ -414,9 +416,11 @@ def bench_dynamic(duration: float = 20.0) -> dict[str, Any]:
         "feedforward": problem.dynamics.feedforward, "warm_up_s": warm, "floors": floors}
     for name, (meta, wall) in runs.items():
         loop_wall = float(meta["wall_time_s"])
+        cpu = float(meta.get("cpu_time_s", float("nan")))
         out[name] = {"wall_s": loop_wall, "run_wall_s": wall, "real_time_factor": sim / loop_wall,
-                     "us_per_tick": loop_wall / problem.n_ticks * 1e6, "backend": meta.get("backend"),
-                     "ended_early": meta["ended_early"]}
+                     "us_per_tick": loop_wall / problem.n_ticks * 1e6,
+                     "cpu_us_per_tick": cpu / problem.n_ticks * 1e6, "cpu_real_time_factor": sim / cpu,
+                     "backend": meta.get("backend"), "ended_early": meta["ended_early"]}
     out["loop_overhead_us"] = out["loop"]["us_per_tick"] - floors["compiled_tick_us"]
     out["speed_up_over_pinocchio"] = (out["loop"]["real_time_factor"]
                                       / out["loop_pinocchio"]["real_time_factor"])

@@ -216,7 +216,7 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
     end_reason: str | None = None
     stop_reason: str | None = None
     n = ticks
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     for k in range(ticks):
         q, v = plant.q, plant.v
         Q[k], V[k], QR[k] = q, v, q_ref
@@ -286,6 +286,7 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
     if incision:
         FINC[n] = forces.incision_force(plant.q)[0]
     wall = time.perf_counter() - start
+    cpu = time.process_time() - cpu_start
     series = {"t": t[:n + 1], "q": Q[:n + 1], "qdot": V[:n + 1], "q_ref": QR[:n + 1],
               "q_measured": QM[:n], "qdot_ref": QDR[:n], "tau": TAU[:n], "tau_cmd": TAUC[:n],
               "saturated": SAT[:n], "incision_force": FINC[:n + 1]}
@@ -304,6 +305,7 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
     meta["method_feedback"] = feedback
     meta["backend"] = "pinocchio" if fast is None else "compiled"
     meta["wall_time_s"] = wall
+    meta["cpu_time_s"] = cpu  # this process's CPU time in the loop (what other load does not add)
     meta["real_time_factor"] = (n * dt / wall) if wall > 0 else None
     run = DynamicRun(series, meta, wall)
     meta["summary"] = run.summary()
