@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from toolkit import Method, Problem, Status, TickSolution, check_options
-from toolkit.tickqp import ReducedQPEvaluator
+from toolkit.tickqp import QPTick
 
 
 class DLS(Method):
@@ -35,7 +35,7 @@ class DLS(Method):
     def __init__(self, problem: Problem, **options: Any):
         super().__init__(problem, **options)
         self.opts = check_options(self.name, options, self.defaults)
-        self.tick = ReducedQPEvaluator(problem, problem.qp_params, task=True)
+        self.tick = QPTick(problem, problem.qp_params)
 
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         d = self.tick(q, t)

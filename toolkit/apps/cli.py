@@ -154,6 +154,17 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--fps", type=_positive_int, default=20)
     a.add_argument("--frames", type=_positive_int, default=100)
     a.set_defaults(handler=animate_command)
+
+    v = sub.add_parser("view", help="interactive 3-D page of run files (arm, tool, trocar, paths)")
+    v.add_argument("run_files", nargs="+", metavar="RUN_FILE", help="run files, one colour each")
+    v.add_argument("--html", help="write the self-contained page here (default: a temporary "
+                                  "page opened in the default browser)")
+    v.add_argument("--fps", type=_positive_float, default=30.0,
+                   help="display frames per second of run time (the data is not resampled)")
+    v.add_argument("--max-frames", type=_positive_int, default=1200, help="cap on display frames")
+    v.add_argument("--meshes", choices=["visual", "collision"], default="visual",
+                   help="which URDF geometry draws the links (where the URDF has meshes)")
+    v.set_defaults(handler=view_command)
     return p
 
 
@@ -226,16 +237,13 @@ def _names(csv_list: str | None) -> list[str] | None:
 
 def run_command(args: argparse.Namespace) -> int:
     """``rcmkit run PROBLEM [--method M] [--json] [--out FILE] [--duration S] [--rcm-form F]``."""
-    from toolkit.core.runfile import check_derived_file, check_output_file, derived_path
+    from toolkit.core.runfile import check_output_file
     from toolkit.methods.registry import make_method
-    from toolkit.sim.loop import MODEL_SIGNATURE, run
+    from toolkit.sim.loop import run
 
     if args.out is not None:
         check_output_file(args.out, "--out")
     problem = _problem(args)
-    if args.out is not None and problem.dynamics.regime == "dynamic":
-        # the model written beside the run file, checked before anything is computed
-        check_derived_file(derived_path(args.out, ".urdf"), "--out", MODEL_SIGNATURE)
     method = make_method(args.method, problem)
     _plugin_warnings([args.method])
     res = run(problem, method, progress=args.progress,
@@ -465,6 +473,35 @@ def animate_command(args: argparse.Namespace) -> int:
     n = min(int(args.frames), len(series["q"]))
     print(f"wrote {path} ({n} frames at {args.fps} fps)")
     return 0
+
+def view_command(args: argparse.Namespace) -> int:
+    """``rcmkit view RUN_FILE [RUN_FILE ...] [--html OUT] [--fps F] [--max-frames N] [--meshes M]``.
+
+    With ``--html`` the page is written there; without, to a temporary file that the default
+    browser opens (:mod:`webbrowser`); the path is printed either way.
+
+    Raises:
+        ViewError: bad run file or output path (exit code 2).
+    """
+    import tempfile
+    import webbrowser
+
+    from toolkit.apps.view import ViewError, write_page
+    from toolkit.core.runfile import check_output_file
+
+    if args.html is not None:
+        if Path(args.html).suffix.lower() not in (".html", ".htm"):
+            raise ViewError(f"--html must name an .html file, got '{args.html}'")
+        check_output_file(args.html, "--html")
+    out = Path(args.html) if args.html is not None else \
+        Path(tempfile.mkdtemp(prefix="rcmkit-view-")) / "view.html"
+    path = write_page(args.run_files, out, fps=float(args.fps), max_frames=int(args.max_frames),
+                      meshes=args.meshes)
+    print(f"wrote {path} ({len(args.run_files)} run{'s' if len(args.run_files) > 1 else ''})")
+    if args.html is None and not webbrowser.open(path.resolve().as_uri()):
+        print(f"rcmkit: no browser could be started; open {path} by hand", file=sys.stderr)
+    return 0
+
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``rcmkit`` console script."""
