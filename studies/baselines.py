@@ -15,7 +15,7 @@
   dt), the slowest mode decaying e^-5 per tick), which the other studies use.
 
 Problem ``paper_sinusoid`` over ``DURATION`` = 5 s; errors are also given in units of the
-discretisation floor 1/2 dt max|X_dd| / k1 (:func:`toolkit.reference.discretisation_floor`).
+discretisation floor 1/2 dt max|X_dd| / k1 (:func:`toolkit.analysis.floors.discretisation_error_floor`).
 
 Run: ``rcmkit study baselines`` (``--rerun`` recomputes, ``--quick`` for a smoke run).
 """
@@ -27,11 +27,11 @@ import time
 
 import numpy as np
 
+from toolkit.analysis.floors import discretisation_error_floor
 from toolkit.core.provenance import provenance
 from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
 from toolkit.experiments.study import RNN_RCM_WEIGHTS, run_task, study_dirs, study_parser, timing_text
 from toolkit.experiments.sweep import run_sweep
-from toolkit.reference import discretisation_floor
 
 PROBLEM = "paper_sinusoid"
 DURATION = 5.0
@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     rows = run_sweep(tasks(args.quick), run_task, cache_dir=cache, jobs=args.jobs,
                      scheduler=args.scheduler, rerun=args.rerun, desc="baselines study")
-    floor = discretisation_floor(load_problem(PROBLEM))
+    floor = discretisation_error_floor(load_problem(PROBLEM))
     recs = table(rows, floor)
     best = best_rnn(recs)
     used = {"h3": RNN_RCM_WEIGHTS["params.rnn.h3"], "k2": RNN_RCM_WEIGHTS["params.rnn.k2"]}

@@ -207,10 +207,10 @@ def main(argv: list[str] | None = None) -> int:
     figs["beta sweep: tracking settle time"] = save_figure(fig, out / "beta_sweep.png")
 
     # Part 3: Euler failure time.
+    from toolkit.analysis.floors import discretisation_error_floor
     from toolkit.problem import load_problem
-    from toolkit.reference import discretisation_floor
 
-    floor = discretisation_floor(load_problem("paper_sinusoid"))
+    floor = discretisation_error_floor(load_problem("paper_sinusoid"))
     euler_rows = []
     fig, ax = new_figure(width=8, height=4.2)
     for c, r in zip(COLORS, [r for r in rows if r.params["part"] == "euler"]):

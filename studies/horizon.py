@@ -35,12 +35,12 @@ from pathlib import Path
 
 import numpy as np
 
+from toolkit.analysis.gaps import optimality_gap
 from toolkit.core.provenance import provenance
 from toolkit.core.runfile import load_series
 from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
 from toolkit.experiments.study import drop_stale_rows, study_dirs, study_parser, sweep_task, timing_text
 from toolkit.experiments.sweep import run_sweep
-from toolkit.reference import optimality_gap
 
 PROBLEMS = ["paper_sinusoid", "circle"]
 HORIZONS = [1, 2, 5, 10, 20, 50]

@@ -8,7 +8,7 @@ optimality gap (mu*(t) - mu(t)) / mu*(t) is computed on the reference grid (100 
 is only meaningful for runs that keep the equality tasks: a run counts only if its tracking
 and RCM errors after the first second stay within 3 times their discretisation floors: the
 zero-order-hold floors 1/2 dt |a_tip - X_dd| / k1 and 1/2 dt |a_rcm| / k2 of the trajectory
-optimum's own motion (``toolkit.reference.reference_floors``, DESIGN §2.4; one yardstick per
+optimum's own motion (``toolkit.analysis.floors.reference_error_floors``, DESIGN §2.4; one yardstick per
 problem for every method). Runs beyond it may beat mu* by leaving the constraints; every
 gap is reported with that violation (in floors) beside it, and the path-only figure
 1/2 dt max|X_dd| / k1 beside the floors.
@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from toolkit.analysis.floors import discretisation_error_floor, reference_error_floors
+from toolkit.analysis.gaps import FEASIBLE_ERROR_FLOOR_MULTIPLE, gap_feasibility, optimality_gap
 from toolkit.core.provenance import provenance
 from toolkit.core.runfile import load_series
 from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
@@ -40,13 +42,6 @@ from toolkit.experiments.study import (
     timing_text,
 )
 from toolkit.experiments.sweep import run_sweep
-from toolkit.reference import (
-    FEASIBLE_FLOOR_MULTIPLE,
-    discretisation_floor,
-    gap_feasibility,
-    optimality_gap,
-    reference_floors,
-)
 
 PROBLEMS = ["paper_sinusoid", "circle", "figure_eight", "butterfly"]
 METHODS = ["vprnn", "vprnn-bounded", "znn", "gnn", "rnn-jin", "rnn-jin-rcm", "nullspace",
@@ -105,10 +100,10 @@ def main(argv: list[str] | None = None) -> int:
         from toolkit.problem import load_problem
 
         pr = load_problem(prob)
-        path_floor = discretisation_floor(pr)
+        path_floor = discretisation_error_floor(pr)
         # errors after 1 s against floors after 1 s; a quick run shorter than that compares
         # whole-run errors with whole-run floors
-        floors = reference_floors(pr, ref, after=1.0 if ref["t"][-1] >= 1.0 else 0.0)
+        floors = reference_error_floors(pr, ref, after=1.0 if ref["t"][-1] >= 1.0 else 0.0)
         for r in rows:
             if r.params.get("task") != "run" or r.params["problem"] != prob:
                 continue
@@ -183,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     write_report(out, "Study: optimality gap to the offline NLP optimum", sections,
                  tables={"gaps": gap_rows, "references": ref_rows}, figures=figs,
                  params={"problems": probs, "methods": METHODS + extra, "grid_dt_s": 0.01,
-                         "feasible_floor_multiple": FEASIBLE_FLOOR_MULTIPLE,
+                         "feasible_floor_multiple": FEASIBLE_ERROR_FLOOR_MULTIPLE,
                          "pointwise_grid_s": POINTWISE_GRID,
                          "quick": args.quick},
                  prov=provenance(elapsed_s=round(elapsed, 1)))

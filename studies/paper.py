@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from toolkit.analysis.floors import ZohErrorFloors
 from toolkit.core.provenance import provenance
 from toolkit.core.runfile import load_series
 from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
@@ -48,7 +49,6 @@ from toolkit.experiments.study import (
     timing_text,
 )
 from toolkit.experiments.sweep import run_sweep
-from toolkit.reference import ZohFloors
 
 METHODS = ["vprnn", "rnn-jin", "rnn-jin-rcm", "nullspace", "proxqp-warm"]
 LABELS = {
@@ -72,7 +72,7 @@ DYN = "__dynamic"  # key suffix of the dynamic-regime rows
 CONTROLLER_VARIANTS = [(0.0, "none"), (0.0, "rigid-body"), (0.0, "rigid-body+friction"),
                        (INCISION_N_M, "none"), (INCISION_N_M, "rigid-body")]
 VARIANT = "__controller_"  # key infix of the controller-assumption rows
-NO_FLOORS = ZohFloors(tracking=0.0, rcm=0.0)
+NO_FLOORS = ZohErrorFloors(tracking=0.0, rcm=0.0)
 
 
 def tasks(quick: bool, cache: Path, extra: list[str] | None = None) -> list[tuple[str, dict]]:
@@ -168,20 +168,20 @@ def regime_figures(kin: dict, dyn: dict, out: Path, prob: str) -> dict[str, Path
     return figs
 
 
-def task_floors(problem, vprnn: dict | None) -> ZohFloors:  # noqa: ANN001 - Problem
+def task_floors(problem, vprnn: dict | None) -> ZohErrorFloors:  # noqa: ANN001 - Problem
     """The kinematic loop's tracking and RCM floors on ``problem`` [m] (DESIGN §2.4).
 
-    The zero-order-hold floors along VPRNN's kinematic run (``toolkit.reference.zoh_floors``,
+    The zero-order-hold floors along VPRNN's kinematic run (``toolkit.analysis.floors.zoh_error_floors``,
     after 1 s); without that run (or for a run shorter than 1 s), the path-only figure
     1/2 dt max|X_dd| / k1 for both tasks.
     """
-    from toolkit.reference import discretisation_floor, zoh_floors
+    from toolkit.analysis.floors import discretisation_error_floor, zoh_error_floors
 
     if vprnn is not None and len(vprnn["t"]) > 1 and vprnn["t"][-1] >= 1.0:
         n = len(vprnn["qdot"])
-        return zoh_floors(problem, vprnn["t"][:n], vprnn["q"][:n], vprnn["qdot"])
-    f = discretisation_floor(problem)
-    return ZohFloors(tracking=f, rcm=f)
+        return zoh_error_floors(problem, vprnn["t"][:n], vprnn["q"][:n], vprnn["qdot"])
+    f = discretisation_error_floor(problem)
+    return ZohErrorFloors(tracking=f, rcm=f)
 
 
 def _series(rows: dict, prob: str, m: str) -> dict | None:
@@ -255,7 +255,7 @@ def _first(*vals: float | None) -> float | None:
     return next((v for v in vals if v is not None), None)
 
 
-def claims(rows: dict, probs: list[str], floors: dict[str, ZohFloors], dt: float = 1e-3,
+def claims(rows: dict, probs: list[str], floors: dict[str, ZohErrorFloors], dt: float = 1e-3,
            keep_bounds: tuple[float, float] | None = None) -> list[dict]:
     """The paper's claims, each with a verdict of :mod:`toolkit.analysis.verdicts` and its condition.
 
@@ -269,8 +269,8 @@ def claims(rows: dict, probs: list[str], floors: dict[str, ZohFloors], dt: float
     1 s. The dynamic regime, whose errors are the compliance controller's (mm), passes the
     paper's own 5 mm / 15 mm.
     """
+    from toolkit.analysis.gaps import FEASIBLE_ERROR_FLOOR_MULTIPLE
     from toolkit.analysis.verdicts import compare, verdict_best, verdict_bound
-    from toolkit.reference import FEASIBLE_FLOOR_MULTIPLE
 
     def res(prob: str, m: str) -> dict | None:
         r = rows.get(f"{prob}__{m}")
@@ -289,7 +289,7 @@ def claims(rows: dict, probs: list[str], floors: dict[str, ZohFloors], dt: float
             bt, br = keep_bounds
         else:
             f = floors.get(p, NO_FLOORS)
-            bt, br = FEASIBLE_FLOOR_MULTIPLE * f.tracking, FEASIBLE_FLOOR_MULTIPLE * f.rcm
+            bt, br = FEASIBLE_ERROR_FLOOR_MULTIPLE * f.tracking, FEASIBLE_ERROR_FLOOR_MULTIPLE * f.rcm
         return trk is not None and rcm is not None and trk <= bt and rcm <= br
 
     def row(claim: str, v, resolution: str, extra: str = "") -> dict:  # noqa: ANN001 - Verdict
@@ -327,7 +327,7 @@ def claims(rows: dict, probs: list[str], floors: dict[str, ZohFloors], dt: float
             if c is not None:
                 comps.append(c)
     within = (f"{keep_bounds[0] * 1e3:g} mm / {keep_bounds[1] * 1e3:g} mm" if keep_bounds
-              else f"{FEASIBLE_FLOOR_MULTIPLE:g} discretisation floors")
+              else f"{FEASIBLE_ERROR_FLOOR_MULTIPLE:g} discretisation floors")
     note = (f"Manipulability compared among runs keeping tracking and RCM within {within} "
             f"after 1 s (excluded: {', '.join(sorted(excluded))})." if excluded else "")
     out.append(row("VPRNN is best on tracking, RCM and manipulability (all three tasks)",

@@ -19,9 +19,9 @@ optimum of the same problem and horizon (offline NLP, computed once per problem 
 the mean optimality gap (mu* - mu)/mu* and, beside it, the tracking and RCM errors after
 1 s in units of their discretisation floors: the zero-order-hold floors
 1/2 dt |a_tip - X_dd| / k1 and 1/2 dt |a_rcm| / k2 along the trajectory optimum's motion
-(``toolkit.reference.reference_floors``, one yardstick per problem for every method; the path-only
+(``toolkit.analysis.floors.reference_error_floors``, one yardstick per problem for every method; the path-only
 1/2 dt max|X_dd| / k1 beside them). A gap counts only when both errors stay within 3 of
-their floors (``toolkit.reference.gap_feasibility``). Methods are compared at **matched gain**
+their floors (``toolkit.analysis.gaps.gap_feasibility``). Methods are compared at **matched gain**
 (the same r) and at **matched accuracy** (the smallest gap each method reaches while
 within 3 floors). ``rnn-jin`` (no RCM task) and ``gnn``/``znn`` are left
 out: the first is never feasible, ``znn`` is ``vprnn`` with a constant gain (identical
@@ -62,6 +62,8 @@ from pathlib import Path
 
 import numpy as np
 
+from toolkit.analysis.floors import ZohErrorFloors, discretisation_error_floor, reference_error_floors
+from toolkit.analysis.gaps import gap_feasibility, optimality_gap
 from toolkit.core.provenance import provenance
 from toolkit.core.runfile import load_series
 from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
@@ -75,13 +77,6 @@ from toolkit.experiments.study import (
     timing_text,
 )
 from toolkit.experiments.sweep import run_sweep
-from toolkit.reference import (
-    ZohFloors,
-    discretisation_floor,
-    gap_feasibility,
-    optimality_gap,
-    reference_floors,
-)
 
 PROBLEMS = ["paper_sinusoid", "circle"]
 METHODS = ["vprnn", "vprnn-bounded", "proxqp-warm", "qp-daqp", "nullspace", "rnn-jin-rcm"]
@@ -156,7 +151,7 @@ def regime_of(row) -> str:  # noqa: ANN001 - SweepRow
 
 
 def dynamic_feasibility(plan_trk: float, plan_rcm: float, trk: float, rcm: float,
-                        floor: float | ZohFloors,
+                        floor: float | ZohErrorFloors,
                         multiple: float) -> dict:
     """The dynamic regime's rule (module docstring): plan within ``multiple`` floors after 1 s
     and the plant within the paper's 5 mm / 15 mm after 1 s."""
@@ -168,8 +163,8 @@ def dynamic_feasibility(plan_trk: float, plan_rcm: float, trk: float, rcm: float
 
 def analyse(rows: list, probs: list[str]) -> list[dict]:
     """One record per run: regime, gain, gap, errors after 1 s, floors, feasibility."""
+    from toolkit.analysis.gaps import FEASIBLE_ERROR_FLOOR_MULTIPLE
     from toolkit.problem import load_problem
-    from toolkit.reference import FEASIBLE_FLOOR_MULTIPLE
 
     by = {r.key: r for r in rows}
     recs = []
@@ -179,10 +174,10 @@ def analyse(rows: list, probs: list[str]) -> list[dict]:
             continue
         ref = load_series(rr.params["series_path"])[0]
         pr = load_problem(prob)
-        path_floor = discretisation_floor(pr)
+        path_floor = discretisation_error_floor(pr)
         # errors after 1 s against floors after 1 s; a quick run shorter than that compares
         # whole-run errors with whole-run floors
-        floors = reference_floors(pr, ref, after=1.0 if ref["t"][-1] >= 1.0 else 0.0)
+        floors = reference_error_floors(pr, ref, after=1.0 if ref["t"][-1] >= 1.0 else 0.0)
         mu0 = start_manipulability(prob)
         for r in rows:
             if r.params.get("task") != "run" or r.params["problem"] != prob:
@@ -207,14 +202,14 @@ def analyse(rows: list, probs: list[str]) -> list[dict]:
                 pg = optimality_gap({"t": series["t"], "manipulability": series["manipulability_plan"]}, ref)
                 ptrk = _after_1s(series["t"], series["tracking_error_plan"])
                 prcm = _after_1s(series["t"], series["rcm_error_plan"])
-                fz = dynamic_feasibility(ptrk, prcm, trk, rcm, floors, FEASIBLE_FLOOR_MULTIPLE)
-                rule = (f"plan within {FEASIBLE_FLOOR_MULTIPLE:g} floors and plant within "
+                fz = dynamic_feasibility(ptrk, prcm, trk, rcm, floors, FEASIBLE_ERROR_FLOOR_MULTIPLE)
+                rule = (f"plan within {FEASIBLE_ERROR_FLOOR_MULTIPLE:g} floors and plant within "
                         f"{PAPER_BOUNDS_M[0] * 1e3:g} mm / {PAPER_BOUNDS_M[1] * 1e3:g} mm after 1 s")
             else:
                 ptrk, prcm = trk, rcm  # the kinematic run is its own plan
                 fz = gap_feasibility(trk, rcm, floors)
                 fz["violation_paper_bounds"] = max(trk / PAPER_BOUNDS_M[0], rcm / PAPER_BOUNDS_M[1])
-                rule = f"within {FEASIBLE_FLOOR_MULTIPLE:g} floors after 1 s"
+                rule = f"within {FEASIBLE_ERROR_FLOOR_MULTIPLE:g} floors after 1 s"
             rec.update({"gap_mean_pct": 100 * g["mean"], "gap_max_pct": 100 * g["max"],
                         "plan_gap_mean_pct": 100 * pg["mean"],
                         "tracking_after_1s_m": trk, "rcm_after_1s_m": rcm,
@@ -344,7 +339,7 @@ def summary_text(gain: list[dict], acc: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from toolkit.reference import FEASIBLE_FLOOR_MULTIPLE
+    from toolkit.analysis.gaps import FEASIBLE_ERROR_FLOOR_MULTIPLE
 
     ap = study_parser("pareto", __doc__.splitlines()[0])
     args = ap.parse_args(argv)
@@ -358,7 +353,7 @@ def main(argv: list[str] | None = None) -> int:
     probs = [p for p in PROBLEMS if any(r.params["problem"] == p for r in rows)]
     recs = analyse(rows, probs)
     gain, acc = matched_tables(recs)
-    figs = figures(recs, out, FEASIBLE_FLOOR_MULTIPLE)
+    figs = figures(recs, out, FEASIBLE_ERROR_FLOOR_MULTIPLE)
     elapsed = time.perf_counter() - t0
     sections = [
         ("What this study does", __doc__.split("\n\n", 1)[1].strip()),
@@ -367,10 +362,10 @@ def main(argv: list[str] | None = None) -> int:
          "Each curve is one method, its points the T3 gains r of the grid. Kinematic figures: "
          "errors in floors (each task's zero-order-hold floor along the trajectory optimum, "
          "micrometres; ``tracking_floor_m``, ``rcm_floor_m`` in the table); points right of "
-         f"the dotted line leave the equality tasks by more than {FEASIBLE_FLOOR_MULTIPLE:g} floors "
+         f"the dotted line leave the equality tasks by more than {FEASIBLE_ERROR_FLOOR_MULTIPLE:g} floors "
          "and their gaps do not count. Dynamic figures: the plant's errors in mm with the "
          "paper's 5 mm / 15 mm as dotted lines; a hollow marker is a run whose plan (the "
-         f"integrated command) leaves the {FEASIBLE_FLOOR_MULTIPLE:g}-floor rule, and its gap does "
+         f"integrated command) leaves the {FEASIBLE_ERROR_FLOOR_MULTIPLE:g}-floor rule, and its gap does "
          "not count either. A larger r moves further along the null space towards the optimum "
          "until the joint-limit box or the tick's discretisation stops it; in the dynamic regime "
          "the faster null-space motion is also what the compliance controller has to execute."),
@@ -381,7 +376,7 @@ def main(argv: list[str] | None = None) -> int:
                  figures=figs,
                  params={"problems": probs, "methods": METHODS, "ratios": list(RATIOS),
                          "duration_s": 0.5 if args.quick else DURATION, "grid_dt_s": GRID_DT,
-                         "feasible_floor_multiple": FEASIBLE_FLOOR_MULTIPLE,
+                         "feasible_floor_multiple": FEASIBLE_ERROR_FLOOR_MULTIPLE,
                          "rnn_rcm_weights": RNN_RCM, "regimes": list(regimes),
                          "dynamic_problems": DYNAMIC_PROBLEMS, "incision_stiffness_n_m": INCISION_N_M,
                          "paper_bounds_m": list(PAPER_BOUNDS_M), "quick": args.quick},

@@ -124,7 +124,7 @@ def random_configurations(n_problems: int = 3, per_problem: int = 4, seed: int =
 def qpsolvers_residuals(qp, x, y=None, z_box=None):
     """(primal, dual, gap) of a ReducedQP at (x, y, z_box) by ``qpsolvers.Solution`` itself.
 
-    The independent reference for :mod:`toolkit.tickqp.residuals` (missing duals are zero).
+    The independent reference for :mod:`toolkit.tickqp.reduced` (missing duals are zero).
     """
     import qpsolvers
 

@@ -39,7 +39,7 @@ from toolkit.methods.registry import available_methods
 from toolkit.model.robot import example_robot_data_dir
 from toolkit.problem import PROBLEMS_DIR, arm_reach, limits_from_meta, problem_from_dict
 from toolkit.sim.loop import run
-from toolkit.tickqp import tick_symbols
+from toolkit.tickqp import tick_qp_symbols
 
 ERD = example_robot_data_dir()
 UR5 = ERD / "ur_description" / "urdf" / "ur5_robot.urdf"
@@ -175,7 +175,7 @@ def test_every_method_on_other_arms(arm, method, monkeypatch):
 
 def test_tick_qp_sizes_follow_the_arm():
     p = arm_problem("ur5")
-    S = tick_symbols(p)
+    S = tick_qp_symbols(p)
     assert S.nq == 6 and S.p.shape[0] == 14 + 18 and S.layout.qd_max == slice(26, 32)
     assert S.N == 6 + 9 + 3 + 2 + 9 and S.z_slices["lambda3"] == slice(20, 29)
     assert S.W.shape == (29, 29) and S.P.shape == (6, 6) and S.A.shape == (5, 6)
@@ -192,13 +192,13 @@ def test_paper_form_refused_on_six_joints():
         arm_problem("ur5").with_(rcm_form="paper")
     # The toolkit's own symbol builder refuses it too (a Problem built around the check).
     from toolkit.model.kinematics import Kinematics
-    from toolkit.tickqp import TickSymbols
+    from toolkit.tickqp import TickQPSymbols
 
     with pytest.raises(OptionError, match="at least 7 joints"):
-        TickSymbols(Kinematics(arm_problem("ur5").robot), arm_problem("ur5").trajectory, "paper")
+        TickQPSymbols(Kinematics(arm_problem("ur5").robot), arm_problem("ur5").trajectory, "paper")
     # Seven joints (Tiago): the paper form builds.
     p7 = arm_problem("tiago").with_(rcm_form="paper")
-    assert tick_symbols(p7).n_rcm == 3
+    assert tick_qp_symbols(p7).n_rcm == 3
 
 
 def test_cli_paper_form_on_six_joints_exits_2(tmp_path, capsys):
@@ -341,7 +341,7 @@ def test_tick_symbols_key_separates_lock_and_tool():
     a = problem_from_dict(arm_dict("tiago"))
     b = problem_from_dict(arm_dict("tiago", lock={"torso_lift_joint": 0.3}))
     c = problem_from_dict(arm_dict("tiago", tool_axis=[0.0, 0.0, 1.0]))
-    sa, sb, sc = tick_symbols(a), tick_symbols(b), tick_symbols(c)
+    sa, sb, sc = tick_qp_symbols(a), tick_qp_symbols(b), tick_qp_symbols(c)
     assert sa is not sb and sa is not sc
     ta = Independent(a.robot).shaft(a.q0)[1]
     tb = Independent(b.robot).shaft(a.q0)[1]

@@ -89,9 +89,16 @@ def test_run_file_contract(short_run):
 
 
 def test_reintegrating_the_saved_run_independently_gives_the_stored_q(short_run):
-    # Only the run file: the URDF it names, its armature, tau (ZOH), physics_dt, integrator,
-    # gravity, friction and the incision spring, integrated here with Pinocchio's ABA.
     _, _, path = short_run
+    assert reintegration_error(path) < 1e-9
+
+
+def reintegration_error(path) -> float:
+    """Max |q - stored q| [rad] of an independent re-integration of the run file at ``path``.
+
+    Only the run file: the URDF it names, its armature, tau (ZOH), physics_dt, integrator,
+    gravity, friction and the incision spring, integrated here with Pinocchio's ABA.
+    """
     series, meta, _ = load_series(path)
     d = meta["dynamics"]
     assert d["integrator"] == "semi-implicit-euler"
@@ -133,7 +140,7 @@ def test_reintegrating_the_saved_run_independently_gives_the_stored_q(short_run)
             v = v + h * a
             q = q + h * v
         err = max(err, np.abs(q - series["q"][k + 1]).max())
-    assert err < 1e-9
+    return float(err)
 
 
 def test_cli_regime_switches_the_regime(tmp_path, capsys):

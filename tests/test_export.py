@@ -11,7 +11,7 @@ import qpsolvers
 
 from toolkit.apps.cli import main
 from toolkit.problem import load_problem
-from toolkit.tickqp import TickQP
+from toolkit.tickqp import TickQPAtState
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +45,7 @@ def test_outside_solver_reaches_stored_optimum(exported, outside):
         sol = qpsolvers.solve_problem(prob, solver=outside)
         assert sol.found
         assert max(sol.primal_residual(), sol.dual_residual()) < 1e-7
-        qp = TickQP.load(path)
+        qp = TickQPAtState.load(path)
         for method in ("proxqp-warm", "qp-quadprog", "cvxpy-clarabel"):
             with np.load(path.with_name(f"{path.stem}.{method}.npz")) as d:
                 x = d["x"]

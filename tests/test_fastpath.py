@@ -8,7 +8,7 @@ import pytest
 
 from toolkit.core.cache import FastFunction, compile_enabled, dense_function
 from toolkit.problem import load_problem
-from toolkit.tickqp import param_vector, tick_symbols
+from toolkit.tickqp import param_vector, tick_qp_symbols
 
 
 @pytest.fixture(scope="module")
@@ -17,7 +17,7 @@ def problem():
 
 
 def test_compiled_tick_function_matches_clear_path(problem):
-    S = tick_symbols(problem)
+    S = tick_qp_symbols(problem)
     outs = {**S.outputs_qp(), "W": S.W, "l": S.l}
     f = dense_function("tick_test", S.inputs, outs, ["q", "t", "qdot", "p"])
     ff = FastFunction(f, compile=True)
@@ -96,17 +96,17 @@ def test_vprnn_fast_path_matches_the_clear_numpy_path(problem):
 
 
 def test_qp_buffers_write_the_clear_qp_in_place(problem):
-    """QPBuffers: one compiled call writes the clear builder's QP into the same arrays."""
-    from toolkit.tickqp import QPBuffers, TickQPBuilder
+    """ReducedQPEvaluator: one compiled call writes the clear builder's QP into the same arrays."""
+    from toolkit.tickqp import ReducedQPEvaluator, TickQPBuilder
 
-    buf = QPBuffers(problem)
+    buf = ReducedQPEvaluator(problem)
     B = TickQPBuilder(problem)
     rng = np.random.default_rng(3)
     ids = [id(a) for a in buf.qp]
     for _ in range(5):
         q = problem.robot.random_configuration(rng, 0.2)
         t = float(rng.uniform(0, 20))
-        d = buf(q, t)
+        d = buf.reduced_qp(q, t)
         assert d is buf.qp and [id(a) for a in d] == ids  # persistent, not rebuilt
         clear = B.build(q, t).qp
         for a, b in zip(d, clear):
@@ -131,15 +131,15 @@ def test_bound_input_reads_the_other_buffer_without_copy():
 
 
 def test_bound_residuals_equal_numpy_residuals(problem):
-    from toolkit.tickqp import QPBuffers
-    from toolkit.tickqp.residuals import BoundResiduals, residuals_np
+    from toolkit.tickqp import ReducedQPEvaluator
+    from toolkit.tickqp.reduced import BoundResiduals, residuals_np
 
-    buf = QPBuffers(problem)
+    buf = ReducedQPEvaluator(problem)
     n, m = buf.n, buf.m_eq
     kk = BoundResiduals(buf.fast, n, m)
     rng = np.random.default_rng(4)
     for _ in range(5):
-        d = buf(problem.robot.random_configuration(rng, 0.2), float(rng.uniform(0, 20)))
+        d = buf.reduced_qp(problem.robot.random_configuration(rng, 0.2), float(rng.uniform(0, 20)))
         x, y, z = rng.normal(size=n), rng.normal(size=m), rng.normal(size=n)
         r = kk.checked(x, y, z)
         assert r is not None
@@ -174,14 +174,14 @@ def test_vprnn_compiled_checks_equal_the_guards_own(name):
     """
     from toolkit.methods.base import LIMIT_TOL, Status, box_violation, joint_box
     from toolkit.methods.registry import make_method
-    from toolkit.tickqp import QPBuffers
+    from toolkit.tickqp import ReducedQPEvaluator
 
     prob = load_problem(name).with_(duration=1.0)
     m = make_method("vprnn", prob)
     m.prepare()
     m.reset(np.array(prob.q0, dtype=float))
-    qpb = QPBuffers(prob)
-    qpb.fast.inputs[2][:] = m.tick.p
+    qpb = ReducedQPEvaluator(prob)
+    qpb.p[:] = m.tick.p
     q = np.array(prob.q0, dtype=float)
     seen_outside = 0
     for k, t in enumerate(prob.times()[:-1]):
@@ -192,7 +192,7 @@ def test_vprnn_compiled_checks_equal_the_guards_own(name):
             assert sol.box_violation == pytest.approx(v, rel=1e-12, abs=1e-14)
             assert (sol.status is Status.OUTSIDE_LIMITS) == (v > LIMIT_TOL)
             seen_outside += v > LIMIT_TOL
-            P, c, A, b, lb, ub = qpb(q, float(t))
+            P, c, A, b, lb, ub = qpb.reduced_qp(q, float(t))
             assert sol.extras["eq_residual"] == pytest.approx(
                 float(np.max(np.abs(A @ sol.x - b))), rel=1e-9, abs=1e-13)
         q = q + prob.dt * sol.x
@@ -237,15 +237,15 @@ def test_a_precomputed_nan_box_violation_is_a_nan_tick(problem):
 def test_bound_residuals_box_violation_is_the_guards(problem):
     """The buffered KKT call's box violation equals box_violation on the tick's box."""
     from toolkit.methods.base import box_violation, joint_box
-    from toolkit.tickqp import QPBuffers
-    from toolkit.tickqp.residuals import BoundResiduals
+    from toolkit.tickqp import ReducedQPEvaluator
+    from toolkit.tickqp.reduced import BoundResiduals
 
-    qpb = QPBuffers(problem)
+    qpb = ReducedQPEvaluator(problem)
     kkt = BoundResiduals(qpb.fast, qpb.n, qpb.m_eq)
     rng = np.random.default_rng(5)
     for _ in range(20):
         q = problem.robot.random_configuration(rng, 0.3)
-        qpb(q, float(rng.uniform(0, 5)))
+        qpb.reduced_qp(q, float(rng.uniform(0, 5)))
         x = rng.normal(scale=1.5, size=qpb.n)
         assert kkt.checked(x, np.zeros(qpb.m_eq), np.zeros(qpb.n)) is not None
         assert kkt.box_violation == pytest.approx(box_violation(x, *joint_box(problem, q)),

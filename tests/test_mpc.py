@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from toolkit.analysis.gaps import optimality_gap
 from toolkit.core.exceptions import OptionError
 from toolkit.methods.mpc import Mpc, MpcRti, map_status
 from toolkit.methods.registry import Status, make_method
 from toolkit.problem import load_problem
-from toolkit.reference import optimality_gap, trajectory_reference
+from toolkit.reference import trajectory_reference
 from toolkit.sim.loop import run
 
 TOL_EQ = 1e-7  # [m] equality residual of a converged plan (solver tolerance 1e-8, scaled)

@@ -13,6 +13,7 @@ import pytest
 import qpsolvers
 
 from toolkit import reference as nlp
+from toolkit.analysis.gaps import optimality_gap
 from toolkit.apps import cli
 from toolkit.core.exceptions import NLPError
 from toolkit.core.runfile import load_series
@@ -268,14 +269,14 @@ def test_pointwise_is_reproducible(problem):
 
 # ---------------------------------------------------------------------------- optimality gap
 def test_optimality_gap(problem, ref):
-    g0 = nlp.optimality_gap(ref.series(), ref)
+    g0 = optimality_gap(ref.series(), ref)
     assert g0["points"] == len(ref.t)
     assert g0["max"] == 0.0 and g0["mean"] == 0.0
     half = {"t": ref.t, "manipulability": 0.5 * ref.manipulability}
-    g = nlp.optimality_gap(half, ref)
+    g = optimality_gap(half, ref)
     np.testing.assert_allclose(g["gap"], 0.5)
     res = run(problem, ProxQPDouble(problem))
-    g = nlp.optimality_gap(res, ref)
+    g = optimality_gap(res, ref)
     assert g["points"] == len(ref.t)
     np.testing.assert_allclose(g["mu_run"], res.series["manipulability"][::10])
     assert g["min"] >= -1e-6  # the reference is above the run (up to the run's um-scale error)
@@ -283,7 +284,7 @@ def test_optimality_gap(problem, ref):
     # Only the overlap counts; no overlap is an error.
     late = {"t": ref.t + 100.0, "manipulability": ref.manipulability}
     with pytest.raises(NLPError, match="overlap"):
-        nlp.optimality_gap(late, ref)
+        optimality_gap(late, ref)
 
 
 # ---------------------------------------------------------------------------- CLI

@@ -8,7 +8,7 @@ import qpsolvers
 
 from problems import base_problem, problem_at, random_configurations, trajectory_states
 from toolkit.methods.registry import Status, make_method
-from toolkit.tickqp import TickQP, TickQPBuilder
+from toolkit.tickqp import TickQPAtState, TickQPBuilder
 
 
 def _reduced_optimum(pr, t, q):
@@ -88,7 +88,7 @@ def test_save_load_round_trip(tmp_path):
     qp = TickQPBuilder(pr).build(q, t, paper=True)
     path = tmp_path / "tick.npz"
     qp.save(path)
-    back = TickQP.load(path)
+    back = TickQPAtState.load(path)
     for k in ("P", "c", "A", "b", "lb", "ub", "q", "W", "l"):
         assert np.array_equal(getattr(back, k), getattr(qp, k)), k
     assert back.t == qp.t and back.rcm_form == qp.rcm_form

@@ -24,7 +24,7 @@ from problems import (
 from toolkit.methods.qp.base import TOLERANCES, classify, solver_settings
 from toolkit.methods.registry import Status, available_methods, make_method
 from toolkit.tickqp import TickQPBuilder
-from toolkit.tickqp import residuals as kkt
+from toolkit.tickqp import reduced as kkt
 
 FAST_METHODS = [m for m in ("daqp-direct", "quadprog-direct", "proxqp-warm")
                 if m in available_methods()]

@@ -19,9 +19,19 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from toolkit.core.runfile import NON_FINITE_KEY, dumps, load_series
-from toolkit.methods.base import LIMIT_TOL, TASK_TOL, Method, Status, TickSolution, joint_box
+from toolkit.methods.base import (
+    LIMIT_TOL,
+    TASK_TOL,
+    TORQUE_TOL,
+    CommandKind,
+    Method,
+    Status,
+    TickSolution,
+    joint_box,
+)
 from toolkit.methods.registry import available_methods
 from toolkit.model.kinematics import Kinematics
+from toolkit.model.rigid_body import effort_limits
 from toolkit.problem import list_problems, load_problem
 from toolkit.sim.loop import run
 
@@ -88,6 +98,70 @@ def test_step_flags_a_command_outside_the_box_whatever_the_method_said():
     edge = inside.copy()
     edge[2] = ub[2] + 0.5 * LIMIT_TOL
     assert Fixed(pr, edge, Status.OK).step(0, 0.0, pr.q0).status is Status.OK
+
+
+class FixedTorque(Method):
+    """A torque method that returns a fixed torque and records the velocity it was given."""
+
+    name = "fixed-torque"
+    command = CommandKind.TORQUE
+
+    def __init__(self, problem, tau, status=Status.OK, fault=None):
+        super().__init__(problem)
+        self.tau, self.status, self.fault, self.seen = tau, status, fault, None
+
+    def _step(self, k, t, q, qdot):
+        self.seen = qdot.copy()
+        if self.fault == "raise":
+            raise RuntimeError("boom")
+        return TickSolution(x=self.tau.copy(), status=self.status)
+
+
+def test_torque_command_contract():
+    pr = load_problem("paper_sinusoid", {"problem.duration": 0.01})
+    tau_max = effort_limits(pr.robot)
+    assert np.all(tau_max > 0)
+    assert Method.command is CommandKind.VELOCITY and FixedTorque.command is CommandKind.TORQUE
+    qdot = np.linspace(-0.1, 0.1, pr.robot.nq)
+    # a torque far outside the joint-velocity box but within the effort limits: the box does
+    # not apply, the torque stands and the method got the measured velocity
+    inside = 0.5 * tau_max
+    for status in (Status.OK, Status.OPTIMAL, Status.INACCURATE):
+        m = FixedTorque(pr, inside, status)
+        sol = m.step(0, 0.0, pr.q0, qdot)
+        assert sol.status is status
+        np.testing.assert_array_equal(m.seen, qdot)
+        np.testing.assert_array_equal(sol.x, inside)
+        # beyond an effort limit: outside_limits, the excess in extras, the torque unchanged
+        over = inside.copy()
+        over[1] = -(tau_max[1] + 0.25)
+        sol = FixedTorque(pr, over, status).step(0, 0.0, pr.q0, qdot)
+        assert sol.status is Status.OUTSIDE_LIMITS and not sol.found
+        assert sol.extras["torque_violation"] == pytest.approx(0.25)
+        assert sol.extras["method_status"] == str(status)
+        np.testing.assert_array_equal(sol.x, over)
+    edge = tau_max + 0.5 * TORQUE_TOL
+    assert FixedTorque(pr, edge).step(0, 0.0, pr.q0, qdot).status is Status.OK
+    # a status that already says why is kept
+    assert FixedTorque(pr, 2 * tau_max, Status.INFEASIBLE).step(0, 0.0, pr.q0, qdot).status \
+        is Status.INFEASIBLE
+    # the guard: no velocity, a raise, a non-finite torque
+    sol = FixedTorque(pr, inside).step(0, 0.0, pr.q0)
+    assert sol.status is Status.FAILED and "qdot" in sol.extras["error"]
+    sol = FixedTorque(pr, inside, fault="raise").step(0, 0.0, pr.q0, qdot)
+    assert sol.status is Status.FAILED and "boom" in sol.extras["error"]
+    np.testing.assert_array_equal(sol.x, np.zeros(pr.robot.nq))
+    bad = inside.copy()
+    bad[0] = np.nan
+    sol = FixedTorque(pr, bad).step(0, 0.0, pr.q0, qdot)
+    assert sol.status is Status.NAN and np.all(sol.x == 0)
+    # a velocity method ignores qdot
+    lb, ub = joint_box(pr, pr.q0)
+    x = 0.5 * (lb + ub)
+    a = Fixed(pr, x, Status.OK).step(0, 0.0, pr.q0)
+    b = Fixed(pr, x, Status.OK).step(0, 0.0, pr.q0, qdot)
+    assert a.status is b.status is Status.OK
+    np.testing.assert_array_equal(a.x, b.x)
 
 
 def test_vprnn_leaving_narrow_limits_is_not_ok():

@@ -38,9 +38,9 @@ def test_quick_study_writes_a_report(name, tmp_path):
 def _check_pareto_dynamic_rows(mod, out: Path) -> None:
     """The pareto study's dynamic rows exist, obey the dynamic rule recomputed from their own
     series, and their plan is the kinematic run of the same method and gain."""
+    from toolkit.analysis.floors import reference_error_floors
     from toolkit.core.runfile import load_series
     from toolkit.problem import load_problem
-    from toolkit.reference import reference_floors
 
     with open(out / "pareto.csv") as f:
         rows = list(csv.DictReader(f))
@@ -51,7 +51,7 @@ def _check_pareto_dynamic_rows(mod, out: Path) -> None:
     assert {(r["method"], r["ratio_r"]) for r in dyn} == set(kin)  # the same sweep
     assert (out / "pareto_paper_sinusoid_dynamic.png").is_file()
     ref, _, _ = load_series(out / ".cache" / "series" / "paper_sinusoid__reference.npz")
-    floors = reference_floors(load_problem("paper_sinusoid"), ref,
+    floors = reference_error_floors(load_problem("paper_sinusoid"), ref,
                               after=1.0 if ref["t"][-1] >= 1.0 else 0.0)
     assert float(dyn[0]["tracking_floor_m"]) == pytest.approx(floors.tracking, rel=1e-9)
     t_bound, r_bound = mod.PAPER_BOUNDS_M
@@ -128,10 +128,10 @@ def test_paper_claims_verdicts_and_conditions_on_a_synthetic_table():
             "rnn-jin-rcm": _res(5e-4, 5e-4, 0.345, 3.0), "nullspace": _res(7e-5, 5e-7, 0.3401, 1.0005),
             "proxqp-warm": _res(6.01e-6, 1.2e-6, 0.3399, 1.0)}
     rows = {f"{p}__{m}": _row(r) for p in ("paper_sinusoid", "random_start") for m, r in base.items()}
-    from toolkit.reference import ZohFloors
+    from toolkit.analysis.floors import ZohErrorFloors
 
     # per-task floors: tracking 5 um; RCM 0.4 um (RCM figures below differ by 0.2-0.5 um)
-    fl = ZohFloors(tracking=floor, rcm=4e-7)
+    fl = ZohErrorFloors(tracking=floor, rcm=4e-7)
     cl = {c["claim"]: c for c in mod.claims(rows, ["paper_sinusoid", "random_start"],
                                             {"paper_sinusoid": fl, "random_start": fl})}
     assert all(set(c) >= {"claim", "verdict", "condition", "resolution", "evidence"} for c in cl.values())

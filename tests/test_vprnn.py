@@ -15,8 +15,8 @@ from toolkit.core.exceptions import OptionError
 from toolkit.methods.neural.network import Clock, delta_update, phi
 from toolkit.methods.registry import available_methods, make_method
 from toolkit.sim.loop import run
-from toolkit.tickqp import PaperTick, ReducedQP, TickQPBuilder, tick_symbols
-from toolkit.tickqp import residuals as kkt
+from toolkit.tickqp import PaperFormEvaluator, ReducedQP, TickQPBuilder, tick_qp_symbols
+from toolkit.tickqp import reduced as kkt
 
 
 def _collect(problem, method):
@@ -163,7 +163,7 @@ def test_implied_residuals_numpy_equal_sx_and_qpsolvers():
     import casadi as ca
 
     pr = base_problem()
-    tick = PaperTick(pr)
+    tick = PaperFormEvaluator(pr)
     rng = np.random.default_rng(3)
     d = ReducedQP.from_outputs({k: np.array(v) for k, v in tick(pr.q0, 0.3).items()})
     n, m = 7, d.A.shape[0]
@@ -263,8 +263,8 @@ def test_ode_reference_consistent_with_simulator_and_exact_scheme():
 # ---------------------------------------------------------------------------- W_dot, l_dot
 def test_W_dot_l_dot_against_central_differences():
     pr = base_problem()
-    sym = tick_symbols(pr)
-    tick = PaperTick(pr, derivatives=True)
+    sym = tick_qp_symbols(pr)
+    tick = PaperFormEvaluator(pr, derivatives=True)
     res = run(pr.with_(duration=0.05), "vprnn")
     rng = np.random.default_rng(0)
     for k in (10, 30, 49):

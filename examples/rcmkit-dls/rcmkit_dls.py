@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from toolkit import Method, Problem, Status, TickSolution, check_options
-from toolkit.tickqp import QPTick
+from toolkit.tickqp import ReducedQPEvaluator
 
 
 class DLS(Method):
@@ -35,7 +35,7 @@ class DLS(Method):
     def __init__(self, problem: Problem, **options: Any):
         super().__init__(problem, **options)
         self.opts = check_options(self.name, options, self.defaults)
-        self.tick = QPTick(problem, problem.qp_params)
+        self.tick = ReducedQPEvaluator(problem, problem.qp_params, task=True)
 
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         d = self.tick(q, t)

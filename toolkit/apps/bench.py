@@ -23,6 +23,8 @@ tests: this is where speed is measured.
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import casadi as ca
@@ -300,36 +302,129 @@ def bench_batched(problem: Any, sizes: tuple[int, ...] = (1, 100, 1000), steps: 
     return {"vprnn": res}
 
 
+@contextmanager
+def _dynamics_backend(backend: str) -> Iterator[None]:
+    """The dynamic loop's backend (``RCMKIT_DYNAMICS``) for the duration of the block."""
+    import os
+
+    from toolkit.sim.dynamics.compiled import BACKEND_ENV
+
+    old = os.environ.get(BACKEND_ENV)
+    os.environ[BACKEND_ENV] = backend
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(BACKEND_ENV, None)
+        else:
+            os.environ[BACKEND_ENV] = old
+
+
+def dynamic_floors(problem: Problem, n: int = 5000) -> dict[str, Any]:
+    """Per-call costs [us] under a dynamic tick, each the median of ``n`` calls.
+
+    One Pinocchio ABA and CRBA (Python calls on the plant's model, ABA with the incision
+    force), the compiled controller law alone and the compiled tick (law + saturation + every
+    physics sub-step).
+    """
+    import pinocchio as pin
+
+    from toolkit.core.cache import FastFunction
+    from toolkit.sim.dynamics.compiled import (
+        CompiledTick,
+        controller_sizes,
+        controller_torque,
+        controller_values,
+    )
+    from toolkit.sim.dynamics.loop import build_setup
+    from toolkit.sim.dynamics.run import model_cache_dir
+
+    d = problem.dynamics
+    setup = build_setup(  # as run_dynamic builds it
+        problem.robot, problem.r_rcm, rcm_form=problem.rcm_form,
+        config=d.plant_config(problem.dt), disturbances=d.disturbances, gains=problem.compliance,
+        mode=d.mode, projector=d.projector, tool_mass=d.tool_mass, armature=tuple(d.armature),
+        urdf_dir=str(model_cache_dir()), rcm_reference=d.rcm_reference, feedforward=d.feedforward)
+    plant, ctrl = setup.plant, setup.controller
+    q, v = problem.q0.copy(), np.zeros(plant.nv)
+    plant.reset(q, v)
+    tau = ctrl.gravity_torque(q)
+    fext = plant._external(q)
+    model, data = plant.model, plant.data
+    out: dict[str, Any] = {
+        "pinocchio_aba_us": _floor_us(lambda: pin.aba(model, data, q, v, tau, fext), n),
+        "pinocchio_crba_us": _floor_us(lambda: pin.crba(model, data, q), n),
+    }
+    nc = sum(k for _, k in controller_sizes(ctrl))
+    syms = [ca.SX.sym(name, plant.nv) for name in ("q", "v", "q_ref", "qdot_ref", "qddot_ref")]
+    C = ca.SX.sym("controller", nc)
+    par, i = {}, 0
+    for name, k in controller_sizes(ctrl):
+        par[name], i = C[i:i + k], i + k
+    law = FastFunction(dense_function("bench_dynamic_law", [*syms, C],
+                                      {"tau": controller_torque(ctrl, *syms, par)},
+                                      ["q", "v", "q_ref", "qdot_ref", "qddot_ref", "controller"]))
+    law(q, v, q, v, v, controller_values(ctrl))
+    tick = CompiledTick(ctrl, plant)
+    tick.step(q, q, v, v, None)
+    out["compiled_controller_us"] = _floor_us(law.run, n)
+    out["compiled_tick_us"] = _floor_us(tick.f.run, n)
+    out["substeps"] = plant.n_sub
+    out["compiled"] = bool(tick.f.is_compiled and law.is_compiled)
+    return out
+
+
 def bench_dynamic(duration: float = 20.0) -> dict[str, Any]:
     """Real-time factor of the dynamic regime: ``duration`` s of paper_sinusoid_dynamic at 1 kHz.
 
     ``loop``: plant + controller alone (the method replaced by the stored VPRNN commands of a
-    kinematic run); ``vprnn``: the whole closed loop with VPRNN (``simulate.run``). Factor =
-    simulated time / wall time (> 1: faster than real time).
+    kinematic run) on the default backend (the compiled tick, :mod:`toolkit.sim.dynamics.compiled`);
+    ``loop_pinocchio``: the same on the Pinocchio path; ``vprnn``: the whole closed loop with
+    VPRNN (``simulate.run``). Factor = simulated time / wall time of the loop (> 1: faster than
+    real time); ``us_per_tick`` its wall time per control tick, ``cpu_us_per_tick`` and
+    ``cpu_real_time_factor`` the same from the process's CPU time in the loop (what a loaded
+    machine inflates least; the targets use wall time); ``run_wall_s`` the whole call
+    (set-up, compiled code loaded from the cache: a warm-up run compiles it first). ``floors``:
+    :func:`dynamic_floors`; ``loop_overhead_us`` = the loop's tick - the compiled tick call (the
+    Python of the loop: recording, the method's callback, copies, checks).
     """
     from toolkit.sim.dynamics.run import run_dynamic
-    from toolkit.sim.loop import run
 
     try:
         problem = load_problem("paper_sinusoid_dynamic").with_(duration=duration)
         kin = run(problem, "vprnn", regime="kinematic", check_feasibility=False)
         qd = kin.series["qdot"]
         t0 = time.perf_counter()
-        dr = run_dynamic(problem, lambda k, t, q: qd[k])
-        loop_wall = time.perf_counter() - t0
+        run_dynamic(problem.with_(duration=0.01), lambda k, t, q: qd[k])  # compile / load
+        warm = time.perf_counter() - t0
+        runs: dict[str, Any] = {}
+        for name, backend in (("loop", "compiled"), ("loop_pinocchio", "pinocchio")):
+            with _dynamics_backend(backend):
+                t0 = time.perf_counter()
+                dr = run_dynamic(problem, lambda k, t, q: qd[k])
+                runs[name] = (dr.meta, time.perf_counter() - t0)
         t0 = time.perf_counter()
         full = run(problem, "vprnn", check_feasibility=False)
-        full_wall = time.perf_counter() - t0
+        runs["vprnn"] = (full.meta["dynamics"], time.perf_counter() - t0)
+        floors = dynamic_floors(problem)
     except Exception as e:  # reported, not fatal
         return {"error": f"{type(e).__name__}: {e}"}
     sim = problem.n_ticks * problem.dt
-    return {"problem": problem.name, "simulated_s": sim, "control_dt": problem.dt,
-            "physics_dt": problem.dynamics.physics_dt, "integrator": problem.dynamics.integrator,
-            "feedforward": problem.dynamics.feedforward,
-            "loop": {"wall_s": loop_wall, "real_time_factor": sim / loop_wall,
-                     "ended_early": dr.meta["ended_early"]},
-            "vprnn": {"wall_s": full_wall, "real_time_factor": sim / full_wall,
-                      "ended_early": full.summary.get("ended_early")}}
+    out: dict[str, Any] = {
+        "problem": problem.name, "simulated_s": sim, "control_dt": problem.dt,
+        "physics_dt": problem.dynamics.physics_dt, "integrator": problem.dynamics.integrator,
+        "feedforward": problem.dynamics.feedforward, "warm_up_s": warm, "floors": floors}
+    for name, (meta, wall) in runs.items():
+        loop_wall = float(meta["wall_time_s"])
+        cpu = float(meta.get("cpu_time_s", float("nan")))
+        out[name] = {"wall_s": loop_wall, "run_wall_s": wall, "real_time_factor": sim / loop_wall,
+                     "us_per_tick": loop_wall / problem.n_ticks * 1e6,
+                     "cpu_us_per_tick": cpu / problem.n_ticks * 1e6, "cpu_real_time_factor": sim / cpu,
+                     "backend": meta.get("backend"), "ended_early": meta["ended_early"]}
+    out["loop_overhead_us"] = out["loop"]["us_per_tick"] - floors["compiled_tick_us"]
+    out["speed_up_over_pinocchio"] = (out["loop"]["real_time_factor"]
+                                      / out["loop_pinocchio"]["real_time_factor"])
+    return out
 
 
 def bench(ticks: int = 5000, methods: list[str] | None = None, progress: bool = True,
@@ -368,11 +463,13 @@ def bench(ticks: int = 5000, methods: list[str] | None = None, progress: bool = 
                                   "note": "met" if med <= 1000.0 else
                                   f"missed by {med - 1000.0:.0f} us ({med / 1000.0:.2f}x)"})
     dyn = report.get("dynamic", {})
-    if "vprnn" in dyn:
-        f = dyn["vprnn"]["real_time_factor"]
-        report["targets"].append({"target": "20 s dynamic run (VPRNN, 1 kHz) >= 2x real time",
-                                  "measured": f, "met": bool(f >= 2.0),
-                                  "note": "met" if f >= 2.0 else f"missed: {f:.2f}x < 2x"})
+    for key, what, bound in (("loop", "plant + controller", 30.0), ("vprnn", "closed loop with VPRNN", 20.0)):
+        if key in dyn:
+            f = dyn[key]["real_time_factor"]
+            report["targets"].append({"target": f"20 s dynamic run, {what} (1 kHz, 5 sub-steps) "
+                                                f">= {bound:g}x real time",
+                                      "measured": f, "met": bool(f >= bound),
+                                      "note": "met" if f >= bound else f"missed: {f:.2f}x < {bound:g}x"})
     return report
 
 
@@ -426,7 +523,6 @@ def benchmark_reference(problem: str | Problem = "paper_sinusoid",
         (``t_build``, ``t_warm_start``, ``t_solve``, ``t_wall_total``, ``t_proc``,
         ``t_eval_functions``) [s], ``constraint_violation``, ``manipulability_mean``.
     """
-
     prob = problem if isinstance(problem, Problem) else load_problem(problem)
     if duration is not None:
         prob = prob.with_(duration=duration)

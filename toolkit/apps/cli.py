@@ -237,13 +237,16 @@ def _names(csv_list: str | None) -> list[str] | None:
 
 def run_command(args: argparse.Namespace) -> int:
     """``rcmkit run PROBLEM [--method M] [--json] [--out FILE] [--duration S] [--rcm-form F]``."""
-    from toolkit.core.runfile import check_output_file
+    from toolkit.core.runfile import check_derived_file, check_output_file, derived_path
     from toolkit.methods.registry import make_method
-    from toolkit.sim.loop import run
+    from toolkit.sim.loop import MODEL_SIGNATURE, run
 
     if args.out is not None:
         check_output_file(args.out, "--out")
     problem = _problem(args)
+    if args.out is not None and problem.dynamics.regime == "dynamic":
+        # the model written beside the run file, checked before anything is computed
+        check_derived_file(derived_path(args.out, ".urdf"), "--out", MODEL_SIGNATURE)
     method = make_method(args.method, problem)
     _plugin_warnings([args.method])
     res = run(problem, method, progress=args.progress,

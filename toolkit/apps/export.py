@@ -310,7 +310,7 @@ Exported by `rcmkit export-qps`: {len(ticks)} reduced tick QPs (every {every}-th
 * `tick_KKKKK.npz`: the QP, in the keys of `qpsolvers.Problem.save` (P, q, G, h, A, b, lb,
   ub; G and h absent, stored as qpsolvers stores None), plus `state_q`, `state_t`,
   `rcm_form`, the paper form `W`, `l` and per-tick metrics (`info_*`). Load with
-  `qpsolvers.Problem.load(path)` or `toolkit.tickqp.TickQP.load(path)`.
+  `qpsolvers.Problem.load(path)` or `toolkit.tickqp.TickQPAtState.load(path)`.
 * `tick_KKKKK.<method>.npz`: the solution of {names}: `x`, and when the method has them
   `y` (equality duals), `z_box` (box duals, > 0 at the upper bound), `status`, residuals.
 * `{TEST_SET_FILE}`: a qpbenchmark test set over these problems:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import tempfile
 import zipfile
 from collections.abc import Callable, Iterator
@@ -27,22 +28,95 @@ RUN_KEYS = ("t", "q", "tip", "tip_des", "rcm_point")
 
 
 # ---------------------------------------------------------------------------- atomic write
+#: Infix of the temporary files of :func:`atomic_path`: ``.<name>.rcmkit-<pid>.<random><suffix>``.
+TMP_INFIX = ".rcmkit-"
+
+
+def _pid_alive(pid: int) -> bool:
+    """Whether a process ``pid`` exists (a process of another user counts as alive)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True
+    return True
+
+
+def stale_temporaries(folder: str | Path, recursive: bool = False) -> list[Path]:
+    """Temporary files of :func:`atomic_path` in ``folder`` whose writing process is gone.
+
+    A write killed by SIGKILL (or a power cut) leaves its ``.<name>.rcmkit-<pid>.*`` file;
+    it belongs to nobody once ``pid`` is no longer running. Symbolic links are never listed.
+    """
+    d = Path(folder)
+    pat = f".*{TMP_INFIX}*"
+    found = d.rglob(pat) if recursive else d.glob(pat)
+    out = []
+    for p in found:
+        m = re.search(re.escape(TMP_INFIX) + r"(\d+)\.", p.name)
+        if m is None or p.is_symlink() or not p.is_file():
+            continue
+        if not _pid_alive(int(m.group(1))):
+            out.append(p)
+    return out
+
+
+def remove_stale_temporaries(folder: str | Path, recursive: bool = False) -> int:
+    """Remove :func:`stale_temporaries` of ``folder``; returns how many were removed."""
+    n = 0
+    for p in stale_temporaries(folder, recursive):
+        try:
+            p.unlink()
+            n += 1
+        except OSError:
+            pass
+    return n
+
+
+def refuse_link(path: str | Path, what: str = "output") -> None:
+    """Refuse to write at ``path`` when it is a symbolic link (rcmkit never writes through one).
+
+    Raises:
+        UsageError: one line naming ``what``, the path and the link's target.
+    """
+    from toolkit.core.exceptions import UsageError
+
+    p = Path(path)
+    if p.is_symlink():
+        try:
+            target = os.readlink(p)
+        except OSError:
+            target = "?"
+        raise UsageError(f"{what} {p} is a symbolic link (to {target}); rcmkit does not write "
+                         "through links: give the real path")
+
+
 @contextmanager
 def atomic_path(path: str | Path, suffix: str = ".tmp") -> Iterator[Path]:
     """A temporary path beside ``path``, renamed onto ``path`` when the block ends without error.
 
     For writers that want a file name (e.g. matplotlib's movie writers); the temporary
-    name ends with ``suffix``. Parent folders are created; the result is mode 0644. On any
-    exception (KeyboardInterrupt too) the temporary file is removed and ``path`` untouched.
+    name is ``.<name>.rcmkit-<pid>.<random><suffix>`` (``mkstemp``: created exclusively,
+    never through a link). Parent folders are created; the result is mode 0644. On any
+    exception (KeyboardInterrupt and SIGTERM too) the temporary file is removed and ``path``
+    untouched; temporaries that killed writers left beside ``path`` are removed first
+    (:func:`remove_stale_temporaries`).
+
+    Raises:
+        UsageError: ``path`` is a symbolic link (:func:`refuse_link`).
     """
     path = Path(path)
+    refuse_link(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
+    remove_stale_temporaries(path.parent)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}{TMP_INFIX}{os.getpid()}.",
+                               suffix=suffix)
     os.close(fd)
     try:
         yield Path(tmp)
         os.chmod(tmp, 0o644)  # mkstemp creates 0600; results are shared files
-        os.replace(tmp, path)
+        os.replace(tmp, path)  # replaces a link made meanwhile, never writes through it
     except BaseException:
         try:
             os.unlink(tmp)
@@ -59,11 +133,18 @@ def atomic_write_bytes(path: str | Path, write: Callable[[Any], None], suffix: s
         os.fsync(f.fileno())
 
 
+def copy_file_atomic(src: str | Path, dst: str | Path) -> None:
+    """Copy ``src`` to ``dst`` through :func:`atomic_write_bytes` (``dst`` never a link)."""
+    with open(src, "rb") as f:
+        data = f.read()
+    atomic_write_bytes(dst, lambda out: out.write(data))
+
+
 def check_output_file(path: str | Path | None, what: str = "--out") -> Path:
     """Validate a file the command will write, before anything is computed.
 
-    Refused: an empty path, a path that is a folder, a parent that is a file, and a place
-    where the file cannot be created (a probe file cannot be made in the nearest existing
+    Refused: an empty path, a symbolic link, a path that is a folder, a parent that is a
+    file, and a place where the file cannot be created (a probe file cannot be made in the nearest existing
     parent: permissions, a read-only or virtual file system).
 
     Raises:
@@ -74,11 +155,51 @@ def check_output_file(path: str | Path | None, what: str = "--out") -> Path:
     if path is None or str(path).strip() == "":
         raise UsageError(f"{what} must name a file, got an empty path")
     p = Path(path)
+    refuse_link(p, what)
     if p.is_dir():
         raise UsageError(f"{what} {p} is a directory; give a file name")
     problem = writable_parent(p)
     if problem is not None:
         raise UsageError(f"{what} {p}: {problem}")
+    return p
+
+
+def derived_path(out: str | Path, suffix: str) -> Path:
+    """The file rcmkit writes beside ``out`` (the documented rule: ``out``'s stem + ``suffix``).
+
+    A dynamic run's model is ``derived_path(--out, ".urdf")``: ``d/mine.npz`` -> ``d/mine.urdf``.
+    The stem comes from the path the user gave; nothing from the problem or the model enters it.
+    """
+    p = Path(out)
+    return p.with_name(p.stem + suffix)
+
+
+def check_derived_file(path: str | Path, owner: str, signature: bytes) -> Path:
+    """Validate a file rcmkit derives from an output path, before anything is computed.
+
+    The same checks as :func:`check_output_file`, and an existing file is replaced only
+    when it is one rcmkit wrote for the same purpose: its first 512 bytes contain
+    ``signature`` (e.g. the header comment of the dynamic-regime model). Anything else
+    there (a file of the user's, a link, a folder) is refused.
+
+    Raises:
+        UsageError: one line naming the file and the output it derives from.
+    """
+    from toolkit.core.exceptions import UsageError
+
+    p = check_output_file(path, f"the file written beside {owner}:")
+    if p.exists():
+        if not p.is_file():
+            raise UsageError(f"{p} (written beside {owner}) exists and is not a regular file")
+        try:
+            with open(p, "rb") as f:
+                head = f.read(512)
+        except OSError as e:
+            raise UsageError(f"{p} (written beside {owner}) cannot be read ({e.strerror}); "
+                             "remove it or choose another output name") from None
+        if signature not in head:
+            raise UsageError(f"{p} exists and was not written by rcmkit; a run with {owner} "
+                             f"writes its model there: move it or choose another output name")
     return p
 
 

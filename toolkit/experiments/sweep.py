@@ -43,6 +43,7 @@ import json
 import math
 import os
 import re
+import stat
 import sys
 import threading
 import time
@@ -365,33 +366,62 @@ def _dask_results(call: Callable, todo: list[Task], scheduler: str) -> Iterable[
         client.close()
 
 
+def _open_lock(lock: Path) -> int:
+    """Open (create) the lock file without following a link; its descriptor.
+
+    Raises:
+        SweepError: ``lock`` is a symbolic link or not a regular file (nothing is written to
+            it, nor to what it points at).
+    """
+    flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+    try:
+        fd = os.open(lock, flags, 0o644)
+    except OSError as e:
+        if lock.is_symlink():
+            raise SweepError(f"{lock} is a symbolic link; rcmkit does not write through links: "
+                             "remove it") from None
+        raise SweepError(f"cannot open the lock file {lock} ({e.strerror})") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise SweepError(f"{lock} is not a regular file; remove it")
+    return fd
+
+
 @contextlib.contextmanager
 def cache_lock(cache_dir: Path) -> Iterator[None]:
     """Hold the exclusive lock of ``cache_dir`` for one sweep; clean stale temporaries.
 
+    The lock file ``cache_dir/.lock`` is opened without following links (a link there is
+    refused, its target untouched) and holds the holder's pid. With the lock held, the
+    temporary files that killed writers left anywhere under ``cache_dir`` (the series
+    folder included) are removed.
+
     Raises:
-        SweepError: another sweep holds the lock (its pid is in the message).
+        SweepError: another sweep holds the lock (its pid is in the message), or the lock
+            file is a link or not a regular file.
     """
-    lock = cache_dir / ".lock"
-    f = open(lock, "a+", encoding="ascii")  # noqa: SIM115 - held for the whole sweep
+    if cache_dir.is_symlink():
+        raise SweepError(f"the cache folder {cache_dir} is a symbolic link; rcmkit does not "
+                         "write through links: give the real folder")
+    fd = _open_lock(cache_dir / ".lock")
     try:
         try:
-            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
-            f.seek(0)
-            holder = f.read().strip() or "unknown"
+            holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "unknown"
             raise SweepError(f"another rcmkit sweep (pid {holder}) is using {cache_dir}; wait for "
                              "it to finish or give another cache folder") from None
-        f.seek(0)
-        f.truncate()
-        f.write(str(os.getpid()))
-        f.flush()
-        for tmp in cache_dir.glob(".*.tmp"):  # left by an atomic write that was killed
-            with contextlib.suppress(OSError):
-                tmp.unlink()
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        for root, _dirs, files in os.walk(cache_dir):  # links to folders are not followed
+            for name in files:  # left by an atomic write that was killed
+                tmp = Path(root) / name
+                if name.startswith(".") and name.endswith(".tmp") and not tmp.is_symlink():
+                    with contextlib.suppress(OSError):
+                        tmp.unlink()
         yield
     finally:
-        f.close()  # releases the lock
+        os.close(fd)  # releases the lock
 
 
 def run_sweep(

@@ -1,11 +1,24 @@
 """The one interface every online method answers: QP solvers, neural dynamics, null-space.
 
 A method is built for a problem, reset to the start state, then asked once per control
-tick for a joint velocity::
+tick for a command::
 
     method = make_method("vprnn", problem)
     method.reset(problem.q0)
     sol = method.step(k, t, q)      # -> TickSolution; sol.x is q_dot (7,)
+
+**The command contract.** The class attribute :attr:`Method.command` (a
+:class:`CommandKind`) says what ``sol.x`` is:
+
+* ``velocity`` (the default, every built-in family): ``x`` is the joint velocity q̇ (n,)
+  [rad/s]. The subclass writes ``_step(k, t, q)``; ``step``'s ``qdot`` argument is ignored.
+  Valid in both regimes (kinematic: integrated exactly; dynamic: the compliance controller's
+  reference).
+* ``torque``: ``x`` is the joint torque tau (n,) [N m] sent to the actuators. The subclass
+  writes ``_step(k, t, q, qdot)`` and gets the measured joint velocity ``qdot`` (n,) [rad/s]
+  beside the measured ``q``. Valid in the dynamic regime only (the kinematic regime has no
+  torque input and refuses such a method before the first tick); the plant saturates,
+  adds friction and disturbances as it does to the compliance controller's torque.
 
 ``step`` is written once, here, and never raises: a subclass implements ``_step``; a fault
 inside it is a ``failed`` tick with q_dot = 0 and the error in ``extras``, and a command that
@@ -14,8 +27,20 @@ is not a finite (7,) vector becomes a ``nan`` tick with q_dot = 0. A failing tic
 always finite (zeros unless the method supplies its own fallback), so no NaN enters the
 integration. The QP families share one ``_step`` (:class:`toolkit.methods.qp.base.QPMethod`).
 
-The KKT residuals of the reduced QP are :mod:`toolkit.tickqp.residuals`'s (``kkt_residuals`` here is
-:func:`toolkit.tickqp.residuals.residuals_np`, kept under its old name).
+The same guard holds for a torque method, with its limit check in torque: a zero torque
+stands in for a raise or a non-finite command (the plant then feels gravity and friction
+only: no safe stop exists at the torque level without a controller, and saying so is the
+status's job), ``step`` without ``qdot`` is a ``failed`` tick, and the joint-limit box of
+q̇ does not apply to x. Instead a finite torque beyond the arm's effort limits
+(:func:`toolkit.model.rigid_body.effort_limits`, the URDF ``effort``; joints whose limit is
+missing, zero or infinite are not checked) by more than :data:`TORQUE_TOL` turns
+``optimal``/``ok``/``inaccurate`` into ``outside_limits``, the excess in
+``extras["torque_violation"]``. A torque method's statuses certify its own tasks only: the
+position and velocity limits of the plant state it produces are checked by the simulator
+after the tick (:mod:`toolkit.sim.dynamics.run`).
+
+The KKT residuals of the reduced QP are :mod:`toolkit.tickqp.reduced`'s (``kkt_residuals`` here is
+:func:`toolkit.tickqp.reduced.residuals_np`, kept under its old name).
 """
 
 from __future__ import annotations
@@ -30,10 +55,20 @@ import numpy as np
 
 from toolkit.core.exceptions import OptionError
 from toolkit.problem import Problem
-from toolkit.tickqp.residuals import residuals_np as kkt_residuals
+from toolkit.tickqp.reduced import residuals_np as kkt_residuals
 
-__all__ = ["LIMIT_TOL", "TASK_TOL", "Method", "Status", "TickSolution", "box_violation",
-           "check_options", "joint_box", "kkt_residuals"]
+__all__ = ["LIMIT_TOL", "TASK_TOL", "TORQUE_TOL", "CommandKind", "Method", "Status", "TickSolution",
+           "box_violation", "check_options", "joint_box", "kkt_residuals"]
+
+
+class CommandKind(str, Enum):
+    """What a method's command ``TickSolution.x`` is (the class attribute ``Method.command``)."""
+
+    VELOCITY = "velocity"  # joint velocity q_dot (n,) [rad/s]; _step(k, t, q)
+    TORQUE = "torque"  # joint torque tau (n,) [N m]; _step(k, t, q, qdot); dynamic regime only
+
+    def __str__(self) -> str:
+        return self.value
 
 
 class Status(str, Enum):
@@ -56,6 +91,8 @@ class Status(str, Enum):
                              min(qd_max, alpha (q_max - q))`` by more than :data:`LIMIT_TOL`
                              (set by :meth:`Method.step` for every method, replacing
                              ``optimal``/``ok``/``inaccurate``); still the command sent.
+                             Torque methods: the torque exceeds the effort limits by
+                             more than :data:`TORQUE_TOL` (the box does not apply).
                              Dynamic regime: also a tick after which the plant's state is
                              beyond a position limit (:mod:`toolkit.sim.dynamics.run`)
     ``infeasible``   no      the tick's constraints cannot all hold (empty box, or no q_dot
@@ -93,6 +130,9 @@ LIMIT_CHECKED = frozenset({Status.OPTIMAL, Status.OK, Status.INACCURATE})
 #: [rad/s] A command may leave the tick's joint-limit box by at most this much and keep its
 #: status (solvers stop at a tolerance: high_accuracy QPs stay within 1e-8 of the box).
 LIMIT_TOL = 1e-6
+#: [N m] A torque command may exceed the arm's effort limits by at most this much and keep its
+#: status (torque methods; a solver's bound tolerance, far below a motor's resolution).
+TORQUE_TOL = 1e-6
 #: [m/s] A task residual ``|J x - v|_inf`` above this makes a null-space tick ``inaccurate``
 #: (the feasibility tolerance of :mod:`toolkit.tickqp.feasibility`).
 TASK_TOL = 1e-7
@@ -120,7 +160,9 @@ class TickSolution:
     """Result of one tick of any method (shape of qpsolvers' ``Solution``).
 
     Attributes:
-        x: (7,) joint velocity q_dot [rad/s] the method commands (always finite).
+        x: (n,) the command (always finite): the joint velocity q_dot [rad/s] for a
+            ``velocity`` method, the joint torque tau [N m] for a ``torque`` method
+            (:attr:`Method.command`).
         status: the tick's :class:`Status`.
         y: (m_eq,) equality duals, when the method has them.
         z_box: (7,) box duals (qpsolvers sign convention: > 0 at the upper bound,
@@ -190,14 +232,23 @@ class Method:
 
     Subclasses set ``name`` and implement :meth:`reset` and :meth:`_step`; :meth:`step` is
     final. ``meta()`` says what the method did (parameters, how singular W was handled,
-    limits policy, ...), and goes into every run file.
+    limits policy, ...), and goes into every run file. ``command`` says what the method
+    commands (module docstring): a velocity method implements ``_step(k, t, q)``, a torque
+    method ``_step(k, t, q, qdot)``.
     """
 
     name: ClassVar[str] = "method"
     has_kkt: ClassVar[bool] = False  # whether step() fills the KKT residuals
+    #: what ``TickSolution.x`` is: a joint velocity (default) or a joint torque
+    command: ClassVar[CommandKind] = CommandKind.VELOCITY
+
+    #: whether ``command`` is ``torque`` (set per class from ``command``)
+    _torque: ClassVar[bool] = False
 
     def __init_subclass__(cls, **kwargs: Any):
         super().__init_subclass__(**kwargs)
+        cls.command = CommandKind(cls.command)  # a plain "torque" string is accepted too
+        cls._torque = cls.command is CommandKind.TORQUE
         if "step" in cls.__dict__:
             # A subclass written against the old interface (overriding ``step``): its
             # ``step`` is its ``_step``, so the one guard of Method.step still applies.
@@ -214,6 +265,8 @@ class Method:
         self._box = list(zip(np.asarray(problem.qd_max, dtype=float).tolist(),
                              (a * np.asarray(problem.q_min, dtype=float)).tolist(),
                              (a * np.asarray(problem.q_max, dtype=float)).tolist()))
+        #: (n,) effort limits [N m] a torque command is checked against (inf: not known)
+        self.tau_max: np.ndarray | None = _known_effort(problem) if self._torque else None
 
     def reset(self, q0: np.ndarray) -> None:
         """Start a run at q0 (clears any warm start / network state)."""
@@ -247,11 +300,16 @@ class Method:
             return
         q0 = np.array(self.problem.q0, dtype=float)
         self.reset(q0.copy())
-        self.step(0, float(self.problem.times()[0]), q0)
+        self.step(0, float(self.problem.times()[0]), q0, np.zeros(self.nq))
         self.reset(q0.copy())
 
-    def step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
-        """Joint velocity for tick ``k`` at time ``t`` [s] and configuration ``q`` (7,).
+    def step(self, k: int, t: float, q: np.ndarray, qdot: np.ndarray | None = None) -> TickSolution:
+        """The command for tick ``k`` at time ``t`` [s], configuration ``q`` (n,) [rad].
+
+        ``qdot`` (n,) [rad/s]: the measured joint velocity, passed to a torque method's
+        ``_step(k, t, q, qdot)`` (a torque method stepped without it gets a ``failed``
+        tick); a velocity method ignores it. ``x`` is the joint velocity of a velocity
+        method, the joint torque of a torque method (:attr:`command`).
 
         Never raises. A fault inside :meth:`_step` is a ``failed`` tick with q_dot = 0, the
         error in ``extras["error"]`` and its traceback in ``extras["traceback"]``; a command
@@ -263,13 +321,16 @@ class Method:
         the method's own status in ``extras["method_status"]``); the command is unchanged.
         When the method's compiled tick already computed the violation
         (``sol.box_violation``), that figure is used (NaN there is a ``nan`` tick).
+        A torque method's x is checked against the effort limits instead (module docstring):
+        beyond them by more than :data:`TORQUE_TOL` is ``outside_limits``, the excess [N m]
+        in ``extras["torque_violation"]``.
         """
+        if self._torque:
+            return self._torque_step(k, t, q, qdot)
         try:
             sol = self._step(k, t, q)
         except Exception as e:  # noqa: BLE001 - a tick fault is a status, not a crash
-            return TickSolution(x=np.zeros(self.nq), status=Status.FAILED,
-                                extras={"error": f"{type(e).__name__}: {e}",
-                                        "traceback": traceback.format_exc(limit=3)})
+            return _raised(e, self.nq)
         x = sol.x
         v = sol.box_violation  # the method's compiled check of this x, or None
         if v is None:
@@ -284,6 +345,28 @@ class Method:
                 v = self._box_violation(x, q)
             if v > LIMIT_TOL:
                 sol.extras["box_violation"] = v
+                sol.extras["method_status"] = str(sol.status)
+                sol.status = Status.OUTSIDE_LIMITS
+        return sol
+
+    def _torque_step(self, k: int, t: float, q: np.ndarray, qdot: np.ndarray | None) -> TickSolution:
+        """:meth:`step` for a torque method: the same guard, the effort limits for the box."""
+        if qdot is None:
+            return TickSolution(x=np.zeros(self.nq), status=Status.FAILED,
+                                extras={"error": "a torque method needs the measured joint "
+                                                 "velocity: step(k, t, q, qdot)"})
+        try:
+            sol = self._step(k, t, q, qdot)  # type: ignore[call-arg]
+        except Exception as e:  # noqa: BLE001 - a tick fault is a status, not a crash
+            return _raised(e, self.nq)
+        x = sol.x
+        if x is None or np.shape(x) != (self.nq,) or not np.all(np.isfinite(x)):
+            return self._discard(sol)
+        sol.box_violation = None  # the joint-velocity box does not apply to a torque
+        if sol.status in LIMIT_CHECKED:
+            v = float(np.max(np.abs(x) - self.tau_max))  # type: ignore[operator]
+            if v > TORQUE_TOL:
+                sol.extras["torque_violation"] = v
                 sol.extras["method_status"] = str(sol.status)
                 sol.status = Status.OUTSIDE_LIMITS
         return sol
@@ -322,12 +405,35 @@ class Method:
         return {}
 
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:  # pragma: no cover
-        """The method's tick (may raise; :meth:`step` guards it)."""
+        """The method's tick (may raise; :meth:`step` guards it).
+
+        A torque method implements ``_step(self, k, t, q, qdot)`` instead.
+        """
         raise NotImplementedError
 
     def meta(self) -> dict[str, Any]:
         """JSON-serialisable description of the method and its parameters."""
         return {"method": self.name, "options": {k: _json(v) for k, v in self.options.items()}}
+
+
+def _raised(e: Exception, n: int) -> TickSolution:
+    """The ``failed`` tick of a method that raised: zero command, the error and its traceback."""
+    return TickSolution(x=np.zeros(n), status=Status.FAILED,
+                        extras={"error": f"{type(e).__name__}: {e}",
+                                "traceback": traceback.format_exc(limit=3)})
+
+
+def _known_effort(problem: Problem) -> np.ndarray:
+    """The arm's effort limits (n,) [N m]; inf where the URDF gives none (missing, 0 or inf)."""
+    from toolkit.model.rigid_body import effort_limits
+
+    try:
+        tau = np.asarray(effort_limits(problem.robot), dtype=float).reshape(-1)
+    except Exception:  # noqa: BLE001 - a robot without a Pinocchio model has no known limits
+        return np.full(problem.robot.nq, np.inf)
+    if tau.shape != (problem.robot.nq,):
+        return np.full(problem.robot.nq, np.inf)
+    return np.where(np.isfinite(tau) & (tau > 0), tau, np.inf)
 
 
 def _json(v: Any) -> Any:

@@ -72,7 +72,7 @@ from toolkit.core.exceptions import OptionError
 from toolkit.methods.base import TASK_TOL, Method, Status, TickSolution, check_options
 from toolkit.model.kinematics import MU_EPS
 from toolkit.problem import Problem
-from toolkit.tickqp import QPTick
+from toolkit.tickqp import ReducedQPEvaluator
 
 _DEFAULTS = {"k0": 1.0, "damping_eps": 0.02, "damping_max": 0.05, "projector_eps": 0.01,
              "limits": "scale", "compile": True}
@@ -136,7 +136,8 @@ class NullSpace(Method):
             raise OptionError("limits must be 'scale' or 'none'")
         self.opts = opts
         self.rcm_form = problem.rcm_form
-        self.tick = QPTick(problem, problem.qp_params, compile=opts["compile"])
+        self.tick = ReducedQPEvaluator(problem, problem.qp_params, task=True,
+                                       compile=opts["compile"])
 
     @staticmethod
     def _proj_inv(J: np.ndarray, smin: float, peps: float, rmax: float) -> np.ndarray:

@@ -264,14 +264,15 @@ class Kinematics:
         """
         r = np.zeros(3) if r_rcm is None else np.asarray(r_rcm, dtype=float)
         res = self.fused(rcm_form)(q=np.asarray(q, dtype=float), r_rcm=r)
-        return {k: _to_numpy(v) for k, v in res.items()}
+        return {k: to_numpy(v) for k, v in res.items()}
 
     def tip_position(self, q: np.ndarray) -> np.ndarray:
         """Tool-tip position (3,) [m]."""
         return self.evaluate(q)["tip"]
 
 
-def _to_numpy(v: ca.DM) -> np.ndarray:
+def to_numpy(v: ca.DM) -> np.ndarray:
+    """A CasADi value as numpy: a scalar 0-D, a column vector 1-D, a matrix 2-D."""
     a = np.array(v.full())
     if a.shape == (1, 1):
         return a.reshape(())

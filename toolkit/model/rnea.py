@@ -68,53 +68,71 @@ def _cross(a: ca.SX, b: ca.SX) -> ca.SX:
 
 @dataclass(frozen=True)
 class Body:
-    """The numbers of one joint + body (joint frame), as Pinocchio parsed them."""
+    """The fixed numbers of one joint (its frame in the parent's, its axis), as Pinocchio parsed them."""
 
     parent: int  # index into the bodies list, -1 for the base
     R0: np.ndarray  # (3, 3) fixed rotation of the joint frame in the parent's
     p0: np.ndarray  # (3,)
     axis: np.ndarray  # (3,) unit
-    mass: float
-    lever: np.ndarray  # (3,)
-    inertia: np.ndarray  # (3, 3) about the CoM
-    armature: float
 
-    def spatial_inertia(self) -> ca.DM:
-        """The (6, 6) spatial inertia matrix in the joint frame, (linear, angular) order."""
-        m, C = self.mass, _skew(self.lever)
-        C = np.array(ca.DM(C))
-        top = np.hstack([m * np.eye(3), -m * C])
-        bot = np.hstack([m * C, self.inertia - m * C @ C])
-        return ca.DM(np.vstack([top, bot]))
+
+#: Inertial parameters per body, in the joint frame: mass, first moment ``m c`` and the
+#: rotational inertia about the joint origin ``I_o = I_c - m [c]x [c]x`` (xx, xy, yy, xz, yz, zz).
+N_INERTIAL = 10
+
+
+def inertial_parameters(dyn: DynamicsModel) -> np.ndarray:
+    """The (10 n,) inertial parameters of every body of ``dyn`` (see :data:`N_INERTIAL`)."""
+    out = []
+    for j in range(1, dyn.model.njoints):
+        Y = dyn.model.inertias[j]
+        m, c, Ic = float(Y.mass), np.asarray(Y.lever, dtype=float), np.asarray(Y.inertia, dtype=float)
+        C = np.array([[0, -c[2], c[1]], [c[2], 0, -c[0]], [-c[1], c[0], 0]])
+        Io = Ic - m * C @ C
+        out.append([m, *(m * c), Io[0, 0], Io[0, 1], Io[1, 1], Io[0, 2], Io[1, 2], Io[2, 2]])
+    return np.asarray(out, dtype=float).ravel()
+
+
+def spatial_inertia(pi: ca.SX) -> ca.SX:
+    """The (6, 6) spatial inertia ``[[m I, -[h]x], [[h]x, I_o]]`` of 10 parameters (``h = m c``)."""
+    m, h = pi[0], pi[1:4]
+    H = _skew(h)
+    Io = ca.vertcat(ca.horzcat(pi[4], pi[5], pi[7]), ca.horzcat(pi[5], pi[6], pi[8]),
+                    ca.horzcat(pi[7], pi[8], pi[9]))
+    return ca.vertcat(ca.horzcat(m * ca.SX.eye(3), -H), ca.horzcat(H, Io))
 
 
 class RigidBodyTree:
     """Symbolic rigid-body dynamics of a :class:`DynamicsModel` (module docstring).
 
     Args:
-        dyn: the model (its Pinocchio model's placements, inertias and armature are read).
+        dyn: the model (its Pinocchio model's placements and axes are read; its inertias and
+            armature unless given).
         gravity: gravity on (world ``(0, 0, -9.81)``) or off.
+        params: (10 n,) inertial parameters (:func:`inertial_parameters`), symbolic or numeric;
+            default ``dyn``'s.
+        armature: (n,) armature, symbolic or numeric; default ``dyn``'s.
     """
 
-    def __init__(self, dyn: DynamicsModel, gravity: bool = True):
+    def __init__(self, dyn: DynamicsModel, gravity: bool = True, params: ca.SX | None = None,
+                 armature: ca.SX | None = None):
         model = dyn.model
         chain = dyn.robot.chain
         if model.njoints - 1 != len(chain) or model.nv != len(chain):
             raise ValueError("the dynamics model's joints do not match the robot's chain")
-        arm = np.asarray(model.armature, dtype=float)
         bodies = []
         for j in range(1, model.njoints):
             M0 = model.jointPlacements[j]
-            Y = model.inertias[j]
             bodies.append(Body(int(model.parents[j]) - 1, np.asarray(M0.rotation, dtype=float).copy(),
                                np.asarray(M0.translation, dtype=float).copy(),
-                               np.asarray(chain[j - 1].axis, dtype=float).copy(), float(Y.mass),
-                               np.asarray(Y.lever, dtype=float).copy(),
-                               np.asarray(Y.inertia, dtype=float).copy(), float(arm[j - 1])))
+                               np.asarray(chain[j - 1].axis, dtype=float).copy()))
         self.bodies = bodies
-        self.n = len(bodies)
+        self.n = n = len(bodies)
         self.gravity = np.array(GRAVITY if gravity else (0.0, 0.0, 0.0), dtype=float)
-        self._Y = [b.spatial_inertia() for b in bodies]
+        pi = ca.SX(ca.DM(inertial_parameters(dyn))) if params is None else ca.SX(params)
+        self._Y = [spatial_inertia(pi[N_INERTIAL * i:N_INERTIAL * (i + 1)]) for i in range(n)]
+        arm = ca.DM(np.asarray(model.armature, dtype=float)) if armature is None else armature
+        self._arm = [ca.SX(arm[i]) for i in range(n)]
 
     # ------------------------------------------------------------------ kinematics
     def joint_transforms(self, q: ca.SX) -> list[tuple[ca.SX, ca.SX]]:
@@ -204,7 +222,7 @@ class RigidBodyTree:
         tau = [None] * n
         for i in reversed(range(n)):
             b = self.bodies[i]
-            tau[i] = ca.dot(self._S(i), f[i]) + b.armature * a[i]
+            tau[i] = ca.dot(self._S(i), f[i]) + self._arm[i] * a[i]
             if b.parent >= 0:
                 R, p = X[i]
                 f[b.parent] = f[b.parent] + self._force_to_parent(R, p, f[i])
@@ -223,7 +241,7 @@ class RigidBodyTree:
         """Joint-space inertia ``M(q)`` (n, n), symmetric, armature on the diagonal."""
         X = self.joint_transforms(q)
         n = self.n
-        Ic = [ca.SX(Y) for Y in self._Y]
+        Ic = list(self._Y)
         for i in reversed(range(n)):
             b = self.bodies[i]
             if b.parent >= 0:
@@ -232,7 +250,7 @@ class RigidBodyTree:
         M = ca.SX.zeros(n, n)
         for i in range(n):
             F = Ic[i] @ self._S(i)
-            M[i, i] = ca.dot(self._S(i), F) + self.bodies[i].armature
+            M[i, i] = ca.dot(self._S(i), F) + self._arm[i]
             j = i
             while self.bodies[j].parent >= 0:
                 F = self._force_to_parent(*X[j], F)
@@ -256,7 +274,7 @@ class RigidBodyTree:
             vi = vJ if b.parent < 0 else self._motion_to_child(R, p, vel[b.parent]) + vJ
             vel.append(vi)
             c.append(self._mcross(vi, vJ))
-            Y = ca.SX(self._Y[i])
+            Y = self._Y[i]
             IA.append(Y)
             pi = self._fcross(vi, Y @ vi)
             fe = self._fext(fext, i)
@@ -270,7 +288,7 @@ class RigidBodyTree:
             b = self.bodies[i]
             S = self._S(i)
             U[i] = IA[i] @ S
-            D = ca.dot(S, U[i]) + b.armature
+            D = ca.dot(S, U[i]) + self._arm[i]
             Dinv[i] = 1.0 / D
             u[i] = tau[i] - ca.dot(S, pA[i])
             if b.parent >= 0:

@@ -21,8 +21,8 @@ import numpy as np
 
 from toolkit.core.params import RcmForm
 from toolkit.core.provenance import machine, versions
-from toolkit.core.runfile import save_series
-from toolkit.methods.base import Method, Status, TickSolution
+from toolkit.core.runfile import check_derived_file, copy_file_atomic, derived_path, save_series
+from toolkit.methods.base import CommandKind, Method, Status, TickSolution
 from toolkit.model.kinematics import Kinematics
 from toolkit.model.metrics import HARD_LIMIT_TOL, limit_margins, state_metrics, summarize
 from toolkit.problem import Problem
@@ -52,20 +52,28 @@ class RunResult:
     def save(self, path: str | Path) -> None:
         """Write the time series and meta to ``path`` (.npz), atomically.
 
-        A dynamic-regime run also writes the integrated model beside it (``<stem>.urdf``) and
-        records that absolute path as ``meta["dynamics"]["urdf"]``.
+        A dynamic-regime run also writes the integrated model beside it
+        (:func:`toolkit.core.runfile.derived_path` ``(path, ".urdf")``: ``<stem>.urdf``) and
+        records that absolute path as ``meta["dynamics"]["urdf"]``. That file is replaced only
+        when rcmkit wrote it (:data:`MODEL_SIGNATURE`), never through a link, atomically.
+
+        Raises:
+            UsageError: the model's place holds a file that is not rcmkit's, or a link.
         """
         dyn = self.meta.get("dynamics")
         if dyn and dyn.get("urdf"):
-            import shutil
-
             src = Path(dyn["urdf"])
-            dst = Path(path).with_suffix(".urdf").resolve()
-            if src.resolve() != dst and src.is_file():
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(src, dst)
-                dyn["urdf"] = str(dst)
+            dst = derived_path(path, ".urdf")
+            if src.is_file() and src.absolute() != dst.absolute():
+                check_derived_file(dst, str(path), MODEL_SIGNATURE)
+                copy_file_atomic(src, dst)
+                dyn["urdf"] = str(dst.absolute())
         save_series(path, self.series, self.meta, self.summary)
+
+
+#: The first bytes of the dynamic-regime model rcmkit writes (its header comment): the mark
+#: by which :meth:`RunResult.save` knows an existing ``<stem>.urdf`` is its own to replace.
+MODEL_SIGNATURE = b"<!-- rcmkit dynamic-regime model:"
 
 
 #: Statuses after which the simulator's fallback method (if any) supplies the command.
@@ -142,6 +150,15 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
                            path=problem.path, field="dynamics.regime")
     m = make_method(method, problem, **method_options) if isinstance(method, str) else method
     fb = make_method(fallback, problem) if isinstance(fallback, str) else fallback
+    torque = m.command is CommandKind.TORQUE
+    if torque and regime != "dynamic":
+        raise ProblemError(f"method '{m.name}' commands joint torques; the kinematic regime integrates "
+                           "joint velocities only (run it with regime = \"dynamic\")",
+                           path=problem.path, field="dynamics.regime")
+    if fb is not None and fb.command is not m.command:
+        raise ProblemError(f"fallback '{fb.name}' commands a joint {fb.command}, method '{m.name}' a "
+                           f"joint {m.command}: they must command the same kind", path=problem.path,
+                           field="fallback")
     nq = problem.robot.nq
     N = problem.n_ticks
     dt = problem.dt
@@ -172,10 +189,10 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
     clock = time.perf_counter
     zeros = np.zeros(nq)
 
-    def command(k: int, tk: float, qk: np.ndarray) -> np.ndarray:
+    def command(k: int, tk: float, qk: np.ndarray, vk: np.ndarray | None = None) -> np.ndarray:
         """Tick k's command from the method (statuses, budget, fallback), recorded in the series."""
         t0 = clock()
-        sol = m.step(k, tk, qk)  # never raises; x is finite (Method.step)
+        sol = m.step(k, tk, qk, vk)  # never raises; x is finite (Method.step)
         t1 = clock()
         if "traceback" in sol.extras:  # the method raised inside the tick
             errors.setdefault(sol.extras["error"][:200], k)
@@ -189,10 +206,10 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
             # (zeros for a raise or a non-finite command).
             if fb is not None:
                 # Method.step never raises and always returns a finite (n,) command
-                x = fb.step(k, tk, qk).x
+                x = fb.step(k, tk, qk, vk).x
                 t1 = clock()  # the fallback's time counts in the tick
                 used_fb[k] = True
-        if not np.all(np.isfinite(qk + dt * x)):  # overflow of a finite but absurd command
+        if not torque and not np.all(np.isfinite(qk + dt * x)):  # overflow of an absurd command
             sol.status = Status.NAN
             x = zeros
         qdot[k] = x
@@ -213,11 +230,13 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
     if regime == "dynamic":
         from toolkit.sim.dynamics.run import run_dynamic
 
-        dyn_run = run_dynamic(problem, command, stop_at_limit=stop_at_limit)
+        dyn_run = run_dynamic(problem, command, stop_at_limit=stop_at_limit, torque=torque)
         n = dyn_run.meta["ticks"]
         stopped = bool(dyn_run.meta["stopped"])
         stop_reason = dyn_run.meta["stop_reason"]
         q = dyn_run.series["q"]
+        if torque:  # the series' qdot is the plant's velocity (dynamic_series), not the torque
+            qdot = dyn_run.series["qdot"][1:].copy()
         qdot, status, kkt, tick_us, used_fb = qdot[:n], status[:n], kkt[:n], tick_us[:n], used_fb[:n]
         times = times[:n + 1]
     else:
@@ -263,6 +282,7 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "tick_errors": errors,
         "regime": regime,
+        "command_kind": str(m.command),
     }
     if dyn_run is not None:
         meta["dynamics"] = dyn_run.meta
@@ -294,10 +314,10 @@ def tick_conditions(problem: Problem, q: np.ndarray, qdot: np.ndarray, times: np
       :func:`toolkit.tickqp.feasibility.is_feasible`.
     """
     from toolkit.core.cache import map_eval
-    from toolkit.tickqp import param_vector, tick_symbols
+    from toolkit.tickqp import param_vector, tick_qp_symbols
     from toolkit.tickqp.feasibility import is_feasible
 
-    S = tick_symbols(problem, RcmForm.TANGENT)
+    S = tick_qp_symbols(problem, RcmForm.TANGENT)
     f = S.conditions_function()
     n = len(q)
     p = param_vector(problem)

@@ -33,12 +33,12 @@ from toolkit.core.exceptions import OptionError
 from toolkit.core.params import RcmForm
 from toolkit.methods.neural.network import damping_rho2, delta_update, structured_qdot
 from toolkit.problem import Problem
-from toolkit.tickqp import param_vector, tick_symbols
+from toolkit.tickqp import param_vector, tick_qp_symbols
 
 
 def step_function(problem: Problem) -> ca.Function:
     """One VPRNN exact-scheme run-tick: ``(q, delta, t, p, lo, hi) -> (q_next, delta_next, qdot)``."""
-    S = tick_symbols(problem, RcmForm.TANGENT)
+    S = tick_qp_symbols(problem, RcmForm.TANGENT)
     if S.rcm_form is not RcmForm.TANGENT:
         raise OptionError("batched VPRNN supports the tangent RCM form only")
     delta = ca.SX.sym("delta", S.N)
@@ -58,7 +58,7 @@ def step_function(problem: Problem) -> ca.Function:
 
 def initial_delta_function(problem: Problem) -> ca.Function:
     """``delta_0 = W_0 z_0 - l_0`` for a given z_0: ``(q, t, p, z0) -> delta0``."""
-    S = tick_symbols(problem, RcmForm.TANGENT)
+    S = tick_qp_symbols(problem, RcmForm.TANGENT)
     z0 = ca.SX.sym("z0", S.N)
     return ca.Function("vprnn_delta0", [S.q, S.t, S.p, z0], [S.W @ z0 - S.l],
                        ["q", "t", "p", "z0"], ["delta0"])

@@ -46,8 +46,8 @@ from toolkit.core.cache import FastFunction, dense_function
 from toolkit.core.exceptions import OptionError
 from toolkit.core.params import RcmForm, Weights
 from toolkit.problem import Problem
-from toolkit.tickqp import param_vector, tick_symbols
-from toolkit.tickqp.residuals import implied_residuals_sx
+from toolkit.tickqp import param_vector, tick_qp_symbols
+from toolkit.tickqp.reduced import implied_residuals_sx
 
 CLOCKS = ("run", "cap", "reset")
 
@@ -369,7 +369,7 @@ class FastVPRNNTick:
     block row, q_dot and the task multipliers from the (n + m_eq) KKT system, lambda_3 from
     the second block row), then the reduced QP's KKT residuals at q_dot with
     y = -[lambda1; lambda2] and the implied box duals
-    (:func:`toolkit.tickqp.residuals.implied_residuals_sx`). Outputs: ``delta``, ``z`` (q_dot, psi,
+    (:func:`toolkit.tickqp.reduced.implied_residuals_sx`). Outputs: ``delta``, ``z`` (q_dot, psi,
     lambda1, lambda2, lambda3 in the order of ``z_slices``: read the blocks as views of
     it), ``primal``, ``dual``, ``gap``, ``z_box``, ``V`` = 1/2 delta^T delta,
     ``chk`` = sum(z) + V (finite iff every entry of z and delta is: NaN and inf propagate
@@ -378,7 +378,7 @@ class FastVPRNNTick:
     ``eq_res`` = ``|A q_dot - b|_inf``: the per-tick checks computed in the same call, so
     the Python around it only reads scalars.
 
-    The clear path (:class:`toolkit.tickqp.PaperTick` + ``numpy.linalg.solve`` of the dense W)
+    The clear path (:class:`toolkit.tickqp.PaperFormEvaluator` + ``numpy.linalg.solve`` of the dense W)
     computes the same quantities; a test holds them together to the conditioning of W.
 
     The law is the damped one of :func:`damp_w` with ``rho^2 = damping_rho2(J J^T,
@@ -389,7 +389,7 @@ class FastVPRNNTick:
 
     def __init__(self, problem: Problem, weights: Weights | None = None, compile: bool = True,
                  damping_eps: float = DAMPING_EPS, damping_max: float = DAMPING_MAX):
-        S = tick_symbols(problem, RcmForm.TANGENT)
+        S = tick_qp_symbols(problem, RcmForm.TANGENT)
         self.N = S.N
         self.p = param_vector(problem, weights)
         dprev = ca.SX.sym("delta_prev", S.N)

@@ -44,7 +44,7 @@ from toolkit.core.exceptions import OptionError
 from toolkit.core.params import WEIGHT_KEYS
 from toolkit.methods.base import Method, Status, TickSolution, check_options
 from toolkit.problem import Problem
-from toolkit.tickqp import QPTick, ReducedQP
+from toolkit.tickqp import ReducedQP, ReducedQPEvaluator
 
 _DEFAULTS = {"beta": None, "lam": None, "substep_factor": 2.0,
              "kkt": True, "compile": True}
@@ -85,7 +85,7 @@ class ProjectionRNN(Method):
             w = rp.replace(h3=0.0, k2=0.0)
             self._h3_note = "no RCM task: h3 = k2 = 0"
         self.weights = w
-        self.tick = QPTick(problem, w, compile=opts["compile"])
+        self.tick = ReducedQPEvaluator(problem, w, task=True, compile=opts["compile"])
         self.n_eq = 3 + self.tick.sym.n_rcm if self.with_rcm else 3
         self.dt = problem.dt
         self.reset(problem.q0)

@@ -43,7 +43,7 @@ Methods registered here:
   so the result can differ from the box-constrained QP optimum when a clamped joint's box
   multiplier has the wrong sign; the KKT residuals (with the implied box duals) show it.
 
-W_dot and l_dot are the exact total derivatives of :class:`toolkit.tickqp.TickSymbols`
+W_dot and l_dot are the exact total derivatives of :class:`toolkit.tickqp.TickQPSymbols`
 (forward-mode AD; l_dot contains the path acceleration). With the ``paper`` RCM form W is
 singular on the shaft (DESIGN §2.2): the linear solves are then done in the minimum-norm
 least-squares sense (``singular="lstsq"``, numpy/LAPACK gelsd) or Tikhonov-regularised
@@ -52,7 +52,7 @@ least-squares sense (``singular="lstsq"``, numpy/LAPACK gelsd) or Tikhonov-regul
 The shared pieces (:class:`~toolkit.methods.neural.network.Clock`,
 :func:`~toolkit.methods.neural.network.delta_update`, :func:`~toolkit.methods.neural.network.solve_w`,
 :class:`~toolkit.methods.neural.network.FastVPRNNTick`) live in :mod:`toolkit.methods.neural.network`, the
-tick data in :class:`toolkit.tickqp.PaperTick`, the KKT residuals in :mod:`toolkit.tickqp.residuals`.
+tick data in :class:`toolkit.tickqp.PaperFormEvaluator`, the KKT residuals in :mod:`toolkit.tickqp.reduced`.
 """
 
 from __future__ import annotations
@@ -82,7 +82,7 @@ from toolkit.methods.neural.network import (
     solve_w,
 )
 from toolkit.problem import Problem
-from toolkit.tickqp import PaperTick, ReducedQP
+from toolkit.tickqp import PaperFormEvaluator, ReducedQP
 
 SINGULAR_MODES = ("lstsq", "tikhonov")
 
@@ -123,7 +123,7 @@ class _PaperNetwork(Method):
         self.damping_max = float(opts["damping_max"])
         if not (self.damping_eps > 0 and self.damping_max >= 0):
             raise OptionError("damping_eps must be positive and damping_max non-negative [m]")
-        self.tick = PaperTick(problem, derivatives=self.derivatives,
+        self.tick = PaperFormEvaluator(problem, derivatives=self.derivatives,
                               compile=opts["compile"])
         self.N = self.tick.N
         self.sl = self.tick.sym.z_slices
@@ -375,17 +375,17 @@ class VPRNNBounded(VPRNN):
         if sol.status is not Status.OK:
             return sol
         if self._qpbuf is None:  # the reduced QP alone: one small compiled call into buffers
-            from toolkit.tickqp import QPBuffers
+            from toolkit.tickqp import ReducedQPEvaluator
 
-            self._qpbuf = QPBuffers(self.problem, compile=bool(self.opts["compile"]))
-            self._qpbuf.fast.inputs[2][:] = self.tick.p  # the network's own weights
+            self._qpbuf = ReducedQPEvaluator(self.problem, compile=bool(self.opts["compile"]))
+            self._qpbuf.p[:] = self.tick.p  # the network's own weights
         x = sol.x
         tol = 1e-12
         v = sol.box_violation  # the compiled tick's check (fast path), else computed here
         if v is not None and v <= tol:
             sol.extras["n_clamped"] = 0  # eq_residual: the compiled tick's |A x - b|
             return sol
-        P, c, A, b, lb, ub = self._qpbuf(q, t)  # views, overwritten only by the next tick
+        P, c, A, b, lb, ub = self._qpbuf.reduced_qp(q, t)  # views, overwritten only by the next tick
         viol = np.maximum(x - ub, lb - x)
         if np.all(viol <= tol):
             sol.extras.update(n_clamped=0, eq_residual=float(np.max(np.abs(A @ x - b))))

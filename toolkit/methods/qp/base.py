@@ -25,7 +25,7 @@ high_accuracy  1e-9     eps_abs = 1e-9, eps_rel = 0 (the default profile of a ru
 Status of a tick (the same rule for every QP family, :func:`classify`):
 
 * ``optimal``: the solver returned a finite point and the primal residual, dual residual and
-  duality gap (qpsolvers definitions, :mod:`toolkit.tickqp.residuals`) are all at most
+  duality gap (qpsolvers definitions, :mod:`toolkit.tickqp.reduced`) are all at most
   ``OPTIMAL_FACTOR * eps`` (``OPTIMAL_FACTOR = 10``: solvers stop on their own, often
   scaled, criteria, so an unscaled residual a few times eps is still a converged solve; the
   factor is an option, ``optimal_factor=``);
@@ -58,8 +58,8 @@ import numpy as np
 from toolkit.core.exceptions import OptionError
 from toolkit.methods.base import Method, Status, TickSolution
 from toolkit.problem import Problem
-from toolkit.tickqp import QPBuffers, ReducedQP, TickQPBuilder
-from toolkit.tickqp.residuals import BoundResiduals
+from toolkit.tickqp import ReducedQP, ReducedQPEvaluator, TickQPBuilder
+from toolkit.tickqp.reduced import BoundResiduals
 
 #: Validation tolerance of each profile (qpbenchmark ``TestSet.define_tolerances``).
 TOLERANCES: dict[str, float] = {
@@ -125,28 +125,37 @@ def check_profile(profile: str) -> str:
 
 
 def fallback_x(kind: str, prev: np.ndarray | None, lb: np.ndarray | None,
-               ub: np.ndarray | None, data: ReducedQP | None = None) -> np.ndarray:
-    """The finite command of a failed tick.
+               ub: np.ndarray | None, data: ReducedQP | None = None,
+               n: int | None = None) -> np.ndarray:
+    """The finite command (``n`` joints) of a failed tick.
 
     ``relax`` (default): the least-squares relaxation of the equality tasks within the box
     (:func:`toolkit.tickqp.feasibility.relaxed_velocity`), the closest the arm can come to the task
     velocities without leaving its limits; ``zeros``: hold still; ``hold``: the previous
     command clipped to the box. ``relax`` falls back to ``zeros`` when the tick has no finite
-    QP data.
+    QP data, and ``hold`` to ``zeros`` before the first command. ``n`` (the arm's joints)
+    defaults to the size of ``lb``, then of ``prev``.
+
+    Raises:
+        ValueError: ``n`` not given and neither ``lb`` nor ``prev`` tells it.
     """
+    if n is None:
+        n = lb.size if lb is not None else (prev.size if prev is not None else None)
+        if n is None:
+            raise ValueError("fallback_x needs the number of joints n")
     if kind == "relax" and data is not None and all(np.isfinite(v).all() for v in data):
         from toolkit.tickqp.feasibility import relaxed_velocity
 
         x, _ = relaxed_velocity(data.A, data.b, data.lb, data.ub)
         if np.all(np.isfinite(x)):
             return x
-    if kind == "hold" and prev is not None and np.all(np.isfinite(prev)):
+    if kind == "hold" and prev is not None and prev.shape == (n,) and np.all(np.isfinite(prev)):
         x = prev.copy()
         if lb is not None and ub is not None and np.all(np.isfinite(lb)) \
                 and np.all(np.isfinite(ub)) and np.all(lb <= ub):
             x = np.clip(x, lb, ub)
         return x
-    return np.zeros(7 if prev is None else prev.shape[0])
+    return np.zeros(n)
 
 
 def _finite_state(q: np.ndarray, t: float) -> bool:
@@ -212,7 +221,7 @@ def classify(data: ReducedQP, x: np.ndarray | None, y: np.ndarray | None,
         certified: whether the solver itself reported success.
         message: the solver's status text (searched for "infeasible").
         residuals: ``(x, y, z_box) -> (primal, dual, gap)`` of ``data`` (the buffered path's
-            compiled :class:`toolkit.tickqp.residuals.BoundResiduals`); default ``data.residuals``.
+            compiled :class:`toolkit.tickqp.reduced.BoundResiduals`); default ``data.residuals``.
 
     Returns:
         (status, evidence) with ``primal``, ``dual``, ``gap`` (None when no point).
@@ -220,7 +229,7 @@ def classify(data: ReducedQP, x: np.ndarray | None, y: np.ndarray | None,
     tol = factor * eps
     if isinstance(residuals, BoundResiduals) and y is not None and z_box is not None \
             and x is not None and np.shape(x) == data.lb.shape:
-        # Buffered path: the box was checked when the data were written (QPBuffers.usable)
+        # Buffered path: the box was checked when the data were written (ReducedQPEvaluator.usable)
         # and one compiled call gives the residuals and whether x, y, z_box are finite.
         r = residuals.checked(x, y, z_box)
         if r is not None:
@@ -273,13 +282,13 @@ _RESIDUAL_KEYS = frozenset(("primal", "dual", "gap"))
 def finalize(data: ReducedQP | None, status: Status, ev: dict[str, Any], x: np.ndarray | None,
              y: np.ndarray | None, z_box: np.ndarray | None, fallback: str,
              prev: np.ndarray | None, build_time: float, solve_time: float,
-             extras: dict[str, Any]) -> TickSolution:
-    """Assemble the :class:`TickSolution` of a QP tick (fallback x when no usable point)."""
+             extras: dict[str, Any], n: int | None = None) -> TickSolution:
+    """Assemble the :class:`TickSolution` of a QP tick (an ``n``-joint fallback x if unusable)."""
     usable = status in (Status.OPTIMAL, Status.INACCURATE)
     if not usable:
         lb = None if data is None else data.lb
         ub = None if data is None else data.ub
-        x_cmd = fallback_x(fallback, prev, lb, ub, data)
+        x_cmd = fallback_x(fallback, prev, lb, ub, data, n=n)
         extras["fallback"] = fallback
     else:
         x_cmd = np.array(x, dtype=float)
@@ -315,10 +324,10 @@ class QPMethod(Method):
     :meth:`_forget` are optional hooks.
 
     **Buffered path** (``buffered = True``, the default): one compiled call writes the tick's
-    QP into persistent arrays (:class:`toolkit.tickqp.QPBuffers`, plus the family's
+    QP into persistent arrays (:class:`toolkit.tickqp.ReducedQPEvaluator`, plus the family's
     ``layouts``: solver-specific arrays such as stacked bounds), ``_solve`` gets the
     :class:`ReducedQP` of views into them, and the residuals are the compiled KKT Function
-    reading the same buffers (:class:`toolkit.tickqp.residuals.BoundResiduals`). Nothing is rebuilt in
+    reading the same buffers (:class:`toolkit.tickqp.reduced.BoundResiduals`). Nothing is rebuilt in
     Python per tick. :meth:`prepare` builds the buffers and runs one dry tick;
     ``builds`` counts buffer and solver set-ups (structural evidence for tests).
     """
@@ -331,7 +340,7 @@ class QPMethod(Method):
     extra_options: tuple[str, ...] = ()
     #: use the buffered path (False: a fresh ReducedQP per tick, for backends that keep arrays)
     buffered = True
-    #: solver-specific outputs of the buffered QP call: name -> f(TickSymbols) -> SX
+    #: solver-specific outputs of the buffered QP call: name -> f(TickQPSymbols) -> SX
     layouts: dict[str, Callable[..., Any]] = {}
 
     def __init__(self, problem: Problem,
@@ -356,15 +365,16 @@ class QPMethod(Method):
         self.n = problem.robot.nq
         self.m_eq = self.builder.m_eq
         self._prev: np.ndarray | None = None
-        self.qpbuf: QPBuffers | None = None
+        self.qpbuf: ReducedQPEvaluator | None = None
         self._kkt: BoundResiduals | None = None
         #: buffer and solver set-ups so far (each one-off piece of work counts one)
         self.builds = 0
 
-    def _setup_buffers(self) -> QPBuffers:
+    def _setup_buffers(self) -> ReducedQPEvaluator:
         """Build the persistent QP buffers and the bound KKT Function (once)."""
         if self.qpbuf is None:
-            self.qpbuf = QPBuffers(self.problem, extra=self.layouts, compile=self.builder.compile)
+            self.qpbuf = ReducedQPEvaluator(self.problem, extra=self.layouts,
+                                            compile=self.builder.compile)
             self._kkt = BoundResiduals(self.qpbuf.fast, self.n, self.m_eq)
             self.builds += 1
         return self.qpbuf
@@ -415,7 +425,7 @@ class QPMethod(Method):
                                   certified=res.certified, message=res.message,
                                   residuals=kkt)
             sol = finalize(data, status, ev, res.x, res.y, res.z_box, self.fallback,
-                           self._prev, bt + res.setup_time, res.solve_time, extras)
+                           self._prev, bt + res.setup_time, res.solve_time, extras, n=self.nq)
             if kkt is not None and status in (Status.OPTIMAL, Status.INACCURATE):
                 # the command is the solver's point, whose box violation the compiled
                 # residual call has just computed on the tick's box (Method.step uses it)
@@ -433,7 +443,7 @@ class QPMethod(Method):
             # buffered call's own check sees: the state is looked at only when that fails.
             buf = self.qpbuf if self.qpbuf is not None else self._setup_buffers()
             try:
-                data = buf(q, t)
+                data = buf.reduced_qp(q, t)
             except Exception as e:  # CasADi evaluation error
                 if not _finite_state(q, t):
                     return None, time.perf_counter() - t0, "non-finite state"
@@ -471,7 +481,7 @@ class QPMethod(Method):
         if reason or data is None:
             return {}
         buf = self.qpbuf
-        return {"qp_data": (lambda: buf(q, t)) if buf is not None
+        return {"qp_data": (lambda: buf.reduced_qp(q, t)) if buf is not None
                 else (lambda: self.builder.reduced(q, t)),
                 "solve": lambda: self._solve(data, {})}
 
@@ -481,11 +491,11 @@ class QPMethod(Method):
             assert data is not None
             status, ev = classify(data, None, None, None, self.eps, self.optimal_factor)
             return finalize(data, status, ev, None, None, None, self.fallback, self._prev, bt,
-                            0.0, extras)
+                            0.0, extras, n=self.nq)
         status = Status.NAN if "non-finite" in reason else Status.FAILED
         extras["reason"] = reason
-        prev = self._prev if self._prev is not None else np.zeros(self.nq)  # n-joint zeros
-        return finalize(None, status, {}, None, None, None, self.fallback, prev, bt, 0.0, extras)
+        return finalize(None, status, {}, None, None, None, self.fallback, self._prev, bt, 0.0,
+                        extras, n=self.nq)
 
     def _base_meta(self) -> dict[str, Any]:
         m = super().meta()

@@ -1,7 +1,7 @@
 """Active-set QP solvers called directly on the buffered tick QP: ``daqp-direct``, ``quadprog-direct``.
 
 The reduced tick QP is written by one compiled call into persistent arrays
-(:class:`toolkit.tickqp.QPBuffers`) in the layout each solver takes, so a tick is that call, the
+(:class:`toolkit.tickqp.ReducedQPEvaluator`) in the layout each solver takes, so a tick is that call, the
 solver call on those arrays, and the compiled KKT residuals on the same buffers
 (:class:`toolkit.methods.qp.base.QPMethod`'s buffered path). No ``qpsolvers.Problem`` or
 stacked matrix is built in Python per tick. The sign conventions of the duals are
@@ -88,12 +88,20 @@ class DaqpDirect(QPMethod):
         return buf.qp.P, buf.qp.c, A, o.raw_out("bu"), o.raw_out("bl")
 
     def reset(self, q0: np.ndarray) -> None:
-        """Set up a fresh ``daqp.Model`` on the start state's QP (workspace allocated once)."""
+        """Set up a fresh ``daqp.Model`` on the start state's QP (workspace allocated once).
+
+        A start state DAQP cannot set up (e.g. a singular one: linearly dependent equality
+        rows, exit flag -6) leaves the model to the first tick, where a failed set-up is that
+        tick's status (``failed``, or ``infeasible`` when no q_dot in the box meets the tasks).
+        """
         super().reset(q0)
         self._model = None
         data, _, reason = self._build(float(self.problem.times()[0]), np.asarray(q0, dtype=float))
         if not reason and data is not None:
-            self._new_model()
+            try:
+                self._new_model()
+            except RuntimeError:
+                self._model = None
 
     def _new_model(self) -> None:
         P, c, A, bu, bl = self._arrays()

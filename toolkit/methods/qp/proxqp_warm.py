@@ -6,7 +6,7 @@ The QP object (n joints, n_eq = 3 + n_rcm, n_in = 0) is created and ``init``-ed 
 joint-limit box through ProxSuite's dense box API (``box_constraints=True``, ProxSuite
 >= 0.6) or, when that is unavailable, as n inequality rows ``lb <= I q_dot <= ub``.
 Every later tick calls ``update(H, g, A, b, l_box, u_box)`` on the persistent QP buffers
-of :class:`toolkit.tickqp.QPBuffers` (one compiled call writes them; no Python-level rebuild;
+of :class:`toolkit.tickqp.ReducedQPEvaluator` (one compiled call writes them; no Python-level rebuild;
 the preconditioner is kept) and solves with
 ``InitialGuess.WARM_START_WITH_PREVIOUS_RESULT``. Default tolerances: ``eps_abs = 1e-9``,
 ``eps_rel = 0``, duality gap checked at the same absolute tolerance (qpbenchmark's

@@ -41,6 +41,7 @@ from toolkit.model.rigid_body import (
 )
 from toolkit.model.robot import Robot
 from toolkit.problem.dynamics import Disturbances, PlantConfig
+from toolkit.sim.dynamics.compiled import BACKENDS, CompiledTick, backend_default, unsupported
 from toolkit.sim.dynamics.controller import ComplianceController, ControlMode, Feedforward, Projector
 from toolkit.sim.dynamics.plant import Plant
 
@@ -146,7 +147,8 @@ def build_setup(
 
 def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray, ticks: int,
                     qdot0: np.ndarray | None = None, feedback: str = "reference",
-                    stop: StopRule | None = None) -> DynamicRun:
+                    stop: StopRule | None = None, backend: str | None = None,
+                    torque: bool = False) -> DynamicRun:
     """Run ``ticks`` control ticks from (q0, qdot0) and return the arrays.
 
     ``method_step(k, t, q_seen)`` returns the commanded joint velocity (n,) or an object with
@@ -154,6 +156,9 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
     method sees (:mod:`toolkit.problem.dynamics`): ``reference`` (default, its own integrated
     command q_ref, streamed as the compliance controller's reference; the plant follows) or
     ``measured`` (the sensor's q; unstable with Table I's gains, see the settings module).
+    ``torque``: ``method_step(k, t, q_meas, v)`` returns the joint torque itself (a torque
+    method), sent to the plant without the controller; ``q_ref`` and ``qdot_ref`` are then
+    not recorded (the method has no joint plan), ``feedback`` does not apply.
 
     A run that cannot go on (the controller raises, or the plant state is not finite) ends
     cleanly at the last finite state: the series are cut there, and ``meta`` gets
@@ -166,8 +171,13 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
     limits, (k + 1) dt) and ``stop_reason``. The run is then not ``ended_early`` (it did
     not fail; it was stopped).
 
+    ``backend``: ``compiled`` (default, or ``RCMKIT_DYNAMICS``) runs each tick (controller and
+    sub-steps) as one compiled Function (:mod:`toolkit.sim.dynamics.compiled`, the same law and
+    plant to round-off) wherever it exists, else the Pinocchio path; ``pinocchio`` always the
+    latter. ``meta["backend"]`` says which ran.
+
     Raises:
-        DynamicsError: ``ticks`` < 0 or an unknown ``feedback``.
+        DynamicsError: ``ticks`` < 0, an unknown ``feedback`` or ``backend``.
     """
     import time
 
@@ -175,7 +185,12 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
         raise DynamicsError("ticks must be >= 0")
     if feedback not in ("measured", "reference"):
         raise DynamicsError(f"feedback must be 'measured' or 'reference', got {feedback!r}")
+    backend = backend or backend_default()
+    if backend not in BACKENDS:
+        raise DynamicsError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     plant, ctrl, dist = setup.plant, setup.controller, setup.disturbances
+    fast = CompiledTick(ctrl, plant) if backend == "compiled" and unsupported(ctrl, plant) is None else None
+    forces = plant if fast is None else fast
     dt = plant.config.control_dt
     nq = plant.nv
     q0 = np.asarray(q0, dtype=float)
@@ -201,14 +216,39 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
     end_reason: str | None = None
     stop_reason: str | None = None
     n = ticks
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     for k in range(ticks):
         q, v = plant.q, plant.v
         Q[k], V[k], QR[k] = q, v, q_ref
         if incision:
-            FINC[k] = plant.incision_force(q)[0]
+            FINC[k] = forces.incision_force(q)[0]
         q_meas = q + rng.normal(0.0, noise, nq) if noise > 0 else q.copy()
         QM[k] = q_meas
+        if torque:
+            tau_cmd = np.asarray(getattr(out := method_step(k, float(t[k]), q_meas, v.copy()), "x", out),
+                                 dtype=float)
+            TAUC[k] = tau_cmd
+            QDR[k] = 0.0
+            if dist.delay_ticks:
+                pending.append(tau_cmd)
+                tau_cmd = pending.popleft()
+            q_prev, v_prev = plant.q, plant.v
+            if fast is None:
+                res = plant.step(tau_cmd)
+            else:  # the compiled tick applies tau_in (its controller output is unused)
+                fast.step(q_meas, q_meas, np.zeros(nq), None, tau_cmd)
+                res = fast.advance()
+            if not (np.all(np.isfinite(plant.q)) and np.all(np.isfinite(plant.v))):
+                plant.q, plant.v = q_prev, v_prev
+                end_reason, n = f"the plant state is not finite after tick {k} (diverged)", k
+                break
+            TAU[k], SAT[k] = res.tau, res.saturated
+            if stop is not None:
+                stop_reason = stop(plant.q, plant.v)
+                if stop_reason is not None:
+                    n = k + 1
+                    break
+            continue
         out = method_step(k, float(t[k]), q_meas if feedback == "measured" else q_ref.copy())
         qd_ref = np.asarray(getattr(out, "x", out), dtype=float)
         QDR[k] = qd_ref
@@ -216,8 +256,11 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
             qdd_ref = (qd_ref - qd_prev) / dt
             qd_prev = QDR[k]
         try:
-            tau_cmd = ctrl.torque(q_meas, v, q_ref, qd_ref, qdd_ref)
-            if not np.all(np.isfinite(tau_cmd)):
+            if fast is None:
+                tau_cmd = ctrl.torque(q_meas, v, q_ref, qd_ref, qdd_ref)
+            else:  # the whole tick, sub-steps included; advance() below applies it
+                tau_cmd = fast.command(q_meas, q_ref, qd_ref, qdd_ref, pending[0] if pending else None)
+            if not np.isfinite(tau_cmd).all():
                 raise DynamicsError("the controller's torque is not finite")
         except (DynamicsError, np.linalg.LinAlgError, ValueError) as e:
             end_reason, n = f"controller failed at tick {k}: {e}", k
@@ -228,8 +271,8 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
             pending.append(tau_cmd)
             tau_cmd = pending.popleft()
         q_prev, v_prev = plant.q, plant.v
-        res = plant.step(tau_cmd)
-        if not (np.all(np.isfinite(plant.q)) and np.all(np.isfinite(plant.v))):
+        res = plant.step(tau_cmd) if fast is None else fast.advance()
+        if not (np.isfinite(plant.q).all() and np.isfinite(plant.v).all()):
             plant.q, plant.v = q_prev, v_prev
             end_reason, n = f"the plant state is not finite after tick {k} (diverged)", k
             break
@@ -241,11 +284,14 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
                 break
     Q[n], V[n], QR[n] = plant.q, plant.v, q_ref
     if incision:
-        FINC[n] = plant.incision_force(plant.q)[0]
+        FINC[n] = forces.incision_force(plant.q)[0]
     wall = time.perf_counter() - start
+    cpu = time.process_time() - cpu_start
     series = {"t": t[:n + 1], "q": Q[:n + 1], "qdot": V[:n + 1], "q_ref": QR[:n + 1],
               "q_measured": QM[:n], "qdot_ref": QDR[:n], "tau": TAU[:n], "tau_cmd": TAUC[:n],
               "saturated": SAT[:n], "incision_force": FINC[:n + 1]}
+    if torque:
+        del series["q_ref"], series["qdot_ref"]
     meta = setup.meta()
     meta["ticks"] = int(n)
     meta["ticks_requested"] = int(ticks)
@@ -257,7 +303,9 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
     meta["stop_time_s"] = None if stop_reason is None else float(n * dt)
     meta["stop_reason"] = stop_reason
     meta["method_feedback"] = feedback
+    meta["backend"] = "pinocchio" if fast is None else "compiled"
     meta["wall_time_s"] = wall
+    meta["cpu_time_s"] = cpu  # this process's CPU time in the loop (what other load does not add)
     meta["real_time_factor"] = (n * dt / wall) if wall > 0 else None
     run = DynamicRun(series, meta, wall)
     meta["summary"] = run.summary()

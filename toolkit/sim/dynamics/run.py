@@ -80,7 +80,7 @@ def limit_stop(problem: Problem, tol: float | None = None) -> Callable[[np.ndarr
 
 
 def run_dynamic(problem: Problem, command: Callable[[int, float, np.ndarray], np.ndarray],
-                kin: Any = None, stop_at_limit: bool = False) -> DynamicRun:
+                kin: Any = None, stop_at_limit: bool = False, torque: bool = False) -> DynamicRun:
     """Run ``problem`` in the dynamic regime; ``command(k, t, q_seen)`` is the method's tick.
 
     ``stop_at_limit``: end the run after the first tick whose plant state leaves the
@@ -97,7 +97,7 @@ def run_dynamic(problem: Problem, command: Callable[[int, float, np.ndarray], np
         kin=kin, urdf_dir=str(model_cache_dir()), rcm_reference=d.rcm_reference,
         feedforward=d.feedforward)
     run = run_closed_loop(setup, command, problem.q0, problem.n_ticks, feedback=d.feedback,
-                          stop=limit_stop(problem) if stop_at_limit else None)
+                          stop=limit_stop(problem) if stop_at_limit else None, torque=torque)
     run.meta["feedback"] = d.feedback
     run.meta["regime"] = "dynamic"
     return run
@@ -110,14 +110,16 @@ def dynamic_series(series: dict[str, np.ndarray], run: DynamicRun, problem: Prob
 
     s = run.series
     for key in ("q_ref", "qdot_ref", "q_measured", "tau", "tau_cmd", "saturated", "incision_force"):
-        series[key] = s[key]
+        if key in s:  # a torque method's run has no plan (q_ref, qdot_ref)
+            series[key] = s[key]
     series["qdot"] = s["qdot"]
     v = s["qdot"][1:]
     series["velocity_margin"] = (problem.qd_max - np.abs(v)).min(axis=1) if len(v) else np.zeros(0)
-    plan = state_metrics(Kinematics(problem.robot), s["q_ref"], problem.r_rcm, series["tip_des"])
-    series["tracking_error_plan"] = plan["tracking_error"]
-    series["rcm_error_plan"] = plan["rcm_error"]
-    series["manipulability_plan"] = plan["manipulability"]
+    if "q_ref" in s:
+        plan = state_metrics(Kinematics(problem.robot), s["q_ref"], problem.r_rcm, series["tip_des"])
+        series["tracking_error_plan"] = plan["tracking_error"]
+        series["rcm_error_plan"] = plan["rcm_error"]
+        series["manipulability_plan"] = plan["manipulability"]
     q = s["q"][1:]
     out = np.any((q < problem.q_min - LIMIT_TOL) | (q > problem.q_max + LIMIT_TOL), axis=1)
     status = np.asarray(series["status"]).astype(object)

@@ -1,8 +1,9 @@
-"""KKT residuals of the reduced tick QP, as qpsolvers / qpbenchmark define them: one place.
+"""The reduced tick QP with its joint-limit box, and its KKT residuals (qpsolvers' definitions).
 
-For ``min 1/2 x'Px + c'x  s.t.  Ax = b,  lb <= x <= ub`` with equality duals ``y`` and box
-duals ``z_box`` (qpsolvers signs: stationarity ``P x + c + A'y + z_box = 0``, ``z_box > 0``
-at the upper bound, ``< 0`` at the lower bound), following ``qpsolvers.Solution``:
+The QP ``min 1/2 x'Px + c'x  s.t.  Ax = b,  lb <= x <= ub`` (:class:`ReducedQP`, the one
+numeric QP type of rcmkit; its data come from :mod:`toolkit.tickqp.symbols`). With equality
+duals ``y`` and box duals ``z_box`` (qpsolvers signs: stationarity ``P x + c + A'y + z_box = 0``,
+``z_box > 0`` at the upper bound, ``< 0`` at the lower bound), following ``qpsolvers.Solution``:
 
 * primal residual ``max(|Ax - b|_inf, |max(x - ub, 0)|_inf, |max(lb - x, 0)|_inf)``;
 * dual residual ``|P x + c + A'y + z_box|_inf``;
@@ -18,27 +19,74 @@ gets 0, so the dual residual shows what is not satisfied.
 
 The formulas are written once in CasADi SX (:func:`residuals_sx`, :func:`implied_box_duals_sx`):
 compiled, they are the per-tick residuals of the QP families (:func:`residuals`, one
-buffered call) and part of the compiled VPRNN tick. The numpy versions
-(:func:`residuals_np`, :func:`implied_residuals`) are the clear path: the neural methods use
-them every tick (they run without a C compiler), and tests hold them equal to the SX ones
-and to ``qpsolvers.Solution``'s own residuals.
+buffered call; :class:`BoundResiduals` reading a compiled evaluator's buffers) and part of
+the compiled VPRNN tick. The numpy versions (:func:`residuals_np`, :func:`implied_residuals`)
+are the clear path: the neural methods use them every tick (they run without a C compiler),
+and tests hold them equal to the SX ones and to ``qpsolvers.Solution``'s own residuals.
 """
 
 from __future__ import annotations
 
 import math
 from functools import cache
-from typing import TYPE_CHECKING, Any
+from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
+import qpsolvers
 
-if TYPE_CHECKING:
-    from toolkit.core.cache import FastFunction
-    from toolkit.tickqp import ReducedQP
+from toolkit.core.cache import FastFunction, dense_function
 
 #: Relative tolerance of "at a bound" in the implied box duals.
 IMPLIED_TOL = 1e-9
+
+
+# ---------------------------------------------------------------------------- the QP
+class ReducedQP(NamedTuple):
+    """The reduced tick QP with its joint-limit box: the one numeric QP type of rcmkit.
+
+    ``min 1/2 x'Px + c'x  s.t.  Ax = b,  lb <= x <= ub`` in qpsolvers' notation (``c`` is
+    qpsolvers' ``q``). A NamedTuple, so ``P, c, A, b, lb, ub = qp`` unpacks it.
+
+    Attributes:
+        P (n, n), c (n,), A (m_eq, n), b (m_eq,), lb (n,), ub (n,); n the robot's joints.
+    """
+
+    P: np.ndarray
+    c: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+
+    @classmethod
+    def from_outputs(cls, d: dict[str, np.ndarray], n_eq: int | None = None) -> ReducedQP:
+        """The QP from a tick Function's outputs (keys P, c, A, b, lb, ub); no copies.
+
+        ``n_eq`` keeps only the first equality rows.
+        """
+        A, b = d["A"], d["b"]
+        if n_eq is not None:
+            A, b = A[:n_eq], b[:n_eq]
+        return cls(d["P"], d["c"], A, b, d["lb"], d["ub"])
+
+    def problem(self) -> qpsolvers.Problem:
+        """The QP as a ``qpsolvers.Problem`` with the explicit joint-limit box (no G, h)."""
+        return qpsolvers.Problem(self.P, self.c, None, None, self.A, self.b, self.lb, self.ub)
+
+    def objective(self, x: np.ndarray) -> float:
+        """Objective 1/2 x^T P x + c^T x."""
+        return float(0.5 * x @ self.P @ x + self.c @ x)
+
+    def residuals(self, x: np.ndarray, y: np.ndarray | None = None,
+                  z_box: np.ndarray | None = None) -> tuple[float, float, float]:
+        """(primal, dual, gap) at (x, y, z_box), qpsolvers definitions (:func:`residuals`)."""
+        return residuals(self, x, y, z_box)
+
+    def implied_residuals(self, x: np.ndarray, y: np.ndarray
+                          ) -> tuple[float, float, float, np.ndarray]:
+        """(primal, dual, gap, z_box) with the implied box duals (:func:`implied_residuals`)."""
+        return implied_residuals(self, x, y)
 
 
 # ---------------------------------------------------------------------------- CasADi SX
@@ -77,8 +125,6 @@ def residuals_function(n: int, m: int) -> FastFunction:
     Inputs ``(P, c, A, b, lb, ub, x, y, z)`` (matrices as column-major vectors); outputs
     ``primal``, ``dual``, ``gap``. Built once per shape (the cache key is the shape).
     """
-    from toolkit.core.cache import FastFunction, dense_function
-
     P = ca.SX.sym("P", n, n)
     c = ca.SX.sym("c", n)
     A = ca.SX.sym("A", m, n)
@@ -113,22 +159,21 @@ def residuals(qp: ReducedQP, x: np.ndarray, y: np.ndarray | None = None,
 class BoundResiduals:
     """The compiled residuals reading the QP from persistent buffers (no copies of the QP).
 
-    ``fast`` is the :class:`toolkit.core.cache.FastFunction` of a :class:`toolkit.tickqp.QPBuffers`
-    (outputs P, c, A, b, lb, ub); this Function's QP inputs are bound to those output
-    buffers, so a call copies only (x, y, z) in and runs :func:`residuals_sx` compiled, plus
-    ``sum(x) + sum(y) + sum(z)`` (finite exactly when every entry is: NaN and inf propagate
-    through a sum) so that one scalar test replaces the per-vector finiteness checks, and
-    how far x lies outside the buffered box ``[lb, ub]`` (the joint-limit box of the tick,
-    :func:`toolkit.methods.base.box_violation`'s formula): after a :meth:`checked` call with
-    finite arguments it is :attr:`box_violation`, else None.
+    ``fast`` is the :class:`toolkit.core.cache.FastFunction` of a
+    :class:`toolkit.tickqp.evaluator.ReducedQPEvaluator` (outputs P, c, A, b, lb, ub); this
+    Function's QP inputs are bound to those output buffers, so a call copies only (x, y, z)
+    in and runs :func:`residuals_sx` compiled, plus ``sum(x) + sum(y) + sum(z)`` (finite
+    exactly when every entry is: NaN and inf propagate through a sum) so that one scalar
+    test replaces the per-vector finiteness checks, and how far x lies outside the buffered
+    box ``[lb, ub]`` (the joint-limit box of the tick, :func:`toolkit.methods.base.box_violation`'s
+    formula): after a :meth:`checked` call with finite arguments it is :attr:`box_violation`,
+    else None.
     """
 
     #: [rad/s] box violation of the x of the last :meth:`checked` call (None: not finite)
     box_violation: float | None = None
 
     def __init__(self, fast: FastFunction, n: int, m: int):
-        from toolkit.core.cache import FastFunction, dense_function
-
         P, A = ca.SX.sym("P", n, n), ca.SX.sym("A", m, n)
         c, lb, ub, x, z = (ca.SX.sym(k, n) for k in ("c", "lb", "ub", "x", "z"))
         b, y = ca.SX.sym("b", m), ca.SX.sym("y", m)
@@ -200,7 +245,7 @@ def implied_residuals(qp: Any, x: np.ndarray, y: np.ndarray
                       ) -> tuple[float, float, float, np.ndarray]:
     """(primal, dual, gap, z_box) of ``qp`` at (x, y) with the implied box duals (numpy).
 
-    ``qp`` is a :class:`toolkit.tickqp.ReducedQP` (or any ``(P, c, A, b, lb, ub)`` sequence).
+    ``qp`` is a :class:`ReducedQP` (or any ``(P, c, A, b, lb, ub)`` sequence).
     """
     P, c, A, b, lb, ub = qp
     z = implied_box_duals(x, P @ x + c + A.T @ y, lb, ub)

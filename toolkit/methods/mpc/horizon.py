@@ -1,0 +1,294 @@
+"""The N-stage horizon NLP of the NMPC, its plan, and the shift of a plan to a later tick.
+
+See :mod:`toolkit.methods.mpc` for the NLP; its stages, objective scaling and velocity
+coupling are those of :mod:`toolkit.reference.transcription`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from toolkit.core.exceptions import OptionError
+from toolkit.methods.base import Status
+from toolkit.problem import Problem
+from toolkit.reference.transcription import (
+    N_EQ,
+    OBJECTIVES,
+    StageFunctions,
+    objective_scale,
+    project_to_constraints,
+    stage_function,
+)
+
+
+@dataclass
+class Plan:
+    """A horizon plan made at time ``t0``.
+
+    Attributes:
+        t0: time of the measured state q[0] [s]; h: stage length [s].
+        q: (N+1, n) planned states [rad]; qdot: (N, n) planned velocities [rad/s].
+        w, lam_g, lam_x: the NLP's primal point and multipliers (for the warm start);
+            ``lam = [lam_x; lam_g]`` (lam_x and lam_g are views of it).
+        status: the solve's :class:`Status`; return_status: the solver's own word.
+    """
+
+    t0: float
+    h: float
+    q: np.ndarray
+    qdot: np.ndarray
+    w: np.ndarray
+    lam_g: np.ndarray
+    lam_x: np.ndarray
+    status: Status
+    return_status: str
+    lam: np.ndarray | None = None
+
+
+class HorizonNLP:
+    """The N-stage NLP of the module docstring, built once; ``solve`` per tick.
+
+    Args:
+        problem: the scenario.
+        N: number of stages (>= 1); h: stage length [s].
+        objective: ``mu`` or ``logmu``.
+        compile: compile the residual Function (and, in the methods, the solvers' oracles).
+
+    Raises:
+        OptionError: bad N, h or objective.
+    """
+
+    def __init__(self, problem: Problem, N: int, h: float, objective: str = "mu",
+                 compile: bool = True, qd_reg: Any = None):
+        from toolkit.core.cache import compile_enabled
+
+        if int(N) != N or int(N) < 1:
+            raise OptionError(f"N must be a positive integer, got {N!r}")
+        if not (isinstance(h, (int, float)) and math.isfinite(h) and h > 0):
+            raise OptionError(f"stage_dt must be a positive number of seconds, got {h!r}")
+        if objective not in OBJECTIVES:
+            raise OptionError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
+        nq = problem.robot.nq
+        if qd_reg is None:  # the last joint (the tool's roll) only
+            reg = np.zeros(nq)
+            reg[-1] = 1e-3
+        else:
+            reg = qd_reg
+        try:
+            reg = np.broadcast_to(np.asarray(reg, dtype=float), (nq,)).copy()
+        except (TypeError, ValueError) as e:
+            raise OptionError(f"qd_reg must be a number or {nq} numbers, got {qd_reg!r}") from e
+        if not (np.all(np.isfinite(reg)) and np.all(reg >= 0)):
+            raise OptionError(f"qd_reg must be non-negative, got {qd_reg!r}")
+        self.problem, self.N, self.h, self.objective = problem, int(N), float(h), objective
+        self.qd_reg = reg
+        self.compiled = bool(compile) and compile_enabled()
+        N = self.N
+        self.stage = stage_function(problem, objective)
+        self.scale = objective_scale(StageFunctions(problem, objective), problem.q0)[0]
+        tp = ca.MX.sym("t")
+        Qs = [ca.MX.sym(f"q{i}", nq) for i in range(N + 1)]
+        Us = [ca.MX.sym(f"qd{i}", nq) for i in range(N)]
+        Q = ca.horzcat(*Qs[1:])  # (n, N)
+        times = tp + self.h * ca.DM(np.arange(1, N + 1)).T  # (1, N)
+        res, phi = self.stage.map(N)(Q, times)  # (5, N), (1, N)
+        w, g = [Qs[0]], []
+        for i in range(N):
+            w += [Us[i], Qs[i + 1]]
+            g.append(Qs[i + 1] - Qs[i] - self.h * Us[i])
+            if i > 0:
+                g.append(res[:, i - 1])
+        g.append(res[:, N - 1])
+        self.w_sym = ca.vertcat(*w)
+        self.p_sym = tp
+        U = ca.horzcat(*Us)
+        self.f_sym = (-ca.sum2(phi) / (N * self.scale)
+                      + ca.sum2(ca.DM(reg).T @ (U * U)) / N)
+        self.g_sym = ca.vertcat(*g)
+        self.nlp = {"x": self.w_sym, "p": self.p_sym, "f": self.f_sym, "g": self.g_sym}
+        n2 = 2 * nq
+        self.nw, self.ng = nq + n2 * N, (nq + N_EQ) * N
+        # index maps
+        self.iq = np.array([np.arange(n2 * i, n2 * i + nq) for i in range(N + 1)])  # (N+1, n)
+        self.iu = np.array([np.arange(n2 * i + nq, n2 * i + n2) for i in range(N)])  # (N, n)
+        idyn, ieq, pos = [], [], 0
+        for i in range(N):
+            idyn.append(np.arange(pos, pos + nq))
+            pos += nq
+            if i > 0:
+                ieq.append(np.arange(pos, pos + N_EQ))
+                pos += N_EQ
+        ieq.append(np.arange(pos, pos + N_EQ))
+        self.idyn, self.ieq = np.array(idyn), np.array(ieq)  # (N, n), (N, 5)
+        # the multipliers lam = [lam_x; lam_g] by rows of the shift: the states' bound
+        # multipliers (N+1 rows), and per stage [controls' bounds, dynamics, tasks] (N rows)
+        self.lam_rows_q = self.iq  # (N+1, n)
+        self.lam_rows_u = np.hstack([self.iu, self.nw + self.idyn, self.nw + self.ieq])  # (N, 2n+5)
+        self._ar = np.arange(N + 1, dtype=float)
+        self._neg_qd_max = -np.asarray(problem.qd_max, dtype=float)
+        # constant bounds; q_0 and qd_0 are set per tick
+        pb = problem
+        self.lbx = np.empty(self.nw)
+        self.ubx = np.empty(self.nw)
+        self.lbx[self.iq] = pb.q_min
+        self.ubx[self.iq] = pb.q_max
+        self.lbx[self.iu] = -pb.qd_max
+        self.ubx[self.iu] = pb.qd_max
+        self.post_function = self._post_function()
+        self._post: Any = None
+
+    def _post_function(self) -> ca.Function:
+        """``(w, t, lam_g, lam_x, lbx, ubx) -> (x, clipped, primal, dual, compl)`` of one solve.
+
+        ``x``: the command qd_0 clipped into [lbx, ubx] of qd_0 (the tick box Omega) and
+        ``clipped`` how far (inf-norm); the KKT residuals of the scaled NLP with the
+        Lagrangian gradient ``grad f + J_g' lam_g + lam_x`` by CasADi's AD of the NLP itself
+        (CasADi's sign convention): primal = max(|g|_inf, bound violation), dual = its
+        inf-norm, compl = ``max_i |lam_x,i| * slack_i`` (slack to the bound lam_x,i pushes on).
+        """
+        nw, ng, nq = self.nw, self.ng, self.problem.robot.nq
+        w, t = self.w_sym, self.p_sym
+        lg, lx = ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nw)
+        lb, ub = ca.MX.sym("lbx", nw), ca.MX.sym("ubx", nw)
+        g = self.g_sym
+        grad = ca.gradient(self.f_sym + ca.dot(lg, g), w) + lx
+        primal = ca.fmax(ca.mmax(ca.fabs(g)),
+                         ca.fmax(ca.mmax(ca.fmax(w - ub, 0)), ca.mmax(ca.fmax(lb - w, 0))))
+        slack = ca.if_else(lx > 0, ub - w, w - lb)
+        u0 = w[nq:2 * nq]
+        x = ca.fmin(ca.fmax(u0, lb[nq:2 * nq]), ub[nq:2 * nq])
+        outs = [x, ca.mmax(ca.fabs(x - u0)), primal, ca.mmax(ca.fabs(grad)),
+                ca.mmax(ca.fabs(lx) * ca.fabs(slack))]
+        return ca.Function("mpc_post", [w, t, lg, lx, lb, ub], [ca.densify(o) for o in outs],
+                           ["w", "t", "lam_g", "lam_x", "lbx", "ubx"],
+                           ["x", "clipped", "primal", "dual", "compl"])
+
+    def box(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The tick box Omega at q: ``max(-qd_max, alpha (q_min - q)) <= qd <= min(...)``."""
+        pb = self.problem
+        return (np.maximum(-pb.qd_max, pb.alpha * (pb.q_min - q)),
+                np.minimum(pb.qd_max, pb.alpha * (pb.q_max - q)))
+
+    def bounds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """lbx, ubx with q_0 = q and qd_0 in Omega(q)."""
+        lbx, ubx = self.lbx.copy(), self.ubx.copy()
+        self.set_bounds(q, lbx, ubx)
+        return lbx, ubx
+
+    def set_bounds(self, q: np.ndarray, lbx: np.ndarray, ubx: np.ndarray) -> None:
+        """Write q_0 = q and qd_0 in Omega(q) into lbx, ubx (whose other entries are constant)."""
+        n, pb = self.problem.robot.nq, self.problem
+        lbx[:n] = q
+        ubx[:n] = q
+        lu, uu = lbx[n:2 * n], ubx[n:2 * n]
+        np.multiply(pb.alpha, pb.q_min - q, out=lu)
+        np.maximum(lu, -pb.qd_max, out=lu)
+        np.multiply(pb.alpha, pb.q_max - q, out=uu)
+        np.minimum(uu, pb.qd_max, out=uu)
+
+    def pack(self, Q: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """The NLP point from states (N+1, n) and controls (N, n)."""
+        w = np.empty(self.nw)
+        w[self.iq] = Q
+        w[self.iu] = U
+        return w
+
+    def initial_guess(self, q: np.ndarray, t: float) -> np.ndarray:
+        """A pointwise-feasible w: each q_i is the projection of q_{i-1} onto the tasks at t + i h."""
+        pb = self.problem
+        st = StageFunctions(pb, self.objective)
+        Q = np.empty((self.N + 1, pb.robot.nq))
+        Q[0] = q
+        Xd = pb.trajectory.sample(t + self.h * np.arange(self.N + 1))
+        for i in range(1, self.N + 1):
+            Q[i] = project_to_constraints(st, Q[i - 1], Xd[i], pb.q_min, pb.q_max, 20)[0]
+        return self.pack(Q, self.controls(Q))
+
+    def controls(self, Q: np.ndarray) -> np.ndarray:
+        """State differences / h, clipped to the velocity bounds, (N, n)."""
+        qd = self.problem.qd_max
+        return np.clip(np.diff(Q, axis=0) / self.h, -qd, qd)
+
+    def shift_into(self, plan: Plan, q: np.ndarray, t: float, w: np.ndarray, lam: np.ndarray,
+                   lbx: np.ndarray, ubx: np.ndarray) -> None:
+        """Write the warm start from ``plan`` shifted to time t with q_0 = q, and the bounds.
+
+        ``w`` (nw,), ``lam = [lam_x; lam_g]`` (nw + ng,), ``lbx, ubx`` (nw,) are overwritten
+        (lbx, ubx only at q_0 and qd_0: their other entries must hold :attr:`lbx`/:attr:`ubx`).
+        """
+        pb, N, n = self.problem, self.N, self.problem.robot.nq
+        s = (t - plan.t0) / self.h
+        x = self._ar + s
+        i0 = np.floor(x).astype(np.intp)
+        np.minimum(i0, N - 1, out=i0)
+        np.maximum(i0, 0, out=i0)
+        fr = (x - i0)[:, None]
+        Qp = plan.q
+        Q = Qp[i0] * (1 - fr) + Qp[i0 + 1] * fr  # linear; past the end: last velocity
+        # np.clip's semantics (max, then min), without its per-call overhead
+        np.maximum(Q, pb.q_min, out=Q)
+        np.minimum(Q, pb.q_max, out=Q)
+        Q[0] = q
+        U = np.diff(Q, axis=0)
+        U /= self.h
+        np.maximum(U, self._neg_qd_max, out=U)
+        np.minimum(U, pb.qd_max, out=U)
+        self.set_bounds(q, lbx, ubx)
+        np.maximum(U[0], lbx[n:2 * n], out=U[0])
+        np.minimum(U[0], ubx[n:2 * n], out=U[0])
+        w[self.iq] = Q
+        w[self.iu] = U
+        lp = plan.lam if plan.lam is not None else np.concatenate([plan.lam_x, plan.lam_g])
+        for rows in (self.lam_rows_q, self.lam_rows_u):  # N+1 and N rows
+            j0, j1, f = _shift_weights(self._ar[:rows.shape[0]], s)
+            lam[rows] = lp[rows[j0]] * (1 - f) + lp[rows[j1]] * f
+
+    def shifted(self, plan: Plan, q: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Warm start (w, lam_g, lam_x) from ``plan`` shifted to time t with q_0 = q."""
+        w, lam = np.empty(self.nw), np.empty(self.nw + self.ng)
+        lbx, ubx = self.lbx.copy(), self.ubx.copy()
+        self.shift_into(plan, np.asarray(q, float), float(t), w, lam, lbx, ubx)
+        return w, lam[self.nw:], lam[:self.nw]
+
+    def residuals(self, w: np.ndarray, t: float, lam_g: np.ndarray, lam_x: np.ndarray,
+                  lbx: np.ndarray, ubx: np.ndarray) -> tuple[float, float, float]:
+        """(primal, dual, complementarity) of the scaled NLP at (w, lam_g, lam_x).
+
+        One call of the compiled :meth:`_post_function` (the Lagrangian gradient
+        ``grad f + J_g' lam_g + lam_x`` by CasADi's AD of this NLP).
+        """
+        if self._post is None:
+            from toolkit.core.cache import FastFunction
+
+            self._post = FastFunction(self.post_function, compile=self.compiled)
+        o = self._post(w, t, lam_g, lam_x, lbx, ubx)
+        return float(o["primal"]), float(o["dual"]), float(o["compl"])
+
+
+def _shift_weights(rows: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row indices and weight of row ``k + s`` of ``K = len(rows)`` rows (linear, clamped).
+
+    ``rows`` is ``arange(K)`` as floats. Row k of the resampled ``A`` is
+    ``A[j0] * (1 - f) + A[j1] * f``.
+    """
+    K = rows.shape[0]
+    x = rows + s
+    np.maximum(x, 0, out=x)
+    np.minimum(x, K - 1, out=x)
+    j0 = x.astype(np.intp)  # x >= 0: truncation is the floor
+    np.minimum(j0, max(K - 2, 0), out=j0)
+    j1 = j0 + 1
+    np.minimum(j1, K - 1, out=j1)
+    return j0, j1, (x - j0)[:, None]
+
+
+def _shift_rows(A: np.ndarray, s: float) -> np.ndarray:
+    """Rows of ``A`` (K, n) resampled at row index ``k + s`` (linear, clamped at the end)."""
+    j0, j1, f = _shift_weights(np.arange(A.shape[0], dtype=float), s)
+    return A[j0] * (1 - f) + A[j1] * f
+

@@ -1,0 +1,315 @@
+"""The NMPC methods: converged (``mpc``) and real-time iteration (``mpc-rti``).
+
+See :mod:`toolkit.methods.mpc` for the formulation, the solve modes, the warm start and the
+statuses.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from toolkit.core.exceptions import OptionError
+from toolkit.methods.base import Method, Status, TickSolution, check_options
+from toolkit.methods.mpc.horizon import HorizonNLP, Plan
+from toolkit.methods.mpc.solver import BufferedSolver, map_status
+from toolkit.problem import Problem
+from toolkit.reference.transcription import IPOPT_DEFAULTS, compiled_nlpsol
+
+#: Stage length of the default horizon grid, as a multiple of the problem's tick dt.
+STAGE_FACTOR = 10
+
+_DEFAULTS: dict[str, Any] = {
+    "N": 10,  # stages
+    "stage_dt": None,  # [s]; None: STAGE_FACTOR * problem.dt
+    "replan": 1,  # solve every `replan` ticks, follow the plan in between
+    "objective": "mu",  # "mu" or "logmu", as the offline reference
+    "solver": None,  # mpc: "fatrop" | "ipopt" (None: fatrop if available); mpc-rti: QP solver
+    "solver_options": None,  # dict passed to the solver (its own option names)
+    "tol": None,  # mpc: solver tolerance (1e-8); mpc-rti: sqpmethod tol_pr/tol_du (1e-6)
+    "qd_reg": None,  # velocity regularisation weights (n,) or a float; None: 1e-3 on the last joint
+    "compile": True,  # compile the solvers' oracles to C, cached on disk (needs a C compiler)
+}
+
+
+class Mpc(Method):
+    """Converged receding-horizon NMPC (see the module docstring).
+
+    Options: ``N`` stages (10); ``stage_dt`` [s] (None: 10 dt); ``replan`` ticks between
+    solves (1); ``objective`` ``mu``/``logmu``; ``solver`` ``fatrop``/``ipopt`` (None:
+    fatrop if available); ``solver_options`` (the solver's own options); ``tol`` (1e-8);
+    ``qd_reg`` (None: 1e-3 on the last joint); ``compile`` (True: the solvers' oracles and
+    the residual Function compiled to C, cached on disk).
+    Extras: ``replanned``, ``iterations``, ``return_status`` (the solver's own, as a string),
+    ``unified_status`` (CasADi's), ``solver``, ``t_solve``,
+    ``clipped`` (how far qd_0 was clipped into Omega, inf-norm).
+
+    The solvers are built (oracles compiled or loaded from the disk cache) by
+    :meth:`prepare`, or at the first :meth:`reset` / tick without it; ``t_build`` and the
+    bench's ``setup_s`` include it.
+    """
+
+    dry_tick = True  # prepare() runs one tick before t = 0 (compiled code built or loaded)
+
+    name = "mpc"
+    has_kkt = True
+    rti = False
+
+    def __init__(self, problem: Problem, **options: Any):
+        opts = check_options(self.name, options, _DEFAULTS)
+        super().__init__(problem, **options)
+        self.opts = opts
+        h = float(opts["stage_dt"]) if opts["stage_dt"] is not None else STAGE_FACTOR * problem.dt
+        if int(opts["replan"]) != opts["replan"] or int(opts["replan"]) < 1:
+            raise OptionError(f"replan must be a positive integer, got {opts['replan']!r}")
+        self.replan = int(opts["replan"])
+        if opts["solver_options"] is not None and not isinstance(opts["solver_options"], dict):
+            raise OptionError("solver_options must be a dict")
+        t0 = time.perf_counter()
+        self.nlp = HorizonNLP(problem, opts["N"], h, opts["objective"], bool(opts["compile"]),
+                              opts["qd_reg"])
+        self.solver_name = self._check_solver()
+        self.t_build = time.perf_counter() - t0
+        self.compile_cached: bool | None = None
+        self.solver: BufferedSolver | None = None
+        self.plan: Plan | None = None
+        self._k_plan = -1
+
+    # -- solver construction
+    def _check_solver(self) -> str:
+        """The solver's name; raises OptionError if this CasADi build lacks it."""
+        name = self.opts["solver"] or ("fatrop" if ca.has_nlpsol("fatrop") else "ipopt")
+        if name not in ("fatrop", "ipopt"):
+            raise OptionError(f"solver of method '{self.name}' must be 'fatrop' or 'ipopt', got {name!r}")
+        if name == "fatrop" and not ca.has_nlpsol("fatrop"):
+            raise OptionError("this CasADi build has no fatrop; use solver='ipopt'")
+        return name
+
+    def _build_solver(self) -> tuple[ca.Function, bool | None]:
+        o, name = self.opts, self.solver_name
+        tol = 1e-8 if o["tol"] is None else float(o["tol"])
+        user = dict(o["solver_options"] or {})
+        base = {"print_time": False, "error_on_fail": False}
+        if name == "ipopt":
+            sopts = {**base, "ipopt": {**IPOPT_DEFAULTS, "tol": tol, **user}}
+        else:
+            sopts = {**base, "structure_detection": "auto", "equality": [True] * self.nlp.ng,
+                     "fatrop": {"print_level": 0, "tol": tol, "max_iter": 500, **user}}
+        return compiled_nlpsol(f"mpc_{name}", name, self.nlp.nlp, sopts, self.nlp.compiled,
+                               error=OptionError)
+
+    def build(self) -> None:
+        """Build the solver (its oracles compiled or loaded from the disk cache) and buffers.
+
+        Idempotent; :meth:`prepare` calls it, and so does the first reset or tick without it.
+
+        Raises:
+            OptionError: CasADi could not build the solver.
+        """
+        if self.solver is not None:
+            return
+        from toolkit.core.cache import FastFunction
+
+        t0 = time.perf_counter()
+        fn, self.compile_cached = self._build_solver()
+        s = BufferedSolver(fn)
+        nlp, nw = self.nlp, self.nlp.nw
+        s.lbx[:], s.ubx[:] = nlp.lbx, nlp.ubx
+        post = FastFunction(nlp.post_function, compile=nlp.compiled)
+        for i, a in enumerate((s.x, s.p, s.lam[nw:], s.lam[:nw], s.lbx, s.ubx)):
+            post.bind_input(i, a)
+        self._post = post
+        self._post_out = post.out
+        self.solver = s
+        self.t_build += time.perf_counter() - t0
+
+    def _prepare(self) -> None:
+        self.build()
+        super()._prepare()
+
+    # -- run
+    def reset(self, q0: np.ndarray) -> None:
+        """Forget the plan; the next tick solves from the pointwise-feasible guess."""
+        self.build()
+        self.plan = None
+        self._k_plan = -1
+
+    def _warm(self, q: np.ndarray, t: float) -> None:
+        """Fill the solver's input buffers at (q, t): the shifted plan, or the initial guess."""
+        s = self.solver
+        assert s is not None
+        s.p[0] = t
+        if self.plan is None:
+            s.x0[:] = self.nlp.initial_guess(q, t)
+            s.lam0[:] = 0.0
+            self.nlp.set_bounds(q, s.lbx, s.ubx)
+        else:
+            self.nlp.shift_into(self.plan, q, t, s.x0, s.lam0, s.lbx, s.ubx)
+
+    def _solve(self, t: float) -> tuple[Plan, dict[str, Any], float]:
+        """Solve at the filled input buffers; the plan, the stats and the solve time [s]."""
+        s, nlp = self.solver, self.nlp
+        assert s is not None
+        t1 = time.perf_counter()
+        stats = s.solve()
+        t_solve = time.perf_counter() - t1
+        status = map_status(stats)
+        if not math.isfinite(float(np.sum(s.x)) + float(np.sum(s.lam))):
+            status = Status.NAN
+            s.x[:] = s.x0
+            s.lam[:] = 0.0
+        self._post.run()  # the command and the residuals, from the solver's output buffers
+        w, lam = s.x.copy(), s.lam.copy()
+        plan = Plan(t0=float(t), h=nlp.h, q=w[nlp.iq], qdot=w[nlp.iu], w=w,
+                    lam_g=lam[nlp.nw:], lam_x=lam[:nlp.nw], status=status,
+                    return_status=str(stats.get("return_status", "unknown")), lam=lam)
+        return plan, stats, t_solve
+
+    def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
+        q = np.asarray(q, dtype=float)
+        if not np.all(np.isfinite(q)):
+            return TickSolution(x=np.zeros(self.nq), status=Status.NAN, extras={"error": "non-finite q"})
+        nlp = self.nlp
+        t0 = time.perf_counter()
+        due = self.plan is None or k - self._k_plan >= self.replan or k < self._k_plan
+        if not due:
+            assert self.plan is not None
+            j = min(int(math.floor((t - self.plan.t0) / nlp.h + 1e-9)), nlp.N - 1)
+            lb, ub = nlp.box(q)
+            raw = self.plan.qdot[max(j, 0)]
+            x = np.clip(raw, lb, ub)
+            return TickSolution(x=x, status=self.plan.status, build_time=time.perf_counter() - t0,
+                                extras={"replanned": False, "stage": j,
+                                        "return_status": self.plan.return_status,
+                                        "clipped": float(np.max(np.abs(x - raw)))})
+        self.build()
+        self._warm(q, t)
+        t1 = time.perf_counter()
+        plan, stats, t_solve = self._solve(t)
+        self.plan, self._k_plan = plan, k
+        o = self._post_out
+        extras = {"replanned": True, "iterations": int(stats.get("iter_count", -1)),
+                  "return_status": plan.return_status,
+                  "unified_status": str(stats.get("unified_return_status", "")),
+                  "solver": self.solver_name,
+                  "t_solve": t_solve, "clipped": float(o["clipped"])}
+        if plan.status is Status.NAN:
+            return TickSolution(x=np.zeros(self.nq), status=Status.NAN, extras=extras)
+        return TickSolution(x=o["x"].copy(), status=plan.status, build_time=t1 - t0,
+                            solve_time=time.perf_counter() - t1, primal_residual=float(o["primal"]),
+                            dual_residual=float(o["dual"]), duality_gap=float(o["compl"]),
+                            extras=extras)
+
+    def solve_at(self, q: np.ndarray, t: float, iterations: int = 1) -> list[Plan]:
+        """Solve ``iterations`` times at a fixed (q, t), each from the previous plan (tests, studies).
+
+        Returns:
+            The plans, in order (the first from the current plan if any, else the initial guess).
+        """
+        self.build()
+        out = []
+        for _ in range(iterations):
+            self._warm(np.asarray(q, float), float(t))
+            self.plan = self._solve(float(t))[0]
+            out.append(self.plan)
+        return out
+
+    def floor_calls(self, q: np.ndarray, t: float) -> dict[str, Any]:
+        """The bench floors of a typical solve tick at (q, t): the solver call and the post call.
+
+        A plan is made at (q, t) (converged: one solve; RTI: iterated to convergence), then
+        the inputs of the next tick are prepared (the plan shifted by one tick dt, q advanced
+        by its command); the ``solver`` floor re-solves from that same warm start each call.
+        """
+        if self.solver is None:
+            return {}
+        q, t, dt = np.asarray(q, float), float(t), self.problem.dt
+        plan = self.solve_at(q, t, iterations=10 if self.rti else 1)[-1]
+        self._warm(q + dt * plan.qdot[0], t + dt)
+        s, post, x0, lam0 = self.solver, self._post, self.solver.x0.copy(), self.solver.lam0.copy()
+
+        def solver_call() -> None:  # always from the same warm start
+            s.x0[:] = x0
+            s.lam0[:] = lam0
+            s.solve()
+
+        return {"solver": solver_call, "residuals": post.run}
+
+    def meta(self) -> dict[str, Any]:
+        """Horizon, stage length, replanning, solver and build time."""
+        m = super().meta()
+        m.update({"mode": "rti" if self.rti else "converged", "N": self.nlp.N,
+                  "stage_dt": self.nlp.h, "horizon_s": self.nlp.N * self.nlp.h,
+                  "replan": self.replan, "objective": self.nlp.objective,
+                  "qd_reg": self.nlp.qd_reg.tolist(),
+                  "solver": self.solver_name, "t_build": self.t_build,
+                  "compiled": self.nlp.compiled, "compile_cached": self.compile_cached,
+                  "rcm_form": "tangent", "enforces_limits": True})
+        return m
+
+
+
+class MpcRti(Mpc):
+    """Real-time-iteration NMPC: one SQP iteration per solve tick (see the module docstring).
+
+    Options as :class:`Mpc`, except ``solver``: the QP solver of ``sqpmethod`` (None: hpipm
+    if available, else qrqp; also osqp, proxqp, qpoases), and ``tol`` (1e-6): the
+    ``tol_pr``/``tol_du`` an iterate must meet to be ``optimal``.
+    """
+
+    name = "mpc-rti"
+    rti = True
+
+    def _check_solver(self) -> str:
+        qp = self.opts["solver"] or ("hpipm" if ca.has_conic("hpipm") else "qrqp")
+        if not ca.has_conic(qp):
+            raise OptionError(f"this CasADi build has no QP solver {qp!r}")
+        self.qp_solver = qp
+        return f"sqpmethod+{qp}"
+
+    def _build_solver(self) -> tuple[ca.Function, bool | None]:
+        o, qp = self.opts, self.qp_solver
+        tol = 1e-6 if o["tol"] is None else float(o["tol"])
+        qp_opts: dict[str, Any] = {"error_on_fail": False}
+        if qp == "qrqp":
+            qp_opts.update({"print_iter": False, "print_header": False})
+        elif qp == "osqp":
+            qp_opts["osqp"] = {"verbose": False}
+        elif qp == "hpipm":
+            qp_opts["hpipm"] = {"warm_start": 0}
+        sopts = {"print_time": False, "error_on_fail": False, "qpsol": qp, "qpsol_options": qp_opts,
+                 "max_iter": 1, "max_iter_ls": 0, "hessian_approximation": "exact",
+                 "convexify_strategy": "eigen-clip", "tol_pr": tol, "tol_du": tol,
+                 "print_header": False, "print_iteration": False, "print_status": False,
+                 **(o["solver_options"] or {})}
+        self._init_solver, init_cached = compiled_nlpsol(
+            "mpc_rti_init", "ipopt", self.nlp.nlp,
+            {"print_time": False, "error_on_fail": False, "ipopt": dict(IPOPT_DEFAULTS)},
+            self.nlp.compiled, error=OptionError)
+        fn, cached = compiled_nlpsol("mpc_rti", "sqpmethod", self.nlp.nlp, sopts,
+                                     self.nlp.compiled, error=OptionError)
+        return fn, (None if cached is None or init_cached is None else cached and init_cached)
+
+    def reset(self, q0: np.ndarray) -> None:
+        """Converge the first plan at t = 0 from q0 (IPOPT), before the run starts."""
+        super().reset(q0)
+        q0 = np.asarray(q0, dtype=float)
+        lbx, ubx = self.nlp.bounds(q0)
+        sol = self._init_solver(x0=self.nlp.initial_guess(q0, 0.0), p=0.0, lbx=lbx, ubx=ubx,
+                                lbg=0.0, ubg=0.0)
+        w = np.asarray(sol["x"]).ravel()
+        if not np.all(np.isfinite(w)):
+            return  # the first tick starts from the projection guess
+        st = self._init_solver.stats()
+        lam_x, lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
+        lam = np.concatenate([lam_x, lam_g])
+        self.plan = Plan(t0=0.0, h=self.nlp.h, q=w[self.nlp.iq].copy(), qdot=w[self.nlp.iu].copy(),
+                         w=w, lam_g=lam[self.nlp.nw:], lam_x=lam[:self.nlp.nw],
+                         status=map_status(st),
+                         return_status=str(st.get("return_status", "unknown")), lam=lam)
+        self._k_plan = -self.replan  # the first tick re-solves (one iteration) from this plan
+
