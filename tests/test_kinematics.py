@@ -173,3 +173,80 @@ def test_default_tool_shaft_starts_at_the_flange_origin(kin):
         np.testing.assert_array_equal(out["shaft_start"], out["p_flange"])
         L = kin.robot.tool_length
         np.testing.assert_allclose(out["tip"], out["p_flange"] + L * out["R_flange"][:, 2], atol=1e-15)
+
+
+# ---------------------------------------------------------------- mu_rcm: dexterity under the RCM
+def _mu_rcm_function(kin: Kinematics) -> ca.Function:
+    return kin.cached_function("mu_rcm_test", lambda: {
+        "mu": kin.mu, "mu_rcm": kin.mu_rcm, "logmu_rcm": kin.logmu_rcm,
+        "grad": kin.grad_logmu_rcm, "J": kin.J, "Jp": kin.J_rcm["paper"],
+        "Jt": kin.J_rcm["tangent"], "tip": kin.tip, "start": kin.shaft_start})
+
+
+def _on_shaft_states(kin: Kinematics, n: int, seed: int):
+    """Random configurations with the trocar on the shaft, 20-80 % of the way to the tip."""
+    rng = np.random.default_rng(seed)
+    f = _mu_rcm_function(kin)
+    for q in random_qs(kin.robot, n, seed=seed, margin=0.2):
+        o = f(q=q, r_rcm=np.zeros(3))
+        a, b = np.ravel(o["start"]), np.ravel(o["tip"])
+        yield q, a + rng.uniform(0.2, 0.8) * (b - a)
+
+
+def test_mu_rcm_gradient_against_central_differences(kin):
+    """grad log mu_rcm by AD equals central differences of log mu_rcm (trocar off the shaft too)."""
+    f = _mu_rcm_function(kin)
+    rng = np.random.default_rng(21)
+    eps = 1e-6
+    for i, (q, r) in enumerate(_on_shaft_states(kin, 8, seed=20)):
+        if i % 2:  # half the states with the trocar 5 mm off the shaft: the gradient is not
+            r = r + 5e-3 * rng.normal(size=3)  # only for the constraint's own manifold
+        o = f(q=q, r_rcm=r)
+        g = np.ravel(o["grad"])
+        fd = np.array([(float(f(q=q + eps * e, r_rcm=r)["logmu_rcm"])
+                        - float(f(q=q - eps * e, r_rcm=r)["logmu_rcm"])) / (2 * eps)
+                       for e in np.eye(kin.nq)])
+        assert float(o["mu_rcm"]) > 1e-4  # a regular state: MU_EPS does not matter here
+        assert np.max(np.abs(g - fd)) <= 1e-6 * max(1.0, np.max(np.abs(g)))
+
+
+def test_mu_rcm_is_the_manipulability_on_the_rcm_null_space(kin):
+    """mu_rcm = sqrt(det(J N N^T J^T)) for an orthonormal basis N of null(J_rcm), from the SVD.
+
+    Independent of the closed form: N from numpy's SVD of the tangent form's J_rcm, and of the
+    paper form's (rank 2 on the shaft: the same null space); also the Schur-complement
+    identity mu_rcm^2 = det(A A^T) / det(J_r J_r^T), A = [J; J_r]. And mu_rcm <= mu (P <= I),
+    strictly: the RCM removes motions that move the tip.
+    """
+    f = _mu_rcm_function(kin)
+    for q, r in _on_shaft_states(kin, 10, seed=30):
+        o = f(q=q, r_rcm=r)
+        J, mu, mu_rcm = np.array(o["J"]), float(o["mu"]), float(o["mu_rcm"])
+        for name, rank in (("Jt", 2), ("Jp", 2)):
+            Jr = np.array(o[name])
+            _, s, Vt = np.linalg.svd(Jr)
+            assert int(np.sum(s > 1e-9 * s[0])) == rank
+            N = Vt[rank:].T  # (n, n - 2), orthonormal
+            assert mu_rcm == pytest.approx(np.sqrt(np.linalg.det(J @ N @ N.T @ J.T)), rel=1e-8)
+        Jt = np.array(o["Jt"])
+        A = np.vstack([J, Jt])
+        ratio = np.linalg.det(A @ A.T) / np.linalg.det(Jt @ Jt.T)
+        assert mu_rcm == pytest.approx(np.sqrt(ratio), rel=1e-8)
+        assert 0.0 < mu_rcm < mu
+
+
+def test_mu_rcm_stays_finite_where_the_rcm_constraint_loses_rank(lwr):
+    """The stretched LWR4+ (q = 0): joints 2, 4, 6 are parallel, so J_rcm has rank 1 and mu = 0.
+
+    The damped projector keeps mu_rcm, log mu_rcm and its gradient finite there (no NaN
+    reaches a tick's QP or a run's summary).
+    """
+    f = _mu_rcm_function(lwr)
+    q = np.zeros(7)
+    o = f(q=q, r_rcm=np.zeros(3))
+    a, b = np.ravel(o["start"]), np.ravel(o["tip"])
+    o = f(q=q, r_rcm=0.5 * (a + b))
+    s = np.linalg.svd(np.array(o["Jt"]), compute_uv=False)
+    assert s[1] < 1e-9 * s[0]  # the RCM constraint is singular here
+    assert float(o["mu"]) < 1e-9 and float(o["mu_rcm"]) < 1e-9
+    assert np.isfinite(float(o["logmu_rcm"])) and np.all(np.isfinite(np.ravel(o["grad"])))

@@ -103,3 +103,42 @@ def test_save_load_round_trip(tmp_path):
     assert sol.found and sol.primal_residual() < 1e-12 and sol.dual_residual() < 1e-10
     ref = _reduced_optimum(pr, t, q)
     assert np.max(np.abs(sol.x - ref.x)) <= 1e-9
+
+
+def test_t3_mu_rcm_changes_only_the_manipulability_term_of_c():
+    """With t3 = "mu_rcm" the reduced QP differs from t3 = "mu" only in c, by -h0 (g_rcm - g_mu).
+
+    g_rcm and g_mu from the kinematics directly (the gradients of log mu_rcm and log mu at
+    the problem's trocar); P, A, b and the box are the same arrays bit for bit.
+    """
+    from toolkit.model.kinematics import Kinematics
+
+    pr, states = trajectory_states(30)
+    pm = pr.with_(qp_params=pr.qp_params.replace(t3="mu_rcm"))
+    kin = Kinematics(pr.robot)
+    g = kin.function("t3_grads", {"mu": kin.grad_logmu, "mu_rcm": kin.grad_logmu_rcm})
+    Bm, Br = TickQPBuilder(pr), TickQPBuilder(pm)
+    h0 = pr.qp_params.h0
+    for t, q in states[::10]:
+        a, b = Bm.reduced(q, t), Br.reduced(q, t)
+        for k in ("P", "A", "b", "lb", "ub"):
+            assert np.array_equal(getattr(a, k), getattr(b, k)), k
+        d = g(q=q, r_rcm=pr.r_rcm)
+        expect = -h0 * (np.ravel(d["mu_rcm"]) - np.ravel(d["mu"]))
+        assert np.max(np.abs((b.c - a.c) - expect)) <= 1e-12 * max(1.0, np.abs(expect).max())
+        assert np.max(np.abs(b.c - a.c)) > 1e-3  # the two objectives do differ here
+
+
+def test_paper_form_refuses_t3_mu_rcm():
+    """The paper form's T3 rows are mu's <> construction: t3 = "mu_rcm" is refused, in one line."""
+    from toolkit.core.exceptions import OptionError
+
+    pr = base_problem()
+    pm = pr.with_(qp_params=pr.qp_params.replace(t3="mu_rcm"))
+    with pytest.raises(OptionError, match="t3 = 'mu_rcm' is not available on the paper form"):
+        TickQPBuilder(pm).build(pm.q0, 0.0, paper=True)
+    for method in ("vprnn", "znn"):
+        with pytest.raises(OptionError) as e:
+            make_method(method, pm)
+        assert "\n" not in str(e.value)
+    assert TickQPBuilder(pm).build(pm.q0, 0.0).info["mu_rcm"] > 0  # the reduced form is built

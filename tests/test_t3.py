@@ -1,4 +1,4 @@
-"""T3 is served: the manipulability task raises mu, for every method that has it.
+"""T3 is served: the manipulability task raises mu (or mu_rcm, when selected), for every method that has it.
 
 For each method with a T3 term, a closed-loop run of ``paper_sinusoid`` with Table I's
 weight (h0 = 0.1 for ``vprnn`` and the QP families, the RNN row's h0 = 0.01 for the Jin
@@ -70,3 +70,47 @@ def test_t3_raises_manipulability(method):
     margin = METHODS[method][1]
     assert rise > margin, (f"{method}: mean mu {on:.9g} with T3 vs {off:.9g} without "
                            f"(relative rise {rise:.3g}, required > {margin:g})")
+
+
+# ---------------------------------------------------------------- t3 = "mu_rcm"
+#: method -> required relative rise of mean mu_rcm with t3 = "mu_rcm" over t3 = "mu" (circle,
+#: 1 s, Table I's weights). Measured: +5.0e-5 for the QP (h0 = 0.1; +5.0e-3 at h0 = 10) and
+#: +6.5e-4 for the null-space law (k0 = 1); the QP solvers agree to ~1e-9 relative.
+MU_RCM_METHODS = {"qp-daqp": 1e-5, "nullspace": 1e-4}
+
+
+@cache
+def dexterity(method: str, t3: str) -> tuple[float, float]:
+    """(mean mu, mean mu_rcm) of a DURATION run of ``method`` on ``circle`` with T3 = ``t3``."""
+    from toolkit.problem import load_problem
+
+    pr = load_problem("circle").with_(duration=DURATION)
+    res = run(pr.with_(qp_params=pr.qp_params.replace(t3=t3)), method)
+    s = res.summary
+    assert set(s["status_counts"]) <= {"ok", "optimal"}, s["status_counts"]
+    return float(s["manipulability_mean"]), float(s["manipulability_rcm_mean"])
+
+
+@pytest.mark.parametrize("method", list(MU_RCM_METHODS))
+def test_t3_mu_rcm_raises_mu_rcm(method):
+    """Each objective wins its own measure: t3 = "mu_rcm" raises mean mu_rcm, t3 = "mu" mean mu."""
+    mu_a, rcm_a = dexterity(method, "mu")
+    mu_b, rcm_b = dexterity(method, "mu_rcm")
+    rise = (rcm_b - rcm_a) / rcm_a
+    assert rise > MU_RCM_METHODS[method], (f"{method}: mean mu_rcm {rcm_b:.9g} (t3 = mu_rcm) vs "
+                                           f"{rcm_a:.9g} (t3 = mu), relative rise {rise:.3g}")
+    assert mu_a > mu_b
+    assert rcm_b < mu_b  # mu_rcm <= mu along the whole run, on average too
+
+
+def test_t3_key_of_the_problem_file():
+    """``[params.qp] t3`` selects the objective; default "mu"; anything else is a one-line error."""
+    from toolkit.core.exceptions import ProblemError
+    from toolkit.problem import load_problem
+
+    assert load_problem("circle").qp_params.t3 == "mu"
+    assert load_problem("circle", {"params.qp.t3": "mu_rcm"}).qp_params.t3 == "mu_rcm"
+    assert load_problem("circle", {"params.rnn.t3": "mu_rcm"}).rnn_params.t3 == "mu_rcm"
+    with pytest.raises(ProblemError, match="params.qp.t3") as e:
+        load_problem("circle", {"params.qp.t3": "logmu"})
+    assert "\n" not in str(e.value)

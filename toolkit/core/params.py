@@ -61,6 +61,9 @@ class RcmForm(str, Enum):
 
 #: The QP weights and feedback gains in the order of the tick Function's parameter vector.
 WEIGHT_KEYS = ("h0", "h1", "h2", "h3", "h4", "k1", "k2")
+#: What the T3 task maximises: ``mu = sqrt(det(J J^T))`` (the paper's, default) or ``mu_rcm``,
+#: the manipulability left under the RCM constraint (:mod:`toolkit.model.kinematics`).
+T3_OBJECTIVES = ("mu", "mu_rcm")
 
 
 @dataclass(frozen=True)
@@ -74,6 +77,7 @@ class Weights:
         k1 [1/s]: tracking feedback gain; k2 [1/s]: RCM feedback gain (None: not given).
         beta: network gain of the VPRNN/ZNN/RNN dynamics.
         lam: projection step lambda of the RNN of Jin et al. (None where unused).
+        t3: the T3 objective, one of :data:`T3_OBJECTIVES` (``mu``: the paper's).
     """
 
     h0: float
@@ -85,6 +89,11 @@ class Weights:
     k2: float | None
     beta: float = 1.0e3
     lam: float | None = None
+    t3: str = "mu"
+
+    def __post_init__(self) -> None:
+        if self.t3 not in T3_OBJECTIVES:
+            raise ProblemError(f"unknown T3 objective '{self.t3}'; allowed: {', '.join(T3_OBJECTIVES)}")
 
     def vector(self) -> np.ndarray:
         """(7,) the weights h0..h4, k1, k2 in :data:`WEIGHT_KEYS` order (None as 0)."""
@@ -97,13 +106,15 @@ class Weights:
         bad = sorted(set(changes) - {f.name for f in fields(self)})
         if bad:
             raise ProblemError(f"unknown parameter(s) {', '.join(bad)}; allowed: "
-                               f"{', '.join(PARAM_KEYS)}")
+                               f"{', '.join(PARAM_KEYS)}, t3")
         return replace(self, **changes)
 
     def as_dict(self) -> dict[str, float | None]:
-        """The values by their file names (``lambda``, not ``lam``)."""
+        """The values by their file names (``lambda``, not ``lam``; ``t3`` only when not ``mu``)."""
         d = asdict(self)
         d["lambda"] = d.pop("lam")
+        if d["t3"] == "mu":
+            del d["t3"]
         return d
 
 

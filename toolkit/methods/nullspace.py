@@ -150,8 +150,9 @@ class NullSpace(Method):
         t0 = time.perf_counter()
         d = self.tick(q, t)
         J1, J2, v1, v2 = d["J"], d["J_rcm"], d["v_d"], d["v_rcm"]
-        # max(mu, MU_EPS): the manipulability term does not vanish at a singularity (module doc)
-        grad_mu = max(float(d["mu"]), MU_EPS) * d["grad_logmu"]
+        # max(mu, MU_EPS): the manipulability term does not vanish at a singularity (module doc);
+        # mu is the T3 objective of problem.qp_params.t3 (mu itself, or mu_rcm)
+        grad_mu = max(float(d["mu_t3"]), MU_EPS) * d["grad_logmu_t3"]
         lb, ub = d["lb"], d["ub"]
         t1 = time.perf_counter()
         eps, rmax = float(self.opts["damping_eps"]), float(self.opts["damping_max"])

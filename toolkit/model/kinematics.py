@@ -18,7 +18,22 @@ offset in the flange frame (defaults ``a = +z``, ``o = 0``, the paper's tool):
   (:func:`toolkit.model.robot.tangent_axes`; exactly the flange x and y axes for ``a = +z``),
   2 components, full rank;
 * the distance from the trocar point to the shaft line (equal to the norm of either form)
-  and the trocar's abscissa along the shaft from ``r_{m-1}``.
+  and the trocar's abscissa along the shaft from ``r_{m-1}``;
+* the dexterity the tool keeps under the RCM constraint, ``mu_rcm``: the manipulability of
+  ``J_T`` restricted to the null space of the RCM Jacobian ``J_r`` (tangent form, full rank
+  2). With ``P_r = I - J_r^T (J_r J_r^T)^-1 J_r`` the orthogonal projector onto null(J_r)
+  (``P_r = N N^T`` for any orthonormal basis N of it),
+  ``mu_rcm = sqrt(det(J_T P_r J_T^T))``, computed as
+  ``det(J_T J_T^T - C (G + MU_EPS^2 I)^-1 C^T)`` with ``C = J_T J_r^T`` (3, 2) and
+  ``G = J_r J_r^T`` (2, 2) inverted in closed form: a rational function of the entries,
+  smooth everywhere, so ``grad log mu_rcm`` (log regularised as for mu, :data:`MU_EPS`) is
+  exact AD. The damping ``MU_EPS^2`` keeps the projector defined where the RCM constraint
+  itself loses rank (e.g. the stretched LWR4+, whose joints 2, 4, 6 are then parallel); it
+  changes mu_rcm by a relative ``~ MU_EPS^2 / lambda_min(G)`` (1e-10 at lambda_min = 0.01).
+  Since ``P_r <= I``, ``mu_rcm <= mu``. The tangent form is used whatever form the QP's
+  rows take: on the shaft both forms' Jacobians have the same null space (the paper form
+  has rank 2 there), and a different pair of tangent axes multiplies ``J_r`` by a constant
+  rotation, which leaves P_r unchanged. Built on first use (:attr:`Kinematics.mu_rcm`).
 
 ``p_flange`` is always the flange origin; ``shaft_start`` is ``r_{m-1}`` (the same point
 when the tool offset is zero). ``vec`` is column-major everywhere, as in the paper and in
@@ -29,6 +44,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import casadi as ca
 import numpy as np
@@ -130,7 +146,8 @@ class Kinematics:
         ``r_{m-1}``, tool_axis (3,) the tool axis in the world, tip (3,), J (3, n),
         h (list of n (3, n)), JJt (3, 3), mu (), psi (9,), grad_logmu (n,) by AD,
         grad_logmu_diamond (n,), diamond (n, 9), e_rcm[form], J_rcm[form],
-        shaft_distance (), shaft_abscissa ().
+        shaft_distance (), shaft_abscissa (); built on first use: JPJt (3, 3), mu_rcm (),
+        logmu_rcm (), grad_logmu_rcm (n,) (module docstring).
     """
 
     def __init__(self, robot: Robot):
@@ -183,6 +200,29 @@ class Kinematics:
         # Signed position of the trocar's foot along the shaft, from the shaft start r_{m-1} [m].
         self.shaft_abscissa = ca.dot(a, s) / ca.norm_2(s)
         self._fn_cache: dict[str, ca.Function] = {}
+
+    # ------------------------------------------------------------------ dexterity under the RCM
+    @cached_property
+    def JPJt(self) -> ca.SX:
+        """``J_T P_r J_T^T`` (3, 3), P_r the projector onto null(J_r) (module docstring)."""
+        Jr = self.J_rcm[RcmForm.TANGENT]
+        C = self.J @ Jr.T  # (3, 2)
+        return self.JJt - C @ ca.inv_minor(Jr @ Jr.T + MU_EPS**2 * ca.SX.eye(2)) @ C.T
+
+    @cached_property
+    def mu_rcm(self) -> ca.SX:
+        """``sqrt(max(det(J_T P_r J_T^T), 0))``: the manipulability left under the RCM."""
+        return ca.sqrt(ca.fmax(ca.det(self.JPJt), 0.0))
+
+    @cached_property
+    def logmu_rcm(self) -> ca.SX:
+        """``log(max(det(J_T P_r J_T^T), 0) + MU_EPS^2) / 2``, as :attr:`logmu` is for mu."""
+        return 0.5 * ca.log(ca.fmax(ca.det(self.JPJt), 0.0) + MU_EPS**2)
+
+    @cached_property
+    def grad_logmu_rcm(self) -> ca.SX:
+        """``grad log mu_rcm`` (n,) by AD."""
+        return ca.gradient(self.logmu_rcm, self.q)
 
     # ------------------------------------------------------------------ functions
     def function(self, name: str, outputs: dict[str, ca.SX]) -> ca.Function:

@@ -16,7 +16,10 @@ from toolkit.model.kinematics import Kinematics
 
 def state_metrics(kin: Kinematics, q: np.ndarray, r_rcm: np.ndarray,
                   tip_des: np.ndarray) -> dict[str, np.ndarray]:
-    """Tip, tracking error, RCM distance and manipulability at each row of ``q`` (K, 7).
+    """Tip, tracking error, RCM distance, manipulability mu and mu_rcm at each row of ``q`` (K, 7).
+
+    ``manipulability_rcm`` is :attr:`toolkit.model.kinematics.Kinematics.mu_rcm`, the
+    manipulability left under the RCM constraint at the trocar ``r_rcm``.
 
     All K states in a few calls of one compiled, mapped CasADi Function
     (:func:`toolkit.core.cache.map_eval`).
@@ -26,13 +29,13 @@ def state_metrics(kin: Kinematics, q: np.ndarray, r_rcm: np.ndarray,
     K = q.shape[0]
     f = kin.cached_function("metrics", lambda: {"tip": kin.tip,
                                                  "shaft_distance": kin.shaft_distance,
-                                                 "mu": kin.mu})
+                                                 "mu": kin.mu, "mu_rcm": kin.mu_rcm})
     r = np.tile(np.asarray(r_rcm, dtype=float).reshape(3, 1), (1, K))
-    tip_m, dist, mu_m = map_eval(f, [np.asarray(q, dtype=float).T, r])
+    tip_m, dist, mu_m, mu_rcm = map_eval(f, [np.asarray(q, dtype=float).T, r])
     tip = tip_m.T
     err = np.linalg.norm(tip - tip_des, axis=1)
     return {"tip": tip, "tracking_error": err, "rcm_error": dist.ravel(),
-            "manipulability": mu_m.ravel()}
+            "manipulability": mu_m.ravel(), "manipulability_rcm": mu_rcm.ravel()}
 
 
 def limit_margins(q: np.ndarray, qdot: np.ndarray, q_min: np.ndarray, q_max: np.ndarray,
@@ -105,6 +108,10 @@ def summarize(series: dict[str, Any], problem_name: str, method: str, dt: float,
         "rcm_error_max_after_1s_m": float(np.max(rcm[after])) if after.any() else None,
         "manipulability_mean": float(np.mean(mu)),
         "manipulability_min": float(np.min(mu)),
+        "manipulability_rcm_mean": float(np.mean(series["manipulability_rcm"]))
+        if "manipulability_rcm" in series else None,
+        "manipulability_rcm_min": float(np.min(series["manipulability_rcm"]))
+        if "manipulability_rcm" in series else None,
         "joint_limit_violation_max_rad": float(max(0.0, -np.min(series["position_margin"]))),
         "velocity_limit_violation_max_rad_s": float(max(0.0, -np.min(series["velocity_margin"])))
         if len(series["velocity_margin"]) else 0.0,

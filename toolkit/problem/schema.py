@@ -138,6 +138,7 @@ class ParamsBlock(_Strict):
     beta: FiniteNumber | None = None
     # "lambda" is a Python keyword; the TOML key is spelled lambda.
     lambda_: FiniteNumber | None = Field(default=None, alias="lambda")
+    t3: Literal["mu", "mu_rcm"] | None = None  # the T3 objective (core.params.T3_OBJECTIVES)
 
 
 class ParamsSection(_Strict):

@@ -366,6 +366,8 @@ def build_params(block: ParamsBlock, default: str, fld: str, path: str | None) -
         if v < 0:
             raise problem_error(f"must be a non-negative number, got {v}", path, f"{fld}.{k}")
         over[k] = v
+    if block.t3 is not None:
+        over["t3"] = block.t3
     w = preset(name, **over)
     if not w.h1 > 0:
         raise problem_error(f"must be positive (the joint-velocity weight keeps the QP strictly convex), "

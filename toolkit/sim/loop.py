@@ -29,7 +29,8 @@ from toolkit.problem import Problem
 
 SERIES_KEYS = (
     "t", "q", "qdot", "tip", "tip_des", "rcm_point", "tracking_error", "rcm_error",
-    "manipulability", "position_margin", "velocity_margin", "status", "kkt_residual", "tick_us",
+    "manipulability", "manipulability_rcm", "position_margin", "velocity_margin", "status",
+    "kkt_residual", "tick_us",
     "fallback_used", "jjt_cond", "near_singular", "tick_feasible",
 )
 
@@ -260,7 +261,8 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         "t": times, "q": q, "qdot": qdot, "tip": met["tip"], "tip_des": tip_des,
         "rcm_point": np.asarray(problem.r_rcm, dtype=float),
         "tracking_error": met["tracking_error"], "rcm_error": met["rcm_error"],
-        "manipulability": met["manipulability"], **marg,
+        "manipulability": met["manipulability"],
+        "manipulability_rcm": met["manipulability_rcm"], **marg,
         "status": status.astype(str), "kkt_residual": kkt, "tick_us": tick_us,
         "fallback_used": used_fb,
     }

@@ -23,9 +23,9 @@ from toolkit.core.exceptions import OptionError
 from toolkit.core.params import RcmForm, Weights
 from toolkit.model.kinematics import to_numpy
 from toolkit.problem import Problem
-from toolkit.tickqp.evaluator import ReducedQPEvaluator
+from toolkit.tickqp.evaluator import ReducedQPEvaluator, symbols_for
 from toolkit.tickqp.reduced import ReducedQP
-from toolkit.tickqp.symbols import param_vector, tick_qp_symbols
+from toolkit.tickqp.symbols import param_vector
 
 
 @dataclass
@@ -151,7 +151,7 @@ class TickQPBuilder:
     def __init__(self, problem: Problem, weights: Weights | None = None, compile: bool = True):
         self.problem = problem
         self.compile = compile
-        self.sym = tick_qp_symbols(problem)
+        self.sym = symbols_for(problem, weights)
         self.rcm_form = self.sym.rcm_form
         self.p = param_vector(problem, weights)
         self._f_qp: ca.Function | None = None

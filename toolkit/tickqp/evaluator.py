@@ -14,10 +14,12 @@ Two forms, one per form of the QP:
 * :class:`ReducedQPEvaluator`: the reduced QP ``P, c, A, b, lb, ub``. It adds a check vector
   ``[sum of every entry, min(ub - lb)]``, so finiteness and an empty box cost two scalar
   tests. With ``task=True`` it also returns the task quantities ``J, J_rcm, v_d, v_rcm, mu,
-  grad_logmu`` (for the null-space controller and the RNN of Jin et al.). ``extra`` adds
+  grad_logmu, mu_t3, grad_logmu_t3`` (for the null-space controller and the RNN of Jin et al.). ``extra`` adds
   solver-specific layouts (DAQP's stacked bounds, quadprog's constraint matrix), so a solver
-  reads these arrays as they are. :meth:`ReducedQPEvaluator.reduced_qp` returns the
-  :class:`toolkit.tickqp.reduced.ReducedQP` of views.
+  reads these arrays as they are. ``mu_t3, grad_logmu_t3`` are the T3 objective the weight
+  set selects (``Weights.t3``: mu itself, or mu_rcm) and its log-gradient.
+  :meth:`ReducedQPEvaluator.reduced_qp` returns the :class:`toolkit.tickqp.reduced.ReducedQP`
+  of views.
 * :class:`PaperFormEvaluator`: the paper form ``W, l``, with its exact time derivatives
   ``W_dot, l_dot`` when ``derivatives=True``, next to the reduced QP. The neural networks
   on the paper form use it.
@@ -40,7 +42,7 @@ from toolkit.tickqp.symbols import TickQPSymbols, param_vector, tick_qp_symbols
 #: The reduced QP's outputs, in :class:`ReducedQP` order.
 REDUCED = ("P", "c", "A", "b", "lb", "ub")
 #: The task quantities of ``ReducedQPEvaluator(..., task=True)``.
-TASK = ("J", "J_rcm", "v_d", "v_rcm", "mu", "grad_logmu")
+TASK = ("J", "J_rcm", "v_d", "v_rcm", "mu", "grad_logmu", "mu_t3", "grad_logmu_t3")
 
 #: A further output: a name and a function of the tick's symbols giving its SX expression.
 Extra = dict[str, Callable[[TickQPSymbols], ca.SX]]
@@ -66,7 +68,7 @@ class TickEvaluator:
     def __init__(self, problem: Problem, outputs: dict[str, ca.SX], name: str,
                  weights: Weights | None = None, uses_qdot: bool = False,
                  compile: bool = True, sym: TickQPSymbols | None = None):
-        self.sym = sym if sym is not None else tick_qp_symbols(problem)
+        self.sym = sym if sym is not None else symbols_for(problem, weights)
         f = dense_function(name, self.sym.inputs, outputs, ["q", "t", "qdot", "p"])
         self.fast = FastFunction(f, compile=compile)
         self._q, self._t, self._qdot, self.p = self.fast.inputs
@@ -86,6 +88,11 @@ class TickEvaluator:
         return self.out
 
 
+def symbols_for(problem: Problem, weights: Weights | None) -> TickQPSymbols:
+    """The tick symbols of ``problem`` with the T3 objective of ``weights`` (default qp_params)."""
+    return tick_qp_symbols(problem, t3=(problem.qp_params if weights is None else weights).t3)
+
+
 def _reduced_outputs(sym: TickQPSymbols) -> dict[str, ca.SX]:
     return {k: getattr(sym, k) for k in REDUCED}
 
@@ -102,7 +109,7 @@ class ReducedQPEvaluator(TickEvaluator):
     Args:
         problem: the scenario (its RCM form is the form of the rows of A).
         weights: weight set (default ``problem.qp_params``).
-        task: also output ``J, J_rcm, v_d, v_rcm, mu, grad_logmu`` (:data:`TASK`).
+        task: also output the task quantities :data:`TASK`.
         extra: name -> function of the :class:`TickQPSymbols` giving a further SX output.
         compile: compile the Function (cached) when a C compiler exists.
 
@@ -113,14 +120,14 @@ class ReducedQPEvaluator(TickEvaluator):
 
     def __init__(self, problem: Problem, weights: Weights | None = None, task: bool = False,
                  extra: Extra | None = None, compile: bool = True):
-        sym = tick_qp_symbols(problem)
+        sym = symbols_for(problem, weights)
         outs = _reduced_outputs(sym)
         allv = ca.vertcat(ca.vec(sym.P), sym.c, ca.vec(sym.A), sym.b, sym.lb, sym.ub)
         outs["check"] = ca.vertcat(ca.sum1(allv), ca.mmin(sym.ub - sym.lb))
         if task:
             outs.update({k: getattr(sym, k) for k in TASK})
         tail = _with_extra(sym, outs, extra)
-        name = f"tick_reduced_{sym.rcm_form}{'_task' if task else ''}{tail}"
+        name = f"tick_reduced_{sym.rcm_form}_{sym.t3}{'_task' if task else ''}{tail}"
         super().__init__(problem, outs, name, weights, compile=compile, sym=sym)
         self.n = problem.robot.nq
         self.m_eq = int(sym.A.shape[0])
@@ -150,6 +157,9 @@ class ReducedQPEvaluator(TickEvaluator):
 class PaperFormEvaluator(TickEvaluator):
     """The paper form W z = l (25) and the reduced QP of a tick as one compiled call.
 
+    Raises:
+        OptionError: the weight set's ``t3`` is ``mu_rcm`` (the paper form's T3 rows are mu's).
+
     Args:
         problem: the scenario (its RCM form is the form of W).
         weights: weight set (default ``problem.qp_params``).
@@ -164,7 +174,7 @@ class PaperFormEvaluator(TickEvaluator):
     def __init__(self, problem: Problem, weights: Weights | None = None,
                  derivatives: bool = False, extra: Extra | None = None,
                  compile: bool = True):
-        sym = tick_qp_symbols(problem)
+        sym = symbols_for(problem, weights)
         outs: dict[str, ca.SX] = {"W": sym.W, "l": sym.l, **_reduced_outputs(sym)}
         if derivatives:
             outs["W_dot"] = sym.W_dot

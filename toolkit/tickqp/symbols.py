@@ -32,7 +32,7 @@ import casadi as ca
 import numpy as np
 
 from toolkit.core.exceptions import OptionError
-from toolkit.core.params import WEIGHT_KEYS, RcmForm, Weights
+from toolkit.core.params import T3_OBJECTIVES, WEIGHT_KEYS, RcmForm, Weights
 from toolkit.model.kinematics import Kinematics
 from toolkit.model.trajectories import Trajectory
 from toolkit.problem import PAPER_FORM_MIN_JOINTS, Problem
@@ -62,6 +62,12 @@ def param_layout(n: int) -> ParamLayout:
 
 
 LAYOUT = param_layout(NQ)
+
+#: The paper form's attributes of :class:`TickQPSymbols` (absent with ``t3 = "mu_rcm"``).
+PAPER_FORM_ATTRS = frozenset({"W", "l", "W_dot", "l_dot", "H_paper", "K", "diamond", "psi_star"})
+#: Why the paper form refuses ``t3 = "mu_rcm"`` (one line, as every option error).
+PAPER_FORM_T3_REFUSAL = ("t3 = 'mu_rcm' is not available on the paper form W z = l (its T3 rows are "
+                         "mu's <> construction); use t3 = 'mu', or a method on the reduced QP")
 
 
 def check_rcm_form(n: int, form: RcmForm) -> None:
@@ -112,17 +118,28 @@ class TickQPSymbols:
     (n,), ``W`` (N, N), ``l`` (N,), ``W_dot`` (N, N), ``l_dot`` (N,), ``H_paper`` (n + 9,
     n + 9) the (q_dot, psi) Hessian of (21), with N = n + 9 + 3 + n_rcm + 9.
 
+    ``t3`` selects what T3 maximises (:data:`toolkit.core.params.T3_OBJECTIVES`): ``mu`` (the
+    paper's) or ``mu_rcm`` (:attr:`toolkit.model.kinematics.Kinematics.mu_rcm`, the
+    manipulability left under the RCM constraint); ``mu_t3`` is that value and
+    ``grad_logmu_t3`` its log-gradient, the one in ``c``. The paper form builds T3 from mu's
+    ``<>`` construction (``W``'s block ``-h0 J <> h``, psi = vec((J J^T)^-1)), so with
+    ``t3 = "mu_rcm"`` it is not built and reading any of its attributes raises.
+
     Raises:
-        OptionError: the paper RCM form on an arm of fewer than 7 joints (:func:`check_rcm_form`).
+        OptionError: the paper RCM form on an arm of fewer than 7 joints (:func:`check_rcm_form`);
+            a paper-form attribute read with ``t3 = "mu_rcm"``.
     """
 
     def __init__(self, kin: Kinematics, trajectory: Trajectory,
-                 rcm_form: RcmForm = RcmForm.TANGENT):
+                 rcm_form: RcmForm = RcmForm.TANGENT, t3: str = "mu"):
         rcm_form = RcmForm.parse(rcm_form)
         nq = kin.nq
         check_rcm_form(nq, rcm_form)
+        if t3 not in T3_OBJECTIVES:
+            raise OptionError(f"unknown T3 objective '{t3}'; allowed: {', '.join(T3_OBJECTIVES)}")
         self.kin = kin
         self.rcm_form = rcm_form
+        self.t3 = t3
         self.nq = nq
         self.layout = lay = param_layout(nq)
         self.q = kin.q
@@ -158,8 +175,12 @@ class TickQPSymbols:
         self.grad_logmu = kin.grad_logmu
         self.shaft_distance = subst(kin.shaft_distance)
         self.shaft_abscissa = subst(kin.shaft_abscissa)
-        self.diamond = kin.diamond  # (n, 9)
-        self.psi_star = kin.psi
+        if t3 == "mu":
+            self.mu_t3, self.grad_logmu_t3 = self.mu, self.grad_logmu
+        else:
+            self.mu_rcm = subst(kin.mu_rcm)
+            self.grad_logmu_rcm = subst(kin.grad_logmu_rcm)
+            self.mu_t3, self.grad_logmu_t3 = self.mu_rcm, self.grad_logmu_rcm
 
         # Feedback (20)
         self.v_d = -k1 * (self.tip - self.X_d) + self.Xd_dot
@@ -168,23 +189,37 @@ class TickQPSymbols:
         # Reduced convex QP
         In = ca.SX.eye(nq)
         self.P = h1 * In + h2 * (J.T @ J) + h3 * (J_rcm.T @ J_rcm)
-        self.c = -(h0 * self.grad_logmu + h2 * (J.T @ self.v_d) + h3 * (J_rcm.T @ self.v_rcm))
+        self.c = -(h0 * self.grad_logmu_t3 + h2 * (J.T @ self.v_d) + h3 * (J_rcm.T @ self.v_rcm))
         self.A = ca.vertcat(J, J_rcm)
         self.b = ca.vertcat(self.v_d, self.v_rcm)
         self.lb = ca.fmax(-qd_max, alpha * (q_min - self.q))
         self.ub = ca.fmin(qd_max, alpha * (q_max - self.q))
 
-        # Paper form (25)
         n = 3
         nr = self.n_rcm
+        N = nq + n * n + n + nr + n * n
+        self.N = N
+        self._conditions: ca.Function | None = None  # conditions_function's
+        # Index slices of z.
+        self.z_slices = {
+            "qdot": slice(0, nq),
+            "psi": slice(nq, nq + 9),
+            "lambda1": slice(nq + 9, nq + 12),
+            "lambda2": slice(nq + 12, nq + 12 + nr),
+            "lambda3": slice(nq + 12 + nr, N),
+        }
+        if t3 != "mu":
+            return
+
+        # Paper form (25)
+        self.diamond = kin.diamond  # (n, 9)
+        self.psi_star = kin.psi
         K = ca.kron(ca.SX.eye(n), kin.JJt)  # (9, 9): I_n kron J J^T
         vecI = ca.vec(ca.SX.eye(n))
         w11 = self.P
         w12 = -h0 * self.diamond
         w22 = h4 * (K @ K)
         Z = ca.SX.zeros
-        N = nq + n * n + n + nr + n * n
-        self.N = N
         rows = [
             ca.horzcat(w11, w12, -J.T, -J_rcm.T, Z(nq, n * n)),
             ca.horzcat(w12.T, w22, Z(n * n, n), Z(n * n, nr), -K),
@@ -204,16 +239,11 @@ class TickQPSymbols:
         self.W_dot = ca.reshape(ca.jtimes(vecW, self.q, self.qdot), N, N)
         self.l_dot = ca.jtimes(self.l, self.q, self.qdot) + ca.jacobian(self.l, self.t)
 
-        self._conditions: ca.Function | None = None  # conditions_function's
-
-        # Index slices of z.
-        self.z_slices = {
-            "qdot": slice(0, nq),
-            "psi": slice(nq, nq + 9),
-            "lambda1": slice(nq + 9, nq + 12),
-            "lambda2": slice(nq + 12, nq + 12 + nr),
-            "lambda3": slice(nq + 12 + nr, N),
-        }
+    def __getattr__(self, name: str) -> ca.SX:
+        # Only reached when the attribute is missing: the paper form under t3 = "mu_rcm".
+        if name in PAPER_FORM_ATTRS:
+            raise OptionError(PAPER_FORM_T3_REFUSAL)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     @property
     def inputs(self) -> list[ca.SX]:
@@ -226,13 +256,15 @@ class TickQPSymbols:
                            ["q", "t", "qdot", "p"], list(outputs))
 
     def outputs_qp(self) -> dict[str, ca.SX]:
-        """Reduced QP and per-tick metrics."""
+        """Reduced QP and per-tick metrics (with ``t3 = "mu_rcm"`` also mu_rcm and its gradient)."""
+        extra = ({} if self.t3 == "mu" else
+                 {"mu_rcm": self.mu_rcm, "grad_logmu_rcm": self.grad_logmu_rcm})
         return {
             "P": self.P, "c": self.c, "A": self.A, "b": self.b, "lb": self.lb, "ub": self.ub,
             "tip": self.tip, "X_d": self.X_d, "Xd_dot": self.Xd_dot, "Xd_ddot": self.Xd_ddot,
             "e_rcm": self.e_rcm, "mu": self.mu, "grad_logmu": self.grad_logmu,
             "shaft_distance": self.shaft_distance, "J": self.J, "J_rcm": self.J_rcm,
-            "v_d": self.v_d, "v_rcm": self.v_rcm,
+            "v_d": self.v_d, "v_rcm": self.v_rcm, **extra,
         }
 
     def conditions_function(self) -> ca.Function:
@@ -252,15 +284,18 @@ class TickQPSymbols:
 _SYMBOL_CACHE: dict[tuple, TickQPSymbols] = {}
 
 
-def tick_qp_symbols(problem: Problem, form: RcmForm | None = None) -> TickQPSymbols:
-    """Cached :class:`TickQPSymbols` for a problem's robot, path shape and RCM form.
+def tick_qp_symbols(problem: Problem, form: RcmForm | None = None,
+                    t3: str | None = None) -> TickQPSymbols:
+    """Cached :class:`TickQPSymbols` for a problem's robot, path shape, RCM form and T3 objective.
 
     ``form`` is for the toolkit's own fixed-form uses (the batched VPRNN and the per-state
-    metrics are tangent-form by construction); a method reads ``problem.rcm_form``.
+    metrics are tangent-form by construction); a method reads ``problem.rcm_form``. ``t3``
+    defaults to ``problem.qp_params.t3`` (a method on another weight set passes that set's).
     """
     form = problem.rcm_form if form is None else RcmForm.parse(form)
+    t3 = problem.qp_params.t3 if t3 is None else t3
     tr = problem.trajectory
-    key = (problem.robot.cache_key, tr.kind, repr(sorted(tr.params.items())), form)
+    key = (problem.robot.cache_key, tr.kind, repr(sorted(tr.params.items())), form, t3)
     if key not in _SYMBOL_CACHE:
-        _SYMBOL_CACHE[key] = TickQPSymbols(Kinematics(problem.robot), tr, form)
+        _SYMBOL_CACHE[key] = TickQPSymbols(Kinematics(problem.robot), tr, form, t3)
     return _SYMBOL_CACHE[key]
