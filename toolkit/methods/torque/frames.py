@@ -54,6 +54,12 @@ def require_tangent(name: str, rcm_form: RcmForm) -> None:
                           f"asks for '{rcm_form}'); set [method] rcm_form = \"tangent\"")
 
 
+def skew(a: np.ndarray) -> np.ndarray:
+    """The (3, 3) matrix of ``a x``: ``skew(a) @ b = a x b`` (and ``B @ skew(a)`` = rows ``b_i x a``)."""
+    x, y, z = float(a[0]), float(a[1]), float(a[2])
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
 def rcm_rows(model: Any, data: Any, frame_id: int, r_rcm: np.ndarray, axes_local: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
     """Tangent RCM error (2,) and its Jacobian (2, nv) at the state held by ``data``.
@@ -68,7 +74,7 @@ def rcm_rows(model: Any, data: Any, frame_id: int, r_rcm: np.ndarray, axes_local
     a = r_rcm - M.translation
     J6 = pin.getFrameJacobian(model, data, frame_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
     e = W @ a
-    Jr = np.cross(W, a) @ J6[3:] - W @ J6[:3]
+    Jr = (W @ skew(a)) @ J6[3:] - W @ J6[:3]  # rows (w x a)^T J_w - w^T J_v
     return e, Jr
 
 
@@ -141,6 +147,7 @@ class FrameTasks:
         M = data.oMf[fs]
         W = self.axes @ M.rotation.T
         a = self.r_rcm - M.translation
-        wxW = np.cross(w_ang, W)  # rows omega x w
-        self.rcm_drift = (np.cross(W, a) @ alpha0 + np.cross(w_ang, wxW) @ a
+        Sw = skew(w_ang)
+        wxW = -W @ Sw  # rows omega x w
+        self.rcm_drift = ((W @ skew(a)) @ alpha0 - (wxW @ Sw) @ a
                           - 2.0 * wxW @ p_dot - W @ p_dd0)

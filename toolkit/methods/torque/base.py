@@ -1,0 +1,224 @@
+r"""The tick data of task-space inverse dynamics: Pinocchio's M, h, the task rows and the bounds.
+
+Shared by :mod:`toolkit.methods.torque.tsid` (one weighted QP) and :mod:`toolkit.methods.torque.hqp`
+(a strict-priority cascade). Both are **torque methods** (``Method.command = torque``): at tick
+k, with the measured joint angles ``q`` and velocity ``q̇`` (the plant's), they choose a joint
+acceleration ``q̈`` and command the inverse-dynamics torque
+
+.. math::  \tau = M(q) \ddot q + h(q, \dot q) + F_v \dot q,
+
+``M`` from ``pin.crba`` (armature included), ``h`` = Coriolis, centrifugal and gravity torques
+from ``pin.nonLinearEffects``, on the method's model of the arm: the dynamic regime's chain +
+tool body (:func:`toolkit.model.rigid_body.build_dynamics_model` with the problem's tool mass
+and armature; every mass times the problem's ``mass_scale`` under model mismatch, as the
+compliance controller's model), and ``F_v`` the problem's viscous friction (``friction``
+option; the plant's assumed value, as the compliance controller's friction feed-forward).
+The decision variable is ``q̈`` alone (n); ``τ`` follows from it, so the torque limits are
+rows on ``q̈``. The incision spring is not in the model: it acts as a disturbance.
+
+**Tasks** (rows of :mod:`toolkit.methods.torque.frames`, accelerations):
+
+* T1, tip, PD on the path: ``J_T q̈ = b_1``,
+  ``b_1 = Ẍ_d + K_d (Ẋ_d - J_T q̇) + K_p (X_d - f_1(q)) - J̇_T q̇``;
+* T2, RCM (tangent form): ``J_rcm q̈ = b_2``, ``b_2 = -K_{d,r} J_rcm q̇ - K_{p,r} e_rcm - J̇_rcm q̇``;
+* T3, posture and manipulability: ``q̈ = b_3``, ``b_3 = K_{d,3} (k_μ ∇log μ - q̇) + K_{p,3} (q_0 - q)``:
+  the joint velocity is driven to the velocity-level T3 direction ``k_μ ∇log μ``
+  (``k_μ`` default ``h0 / h1`` of the problem's weights, the matched T3 gain of DESIGN §9;
+  ``∇log μ`` by CasADi AD of the toolkit's kinematics), with an optional posture spring.
+
+**Bounds.** Joint positions and velocities become acceleration bounds through the toolkit's
+joint-limit box of the *next* velocity: ``q̇ + T q̈`` must lie in
+``[max(-q̇_max, α (q_min - q)), min(q̇_max, α (q_max - q))]``, i.e.
+``(lb_v - q̇) / T <= q̈ <= (ub_v - q̇) / T`` with ``T`` = ``limit_horizon`` (default the tick dt:
+the exact condition for the velocity after one tick; from inside the box any ``T >= dt``
+keeps it inside). Torque limits: ``-m τ_max - h - F_v q̇ <= M q̈ <= m τ_max - h - F_v q̇``
+(``m`` = ``torque_margin``, τ_max the URDF effort).
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import casadi as ca
+import numpy as np
+
+from toolkit.core.exceptions import OptionError
+from toolkit.methods.base import Method
+from toolkit.methods.torque.frames import FrameTasks, require_tangent
+from toolkit.model.rigid_body import GRAVITY, build_dynamics_model
+from toolkit.problem import Problem
+
+try:  # the contract of torque commands (toolkit.methods.base.CommandKind)
+    from toolkit.methods.base import CommandKind
+
+    TORQUE: Any = CommandKind.TORQUE
+except ImportError:  # pragma: no cover - an older base without torque commands
+    TORQUE = "torque"
+
+#: Options every task-space inverse-dynamics method takes (see :class:`TaskSpaceID`).
+COMMON_DEFAULTS: dict[str, Any] = {
+    "kp_tip": 900.0, "kd_tip": 60.0, "kp_rcm": 900.0, "kd_rcm": 60.0,
+    "kd_post": 10.0, "kp_post": 0.0, "k_mu": None, "limit_horizon": None,
+    "torque_margin": 1.0, "friction": True, "solver": "proxqp", "eps": 1e-9,
+    "status_tol": 1e-6, "max_iter": None, "compile": True,
+}
+
+
+def _positive(name: str, v: Any, zero: bool = True) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise OptionError(f"{name} must be a number, got {v!r}") from None
+    if not np.isfinite(f) or f < 0 or (f == 0 and not zero):
+        raise OptionError(f"{name} must be {'>= 0' if zero else '> 0'}, got {v!r}")
+    return f
+
+
+class TaskSpaceID(Method):
+    """Base of the task-space inverse-dynamics methods (module docstring): the tick data.
+
+    Options (:data:`COMMON_DEFAULTS`): ``kp_tip`` [1/s²], ``kd_tip`` [1/s] (T1 PD),
+    ``kp_rcm``, ``kd_rcm`` (T2 PD), ``kd_post`` [1/s], ``kp_post`` [1/s²] (T3), ``k_mu`` (T3
+    velocity gain, default h0/h1), ``limit_horizon`` [s] (default dt), ``torque_margin``
+    (fraction of the effort limits, default 1), ``friction`` (feed the viscous friction
+    forward, default True), ``solver`` (``proxqp`` or ``daqp``), ``eps`` (solver tolerance),
+    ``status_tol`` (KKT residual of an ``optimal`` tick), ``max_iter``, ``compile`` (compile
+    the CasADi reference Function).
+    """
+
+    command = TORQUE
+    has_kkt = True
+    extra_defaults: ClassVar[dict[str, Any]] = {}
+
+    def __init__(self, problem: Problem, **options: Any):
+        from toolkit.methods.base import check_options
+
+        o = check_options(self.name, options, {**COMMON_DEFAULTS, **self.extra_defaults})
+        super().__init__(problem, **options)
+        require_tangent(self.name, problem.rcm_form)
+        import pinocchio as pin
+
+        self._pin = pin
+        self.o = o
+        for key in ("kp_tip", "kd_tip", "kp_rcm", "kd_rcm", "kd_post", "kp_post"):
+            o[key] = _positive(key, o[key])
+        w = problem.qp_params
+        self.k_mu = (float(w.h0) / float(w.h1) if w.h1 else 0.0) if o["k_mu"] is None \
+            else _positive("k_mu", o["k_mu"])
+        self.dt = float(problem.dt)
+        self.T = self.dt if o["limit_horizon"] is None else _positive("limit_horizon",
+                                                                      o["limit_horizon"], zero=False)
+        margin = _positive("torque_margin", o["torque_margin"], zero=False)
+        d = problem.dynamics
+        dyn = build_dynamics_model(problem.robot, tool_mass=d.tool_mass, armature=tuple(d.armature))
+        ms = d.disturbances.mass_scale
+        self.dyn = dyn if ms == 1.0 else dyn.scaled(ms)
+        self.model = pin.Model(self.dyn.model)
+        self.model.gravity = pin.Motion(np.array(GRAVITY if d.gravity else (0.0, 0.0, 0.0)),
+                                        np.zeros(3))
+        self.data = self.model.createData()
+        self.frames = FrameTasks(self.model, problem.robot, problem.r_rcm)
+        n = self.nq
+        self.tau_lim = margin * np.asarray(self.dyn.tau_max, dtype=float)
+        fv = np.asarray(d.friction_viscous, dtype=float)
+        self.fv = fv if o["friction"] else np.zeros(n)
+        self.q_post = np.asarray(problem.q0, dtype=float).copy()
+        self._tril = np.tril_indices(n, -1)
+        self._refs: Any = None
+        # per-tick data (filled in place by tick_data)
+        self.M = np.zeros((n, n))
+        self.hh = np.zeros(n)
+        self.b1 = np.zeros(3)
+        self.b2 = np.zeros(2)
+        self.b3 = np.zeros(n)
+        self.lb = np.zeros(n)
+        self.ub = np.zeros(n)
+        self.tl = np.zeros(n)
+        self.tu = np.zeros(n)
+        self.mu = 0.0
+
+    # ------------------------------------------------------------------ set-up
+    def _reference_function(self) -> Any:
+        """Compiled (q, t) -> ∇log μ (n,), μ, X_d, Ẋ_d, Ẍ_d (3,) (CasADi AD of the toolkit's models)."""
+        from toolkit.core.cache import FastFunction
+        from toolkit.model.kinematics import Kinematics
+
+        kin = Kinematics(self.problem.robot)
+        t = ca.SX.sym("t")
+        X = self.problem.trajectory.expr(t)
+        Xd = ca.jacobian(X, t)
+        Xdd = ca.jacobian(Xd, t)
+        f = ca.Function("tsid_refs", [kin.q, t],
+                        [ca.densify(kin.grad_logmu), ca.densify(kin.mu), ca.densify(X),
+                         ca.densify(Xd), ca.densify(Xdd)],
+                        ["q", "t"], ["grad_logmu", "mu", "X", "Xd", "Xdd"])
+        return FastFunction(f, compile=bool(self.o["compile"]))
+
+    def _prepare(self) -> None:
+        if self._refs is None:
+            self._refs = self._reference_function()
+
+    def reset(self, q0: np.ndarray) -> None:
+        """The posture target is the start configuration."""
+        self.q_post = np.asarray(q0, dtype=float).copy()
+
+    # ------------------------------------------------------------------ per tick
+    def tick_data(self, t: float, q: np.ndarray, v: np.ndarray) -> None:
+        """Fill M, h + F_v q̇ (``hh``), the task rows (``frames``, b1, b2, b3), the bounds."""
+        if self._refs is None:
+            self._refs = self._reference_function()
+        span = self.problem.trajectory.span
+        if t > span + 1e-9:
+            raise OptionError(f"t = {t:.6g} s is past the end of the recorded path ({span:.6g} s)")
+        pin, model, data, o = self._pin, self.model, self.data, self.o
+        x = self.frames.configuration(q)
+        M = pin.crba(model, data, x)
+        self.M[:] = M
+        self.M[self._tril] = self.M.T[self._tril]
+        self.hh[:] = pin.nonLinearEffects(model, data, x, v)
+        self.hh += self.fv * v
+        fr = self.frames
+        fr.update(q, v)
+        r = self._refs(q, np.array([t]))
+        self.mu = float(r["mu"])
+        self.b1[:] = (r["Xdd"] + o["kd_tip"] * (r["Xd"] - fr.tip_velocity)
+                      + o["kp_tip"] * (r["X"] - fr.tip) - fr.tip_drift)
+        self.b2[:] = -o["kd_rcm"] * (fr.J_rcm @ v) - o["kp_rcm"] * fr.e_rcm - fr.rcm_drift
+        self.b3[:] = o["kd_post"] * (self.k_mu * r["grad_logmu"] - v)
+        if o["kp_post"]:
+            self.b3 += o["kp_post"] * (self.q_post - q)
+        p = self.problem
+        a = float(p.alpha)
+        lbv = np.maximum(-p.qd_max, a * (p.q_min - q))
+        ubv = np.minimum(p.qd_max, a * (p.q_max - q))
+        self.lb[:] = (lbv - v) / self.T
+        self.ub[:] = (ubv - v) / self.T
+        self.tl[:] = -self.tau_lim - self.hh
+        self.tu[:] = self.tau_lim - self.hh
+
+    def torque(self, qdd: np.ndarray) -> np.ndarray:
+        """``τ = M q̈ + h + F_v q̇`` of the current tick."""
+        return self.M @ qdd + self.hh
+
+    def hold_torque(self) -> np.ndarray:
+        """The last-resort command: q̈ = 0 (``h + F_v q̇``), clipped to the effort limits."""
+        return np.clip(self.hh, -self.tau_lim, self.tau_lim)
+
+    def task_extras(self, qdd: np.ndarray) -> dict[str, float]:
+        """How far ``q̈`` is from each task's acceleration (infinity norms)."""
+        fr = self.frames
+        return {"tip_acc_residual": float(np.max(np.abs(fr.J @ qdd - self.b1))),
+                "rcm_acc_residual": float(np.max(np.abs(fr.J_rcm @ qdd - self.b2))),
+                "mu": self.mu}
+
+    def meta(self) -> dict[str, Any]:
+        """Options, the model (masses, armature, friction fed forward), the laws."""
+        m = super().meta()
+        m.update({"command": "torque", "decision_variable": "qdd (n); tau = M qdd + h + F_v qdot",
+                  "model": {"mass_scale": self.dyn.mass_scale, "tool_mass": self.dyn.tool.mass,
+                            "armature": self.dyn.armature.tolist(),
+                            "friction_fed_forward": self.fv.tolist(),
+                            "tau_limit": self.tau_lim.tolist()},
+                  "k_mu": self.k_mu, "limit_horizon_s": self.T, "solver": self.o["solver"],
+                  "pinocchio_version": self._pin.__version__})
+        return m
