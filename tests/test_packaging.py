@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parent.parent
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 FIRST_PARTY = {"toolkit"}
 #: Imports that are optional: guarded by ``except ImportError`` and declared in this extra.
-OPTIONAL = {"distributed": "dist"}
+OPTIONAL = {"distributed": "dist", "pink": "peers", "crocoddyl": "peers", "mim_solvers": "peers"}
 #: Import names that no installed distribution's metadata maps (none today: see _dists_of).
 KNOWN_DISTS: dict[str, str] = {}
 

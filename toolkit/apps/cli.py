@@ -295,6 +295,8 @@ def list_command(args: argparse.Namespace) -> int:
     for name, e in entries.items():
         origin = e.origin if e.kind == "runtime" else f"{kinds[e.kind]}: {e.origin}"
         print(f"  {name:<{width}}{origin}")
+    for name, hint in REGISTRY.unavailable().items():
+        print(f"  {name:<{width}}unavailable: {hint}")
     _plugin_warnings()
     print("problems:")
     for name in list_problems():

@@ -47,6 +47,10 @@ FAMILIES = (
     "toolkit.methods.qp.qpsolvers_backend",
     "toolkit.methods.qp.cvxpy_backend",
     "toolkit.methods.mpc",  # receding-horizon NMPC
+    "toolkit.methods.torque.tsid",  # torque level: task-space inverse dynamics
+    "toolkit.methods.torque.hqp",
+    "toolkit.methods.peers.ddp_mpc",  # peers: Crocoddyl, pin-pink (the extra rcmkit[peers])
+    "toolkit.methods.peers.pink_ik",
 )
 #: The entry-point group plugins declare their methods in.
 ENTRY_POINT_GROUP = "rcmkit.methods"
@@ -125,6 +129,7 @@ class MethodRegistry:
         self._runtime: dict[str, MethodEntry] = {}
         self._failures: list[PluginFailure] = []
         self._missing: dict[str, str] = {}  # family module -> import error (backend missing)
+        self._unavailable: dict[str, str] = {}  # method -> install hint (its library is missing)
 
     # ------------------------------------------------------------------ loading
     def reload(self) -> None:
@@ -137,6 +142,7 @@ class MethodRegistry:
         entries: dict[str, MethodEntry] = {}
         self._failures = []
         self._missing = {}
+        self._unavailable = {}
         for mod_name in self.families:
             try:
                 mod = importlib.import_module(mod_name)
@@ -146,6 +152,9 @@ class MethodRegistry:
                 continue
             for name, fac in mod.methods().items():
                 entries[name] = MethodEntry(name, fac, "builtin", mod_name)
+            # a family whose library is missing names its methods and the install hint
+            for name, hint in getattr(mod, "unavailable", dict)().items():
+                self._unavailable[name] = hint
         if self.group is not None:
             self._load_plugins(entries)
         entries.update(self._runtime)  # run-time registrations shadow (replace=True)
@@ -210,6 +219,11 @@ class MethodRegistry:
         wanted = set(names)
         return [p for p in self._failures if wanted & set(p.names)]
 
+    def unavailable(self) -> dict[str, str]:
+        """Built-in methods whose library is missing here: name -> install hint."""
+        self._load()
+        return dict(self._unavailable)
+
     def __contains__(self, name: object) -> bool:
         return name in self._load()
 
@@ -262,6 +276,9 @@ class MethodRegistry:
         """
         reg = self._load()
         entry = reg.get(name)
+        if entry is None and name in self._unavailable:
+            raise SolverNotFound(f"method '{name}' needs a library that is not installed here "
+                                 f"({self._unavailable[name]})")
         if entry is None:
             blocking = [p for p in self.failures([name]) if p.blocks]
             if blocking:
