@@ -167,7 +167,7 @@ def test_methods_on_other_arms(arm, method, monkeypatch):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("arm", list(ARMS))
-@pytest.mark.parametrize("method", [m for m in available_methods() if m not in FAST])
+@pytest.mark.parametrize("method", [m for m in available_methods("velocity") if m not in FAST])
 def test_every_method_on_other_arms(arm, method, monkeypatch):
     monkeypatch.setenv("RCMKIT_COMPILE", "0")
     check_run(arm, method)

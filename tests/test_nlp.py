@@ -170,7 +170,8 @@ def _check_registered(method, duration):
     assert r.mu_sum >= mu_run.sum() * (1 - 1e-9), (method, r.mu_sum, mu_run.sum())
 
 
-@pytest.mark.parametrize("method", available_methods())
+# the kinematic optimum bounds the velocity methods (a torque method runs in the dynamic regime)
+@pytest.mark.parametrize("method", available_methods("velocity"))
 def test_trajectory_reference_beats_registered_methods_short(method):
     _check_registered(method, 0.1)
 
@@ -183,7 +184,7 @@ _MPC_SLACK = pytest.mark.xfail(
 
 @pytest.mark.slow
 @pytest.mark.parametrize("method", [pytest.param(m, marks=_MPC_SLACK) if m.startswith("mpc")
-                                    else m for m in available_methods()])
+                                    else m for m in available_methods("velocity")])
 def test_trajectory_reference_beats_registered_methods_2s(method):
     _check_registered(method, 2.0)
 

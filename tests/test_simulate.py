@@ -114,7 +114,8 @@ def test_summary_recomputed_from_saved_run_with_pinocchio(tmp_path):
 @pytest.mark.parametrize("method", available_methods())
 def test_every_method_runs_short_default_problem(method):
     pr = base_problem().with_(duration=0.03)
-    res = run(pr, method)
+    # a torque method runs in the dynamic regime (the kinematic one refuses it)
+    res = run(pr, method, regime="dynamic" if method in available_methods("torque") else None)
     s = res.summary
     assert s["ticks"] == 30
     assert np.all(np.isfinite(res.series["qdot"]))

@@ -173,7 +173,7 @@ def test_vprnn_leaving_narrow_limits_is_not_ok():
 
 
 # ----------------------------------------------------------------------------- the property
-METHODS = available_methods()
+METHODS = available_methods("velocity")  # the joint-velocity box applies to velocity commands
 PROBLEMS = list_problems()
 
 

@@ -29,7 +29,7 @@ from types import ModuleType
 from typing import Any
 
 from toolkit.core.exceptions import PluginError, SolverNotFound, UnknownMethodError
-from toolkit.methods.base import Method, Status, TickSolution
+from toolkit.methods.base import CommandKind, Method, Status, TickSolution
 from toolkit.problem import Problem
 
 __all__ = ["ENTRY_POINT_GROUP", "FAMILIES", "Method", "MethodEntry", "MethodRegistry",
@@ -319,9 +319,17 @@ def registry() -> dict[str, Factory]:
     return {name: e.factory for name, e in REGISTRY.entries().items()}
 
 
-def available_methods() -> list[str]:
-    """Names of the methods that can run here."""
-    return REGISTRY.names()
+def available_methods(command: CommandKind | str | None = None) -> list[str]:
+    """Names of the methods that can run here; only those commanding ``command`` when given.
+
+    A method's command kind is its factory's ``command`` attribute (a Method class used as
+    its own factory has it); a factory without one counts as a velocity method.
+    """
+    if command is None:
+        return REGISTRY.names()
+    kind = CommandKind(command)
+    return [n for n, e in REGISTRY.entries().items()
+            if CommandKind(getattr(e.factory, "command", CommandKind.VELOCITY)) is kind]
 
 
 def make_method(name: str, problem: Problem, **options: Any) -> Method:

@@ -126,7 +126,7 @@ class TaskResidual(_ResidualBase):
         self.nv_pin = pin_model.nv
 
     def calc(self, data: Any, x: np.ndarray, u: np.ndarray | None = None) -> None:
-        """r = (tip - target, e_rcm)."""
+        """The residual ``(tip - target, e_rcm)`` (or ``e_rcm``) into ``data.r``."""
         pin, m, d = self._pin, self.pin_model, data.pin_data
         pin.framesForwardKinematics(m, d, x[:self.nq_pin])
         M = d.oMf[self.fid_shaft]
@@ -338,14 +338,21 @@ class DdpMpc(Method):
         self._keep(0)
         self._last_status = Status.OPTIMAL if ok else Status.INACCURATE
 
-    def _keep(self, k: int) -> None:
-        self.xs = [np.array(x) for x in self.solver.xs]
-        self.us = [np.array(u) for u in self.solver.us]
-        self._K = [np.array(K) for K in self.solver.K]
+    def _keep(self, k: int, xs: list[np.ndarray] | None = None, us: list[np.ndarray] | None = None) -> None:
+        s = self.solver
+        self.xs = xs if xs is not None else [np.array(x) for x in s.xs]
+        self.us = us if us is not None else [np.array(u) for u in s.us]
+        self._K = [np.array(K) for K in s.K]
         self._plan_tick = k
 
+    def _stop_value(self) -> float:
+        """The solver's own convergence measure: FDDP's stopping criterion, CSQP's KKT norm."""
+        s = self.solver
+        return float(s.KKT) if self.o["solver"] == "csqp" else float(s.stop)
+
     def _fallback(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
-        g = self._pin.computeGeneralizedGravity(self.model, self.data, self.state_vector(q, v)[:self.model.nq])
+        x = self.state_vector(q, v)[:self.model.nq]
+        g = self._pin.computeGeneralizedGravity(self.model, self.data, x)
         return np.clip(g + self.fv * v, -self.tau_max, self.tau_max)
 
     def _step(self, k: int, t: float, q: np.ndarray, qdot: np.ndarray) -> TickSolution:  # type: ignore[override]
@@ -367,19 +374,23 @@ class DdpMpc(Method):
             return TickSolution(x=self._fallback(q, v), status=Status.FAILED,
                                 extras={"error": f"{type(e).__name__}: {e}", "replanned": True})
         st = time.perf_counter() - t0
-        u0 = np.array(self.solver.us[0])
         s = self.solver
+        # copy the solution out now: an element of the solver's xs/us properties is a view
+        # into a temporary vector (reading it after the statement reads freed memory)
+        xs = [np.array(x) for x in s.xs]
+        us = [np.array(u) for u in s.us]
+        u0 = us[0]
         extras: dict[str, Any] = {"replanned": True, "iterations": int(s.iter), "cost": float(s.cost),
-                                  "stop": float(s.stop), "solver": self.o["solver"]}
+                                  "stop": self._stop_value(), "solver": self.o["solver"]}
         if self.o["solver"] == "csqp":
             extras.update(norm_primal=float(s.norm_primal), norm_dual=float(s.norm_dual))
-        if not np.all(np.isfinite(u0)):
+        if not (np.all(np.isfinite(u0)) and all(np.all(np.isfinite(x)) for x in xs)):
             self.xs = None
             return TickSolution(x=self._fallback(q, v), status=Status.FAILED, solve_time=st,
-                                extras={**extras, "error": "non-finite control"})
-        self._keep(k)
+                                extras={**extras, "error": "non-finite solution"})
+        self._keep(k, xs, us)
         if rti:
-            ok = float(s.stop) <= float(self.o["tol"])
+            ok = self._stop_value() <= float(self.o["tol"])
         status = Status.OPTIMAL if ok else Status.INACCURATE
         self._last_status = status
         return TickSolution(x=u0 + self.fv * v, status=status, solve_time=st, extras=extras)
@@ -412,8 +423,7 @@ def methods() -> dict[str, Callable[..., Method]]:
     """``ddp-mpc`` and ``ddp-mpc-rti`` when Crocoddyl is installed."""
     if crocoddyl is None:
         return {}
-    return {"ddp-mpc": lambda problem, **o: DdpMpc(problem, **o),
-            "ddp-mpc-rti": lambda problem, **o: DdpMpcRti(problem, **o)}
+    return {"ddp-mpc": DdpMpc, "ddp-mpc-rti": DdpMpcRti}
 
 
 def unavailable() -> dict[str, str]:

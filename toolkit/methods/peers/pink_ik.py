@@ -286,7 +286,7 @@ def methods() -> dict[str, Callable[..., Method]]:
     """``pink`` when pin-pink is installed."""
     if pink is None:
         return {}
-    return {"pink": lambda problem, **o: PinkIK(problem, **o)}
+    return {"pink": PinkIK}
 
 
 def unavailable() -> dict[str, str]:

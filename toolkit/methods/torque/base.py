@@ -43,17 +43,12 @@ import casadi as ca
 import numpy as np
 
 from toolkit.core.exceptions import OptionError
-from toolkit.methods.base import Method
+from toolkit.methods.base import CommandKind, Method
 from toolkit.methods.torque.frames import FrameTasks, require_tangent
 from toolkit.model.rigid_body import GRAVITY, build_dynamics_model
 from toolkit.problem import Problem
 
-try:  # the contract of torque commands (toolkit.methods.base.CommandKind)
-    from toolkit.methods.base import CommandKind
-
-    TORQUE: Any = CommandKind.TORQUE
-except ImportError:  # pragma: no cover - an older base without torque commands
-    TORQUE = "torque"
+TORQUE = CommandKind.TORQUE
 
 #: Options every task-space inverse-dynamics method takes (see :class:`TaskSpaceID`).
 COMMON_DEFAULTS: dict[str, Any] = {

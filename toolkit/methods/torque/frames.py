@@ -55,7 +55,7 @@ def require_tangent(name: str, rcm_form: RcmForm) -> None:
 
 
 def skew(a: np.ndarray) -> np.ndarray:
-    """The (3, 3) matrix of ``a x``: ``skew(a) @ b = a x b`` (and ``B @ skew(a)`` = rows ``b_i x a``)."""
+    """The cross-product matrix S of a (3,): S b = a x b, and B S has rows b_i x a."""
     x, y, z = float(a[0]), float(a[1]), float(a[2])
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 

@@ -172,4 +172,4 @@ class Hqp(TaskSpaceID):
 
 def methods() -> dict[str, Callable[..., Method]]:
     """``hqp`` (Pinocchio and ProxSuite are core dependencies)."""
-    return {"hqp": lambda problem, **o: Hqp(problem, **o)}
+    return {"hqp": Hqp}

@@ -139,4 +139,4 @@ class TsidQP(TaskSpaceID):
 
 def methods() -> dict[str, Callable[..., Method]]:
     """``tsid-qp`` (Pinocchio and ProxSuite are core dependencies)."""
-    return {"tsid-qp": lambda problem, **o: TsidQP(problem, **o)}
+    return {"tsid-qp": TsidQP}
