@@ -28,9 +28,14 @@ import time
 import numpy as np
 
 from toolkit.analysis.floors import discretisation_error_floor
-from toolkit.core.provenance import provenance
-from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
-from toolkit.experiments.study import RNN_RCM_WEIGHTS, run_task, study_dirs, study_parser, timing_text
+from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes
+from toolkit.experiments.study import (
+    RNN_RCM_WEIGHTS,
+    finish_study,
+    run_task,
+    study_dirs,
+    study_parser,
+)
 from toolkit.experiments.sweep import run_sweep
 
 PROBLEM = "paper_sinusoid"
@@ -119,7 +124,8 @@ def main(argv: list[str] | None = None) -> int:
         agree = best["h3"] == used["h3"] and best["k2"] == used["k2"]
         best_line = (f"best rnn-jin-rcm setting: h3 = {best['h3']:g}, k2 = {best['k2']:g} (worse error "
                      f"{best['worse_error_floors']:.3g} floors, settles in {best['settle_s']} s). "
-                     f"Used by the other studies (toolkit.experiments.study.RNN_RCM_WEIGHTS): h3 = {used['h3']:g}, "
+                     f"Used by the other studies (toolkit.experiments.study.RNN_RCM_WEIGHTS): "
+                     f"h3 = {used['h3']:g}, "
                      f"k2 = {used['k2']:g} - " + ("the same." if agree else
                                                    "DIFFERENT: update RNN_RCM_WEIGHTS."))
     gnn = [r for r in recs if r["method"] == "gnn" and r["status"] == "ok"]
@@ -139,16 +145,26 @@ def main(argv: list[str] | None = None) -> int:
         figs["rnn-jin-rcm: worse error vs h3 and k2"] = save_figure(fig, out / "rnn_jin_rcm.png")
     elapsed = time.perf_counter() - t0
     sections = [("What this study does", __doc__.split("\n\n", 1)[1].strip()),
-                ("Result", f"- {best_line}\n- gnn: {gnn_line}\n- 1 floor = {floor:.3g} m"),
-                ("Timing", timing_text(rows, elapsed))]
-    write_report(out, "Study: baseline settings (rnn-jin-rcm h3/k2, gnn gamma)", sections,
-                 tables={"baselines": recs}, figures=figs,
-                 params={"problem": PROBLEM, "duration_s": 0.5 if args.quick else DURATION,
-                         "h3": list(H3), "k2": list(K2), "gammas": [str(g) for g in GAMMAS],
-                         "quick": args.quick},
-                 prov=provenance(elapsed_s=round(elapsed, 1)))
-    print(f"baselines study: {len(rows)} runs, report {out / 'REPORT.md'} ({elapsed:.1f} s)")
-    return 0 if all(r.ok for r in rows) else 1
+                ("Result", f"- {best_line}\n- gnn: {gnn_line}\n- 1 floor = {floor:.3g} m")]
+    return finish_study(
+        out,
+        "baselines",
+        "Study: baseline settings (rnn-jin-rcm h3/k2, gnn gamma)",
+        sections,
+        rows,
+        elapsed,
+        what="runs",
+        tables={"baselines": recs},
+        figures=figs,
+        params={
+            "problem": PROBLEM,
+            "duration_s": 0.5 if args.quick else DURATION,
+            "h3": list(H3),
+            "k2": list(K2),
+            "gammas": [str(g) for g in GAMMAS],
+            "quick": args.quick,
+        },
+    )
 
 
 if __name__ == "__main__":

@@ -31,10 +31,15 @@ from pathlib import Path
 
 import numpy as np
 
-from toolkit.core.provenance import provenance
 from toolkit.core.runfile import load_series
-from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
-from toolkit.experiments.study import drop_stale_rows, run_task, study_dirs, study_parser, timing_text
+from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes
+from toolkit.experiments.study import (
+    drop_stale_rows,
+    finish_study,
+    run_task,
+    study_dirs,
+    study_parser,
+)
 from toolkit.experiments.sweep import run_sweep
 
 NETWORKS = ["vprnn", "vprnn-ode", "vprnn-euler", "znn", "gnn"]
@@ -293,18 +298,32 @@ def main(argv: list[str] | None = None) -> int:
          "once the unstable mode has grown out of round-off (the measured onset above). Task "
          "errors settle at the rate of the feedback (20) (k = 5), not of the network, once delta "
          "is negligible, down to the floor set by the zero-order hold of q_dot over a tick."),
-        ("Timing", timing_text(rows, elapsed)),
     ]
-    write_report(out, "Study: convergence of the neural dynamics", sections,
-                 tables={"random_start": random_rows, "beta_sweep": beta_rows, "euler_failure": euler_rows,
-                         "floor": floor_rows},
-                 figures=figs,
-                 params={"networks": NETWORKS, "betas": BETAS, "euler_betas": EULER_BETAS,
-                         "settle_threshold_m": SETTLE_M, "onset_factor": ONSET_FACTOR,
-                         "discretisation_floor_m": floor, "quick": args.quick},
-                 prov=provenance(elapsed_s=round(elapsed, 1)))
-    print(f"convergence study: {len(rows)} runs, report {out / 'REPORT.md'} ({elapsed:.1f} s)")
-    return 0 if all(r.ok for r in rows) else 1
+    return finish_study(
+        out,
+        "convergence",
+        "Study: convergence of the neural dynamics",
+        sections,
+        rows,
+        elapsed,
+        what="runs",
+        tables={
+            "random_start": random_rows,
+            "beta_sweep": beta_rows,
+            "euler_failure": euler_rows,
+            "floor": floor_rows,
+        },
+        figures=figs,
+        params={
+            "networks": NETWORKS,
+            "betas": BETAS,
+            "euler_betas": EULER_BETAS,
+            "settle_threshold_m": SETTLE_M,
+            "onset_factor": ONSET_FACTOR,
+            "discretisation_floor_m": floor,
+            "quick": args.quick,
+        },
+    )
 
 
 if __name__ == "__main__":

@@ -36,10 +36,15 @@ from pathlib import Path
 import numpy as np
 
 from toolkit.analysis.gaps import optimality_gap
-from toolkit.core.provenance import provenance
 from toolkit.core.runfile import load_series
-from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
-from toolkit.experiments.study import drop_stale_rows, study_dirs, study_parser, sweep_task, timing_text
+from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes
+from toolkit.experiments.study import (
+    drop_stale_rows,
+    finish_study,
+    study_dirs,
+    study_parser,
+    sweep_task,
+)
 from toolkit.experiments.sweep import run_sweep
 
 PROBLEMS = ["paper_sinusoid", "circle"]
@@ -184,20 +189,33 @@ def main(argv: list[str] | None = None) -> int:
     elapsed = time.perf_counter() - t0
     sections = [
         ("What this study does", __doc__.split("\n\n", 1)[1].strip()),
-        ("Timing", timing_text(rows, elapsed)),
     ]
-    write_report(out, "Study: horizon -- NMPC between the tick QP and the trajectory optimum",
-                 sections, tables={"horizon": table, "references": refs}, figures=figs,
-                 params={"problems": sorted({t["problem"] for t in ok}, key=PROBLEMS.index),
-                         "horizons": HORIZONS, "modes": MODES,
-                         "dynamic_problems": DYN_PROBLEMS, "dynamic_horizons": DYN_HORIZONS,
-                         "dynamic_measured_N": DYN_MEASURED_N,
-                         "incision_stiffness_N_m": INCISION_N_M, "regime": args.regime,
-                         "greedy": GREEDY, "duration_s": 0.3 if args.quick else DURATION,
-                         "stage_dt_s": 0.01, "replan_ticks": REPLAN, "quick": args.quick},
-                 prov=provenance(elapsed_s=round(elapsed, 1)))
-    print(f"horizon study: {len(rows)} tasks, report {out / 'REPORT.md'} ({elapsed:.1f} s)")
-    return 0 if all(r.ok for r in rows) else 1
+    return finish_study(
+        out,
+        "horizon",
+        "Study: horizon -- NMPC between the tick QP and the trajectory optimum",
+        sections,
+        rows,
+        elapsed,
+        what="tasks",
+        tables={"horizon": table, "references": refs},
+        figures=figs,
+        params={
+            "problems": sorted({t["problem"] for t in ok}, key=PROBLEMS.index),
+            "horizons": HORIZONS,
+            "modes": MODES,
+            "dynamic_problems": DYN_PROBLEMS,
+            "dynamic_horizons": DYN_HORIZONS,
+            "dynamic_measured_N": DYN_MEASURED_N,
+            "incision_stiffness_N_m": INCISION_N_M,
+            "regime": args.regime,
+            "greedy": GREEDY,
+            "duration_s": 0.3 if args.quick else DURATION,
+            "stage_dt_s": 0.01,
+            "replan_ticks": REPLAN,
+            "quick": args.quick,
+        },
+    )
 
 
 if __name__ == "__main__":

@@ -29,17 +29,16 @@ import numpy as np
 
 from toolkit.analysis.floors import discretisation_error_floor, reference_error_floors
 from toolkit.analysis.gaps import FEASIBLE_ERROR_FLOOR_MULTIPLE, gap_feasibility, optimality_gap
-from toolkit.core.provenance import provenance
 from toolkit.core.runfile import load_series
-from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
+from toolkit.experiments.report import COLORS, grouped_bars, new_figure, save_figure, style_axes
 from toolkit.experiments.study import (
     RNN_RCM_WEIGHTS,
     drop_stale_rows,
     extra_methods,
+    finish_study,
     study_dirs,
     study_parser,
     sweep_task,
-    timing_text,
 )
 from toolkit.experiments.sweep import run_sweep
 
@@ -149,13 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     if feas:
         fig, ax = new_figure(width=10, height=4.5)
         names = [m for m in METHODS + extra if any(g["method"] == m for g in feas)]
-        w = 0.8 / max(len(probs), 1)
-        for i, prob in enumerate(probs):
-            vals = [next((g["gap_mean"] * 100 for g in feas
-                          if g["method"] == m and g["problem"] == prob), np.nan) for m in names]
-            ax.bar(np.arange(len(names)) + i * w, vals, width=w, color=COLORS[i % len(COLORS)], label=prob)
-        ax.set_xticks(np.arange(len(names)) + w * (len(probs) - 1) / 2)
-        ax.set_xticklabels(names, rotation=30, ha="right")
+        grouped_bars(ax, names, probs, lambda m, prob: next(
+            (g["gap_mean"] * 100 for g in feas if g["method"] == m and g["problem"] == prob), np.nan))
         style_axes(ax, "method", "mean optimality gap [%]", "mean gap, feasible runs only")
         figs["mean optimality gap per method and problem"] = save_figure(fig, out / "gap_bars.png")
     pw_line = "not computed"
@@ -173,17 +167,26 @@ def main(argv: list[str] | None = None) -> int:
     sections = [
         ("What this study does", __doc__.split("\n\n", 1)[1].strip()),
         ("Pointwise check", pw_line),
-        ("Timing", timing_text(rows, elapsed)),
     ]
-    write_report(out, "Study: optimality gap to the offline NLP optimum", sections,
-                 tables={"gaps": gap_rows, "references": ref_rows}, figures=figs,
-                 params={"problems": probs, "methods": METHODS + extra, "grid_dt_s": 0.01,
-                         "feasible_floor_multiple": FEASIBLE_ERROR_FLOOR_MULTIPLE,
-                         "pointwise_grid_s": POINTWISE_GRID,
-                         "quick": args.quick},
-                 prov=provenance(elapsed_s=round(elapsed, 1)))
-    print(f"optimality study: {len(rows)} tasks, report {out / 'REPORT.md'} ({elapsed:.1f} s)")
-    return 0 if all(r.ok for r in rows) else 1
+    return finish_study(
+        out,
+        "optimality",
+        "Study: optimality gap to the offline NLP optimum",
+        sections,
+        rows,
+        elapsed,
+        what="tasks",
+        tables={"gaps": gap_rows, "references": ref_rows},
+        figures=figs,
+        params={
+            "problems": probs,
+            "methods": METHODS + extra,
+            "grid_dt_s": 0.01,
+            "feasible_floor_multiple": FEASIBLE_ERROR_FLOOR_MULTIPLE,
+            "pointwise_grid_s": POINTWISE_GRID,
+            "quick": args.quick,
+        },
+    )
 
 
 if __name__ == "__main__":

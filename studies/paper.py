@@ -6,13 +6,14 @@ paper gives none) and the best QP solver (``proxqp-warm``: the persistent warm-s
 QP, which reaches the same optimum as every high-accuracy QP solver and is the fastest of
 them), on the same problems: tip path vs desired (Fig. 4), tracking error |E_end|(t)
 (Fig. 5), RCM error |E_rcm|(t) (Fig. 6), manipulability mu(t) (Fig. 7), VPRNN joint angles
-(Fig. 8), an animation, and a table of the paper's claims marked reproduced, refuted or
-conditional with the evidence.
+(Fig. 8), an animation, and a table of the paper's claims with a verdict of
+:mod:`toolkit.analysis.verdicts` (reproduced, not reproduced, refuted, tie, no evidence, or
+conditional with its condition) and the evidence.
 
 Both regimes run. The **kinematic** regime integrates each method's q̇ exactly (the ideal
 reference: methods solving the same tick QP tie there by construction). The **dynamic**
 regime is the paper's: the method's integrated command is the reference of the torque-level
-hierarchical compliance controller (Table I's halved gains, gravity compensation,
+hierarchical compliance controller (Table I's gains, gravity compensation,
 dynamically consistent projectors) on the rigid-body LWR4+ (``toolkit.sim.dynamics``), with an
 incision spring of 1000 N/m at the trocar (the abdominal wall's order of magnitude) so the
 incision force is reported. The claims table is judged in the dynamic regime; the kinematic
@@ -35,18 +36,18 @@ from pathlib import Path
 import numpy as np
 
 from toolkit.analysis.floors import ZohErrorFloors
-from toolkit.core.provenance import provenance
 from toolkit.core.runfile import load_series
-from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
+from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes
 from toolkit.experiments.study import (
     RNN_RCM_WEIGHTS,
     drop_stale_rows,
     extra_methods,
+    finish_study,
     matched_nullspace_k0,
     run_task,
+    settle_time,
     study_dirs,
     study_parser,
-    timing_text,
 )
 from toolkit.experiments.sweep import run_sweep
 
@@ -62,7 +63,12 @@ PROBLEMS = ["paper_sinusoid", "circle", "figure_eight", "butterfly", "recorded_s
 MAIN = "paper_sinusoid"
 TRACK_OK_M = 5e-3  # the paper: tracking errors within 5 mm
 RCM_OK_M = 15e-3  # the paper: RCM errors within 15 mm
-SETTLE_M = 1e-4  # convergence: error stays below 0.1 mm
+SETTLE_M = 1e-4  # the run summaries' settle figure: error stays below 0.1 mm
+#: The convergence claim's threshold is relative to each regime's error floor: a method has
+#: settled once its error stays within SETTLE_FLOOR_MULTIPLE times the smallest error any method
+#: holds over the last half of its random-start run (the regime's steady error level: the
+#: zero-order-hold floor in the kinematic loop, the compliance controller's in the dynamic one).
+SETTLE_FLOOR_MULTIPLE = 3.0
 DYN_PROBLEMS = ["paper_sinusoid", "circle", "random_start"]
 DYN_DURATION = {"circle": 10.0, "random_start": 10.0}  # [s]; paper_sinusoid: its full 20 s
 INCISION_N_M = 1000.0  # [N/m] incision spring of the dynamic runs
@@ -255,22 +261,49 @@ def _first(*vals: float | None) -> float | None:
     return next((v for v in vals if v is not None), None)
 
 
+def settle_evidence(rows: dict, prob: str = "random_start") -> dict:
+    """Settle times of every method on ``prob`` against the regime's own error floor.
+
+    The floor of a task is the smallest, over methods, median error over the last half of
+    the run; the threshold is :data:`SETTLE_FLOOR_MULTIPLE` times it. Returns ``thresholds``
+    (tracking, RCM) [m], ``start`` (the largest initial error per task [m]) and ``times``
+    (method -> the time after which both errors stay within their thresholds, inf if never).
+    """
+    data = {r.params["method"]: s for k, r in rows.items() if k.startswith(f"{prob}__")
+            and (s := _series(rows, prob, r.params["method"])) is not None}
+    if not data:
+        return {"thresholds": None, "start": None, "times": {}}
+    floors, start = [], []
+    for key in ("tracking_error", "rcm_error"):
+        late = [float(np.median(np.asarray(s[key])[len(s[key]) // 2:])) for s in data.values()]
+        floors.append(SETTLE_FLOOR_MULTIPLE * min(late))
+        start.append(max(float(np.asarray(s[key])[0]) for s in data.values()))
+    times = {}
+    for m, s in data.items():
+        ts = [settle_time(s["t"], s[key], thr)
+              for key, thr in zip(("tracking_error", "rcm_error"), floors)]
+        times[m] = max(np.inf if x is None else x for x in ts)
+    return {"thresholds": tuple(floors), "start": tuple(start), "times": times}
+
+
 def claims(rows: dict, probs: list[str], floors: dict[str, ZohErrorFloors], dt: float = 1e-3,
-           keep_bounds: tuple[float, float] | None = None) -> list[dict]:
+           keep_bounds: tuple[float, float] | None = None, settle: dict | None = None,
+           regime: str = "kinematic") -> list[dict]:
     """The paper's claims, each with a verdict of :mod:`toolkit.analysis.verdicts` and its condition.
 
     ``floors``: problem -> the kinematic loop's tracking and RCM floors [m]
     (:func:`task_floors`; 0 for a missing problem); ``dt``: the tick [s], the resolution of
     settle times. Every claim row has
-    ``claim``, ``verdict`` (reproduced / refuted / tie / conditional), ``condition`` (empty
+    ``claim``, ``verdict`` (:data:`toolkit.analysis.verdicts.VERDICTS`), ``condition`` (empty
     unless conditional), ``resolution`` (how two figures are told apart) and ``evidence``.
     ``keep_bounds``: (tracking, RCM) bounds [m] under which a run "keeps the tasks" for the
     manipulability comparison; None: the strict kinematic rule, 3 discretisation floors after
     1 s. The dynamic regime, whose errors are the compliance controller's (mm), passes the
-    paper's own 5 mm / 15 mm.
+    paper's own 5 mm / 15 mm. ``settle``: :func:`settle_evidence` of the regime's rows (the
+    convergence claim's settle times against the regime's own error floor).
     """
     from toolkit.analysis.gaps import FEASIBLE_ERROR_FLOOR_MULTIPLE
-    from toolkit.analysis.verdicts import compare, verdict_best, verdict_bound
+    from toolkit.analysis.verdicts import compare, verdict_best, verdict_bound, verdict_unmeasurable
 
     def res(prob: str, m: str) -> dict | None:
         r = rows.get(f"{prob}__{m}")
@@ -332,20 +365,36 @@ def claims(rows: dict, probs: list[str], floors: dict[str, ZohErrorFloors], dt: 
             f"after 1 s (excluded: {', '.join(sorted(excluded))})." if excluded else "")
     out.append(row("VPRNN is best on tracking, RCM and manipulability (all three tasks)",
                    verdict_best(comps, missing_tracked), res_text, note))
-    # 2. Fastest convergence (random start): settle times told apart by one tick.
-    rs = {m: res("random_start", m) for m in METHODS}
-    st = {m: max(_first(r["settle_time_tracking_s"], np.inf), _first(r["settle_time_rcm_s"], np.inf))
-          for m, r in rs.items() if r is not None}
-    # settle times are tick multiples computed in floating point: one tick plus round-off
-    c = compare(st, "vprnn", higher_better=False, abs_tol=dt * (1 + 1e-6),
-                context="random_start/settle time")
+    # 2. Fastest convergence (random start): settle times against the regime's error floor,
+    # told apart by one tick.
+    settle = settle if settle is not None else settle_evidence(rows)
+    st, thr, start = settle["times"], settle["thresholds"], settle["start"]
     miss_rs = [x for x in missing if x.startswith("random_start/")]
-    v = verdict_best([c] if c is not None else [], miss_rs)
-    out.append(row("VPRNN has the fastest convergence (random initial position)", v,
-                   f"one tick ({dt * 1e3:g} ms)",
-                   f"Time until tracking and RCM errors stay below {SETTLE_M * 1e3:g} mm: "
-                   + ", ".join(f"{m} {t:.3f} s" if np.isfinite(t) else f"{m} never"
-                               for m, t in sorted(st.items(), key=lambda kv: kv[1])) + "."))
+    claim2 = "VPRNN has the fastest convergence (random initial position)"
+    if thr is None:
+        v = verdict_best([], miss_rs)
+        thr_text = ""
+    elif all(s <= h for s, h in zip(start, thr)):
+        v = verdict_unmeasurable(
+            f"in the {regime} regime the initial errors ({start[0] * 1e3:.3g} / {start[1] * 1e3:.3g} mm) "
+            f"already lie within {SETTLE_FLOOR_MULTIPLE:g}x the regime's error floor "
+            f"({thr[0] * 1e3:.3g} / {thr[1] * 1e3:.3g} mm): there is no convergence to time")
+        thr_text = ""
+    elif not any(np.isfinite(x) for x in st.values()):
+        v = verdict_unmeasurable(
+            f"in the {regime} regime no method's errors stay within {SETTLE_FLOOR_MULTIPLE:g}x the "
+            f"regime's error floor ({thr[0] * 1e3:.3g} / {thr[1] * 1e3:.3g} mm)")
+        thr_text = ""
+    else:
+        # settle times are tick multiples computed in floating point: one tick plus round-off
+        c = compare(st, "vprnn", higher_better=False, abs_tol=dt * (1 + 1e-6),
+                    context="random_start/settle time")
+        v = verdict_best([c] if c is not None else [], miss_rs)
+        thr_text = (f"Time until tracking and RCM errors stay within {SETTLE_FLOOR_MULTIPLE:g}x the "
+                    f"{regime} regime's error floor ({thr[0] * 1e3:.3g} mm / {thr[1] * 1e3:.3g} mm): "
+                    + ", ".join(f"{m} {x:.3f} s" if np.isfinite(x) else f"{m} never"
+                                for m, x in sorted(st.items(), key=lambda kv: kv[1])) + ".")
+    out.append(row(claim2, v, f"one tick ({dt * 1e3:g} ms)", thr_text))
     # 3. Errors within 5 mm / 15 mm (a bound: no resolution needed).
     for label, key, bound in [("tracking errors within 5 mm", "tracking_error_max_m", TRACK_OK_M),
                               ("RCM errors within 15 mm", "rcm_error_max_m", RCM_OK_M)]:
@@ -444,8 +493,8 @@ def main(argv: list[str] | None = None) -> int:
         figs[cap] = path
     dt_main = load_problem(MAIN).dt
     cl_kin = claims(rows, probs, floors, dt=dt_main) if rows else []
-    cl = (claims(dyn_rows, dyn_probs, floors, dt=dt_main, keep_bounds=(TRACK_OK_M, RCM_OK_M))
-          if dyn_rows else cl_kin)
+    cl = (claims(dyn_rows, dyn_probs, floors, dt=dt_main, keep_bounds=(TRACK_OK_M, RCM_OK_M),
+                 regime="dynamic") if dyn_rows else cl_kin)
     for c in cl:
         ideal = next((k for k in cl_kin if k["claim"] == c["claim"]), None)
         c["kinematic_verdict"] = ideal["verdict"] if ideal else "-"
@@ -509,19 +558,28 @@ def main(argv: list[str] | None = None) -> int:
          "`random_start` starts off the path and off the "
          "trocar, which is where convergence rates differ."),
         ("Animation", f"![VPRNN on {MAIN}]({anim.name})" if anim else "not generated"),
-        ("Timing", timing_text(rows_list, elapsed)),
     ]
-    write_report(out, "Study: the paper's figures and claims", sections,
-                 tables={"results": table, "claims": cl, "claims_kinematic": cl_kin,
-                         "results_main": short},
-                 figures={cap: p for cap, p in figs.items()},
-                 params={"methods": METHODS + extra, "problems": probs, "dynamic_problems": dyn_probs,
-                         "dynamic_durations_s": DYN_DURATION, "incision_stiffness_n_m": INCISION_N_M,
-                         "controller_variants": [list(v) for v in CONTROLLER_VARIANTS],
-                         "settle_threshold_m": SETTLE_M, "quick": args.quick},
-                 prov=provenance(elapsed_s=round(elapsed, 1)))
-    print(f"paper study: {len(rows_list)} runs, report {out / 'REPORT.md'} ({elapsed:.1f} s)")
-    return 0 if all(r.ok for r in rows_list) else 1
+    return finish_study(
+        out,
+        "paper",
+        "Study: the paper's figures and claims",
+        sections,
+        rows_list,
+        elapsed,
+        what="runs",
+        tables={"results": table, "claims": cl, "claims_kinematic": cl_kin, "results_main": short},
+        figures={cap: p for cap, p in figs.items()},
+        params={
+            "methods": METHODS + extra,
+            "problems": probs,
+            "dynamic_problems": dyn_probs,
+            "dynamic_durations_s": DYN_DURATION,
+            "incision_stiffness_n_m": INCISION_N_M,
+            "controller_variants": [list(v) for v in CONTROLLER_VARIANTS],
+            "settle_threshold_m": SETTLE_M,
+            "quick": args.quick,
+        },
+    )
 
 
 if __name__ == "__main__":

@@ -64,17 +64,16 @@ import numpy as np
 
 from toolkit.analysis.floors import ZohErrorFloors, discretisation_error_floor, reference_error_floors
 from toolkit.analysis.gaps import gap_feasibility, optimality_gap
-from toolkit.core.provenance import provenance
 from toolkit.core.runfile import load_series
-from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
+from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes
 from toolkit.experiments.study import (
     RNN_RCM_WEIGHTS,
     drop_stale_rows,
+    finish_study,
     start_manipulability,
     study_dirs,
     study_parser,
     sweep_task,
-    timing_text,
 )
 from toolkit.experiments.sweep import run_sweep
 
@@ -369,20 +368,32 @@ def main(argv: list[str] | None = None) -> int:
          "not count either. A larger r moves further along the null space towards the optimum "
          "until the joint-limit box or the tick's discretisation stops it; in the dynamic regime "
          "the faster null-space motion is also what the compliance controller has to execute."),
-        ("Timing", timing_text(rows, elapsed)),
     ]
-    write_report(out, "Study: Pareto fronts of the T3 gain (gap to the optimum vs accuracy)",
-                 sections, tables={"pareto": recs, "matched_gain": gain, "matched_accuracy": acc},
-                 figures=figs,
-                 params={"problems": probs, "methods": METHODS, "ratios": list(RATIOS),
-                         "duration_s": 0.5 if args.quick else DURATION, "grid_dt_s": GRID_DT,
-                         "feasible_floor_multiple": FEASIBLE_ERROR_FLOOR_MULTIPLE,
-                         "rnn_rcm_weights": RNN_RCM, "regimes": list(regimes),
-                         "dynamic_problems": DYNAMIC_PROBLEMS, "incision_stiffness_n_m": INCISION_N_M,
-                         "paper_bounds_m": list(PAPER_BOUNDS_M), "quick": args.quick},
-                 prov=provenance(elapsed_s=round(elapsed, 1)))
-    print(f"pareto study: {len(rows)} tasks, report {out / 'REPORT.md'} ({elapsed:.1f} s)")
-    return 0 if all(r.ok for r in rows) else 1
+    return finish_study(
+        out,
+        "pareto",
+        "Study: Pareto fronts of the T3 gain (gap to the optimum vs accuracy)",
+        sections,
+        rows,
+        elapsed,
+        what="tasks",
+        tables={"pareto": recs, "matched_gain": gain, "matched_accuracy": acc},
+        figures=figs,
+        params={
+            "problems": probs,
+            "methods": METHODS,
+            "ratios": list(RATIOS),
+            "duration_s": 0.5 if args.quick else DURATION,
+            "grid_dt_s": GRID_DT,
+            "feasible_floor_multiple": FEASIBLE_ERROR_FLOOR_MULTIPLE,
+            "rnn_rcm_weights": RNN_RCM,
+            "regimes": list(regimes),
+            "dynamic_problems": DYNAMIC_PROBLEMS,
+            "incision_stiffness_n_m": INCISION_N_M,
+            "paper_bounds_m": list(PAPER_BOUNDS_M),
+            "quick": args.quick,
+        },
+    )
 
 
 if __name__ == "__main__":

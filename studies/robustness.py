@@ -36,9 +36,14 @@ import time
 
 import numpy as np
 
-from toolkit.core.provenance import provenance
-from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
-from toolkit.experiments.study import extra_methods, run_task, study_dirs, study_parser, timing_text
+from toolkit.experiments.report import grouped_bars, new_figure, save_figure, style_axes
+from toolkit.experiments.study import (
+    extra_methods,
+    finish_study,
+    run_task,
+    study_dirs,
+    study_parser,
+)
 from toolkit.experiments.sweep import run_sweep
 
 METHODS = ["vprnn", "vprnn-bounded", "znn", "gnn", "rnn-jin-rcm", "nullspace", "proxqp-warm",
@@ -179,13 +184,8 @@ def main(argv: list[str] | None = None) -> int:
     scen = list(dict.fromkeys(a["scenario"] for a in agg))
     meths = list(dict.fromkeys(a["method"] for a in agg))
     fig, ax = new_figure(width=11, height=4.5)
-    w = 0.8 / max(len(scen), 1)
-    for i, sc in enumerate(scen):
-        vals = [next((a["success_rate"] * 100 for a in agg
-                      if a["scenario"] == sc and a["method"] == m), np.nan) for m in meths]
-        ax.bar(np.arange(len(meths)) + i * w, vals, width=w, color=COLORS[i % len(COLORS)], label=sc)
-    ax.set_xticks(np.arange(len(meths)) + w * (len(scen) - 1) / 2)
-    ax.set_xticklabels(meths, rotation=30, ha="right")
+    grouped_bars(ax, meths, scen, lambda m, sc: next(
+        (a["success_rate"] * 100 for a in agg if a["scenario"] == sc and a["method"] == m), np.nan))
     style_axes(ax, "method", "success rate [%]", "success rate per scenario")
     figs["success rate per method and scenario"] = save_figure(fig, out / "success_rates.png")
     fig, ax = new_figure(width=11, height=4.5)
@@ -208,16 +208,25 @@ def main(argv: list[str] | None = None) -> int:
                    f"{x.get('tau_abs_max_nm') or float('nan'):.1f} | {x.get('saturated_ticks')} | "
                    f"{x.get('statuses', x.get('error'))} |" for x in dyn_rows)
     sections = [("What this study does", __doc__.split("\n\n", 1)[1].strip()),
-                ("Dynamic regime: disturbances (VPRNN on paper_sinusoid)", dyn_text),
-                ("Timing", timing_text(rows, elapsed))]
-    write_report(out, "Study: robustness", sections, tables={"summary": agg, "runs": runs},
-                 figures=figs,
-                 params={"methods": METHODS + extra, "success_threshold_m": SUCCESS_M, "quick": args.quick,
-                         "scenarios": [s["scenario"] for s in scenarios(args.quick)],
-                         "dynamic_scenarios": DYNAMIC_SCENARIOS},
-                 prov=provenance(elapsed_s=round(elapsed, 1)))
-    print(f"robustness study: {len(rows)} runs, report {out / 'REPORT.md'} ({elapsed:.1f} s)")
-    return 0 if all(r.ok for r in rows) else 1
+                ("Dynamic regime: disturbances (VPRNN on paper_sinusoid)", dyn_text)]
+    return finish_study(
+        out,
+        "robustness",
+        "Study: robustness",
+        sections,
+        rows,
+        elapsed,
+        what="runs",
+        tables={"summary": agg, "runs": runs},
+        figures=figs,
+        params={
+            "methods": METHODS + extra,
+            "success_threshold_m": SUCCESS_M,
+            "quick": args.quick,
+            "scenarios": [s["scenario"] for s in scenarios(args.quick)],
+            "dynamic_scenarios": DYNAMIC_SCENARIOS,
+        },
+    )
 
 
 if __name__ == "__main__":

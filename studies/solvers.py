@@ -33,9 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from toolkit.core.provenance import provenance
-from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes, write_report
-from toolkit.experiments.study import extra_methods, study_dirs, study_parser, timing_text
+from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes
+from toolkit.experiments.study import extra_methods, finish_study, study_dirs, study_parser
 from toolkit.experiments.sweep import run_sweep
 
 PROBLEMS = ["paper_sinusoid", "circle", "figure_eight", "butterfly"]
@@ -278,16 +277,26 @@ def main(argv: list[str] | None = None) -> int:
          "they do not solve the box-constrained QP to that accuracy, not that they fail in "
          "closed loop. With the paper's 3-D RCM form the stacked equality matrix is rank "
          "deficient and, off the shaft, inconsistent: conventional solvers report it."),
-        ("Timing", timing_text(rows, elapsed)),
     ]
-    write_report(out, "Study: QP solvers and neural dynamics on identical tick QPs", sections,
-                 tables={"solvers_by_profile": table, "paper_rcm_form": paper, "warm_vs_cold": warmcold},
-                 figures=figs,
-                 params={"problems": probs, "profiles": PROFILES, "shift_us": SHIFT_US,
-                         "state_every": every, "duration_s": dur, "quick": args.quick},
-                 prov=provenance(elapsed_s=round(elapsed, 1)))
-    print(f"solvers study: {len(rows)} replays, report {out / 'REPORT.md'} ({elapsed:.1f} s)")
-    return 0 if all(r.ok for r in rows) else 1
+    return finish_study(
+        out,
+        "solvers",
+        "Study: QP solvers and neural dynamics on identical tick QPs",
+        sections,
+        rows,
+        elapsed,
+        what="replays",
+        tables={"solvers_by_profile": table, "paper_rcm_form": paper, "warm_vs_cold": warmcold},
+        figures=figs,
+        params={
+            "problems": probs,
+            "profiles": PROFILES,
+            "shift_us": SHIFT_US,
+            "state_every": every,
+            "duration_s": dur,
+            "quick": args.quick,
+        },
+    )
 
 
 if __name__ == "__main__":

@@ -120,8 +120,8 @@ def _res(trk: float, rcm: float, mu: float, settle: float = 1.0) -> dict:
 
 
 def test_paper_claims_verdicts_and_conditions_on_a_synthetic_table():
-    """VPRNN best on tracking, beaten on RCM, tied on mu -> conditional with a condition;
-    settle times within one tick -> tie; a bound failing for one method -> conditional."""
+    """VPRNN tied on tracking, beaten on RCM, tied on mu -> not reproduced (no win); settle
+    times within one tick -> tie; a bound failing for one method -> conditional."""
     mod = load_study("paper")
     floor = 5e-6
     base = {"vprnn": _res(6e-6, 1e-6, 0.340, 1.0000), "rnn-jin": _res(8e-6, 2e-2, 0.341, 2.0),
@@ -132,15 +132,17 @@ def test_paper_claims_verdicts_and_conditions_on_a_synthetic_table():
 
     # per-task floors: tracking 5 um; RCM 0.4 um (RCM figures below differ by 0.2-0.5 um)
     fl = ZohErrorFloors(tracking=floor, rcm=4e-7)
+    settle = {"thresholds": (1e-4, 1e-4), "start": (1e-2, 1e-2),
+              "times": {m: r["settle_time_tracking_s"] for m, r in base.items()}}
     cl = {c["claim"]: c for c in mod.claims(rows, ["paper_sinusoid", "random_start"],
-                                            {"paper_sinusoid": fl, "random_start": fl})}
+                                            {"paper_sinusoid": fl, "random_start": fl},
+                                            settle=settle)}
     assert all(set(c) >= {"claim", "verdict", "condition", "resolution", "evidence"} for c in cl.values())
     best = cl["VPRNN is best on tracking, RCM and manipulability (all three tasks)"]
     # tracking: vprnn 6e-6 vs proxqp 6.01e-6 (within the floor) -> tie; RCM: nullspace 5e-7
     # beats 1e-6 -> loss; mu among feasible runs (rnn-jin-rcm excluded): within 1 % -> tie.
-    assert best["verdict"] == "conditional"
-    assert "beaten on paper_sinusoid/RCM" in best["condition"]
-    assert "tied on paper_sinusoid/tracking" in best["condition"]
+    assert best["verdict"] == "not reproduced" and best["condition"] == ""
+    assert "0 wins, 2 ties, 1 loss of 3" in best["evidence"]
     assert "rnn-jin-rcm on paper_sinusoid" in best["evidence"]  # excluded from the mu pool
     fast = cl["VPRNN has the fastest convergence (random initial position)"]
     assert fast["verdict"] == "tie" and fast["condition"] == ""  # 0.5 ms apart < one tick
@@ -150,7 +152,39 @@ def test_paper_claims_verdicts_and_conditions_on_a_synthetic_table():
     assert rcm["verdict"] == "conditional" and "fails on rnn-jin on paper_sinusoid" in rcm["condition"]
     # Every conditional verdict names its condition, and only those do.
     assert all(bool(c["condition"]) == (c["verdict"] == "conditional") for c in cl.values())
+    from toolkit.analysis.verdicts import VERDICTS
 
+    assert all(c["verdict"] in VERDICTS for c in cl.values())
+    # A settle threshold that the start already meets cannot judge convergence: no evidence.
+    settle_met = dict(settle, start=(5e-5, 5e-5))
+    cl2 = {c["claim"]: c for c in mod.claims(rows, ["paper_sinusoid", "random_start"],
+                                             {"paper_sinusoid": fl, "random_start": fl},
+                                             settle=settle_met, regime="dynamic")}
+    fast2 = cl2["VPRNN has the fastest convergence (random initial position)"]
+    assert fast2["verdict"] == "no evidence" and "dynamic regime" in fast2["evidence"]
+    never = dict(settle, times={m: float("inf") for m in base})
+    cl3 = {c["claim"]: c for c in mod.claims(rows, ["paper_sinusoid", "random_start"],
+                                             {"paper_sinusoid": fl, "random_start": fl},
+                                             settle=never)}
+    assert cl3["VPRNN has the fastest convergence (random initial position)"]["verdict"] == "no evidence"
+
+
+def test_settle_evidence_uses_the_regimes_own_floor(tmp_path):
+    from toolkit.core.runfile import save_series
+    from toolkit.experiments.sweep import SweepRow
+
+    mod = load_study("paper")
+    t = np.arange(0, 2.0, 1e-3)
+    rows = {}
+    for m, tau in (("vprnn", 0.1), ("nullspace", 0.3)):
+        err = 1e-2 * np.exp(-t / tau) + 2e-3  # settles onto a 2 mm level, not below 0.1 mm
+        path = tmp_path / f"{m}.npz"
+        save_series(path, {"t": t, "tracking_error": err, "rcm_error": err}, {})
+        rows[f"random_start__{m}"] = SweepRow(key=m, params={"method": m, "series_path": str(path)},
+                                              result={"ok": True})
+    ev = mod.settle_evidence(rows)
+    assert ev["thresholds"][0] == pytest.approx(3 * 2e-3, rel=1e-3)  # vprnn holds the lower level
+    assert ev["times"]["vprnn"] < ev["times"]["nullspace"] < 2.0
 
 def test_convergence_measured_onset_uses_the_errors_only():
     mod = load_study("convergence")

@@ -6,7 +6,14 @@ import math
 
 import pytest
 
-from toolkit.analysis.verdicts import VERDICTS, Outcome, compare, verdict_best, verdict_bound
+from toolkit.analysis.verdicts import (
+    VERDICTS,
+    Outcome,
+    compare,
+    verdict_best,
+    verdict_bound,
+    verdict_unmeasurable,
+)
 
 
 def test_compare_win_tie_loss_lower_better():
@@ -50,6 +57,8 @@ def _comps(*outcomes):
     (("win", "tie"), "conditional"),
     (("win", "loss"), "conditional"),
     (("tie", "loss", "win"), "conditional"),
+    (("tie", "loss"), "not reproduced"),
+    (("tie", "tie", "tie", "tie", "tie", "loss"), "not reproduced"),
 ])
 def test_verdict_best_rules(outcomes, verdict):
     v = verdict_best(_comps(*outcomes))
@@ -66,11 +75,12 @@ def test_conditional_names_its_condition():
 
 def test_missing_runs_never_reproduce():
     v = verdict_best(_comps("win", "win"), missing=["circle/vprnn"])
-    assert v.verdict == "conditional" and "circle/vprnn" in v.condition
+    assert v.verdict == "not reproduced" and v.condition == "" and "circle/vprnn" in v.evidence
     v = verdict_best(_comps("tie"), missing=["x"])
-    assert v.verdict == "conditional" and v.condition.startswith("tie on the runs present")
+    assert v.verdict == "not reproduced" and v.evidence.startswith("tie on the runs present")
     assert verdict_best(_comps("loss"), missing=["x"]).verdict == "refuted"
-    assert verdict_best([], missing=["x"]).verdict == "conditional"
+    v = verdict_best([], missing=["x"])
+    assert v.verdict == "no evidence" and v.condition == "" and "x" in v.evidence
 
 
 def test_verdict_bound_rules():
@@ -80,4 +90,15 @@ def test_verdict_bound_rules():
     assert v.verdict == "conditional"
     assert v.condition == "holds on a; fails on b" and "b 36 mm" in v.evidence
     v = verdict_bound([("a", True)], missing=["m"])
-    assert v.verdict == "conditional" and "runs missing: m" in v.condition
+    assert v.verdict == "not reproduced" and "runs missing: m" in v.evidence
+    assert verdict_bound([]).verdict == "no evidence"
+
+
+def test_unmeasurable_is_no_evidence_with_its_reason():
+    v = verdict_unmeasurable("settle threshold 0.1 mm below the regime's 2 mm error floor")
+    assert v.verdict == "no evidence" and v.condition == "" and "error floor" in v.evidence
+
+
+def test_the_vocabulary_is_closed():
+    assert set(VERDICTS) == {"reproduced", "not reproduced", "refuted", "tie", "no evidence",
+                             "conditional"}

@@ -1,4 +1,8 @@
-"""Verdicts on a claim, by rules stated once: reproduced, refuted, tie or conditional.
+"""Verdicts on a claim, by rules stated once, in one vocabulary.
+
+The words are ``reproduced``, ``not reproduced``, ``refuted``, ``tie`` and ``no evidence``;
+``conditional`` only where a named condition (the contexts in which the claim holds and
+those in which it fails) separates holding from failing.
 
 A study checks a claim of the paper on many (problem, task) contexts. Each context gives
 either a **comparison** of one method (the claim's subject) with the others on a figure
@@ -10,14 +14,18 @@ either a **comparison** of one method (the claim's subject) with the others on a
   of the best (best or not), and **loses** otherwise.
 * :func:`verdict_best` (the subject is best in every context): every context a win ->
   ``reproduced``; every context a tie -> ``tie``; every context a loss -> ``refuted``;
-  any mixture -> ``conditional``, whose ``condition`` names the contexts where the claim
-  holds (wins), where it only ties and where it fails (losses).
+  no win at all (ties and losses) -> ``not reproduced`` (a "best" claim with no win is not
+  reproduced, whatever the ties); wins beside ties or losses -> ``conditional``, whose
+  ``condition`` names where the subject is strictly best, where it only ties and where it
+  is beaten.
 * :func:`verdict_bound` (a bound holds in every context): all hold -> ``reproduced``;
   none holds -> ``refuted``; else ``conditional`` with the condition naming where it holds
   and where it fails.
-* Missing evidence never makes a claim reproduced: with missing runs a verdict that would
-  be ``reproduced`` or ``tie`` becomes ``conditional``, with the missing runs in the
-  condition.
+* :func:`verdict_unmeasurable`: a claim whose threshold cannot be met in a regime (e.g. a
+  settle threshold below that regime's error floor) -> ``no evidence``, with the reason.
+* No comparison or check at all -> ``no evidence``. Missing evidence never makes a claim
+  reproduced: with runs missing a verdict that would be ``reproduced`` or ``tie`` becomes
+  ``not reproduced``, with the missing runs in the evidence.
 
 The ``condition`` is empty exactly when the verdict is not ``conditional``.
 """
@@ -41,7 +49,7 @@ class Outcome(str, Enum):
         return self.value
 
 
-VERDICTS = ("reproduced", "refuted", "tie", "conditional")
+VERDICTS = ("reproduced", "not reproduced", "refuted", "tie", "no evidence", "conditional")
 
 
 @dataclass(frozen=True)
@@ -127,23 +135,22 @@ def _join(items: Sequence[str], limit: int = 8) -> str:
     return ", ".join(items[:limit]) + more
 
 
-def _with_missing(verdict: str, condition: str, missing: Sequence[str]) -> tuple[str, str]:
+def _with_missing(verdict: str, condition: str, evidence: str,
+                  missing: Sequence[str]) -> tuple[str, str, str]:
     if not missing:
-        return verdict, condition
+        return verdict, condition, evidence
     miss = f"runs missing: {_join(missing)}"
     if verdict in ("reproduced", "tie"):
-        return "conditional", f"{verdict} on the runs present only; {miss}"
-    if verdict == "conditional":
-        return verdict, f"{condition}; {miss}"
-    return verdict, condition  # refuted stays refuted: no present run supports the claim
+        return "not reproduced", "", f"{verdict} on the runs present only; {miss}; {evidence}"
+    return verdict, condition, f"{miss}; {evidence}"
 
 
 def verdict_best(comparisons: Sequence[Comparison], missing: Sequence[str] = ()) -> Verdict:
     """Verdict on "the subject is best in every context" (module rules)."""
     comps = list(comparisons)
     if not comps:
-        return Verdict("conditional", f"no evidence; runs missing: {_join(missing)}"
-                       if missing else "no evidence", "no comparison could be made")
+        why = f"; runs missing: {_join(missing)}" if missing else ""
+        return Verdict("no evidence", "", f"no comparison could be made{why}")
     by = {o: [c.context for c in comps if c.outcome is o] for o in Outcome}
     n = len(comps)
     if len(by[Outcome.WIN]) == n:
@@ -152,6 +159,8 @@ def verdict_best(comparisons: Sequence[Comparison], missing: Sequence[str] = ())
         verdict, cond = "tie", ""
     elif len(by[Outcome.LOSS]) == n:
         verdict, cond = "refuted", ""
+    elif not by[Outcome.WIN]:
+        verdict, cond = "not reproduced", ""
     else:
         parts = []
         if by[Outcome.WIN]:
@@ -161,11 +170,10 @@ def verdict_best(comparisons: Sequence[Comparison], missing: Sequence[str] = ())
         if by[Outcome.LOSS]:
             parts.append(f"beaten on {_join(by[Outcome.LOSS])}")
         verdict, cond = "conditional", "; ".join(parts)
-    verdict, cond = _with_missing(verdict, cond, missing)
     plural = {Outcome.WIN: "wins", Outcome.TIE: "ties", Outcome.LOSS: "losses"}
     counts = ", ".join(f"{len(by[o])} {o.value if len(by[o]) == 1 else plural[o]}" for o in Outcome)
     evidence = f"{counts} of {n} comparisons: " + "; ".join(c.describe() for c in comps)
-    return Verdict(verdict, cond, evidence)
+    return Verdict(*_with_missing(verdict, cond, evidence, missing))
 
 
 def verdict_bound(checks: Sequence[tuple[str, bool]], missing: Sequence[str] = (),
@@ -177,7 +185,8 @@ def verdict_bound(checks: Sequence[tuple[str, bool]], missing: Sequence[str] = (
     checks = list(checks)
     detail = dict(detail or {})
     if not checks:
-        return Verdict("conditional", "no evidence", "no run could be checked")
+        why = f"; runs missing: {_join(missing)}" if missing else ""
+        return Verdict("no evidence", "", f"no run could be checked{why}")
     ok = [c for c, h in checks if h]
     bad = [c for c, h in checks if not h]
     if not bad:
@@ -186,8 +195,12 @@ def verdict_bound(checks: Sequence[tuple[str, bool]], missing: Sequence[str] = (
         verdict, cond = "refuted", ""
     else:
         verdict, cond = "conditional", f"holds on {_join(ok)}; fails on {_join(bad)}"
-    verdict, cond = _with_missing(verdict, cond, missing)
     show = [f"{c} {detail[c]}" if c in detail else c for c in bad]
     evidence = (f"holds in {len(ok)} of {len(checks)}"
                 + (f"; fails: {'; '.join(show)}" if bad else ""))
-    return Verdict(verdict, cond, evidence)
+    return Verdict(*_with_missing(verdict, cond, evidence, missing))
+
+
+def verdict_unmeasurable(reason: str) -> Verdict:
+    """``no evidence``: the claim's threshold cannot be met in this regime; ``reason`` says why."""
+    return Verdict("no evidence", "", reason)

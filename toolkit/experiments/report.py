@@ -17,7 +17,7 @@ import io
 import json
 import math
 import os
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -208,6 +208,21 @@ def style_axes(ax: Any, xlabel: str, ylabel: str, title: str | None = None,
         if legend is True or (legend == "auto" and any(not lab.startswith("_") for lab in labels)):
             ax.legend(frameon=False)
     return ax
+
+
+def grouped_bars(ax: Any, labels: Sequence[str], groups: Sequence[str],
+                 value: Callable[[str, str], float]) -> None:
+    """Grouped bar chart on ``ax``: one cluster per label, one bar (and colour) per group.
+
+    ``value(label, group)`` gives a bar's height (NaN: no bar). The legend names the groups.
+    """
+    w = 0.8 / max(len(groups), 1)
+    x = np.arange(len(labels))
+    for i, g in enumerate(groups):
+        ax.bar(x + i * w, [value(lab, g) for lab in labels], width=w, color=COLORS[i % len(COLORS)],
+               label=g)
+    ax.set_xticks(x + w * (len(groups) - 1) / 2)
+    ax.set_xticklabels(labels, rotation=30, ha="right")
 
 
 def _rc() -> Any:

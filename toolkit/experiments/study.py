@@ -16,6 +16,7 @@ import importlib
 import importlib.util
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 from toolkit.core.exceptions import StudyError
 from toolkit.core.resources import checkout_root, studies_dir
@@ -30,7 +31,7 @@ RNN_RCM_WEIGHTS: dict[str, float] = {"params.rnn.h3": 100.0, "params.rnn.k2": 5.
 
 
 def jobs_arg(s: str) -> int:
-    """argparse type of ``--jobs``: -1 (all cores) or a positive integer (0 would make joblib raise)."""
+    """Argparse type of ``--jobs``: -1 (all cores) or a positive integer (0 would make joblib raise)."""
     try:
         v = int(s)
     except ValueError:
@@ -402,3 +403,21 @@ def rows_provenance_text(rows: list) -> str:  # noqa: ANN001 - SweepRow list
         keys = ", ".join(g["keys"][:4]) + (f", ... ({g['rows']} rows)" if g["rows"] > 4 else "")
         lines.append(f"- `{commit}`: {g['rows']} rows, computed {when} ({keys})")
     return "\n".join(lines)
+
+
+def finish_study(out: Path, name: str, title: str, sections: list[tuple[str, str]], rows: list,
+                 elapsed: float, what: str = "runs", **report: Any) -> int:
+    """The end of every study's ``main``: timing section, report with provenance, one line.
+
+    Appends the "Timing" section (:func:`timing_text`), writes ``out/REPORT.md`` with the
+    ``report`` keywords of :func:`toolkit.experiments.report.write_report` (tables, figures,
+    params) and the provenance of this run, prints where it went, and returns the exit code:
+    0 when every row ran, 1 otherwise.
+    """
+    from toolkit.core.provenance import provenance
+    from toolkit.experiments.report import write_report
+
+    write_report(out, title, [*sections, ("Timing", timing_text(rows, elapsed))],
+                 prov=provenance(elapsed_s=round(elapsed, 1)), **report)
+    print(f"{name} study: {len(rows)} {what}, report {out / 'REPORT.md'} ({elapsed:.1f} s)")
+    return 0 if all(r.ok for r in rows) else 1
