@@ -54,6 +54,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from toolkit.core.exceptions import OptionError
+from toolkit.model.metrics import HARD_LIMIT_TOL
 from toolkit.problem import Problem
 from toolkit.tickqp.reduced import residuals_np as kkt_residuals
 
@@ -128,8 +129,9 @@ SUCCESS_STATUSES = frozenset({Status.OPTIMAL, Status.OK})
 #: the joint-limit box (the others already say why the tick is not a success).
 LIMIT_CHECKED = frozenset({Status.OPTIMAL, Status.OK, Status.INACCURATE})
 #: [rad/s] A command may leave the tick's joint-limit box by at most this much and keep its
-#: status (solvers stop at a tolerance: high_accuracy QPs stay within 1e-8 of the box).
-LIMIT_TOL = 1e-6
+#: status: the one hard-limit tolerance, :data:`toolkit.model.metrics.HARD_LIMIT_TOL` (solvers
+#: stop at a tolerance: high_accuracy QPs stay within 1e-8 of the box).
+LIMIT_TOL = HARD_LIMIT_TOL
 #: [N m] A torque command may exceed the arm's effort limits by at most this much and keep its
 #: status (torque methods; a solver's bound tolerance, far below a motor's resolution).
 TORQUE_TOL = 1e-6

@@ -50,8 +50,16 @@ def limit_margins(q: np.ndarray, qdot: np.ndarray, q_min: np.ndarray, q_max: np.
     return {"position_margin": pos, "velocity_margin": vel}
 
 
-#: [rad, rad/s] A state or command beyond the robot's hard limits (q_min/q_max, qd_max) by
-#: more than this counts as leaving them (the same tolerance as the tick box check).
+#: [rad, rad/s] The one hard-limit tolerance. A state or joint velocity beyond the robot's
+#: hard limits (q_min/q_max, qd_max) by more than this has left them: the stop rule
+#: (:func:`toolkit.sim.plant.limit_stop`, both regimes), the dynamic regime's ``outside_limits``
+#: on the plant state, :func:`first_limit_violation`, and the command-box check of every tick
+#: (``toolkit.methods.base.LIMIT_TOL`` is this constant). Why 1e-6: a command the solver puts
+#: on an active bound must not count as leaving it, and solvers stop at a tolerance
+#: (high-accuracy QPs stay within 1e-8 of the box), while 1e-6 rad (about 6e-5 degrees) is
+#: far below any limit margin that matters physically. The
+#: plant-state check of the dynamic regime used 1e-9 before; one value keeps a state that one
+#: rule accepts from being refused by another.
 HARD_LIMIT_TOL = 1e-6
 
 

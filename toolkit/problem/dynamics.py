@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from toolkit.core.exceptions import DynamicsError
+from toolkit.core.exceptions import DynamicsError, ProblemError
 from toolkit.model.rigid_body import DEFAULT_ARMATURE, DEFAULT_FRICTION_VISCOUS, DEFAULT_TOOL_MASS, GRAVITY
 
 
@@ -178,7 +178,40 @@ class Disturbances:
         return d
 
 
-REGIMES = ("kinematic", "dynamic")
+class Regime(str, Enum):
+    """Which closed loop runs: the plant the method's command drives.
+
+    * ``kinematic``: q̇ integrated exactly, ``q(k+1) = q(k) + dt q̇(k)`` (velocity commands only);
+    * ``dynamic``: the rigid-body plant, under the compliance controller for a velocity command
+      or driven directly by a torque command.
+
+    The one place a regime name is checked (:meth:`parse`): the problem file's
+    ``[dynamics] regime`` and the ``regime`` argument of :func:`toolkit.sim.loop.run` both go
+    through it.
+    """
+
+    KINEMATIC = "kinematic"
+    DYNAMIC = "dynamic"
+
+    def __str__(self) -> str:
+        return self.value
+
+    @classmethod
+    def parse(cls, value: Any, path: str | None = None) -> Regime:
+        """The regime named ``value`` (a :class:`Regime` or its name).
+
+        Raises:
+            ProblemError: an unknown name (one line, field ``dynamics.regime``).
+        """
+        try:
+            return cls(str(value))
+        except ValueError:
+            raise ProblemError(f"unknown regime '{value}'; allowed: "
+                               f"{', '.join(r.value for r in cls)}", path=path,
+                               field="dynamics.regime") from None
+
+
+REGIMES = tuple(r.value for r in Regime)
 FEEDBACKS = ("reference", "measured")
 MODES = ("hierarchy", "joint-impedance")
 PROJECTORS = ("dynamic", "plain")
@@ -192,8 +225,8 @@ class DynamicsSettings:
     """Regime and dynamic-regime settings (see the module docstring).
 
     Attributes:
-        regime: ``kinematic`` (q̇ integrated exactly) or ``dynamic`` (rigid-body plant under the
-            compliance controller).
+        regime: :class:`Regime` (a name is parsed): ``kinematic`` (q̇ integrated exactly) or
+            ``dynamic`` (the rigid-body plant).
         feedback: ``reference`` or ``measured`` (what the method sees).
         mode: controller law, ``hierarchy`` or ``joint-impedance``.
         projector: null-space projectors of the hierarchy, ``dynamic`` or ``plain``.
@@ -212,7 +245,7 @@ class DynamicsSettings:
             compensation only), ``rigid-body`` or ``rigid-body+friction`` (module docstring).
     """
 
-    regime: str = "kinematic"
+    regime: Regime = Regime.KINEMATIC
     feedback: str = "reference"
     mode: str = "hierarchy"
     projector: str = "dynamic"
@@ -227,10 +260,13 @@ class DynamicsSettings:
     disturbances: Disturbances = field(default_factory=Disturbances)
     feedforward: str = "none"
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "regime", Regime.parse(self.regime))
+
     @property
     def dynamic(self) -> bool:
         """Whether the dynamic regime runs."""
-        return self.regime == "dynamic"
+        return self.regime is Regime.DYNAMIC
 
     def plant_config(self, control_dt: float) -> PlantConfig:
         """The plant's physics settings at the control tick ``control_dt`` [s]."""
@@ -247,6 +283,7 @@ class DynamicsSettings:
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready values."""
         d = asdict(self)
+        d["regime"] = str(self.regime)
         d["friction_viscous"] = list(self.friction_viscous)
         d["armature"] = list(self.armature)
         d["disturbances"] = self.disturbances.as_dict()

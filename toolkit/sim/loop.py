@@ -1,11 +1,19 @@
-"""Kinematic closed-loop simulator: each tick a method returns q_dot and q integrates.
+"""The closed-loop simulator: one loop, either regime's plant, a method's command each tick.
 
-``q_{k+1} = q_k + dt * q_dot_k`` at the problem's tick dt (default 1 ms = the 1 kHz FRI
-rate). A run stores the states q_0..q_N (N = ticks), the commands q_dot_0..q_dot_{N-1},
-the desired tip, the trocar point, the per-state metrics recomputed from q with the
-kinematics (tip, tracking error, RCM distance, manipulability, limit margins) and the
-per-tick solver status, KKT residual and tick time. The time series is written as an
-``.npz`` run file (:mod:`toolkit.core.runfile`) with a ``meta`` JSON string.
+:func:`run` drives a :class:`toolkit.sim.plant.Plant` with the method's command at the
+problem's tick dt (default 1 ms = the 1 kHz FRI rate), by the one loop
+:func:`toolkit.sim.plant.drive`:
+
+* ``kinematic`` (:class:`toolkit.sim.plant.KinematicPlant`): ``q_{k+1} = q_k + dt * q_dot_k``;
+* ``dynamic`` (:class:`toolkit.sim.dynamics.loop.RigidBodyPlant`): the rigid-body arm under the
+  compliance controller, or driven by a torque method's torque.
+
+Around the method's tick (:class:`Ticker`): the per-tick time budget, the fallback method, and
+the record of status, KKT residual and tick time. A run stores the states q_0..q_N
+(N = ticks), the commands, the desired tip, the trocar point, the per-state metrics
+recomputed from q with the kinematics (tip, tracking error, RCM distance, manipulability,
+limit margins) and the per-tick records. The time series is written as an ``.npz`` run file
+(:mod:`toolkit.core.runfile`) with a ``meta`` JSON string.
 """
 
 from __future__ import annotations
@@ -19,13 +27,19 @@ from typing import Any
 
 import numpy as np
 
+from toolkit.core.exceptions import ProblemError
 from toolkit.core.params import RcmForm
 from toolkit.core.provenance import machine, versions
 from toolkit.core.runfile import check_derived_file, copy_file_atomic, derived_path, save_series
 from toolkit.methods.base import CommandKind, Method, Status, TickSolution
+from toolkit.methods.registry import make_method
 from toolkit.model.kinematics import Kinematics
-from toolkit.model.metrics import HARD_LIMIT_TOL, limit_margins, state_metrics, summarize
+from toolkit.model.metrics import limit_margins, state_metrics, summarize
 from toolkit.problem import Problem
+from toolkit.problem.dynamics import Regime
+from toolkit.sim.dynamics.loop import DynamicRun
+from toolkit.sim.dynamics.run import dynamic_series, finish_meta, problem_plant
+from toolkit.sim.plant import KinematicPlant, Plant, drive, limit_stop
 
 SERIES_KEYS = (
     "t", "q", "qdot", "tip", "tip_des", "rcm_point", "tracking_error", "rcm_error",
@@ -86,7 +100,7 @@ NEAR_SINGULAR_COND = 1e4
 def run(problem: Problem, method: Method | str, progress: bool = False,
         on_tick: Callable[[int, TickSolution], None] | None = None, *,
         fallback: Method | str | None = None, time_budget_us: float | None = None,
-        check_feasibility: bool = True, regime: str | None = None,
+        check_feasibility: bool = True, regime: Regime | str | None = None,
         stop_at_limit: bool = False, deadline_us: float | None = None,
         **method_options: Any) -> RunResult:
     """Run ``method`` in closed loop on ``problem`` for ``problem.n_ticks`` ticks.
@@ -99,30 +113,31 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         fallback: a method (or name) that supplies the command on ticks whose status is
             ``failed``, ``nan`` or ``timeout`` (its time counts in the tick). It is stepped on
             those ticks only, so prefer a stateless one (a QP solver, not a neural network,
-            whose state would integrate over the gap). Without one, a failed tick commands the
+            whose state would integrate over the gap); it must command the same kind
+            (velocity or torque) as the method. Without one, a failed tick commands the
             method's own finite fallback (QP methods: the least-squares relaxation within the
             box), and a tick that raised, returned a non-finite command or timed out commands
-            q_dot = 0 (the arm holds still: the safe stop of a velocity-controlled robot).
+            zero (q_dot = 0: the arm holds still, the safe stop of a velocity-controlled
+            robot; for a torque method zero torque, which the status flags).
         time_budget_us: per-tick budget [us]; a tick that takes longer gets status
             ``timeout`` and its late command is discarded (fallback or zero).
         check_feasibility: after the run, check every tick's tasks for feasibility within
             the box (series ``tick_feasible``, summary ``infeasible_ticks``).
-        regime: ``kinematic`` (q_dot integrated exactly) or ``dynamic`` (the rigid-body plant
-            under the compliance controller, :mod:`toolkit.sim.dynamics.run`); default the
-            problem's ``[dynamics] regime``. Both regimes call the method the same way; in the
-            dynamic one ``q``, ``qdot`` are the plant's true state and the series gain
-            ``q_ref``, ``qdot_ref``, ``q_measured``, ``tau`` ... (see ``dynamic_series``).
-        stop_at_limit: end the run after the first tick whose command exceeds the robot's
-            velocity limits or takes q beyond its position limits (by more than
-            :data:`toolkit.model.metrics.HARD_LIMIT_TOL`), as the real robot stops there; the
-            series holds every tick up to and including that one (summary
-            ``stopped_at_limit``; ``first_limit_violation_s`` is reported either way).
-            In the dynamic regime the hard limits are those of the plant's true state: the
-            run ends after the first tick whose resulting q leaves q_min/q_max or whose q̇
-            leaves qd_max (:func:`toolkit.sim.dynamics.run.limit_stop`; the method's command is
-            a reference there, not what the joints do). Either way the series are cut after
-            that tick and ``meta`` / the summary give ``stopped_at_tick`` (the last tick run)
-            and ``stop_reason``.
+        regime: a :class:`toolkit.problem.dynamics.Regime` or its name, ``kinematic`` (q_dot
+            integrated exactly) or ``dynamic`` (the rigid-body plant,
+            :mod:`toolkit.sim.dynamics.loop`); default the problem's ``[dynamics] regime``. In
+            the dynamic one a velocity method is called as in the kinematic one, with ``q``
+            its plan or the sensor's (``feedback``), and a torque method gets the sensor's
+            ``q`` and ``qdot``; the series gain ``q_measured``, ``tau``, ``tau_cmd`` ... and,
+            for a velocity method, ``q_ref``, ``qdot_ref`` (see ``dynamic_series``).
+        stop_at_limit: end the run after the first tick whose resulting state leaves the
+            robot's hard limits (:func:`toolkit.sim.plant.limit_stop`: q beyond q_min/q_max,
+            or the joint velocity over the tick beyond qd_max, by more than
+            :data:`toolkit.model.metrics.HARD_LIMIT_TOL`), as the real robot stops there. The
+            velocity is the command in the kinematic regime, the plant's in the dynamic one.
+            The series hold every tick up to and including that one; ``meta`` / the summary
+            give ``stopped_at_limit``, ``stopped_at_tick`` (the last tick run) and
+            ``stop_reason`` (``first_limit_violation_s`` is reported either way).
         deadline_us: a tick slower than this [us] counts in the summary's
             ``deadline_misses`` (default: the problem's dt; the command is still used, unlike
             ``time_budget_us``).
@@ -130,29 +145,65 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
 
     Returns:
         The :class:`RunResult`. A method that raises inside a tick gets status ``failed`` for
-        that tick and the run goes on; a non-finite q_dot gets status ``nan``. No NaN or inf
-        ever enters q or q_dot.
+        that tick and the run goes on; a non-finite command gets status ``nan``. No NaN or
+        inf ever enters q or q_dot.
 
     Raises:
-        ProblemError: a non-finite start q0 or trocar point (the run does not start), or an
-            unknown regime.
+        ProblemError: a non-finite start q0 or trocar point (the run does not start), an
+            unknown regime, a torque method in the kinematic regime, or a fallback that
+            commands another kind than the method.
         DynamicsError: dynamic-regime settings the plant refuses (before the first tick). A
             controller failure or a diverging plant ends the run early and cleanly
             (``summary["ended_early"]``, the series cut at the last finite state).
     """
-    from toolkit.core.exceptions import ProblemError
-    from toolkit.methods.registry import make_method
-
     if not (np.all(np.isfinite(problem.q0)) and np.all(np.isfinite(problem.r_rcm))):
         raise ProblemError("q0 and the trocar point must be finite", path=problem.path, field="start")
-    regime = regime or problem.dynamics.regime
-    if regime not in ("kinematic", "dynamic"):
-        raise ProblemError(f"unknown regime '{regime}'; allowed: kinematic, dynamic",
-                           path=problem.path, field="dynamics.regime")
+    regime = Regime.parse(regime or problem.dynamics.regime, problem.path)
     m = make_method(method, problem, **method_options) if isinstance(method, str) else method
     fb = make_method(fallback, problem) if isinstance(fallback, str) else fallback
+    check_command(problem, regime, m, fb)
     torque = m.command is CommandKind.TORQUE
-    if torque and regime != "dynamic":
+    plant: Plant = (KinematicPlant(problem.dt, problem.robot.nq, problem.n_ticks)
+                    if regime is Regime.KINEMATIC else problem_plant(problem, torque=torque))
+    ticker = Ticker(problem, m, fb, time_budget_us, on_tick)
+    setup_s = prepare(problem, m, fb)
+    plant.reset(problem.q0)
+    ticks: Any = range(problem.n_ticks)
+    if progress:
+        from tqdm import tqdm
+
+        ticks = tqdm(ticks, desc=f"{m.name} on {problem.name}", unit="tick", mininterval=0.5)
+    n, end_reason, stop_reason = drive(plant, ticker, problem.times(), ticks,
+                                       limit_stop(problem) if stop_at_limit else None)
+    dyn_run = None if regime is Regime.KINEMATIC else finish_meta(plant.finish(n, end_reason, stop_reason),
+                                                                 problem)
+    q = plant.states(n) if dyn_run is None else dyn_run.series["q"]
+    # the joint velocity over each tick: the command (velocity method), else the plant's
+    qdot = dyn_run.series["qdot"][1:].copy() if torque and dyn_run is not None else ticker.qdot[:n]
+    series = run_series(problem, q, qdot, ticker, n, check_feasibility, dyn_run)
+    meta = run_meta(problem, m, fb, time_budget_us, ticker, regime, dyn_run)
+    summary = summarize(series, problem.name, m.name, problem.dt, setup_s=setup_s,
+                        deadline_us=problem.dt * 1e6 if deadline_us is None else deadline_us)
+    summary["regime"] = str(regime)
+    stopped = stop_reason is not None
+    summary["stopped_at_limit"] = meta["stopped_at_limit"] = stopped
+    summary["stopped_at_tick"] = meta["stopped_at_tick"] = n - 1 if stopped else None
+    summary["stop_reason"] = meta["stop_reason"] = stop_reason
+    if dyn_run is not None:
+        summary.update(dyn_run.summary())
+        summary["ended_early"] = dyn_run.meta["ended_early"]
+        summary["end_reason"] = dyn_run.meta["end_reason"]
+        summary["real_time_factor"] = dyn_run.meta["real_time_factor"]
+    return RunResult(series=series, summary=summary, meta=meta)
+
+
+def check_command(problem: Problem, regime: Regime, m: Method, fb: Method | None) -> None:
+    """Refuse a torque method in the kinematic regime, and a fallback of another command kind.
+
+    Raises:
+        ProblemError: one line naming the method.
+    """
+    if m.command is CommandKind.TORQUE and regime is Regime.KINEMATIC:
         raise ProblemError(f"method '{m.name}' commands joint torques; the kinematic regime integrates "
                            "joint velocities only (run it with regime = \"dynamic\")",
                            path=problem.path, field="dynamics.regime")
@@ -160,102 +211,94 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         raise ProblemError(f"fallback '{fb.name}' commands a joint {fb.command}, method '{m.name}' a "
                            f"joint {m.command}: they must command the same kind", path=problem.path,
                            field="fallback")
-    nq = problem.robot.nq
-    N = problem.n_ticks
-    dt = problem.dt
-    times = problem.times()
-    q = np.empty((N + 1, nq))
-    qdot = np.zeros((N, nq))
-    status = np.empty(N, dtype=object)
-    kkt = np.full(N, np.nan)
-    tick_us = np.zeros(N)
-    used_fb = np.zeros(N, dtype=bool)
-    errors: dict[str, int] = {}
-    q[0] = problem.q0
-    # Every one-off piece of work (compilation, loading, solver set-up, first calls) is done
-    # before t = 0 and reported as setup_s, never hidden in the first tick.
-    t_setup = time.perf_counter()
+
+
+def prepare(problem: Problem, m: Method, fb: Method | None) -> float:
+    """Every one-off piece of work before t = 0, then the resets; its time [s] (``setup_s``).
+
+    Compilation, loading, solver set-up and first calls are done here, never hidden in the
+    first tick.
+    """
+    t0 = time.perf_counter()
     m.prepare()
     if fb is not None:
         fb.prepare()
     m.reset(problem.q0.copy())
     if fb is not None:
         fb.reset(problem.q0.copy())
-    setup_s = time.perf_counter() - t_setup
-    it = range(N)
-    if progress:
-        from tqdm import tqdm
+    return time.perf_counter() - t0
 
-        it = tqdm(it, desc=f"{m.name} on {problem.name}", unit="tick", mininterval=0.5)
-    clock = time.perf_counter
-    zeros = np.zeros(nq)
 
-    def command(k: int, tk: float, qk: np.ndarray, vk: np.ndarray | None = None) -> np.ndarray:
-        """Tick k's command from the method (statuses, budget, fallback), recorded in the series."""
+class Ticker:
+    """The method's tick as the loop calls it (``command(k, t, q, qdot) -> x``), and its record.
+
+    Statuses, the time budget and the fallback (:func:`run`'s arguments); per tick it records
+    the command sent (``qdot``: the joint velocity for a velocity method, the torque for a
+    torque method), ``status``, ``kkt`` (the residual of the method's own point when that is
+    the command sent), ``tick_us`` and ``used_fb``; ``errors`` maps each distinct error message
+    of a tick that raised to the first tick it occurred at.
+    """
+
+    def __init__(self, problem: Problem, m: Method, fb: Method | None,
+                 time_budget_us: float | None = None,
+                 on_tick: Callable[[int, TickSolution], None] | None = None):
+        N, nq = problem.n_ticks, problem.robot.nq
+        self.m, self.fb, self.budget, self.on_tick = m, fb, time_budget_us, on_tick
+        self.dt = problem.dt
+        self.velocity = m.command is CommandKind.VELOCITY
+        self.qdot = np.zeros((N, nq))
+        self.status = np.empty(N, dtype=object)
+        self.kkt = np.full(N, np.nan)
+        self.tick_us = np.zeros(N)
+        self.used_fb = np.zeros(N, dtype=bool)
+        self.errors: dict[str, int] = {}
+        self._zeros = np.zeros(nq)
+
+    def __call__(self, k: int, tk: float, qk: np.ndarray, vk: np.ndarray | None) -> np.ndarray:
+        """Tick k's command from the method (statuses, budget, fallback), recorded."""
+        clock = time.perf_counter
         t0 = clock()
-        sol = m.step(k, tk, qk, vk)  # never raises; x is finite (Method.step)
+        sol = self.m.step(k, tk, qk, vk)  # never raises; x is finite (Method.step)
         t1 = clock()
         if "traceback" in sol.extras:  # the method raised inside the tick
-            errors.setdefault(sol.extras["error"][:200], k)
+            self.errors.setdefault(sol.extras["error"][:200], k)
         x = sol.x
-        if time_budget_us is not None and (t1 - t0) * 1e6 > time_budget_us:
+        if self.budget is not None and (t1 - t0) * 1e6 > self.budget:
             sol.status = Status.TIMEOUT
         if sol.status is Status.TIMEOUT:
-            x = zeros  # a late command is discarded
-        if sol.status in FALLBACK_STATUSES:
+            x = self._zeros  # a late command is discarded
+        if sol.status in FALLBACK_STATUSES and self.fb is not None:
             # Without a fallback method the method's own finite fallback command stands
-            # (zeros for a raise or a non-finite command).
-            if fb is not None:
-                # Method.step never raises and always returns a finite (n,) command
-                x = fb.step(k, tk, qk, vk).x
-                t1 = clock()  # the fallback's time counts in the tick
-                used_fb[k] = True
-        if not torque and not np.all(np.isfinite(qk + dt * x)):  # overflow of an absurd command
+            # (zeros for a raise or a non-finite command). Method.step never raises and
+            # always returns a finite (n,) command.
+            x = self.fb.step(k, tk, qk, vk).x
+            t1 = clock()  # the fallback's time counts in the tick
+            self.used_fb[k] = True
+        if self.velocity and not np.all(np.isfinite(qk + self.dt * x)):  # overflow of an absurd command
             sol.status = Status.NAN
-            x = zeros
-        qdot[k] = x
-        status[k] = str(sol.status)
+            x = self._zeros
+        self.qdot[k] = x
+        self.status[k] = str(sol.status)
         r = sol.kkt_residual
         # A residual describes the method's own point: recorded only when that point is the
         # command actually sent (not after a timeout, a NaN, an overflow or a fallback).
         if r is not None and math.isfinite(r) and x is sol.x:
-            kkt[k] = r
-        tick_us[k] = (t1 - t0) * 1e6
-        if on_tick is not None:
-            on_tick(k, sol)
+            self.kkt[k] = r
+        self.tick_us[k] = (t1 - t0) * 1e6
+        if self.on_tick is not None:
+            self.on_tick(k, sol)
         return x
 
-    dyn_run = None
-    stopped = False
-    stop_reason: str | None = None
-    if regime == "dynamic":
-        from toolkit.sim.dynamics.run import run_dynamic
 
-        dyn_run = run_dynamic(problem, command, stop_at_limit=stop_at_limit, torque=torque)
-        n = dyn_run.meta["ticks"]
-        stopped = bool(dyn_run.meta["stopped"])
-        stop_reason = dyn_run.meta["stop_reason"]
-        q = dyn_run.series["q"]
-        if torque:  # the series' qdot is the plant's velocity (dynamic_series), not the torque
-            qdot = dyn_run.series["qdot"][1:].copy()
-        qdot, status, kkt, tick_us, used_fb = qdot[:n], status[:n], kkt[:n], tick_us[:n], used_fb[:n]
-        times = times[:n + 1]
-    else:
-        for k in it:
-            x = command(k, float(times[k]), q[k])
-            q[k + 1] = q[k] + dt * x
-            if stop_at_limit and (np.any(np.abs(x) > problem.qd_max + HARD_LIMIT_TOL)
-                                  or np.any(q[k + 1] > problem.q_max + HARD_LIMIT_TOL)
-                                  or np.any(q[k + 1] < problem.q_min - HARD_LIMIT_TOL)):
-                stopped = True
-                stop_reason = "the command or the state it reached left the robot's hard limits"
-                n = k + 1
-                q, qdot, status, kkt = q[:n + 1], qdot[:n], status[:n], kkt[:n]
-                tick_us, used_fb, times = tick_us[:n], used_fb[:n], times[:n + 1]
-                break
-    kin = Kinematics(problem.robot)
+def run_series(problem: Problem, q: np.ndarray, qdot: np.ndarray, ticker: Ticker, n: int,
+               check_feasibility: bool, dyn_run: DynamicRun | None) -> dict[str, np.ndarray]:
+    """The run's time series (:data:`SERIES_KEYS`, plus the dynamic arrays) after ``n`` ticks.
+
+    ``q`` (n + 1, nq): the states; ``qdot`` (n, nq): the joint velocity over each tick.
+    """
+    times = problem.times()[:n + 1]
     tip_des = problem.trajectory.sample(times)
-    met = state_metrics(kin, q, problem.r_rcm, tip_des)
+    met = state_metrics(Kinematics(problem.robot), q, problem.r_rcm, tip_des)
     marg = limit_margins(q, qdot, problem.q_min, problem.q_max, problem.qd_max)
     series = {
         "t": times, "q": q, "qdot": qdot, "tip": met["tip"], "tip_des": tip_des,
@@ -263,14 +306,18 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         "tracking_error": met["tracking_error"], "rcm_error": met["rcm_error"],
         "manipulability": met["manipulability"],
         "manipulability_rcm": met["manipulability_rcm"], **marg,
-        "status": status.astype(str), "kkt_residual": kkt, "tick_us": tick_us,
-        "fallback_used": used_fb,
+        "status": ticker.status[:n].astype(str), "kkt_residual": ticker.kkt[:n],
+        "tick_us": ticker.tick_us[:n], "fallback_used": ticker.used_fb[:n],
     }
     series.update(tick_conditions(problem, q, qdot, times, check_feasibility))
     if dyn_run is not None:
-        from toolkit.sim.dynamics.run import dynamic_series
-
         dynamic_series(series, dyn_run, problem)
+    return series
+
+
+def run_meta(problem: Problem, m: Method, fb: Method | None, time_budget_us: float | None,
+             ticker: Ticker, regime: Regime, dyn_run: DynamicRun | None) -> dict[str, Any]:
+    """The run's ``meta``: problem, method, robot, versions, machine, regime, command kind."""
     meta = {
         "problem": problem.meta(),
         "method": m.meta(),
@@ -282,26 +329,13 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
         "versions": versions(),
         "machine": machine(),
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "tick_errors": errors,
-        "regime": regime,
+        "tick_errors": ticker.errors,
+        "regime": str(regime),
         "command_kind": str(m.command),
     }
     if dyn_run is not None:
         meta["dynamics"] = dyn_run.meta
-    summary = summarize(series, problem.name, m.name, dt, setup_s=setup_s,
-                        deadline_us=dt * 1e6 if deadline_us is None else deadline_us)
-    summary["regime"] = regime
-    summary["stopped_at_limit"] = meta["stopped_at_limit"] = stopped
-    summary["stopped_at_tick"] = meta["stopped_at_tick"] = len(qdot) - 1 if stopped else None
-    summary["stop_reason"] = meta["stop_reason"] = stop_reason
-    if dyn_run is not None:
-        summary.update(dyn_run.summary())
-        summary["ended_early"] = dyn_run.meta["ended_early"]
-        summary["end_reason"] = dyn_run.meta["end_reason"]
-        summary["real_time_factor"] = dyn_run.meta["real_time_factor"]
-    return RunResult(series=series, summary=summary, meta=meta)
-
-
+    return meta
 
 
 def tick_conditions(problem: Problem, q: np.ndarray, qdot: np.ndarray, times: np.ndarray,

@@ -1,12 +1,14 @@
-"""Closed loop of the dynamic regime: method -> controller -> plant, one call per control tick.
+"""The dynamic regime's plant for the one closed loop: the rigid-body arm, its controller, its sensor.
 
-Tick k (time t_k = k dt), with the plant's true state (q_k, v_k):
+:class:`RigidBodyPlant` is the :class:`toolkit.sim.plant.Plant` of ``Regime.DYNAMIC``;
+:func:`toolkit.sim.plant.drive` runs it. Tick k (time t_k = k dt), with the plant's true
+state (q_k, v_k):
 
-1. the sensor reports ``q_meas = q_k + n_k`` (``n_k`` white Gaussian, off by default); the
-   velocity given to the controller is the plant's ``v_k`` (position noise only);
-2. the method returns ``qdot_ref(k) = method_step(k, t_k, q_seen)`` (any online method: its
-   ``Method.step(k, t, q).x``), ``q_seen = q_ref(k)`` (feedback ``reference``, the default)
-   or ``q_meas`` (feedback ``measured``);
+1. the sensor reports ``q_meas = q_k + n_k`` (``n_k`` white Gaussian, off by default) and the
+   plant's velocity ``v_k`` (position noise only);
+2. a **velocity** method returns ``qdot_ref(k)`` from ``q_seen = q_ref(k)`` (feedback
+   ``reference``, the default) or ``q_meas`` (feedback ``measured``); a **torque** method
+   returns ``tau_cmd(k)`` from ``(q_meas, v_k)`` and step 3 is skipped;
 3. the controller computes ``tau_cmd(k)`` from (q_meas, v_k, q_ref(k), qdot_ref(k)) and, when
    its feed-forward is on, ``qddot_ref(k) = (qdot_ref(k) - qdot_ref(k-1)) / dt``: the per-tick
    jump of the piecewise-constant command, the discrete reference's own acceleration, with
@@ -14,15 +16,19 @@ Tick k (time t_k = k dt), with the plant's true state (q_k, v_k):
    ``q_ref(0) = q(0)``; zero at k = 0 for a method whose first command is the plant's initial
    velocity, e.g. VPRNN from rest); not stored, it follows from ``qdot_ref`` and ``qdot``; then
    ``q_ref(k+1) = q_ref(k) + dt qdot_ref(k)``;
-4. the plant applies ``tau_cmd(k - delay)`` (saturated) over the tick, by physics sub-steps.
+4. the plant applies ``tau_cmd(k - delay)`` (saturated) over the tick, by physics sub-steps
+   (:class:`toolkit.sim.dynamics.plant.RigidBodyPhysics`, or the same tick compiled,
+   :mod:`toolkit.sim.dynamics.compiled`).
 
 The series follow the kinematic simulator's convention: states (``t``, ``q``, ``qdot``,
 ``q_ref``, ``incision_force``) have N + 1 rows, per-tick arrays (``q_measured``, ``qdot_ref``,
-``tau``, ``tau_cmd``, ``saturated``) N rows.
+``tau``, ``tau_cmd``, ``saturated``) N rows. A torque method's run has no ``q_ref`` /
+``qdot_ref`` (it has no joint plan; they are absent, not filled with the measured state).
 """
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -40,14 +46,15 @@ from toolkit.model.rigid_body import (
     default_friction_viscous,
 )
 from toolkit.model.robot import Robot
-from toolkit.problem.dynamics import Disturbances, PlantConfig
+from toolkit.problem.dynamics import Disturbances, PlantConfig, Regime
 from toolkit.sim.dynamics.compiled import BACKENDS, CompiledTick, backend_default, unsupported
 from toolkit.sim.dynamics.controller import ComplianceController, ControlMode, Feedforward, Projector
-from toolkit.sim.dynamics.plant import Plant
+from toolkit.sim.dynamics.plant import RigidBodyPhysics
+from toolkit.sim.plant import StopRule, as_command, drive
 
-MethodStep = Callable[[int, float, np.ndarray], Any]
-#: ``stop(q, v)`` after a tick, on the plant's true state: a reason to end the run there, or None.
-StopRule = Callable[[np.ndarray, np.ndarray], str | None]
+#: ``method_step(k, t, q_seen)`` (velocity) or ``(k, t, q_meas, v)`` (torque): a command or a
+#: ``TickSolution``-like object with it in ``x``.
+MethodStep = Callable[..., Any]
 
 
 @dataclass
@@ -83,7 +90,7 @@ class DynamicRun:
 class DynamicSetup:
     """A plant and its controller, built consistently (see :func:`build_setup`)."""
 
-    plant: Plant
+    plant: RigidBodyPhysics
     controller: ComplianceController
     nominal: DynamicsModel
     urdf: str
@@ -136,7 +143,7 @@ def build_setup(
     disturbances = (disturbances or Disturbances()).validated()
     nominal = build_dynamics_model(robot, tool_mass=tool_mass, armature=armature)
     urdf = str(nominal.write_urdf(urdf_dir))
-    plant = Plant(nominal, config, disturbances, r_rcm)
+    plant = RigidBodyPhysics(nominal, config, disturbances, r_rcm)
     ctrl_model = nominal if disturbances.mass_scale == 1.0 else nominal.scaled(disturbances.mass_scale)
     controller = ComplianceController(ctrl_model, r_rcm, rcm_form, gains, mode, projector,
                                       gravity=config.gravity, kin=kin,
@@ -145,20 +152,183 @@ def build_setup(
     return DynamicSetup(plant, controller, nominal, urdf, disturbances)
 
 
+class RigidBodyPlant:
+    """The rigid-body arm as the closed loop's plant (:class:`toolkit.sim.plant.Plant`; module docstring).
+
+    Args:
+        setup: the physics and the controller (:func:`build_setup`).
+        ticks: the most ticks the run may take (the arrays' length).
+        feedback: ``reference`` or ``measured``: what a velocity method sees
+            (:mod:`toolkit.problem.dynamics`); a torque method always sees the sensor.
+        torque: the method commands joint torques (sent to the physics, no controller).
+        backend: ``compiled`` (default, or ``RCMKIT_DYNAMICS``) runs each tick as one compiled
+            Function (:mod:`toolkit.sim.dynamics.compiled`, the same law and plant to
+            round-off) wherever it exists, else the Pinocchio path; ``pinocchio`` always the
+            latter.
+
+    Raises:
+        DynamicsError: ``ticks`` < 0, an unknown ``feedback`` or ``backend``.
+    """
+
+    regime = Regime.DYNAMIC
+
+    def __init__(self, setup: DynamicSetup, ticks: int, *, feedback: str = "reference",
+                 torque: bool = False, backend: str | None = None):
+        if ticks < 0:
+            raise DynamicsError("ticks must be >= 0")
+        if feedback not in ("measured", "reference"):
+            raise DynamicsError(f"feedback must be 'measured' or 'reference', got {feedback!r}")
+        backend = backend or backend_default()
+        if backend not in BACKENDS:
+            raise DynamicsError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        self.setup, self.ticks, self.feedback, self.torque = setup, int(ticks), feedback, bool(torque)
+        self.physics, self.ctrl, self.dist = setup.plant, setup.controller, setup.disturbances
+        ph, ctrl = self.physics, self.ctrl
+        compiled = backend == "compiled" and unsupported(ctrl, ph) is None
+        self.fast = CompiledTick(ctrl, ph) if compiled else None
+        self._forces = ph if self.fast is None else self.fast
+        self.dt = ph.config.control_dt
+        nq = self.nq = ph.nv
+        self.t = np.arange(ticks + 1) * self.dt
+        self.Q = np.empty((ticks + 1, nq))
+        self.V = np.empty((ticks + 1, nq))
+        self.QR = np.empty((ticks + 1, nq))
+        self.QM = np.empty((ticks, nq))
+        self.QDR = np.empty((ticks, nq))
+        self.TAU = np.empty((ticks, nq))
+        self.TAUC = np.empty((ticks, nq))
+        self.SAT = np.zeros((ticks, nq), dtype=bool)
+        self.FINC = np.zeros((ticks + 1, 3))
+        self._feedforward = ctrl.feedforward is not Feedforward.NONE
+        self._incision = ph.k_inc > 0
+        self._zeros = np.zeros(nq)
+
+    @property
+    def q(self) -> np.ndarray:
+        """The plant's true joint angles (n,) [rad]."""
+        return self.physics.q
+
+    @property
+    def v(self) -> np.ndarray:
+        """The plant's true joint velocity (n,) [rad/s]."""
+        return self.physics.v
+
+    def reset(self, q0: np.ndarray, qdot0: np.ndarray | None = None) -> None:
+        """Start at (q0, qdot0) (at rest by default); the plan at ``q_ref(0) = q0``."""
+        q0 = np.asarray(q0, dtype=float)
+        self.physics.reset(q0, qdot0)
+        self._rng = np.random.default_rng(self.dist.noise_seed)
+        self.q_ref = q0.copy()
+        self._pending: deque[np.ndarray] = deque([self.ctrl.gravity_torque(q0)] * self.dist.delay_ticks)
+        self._qd_prev = self.physics.v.copy()  # qdot_ref(-1) = qdot(0)
+        self._qdd_ref: np.ndarray | None = None
+        self._start, self._cpu_start = time.perf_counter(), time.process_time()
+
+    def sense(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Record the state of tick ``k`` and return what the method sees: (q_seen, v)."""
+        q, v = self.physics.q, self.physics.v
+        self.Q[k], self.V[k], self.QR[k] = q, v, self.q_ref
+        if self._incision:
+            self.FINC[k] = self._forces.incision_force(q)[0]
+        noise = self.dist.sensor_noise
+        q_meas = q + self._rng.normal(0.0, noise, self.nq) if noise > 0 else q.copy()
+        self.QM[k] = self._q_meas = q_meas
+        if self.torque or self.feedback == "measured":
+            return q_meas, v.copy()
+        return self.q_ref.copy(), v.copy()
+
+    def apply(self, k: int, x: np.ndarray) -> str | None:
+        """Tick ``k``'s command through the controller (velocity) or straight in (torque), then physics."""
+        x = np.asarray(x, dtype=float)
+        if self.torque:
+            tau_cmd, q_ref_next = x, self.q_ref
+            self.QDR[k] = 0.0
+        else:
+            self.QDR[k] = x
+            if self._feedforward:
+                self._qdd_ref = (x - self._qd_prev) / self.dt
+                self._qd_prev = self.QDR[k]
+            try:
+                tau_cmd = self._controller_torque(x)
+            except (DynamicsError, np.linalg.LinAlgError, ValueError) as e:
+                return f"controller failed at tick {k}: {e}"
+            q_ref_next = self.q_ref + self.dt * x
+        self.TAUC[k] = tau_cmd
+        if self.dist.delay_ticks:
+            self._pending.append(tau_cmd)
+            tau_cmd = self._pending.popleft()
+        ph = self.physics
+        q_prev, v_prev = ph.q, ph.v
+        if self.fast is None:
+            res = ph.step(tau_cmd)
+        else:
+            if self.torque:  # the compiled tick applies tau_in (its controller output is unused)
+                self.fast.step(self._q_meas, self._q_meas, self._zeros, None, tau_cmd)
+            res = self.fast.advance()
+        if not (np.isfinite(ph.q).all() and np.isfinite(ph.v).all()):
+            ph.q, ph.v = q_prev, v_prev
+            return f"the plant state is not finite after tick {k} (diverged)"
+        self.q_ref = q_ref_next
+        self.TAU[k], self.SAT[k] = res.tau, res.saturated
+        return None
+
+    def _controller_torque(self, qd_ref: np.ndarray) -> np.ndarray:
+        """The compliance controller's torque for the velocity command ``qd_ref`` (finite, or raises)."""
+        q_meas, v = self._q_meas, self.physics.v
+        if self.fast is None:
+            tau = self.ctrl.torque(q_meas, v, self.q_ref, qd_ref, self._qdd_ref)
+        else:  # the whole tick, sub-steps included; apply() advances to it
+            tau = self.fast.command(q_meas, self.q_ref, qd_ref, self._qdd_ref,
+                                    self._pending[0] if self._pending else None)
+        if not np.isfinite(tau).all():
+            raise DynamicsError("the controller's torque is not finite")
+        return tau
+
+    def finish(self, n: int, end_reason: str | None = None, stop_reason: str | None = None) -> DynamicRun:
+        """The run's arrays and ``dynamics`` meta after ``n`` ticks (:func:`toolkit.sim.plant.drive`)."""
+        ph = self.physics
+        self.Q[n], self.V[n], self.QR[n] = ph.q, ph.v, self.q_ref
+        if self._incision:
+            self.FINC[n] = self._forces.incision_force(ph.q)[0]
+        wall = time.perf_counter() - self._start
+        cpu = time.process_time() - self._cpu_start
+        series = {"t": self.t[:n + 1], "q": self.Q[:n + 1], "qdot": self.V[:n + 1],
+                  "q_ref": self.QR[:n + 1], "q_measured": self.QM[:n], "qdot_ref": self.QDR[:n],
+                  "tau": self.TAU[:n], "tau_cmd": self.TAUC[:n], "saturated": self.SAT[:n],
+                  "incision_force": self.FINC[:n + 1]}
+        if self.torque:
+            del series["q_ref"], series["qdot_ref"]
+        meta = self.setup.meta()
+        meta["ticks"] = int(n)
+        meta["ticks_requested"] = self.ticks
+        meta["ended_early"] = end_reason is not None
+        meta["end_tick"] = None if end_reason is None else int(n)
+        meta["end_reason"] = end_reason
+        meta["stopped"] = stop_reason is not None
+        meta["stop_tick"] = None if stop_reason is None else int(n - 1)
+        meta["stop_time_s"] = None if stop_reason is None else float(n * self.dt)
+        meta["stop_reason"] = stop_reason
+        meta["method_feedback"] = "measured" if self.torque else self.feedback
+        meta["backend"] = "pinocchio" if self.fast is None else "compiled"
+        meta["wall_time_s"] = wall
+        meta["cpu_time_s"] = cpu  # this process's CPU time in the loop (what other load does not add)
+        meta["real_time_factor"] = (n * self.dt / wall) if wall > 0 else None
+        run = DynamicRun(series, meta, wall)
+        meta["summary"] = run.summary()
+        return run
+
+
 def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray, ticks: int,
                     qdot0: np.ndarray | None = None, feedback: str = "reference",
                     stop: StopRule | None = None, backend: str | None = None,
                     torque: bool = False) -> DynamicRun:
     """Run ``ticks`` control ticks from (q0, qdot0) and return the arrays.
 
+    The one loop (:func:`toolkit.sim.plant.drive`) on a :class:`RigidBodyPlant`.
     ``method_step(k, t, q_seen)`` returns the commanded joint velocity (n,) or an object with
-    an ``x`` attribute (a :class:`toolkit.methods.base.TickSolution`). ``feedback`` says what the
-    method sees (:mod:`toolkit.problem.dynamics`): ``reference`` (default, its own integrated
-    command q_ref, streamed as the compliance controller's reference; the plant follows) or
-    ``measured`` (the sensor's q; unstable with Table I's gains, see the settings module).
-    ``torque``: ``method_step(k, t, q_meas, v)`` returns the joint torque itself (a torque
-    method), sent to the plant without the controller; ``q_ref`` and ``qdot_ref`` are then
-    not recorded (the method has no joint plan), ``feedback`` does not apply.
+    an ``x`` attribute (a :class:`toolkit.methods.base.TickSolution`); with ``torque``,
+    ``method_step(k, t, q_meas, v)`` returns the joint torque. ``feedback``, ``backend``:
+    :class:`RigidBodyPlant`.
 
     A run that cannot go on (the controller raises, or the plant state is not finite) ends
     cleanly at the last finite state: the series are cut there, and ``meta`` gets
@@ -171,142 +341,16 @@ def run_closed_loop(setup: DynamicSetup, method_step: MethodStep, q0: np.ndarray
     limits, (k + 1) dt) and ``stop_reason``. The run is then not ``ended_early`` (it did
     not fail; it was stopped).
 
-    ``backend``: ``compiled`` (default, or ``RCMKIT_DYNAMICS``) runs each tick (controller and
-    sub-steps) as one compiled Function (:mod:`toolkit.sim.dynamics.compiled`, the same law and
-    plant to round-off) wherever it exists, else the Pinocchio path; ``pinocchio`` always the
-    latter. ``meta["backend"]`` says which ran.
-
     Raises:
         DynamicsError: ``ticks`` < 0, an unknown ``feedback`` or ``backend``.
     """
-    import time
-
-    if ticks < 0:
-        raise DynamicsError("ticks must be >= 0")
-    if feedback not in ("measured", "reference"):
-        raise DynamicsError(f"feedback must be 'measured' or 'reference', got {feedback!r}")
-    backend = backend or backend_default()
-    if backend not in BACKENDS:
-        raise DynamicsError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
-    plant, ctrl, dist = setup.plant, setup.controller, setup.disturbances
-    fast = CompiledTick(ctrl, plant) if backend == "compiled" and unsupported(ctrl, plant) is None else None
-    forces = plant if fast is None else fast
-    dt = plant.config.control_dt
-    nq = plant.nv
-    q0 = np.asarray(q0, dtype=float)
+    plant = RigidBodyPlant(setup, ticks, feedback=feedback, torque=torque, backend=backend)
     plant.reset(q0, qdot0)
-    rng = np.random.default_rng(dist.noise_seed)
-    t = np.arange(ticks + 1) * dt
-    Q = np.empty((ticks + 1, nq))
-    V = np.empty((ticks + 1, nq))
-    QR = np.empty((ticks + 1, nq))
-    QM = np.empty((ticks, nq))
-    QDR = np.empty((ticks, nq))
-    TAU = np.empty((ticks, nq))
-    TAUC = np.empty((ticks, nq))
-    SAT = np.zeros((ticks, nq), dtype=bool)
-    FINC = np.zeros((ticks + 1, 3))
-    q_ref = q0.copy()
-    pending: deque[np.ndarray] = deque([ctrl.gravity_torque(q0)] * dist.delay_ticks)
-    noise = dist.sensor_noise
-    feedforward = ctrl.feedforward is not Feedforward.NONE
-    qdd_ref: np.ndarray | None = None
-    qd_prev = plant.v.copy()  # qdot_ref(-1) = qdot(0)
-    incision = plant.k_inc > 0
-    end_reason: str | None = None
-    stop_reason: str | None = None
-    n = ticks
-    start, cpu_start = time.perf_counter(), time.process_time()
-    for k in range(ticks):
-        q, v = plant.q, plant.v
-        Q[k], V[k], QR[k] = q, v, q_ref
-        if incision:
-            FINC[k] = forces.incision_force(q)[0]
-        q_meas = q + rng.normal(0.0, noise, nq) if noise > 0 else q.copy()
-        QM[k] = q_meas
-        if torque:
-            tau_cmd = np.asarray(getattr(out := method_step(k, float(t[k]), q_meas, v.copy()), "x", out),
-                                 dtype=float)
-            TAUC[k] = tau_cmd
-            QDR[k] = 0.0
-            if dist.delay_ticks:
-                pending.append(tau_cmd)
-                tau_cmd = pending.popleft()
-            q_prev, v_prev = plant.q, plant.v
-            if fast is None:
-                res = plant.step(tau_cmd)
-            else:  # the compiled tick applies tau_in (its controller output is unused)
-                fast.step(q_meas, q_meas, np.zeros(nq), None, tau_cmd)
-                res = fast.advance()
-            if not (np.all(np.isfinite(plant.q)) and np.all(np.isfinite(plant.v))):
-                plant.q, plant.v = q_prev, v_prev
-                end_reason, n = f"the plant state is not finite after tick {k} (diverged)", k
-                break
-            TAU[k], SAT[k] = res.tau, res.saturated
-            if stop is not None:
-                stop_reason = stop(plant.q, plant.v)
-                if stop_reason is not None:
-                    n = k + 1
-                    break
-            continue
-        out = method_step(k, float(t[k]), q_meas if feedback == "measured" else q_ref.copy())
-        qd_ref = np.asarray(getattr(out, "x", out), dtype=float)
-        QDR[k] = qd_ref
-        if feedforward:
-            qdd_ref = (qd_ref - qd_prev) / dt
-            qd_prev = QDR[k]
-        try:
-            if fast is None:
-                tau_cmd = ctrl.torque(q_meas, v, q_ref, qd_ref, qdd_ref)
-            else:  # the whole tick, sub-steps included; advance() below applies it
-                tau_cmd = fast.command(q_meas, q_ref, qd_ref, qdd_ref, pending[0] if pending else None)
-            if not np.isfinite(tau_cmd).all():
-                raise DynamicsError("the controller's torque is not finite")
-        except (DynamicsError, np.linalg.LinAlgError, ValueError) as e:
-            end_reason, n = f"controller failed at tick {k}: {e}", k
-            break
-        TAUC[k] = tau_cmd
-        q_ref = q_ref + dt * qd_ref
-        if dist.delay_ticks:
-            pending.append(tau_cmd)
-            tau_cmd = pending.popleft()
-        q_prev, v_prev = plant.q, plant.v
-        res = plant.step(tau_cmd) if fast is None else fast.advance()
-        if not (np.isfinite(plant.q).all() and np.isfinite(plant.v).all()):
-            plant.q, plant.v = q_prev, v_prev
-            end_reason, n = f"the plant state is not finite after tick {k} (diverged)", k
-            break
-        TAU[k], SAT[k] = res.tau, res.saturated
-        if stop is not None:
-            stop_reason = stop(plant.q, plant.v)
-            if stop_reason is not None:
-                n = k + 1
-                break
-    Q[n], V[n], QR[n] = plant.q, plant.v, q_ref
-    if incision:
-        FINC[n] = forces.incision_force(plant.q)[0]
-    wall = time.perf_counter() - start
-    cpu = time.process_time() - cpu_start
-    series = {"t": t[:n + 1], "q": Q[:n + 1], "qdot": V[:n + 1], "q_ref": QR[:n + 1],
-              "q_measured": QM[:n], "qdot_ref": QDR[:n], "tau": TAU[:n], "tau_cmd": TAUC[:n],
-              "saturated": SAT[:n], "incision_force": FINC[:n + 1]}
     if torque:
-        del series["q_ref"], series["qdot_ref"]
-    meta = setup.meta()
-    meta["ticks"] = int(n)
-    meta["ticks_requested"] = int(ticks)
-    meta["ended_early"] = end_reason is not None
-    meta["end_tick"] = None if end_reason is None else int(n)
-    meta["end_reason"] = end_reason
-    meta["stopped"] = stop_reason is not None
-    meta["stop_tick"] = None if stop_reason is None else int(n - 1)
-    meta["stop_time_s"] = None if stop_reason is None else float(n * dt)
-    meta["stop_reason"] = stop_reason
-    meta["method_feedback"] = feedback
-    meta["backend"] = "pinocchio" if fast is None else "compiled"
-    meta["wall_time_s"] = wall
-    meta["cpu_time_s"] = cpu  # this process's CPU time in the loop (what other load does not add)
-    meta["real_time_factor"] = (n * dt / wall) if wall > 0 else None
-    run = DynamicRun(series, meta, wall)
-    meta["summary"] = run.summary()
-    return run
+        def command(k: int, t: float, q: np.ndarray, v: np.ndarray | None) -> np.ndarray:
+            return as_command(method_step(k, t, q, v))
+    else:
+        def command(k: int, t: float, q: np.ndarray, v: np.ndarray | None) -> np.ndarray:
+            return as_command(method_step(k, t, q))
+    n, end, stop_reason = drive(plant, command, plant.t, range(ticks), stop)
+    return plant.finish(n, end, stop_reason)

@@ -1,4 +1,4 @@
-"""Rigid-body plant of the dynamic regime: Pinocchio forward dynamics with physics sub-steps.
+"""Rigid-body physics of the dynamic regime: Pinocchio forward dynamics with physics sub-steps.
 
 Each control tick of length ``dt`` holds the applied torque constant (zero-order hold) and
 advances the state by ``n = dt / physics_dt`` sub-steps (``physics_dt`` default 0.2 ms) of
@@ -57,8 +57,11 @@ class PlantStep:
 
 
 @dataclass
-class Plant:
-    """The simulated robot: state (q, v), one :meth:`step` per control tick.
+class RigidBodyPhysics:
+    """The simulated robot's physics: state (q, v), one :meth:`step` per control tick.
+
+    (The closed loop's plant, with the controller and the sensor around this, is
+    :class:`toolkit.sim.dynamics.loop.RigidBodyPlant`.)
 
     Attributes:
         dyn: the nominal model (chain + tool) that is integrated.
@@ -217,3 +220,7 @@ class Plant:
         self.q, self.v = q, v
         self.t += self.config.control_dt
         return PlantStep(tau_a, sat)
+
+
+#: The former name of :class:`RigidBodyPhysics` (kept for :mod:`toolkit.sim.dynamics.compiled`).
+Plant = RigidBodyPhysics
