@@ -320,7 +320,7 @@ def structured_solve(S: Any, rhs: ca.SX, rho2: ca.SX | None = None
     rb = rhs[i1:i1 + n_eq]
     # The (n + m_eq) KKT system [[P, -A^T], [A, 0]] [q_dot; lambda] = [r1; rb] by its Schur
     # complement: P = h1 I + A^T D A with D = diag(h2 I_3, h3 I_nr) (the reduced QP's Hessian,
-    # qp.py), so with A q_dot = rb the first row reads h1 q_dot - A^T (lambda - D rb) = r1:
+    # tickqp.symbols), so with A q_dot = rb the first row reads h1 q_dot - A^T (lambda - D rb) = r1:
     # m = (A A^T)^-1 (h1 rb - A r1), q_dot = (r1 + A^T m) / h1, lambda = m + D rb.
     # Exact (h1 > 0 is validated); an (m_eq, m_eq) solve instead of an (n + m_eq) one: fewer
     # operations, and more accurate than the symbolic solve of the whole KKT matrix, whose
