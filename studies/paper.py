@@ -78,6 +78,11 @@ DYN = "__dynamic"  # key suffix of the dynamic-regime rows
 CONTROLLER_VARIANTS = [(0.0, "none"), (0.0, "rigid-body"), (0.0, "rigid-body+friction"),
                        (INCISION_N_M, "none"), (INCISION_N_M, "rigid-body")]
 VARIANT = "__controller_"  # key infix of the controller-assumption rows
+#: Uncertainty bands (toolkit.experiments.uncertainty): samples per method and mass family,
+#: on the paper's own experiment (with its incision), seeded.
+BAND_PROBLEM = "paper_sinusoid_dynamic"
+BAND_SAMPLES = 100
+BAND_SEED = 0
 NO_FLOORS = ZohErrorFloors(tracking=0.0, rcm=0.0)
 
 
@@ -163,14 +168,6 @@ def regime_figures(kin: dict, dyn: dict, out: Path, prob: str) -> dict[str, Path
         axes[0].legend(fontsize=7, loc="best")
         figs[f"{ylabel} per method, kinematic vs dynamic regime ({prob})"] = save_figure(
             fig, out / f"{fname}_{prob}.png")
-    fig, ax = new_figure(width=8, height=4.2)
-    for c, m in zip(COLORS, METHODS):
-        s = dd.get(m)
-        if s is not None and "incision_force" in s:
-            ax.plot(s["t"], np.linalg.norm(s["incision_force"], axis=1), color=c, label=LABELS[m])
-    style_axes(ax, "time t [s]", "incision force |f| [N]",
-               title=f"incision force, spring {INCISION_N_M:g} N/m - {prob} (dynamic)")
-    figs[f"incision force, dynamic regime ({prob})"] = save_figure(fig, out / f"incision_{prob}.png")
     return figs
 
 
@@ -428,6 +425,95 @@ def claims(rows: dict, probs: list[str], floors: dict[str, ZohErrorFloors], dt: 
     return out
 
 
+def band_text(table: list[dict]) -> str:
+    """The band table as Markdown, with what was sampled."""
+    from toolkit.experiments.uncertainty import PAPER_RANGES
+
+    if not table:
+        return "not run (kinematic regime only)"
+    head = ("| masses | method | samples | tracking max [mm]: median (5-95 %) | within 5 mm | "
+            "verdict | RCM max [mm]: median (5-95 %) | within 15 mm | verdict | failed runs |\n"
+            "|---|---|---|---|---|---|---|---|---|---|\n")
+    def cells(r: dict, task: str, bound_mm: str) -> str:
+        return (f"{r[f'{task}_median_mm']:.2f} ({r[f'{task}_p5_mm']:.2f}-{r[f'{task}_p95_mm']:.2f}) | "
+                f"{100 * r[f'{task}_within_{bound_mm}mm']:.0f} % | {r[f'{task}_verdict']}")
+
+    lines = [f"| {r['family']} | {r['method']} | {r['samples']} | {cells(r, 'tracking', '5')} | "
+             f"{cells(r, 'RCM', '15')} | {r['failed_runs']} |" for r in table]
+    ranges = "; ".join(f"{k} {lo:g}-{hi:g}" for k, (lo, hi) in PAPER_RANGES.items())
+    return (head + "\n".join(lines) + "\n\nEach sample draws, uniformly and independently, what the "
+            f"paper leaves open ({ranges}; toolkit.experiments.uncertainty) with the controller "
+            "model's masses in the family's range, and runs every method on the same samples "
+            "(seeded, so the report regenerates bit for bit). A verdict is the fraction of samples "
+            "that keep the bound: `reproduced` when all do, `refuted` when none do, `conditional` "
+            "only when one sampled parameter separates holding from failing exactly (the "
+            "condition names it), `not reproduced` otherwise.")
+
+
+def bands(args, cache: Path, out: Path) -> tuple[list[dict], list[dict], dict[str, Path], int]:  # noqa: ANN001
+    """The paper's 5 mm / 15 mm under seeded uncertainty: per family, per method, per bound.
+
+    Returns the band table (family, method, samples, median and 5-95 % of the tracking and
+    RCM maxima, the fraction within each bound and its verdict), the claim rows (a sample
+    holds when every method keeps the bound), the figures, and the number of runs.
+    """
+    from toolkit.analysis.verdicts import verdict_fraction
+    from toolkit.experiments.montecarlo import run_montecarlo
+    from toolkit.experiments.uncertainty import MASS_FAMILIES, band, uncertainty_variants
+
+    n = 4 if args.quick else BAND_SAMPLES
+    duration = 0.3 if args.quick else None
+    table, claim_rows, figs, runs = [], [], {}, 0
+    for family, tol in MASS_FAMILIES.items():
+        samples = uncertainty_variants(n, tol, seed=BAND_SEED, problem=BAND_PROBLEM,
+                                       duration=duration, family=family)
+        res = run_montecarlo([s.variant for s in samples], METHODS, jobs=args.jobs,
+                             scheduler=args.scheduler, cache_dir=str(cache / "bands"),
+                             rerun=args.rerun, progress=True)
+        runs += len(res.rows)
+        by = {(r.variant, r.method): r for r in res.rows}
+        values = {k: [s.values[k] for s in samples] for k in samples[0].values} if samples else {}
+        per_bound: dict[str, list[bool]] = {}
+        fig, axes = new_figure(1, 2, width=12, height=4.5)
+        for j, (label, key, bound) in enumerate((("tracking", "tracking_error_max_m", TRACK_OK_M),
+                                                 ("RCM", "rcm_error_max_m", RCM_OK_M))):
+            data = []
+            for m in METHODS:
+                rows_m = [by.get((s.variant.key, m)) for s in samples]
+                vals = [r.result[key] if r is not None and r.status == "ok" else None for r in rows_m]
+                data.append([v * 1e3 for v in vals if v is not None])
+                holds = [v is not None and v <= bound for v in vals]
+                per_bound.setdefault(label, [True] * len(samples))
+                per_bound[label] = [a and b for a, b in zip(per_bound[label], holds)]
+                v = verdict_fraction(holds, values)
+                b = band(vals)
+                rec = next((x for x in table if x["family"] == family and x["method"] == m), None)
+                if rec is None:
+                    rec = {"family": family, "method": m, "samples": len(samples),
+                           "failed_runs": sum(r is None or r.status != "ok" for r in rows_m)}
+                    table.append(rec)
+                rec.update({f"{label}_median_mm": b["median"] * 1e3, f"{label}_p5_mm": b["p5"] * 1e3,
+                            f"{label}_p95_mm": b["p95"] * 1e3,
+                            f"{label}_within_{bound * 1e3:g}mm": sum(holds) / max(len(holds), 1),
+                            f"{label}_verdict": v.verdict + (f" ({v.condition})" if v.condition else "")})
+            ax = axes[j]
+            ax.boxplot([d if d else [np.nan] for d in data], tick_labels=METHODS, whis=(5, 95))
+            ax.axhline(bound * 1e3, color=COLORS[1], linestyle="--", label=f"paper: {bound * 1e3:g} mm")
+            ax.tick_params(axis="x", rotation=30)
+            style_axes(ax, "method", f"{label} error max [mm]", f"{label} ({family}, {len(samples)} samples)")
+        name = "".join(c if c.isalnum() else "_" for c in family).strip("_")
+        figs[f"the paper's bounds under uncertainty ({family})"] = save_figure(fig, out / f"bands_{name}.png")
+        for label, bound in (("tracking", TRACK_OK_M), ("RCM", RCM_OK_M)):
+            v = verdict_fraction(per_bound.get(label, []), values)
+            claim_rows.append({
+                "claim": f"All methods keep {label} errors within {bound * 1e3:g} mm "
+                         f"(uncertainty band, {family})",
+                "verdict": v.verdict, "condition": v.condition,
+                "resolution": "a bound, per sample (max over the run)",
+                "evidence": f"{len(samples)} seeded samples of {BAND_PROBLEM}: {v.evidence}"})
+    return table, claim_rows, figs, runs
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = study_parser("paper", __doc__.splitlines()[0])
     args = ap.parse_args(argv)
@@ -498,14 +584,18 @@ def main(argv: list[str] | None = None) -> int:
     for c in cl:
         ideal = next((k for k in cl_kin if k["claim"] == c["claim"]), None)
         c["kinematic_verdict"] = ideal["verdict"] if ideal else "-"
+    band_table, band_claims, band_figs, band_runs = ([], [], {}, 0) if args.regime == "kinematic" \
+        else bands(args, cache, out)
+    for c in band_claims:
+        c["kinematic_verdict"] = "-"
+    cl += band_claims
+    figs.update(band_figs)
     dyn_main = [rec for rec in table if rec["problem"] == MAIN and rec["regime"] == "dynamic"
                 and "feedforward" not in rec]
     dyn_text = "\n".join(
         f"| {rec['method']} | {rec.get('tracking_error_max_m', float('nan')) * 1e3:.2f} | "
         f"{rec.get('rcm_error_max_m', float('nan')) * 1e3:.2f} | "
-        f"{rec.get('tau_abs_max_nm', float('nan')):.1f} | {rec.get('saturated_ticks')} | "
-        f"{rec.get('incision_force_max', float('nan')):.2f} | "
-        f"{rec.get('incision_force_rms', float('nan')):.2f} |"
+        f"{rec.get('tau_abs_max_nm', float('nan')):.1f} | {rec.get('saturated_ticks')} |"
         for rec in dyn_main if "tracking_error_max_m" in rec)
     elapsed = time.perf_counter() - t0
     tab_claims = "\n".join(f"| {c['claim']} | **{c['verdict']}** | {c['condition'] or '-'} | "
@@ -518,10 +608,13 @@ def main(argv: list[str] | None = None) -> int:
          "| claim | verdict (dynamic) | condition | kinematic (ideal) | resolution | "
          "evidence (dynamic) |\n|---|---|---|---|---|---|\n" + tab_claims),
         (f"Dynamic regime on {MAIN}",
-         "| method | tracking max [mm] | RCM max [mm] | max abs tau [N m] | saturated ticks | "
-         "incision max [N] | incision rms [N] |\n|---|---|---|---|---|---|---|\n" + dyn_text
-         + "\n\nThe dynamic regime's controller is rcmkit's reconstruction (toolkit/dynamics/"
-           "controller.py); the joint armature and viscous friction are documented assumptions. "
+         "| method | tracking max [mm] | RCM max [mm] | max abs tau [N m] | saturated ticks |"
+         "\n|---|---|---|---|---|\n" + dyn_text
+         + f"\n\nThe incision force is the spring's: K times the RCM distance, K = {INCISION_N_M:g} N/m "
+           f"here, so 1 mm of RCM error is {INCISION_N_M * 1e-3:g} N at the incision (the run files "
+           "record both). The dynamic regime's controller is rcmkit's reconstruction "
+           "(toolkit/sim/dynamics/controller.py, docs/DYNAMICS.md); the joint armature and viscous "
+           "friction are documented assumptions, varied in the uncertainty bands below. "
            "Each method plans on its own commanded state (feedback `reference`); the plant's "
            "errors are the compliance controller's execution of that plan."),
         (f"The paper's bounds under the controller's unstated parts (VPRNN, {MAIN})",
@@ -535,8 +628,14 @@ def main(argv: list[str] | None = None) -> int:
            "only), the one every other dynamic row of this report uses; `rigid-body` adds the "
            "controller model's M(q) q_ddot_ref + C(q, q_dot) q_dot (measured velocity), and "
            "`rigid-body+friction` also its assumed viscous friction times q_dot_ref (see "
-           "toolkit/dynamics/controller.py). Whether the paper's 5 mm / 15 mm hold for VPRNN "
-           "depends on these assumptions, as the rows show."),
+           "docs/DYNAMICS.md). The feed-forward default stays `none`, the law as stated; the "
+           "paper's bounds are judged on its own experiment, which has an incision, with the "
+           "uncertainty bands below. Whether the paper's 5 mm / 15 mm hold for VPRNN depends on "
+           "these assumptions, as the rows show."),
+        (f"The paper's bounds under uncertainty ({BAND_PROBLEM})",
+         band_text(band_table) + (f" {band_runs} runs in all (cached under the study's cache, "
+                                  "resumable; `--scheduler` sends them to a Dask cluster)."
+                                  if band_runs else "")),
         ("How to read it",
          "Errors are recomputed from the stored q(t) with the kinematics (tracking: |f1(q) - X_d|; "
          "RCM: distance from the trocar point to the shaft line). The simulator holds each tick's "
@@ -567,7 +666,8 @@ def main(argv: list[str] | None = None) -> int:
         rows_list,
         elapsed,
         what="runs",
-        tables={"results": table, "claims": cl, "claims_kinematic": cl_kin, "results_main": short},
+        tables={"results": table, "claims": cl, "claims_kinematic": cl_kin, "results_main": short,
+                "bands": band_table},
         figures={cap: p for cap, p in figs.items()},
         params={
             "methods": METHODS + extra,
@@ -577,6 +677,10 @@ def main(argv: list[str] | None = None) -> int:
             "incision_stiffness_n_m": INCISION_N_M,
             "controller_variants": [list(v) for v in CONTROLLER_VARIANTS],
             "settle_threshold_m": SETTLE_M,
+            "settle_floor_multiple": SETTLE_FLOOR_MULTIPLE,
+            "band_problem": BAND_PROBLEM,
+            "band_samples_per_family_and_method": 4 if args.quick else BAND_SAMPLES,
+            "band_seed": BAND_SEED,
             "quick": args.quick,
         },
     )

@@ -102,3 +102,38 @@ def test_unmeasurable_is_no_evidence_with_its_reason():
 def test_the_vocabulary_is_closed():
     assert set(VERDICTS) == {"reproduced", "not reproduced", "refuted", "tie", "no evidence",
                              "conditional"}
+
+
+def test_fraction_verdicts():
+    from toolkit.analysis.verdicts import verdict_fraction
+
+    assert verdict_fraction([True] * 5).verdict == "reproduced"
+    assert verdict_fraction([False] * 5).verdict == "refuted"
+    assert verdict_fraction([]).verdict == "no evidence"
+    # the mass scale separates exactly: conditional, naming it and its threshold
+    mass = [0.92, 0.95, 0.99, 1.02, 1.08]
+    v = verdict_fraction([False, False, True, True, True], {"delay": [0, 1, 0, 1, 2], "mass_scale": mass})
+    assert v.verdict == "conditional" and v.condition == "holds iff mass_scale >= 0.97"
+    assert "3 of 5" in v.evidence
+    # nothing separates: not reproduced, with the fraction
+    v = verdict_fraction([True, False, True, False], {"k": [1, 2, 3, 4]})
+    assert v.verdict == "not reproduced" and v.condition == "" and "2 of 4" in v.evidence
+
+
+def test_uncertainty_samples_are_seeded_and_in_range():
+    from toolkit.experiments.uncertainty import PAPER_RANGES, band, uncertainty_variants
+
+    a = uncertainty_variants(20, 0.05, seed=3, duration=0.1)
+    b = uncertainty_variants(20, 0.05, seed=3, duration=0.1)
+    assert [s.values for s in a] == [s.values for s in b]
+    assert [s.variant.changes for s in a] == [s.variant.changes for s in b]
+    assert a[0].values != uncertainty_variants(1, 0.05, seed=4)[0].values
+    for s in a:
+        assert 0.95 <= s.values["mass_scale"] <= 1.05
+        for k, (lo, hi) in PAPER_RANGES.items():
+            assert lo <= s.values[k] <= hi, k
+        d = s.variant.changes["dynamics"]["disturbances"]
+        assert d["delay_ticks"] in (0, 1, 2) and d["incision_stiffness"] == s.values["incision_stiffness"]
+    assert len({s.variant.key for s in a}) == 20
+    bd = band([1.0, 2.0, 3.0, None, float("nan")])
+    assert bd["n"] == 3 and bd["median"] == 2.0 and bd["p5"] < bd["median"] < bd["p95"]

@@ -21,6 +21,11 @@ either a **comparison** of one method (the claim's subject) with the others on a
 * :func:`verdict_bound` (a bound holds in every context): all hold -> ``reproduced``;
   none holds -> ``refuted``; else ``conditional`` with the condition naming where it holds
   and where it fails.
+* :func:`verdict_fraction` (a bound over seeded samples of uncertain parameters): all
+  samples hold -> ``reproduced``; none -> ``refuted``; else ``conditional`` when one sampled
+  parameter separates holding from failing exactly (every sample on one side of a threshold
+  holds, every sample on the other fails: the condition names the parameter and the
+  threshold), and ``not reproduced`` otherwise, with the fraction that holds in the evidence.
 * :func:`verdict_unmeasurable`: a claim whose threshold cannot be met in a regime (e.g. a
   settle threshold below that regime's error floor) -> ``no evidence``, with the reason.
 * No comparison or check at all -> ``no evidence``. Missing evidence never makes a claim
@@ -204,3 +209,42 @@ def verdict_bound(checks: Sequence[tuple[str, bool]], missing: Sequence[str] = (
 def verdict_unmeasurable(reason: str) -> Verdict:
     """``no evidence``: the claim's threshold cannot be met in this regime; ``reason`` says why."""
     return Verdict("no evidence", "", reason)
+
+
+def separating_condition(holds: Sequence[bool], values: Mapping[str, Sequence[float]]) -> str | None:
+    """A one-parameter threshold that separates holding from failing samples exactly, or None.
+
+    ``values`` maps a parameter name to its value in each sample. The condition reads
+    ``"holds iff <name> <= x"`` (or ``>=``), x halfway between the last holding and the
+    first failing sample; the first parameter (in ``values``' order) that separates wins.
+    """
+    h = [bool(b) for b in holds]
+    if all(h) or not any(h):
+        return None
+    for name, vals in values.items():
+        v = [float(x) for x in vals]
+        hold_v = [x for x, b in zip(v, h) if b]
+        fail_v = [x for x, b in zip(v, h) if not b]
+        if max(hold_v) < min(fail_v):
+            return f"holds iff {name} <= {(max(hold_v) + min(fail_v)) / 2:.4g}"
+        if min(hold_v) > max(fail_v):
+            return f"holds iff {name} >= {(min(hold_v) + max(fail_v)) / 2:.4g}"
+    return None
+
+
+def verdict_fraction(holds: Sequence[bool], values: Mapping[str, Sequence[float]] | None = None,
+                     what: str = "samples") -> Verdict:
+    """Verdict on a bound over seeded samples (module rules); ``values``: the sampled parameters."""
+    h = [bool(b) for b in holds]
+    if not h:
+        return Verdict("no evidence", "", f"no {what}")
+    k, n = sum(h), len(h)
+    evidence = f"holds in {k} of {n} {what} ({100.0 * k / n:.0f} %)"
+    if k == n:
+        return Verdict("reproduced", "", evidence)
+    if k == 0:
+        return Verdict("refuted", "", evidence)
+    cond = separating_condition(h, values or {})
+    if cond is not None:
+        return Verdict("conditional", cond, evidence)
+    return Verdict("not reproduced", "", evidence + "; no single sampled parameter separates holding from failing")
