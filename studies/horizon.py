@@ -1,9 +1,9 @@
 """Study `horizon`: what a finite look-ahead buys between the greedy tick QP and the optimum.
 
 The receding-horizon NMPC family (``mpc`` converged with fatrop, ``mpc-rti`` one SQP
-iteration with HPIPM; toolkit/solvers/mpc.py) is run for N in {1, 2, 5, 10, 20, 50}
+iteration with HPIPM; toolkit/methods/mpc/) is run for N in {1, 2, 5, 10, 20, 50}
 stages of 0.01 s (the offline reference's grid, so N = infinity is the trajectory
-reference of toolkit/nlp.py), on paper_sinusoid and circle, over the first DURATION
+reference of toolkit/reference/), on paper_sinusoid and circle, over the first DURATION
 seconds (2 s by default, to keep the study at a few minutes; `--quick`: 0.3 s and
 N in {1, 5}). The NLP is re-solved every 10 ticks (100 Hz, one solve per stage: the robot
 follows the plan exactly in between, in the kinematic regime) so that the converged
@@ -18,8 +18,10 @@ under the compliance controller, incision spring 1000 N/m, as in the paper study
 ``reference``: each method plans on its own commanded state, which the compliance
 controller tracks; the gap is that of the plant's true configuration against the same
 (kinematic) trajectory optimum. Three more rows (``mpc``, ``mpc-rti`` at N = 10 and the tick
-QP) use ``feedback = "measured"``: the methods see the plant's measured state, and the NMPC
-re-plans from it every 10 ticks and follows its plan open loop in between. ``bad_ticks``
+QP) use ``feedback = "measured"`` over DYN_MEASURED_DURATION (5 s): the methods see the
+plant's measured state (the plan re-anchored to it each tick), and the NMPC re-plans from it
+every 10 ticks; their gaps cover the reference's first DURATION seconds, their errors the
+whole run. ``bad_ticks``
 counts the ticks whose status is neither optimal, ok nor inaccurate (failed, infeasible,
 nan, outside_limits); the figure prints it beside such points.
 
@@ -56,6 +58,9 @@ REPLAN = 10  # ticks between solves (= stage_dt / dt)
 DYN_PROBLEMS = ["paper_sinusoid"]
 DYN_HORIZONS = [1, 5, 10, 50]
 DYN_MEASURED_N = 10  # horizon of the measured-feedback rows
+#: [s] the measured-feedback rows run longer than the others: whether the loop stays bounded
+#: shows over seconds (their gaps cover the reference's DURATION, their errors the whole run)
+DYN_MEASURED_DURATION = 5.0
 INCISION_N_M = 1000.0  # [N/m] incision spring of the dynamic runs (as the paper study)
 #: regime label -> (key suffix, run_task params)
 REGIMES: dict[str, tuple[str, dict]] = {
@@ -79,7 +84,8 @@ def tasks(quick: bool, cache: Path, regime: str | None = None) -> list[tuple[str
     dur = 0.3 if quick else DURATION
     out = []
 
-    def add_runs(prob: str, reg: str, horizons: list[int], greedy: bool = True) -> None:
+    def add_runs(prob: str, reg: str, horizons: list[int], greedy: bool = True,
+                 dur: float = dur) -> None:
         suffix, extra = REGIMES[reg]
         if greedy:
             key = f"{prob}__{GREEDY}{suffix}"
@@ -104,7 +110,7 @@ def tasks(quick: bool, cache: Path, regime: str | None = None) -> list[tuple[str
     for prob in dyn_probs:
         add_runs(prob, "dynamic", [1, 5] if quick else DYN_HORIZONS)
         if not quick:
-            add_runs(prob, "dynamic, measured feedback", [DYN_MEASURED_N])
+            add_runs(prob, "dynamic, measured feedback", [DYN_MEASURED_N], dur=DYN_MEASURED_DURATION)
     return out
 
 
@@ -207,6 +213,7 @@ def main(argv: list[str] | None = None) -> int:
             "dynamic_problems": DYN_PROBLEMS,
             "dynamic_horizons": DYN_HORIZONS,
             "dynamic_measured_N": DYN_MEASURED_N,
+            "dynamic_measured_duration_s": DYN_MEASURED_DURATION,
             "incision_stiffness_N_m": INCISION_N_M,
             "regime": args.regime,
             "greedy": GREEDY,
