@@ -575,6 +575,16 @@ def main(argv: list[str] | None = None) -> int:
         series, meta, _ = load_series(vs.params["series_path"])
         anim = animate(series, meta, out / f"animation_{MAIN}_vprnn.gif", fps=15,
                        frames=4 if args.quick else 60)
+    # The main comparison as one interactive 3-D page (every method on MAIN, VPRNN's dynamic
+    # run with its planned arm as a ghost), beside the GIF; 10 display frames per second.
+    main_runs = [r for r in [*(rows.get(f"{MAIN}__{m}") for m in METHODS), dyn_rows.get(f"{MAIN}__vprnn")]
+                 if r is not None and r.ok]
+    page = None
+    if main_runs:
+        from toolkit.apps.view import write_page
+
+        page = write_page([r.params["series_path"] for r in main_runs], out / f"view_{MAIN}.html",
+                          fps=10.0)
     for cap, path in regime_figures(rows, dyn_rows, out, MAIN).items():
         figs[cap] = path
     dt_main = load_problem(MAIN).dt
@@ -656,7 +666,9 @@ def main(argv: list[str] | None = None) -> int:
          "moves about 34 times more in the null space). "
          "`random_start` starts off the path and off the "
          "trocar, which is where convergence rates differ."),
-        ("Animation", f"![VPRNN on {MAIN}]({anim.name})" if anim else "not generated"),
+        ("Animation", (f"![VPRNN on {MAIN}]({anim.name})" if anim else "not generated")
+         + (f"\n\nInteractive 3-D view of every method on {MAIN} (a self-contained page: open it "
+            f"in a browser, offline): [{page.name}]({page.name})" if page else "")),
     ]
     return finish_study(
         out,

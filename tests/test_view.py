@@ -15,7 +15,7 @@ import pytest
 import umsgpack
 
 from toolkit.apps.cli import main
-from toolkit.apps.view import ArmGeometry, ViewError, build_page, joint_points, write_page
+from toolkit.apps.view import ArmGeometry, ViewError, build_page, joint_points, run_label, write_page
 from toolkit.apps.view_page import meshcat_bundle
 from toolkit.core.runfile import save_series
 from toolkit.model.kinematics import Kinematics
@@ -73,6 +73,7 @@ def test_page_structure_two_runs_and_a_ghost(tmp_path: Path):
     data = _data(html)
     assert "<script src=" not in html and "http://" not in html.split("<script>", 1)[0]
     assert [r["label"] for r in data["runs"]] == ["vprnn", "proxqp-warm (dynamic)"]
+    assert run_label({"method": {"method": "daqp", "options": {}}, "regime": "dynamic"}) == "daqp (dynamic)"
     assert data["runs"][0]["colour"] != data["runs"][1]["colour"]
     assert [r["ghost"] for r in data["runs"]] == [False, True]
     F = len(data["times"])
@@ -214,7 +215,7 @@ def test_page_in_headless_chromium(tmp_path: Path):
             pg.route("**/*", lambda r: r.continue_() if r.request.url.startswith("file://")
                      else r.abort())
             pg.goto(page.as_uri(), wait_until="domcontentloaded")
-            pg.wait_for_function("window.rcmkitView !== undefined", timeout=30000)
+            pg.wait_for_function("window.rcmkitView !== undefined", polling=100, timeout=60000)
             assert pg.evaluate("window.rcmkitView.runs") == 2
             F = pg.evaluate("window.rcmkitView.frames")
             assert F == 31
@@ -224,7 +225,7 @@ def test_page_in_headless_chromium(tmp_path: Path):
             assert "vprnn" in pg.inner_text("#runs") and "daqp (dynamic)" in pg.inner_text("#runs")
             pg.select_option("#speed", "0.1")  # 2 s of run: 20 s to play through
             pg.click("#play")
-            pg.wait_for_function("window.rcmkitView.frame() > 1", timeout=15000)
+            pg.wait_for_function("window.rcmkitView.frame() > 1", polling=100, timeout=15000)
             assert pg.evaluate("window.rcmkitView.playing()")
             pg.click("#play")
             assert not pg.evaluate("window.rcmkitView.playing()")

@@ -277,9 +277,9 @@ def run_view(series: dict[str, np.ndarray], meta: dict, times: np.ndarray, label
 
 
 def run_label(meta: dict, path: str | Path | None = None) -> str:
-    """``method`` (``, dynamic`` in the dynamic regime) of a run, else the file's stem."""
-    name = (meta.get("method") or {}).get("name") if isinstance(meta.get("method"), dict) else None
-    name = name or (meta.get("method") if isinstance(meta.get("method"), str) else None)
+    """The run's method (`` (dynamic)`` in the dynamic regime), else the file's stem."""
+    m = meta.get("method")
+    name = (m.get("method") or m.get("name")) if isinstance(m, dict) else m
     name = str(name or (Path(path).stem if path else "run"))
     return name + (" (dynamic)" if meta.get("regime") == "dynamic" else "")
 
@@ -425,6 +425,7 @@ def scene(runs: list[RunView], times: np.ndarray, meshes: str = "visual") -> dic
             anims.append({"path": f"/runs/{k}/{name}", "clip": {"fps": 1, "name": "default",
                                                                "tracks": _track(times, T)}})
     cmds += _trocar(runs)
+    cmds.append(_set_property("/Grid", "visible", False))  # meshcat's 20 m floor grid: clutter here
     animation = _pack({"type": "set_animation", "animations": anims,
                        "options": {"play": False, "repetitions": 1, "clampWhenFinished": True}})
     pts = np.vstack([np.vstack([joint_points(r.robot, r.q[j])[0] for j in (0, len(r.q) // 2, -1)])
