@@ -33,3 +33,16 @@ def test_unknown_name_raises_attribute_error():
         assert "no_such_name" in str(e)
     else:
         raise AssertionError("expected AttributeError")
+
+
+def test_all_lists_exactly_the_public_names():
+    assert set(toolkit.__all__) == {"__version__", *toolkit._PUBLIC}
+
+
+def test_the_example_plugin_imports_only_the_public_api():
+    import ast
+    from pathlib import Path
+
+    src = Path(__file__).resolve().parents[1] / "examples" / "rcmkit-dls" / "rcmkit_dls.py"
+    mods = {n.module for n in ast.walk(ast.parse(src.read_text())) if isinstance(n, ast.ImportFrom)}
+    assert {m for m in mods if m and m.startswith("toolkit")} == {"toolkit"}

@@ -4,7 +4,8 @@ Import name ``toolkit``; console script ``rcmkit``. This module is the public AP
 notebooks and the examples import from here only (deeper paths are the package's own
 layout and may move)::
 
-    from toolkit import Method, Status, TickSolution, check_options, register_method
+    from toolkit import Method, CommandKind, Status, TickSolution, check_options, register_method
+    from toolkit import ReducedQPEvaluator, Kinematics, kkt_residuals  # the tick's data
     from toolkit import load_problem, make_method, run
 
 Your own method: subclass :class:`Method` and :func:`register_method` it, or ship it as a
@@ -22,6 +23,8 @@ __version__ = "0.1.0"
 #: ``rcmkit --help`` do not import CasADi, Pinocchio or the solvers)
 _PUBLIC = {
     "Method": "toolkit.methods.base",
+    "CommandKind": "toolkit.methods.base",
+    "kkt_residuals": "toolkit.methods.base",
     "TickSolution": "toolkit.methods.base",
     "Status": "toolkit.methods.base",
     "check_options": "toolkit.methods.base",
@@ -29,6 +32,9 @@ _PUBLIC = {
     "register_method": "toolkit.methods.registry",
     "make_method": "toolkit.methods.registry",
     "available_methods": "toolkit.methods.registry",
+    "ReducedQPEvaluator": "toolkit.tickqp",
+    "TickQPBuilder": "toolkit.tickqp",
+    "Kinematics": "toolkit.model.kinematics",
     "Problem": "toolkit.problem",
     "load_problem": "toolkit.problem",
     "run": "toolkit.sim.loop",
@@ -37,15 +43,46 @@ _PUBLIC = {
     "RcmkitError": "toolkit.core.exceptions",
 }
 
-__all__ = ["__version__", *sorted(_PUBLIC)]
+__all__ = [
+    "__version__",
+    "CommandKind",
+    "Kinematics",
+    "Method",
+    "Problem",
+    "RcmkitError",
+    "ReducedQPEvaluator",
+    "RunResult",
+    "Status",
+    "TickQPBuilder",
+    "TickSolution",
+    "available_methods",
+    "check_options",
+    "joint_box",
+    "kkt_residuals",
+    "load_problem",
+    "load_run",
+    "make_method",
+    "register_method",
+    "run",
+]
 
 if TYPE_CHECKING:
     from toolkit.core.exceptions import RcmkitError
     from toolkit.core.runfile import load_run
-    from toolkit.methods.base import Method, Status, TickSolution, check_options, joint_box
+    from toolkit.methods.base import (
+        CommandKind,
+        Method,
+        Status,
+        TickSolution,
+        check_options,
+        joint_box,
+        kkt_residuals,
+    )
     from toolkit.methods.registry import available_methods, make_method, register_method
+    from toolkit.model.kinematics import Kinematics
     from toolkit.problem import Problem, load_problem
     from toolkit.sim.loop import RunResult, run
+    from toolkit.tickqp import ReducedQPEvaluator, TickQPBuilder
 
 
 def __getattr__(name: str) -> Any:

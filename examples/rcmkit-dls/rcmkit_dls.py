@@ -17,8 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from toolkit import Method, Problem, Status, TickSolution, check_options
-from toolkit.tickqp import ReducedQPEvaluator
+from toolkit import Method, Problem, ReducedQPEvaluator, Status, TickSolution, check_options
 
 
 class DLS(Method):
