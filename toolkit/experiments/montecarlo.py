@@ -15,10 +15,10 @@ seeded from the variant), and every summary takes the same exact JSON round trip
 
 Compiled code is shared, not rebuilt per run: the dynamic regime's compiled tick
 (:mod:`toolkit.sim.dynamics.compiled`) depends on the set-up's structure only, is compiled
-once into the user cache (``RCMKIT_CACHE``; before local workers start, :func:`run_montecarlo`
-runs one tick here so they load it), and each process builds its Function once and reuses
-it for every run of that structure, whatever numbers (masses, friction, stiffness, gains,
-seeds) the variants change.
+once into the user cache (``RCMKIT_CACHE``; before workers start, :func:`run_montecarlo` runs
+one tick here so that those sharing the cache folder load it), and each process builds its
+Function once and reuses it for every run of that structure, whatever numbers (masses,
+friction, stiffness, gains, seeds) the variants change.
 
 :func:`sample_variants` draws a seeded family of model-uncertainty variants (controller mass
 scale, incision stiffness, friction scale, sensor-noise seed), the same family for the same
@@ -202,8 +202,8 @@ def run_montecarlo(variants: Iterable[Variant | Mapping[str, Any]], methods: Seq
             index.append((v, m))
     where = f"dask {scheduler}" if scheduler else ("this process" if jobs == 1 else f"{jobs} local processes")
     t0 = time.perf_counter()
-    if vs and ms and not scheduler and jobs != 1:
-        _warm(vs, ms)
+    if vs and ms and (scheduler or jobs != 1):
+        _warm(vs, ms)  # workers on this machine (or sharing its cache folder) load, not compile
     if cache_dir is None:
         with tempfile.TemporaryDirectory(prefix="rcmkit-mc-") as tmp:
             rows = run_sweep(tasks, run_task, cache_dir=tmp, jobs=jobs, scheduler=scheduler,

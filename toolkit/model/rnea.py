@@ -7,14 +7,17 @@ Function (:mod:`toolkit.sim.dynamics.compiled`). ``pinocchio.casadi`` is not par
 wheel; these are the textbook recursions (Featherstone, *Rigid Body Dynamics Algorithms*, 2008:
 RNEA §5.3, CRBA §6.2, ABA §7.3) written on the numbers Pinocchio parsed from the URDF:
 per joint i the parent ``lambda(i)``, the fixed placement ``(R0_i, p0_i)`` of the joint frame in
-the parent's, the unit axis ``a_i``, the body inertia (mass ``m``, lever ``c``, rotational inertia
-``I_c`` about the CoM, joint frame) and the armature ``I_a,i``.
+the parent's and the unit axis ``a_i`` (constants), and per body the ten inertial parameters
+(mass ``m``, first moment ``m c``, rotational inertia about the joint origin
+``I_o = I_c - m [c]x [c]x``) and the armature ``I_a,i`` — numbers by default, or symbols, so
+that one compiled Function serves every mass, inertia and armature a study varies.
 
 Conventions are Pinocchio's: spatial vectors are ``(linear, angular)`` in the body (joint)
 frame; the joint transform is ``liMi = (R0 R_a(q), p0)``; a motion goes from the parent to the
 child as ``X v = (R^T (v - p x w), R^T w)`` and a force back as
-``X^T f = (R f, p x R f + R n)``; a body's spatial inertia acts as
-``I v = (m (v - c x w), I_c w + c x m (v - c x w))``. Every joint is revolute (bounded or
+``X^T f = (R f, p x R f + R n)``; a body's spatial inertia is
+``[[m 1, -[m c]x], [[m c]x, I_o]]`` (the matrix of Pinocchio's
+``I v = (m (v - c x w), I_c w + c x m (v - c x w))``). Every joint is revolute (bounded or
 continuous, one angle each), with motion subspace ``S_i = (0, a_i)``. Gravity enters as the
 base acceleration ``a_0 = -g``. External forces are spatial forces on the bodies, in their
 local frames (as Pinocchio's ``fext``).
@@ -28,7 +31,8 @@ local frames (as Pinocchio's ``fext``).
   projectors need ``M^-1 J^T``).
 
 The tests hold each of them to Pinocchio's (``pin.rnea``, ``pin.crba``, ``pin.aba``,
-``pin.computeGeneralizedGravity``, ``pin.nonLinearEffects``) to 1e-10 on three arms.
+``pin.computeGeneralizedGravity``, ``pin.nonLinearEffects``, ``pin.computeMinverse``) to
+1e-10 on four arms (LWR4+, panda, UR5, Kinova with continuous joints).
 """
 
 from __future__ import annotations
