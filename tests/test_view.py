@@ -96,7 +96,7 @@ def test_page_structure_two_runs_and_a_ghost(tmp_path: Path):
     anim = _decode(data["animation"])
     clips = {a["path"]: a["clip"] for a in anim["animations"]}
     assert set(dst) | {f"/runs/{k}/{w}" for k in (0, 1) for w in ("tool", "tip", "goal", "rcm_bar")} \
-        == set(clips)
+        | {"/runs/1/ghost_tool"} == set(clips)
     for clip in clips.values():
         for tr in clip["tracks"]:
             assert len(_f32(tr["times"])) == F
@@ -109,6 +109,9 @@ def test_page_structure_two_runs_and_a_ghost(tmp_path: Path):
     np.testing.assert_allclose(joint3, [joint_points(robot, q)[0][3] for q in d["q_ref"][idx]], atol=1e-6)
     tool = {tr["name"]: _f32(tr["values"]).reshape(F, -1) for tr in clips["/runs/0/tool"]["tracks"]}
     np.testing.assert_allclose(tool[".scale"][:, 1], robot.tool_length, rtol=1e-6)
+    plan = {tr["name"]: _f32(tr["values"]).reshape(F, -1) for tr in clips["/runs/1/ghost_tool"]["tracks"]}
+    mid = [joint_points(robot, q)[1].mean(axis=0) for q in d["q_ref"][idx]]  # planned shaft's middle
+    np.testing.assert_allclose(plan[".position"], mid, atol=1e-6)
     size = len(html.encode())
     bound = _size_bound(data, len(clips), 0)
     assert size <= bound, f"page of {size} B over the bound {bound} B"
@@ -150,6 +153,15 @@ def test_view_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture):
     with pytest.raises(ViewError, match="html"):
         write_page([run], tmp_path / "page.txt")
     assert main(["view", str(run), "--html", str(tmp_path / "x.png")]) == 2
+    (tmp_path / "d.html").mkdir()
+    assert main(["view", str(run), "--html", str(tmp_path / "d.html")]) == 2
+    d = dict(np.load(run))
+    meta = json.loads(str(d.pop("meta")))
+    meta["robot"] = "lwr4p"  # a name, not a robot record (a file from before records)
+    meta["problem"].pop("robot", None)
+    save_series(tmp_path / "old.npz", d, meta)
+    with pytest.raises(ViewError, match="no robot record"):
+        build_page([tmp_path / "old.npz"])
     assert main(["view", str(tmp_path / "nope.npz"), "--html", str(tmp_path / "x.html")]) == 2
     err = capsys.readouterr().err
     assert "no such run file" in err and "Traceback" not in err

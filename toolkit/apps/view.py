@@ -22,7 +22,7 @@ export does. Scene, per run (one colour per run, legend at the top left):
   2 cm long (the factor is in the legend); its true length is the displayed RCM error;
 * the desired tip path (black), the achieved tip path up to the current time, markers at
   the current desired and achieved tip;
-* in the dynamic regime (the run holds ``q_ref``), the planned arm as a translucent ghost.
+* in the dynamic regime (the run holds ``q_ref``), the planned arm and tool as a translucent ghost.
 
 Only the display is downsampled: the run's states at the display times (``fps`` per second
 of run time, at most ``max_frames``; the nearest state at or before each time) become
@@ -376,7 +376,7 @@ def scene(runs: list[RunView], times: np.ndarray, meshes: str = "visual") -> dic
 
     Paths: ``/robots/<r>/<part>`` the hidden template shapes of robot r (sent once),
     ``/runs/<k>/arm/<part>`` and ``/runs/<k>/ghost/<part>`` their clones,
-    ``/runs/<k>/{tool,tip,goal,rcm_bar,path}``, ``/desired/<k>``, ``/trocar/...``.
+    ``/runs/<k>/{tool,tip,goal,rcm_bar,path,ghost_tool}``, ``/desired/<k>``, ``/trocar/...``.
     """
     import meshcat.geometry as mg
 
@@ -421,6 +421,11 @@ def scene(runs: list[RunView], times: np.ndarray, meshes: str = "visual") -> dic
         moving = {"tool": _segment(r.shaft[:, 0], r.shaft[:, 1]),
                   "rcm_bar": _segment(np.broadcast_to(r.rcm_point, bar.shape), bar),
                   "tip": _translations(r.tip), "goal": _translations(r.tip_des)}
+        if r.q_ref is not None:  # the planned tool beside the true one
+            plan = np.array([joint_points(r.robot, qk)[1] for qk in r.q_ref])
+            cmds.append(_set_object(f"/runs/{k}/ghost_tool/shape", mg.Cylinder(1.0, 0.004),
+                                    _phong(_colour_int(r.colour, 0.2), 0.3)))
+            moving["ghost_tool"] = _segment(plan[:, 0], plan[:, 1])
         for name, T in moving.items():
             anims.append({"path": f"/runs/{k}/{name}", "clip": {"fps": 1, "name": "default",
                                                                "tracks": _track(times, T)}})
