@@ -20,21 +20,34 @@ def _problem(name: str = "paper_sinusoid", duration: float = 0.05):
     return load_problem(name).with_(duration=duration)
 
 
-def _check_plan(pr, plan, q_meas, t):
-    """Re-check a plan's constraints with Pinocchio and numpy (not the NLP's own functions)."""
+def _task_errors(pr, q, t):
+    """Tip error and tangent-form RCM error at q, time t, by Pinocchio (not the NLP's functions)."""
+    tip, _ = pr.robot.pin_tip(q)
+    T = pr.robot.pin_flange(q)
+    a = pr.r_rcm - T[:3, 3]
+    return tip - pr.trajectory.sample(np.array([t]))[0], np.array([T[:3, 0] @ a, T[:3, 1] @ a])
+
+
+def _check_plan(pr, plan, q_meas, t, first_stage=None):
+    """Re-check a plan's constraints with Pinocchio and numpy (not the NLP's own functions).
+
+    Stage 0 lasts ``first_stage`` (default the tick dt), the others ``plan.h``; the task
+    errors contract by (1 - k h_i) per stage from the measured state's, k = the tick's k1, k2.
+    """
     Q, U, h = plan.q, plan.qdot, plan.h
     N = U.shape[0]
+    hs = np.full(N, h)
+    hs[0] = pr.dt if first_stage is None else first_stage
+    knots = np.concatenate([[0.0], np.cumsum(hs)])
     assert Q.shape == (N + 1, 7)
     assert np.max(np.abs(Q[0] - q_meas)) <= 1e-12  # q_0 is the measured state
-    assert np.max(np.abs(Q[1:] - Q[:-1] - h * U)) <= 1e-9  # q_{i+1} = q_i + h qd_i
-    Xd = pr.trajectory.sample(t + h * np.arange(1, N + 1))
+    assert np.max(np.abs(Q[1:] - Q[:-1] - hs[:, None] * U)) <= 1e-9  # q_{i+1} = q_i + h_i qd_i
+    k1, k2 = pr.qp_params.k1, pr.qp_params.k2
+    e_tip0, e_rcm0 = _task_errors(pr, q_meas, t)
     for i in range(1, N + 1):
-        tip, _ = pr.robot.pin_tip(Q[i])
-        assert np.max(np.abs(tip - Xd[i - 1])) <= TOL_EQ
-        T = pr.robot.pin_flange(Q[i])
-        a = pr.r_rcm - T[:3, 3]
-        e_rcm = np.array([T[:3, 0] @ a, T[:3, 1] @ a])  # tangent RCM form
-        assert np.max(np.abs(e_rcm)) <= TOL_EQ
+        e_tip, e_rcm = _task_errors(pr, Q[i], t + knots[i])
+        assert np.max(np.abs(e_tip - np.prod(1 - k1 * hs[:i]) * e_tip0)) <= TOL_EQ
+        assert np.max(np.abs(e_rcm - np.prod(1 - k2 * hs[:i]) * e_rcm0)) <= TOL_EQ
     assert np.all(Q[1:] <= pr.q_max + 1e-9) and np.all(Q[1:] >= pr.q_min - 1e-9)
     assert np.all(np.abs(U) <= pr.qd_max + 1e-9)
     lb = np.maximum(-pr.qd_max, pr.alpha * (pr.q_min - q_meas))
@@ -69,9 +82,10 @@ def test_unsolvable_tick_is_not_optimal_and_keeps_the_solver_status():
     m = Mpc(pr, N=3, solver="ipopt", compile=False, solver_options={"max_iter": 50})
     m.reset(pr.q0)
     sol = m.step(0, 0.0, pr.q0)
-    assert sol.status in (Status.INFEASIBLE, Status.INACCURATE, Status.FAILED)
+    assert sol.status in (Status.INFEASIBLE, Status.FAILED)
     assert sol.extras["return_status"] == str(m.solver.stats()["return_status"])
     assert sol.primal_residual is not None and sol.primal_residual > 1e-6
+    assert sol.extras["fallback"] == "hold" and m.plan is None  # no usable plan yet
     assert np.all(np.abs(sol.x) <= 1e-4 + 1e-12)  # the command stays inside the box
 
 
@@ -115,14 +129,15 @@ def test_rti_iterated_at_a_fixed_state_converges_to_the_converged_plan():
     # ... iterating converges to it: a KKT point of the same NLP, the same plan (to the
     # flatness of mu along the path: the converged plan itself is accurate to ~1e-5 rad)
     lbx, ubx = rti.nlp.bounds(q)
-    assert max(rti.nlp.residuals(last.w, t, last.lam_g, last.lam_x, lbx, ubx)) < 1e-7
+    p = rti.nlp.parameters(q, t)
+    assert max(rti.nlp.residuals(last.w, p, last.lam_g, last.lam_x, lbx, ubx)) < 1e-7
     assert np.max(np.abs(last.q - ref.q)) < 1e-4
     assert np.max(np.abs(last.qdot - ref.qdot)) < 1e-2
     f = rti.nlp.nlp["f"]
     import casadi as ca
 
     fun = ca.Function("f", [rti.nlp.w_sym, rti.nlp.p_sym], [f])
-    assert abs(float(fun(last.w, t)) - float(fun(ref.w, t))) < 1e-7
+    assert abs(float(fun(last.w, p)) - float(fun(ref.w, p))) < 1e-7
     assert first.return_status == "Maximum_Iterations_Exceeded"
 
 
@@ -222,9 +237,10 @@ def test_buffered_tick_matches_the_plain_solver_call():
     plan0 = m.plan
     x0, lg, lx = m.nlp.shifted(plan0, q, t)
     lbx, ubx = m.nlp.bounds(q)
-    sol = m.solver(x0=x0, p=t, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0, lam_g0=lg, lam_x0=lx)
+    p = m.nlp.parameters(q, t)
+    sol = m.solver(x0=x0, p=p, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0, lam_g0=lg, lam_x0=lx)
     w = np.asarray(sol["x"]).ravel()
-    res = m.nlp.residuals(w, t, np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel(),
+    res = m.nlp.residuals(w, p, np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel(),
                           lbx, ubx)
     tick = m.step(pr.n_ticks, t, q)
     assert np.max(np.abs(m.plan.w - w)) <= 1e-12

@@ -36,6 +36,8 @@ class Plan:
         w, lam_g, lam_x: the NLP's primal point and multipliers (for the warm start);
             ``lam = [lam_x; lam_g]`` (lam_x and lam_g are views of it).
         status: the solve's :class:`Status`; return_status: the solver's own word.
+        p: the NLP parameters ``[t0; e_0]`` of the solve; primal: its primal residual.
+        tau: (N+1,) knot times after t0 [s] (``q[i]`` is planned for ``t0 + tau[i]``).
     """
 
     t0: float
@@ -48,6 +50,15 @@ class Plan:
     status: Status
     return_status: str
     lam: np.ndarray | None = None
+    p: np.ndarray | None = None
+    primal: float = 0.0
+    tau: np.ndarray | None = None
+
+    def stage_at(self, t: float) -> int:
+        """The stage containing time t (clamped to the plan's stages)."""
+        tau = self.tau if self.tau is not None else self.h * np.arange(self.qdot.shape[0] + 1)
+        j = int(np.searchsorted(tau, t - self.t0 + 1e-9, side="right")) - 1
+        return min(max(j, 0), self.qdot.shape[0] - 1)
 
 
 class HorizonNLP:
@@ -58,13 +69,19 @@ class HorizonNLP:
         N: number of stages (>= 1); h: stage length [s].
         objective: ``mu`` or ``logmu``.
         compile: compile the residual Function (and, in the methods, the solvers' oracles).
+        qd_reg: velocity regularisation weights (None: 1e-3 on the last joint).
+        gains: ``(k1, k2)`` [1/s] of the task contraction; None: the problem's tick gains
+            (``qp_params.k1``, ``k2``; k2 = k1 when not given). ``k h = 1`` is dead-beat.
+        first_stage: length of stage 0 [s], the time its command is held before the next
+            solve (None: the tick dt); at most h.
 
     Raises:
-        OptionError: bad N, h or objective.
+        OptionError: bad N, h, objective, qd_reg or gains.
     """
 
     def __init__(self, problem: Problem, N: int, h: float, objective: str = "mu",
-                 compile: bool = True, qd_reg: Any = None):
+                 compile: bool = True, qd_reg: Any = None,
+                 gains: tuple[float, float] | None = None, first_stage: float | None = None):
         from toolkit.core.cache import compile_enabled
 
         if int(N) != N or int(N) < 1:
@@ -87,25 +104,41 @@ class HorizonNLP:
             raise OptionError(f"qd_reg must be non-negative, got {qd_reg!r}")
         self.problem, self.N, self.h, self.objective = problem, int(N), float(h), objective
         self.qd_reg = reg
+        #: (N,) stage lengths [s]: the time stage 0's command is held (default the tick dt), then h
+        self.hs = np.full(self.N, self.h)
+        h0 = float(problem.dt if first_stage is None else first_stage)
+        if not (math.isfinite(h0) and h0 > 0):
+            raise OptionError(f"the first stage must be a positive number of seconds, got {h0!r}")
+        self.hs[0] = min(h0, self.h)
+        #: (N+1,) knot times after the solve time [s]: 0, dt, dt + h, ...
+        self.tau = np.concatenate([[0.0], np.cumsum(self.hs)])
+        self.gains = task_gains(problem, gains, self.h)
+        k1, k2 = self.gains
+        #: (5, N) the contraction of stage i: prod_{m < i} (1 - k h_m), tip rows k1, RCM rows k2
+        self.decay = np.vstack([np.tile(np.cumprod(1.0 - k1 * self.hs), (3, 1)),
+                                np.tile(np.cumprod(1.0 - k2 * self.hs), (2, 1))])
         self.compiled = bool(compile) and compile_enabled()
         N = self.N
         self.stage = stage_function(problem, objective)
         self.scale = objective_scale(StageFunctions(problem, objective), problem.q0)[0]
         tp = ca.MX.sym("t")
+        e0 = ca.MX.sym("e0", N_EQ)  # the task errors at the measured state
         Qs = [ca.MX.sym(f"q{i}", nq) for i in range(N + 1)]
         Us = [ca.MX.sym(f"qd{i}", nq) for i in range(N)]
         Q = ca.horzcat(*Qs[1:])  # (n, N)
-        times = tp + self.h * ca.DM(np.arange(1, N + 1)).T  # (1, N)
+        times = tp + ca.DM(self.tau[1:]).T  # (1, N)
         res, phi = self.stage.map(N)(Q, times)  # (5, N), (1, N)
+        res = res - ca.DM(self.decay) * ca.repmat(e0, 1, N)  # e_i - (1 - k h)^i e_0
         w, g = [Qs[0]], []
         for i in range(N):
             w += [Us[i], Qs[i + 1]]
-            g.append(Qs[i + 1] - Qs[i] - self.h * Us[i])
+            g.append(Qs[i + 1] - Qs[i] - float(self.hs[i]) * Us[i])
             if i > 0:
                 g.append(res[:, i - 1])
         g.append(res[:, N - 1])
         self.w_sym = ca.vertcat(*w)
-        self.p_sym = tp
+        self.p_sym = ca.vertcat(tp, e0)
+        self.n_p = 1 + N_EQ
         U = ca.horzcat(*Us)
         self.f_sym = (-ca.sum2(phi) / (N * self.scale)
                       + ca.sum2(ca.DM(reg).T @ (U * U)) / N)
@@ -129,7 +162,6 @@ class HorizonNLP:
         # multipliers (N+1 rows), and per stage [controls' bounds, dynamics, tasks] (N rows)
         self.lam_rows_q = self.iq  # (N+1, n)
         self.lam_rows_u = np.hstack([self.iu, self.nw + self.idyn, self.nw + self.ieq])  # (N, 2n+5)
-        self._ar = np.arange(N + 1, dtype=float)
         self._neg_qd_max = -np.asarray(problem.qd_max, dtype=float)
         # constant bounds; q_0 and qd_0 are set per tick
         pb = problem
@@ -141,9 +173,13 @@ class HorizonNLP:
         self.ubx[self.iu] = pb.qd_max
         self.post_function = self._post_function()
         self._post: Any = None
+        qs, ts = ca.SX.sym("q", nq), ca.SX.sym("t")
+        self.error_function = ca.Function(
+            "mpc_task_error", [qs, ts], [ca.densify(self.stage(qs, ts)[0])], ["q", "t"], ["e"])
+        self._error: Any = None
 
     def _post_function(self) -> ca.Function:
-        """``(w, t, lam_g, lam_x, lbx, ubx) -> (x, clipped, primal, dual, compl)`` of one solve.
+        """``(w, p, lam_g, lam_x, lbx, ubx) -> (x, clipped, primal, dual, compl)`` of one solve.
 
         ``x``: the command qd_0 clipped into [lbx, ubx] of qd_0 (the tick box Omega) and
         ``clipped`` how far (inf-norm); the KKT residuals of the scaled NLP with the
@@ -152,7 +188,7 @@ class HorizonNLP:
         inf-norm, compl = ``max_i |lam_x,i| * slack_i`` (slack to the bound lam_x,i pushes on).
         """
         nw, ng, nq = self.nw, self.ng, self.problem.robot.nq
-        w, t = self.w_sym, self.p_sym
+        w, p = self.w_sym, self.p_sym
         lg, lx = ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nw)
         lb, ub = ca.MX.sym("lbx", nw), ca.MX.sym("ubx", nw)
         g = self.g_sym
@@ -164,9 +200,27 @@ class HorizonNLP:
         x = ca.fmin(ca.fmax(u0, lb[nq:2 * nq]), ub[nq:2 * nq])
         outs = [x, ca.mmax(ca.fabs(x - u0)), primal, ca.mmax(ca.fabs(grad)),
                 ca.mmax(ca.fabs(lx) * ca.fabs(slack))]
-        return ca.Function("mpc_post", [w, t, lg, lx, lb, ub], [ca.densify(o) for o in outs],
-                           ["w", "t", "lam_g", "lam_x", "lbx", "ubx"],
+        return ca.Function("mpc_post", [w, p, lg, lx, lb, ub], [ca.densify(o) for o in outs],
+                           ["w", "p", "lam_g", "lam_x", "lbx", "ubx"],
                            ["x", "clipped", "primal", "dual", "compl"])
+
+    def errors_into(self, q: np.ndarray, t: float, p: np.ndarray) -> None:
+        """Write the NLP parameters ``p = [t; e_0]`` at the measured (q, t) into ``p`` (6,).
+
+        ``e_0 = [f1(q) - X_d(t); E_rcm^tangent(q)]``: the task errors the plan contracts.
+        """
+        if self._error is None:
+            from toolkit.core.cache import FastFunction
+
+            self._error = FastFunction(self.error_function, compile=self.compiled)
+        p[0] = t
+        p[1:] = self._error(q, t)["e"]
+
+    def parameters(self, q: np.ndarray, t: float) -> np.ndarray:
+        """The NLP parameters ``[t; e_0]`` (6,) at the measured (q, t) (a new array)."""
+        p = np.empty(self.n_p)
+        self.errors_into(np.asarray(q, dtype=float), float(t), p)
+        return p
 
     def box(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The tick box Omega at q: ``max(-qd_max, alpha (q_min - q)) <= qd <= min(...)``."""
@@ -199,20 +253,20 @@ class HorizonNLP:
         return w
 
     def initial_guess(self, q: np.ndarray, t: float) -> np.ndarray:
-        """A pointwise-feasible w: each q_i is the projection of q_{i-1} onto the tasks at t + i h."""
+        """A pointwise-feasible w: each q_i is the projection of q_{i-1} onto the path at its knot."""
         pb = self.problem
         st = StageFunctions(pb, self.objective)
         Q = np.empty((self.N + 1, pb.robot.nq))
         Q[0] = q
-        Xd = pb.trajectory.sample(t + self.h * np.arange(self.N + 1))
+        Xd = pb.trajectory.sample(t + self.tau)
         for i in range(1, self.N + 1):
             Q[i] = project_to_constraints(st, Q[i - 1], Xd[i], pb.q_min, pb.q_max, 20)[0]
         return self.pack(Q, self.controls(Q))
 
     def controls(self, Q: np.ndarray) -> np.ndarray:
-        """State differences / h, clipped to the velocity bounds, (N, n)."""
+        """State differences / stage lengths, clipped to the velocity bounds, (N, n)."""
         qd = self.problem.qd_max
-        return np.clip(np.diff(Q, axis=0) / self.h, -qd, qd)
+        return np.clip(np.diff(Q, axis=0) / self.hs[:, None], -qd, qd)
 
     def shift_into(self, plan: Plan, q: np.ndarray, t: float, w: np.ndarray, lam: np.ndarray,
                    lbx: np.ndarray, ubx: np.ndarray) -> None:
@@ -221,21 +275,18 @@ class HorizonNLP:
         ``w`` (nw,), ``lam = [lam_x; lam_g]`` (nw + ng,), ``lbx, ubx`` (nw,) are overwritten
         (lbx, ubx only at q_0 and qd_0: their other entries must hold :attr:`lbx`/:attr:`ubx`).
         """
-        pb, N, n = self.problem, self.N, self.problem.robot.nq
-        s = (t - plan.t0) / self.h
-        x = self._ar + s
-        i0 = np.floor(x).astype(np.intp)
-        np.minimum(i0, N - 1, out=i0)
-        np.maximum(i0, 0, out=i0)
-        fr = (x - i0)[:, None]
+        pb, n = self.problem, self.problem.robot.nq
+        s = t - plan.t0
+        knots = self.tau + s  # the new knots on the old plan's time axis (its knots: tau)
+        i0, i1, fr = _interp_weights(self.tau, knots, extrapolate=True)
         Qp = plan.q
-        Q = Qp[i0] * (1 - fr) + Qp[i0 + 1] * fr  # linear; past the end: last velocity
+        Q = Qp[i0] * (1 - fr) + Qp[i1] * fr  # linear; past the end: last velocity
         # np.clip's semantics (max, then min), without its per-call overhead
         np.maximum(Q, pb.q_min, out=Q)
         np.minimum(Q, pb.q_max, out=Q)
         Q[0] = q
         U = np.diff(Q, axis=0)
-        U /= self.h
+        U /= self.hs[:, None]
         np.maximum(U, self._neg_qd_max, out=U)
         np.minimum(U, pb.qd_max, out=U)
         self.set_bounds(q, lbx, ubx)
@@ -244,8 +295,8 @@ class HorizonNLP:
         w[self.iq] = Q
         w[self.iu] = U
         lp = plan.lam if plan.lam is not None else np.concatenate([plan.lam_x, plan.lam_g])
-        for rows in (self.lam_rows_q, self.lam_rows_u):  # N+1 and N rows
-            j0, j1, f = _shift_weights(self._ar[:rows.shape[0]], s)
+        for rows, at in ((self.lam_rows_q, self.tau), (self.lam_rows_u, self.tau[:-1])):
+            j0, j1, f = _interp_weights(at, at + s)  # knots, and stages by their start
             lam[rows] = lp[rows[j0]] * (1 - f) + lp[rows[j1]] * f
 
     def shifted(self, plan: Plan, q: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -255,9 +306,9 @@ class HorizonNLP:
         self.shift_into(plan, np.asarray(q, float), float(t), w, lam, lbx, ubx)
         return w, lam[self.nw:], lam[:self.nw]
 
-    def residuals(self, w: np.ndarray, t: float, lam_g: np.ndarray, lam_x: np.ndarray,
+    def residuals(self, w: np.ndarray, p: np.ndarray, lam_g: np.ndarray, lam_x: np.ndarray,
                   lbx: np.ndarray, ubx: np.ndarray) -> tuple[float, float, float]:
-        """(primal, dual, complementarity) of the scaled NLP at (w, lam_g, lam_x).
+        """(primal, dual, complementarity) of the scaled NLP at (w, lam_g, lam_x), parameters p.
 
         One call of the compiled :meth:`_post_function` (the Lagrangian gradient
         ``grad f + J_g' lam_g + lam_x`` by CasADi's AD of this NLP).
@@ -266,29 +317,45 @@ class HorizonNLP:
             from toolkit.core.cache import FastFunction
 
             self._post = FastFunction(self.post_function, compile=self.compiled)
-        o = self._post(w, t, lam_g, lam_x, lbx, ubx)
+        o = self._post(w, p, lam_g, lam_x, lbx, ubx)
         return float(o["primal"]), float(o["dual"]), float(o["compl"])
 
 
-def _shift_weights(rows: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Row indices and weight of row ``k + s`` of ``K = len(rows)`` rows (linear, clamped).
+def task_gains(problem: Problem, gains: Any, h: float) -> tuple[float, float]:
+    """The contraction gains ``(k1, k2)`` [1/s]: ``gains`` or the problem's tick gains.
 
-    ``rows`` is ``arange(K)`` as floats. Row k of the resampled ``A`` is
-    ``A[j0] * (1 - f) + A[j1] * f``.
+    Raises:
+        OptionError: not two finite gains with ``0 < k h <= 1`` (a factor 1 - k h in [0, 1)).
     """
-    K = rows.shape[0]
-    x = rows + s
-    np.maximum(x, 0, out=x)
-    np.minimum(x, K - 1, out=x)
-    j0 = x.astype(np.intp)  # x >= 0: truncation is the floor
-    np.minimum(j0, max(K - 2, 0), out=j0)
+    if gains is None:
+        w = problem.qp_params
+        gains = (w.k1, w.k2 if w.k2 is not None else w.k1)
+    try:
+        k = np.broadcast_to(np.asarray(gains, dtype=float), (2,))
+    except (TypeError, ValueError) as e:
+        raise OptionError(f"task gains must be a number or two numbers [1/s], got {gains!r}") from e
+    if not (np.all(np.isfinite(k)) and np.all(k > 0) and np.all(k * h <= 1.0 + 1e-12)):
+        raise OptionError(f"task gains must satisfy 0 < k stage_dt <= 1 (stage_dt = {h:g} s), "
+                          f"got {gains!r}")
+    return float(k[0]), float(k[1])
+
+
+def _interp_weights(x: np.ndarray, y: np.ndarray, extrapolate: bool = False
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Indices and weights of linear interpolation of rows at ``x`` (K,) to the times ``y``.
+
+    Row ``k`` of the result is ``A[j0] * (1 - f) + A[j1] * f``; ``f`` is clamped to [0, 1]
+    unless ``extrapolate`` (then past the last row: the last interval's slope).
+    """
+    K = x.shape[0]
+    if K < 2:
+        z = np.zeros(y.shape[0], dtype=np.intp)
+        return z, z, np.zeros((y.shape[0], 1))
+    j0 = np.searchsorted(x, y, side="right") - 1
+    np.clip(j0, 0, K - 2, out=j0)
     j1 = j0 + 1
-    np.minimum(j1, K - 1, out=j1)
-    return j0, j1, (x - j0)[:, None]
-
-
-def _shift_rows(A: np.ndarray, s: float) -> np.ndarray:
-    """Rows of ``A`` (K, n) resampled at row index ``k + s`` (linear, clamped at the end)."""
-    j0, j1, f = _shift_weights(np.arange(A.shape[0], dtype=float), s)
-    return A[j0] * (1 - f) + A[j1] * f
-
+    f = (y - x[j0]) / (x[j1] - x[j0])
+    np.maximum(f, 0.0, out=f)
+    if not extrapolate:
+        np.minimum(f, 1.0, out=f)
+    return j0, j1, f[:, None]

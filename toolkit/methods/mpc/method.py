@@ -32,8 +32,32 @@ _DEFAULTS: dict[str, Any] = {
     "solver_options": None,  # dict passed to the solver (its own option names)
     "tol": None,  # mpc: solver tolerance (1e-8); mpc-rti: sqpmethod tol_pr/tol_du (1e-6)
     "qd_reg": None,  # velocity regularisation weights (n,) or a float; None: 1e-3 on the last joint
+    "gains": None,  # task contraction gains (k1, k2) [1/s] or one number; None: the tick's k1, k2
     "compile": True,  # compile the solvers' oracles to C, cached on disk (needs a C compiler)
 }
+
+
+#: Solve outcomes whose iterate is commanded (RTI: ``inaccurate`` is one SQP step).
+SOLVED = frozenset({Status.OPTIMAL, Status.INACCURATE})
+#: [m, rad] A plan is feasible when its constraints (tasks, dynamics) hold to this.
+PLAN_PRIMAL_TOL = 1e-6
+
+
+def usable(plan: Plan, rti: bool) -> bool:
+    """Whether a solve's plan is followed.
+
+    RTI: the SQP step was taken (optimal or inaccurate) and is finite -- one step need not
+    be feasible yet, the next ones continue from it. Converged mode: also feasible (a solver
+    stopped at its iteration limit far from feasibility has failed). Anything else is a
+    failed solve: the tick commands the last feasible plan's tail.
+    """
+    ok = plan.status in SOLVED and math.isfinite(plan.primal)
+    return ok and (rti or plan.primal <= PLAN_PRIMAL_TOL)
+
+
+def feasible(plan: Plan) -> bool:
+    """Whether a usable plan meets its constraints to :data:`PLAN_PRIMAL_TOL` (a fallback's source)."""
+    return plan.status in SOLVED and math.isfinite(plan.primal) and plan.primal <= PLAN_PRIMAL_TOL
 
 
 class Mpc(Method):
@@ -71,12 +95,13 @@ class Mpc(Method):
             raise OptionError("solver_options must be a dict")
         t0 = time.perf_counter()
         self.nlp = HorizonNLP(problem, opts["N"], h, opts["objective"], bool(opts["compile"]),
-                              opts["qd_reg"])
+                              opts["qd_reg"], opts["gains"], first_stage=self.replan * problem.dt)
         self.solver_name = self._check_solver()
         self.t_build = time.perf_counter() - t0
         self.compile_cached: bool | None = None
         self.solver: BufferedSolver | None = None
-        self.plan: Plan | None = None
+        self.plan: Plan | None = None  # the warm start of the next solve
+        self._feasible: Plan | None = None  # the last feasible plan (the fallback's tail)
         self._k_plan = -1
 
     # -- solver construction
@@ -135,14 +160,14 @@ class Mpc(Method):
     def reset(self, q0: np.ndarray) -> None:
         """Forget the plan; the next tick solves from the pointwise-feasible guess."""
         self.build()
-        self.plan = None
+        self.plan = self._feasible = None
         self._k_plan = -1
 
     def _warm(self, q: np.ndarray, t: float) -> None:
         """Fill the solver's input buffers at (q, t): the shifted plan, or the initial guess."""
         s = self.solver
         assert s is not None
-        s.p[0] = t
+        self.nlp.errors_into(q, t, s.p)
         if self.plan is None:
             s.x0[:] = self.nlp.initial_guess(q, t)
             s.lam0[:] = 0.0
@@ -164,10 +189,22 @@ class Mpc(Method):
             s.lam[:] = 0.0
         self._post.run()  # the command and the residuals, from the solver's output buffers
         w, lam = s.x.copy(), s.lam.copy()
-        plan = Plan(t0=float(t), h=nlp.h, q=w[nlp.iq], qdot=w[nlp.iu], w=w,
+        plan = Plan(t0=float(t), h=nlp.h, tau=nlp.tau, q=w[nlp.iq], qdot=w[nlp.iu], w=w,
                     lam_g=lam[nlp.nw:], lam_x=lam[:nlp.nw], status=status,
-                    return_status=str(stats.get("return_status", "unknown")), lam=lam)
+                    return_status=str(stats.get("return_status", "unknown")), lam=lam,
+                    p=s.p.copy(), primal=float(self._post_out["primal"]))
         return plan, stats, t_solve
+
+    def _tail(self, t: float, q: np.ndarray) -> tuple[np.ndarray, int, float]:
+        """The current plan's velocity at time t (the stage containing it), clipped into Omega(q).
+
+        Returns the command, the stage index and how far it was clipped (inf-norm).
+        """
+        assert self.plan is not None
+        j = self.plan.stage_at(t)
+        raw = self.plan.qdot[j]
+        x = np.clip(raw, *self.nlp.box(q))
+        return x, j, float(np.max(np.abs(x - raw)))
 
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         q = np.asarray(q, dtype=float)
@@ -178,31 +215,44 @@ class Mpc(Method):
         due = self.plan is None or k - self._k_plan >= self.replan or k < self._k_plan
         if not due:
             assert self.plan is not None
-            j = min(int(math.floor((t - self.plan.t0) / nlp.h + 1e-9)), nlp.N - 1)
-            lb, ub = nlp.box(q)
-            raw = self.plan.qdot[max(j, 0)]
-            x = np.clip(raw, lb, ub)
+            x, j, clipped = self._tail(t, q)
             return TickSolution(x=x, status=self.plan.status, build_time=time.perf_counter() - t0,
                                 extras={"replanned": False, "stage": j,
                                         "return_status": self.plan.return_status,
-                                        "clipped": float(np.max(np.abs(x - raw)))})
+                                        "clipped": clipped})
         self.build()
         self._warm(q, t)
         t1 = time.perf_counter()
         plan, stats, t_solve = self._solve(t)
-        self.plan, self._k_plan = plan, k
         o = self._post_out
-        extras = {"replanned": True, "iterations": int(stats.get("iter_count", -1)),
-                  "return_status": plan.return_status,
-                  "unified_status": str(stats.get("unified_return_status", "")),
-                  "solver": self.solver_name,
-                  "t_solve": t_solve, "clipped": float(o["clipped"])}
-        if plan.status is Status.NAN:
-            return TickSolution(x=np.zeros(self.nq), status=Status.NAN, extras=extras)
-        return TickSolution(x=o["x"].copy(), status=plan.status, build_time=t1 - t0,
-                            solve_time=time.perf_counter() - t1, primal_residual=float(o["primal"]),
-                            dual_residual=float(o["dual"]), duality_gap=float(o["compl"]),
-                            extras=extras)
+        extras: dict[str, Any] = {
+            "replanned": True, "iterations": int(stats.get("iter_count", -1)),
+            "return_status": plan.return_status,
+            "unified_status": str(stats.get("unified_return_status", "")),
+            "solver": self.solver_name, "t_solve": t_solve, "clipped": float(o["clipped"])}
+        residuals = {"primal_residual": float(o["primal"]), "dual_residual": float(o["dual"]),
+                     "duality_gap": float(o["compl"])}
+        if usable(plan, self.rti):
+            self.plan, self._k_plan = plan, k
+            if feasible(plan):
+                self._feasible = plan
+            return TickSolution(x=o["x"].copy(), status=plan.status, build_time=t1 - t0,
+                                solve_time=time.perf_counter() - t1, extras=extras, **residuals)
+        # A failed solve: the last feasible plan's shifted tail is commanded, the solver's word
+        # is kept (never a success), and that plan is the warm start of the next solve.
+        status = plan.status if plan.status not in SOLVED else (
+            Status.NAN if not math.isfinite(plan.primal) else Status.FAILED)
+        if status is Status.NAN:
+            residuals = {}
+        self.plan = self._feasible
+        if self.plan is None:
+            x, extras["fallback"] = np.clip(np.zeros(self.nq), *nlp.box(q)), "hold"
+        else:
+            x, j, clipped = self._tail(t, q)
+            extras.update({"fallback": "plan_tail", "stage": j, "clipped": clipped,
+                           "plan_age_s": float(t - self.plan.t0)})
+        return TickSolution(x=x, status=status, build_time=t1 - t0,
+                            solve_time=time.perf_counter() - t1, extras=extras, **residuals)
 
     def solve_at(self, q: np.ndarray, t: float, iterations: int = 1) -> list[Plan]:
         """Solve ``iterations`` times at a fixed (q, t), each from the previous plan (tests, studies).
@@ -214,8 +264,12 @@ class Mpc(Method):
         out = []
         for _ in range(iterations):
             self._warm(np.asarray(q, float), float(t))
-            self.plan = self._solve(float(t))[0]
-            out.append(self.plan)
+            plan = self._solve(float(t))[0]
+            if usable(plan, self.rti) or self.plan is None:
+                self.plan = plan
+                if feasible(plan):
+                    self._feasible = plan
+            out.append(plan)
         return out
 
     def floor_calls(self, q: np.ndarray, t: float) -> dict[str, Any]:
@@ -243,7 +297,8 @@ class Mpc(Method):
         """Horizon, stage length, replanning, solver and build time."""
         m = super().meta()
         m.update({"mode": "rti" if self.rti else "converged", "N": self.nlp.N,
-                  "stage_dt": self.nlp.h, "horizon_s": self.nlp.N * self.nlp.h,
+                  "stage_dt": self.nlp.h, "first_stage_dt": float(self.nlp.hs[0]),
+                  "horizon_s": float(self.nlp.tau[-1]), "gains": list(self.nlp.gains),
                   "replan": self.replan, "objective": self.nlp.objective,
                   "qd_reg": self.nlp.qd_reg.tolist(),
                   "solver": self.solver_name, "t_build": self.t_build,
@@ -299,7 +354,8 @@ class MpcRti(Mpc):
         super().reset(q0)
         q0 = np.asarray(q0, dtype=float)
         lbx, ubx = self.nlp.bounds(q0)
-        sol = self._init_solver(x0=self.nlp.initial_guess(q0, 0.0), p=0.0, lbx=lbx, ubx=ubx,
+        p = self.nlp.parameters(q0, 0.0)
+        sol = self._init_solver(x0=self.nlp.initial_guess(q0, 0.0), p=p, lbx=lbx, ubx=ubx,
                                 lbg=0.0, ubg=0.0)
         w = np.asarray(sol["x"]).ravel()
         if not np.all(np.isfinite(w)):
@@ -307,9 +363,13 @@ class MpcRti(Mpc):
         st = self._init_solver.stats()
         lam_x, lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
         lam = np.concatenate([lam_x, lam_g])
-        self.plan = Plan(t0=0.0, h=self.nlp.h, q=w[self.nlp.iq].copy(), qdot=w[self.nlp.iu].copy(),
-                         w=w, lam_g=lam[self.nlp.nw:], lam_x=lam[:self.nlp.nw],
-                         status=map_status(st),
-                         return_status=str(st.get("return_status", "unknown")), lam=lam)
-        self._k_plan = -self.replan  # the first tick re-solves (one iteration) from this plan
+        nw = self.nlp.nw
+        plan = Plan(t0=0.0, h=self.nlp.h, tau=self.nlp.tau, q=w[self.nlp.iq].copy(),
+                    qdot=w[self.nlp.iu].copy(), w=w, lam_g=lam[nw:], lam_x=lam[:nw], status=map_status(st),
+                    return_status=str(st.get("return_status", "unknown")), lam=lam, p=p,
+                    primal=self.nlp.residuals(w, p, lam[nw:], lam[:nw], lbx, ubx)[0])
+        if usable(plan, rti=False):  # else the first tick starts from the projection guess
+            self.plan = plan
+            self._feasible = plan if feasible(plan) else None
+            self._k_plan = -self.replan  # the first tick re-solves (one iteration) from it
 
