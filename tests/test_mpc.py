@@ -89,6 +89,64 @@ def test_unsolvable_tick_is_not_optimal_and_keeps_the_solver_status():
     assert np.all(np.abs(sol.x) <= 1e-4 + 1e-12)  # the command stays inside the box
 
 
+def test_task_errors_contract_at_the_tick_gains_from_an_off_target_start():
+    # q0 off the path (joint 1 turned by 0.01 rad): tracking and RCM errors both start at
+    # the mm level. The first stage is the tick, held exactly by the kinematic plant, so the
+    # errors follow e_k = (1 - k dt)^k e_0 -- the tick law (20) with k1, k2 -- not dead-beat.
+    pr = _problem(duration=0.05)
+    q0 = pr.q0.copy()
+    q0[0] += 0.01
+    pr = pr.with_(q0=q0)
+    r = run(pr, Mpc(pr, N=4, solver="ipopt", compile=False), check_feasibility=False)
+    assert set(r.series["status"]) == {"optimal"}
+    trk, rcm = r.series["tracking_error"], r.series["rcm_error"]
+    assert trk[0] > 1e-3 and rcm[0] > 1e-4
+    k = np.arange(len(trk))
+    c1, c2 = 1 - pr.qp_params.k1 * pr.dt, 1 - pr.qp_params.k2 * pr.dt
+    assert np.max(np.abs(trk - c1 ** k * trk[0])) <= 1e-8
+    assert np.max(np.abs(rcm - c2 ** k * rcm[0])) <= 1e-8
+    # dead-beat (k = 1/h, the former hard stage equalities) is the same NLP with other gains:
+    # removing the mm error within one 1 ms stage needs more than qd_max, so it has no solution
+    m = Mpc(pr, N=4, stage_dt=pr.dt, solver="ipopt", compile=False, gains=1.0 / pr.dt,
+            solver_options={"max_iter": 50})
+    m.reset(pr.q0)
+    sol = m.step(0, 0.0, pr.q0)
+    assert not sol.found and sol.extras["fallback"] == "hold"
+
+
+@pytest.mark.parametrize("cls", [Mpc, MpcRti])
+def test_failed_solve_commands_the_last_feasible_plans_tail_and_says_so(cls):
+    pr = _problem(duration=0.01)
+    m = cls(pr, N=3, compile=False, **({"solver": "ipopt", "solver_options": {"max_iter": 30}}
+                                        if cls is Mpc else {}))
+    m.reset(pr.q0)
+    q = pr.q0.copy()
+    for k in range(3):
+        sol = m.step(k, k * pr.dt, q)
+        assert sol.found, sol.status
+        q = q + pr.dt * sol.x
+    good = m.plan
+    # a state 0.05 rad beyond joint 1's upper limit: no velocity within qd_max brings q_1
+    # back inside the position limits in one tick, so the NLP has no solution
+    bad = q.copy()
+    bad[0] = pr.q_max[0] + 0.05
+    t = 3 * pr.dt
+    sol = m.step(3, t, bad)
+    assert not sol.found and sol.status in (Status.INFEASIBLE, Status.FAILED), sol.status
+    assert sol.extras["fallback"] == "plan_tail"
+    assert sol.extras["plan_age_s"] == pytest.approx(t - good.t0)
+    assert m.plan is good  # the failed iterate is not the next warm start
+    j = int(np.searchsorted(good.tau, t - good.t0 + 1e-9, side="right")) - 1
+    lb = np.maximum(-pr.qd_max, pr.alpha * (pr.q_min - bad))
+    ub = np.minimum(pr.qd_max, pr.alpha * (pr.q_max - bad))
+    assert np.array_equal(sol.x, np.clip(good.qdot[min(j, 2)], lb, ub))
+    # back on the path, the next solve starts from that plan (two ticks old) and solves
+    # (RTI: one SQP step, optimal or inaccurate by its KKT residuals)
+    sol = m.step(4, 4 * pr.dt, q + pr.dt * good.qdot[good.stage_at(4 * pr.dt)])
+    assert sol.status in (Status.OPTIMAL, Status.INACCURATE) and "fallback" not in sol.extras
+    assert sol.primal_residual < 1e-8 and m.plan.t0 == 4 * pr.dt
+
+
 def test_status_map():
     assert map_status({"return_status": "Solve_Succeeded"}) is Status.OPTIMAL
     assert map_status({"return_status": "Maximum_Iterations_Exceeded"}) is Status.INACCURATE
@@ -167,7 +225,8 @@ def test_unknown_and_bad_options_rejected():
     with pytest.raises(OptionError, match="no option"):
         make_method("mpc-rti", pr, max_iter=3)
     for bad in ({"N": 0}, {"N": 2.5}, {"stage_dt": -1.0}, {"replan": 0}, {"objective": "mean"},
-                {"solver": "snopt"}, {"solver_options": 3}, {"qd_reg": -1.0}, {"qd_reg": [1, 2]}):
+                {"solver": "snopt"}, {"solver_options": 3}, {"qd_reg": -1.0}, {"qd_reg": [1, 2]},
+                {"gains": 0.0}, {"gains": 200.0}, {"gains": [1, 2, 3]}, {"gains": "k"}):
         with pytest.raises(OptionError):
             Mpc(pr, compile=False, **bad)
     with pytest.raises(OptionError):

@@ -180,11 +180,17 @@ class Mpc(Method):
         s, nlp = self.solver, self.nlp
         assert s is not None
         t1 = time.perf_counter()
-        stats = s.solve()
+        try:
+            stats = s.solve()
+            status = map_status(stats)
+        except RuntimeError as e:  # the QP subproblem of an SQP step failed (error_on_fail)
+            stats = {"return_status": f"QP failed: {str(e).splitlines()[0][:120]}"}
+            status = Status.FAILED
+            s.x[:] = np.nan
         t_solve = time.perf_counter() - t1
-        status = map_status(stats)
-        if not math.isfinite(float(np.sum(s.x)) + float(np.sum(s.lam))):
-            status = Status.NAN
+        valid = math.isfinite(float(np.sum(s.x)) + float(np.sum(s.lam)))
+        if not valid:  # no point: the residuals below are the warm start's, not reported
+            status = Status.FAILED if status is Status.FAILED else Status.NAN
             s.x[:] = s.x0
             s.lam[:] = 0.0
         self._post.run()  # the command and the residuals, from the solver's output buffers
@@ -192,7 +198,7 @@ class Mpc(Method):
         plan = Plan(t0=float(t), h=nlp.h, tau=nlp.tau, q=w[nlp.iq], qdot=w[nlp.iu], w=w,
                     lam_g=lam[nlp.nw:], lam_x=lam[:nlp.nw], status=status,
                     return_status=str(stats.get("return_status", "unknown")), lam=lam,
-                    p=s.p.copy(), primal=float(self._post_out["primal"]))
+                    p=s.p.copy(), primal=float(self._post_out["primal"]) if valid else math.nan)
         return plan, stats, t_solve
 
     def _tail(self, t: float, q: np.ndarray) -> tuple[np.ndarray, int, float]:
@@ -242,7 +248,7 @@ class Mpc(Method):
         # is kept (never a success), and that plan is the warm start of the next solve.
         status = plan.status if plan.status not in SOLVED else (
             Status.NAN if not math.isfinite(plan.primal) else Status.FAILED)
-        if status is Status.NAN:
+        if not math.isfinite(plan.primal):
             residuals = {}
         self.plan = self._feasible
         if self.plan is None:
@@ -329,7 +335,7 @@ class MpcRti(Mpc):
     def _build_solver(self) -> tuple[ca.Function, bool | None]:
         o, qp = self.opts, self.qp_solver
         tol = 1e-6 if o["tol"] is None else float(o["tol"])
-        qp_opts: dict[str, Any] = {"error_on_fail": False}
+        qp_opts: dict[str, Any] = {"error_on_fail": True}
         if qp == "qrqp":
             qp_opts.update({"print_iter": False, "print_header": False})
         elif qp == "osqp":
