@@ -29,9 +29,12 @@ rows on ``q̈``. The incision spring is not in the model: it acts as a disturban
 **Bounds.** Joint positions and velocities become acceleration bounds through the toolkit's
 joint-limit box of the *next* velocity: ``q̇ + T q̈`` must lie in
 ``[max(-q̇_max, α (q_min - q)), min(q̇_max, α (q_max - q))]``, i.e.
-``(lb_v - q̇) / T <= q̈ <= (ub_v - q̇) / T`` with ``T`` = ``limit_horizon`` (default the tick dt:
-the exact condition for the velocity after one tick; from inside the box any ``T >= dt``
-keeps it inside). Torque limits: ``-m τ_max - h - F_v q̇ <= M q̈ <= m τ_max - h - F_v q̇``
+``(lb_v - q̇) / T <= q̈ <= (ub_v - q̇) / T`` with ``T`` = ``limit_horizon``, default ``10 dt``.
+From inside the box any ``T >= dt`` keeps the next velocity inside (``q̇ + dt q̈`` moves a
+fraction ``dt / T`` of the way to the bound); a velocity already outside it (after a
+disturbance) is brought back within ``T`` instead of in one tick, which with ``T = dt`` asks
+for more torque than the limits give as soon as the excess is a few tenths of a rad/s (then
+the tick is infeasible and falls back). Torque limits: ``-m τ_max - h - F_v q̇ <= M q̈ <= m τ_max - h - F_v q̇``
 (``m`` = ``torque_margin``, τ_max the URDF effort).
 """
 
@@ -74,7 +77,7 @@ class TaskSpaceID(Method):
 
     Options (:data:`COMMON_DEFAULTS`): ``kp_tip`` [1/s²], ``kd_tip`` [1/s] (T1 PD),
     ``kp_rcm``, ``kd_rcm`` (T2 PD), ``kd_post`` [1/s], ``kp_post`` [1/s²] (T3), ``k_mu`` (T3
-    velocity gain, default h0/h1), ``limit_horizon`` [s] (default dt), ``torque_margin``
+    velocity gain, default h0/h1), ``limit_horizon`` [s] (default 10 dt), ``torque_margin``
     (fraction of the effort limits, default 1), ``friction`` (feed the viscous friction
     forward, default True), ``solver`` (``proxqp`` or ``daqp``), ``eps`` (solver tolerance),
     ``status_tol`` (KKT residual of an ``optimal`` tick), ``max_iter``, ``compile`` (compile
@@ -101,8 +104,8 @@ class TaskSpaceID(Method):
         self.k_mu = (float(w.h0) / float(w.h1) if w.h1 else 0.0) if o["k_mu"] is None \
             else _positive("k_mu", o["k_mu"])
         self.dt = float(problem.dt)
-        self.T = self.dt if o["limit_horizon"] is None else _positive("limit_horizon",
-                                                                      o["limit_horizon"], zero=False)
+        self.T = 10.0 * self.dt if o["limit_horizon"] is None else _positive(
+            "limit_horizon", o["limit_horizon"], zero=False)
         margin = _positive("torque_margin", o["torque_margin"], zero=False)
         d = problem.dynamics
         dyn = build_dynamics_model(problem.robot, tool_mass=d.tool_mass, armature=tuple(d.armature))

@@ -14,10 +14,26 @@ programming", 2014)::
 Each level's optimum becomes an equality for the next: its achieved task value
 ``J x_k = b_k + r_k``, which is ``b_k`` when the level is feasible and its least-squares
 residual ``r_k`` when it is not (an acceleration the limits forbid), so a lower level can
-never degrade a higher one. ``reg`` (default 1e-9) only makes levels 1 and 2 strictly convex;
-the achieved task value of a least-squares level is unique anyway. The command is
-``τ = M x_3 + h + F_v q̇``. Each level is a persistent ProxSuite (or DAQP) QP on preallocated
-buffers (:class:`toolkit.methods.torque.qp.DenseQP`).
+never degrade a higher one. The bounds active at a level's optimum with a nonzero
+multiplier (above :data:`ACTIVE_DUAL`) are held too: every optimal point of a convex QP has
+the same multipliers, so they stay active on the level's whole optimal set (this is the
+lexicographic cascade of Kanoun et al. and Escande et al.). The held rows are eliminated, not
+passed to the solver: level 2 solves for ``x = x_1 + Z z`` with ``Z`` the right singular
+vectors of the held rows ``[J_T; active bounds]`` beyond their rank (so they keep their values
+exactly), level 3 likewise with ``[J_T; J_rcm; the active bounds of levels 1 and 2]``; the
+torque and joint-limit bounds become general rows ``C Z z`` in z, and a level whose held rows
+have rank n has no freedom left (its point is the previous level's; ``extras["level_status"]``
+says so). (Kept as equality rows, the cascade failed: on a tick whose torque limits bind, 3
+equalities and 5 active bounds on 7 unknowns left level 2 a feasible set so thin that ProxSuite
+and DAQP both reported it primal infeasible, although ``x_1`` met it.) Levels 2 and 3 widen the
+bounds by ``bound_slack`` and twice it (1e-7 N m and rad/s²) so that ``z = 0`` (the earlier
+point, which meets its bounds to the solver's tolerance only) is strictly feasible; the
+torque then exceeds the limits by at most twice that slack. ``reg`` (default 1e-9) makes
+levels 1 and 2 strictly convex (the achieved task value of a least-squares level is unique
+anyway; the term pulls each level's point towards small accelerations by O(reg)). The
+command is ``τ = M x_3 + h + F_v q̇``. Each level is a persistent ProxSuite (or DAQP) QP on
+preallocated buffers (:class:`toolkit.methods.torque.qp.DenseQP`), one per level and number
+of free dimensions.
 
 **Status.** ``optimal`` when every level is certified by its solver with KKT residuals
 (recomputed from its buffers) within ``status_tol``; ``inaccurate`` when all are certified
@@ -42,16 +58,20 @@ from toolkit.methods.torque.qp import DenseQP
 from toolkit.problem import Problem
 
 _INFEASIBLE = ("PROXQP_PRIMAL_INFEASIBLE", "daqp exitflag -1")
+#: A bound whose multiplier exceeds this at a level's optimum stays active for the lower levels.
+ACTIVE_DUAL = 1e-9
 
 
 class Hqp(TaskSpaceID):
     """Strict-priority cascade tip > RCM > T3 (module docstring).
 
-    Options beyond :class:`~toolkit.methods.torque.base.TaskSpaceID`'s: ``reg`` (default 1e-9).
+    Options beyond :class:`~toolkit.methods.torque.base.TaskSpaceID`'s: ``reg`` (default 1e-9),
+    ``bound_slack`` (default 1e-7, in N m and rad/s²: how much levels 2 and 3 widen the torque
+    and acceleration bounds so that the earlier level's point stays feasible).
     """
 
     name = "hqp"
-    extra_defaults = {"reg": 1e-9}
+    extra_defaults = {"reg": 1e-9, "bound_slack": 1e-7}
 
     def __init__(self, problem: Problem, **options: Any):
         super().__init__(problem, **options)
@@ -59,46 +79,91 @@ class Hqp(TaskSpaceID):
         if not np.isfinite(reg) or reg < 0:
             raise OptionError(f"reg must be >= 0, got {self.o['reg']!r}")
         self.reg = reg
+        self.slack = float(self.o["bound_slack"])
+        if not np.isfinite(self.slack) or self.slack < 0:
+            raise OptionError(f"bound_slack must be >= 0, got {self.o['bound_slack']!r}")
         n = self.nq
-        kw = {"solver": self.o["solver"], "eps": float(self.o["eps"]), "max_iter": self.o["max_iter"]}
-        self.levels = [DenseQP(n, 0, n, **kw), DenseQP(n, 3, n, **kw), DenseQP(n, 5, n, **kw)]
-        self.fallback = DenseQP(n, 0, n, **kw)
+        self._kw = {"solver": self.o["solver"], "eps": float(self.o["eps"]),
+                    "max_iter": self.o["max_iter"]}
+        # level 1 in x (n) with the box; levels 2, 3 in z (the free dimensions left), the
+        # bounds as 2n rows; one persistent QP per (level, dimension), made when first needed
+        self.levels: dict[tuple[int, int], DenseQP] = {(0, n): DenseQP(n, 0, n, **self._kw)}
+        self.fallback = DenseQP(n, 0, n, **self._kw)
         self._eye = np.eye(n)
+        self.Z: list[np.ndarray] = [self._eye, self._eye, self._eye]
 
     def reset(self, q0: np.ndarray) -> None:
         """Posture target q0; every level starts cold."""
         super().reset(q0)
-        for qp in (*self.levels, self.fallback):
+        for qp in (*self.levels.values(), self.fallback):
             qp.forget()
 
-    def _bounds(self, qp: DenseQP) -> None:
-        qp.C[:] = self.M
-        qp.l[:] = self.tl
-        qp.u[:] = self.tu
-        qp.lb[:] = self.lb
-        qp.ub[:] = self.ub
+    def _objective(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Level i's cost in x: (H, g) of ``1/2 |A_i x - b_i|^2 (+ reg/2 |x|^2)``."""
+        if i == 2:
+            return self._eye, -self.b3
+        Ji, bi = ((self.frames.J, self.b1), (self.frames.J_rcm, self.b2))[i]
+        return Ji.T @ Ji + self.reg * self._eye, -(Ji.T @ bi)
 
-    def fill_level(self, i: int, prev: list[np.ndarray]) -> DenseQP:
-        """Write level ``i`` (0, 1, 2) into its buffers, given the earlier levels' points."""
-        qp = self.levels[i]
-        J, Jr = self.frames.J, self.frames.J_rcm
-        rows = (J, Jr)
-        if i < 2:
-            Ji, bi = rows[i], (self.b1, self.b2)[i]
-            np.multiply(self.reg, self._eye, out=qp.H)
-            qp.H += Ji.T @ Ji
-            qp.g[:] = -(Ji.T @ bi)
-        else:
-            qp.H[:] = self._eye
-            qp.g[:] = -self.b3
-        r = 0
-        for j in range(i):
-            m = rows[j].shape[0]
-            qp.A[r:r + m] = rows[j]
-            qp.b[r:r + m] = rows[j] @ prev[j]  # the achieved task value of level j
-            r += m
-        self._bounds(qp)
+    def _qp(self, i: int, nz: int) -> DenseQP:
+        qp = self.levels.get((i, nz))
+        if qp is None:
+            qp = self.levels[(i, nz)] = DenseQP(nz, 0, 2 * self.nq, **self._kw)
+            qp.lb[:] = -np.inf
+            qp.ub[:] = np.inf
         return qp
+
+    def fill_level(self, i: int, prev: list[np.ndarray], fixed: np.ndarray | None = None
+                   ) -> DenseQP | None:
+        """Write level ``i`` (0, 1, 2) into its buffers; None when no freedom is left.
+
+        ``prev``: the earlier levels' points; ``fixed``: the rows (m, n) held at their value at
+        ``prev[-1]`` (the earlier tasks and the bounds active with a nonzero multiplier there).
+        """
+        H, g = self._objective(i)
+        if i == 0:
+            qp = self.levels[(0, self.nq)]
+            qp.H[:] = H
+            qp.g[:] = g
+            qp.C[:] = self.M
+            qp.l[:] = self.tl
+            qp.u[:] = self.tu
+            qp.lb[:] = self.lb
+            qp.ub[:] = self.ub
+            self.Z[0] = self._eye
+            return qp
+        assert fixed is not None
+        _, sv, Vt = np.linalg.svd(fixed)
+        rank = int(np.sum(sv > 1e-10 * max(1.0, sv[0]))) if len(sv) else 0
+        nz = self.nq - rank
+        if nz == 0:
+            return None
+        Z = Vt[rank:].T  # (n, nz): fixed @ Z = 0 to rounding
+        self.Z[i] = Z
+        qp = self._qp(i, nz)
+        x0 = prev[-1]
+        qp.H[:] = Z.T @ H @ Z
+        qp.g[:] = Z.T @ (H @ x0 + g)
+        n, d = self.nq, i * self.slack  # level 2 widens by the slack, level 3 by twice it
+        Mx = self.M @ x0
+        qp.C[:n] = self.M @ Z
+        qp.C[n:] = Z
+        qp.l[:n] = self.tl - Mx - d
+        qp.u[:n] = self.tu - Mx + d
+        qp.l[n:] = self.lb - x0 - d
+        qp.u[n:] = self.ub - x0 + d
+        return qp
+
+    def _active_rows(self, i: int, r: Any) -> np.ndarray:
+        """The x-space rows of the bounds active with a nonzero multiplier at level i's point."""
+        n = self.nq
+        if i == 0:
+            rows = [self.M[j] for j in np.nonzero(np.abs(r.z) > ACTIVE_DUAL)[0]]
+            rows += [self._eye[j] for j in np.nonzero(np.abs(r.z_box) > ACTIVE_DUAL)[0]]
+        else:
+            act = np.nonzero(np.abs(r.z) > ACTIVE_DUAL)[0]
+            rows = [self.M[j] if j < n else self._eye[j - n] for j in act]
+        return np.array(rows).reshape(-1, n)
 
     def _step(self, k: int, t: float, q: np.ndarray, qdot: np.ndarray) -> TickSolution:  # type: ignore[override]
         t0 = time.perf_counter()
@@ -113,23 +178,33 @@ class Hqp(TaskSpaceID):
         extras: dict[str, Any] = {"level_status": [], "iterations": []}
         failed_at: int | None = None
         message = ""
+        rows = (self.frames.J, self.frames.J_rcm, self._eye)
+        targets = (self.b1, self.b2, self.b3)
+        fixed = np.zeros((0, self.nq))
         for i in range(3):
             tb = time.perf_counter()
-            qp = self.fill_level(i, points)
+            qp = self.fill_level(i, points, fixed)
             build += time.perf_counter() - tb
-            r = qp.solve()
-            solve += r.solve_time
-            extras["level_status"].append(r.message)
-            extras["iterations"].append(r.iterations)
-            if not r.certified:
-                failed_at, message = i, r.message
-                break
-            res = qp.residuals(r)
-            worst = [max(a, b) for a, b in zip(worst, res)]
-            points.append(r.x)
-            level_res.append(float(np.linalg.norm((self.frames.J @ r.x - self.b1) if i == 0 else
-                                                  (self.frames.J_rcm @ r.x - self.b2) if i == 1 else
-                                                  (r.x - self.b3))))
+            if qp is None:  # the earlier levels leave no freedom: their point stands
+                extras["level_status"].append("no freedom left")
+                extras["iterations"].append(0)
+                x = points[-1]
+            else:
+                r = qp.solve()
+                solve += r.solve_time
+                extras["level_status"].append(r.message)
+                extras["iterations"].append(r.iterations)
+                if not r.certified:
+                    failed_at, message = i, r.message
+                    break
+                worst = [max(a, b) for a, b in zip(worst, qp.residuals(r))]
+                x = r.x if i == 0 else points[-1] + self.Z[i] @ r.x
+                if i < 2:
+                    fixed = np.vstack([fixed, rows[i], self._active_rows(i, r)])
+            if qp is None and i < 2:
+                fixed = np.vstack([fixed, rows[i]])
+            points.append(x)
+            level_res.append(float(np.linalg.norm(rows[i] @ x - targets[i])))
         extras["level_residuals"] = level_res
         if failed_at is None:
             x = points[-1]
@@ -149,7 +224,9 @@ class Hqp(TaskSpaceID):
         np.multiply(1e-6, self._eye, out=f.H)
         f.H += self.frames.J.T @ self.frames.J
         f.g[:] = -(self.frames.J.T @ self.b1)
-        self._bounds(f)
+        f.C[:] = self.M
+        f.l[:] = self.tl
+        f.u[:] = self.tu
         f.lb[:] = -np.inf
         f.ub[:] = np.inf
         r = f.solve()
