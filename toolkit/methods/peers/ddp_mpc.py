@@ -19,7 +19,9 @@ mass scale) and its symplectic Euler step ``v+ = v + h a``, ``q+ = q + h v+``.
 **Solvers** (``solver``): ``box-fddp`` (default; Crocoddyl's ``SolverBoxFDDP``, the torque
 limits as its control box) or ``csqp`` (mim-solvers' ``SolverCSQP``, the torque limits as
 ``ConstraintModelResidual`` rows on the control; with ``rcm = "constraint"`` the RCM error
-is an equality constraint at every node instead of a cost).
+is an equality constraint at every node after the first (x_0 is the measured state) instead
+of a cost; CSQP then converges slowly: from a state 1.3 mm off the RCM its KKT measure was
+still about 1 after 100 iterations, with the plan's RCM error at 1-8 um).
 
 **Modes** (``mode``): ``converged`` (``ddp-mpc``: iterate to the solver's stopping threshold
 ``tol``, at most ``max_iter`` iterations) or ``rti`` (``ddp-mpc-rti``: one iteration per solve
@@ -220,7 +222,7 @@ class DdpMpc(Method):
         self._last_status = Status.OK
 
     # ------------------------------------------------------------------ the problem
-    def _node(self, terminal: bool) -> tuple[Any, Any]:
+    def _node(self, terminal: bool, first: bool = False) -> tuple[Any, Any]:
         o, nv = self.o, self.model.nv
         state = self.state
         costs = crocoddyl.CostModelSum(state, nv)
@@ -242,7 +244,7 @@ class DdpMpc(Method):
             if not terminal:
                 constraints.addConstraint("tau", crocoddyl.ConstraintModelResidual(
                     state, crocoddyl.ResidualModelControl(state, nv), -self.tau_max, self.tau_max))
-            if o["rcm"] == "constraint":
+            if o["rcm"] == "constraint" and not first:  # x_0 is the measured state: no row on it
                 rc = TaskResidual(state, nv, self.model, self.problem.r_rcm,
                                   np.vstack(self.problem.robot.tangent_axes), tip=False)
                 constraints.addConstraint("rcm", crocoddyl.ConstraintModelResidual(
@@ -261,7 +263,7 @@ class DdpMpc(Method):
 
     def _build(self) -> None:
         self.state = crocoddyl.StateMultibody(self.model)
-        nodes = [self._node(False) for _ in range(self.N)]
+        nodes = [self._node(False, i == 0) for i in range(self.N)]
         term, res_t = self._node(True)
         self.running = [n[0] for n in nodes]
         self.terminal = term

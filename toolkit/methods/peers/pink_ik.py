@@ -25,7 +25,10 @@ with the tasks
 * **posture**: :class:`pink.tasks.PostureTask` towards q0, cost ``posture_cost``;
 * **manipulability**: pink's :class:`pink.tasks.ManipulabilityTask` on the tip frame, mask
   ``position`` (so its index is the toolkit's ``μ = sqrt(det(J_T J_T^T))``), cost
-  ``manipulability_cost``, rate ``manipulability_rate``; pink's gradient is pink's own;
+  ``manipulability_cost``, rate ``manipulability_rate`` [1/s]; pink's gradient is pink's own.
+  Pink's task asks ``J_m Δq = rate`` of one IK step (a displacement, not a velocity), so the
+  wrapper passes ``rate dt``: with pink's default 0.1 passed as is, the null space ran at the
+  joint-velocity limits (joints 3 and 7 at 2.23 and 3.21 rad/s on ``paper_sinusoid``);
 * **limits**: :class:`pink.limits.ConfigurationLimit` with gain ``alpha dt`` and
   :class:`pink.limits.VelocityLimit` on a model carrying the problem's limits: together the
   toolkit's joint-limit box ``max(-qd_max, alpha (q_min - q)) <= q̇ <= min(qd_max, alpha (q_max - q))``.
@@ -34,9 +37,10 @@ k1, k2 are the problem's (``qp_params``); the posture, manipulability and dampin
 pink's and are not matched to the toolkit's T3 gain (the run reports μ).
 
 **Status.** ``optimal`` when qpsolvers finds a solution whose KKT residuals (qpsolvers'
-definitions, on pink's QP) are within ``eps``; ``inaccurate`` when found but not within it;
-``infeasible`` when pink's QP has no solution, then the command is the same QP with the
-constraint tasks moved into the cost (``fallback``), or zero when that fails too.
+definitions, on pink's QP, whose unknown is the displacement) are within ``eps dt``;
+``inaccurate`` when found but not within it; ``infeasible`` when pink's QP has no solution,
+then the command is the same QP with the constraint tasks moved into the cost
+(``fallback``), or zero when that fails too.
 """
 
 from __future__ import annotations
@@ -141,9 +145,10 @@ class PinkIK(Method):
         tip_cost, rcm_cost: costs of the tasks when they are in the cost [1/m].
         posture_cost: PostureTask cost [1/rad] (default 1e-3).
         manipulability_cost: ManipulabilityTask cost (default 1.0; 0 drops the task).
-        manipulability_rate: its desired rate (pink's default 0.1).
+        manipulability_rate: its desired rate [1/s] (default 0.1; pink's task gets rate * dt).
         damping: pink's Tikhonov damping (default 1e-12, pink's).
-        eps: KKT tolerance of ``optimal`` on pink's QP (default 1e-9).
+        eps: KKT tolerance of ``optimal`` on pink's QP, in velocity units (default 1e-9; the
+            QP is in displacements Δq = dt q̇, so the solver's tolerance is ``eps dt``).
     """
 
     name = "pink"
@@ -169,7 +174,14 @@ class PinkIK(Method):
         import pinocchio as pin
 
         self.solver = solver
-        self.eps = float(eps)
+        self.eps = float(eps) * float(problem.dt)  # pink's QP is in displacements
+        # the backend's tolerance at that scale (qpbenchmark's names for these solvers)
+        from toolkit.methods.qp.base import solver_settings
+
+        self.settings = solver_settings(solver, "high_accuracy")
+        for key in list(self.settings):
+            if isinstance(self.settings[key], float) and self.settings[key] > 0:
+                self.settings[key] = self.eps
         self.damping = float(damping)
         self.dt = float(problem.dt)
         robot = problem.robot
@@ -204,7 +216,7 @@ class PinkIK(Method):
         if manipulability_cost > 0:
             self.manip = pink.tasks.ManipulabilityTask(
                 TOOL_TIP_FRAME, model, cost=float(manipulability_cost),
-                manipulability_rate=float(manipulability_rate), mask="position")
+                manipulability_rate=float(manipulability_rate) * self.dt, mask="position")
         self.rcm_kind = rcm
         gain = float(problem.alpha) * self.dt
         if not 0 < gain <= 1:
@@ -243,7 +255,7 @@ class PinkIK(Method):
         qp = pink.build_ik(self.configuration, costs, self.dt, damping=self.damping,
                            limits=self.limits, constraints=constraints or None)
         t1 = time.perf_counter()
-        sol = qpsolvers.solve_problem(qp, solver=self.solver)
+        sol = qpsolvers.solve_problem(qp, solver=self.solver, **self.settings)
         return qp, sol, t1 - t0, time.perf_counter() - t1
 
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
