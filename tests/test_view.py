@@ -220,7 +220,7 @@ def test_page_in_headless_chromium(tmp_path: Path):
     with sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS)
         try:
-            pg = browser.new_page(viewport={"width": 480, "height": 320})
+            pg = browser.new_page(viewport={"width": 360, "height": 260})
             pg.on("console", lambda m: messages.append(f"{m.type}: {m.text}"))
             pg.on("pageerror", lambda e: messages.append(f"pageerror: {e}"))
             # Offline: every request but the page itself is refused.
@@ -239,11 +239,12 @@ def test_page_in_headless_chromium(tmp_path: Path):
             pg.click("#play")
             pg.wait_for_function("window.rcmkitView.frame() > 1", polling=100, timeout=15000)
             assert pg.evaluate("window.rcmkitView.playing()")
-            pg.click("#play")
+            pg.keyboard.press("Space")  # pause (the space bar: no wait for the button to settle)
             assert not pg.evaluate("window.rcmkitView.playing()")
             slider = pg.locator("#slider")
             slider.fill(str(F // 2))
             assert pg.evaluate("window.rcmkitView.frame()") == F // 2
+            assert not pg.evaluate("window.rcmkitView.playing()")
             assert pg.inner_text("#clock").startswith("t = 1.000 s")
             time.sleep(0.2)
             shot1 = canvas.screenshot()

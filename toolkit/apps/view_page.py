@@ -31,6 +31,7 @@ body { margin: 0; font: 13px/1.35 system-ui, sans-serif; }
 #bar { position: absolute; left: 8px; right: 8px; bottom: 8px; display: flex; gap: 8px;
   align-items: center; background: rgba(255,255,255,.88); border-radius: 6px; padding: 6px 10px; }
 #slider { flex: 1; }
+#play { min-width: 6.5em; }
 #clock { font-variant-numeric: tabular-nums; min-width: 12em; }
 """
 
@@ -148,7 +149,11 @@ _JS = r"""
   }
   play.addEventListener("click", toggle);
   document.addEventListener("keydown", (e) => {
-    if (e.code === "Space" && e.target.tagName !== "SELECT") { e.preventDefault(); toggle(); }
+    // A focused button already turns the space bar into its own click.
+    if (e.code === "Space" && !["SELECT", "BUTTON"].includes(e.target.tagName)) {
+      e.preventDefault();
+      toggle();
+    }
   });
   slider.addEventListener("input", () => { if (A.playing) A.pause(); seek(parseInt(slider.value, 10)); });
   speed.addEventListener("change", () => { A.mixer.timeScale = parseFloat(speed.value); });
