@@ -1,0 +1,232 @@
+"""Study `frameworks`: velocity-level methods, torque-level methods and the peers on the same problems.
+
+Three families, one table:
+
+* **velocity level**: the online methods rcmkit hosts (``vprnn``, ``proxqp-warm``, ``nullspace``)
+  and the peer ``pink`` (pin-pink's differential IK). In the kinematic regime their command
+  is integrated exactly; in the dynamic regime it is the reference of the paper's compliance
+  controller (gravity compensation, Table I's hierarchy), which sets the error there;
+* **torque level**: ``tsid-qp`` (weighted task-space inverse dynamics, one QP), ``hqp`` (its
+  strict-priority cascade) and the peer ``ddp-mpc-rti`` (Crocoddyl's DDP, one iteration per
+  tick): their torque goes to the plant without the compliance controller, so they run in the
+  dynamic regime only.
+
+Every shipped problem (``PROBLEMS``) runs in the dynamic regime (the problem's own
+``[dynamics]`` block, or the defaults, with the incision spring of ``paper_sinusoid_dynamic``,
+``INCISION`` N/m, so every dynamic run reports an incision force) and, for the velocity
+family, in the kinematic regime. Per run: tracking and RCM error (max, and max after 1 s),
+μ (mean) and the manipulability of the tip restricted to the RCM's null space
+(``manipulability_rcm_mean``), incision force (max), torque peak and saturated ticks
+(dynamic), success ticks, tick time (median, p99).
+
+Verdicts (:mod:`toolkit.analysis.verdicts`), each over the problems as contexts:
+
+1. *"a torque-level method (best of tsid-qp, hqp) has a lower RCM error after 1 s than every
+   velocity-level method through the compliance controller"* (dynamic regime; resolution
+   ``RES_M`` or 5 %);
+2. the same for the tracking error;
+3. *"pink ties rcmkit's QP (proxqp-warm) on tracking and RCM error in the kinematic regime"*
+   (``tie`` / ``refuted`` ... by :func:`~toolkit.analysis.verdicts.compare`, resolution
+   ``RES_M`` or 5 %);
+4. *"the torque-level methods stay within the torque limits"* (no saturated tick; a bound);
+5. *"tsid-qp's median tick fits the 1 ms control tick"* (a bound on the measured times, on
+   this machine, under its load).
+
+No uncertainty bands: these runs are deterministic (no noise, no sampled model errors).
+
+Run: ``rcmkit study frameworks`` (``--rerun`` recomputes, ``--quick`` for a smoke run).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from toolkit.analysis.verdicts import compare, verdict_best, verdict_bound
+from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes
+from toolkit.experiments.study import finish_study, run_task, study_dirs, study_parser
+from toolkit.experiments.sweep import run_sweep
+
+PROBLEMS = ("paper_sinusoid_dynamic", "paper_sinusoid", "circle", "figure_eight", "butterfly",
+            "near_singular", "infeasible_limits", "random_start", "recorded_suture")
+VELOCITY = ("vprnn", "proxqp-warm", "nullspace", "pink")
+TORQUE = ("tsid-qp", "hqp", "ddp-mpc-rti")
+INCISION = 1000.0  # N/m, as paper_sinusoid_dynamic
+RES_M = 1e-5  # [m] resolution of the error comparisons (10 um), or 5 %
+QUICK = {"problems": ("paper_sinusoid_dynamic",), "duration": 0.15,
+         "velocity": ("proxqp-warm", "pink")}
+
+
+def tasks(quick: bool, extra: list[str]) -> list[tuple[str, dict]]:
+    problems = QUICK["problems"] if quick else PROBLEMS
+    dur = QUICK["duration"] if quick else None
+    out = []
+    for prob in problems:
+        for regime in ("dynamic", "kinematic"):
+            vel = QUICK["velocity"] if quick else VELOCITY
+            methods = [*vel, *extra] + (list(TORQUE) if regime == "dynamic" else [])
+            for m in methods:
+                params = {"problem": prob, "method": m, "regime": regime, "settle_threshold": 1e-4}
+                if dur:
+                    params["duration"] = dur
+                if regime == "dynamic":
+                    params["dynamics"] = {"disturbances": {"incision_stiffness": INCISION}}
+                out.append((f"{prob}__{regime}__{m}", params))
+    return out
+
+
+def _f(v):
+    return None if v is None else float(v)
+
+
+def table(rows: list) -> list[dict]:
+    recs = []
+    for r in rows:
+        p = r.params
+        fam = "torque" if p["method"] in TORQUE else "velocity"
+        rec: dict = {"problem": p["problem"], "regime": p["regime"], "method": p["method"],
+                     "family": fam, "status": r.status}
+        if r.ok:
+            s = r.result
+            counts = s.get("status_counts") or {}
+            ticks = max(1, int(s.get("ticks") or 0))
+            ok = counts.get("optimal", 0) + counts.get("ok", 0)
+            rec.update({
+                "tracking_max_m": _f(s["tracking_error_max_m"]),
+                "tracking_after_1s_m": _f(s.get("tracking_error_max_after_1s_m")),
+                "rcm_max_m": _f(s["rcm_error_max_m"]),
+                "rcm_after_1s_m": _f(s.get("rcm_error_max_after_1s_m")),
+                "mu_mean": _f(s["manipulability_mean"]),
+                "mu_rcm_mean": _f(s.get("manipulability_rcm_mean")),
+                "incision_force_max_n": _f(s.get("incision_force_max")),
+                "tau_peak_nm": _f(s.get("tau_abs_max_nm")),
+                "saturated_ticks": s.get("saturated_ticks"),
+                "success_fraction": ok / ticks,
+                "tick_us_median": _f(s.get("tick_us_median")),
+                "tick_us_p99": _f(s.get("tick_us_p99")),
+                "ended_early": s.get("ended_early"),
+            })
+        else:
+            rec["error"] = r.error
+        recs.append(rec)
+    return recs
+
+
+def _err(rec: dict, key: str) -> float | None:
+    """The error after 1 s (the whole run's max when it is shorter than 1 s)."""
+    v = rec.get(f"{key}_after_1s_m")
+    return v if v is not None else rec.get(f"{key}_max_m")
+
+
+def verdicts(recs: list[dict]) -> dict[str, object]:
+    ok = [r for r in recs if r["status"] == "ok" and not r.get("ended_early")]
+    problems = sorted({r["problem"] for r in recs})
+    out: dict[str, object] = {}
+    missing = [f"{r['problem']}/{r['regime']}/{r['method']}" for r in recs if r not in ok]
+    for key, label in (("rcm", "RCM error"), ("tracking", "tracking error")):
+        comps = []
+        for prob in problems:
+            dyn = [r for r in ok if r["problem"] == prob and r["regime"] == "dynamic"]
+            vals = {r["method"]: _err(r, key) for r in dyn if r["method"] in VELOCITY}
+            torque = {r["method"]: _err(r, key) for r in dyn if r["method"] in ("tsid-qp", "hqp")}
+            torque = {m: v for m, v in torque.items() if v is not None}
+            if not torque or not vals:
+                continue
+            best = min(torque, key=lambda m: torque[m])
+            vals["torque level (" + best + ")"] = torque[best]
+            c = compare(vals, "torque level (" + best + ")", higher_better=False, abs_tol=RES_M,
+                        rel_tol=0.05, context=f"{prob}/{key}")
+            if c is not None:
+                comps.append(c)
+        out[f"torque level beats the velocity level on {label} (dynamic)"] = verdict_best(comps, missing)
+    for key, label in (("tracking", "tracking error"), ("rcm", "RCM error")):
+        comps = []
+        for prob in problems:
+            kin = {r["method"]: _err(r, key) for r in ok
+                   if r["problem"] == prob and r["regime"] == "kinematic"
+                   and r["method"] in ("pink", "proxqp-warm")}
+            if len(kin) == 2:
+                c = compare(kin, "pink", higher_better=False, abs_tol=RES_M, rel_tol=0.05,
+                            context=f"{prob}/{key}")
+                if c is not None:
+                    comps.append(c)
+        out[f"pink against proxqp-warm on {label} (kinematic)"] = verdict_best(comps, missing)
+    checks, detail = [], {}
+    for r in ok:
+        if r["method"] in TORQUE:
+            ctx = f"{r['problem']}/{r['method']}"
+            checks.append((ctx, (r["saturated_ticks"] or 0) == 0))
+            detail[ctx] = f"{r['saturated_ticks']} saturated ticks"
+    out["torque-level methods stay within the torque limits"] = verdict_bound(checks, detail=detail)
+    checks, detail = [], {}
+    for r in ok:
+        if r["method"] == "tsid-qp" and r["tick_us_median"] is not None:
+            ctx = r["problem"]
+            checks.append((ctx, r["tick_us_median"] <= 1000.0))
+            detail[ctx] = f"median {r['tick_us_median']:.0f} us"
+    out["tsid-qp's median tick fits the 1 ms tick (this machine)"] = verdict_bound(checks, detail=detail)
+    return out
+
+
+def _figure(recs: list[dict], out) -> dict[str, str]:
+    dyn = [r for r in recs if r["status"] == "ok" and r["regime"] == "dynamic"
+           and r.get("rcm_max_m") is not None]
+    if not dyn:
+        return {}
+    methods = [m for m in (*VELOCITY, *TORQUE) if any(r["method"] == m for r in dyn)]
+    fig, ax = new_figure(width=8, height=4.5)
+    for c, m in zip(COLORS * 3, methods):
+        pts = [r for r in dyn if r["method"] == m]
+        ax.scatter([max(r["tracking_max_m"], 1e-9) for r in pts], [max(r["rcm_max_m"], 1e-9) for r in pts],
+                   color=c, marker="s" if m in TORQUE else "o", label=m)
+    ax.set_xscale("log")
+    style_axes(ax, "tracking error max [m]", "RCM error max [m]",
+               "dynamic regime: one point per (problem, method); squares: torque level", logy=True)
+    return {"dynamic regime: tracking against RCM error": save_figure(fig, out / "errors_dynamic.png")}
+
+
+def _timing_lines(recs: list[dict]) -> str:
+    lines = []
+    for m in (*VELOCITY, *TORQUE):
+        t = [r["tick_us_median"] for r in recs if r["method"] == m and r.get("tick_us_median")]
+        if t:
+            lines.append(f"- {m}: median tick {np.median(t):.0f} us (median over its runs; "
+                         f"range {min(t):.0f}-{max(t):.0f} us)")
+    return "\n".join(lines) or "no run finished"
+
+
+def main(argv: list[str] | None = None) -> int:
+    from toolkit.experiments.study import extra_methods
+
+    ap = study_parser("frameworks", __doc__.splitlines()[0])
+    args = ap.parse_args(argv)
+    out, cache = study_dirs("frameworks", args)
+    extra = extra_methods(args, [*VELOCITY, *TORQUE])
+    t0 = time.perf_counter()
+    rows = run_sweep(tasks(args.quick, extra), run_task, cache_dir=cache, jobs=args.jobs,
+                     scheduler=args.scheduler, rerun=args.rerun, desc="frameworks study")
+    recs = table(rows)
+    vs = verdicts(recs)
+    vtable = [{"claim": k, "verdict": v.verdict, "condition": v.condition, "evidence": v.evidence}
+              for k, v in vs.items()]
+    result = "\n".join(f"- **{k}**: {v.verdict}" + (f" ({v.condition})" if v.condition else "")
+                       for k, v in vs.items())
+    elapsed = time.perf_counter() - t0
+    sections = [("What this study does", __doc__.split("\n\n", 1)[1].strip()),
+                ("Verdicts", result),
+                ("Tick times", _timing_lines(recs))]
+    return finish_study(
+        out, "frameworks", "Study: frameworks (velocity level, torque level, peers)", sections,
+        rows, elapsed, what="runs", tables={"frameworks": recs, "verdicts": vtable},
+        figures=_figure(recs, out),
+        params={"problems": list(QUICK["problems"] if args.quick else PROBLEMS),
+                "velocity": list(VELOCITY), "torque": list(TORQUE), "extra": extra,
+                "incision_stiffness": INCISION, "resolution_m": RES_M, "quick": args.quick,
+                "duration_s": QUICK["duration"] if args.quick else "the problems' own"},
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())
