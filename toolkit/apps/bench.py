@@ -107,7 +107,8 @@ def bench_methods(problem: Any, ticks: int, methods: list[str], progress: bool =
     compiled tick) they measured inside the run's own ticks (``TickSolution.solve_time``):
     beside the ``solve`` floor, which repeats one call at a fixed state (a warm-started
     solver is then at its converged point), it shows what the solver costs from the previous
-    tick's solution.
+    tick's solution. A torque method runs in the dynamic regime (its tick times then exclude
+    the plant's, which the simulator does not count in ``tick_us``).
     """
     from toolkit.methods.qp.base import QPMethod
     from toolkit.methods.registry import make_method
@@ -123,7 +124,9 @@ def bench_methods(problem: Any, ticks: int, methods: list[str], progress: bool =
         try:
             m = make_method(name, prob)
             solve_s: list[float] = []
-            res = run(prob, m, check_feasibility=False, on_tick=_solve_times(solve_s))
+            # a torque method runs in the dynamic regime (the kinematic one refuses it)
+            regime = "dynamic" if str(getattr(m, "command", "velocity")) == "torque" else None
+            res = run(prob, m, check_feasibility=False, on_tick=_solve_times(solve_s), regime=regime)
         except Exception as e:  # a method that cannot run is reported, not fatal
             out[name] = {"error": f"{type(e).__name__}: {e}"}
             continue
@@ -142,6 +145,8 @@ def bench_methods(problem: Any, ticks: int, methods: list[str], progress: bool =
             "status_counts": sm["status_counts"],
             "kkt_residual_max": sm["kkt_residual_max"],
             "tracking_error_max_m": sm["tracking_error_max_m"],
+            "command": str(getattr(m, "command", "velocity")),
+            "regime": sm.get("regime"),
         }
         k = len(tu) // 2
         calls = m.floor_calls(res.series["q"][k], float(res.series["t"][k]))
