@@ -226,7 +226,7 @@ FILE_ERRORS = [
     ("missing", "no such file"),
     ("format", "unknown format"),
     ("header", "lacks column(s) z"),
-    ("row", "row 3"),
+    ("row", "line 3"),
     ("empty", "empty"),
     ("nonfinite", "not finite"),
     ("monotonic", "strictly increasing"),

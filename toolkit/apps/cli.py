@@ -532,6 +532,9 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, ValueError):
             pass
         return 141
+    except MemoryError:  # Python's carries no message: say what ran out
+        print("rcmkit: error: out of memory (an input is too large for this machine)", file=sys.stderr)
+        return 2
     except Exception as e:  # internal error: exit 1, traceback only with --debug
         if args.debug:
             raise

@@ -40,6 +40,8 @@ from typing import Any
 import numpy as np
 
 from toolkit.core.exceptions import DynamicsError
+from toolkit.core.files import safe_file_name
+from toolkit.core.runfile import atomic_write_bytes
 from toolkit.model.robot import Robot
 
 DEFAULT_TOOL_MASS = 0.3  # kg
@@ -181,16 +183,32 @@ class DynamicsModel:
     def write_urdf(self, directory: str | Path | None = None) -> Path:
         """Write the robot's URDF with the tool as a fixed link on the flange; return its path.
 
-        The file name carries a hash of its content, so the same model is written once. The
-        armature (no URDF element exists for it) is stated in a comment at the top.
+        The file is ``<name>_tool_<hash>.urdf`` in ``directory``: ``<name>`` is the robot's
+        name reduced to letters, digits, ``-`` and ``_`` (:func:`toolkit.core.files.safe_file_name`,
+        so a name such as ``../../x/evil`` or ``/etc/x`` cannot leave ``directory``), and the
+        hash is of the content, so the same model is written once. An existing file of that
+        name is kept only if it holds exactly this content; otherwise (truncated, edited) it
+        is replaced. The write is atomic (a temporary file renamed onto the name, so a
+        symlink there is replaced, never followed). The armature (no URDF element exists
+        for it) is stated in a comment at the top.
 
         Raises:
-            DynamicsError: the flange frame is not a link of the URDF.
+            DynamicsError: the source URDF changed since the robot was loaded, cannot be
+                parsed, or its flange frame is not a link of it.
         """
         if self.mass_scale != 1.0:
             raise DynamicsError("write_urdf writes the nominal model only (mass_scale = 1)")
-        tree = ET.parse(self.robot.urdf_path)
-        root = tree.getroot()
+        src = Path(self.robot.urdf_path)
+        try:
+            data = src.read_bytes()
+        except OSError as e:
+            raise DynamicsError(f"cannot read the URDF {src} ({e.strerror or e})") from None
+        if self.robot.urdf_sha256 and hashlib.sha256(data).hexdigest() != self.robot.urdf_sha256:
+            raise DynamicsError(f"the URDF {src} changed since the robot was loaded")
+        try:
+            root = ET.fromstring(data)
+        except ET.ParseError as e:
+            raise DynamicsError(f"cannot parse the URDF {src} as XML ({e})") from None
         flange = self.robot.flange_frame
         if not any(el.get("name") == flange for el in root.findall("link")):
             raise DynamicsError(f"flange frame '{flange}' is not a link of {self.robot.urdf_path}")
@@ -210,21 +228,26 @@ class DynamicsModel:
         ET.SubElement(joint, "child", link=TOOL_LINK)
         ET.SubElement(joint, "origin", xyz="0 0 0", rpy="0 0 0")
         body = ET.tostring(root, encoding="unicode")
-        note = (f"<!-- rcmkit dynamic-regime model: {Path(self.robot.urdf_path).resolve()} plus the "
+        note = (f"rcmkit dynamic-regime model: {src.resolve()} plus the "
                 f"tool link '{TOOL_LINK}' (rod, mass {t.mass} kg, length {t.length} m, radius "
                 f"{t.radius} m, axis {list(t.axis)} from {list(t.offset)} in the flange frame, CoM "
                 f"at mid-shaft). Joint armature [kg m^2] (added to M(q)): "
-                f"{[float(a) for a in self.armature]}. Masses scaled by {self.mass_scale}. -->\n")
-        text = '<?xml version="1.0"?>\n' + note + body + "\n"
-        digest = hashlib.sha1(text.encode()).hexdigest()[:12]
+                f"{[float(a) for a in self.armature]}. Masses scaled by {self.mass_scale}.")
+        note = note.replace("--", "- -")  # "--" may not appear inside an XML comment
+        text = f'<?xml version="1.0"?>\n<!-- {note} -->\n{body}\n'.encode()
+        digest = hashlib.sha1(text).hexdigest()[:12]
         default = Path(tempfile.gettempdir()) / "rcmkit-dynamics"
-        out_dir = Path(directory) if directory is not None else default
+        out_dir = (Path(directory) if directory is not None else default).resolve()
         out_dir.mkdir(parents=True, exist_ok=True)
-        path = (out_dir / f"{self.robot.name}_tool_{digest}.urdf").resolve()
-        if not path.exists():
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(text)
-            tmp.replace(path)
+        path = out_dir / f"{safe_file_name(self.robot.name, 'robot')}_tool_{digest}.urdf"
+        if path.parent != out_dir:  # safe_file_name guarantees it; a second check costs nothing
+            raise DynamicsError(f"model file {path} would leave {out_dir}")
+        try:
+            same = path.is_file() and not path.is_symlink() and path.read_bytes() == text
+        except OSError:
+            same = False
+        if not same:
+            atomic_write_bytes(path, lambda f: f.write(text))
         return path
 
 

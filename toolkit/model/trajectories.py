@@ -30,9 +30,7 @@ Kinds (parameters in [m], [s], [rad]):
 
 from __future__ import annotations
 
-import csv
 import math
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -41,17 +39,19 @@ import numpy as np
 
 from toolkit.core.exceptions import ProblemError
 from toolkit.core.files import file_sha256
+from toolkit.model.samples import MAX_FILE_BYTES, read_samples
 
 KINDS = ("hold", "sinusoid", "circle", "figure_eight", "butterfly", "recorded")
 
 #: Smoothing choices of a recorded path (see :func:`fit_spline`).
 SMOOTHINGS = ("interpolate", "least_squares")
 
-#: Fewest samples of a recorded path (a cubic needs four).
-MIN_SAMPLES = 4
-
 #: Spline degree of a recorded path (cubic: X_d is C2, X_dd continuous).
 DEGREE = 3
+
+#: Most entries of the dense least-squares basis B (samples x knots) of :func:`fit_spline`
+#: (2e7 doubles = 160 MB): 10^5 samples take knots of 1/200 of the span or coarser.
+MAX_BASIS_ENTRIES = 20_000_000
 
 #: Slack [s] allowed past the end of a recording (rounding of duration = n dt).
 SPAN_TOL = 1.0e-9
@@ -60,99 +60,6 @@ SPAN_TOL = 1.0e-9
 # ---------------------------------------------------------------------------- recorded paths
 def _bad(file: Path, cause: str, where: str | None, fld: str = "trajectory.file") -> ProblemError:
     return ProblemError(f"{file}: {cause}", path=where, field=fld)
-
-
-def read_samples(file: str | Path, where: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The samples of a recorded path: times (n,) [s] and positions (n, 3) (file units).
-
-    Formats: CSV (``.csv``, ``#`` comment lines allowed) with a header row ``t,x,y,z``
-    (column order free, other columns ignored); NPZ (``.npz``) with arrays ``t`` (n,) and
-    either ``xyz`` (n, 3) or ``x``, ``y``, ``z`` (n,). Checked: the file is readable, the
-    columns exist, every value is finite, at least :data:`MIN_SAMPLES` samples, time
-    strictly increasing.
-
-    Args:
-        file: the data file.
-        where: the problem file, for the error messages.
-
-    Raises:
-        ProblemError: one line naming the problem file, ``trajectory.file``, the data file
-            and the cause.
-    """
-    file = Path(file)
-    if not file.is_file():
-        raise _bad(file, "no such file (a relative path is relative to the problem file)", where)
-    suffix = file.suffix.lower()
-    try:
-        if suffix == ".csv":
-            t, xyz = _read_csv(file, where)
-        elif suffix == ".npz":
-            t, xyz = _read_npz(file, where)
-        else:
-            raise _bad(file, f"unknown format '{suffix}'; allowed: .csv (header t,x,y,z), "
-                       ".npz (arrays t and xyz, or t, x, y, z)", where)
-    except OSError as e:
-        raise _bad(file, f"cannot read the file ({e.strerror or e})", where) from None
-    if t.size < MIN_SAMPLES:
-        raise _bad(file, f"{t.size} samples; a cubic spline needs at least {MIN_SAMPLES}", where)
-    for name, arr in (("t", t), ("x, y, z", xyz)):
-        if not np.all(np.isfinite(arr)):
-            i = int(np.argmax(~np.isfinite(arr).reshape(t.size, -1).all(axis=1)))
-            raise _bad(file, f"column {name} is not finite (nan or inf) at sample {i}", where)
-    dt = np.diff(t)
-    if np.any(dt <= 0):
-        i = int(np.argmax(dt <= 0))
-        raise _bad(file, f"time must be strictly increasing; sample {i + 1} has t = {t[i + 1]!r} "
-                   f"after t = {t[i]!r}", where)
-    return t, xyz
-
-
-def _read_csv(file: Path, where: str | None) -> tuple[np.ndarray, np.ndarray]:
-    with file.open(newline="", encoding="utf-8") as fh:
-        rows = [r for r in csv.reader(line for line in fh if not line.lstrip().startswith("#"))
-                if r and any(c.strip() for c in r)]
-    if not rows:
-        raise _bad(file, "empty; expected a header row t,x,y,z and one row per sample", where)
-    header = [c.strip().lower() for c in rows[0]]
-    missing = [c for c in ("t", "x", "y", "z") if c not in header]
-    if missing:
-        raise _bad(file, f"header {','.join(header)!r} lacks column(s) {', '.join(missing)}; "
-                   "expected t,x,y,z", where)
-    cols = [header.index(c) for c in ("t", "x", "y", "z")]
-    data = np.empty((len(rows) - 1, 4))
-    for i, row in enumerate(rows[1:]):
-        try:
-            data[i] = [float(row[j]) for j in cols]
-        except (ValueError, IndexError):
-            raise _bad(file, f"row {i + 2} is not four numbers t,x,y,z: {','.join(row)[:40]!r}",
-                       where) from None
-    return data[:, 0], data[:, 1:]
-
-
-def _read_npz(file: Path, where: str | None) -> tuple[np.ndarray, np.ndarray]:
-    try:
-        with np.load(file, allow_pickle=False) as z:
-            arrays = {k: np.asarray(z[k]) for k in z.files}
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
-        raise _bad(file, f"not a readable .npz ({e})", where) from None
-    if "t" not in arrays:
-        raise _bad(file, f"no array 't'; has: {', '.join(arrays) or 'none'}", where)
-    t = arrays["t"]
-    if "xyz" in arrays:
-        xyz = arrays["xyz"]
-    elif all(k in arrays for k in "xyz"):
-        try:
-            xyz = np.stack([arrays[k] for k in "xyz"], axis=-1)
-        except ValueError:
-            raise _bad(file, "arrays x, y, z differ in shape", where) from None
-    else:
-        raise _bad(file, f"needs 'xyz' (n, 3) or 'x', 'y', 'z' besides 't'; has: "
-                   f"{', '.join(arrays)}", where)
-    if t.ndim != 1 or xyz.shape != (t.size, 3):
-        raise _bad(file, f"t must be (n,) and xyz (n, 3); got t {t.shape}, xyz {xyz.shape}", where)
-    if not (np.issubdtype(t.dtype, np.number) and np.issubdtype(xyz.dtype, np.number)):
-        raise _bad(file, "t and xyz must be numeric arrays", where)
-    return t.astype(float), xyz.astype(float)
 
 
 def knot_grid(t: np.ndarray, knots: float) -> np.ndarray:
@@ -186,6 +93,11 @@ def fit_spline(t: np.ndarray, xyz: np.ndarray, smoothing: str = "interpolate",
     if knots is None or not knots > 0:
         raise ValueError("least_squares needs knots = a positive knot spacing in seconds")
     g = knot_grid(t, knots)
+    if g.size * t.size > MAX_BASIS_ENTRIES:
+        raise ValueError(f"knots = {knots:g} s gives {g.size} knots for {t.size} samples: a "
+                         f"least-squares basis of {g.size * t.size:.3g} entries, more than "
+                         f"{MAX_BASIS_ENTRIES:.0e}; use a spacing of at least "
+                         f"{(t[-1] - t[0]) * t.size / MAX_BASIS_ENTRIES:.3g} s")
     if g.size < DEGREE + 1:
         raise ValueError(f"knots = {knots} s gives {g.size} knots over the {t[-1] - t[0]:.4g} s "
                          f"recording; a cubic needs at least {DEGREE + 1} (use <= "
@@ -226,9 +138,11 @@ def load_recording(params: dict) -> Recording:
                            field="trajectory.file")
     file = Path(params["file"])
     try:
-        sha = file_sha256(file)
+        sha = file_sha256(file, max_bytes=MAX_FILE_BYTES)
     except OSError as e:
         raise _bad(file, f"cannot read the file ({e.strerror or e})", None) from None
+    except ValueError as e:
+        raise _bad(file, f"{e} for a samples file", None) from None
     if params.get("sha256") not in (None, sha):
         raise _bad(file, f"changed since the problem was loaded (sha256 {sha[:12]}... != "
                    f"{str(params['sha256'])[:12]}...)", None)

@@ -65,6 +65,13 @@ def check_reachable(problem: Problem, path: str | None = None, n_samples: int = 
     Raises:
         ProblemError: naming the violated field, the time and the distances.
     """
+    # A coordinate near the largest double (1e308) makes a distance overflow to inf, which
+    # is beyond any reach: the check refuses it without numpy's overflow warning.
+    with np.errstate(over="ignore", invalid="ignore"):
+        _check_reachable(problem, path, n_samples)
+
+
+def _check_reachable(problem: Problem, path: str | None, n_samples: int) -> None:
     center, radius = arm_reach(problem.robot)
     L = problem.robot.tool_length
     n = min(n_samples, problem.n_ticks + 1)
@@ -76,23 +83,23 @@ def check_reachable(problem: Problem, path: str | None = None, n_samples: int = 
     k = int(np.argmax(d_base))
     if d_base[k] > radius:
         raise problem_error(f"desired tip at t = {times[k]:.3f} s is {d_base[k]:.3f} m from the arm's base "
-                    f"{np.round(center, 4).tolist()}, beyond its reach of {radius:.3f} m "
-                    "(links + tool); move center or shrink the path", path, "trajectory")
+                            f"{np.round(center, 4).tolist()}, beyond its reach of {radius:.3f} m "
+                            "(links + tool); move center or shrink the path", path, "trajectory")
     d_rcm_base = float(np.linalg.norm(problem.r_rcm - center))
     if d_rcm_base > radius:
         raise problem_error(f"trocar is {d_rcm_base:.3f} m from the arm's base, beyond its reach of "
-                    f"{radius:.3f} m", path, "trocar")
+                            f"{radius:.3f} m", path, "trocar")
     d_tip = np.linalg.norm(X - problem.r_rcm, axis=1)
     k = int(np.argmax(d_tip))
     if d_tip[k] > L:
         raise problem_error(f"desired tip at t = {times[k]:.3f} s is {d_tip[k]:.3f} m from the trocar, "
-                    f"farther than tool_length = {L} m: a tool through the trocar cannot reach it",
-                    path, "trocar")
+                            f"farther than tool_length = {L} m: a tool through the trocar cannot reach it",
+                            path, "trocar")
     k = int(np.argmin(d_tip))
     if d_tip[k] < MIN_TROCAR_TIP_DISTANCE:
         raise problem_error(f"desired tip at t = {times[k]:.3f} s is {d_tip[k] * 1e3:.2f} mm from the "
-                    f"trocar; it must stay at least {MIN_TROCAR_TIP_DISTANCE * 1e3:.0f} mm inside "
-                    "the body", path, "trocar")
+                            f"trocar; it must stay at least {MIN_TROCAR_TIP_DISTANCE * 1e3:.0f} mm inside "
+                            "the body", path, "trocar")
 
 
 

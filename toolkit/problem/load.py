@@ -17,10 +17,12 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from toolkit.core.files import check_file_size
 from toolkit.core.params import RcmForm
 from toolkit.core.resources import problems_dir
 from toolkit.core.values import describe_value
 from toolkit.model.kinematics import Kinematics
+from toolkit.problem.bounds import MAX_PROBLEM_FILE_BYTES
 from toolkit.problem.checks import check_reachable
 from toolkit.problem.problem import Problem
 from toolkit.problem.schema import parse_problem_file
@@ -78,8 +80,18 @@ def load_problem(name_or_path: str | Path,
             command line's ``--set``, VALUE in TOML syntax); validated exactly like the file.
 
     Raises:
-        ProblemError: one line naming the file, the field and what is allowed.
+        ProblemError: one line naming the file, the field and what is allowed; also when
+            the memory runs out while loading (inputs too large for this machine).
     """
+    try:
+        return _load_problem(name_or_path, overrides)
+    except MemoryError:
+        raise problem_error("not enough memory to load this problem (its inputs are too large "
+                            "for this machine)", str(problem_path(name_or_path))) from None
+
+
+def _load_problem(name_or_path: str | Path,
+                  overrides: Mapping[str, Any] | Sequence[str] | None) -> Problem:
     path = problem_path(name_or_path)
     spath = str(path)
     if not path.is_file():
@@ -87,10 +99,16 @@ def load_problem(name_or_path: str | Path,
         hint = did_you_mean(str(name_or_path), avail)
         raise problem_error(f"no such problem file or name; {hint}problems: {', '.join(avail)}", spath)
     try:
+        check_file_size(path, MAX_PROBLEM_FILE_BYTES)
+    except ValueError as e:
+        raise problem_error(f"{e} for a problem file (a few kB of TOML)", spath) from None
+    except OSError as e:
+        raise problem_error(f"cannot read the file ({e.strerror})", spath) from None
+    try:
         text = path.read_bytes().decode("utf-8")
     except UnicodeDecodeError as e:
         raise problem_error(f"not a UTF-8 text file (byte {e.start}); a problem file is TOML",
-                    spath) from None
+                            spath) from None
     except OSError as e:
         raise problem_error(f"cannot read the file ({e.strerror})", spath) from None
     try:
@@ -99,10 +117,10 @@ def load_problem(name_or_path: str | Path,
         raise problem_error(f"not valid TOML ({e})", spath) from None
     except RecursionError:
         raise problem_error("not a usable problem file: its tables or arrays are nested too deeply",
-                    spath) from None
+                            spath) from None
     if not raw:
         raise problem_error("file is empty; a problem needs [problem], [start], [trocar], [trajectory] "
-                    "(copy problems/paper_sinusoid.toml)", spath)
+                            "(copy problems/paper_sinusoid.toml)", spath)
     if overrides:
         raw = apply_overrides(raw, overrides, spath)
     return problem_from_dict(raw, path=spath)
@@ -118,7 +136,7 @@ def parse_override(item: str, path: str | None = None) -> tuple[str, Any]:
     key = key.strip()
     if not sep or not key or any(not part.strip() for part in key.split(".")):
         raise problem_error(f"--set takes KEY=VALUE with a dotted TOML key (e.g. params.qp.h0=0), "
-                    f"got {describe_value(item)}", path)
+                            f"got {describe_value(item)}", path)
     try:
         value = tomllib.loads(f"v = {text.strip()}")["v"]
     except tomllib.TOMLDecodeError:
@@ -146,7 +164,7 @@ def apply_overrides(raw: dict, overrides: Mapping[str, Any] | Sequence[str],
             nxt = node.setdefault(part, {})
             if not isinstance(nxt, dict):
                 raise problem_error(f"cannot set {key}: {'.'.join(parts[:i + 1])} is not a table", path,
-                            key)
+                                    key)
             node = nxt
         node[parts[-1]] = value
     return out
@@ -165,13 +183,13 @@ def problem_from_dict(raw: dict, path: str | None = None) -> Problem:
     pf = parse_problem_file(raw, path)
     check_time(pf.problem, path)
     robot = build_robot(pf.robot, path)
-    q_min, q_max, qd_max = build_limits(pf.limits, robot, path)
+    q_min, q_max, qd_max = build_limits(pf.limits, robot, pf.problem.dt, path)
     q0 = build_start(pf, q_min, q_max, robot.nq, path)
     k0 = Kinematics(robot).evaluate(q0)
     r_rcm = build_trocar(pf.trocar, robot, k0["tip"], k0["shaft_start"], path)
     trajectory = build_trajectory(pf.trajectory, k0["tip"], path, pf.problem.duration)
-    qp_params = build_params(pf.params.qp, "vprnn", "params.qp", path)
-    rnn_params = build_params(pf.params.rnn, "rnn", "params.rnn", path)
+    qp_params = build_params(pf.params.qp, "vprnn", "params.qp", pf.problem.dt, path)
+    rnn_params = build_params(pf.params.rnn, "rnn", "params.rnn", pf.problem.dt, path)
     q0, r_rcm = perturb_start(pf.perturbation, q0, r_rcm, q_min, q_max)
     check_periods(trajectory, pf.problem.dt, path)
     dynamics, compliance = build_dynamics(pf.dynamics, pf.problem.dt, robot, path)

@@ -23,6 +23,7 @@ the field and what is allowed.
 
 from __future__ import annotations
 
+import unicodedata
 from pathlib import Path
 from typing import Any
 
@@ -36,8 +37,14 @@ from toolkit.model.rigid_body import check_dynamics_ready, default_armature, def
 from toolkit.model.robot import ROBOTS, Robot, load_robot, robot_by_name
 from toolkit.model.trajectories import KINDS, SMOOTHINGS, Trajectory, read_samples
 from toolkit.problem.bounds import (
+    MAX_ALPHA_DT,
     MAX_DT,
+    MAX_DYNAMICS_VALUE,
+    MAX_FEEDBACK_DT,
+    MAX_GAIN,
+    MAX_JOINT_ANGLE,
     MAX_JOINT_SPEED,
+    MAX_NAME_CHARS,
     MAX_TICKS,
     MAX_TOOL_LENGTH,
     MIN_DT,
@@ -90,20 +97,28 @@ def check_time(pr: ProblemSection, path: str | None) -> None:
     """``[problem]``: a name, 0 < dt <= duration, at most ``MAX_TICKS`` ticks."""
     if not pr.name.strip():
         raise problem_error("must be a non-empty string", path, "problem.name")
+    control = next((c for c in pr.name if unicodedata.category(c) in ("Cc", "Cf", "Zl", "Zp")),
+                   None)
+    if control is not None:
+        raise problem_error(f"must be one line of text, without control characters; got "
+                            f"{describe_value(pr.name)} (holds {control!r})", path, "problem.name")
+    if len(pr.name) > MAX_NAME_CHARS:
+        raise problem_error(f"must be at most {MAX_NAME_CHARS} characters, got {len(pr.name)}",
+                            path, "problem.name")
     if pr.duration <= 0:
         raise problem_error(f"must be a positive number of seconds, got {pr.duration}", path,
-                    "problem.duration")
+                            "problem.duration")
     if pr.dt <= 0:
         raise problem_error(f"must be a positive number of seconds, got {pr.dt}", path, "problem.dt")
     if pr.dt > pr.duration:
         raise problem_error(f"must not exceed duration = {pr.duration} s, got {pr.dt} s", path,
-                    "problem.dt")
+                            "problem.dt")
     if not MIN_DT <= pr.dt <= MAX_DT:
         raise problem_error(f"must lie between {MIN_DT:g} and {MAX_DT:g} s, got {pr.dt:g} s", path,
-                    "problem.dt")
+                            "problem.dt")
     if pr.duration / pr.dt > MAX_TICKS:
         raise problem_error(f"duration / dt = {pr.duration / pr.dt:.3g} ticks; at most {MAX_TICKS:.0e} "
-                    "are allowed (the run keeps every state in memory)", path, "problem.dt")
+                            "are allowed (the run keeps every state in memory)", path, "problem.dt")
     check_run_memory(pr.duration / pr.dt, path)
 
 
@@ -111,13 +126,15 @@ def build_robot(rs: RobotSection, path: str | None) -> Robot:
     """``[robot]``: a URDF with its flange frame, or a built-in robot by name; lock; tool frame."""
     if not 0 < rs.tool_length <= MAX_TOOL_LENGTH:
         raise problem_error(f"must be a positive length of at most {MAX_TOOL_LENGTH:g} m, got "
-                    f"{rs.tool_length}", path, "robot.tool_length")
-    if not np.linalg.norm(rs.tool_axis) > 1e-9:
+                            f"{rs.tool_length}", path, "robot.tool_length")
+    axis = np.asarray(rs.tool_axis, dtype=float)
+    if not np.max(np.abs(axis)) > 0 or not np.linalg.norm(axis / np.max(np.abs(axis))) > 1e-9:
         raise problem_error(f"must be a non-zero direction in the flange frame, got {rs.tool_axis}",
-                    path, "robot.tool_axis")
-    if not np.linalg.norm(rs.tool_offset) <= MAX_TOOL_LENGTH:
+                            path, "robot.tool_axis")
+    offset = np.asarray(rs.tool_offset, dtype=float)
+    if not (np.max(np.abs(offset)) <= MAX_TOOL_LENGTH and np.linalg.norm(offset) <= MAX_TOOL_LENGTH):
         raise problem_error(f"must be at most {MAX_TOOL_LENGTH:g} m from the flange, got "
-                    f"{rs.tool_offset}", path, "robot.tool_offset")
+                            f"{rs.tool_offset}", path, "robot.tool_offset")
     tool: dict[str, Any] = {"lock": dict(rs.lock or {}), "tool_axis": rs.tool_axis,
             "tool_offset": rs.tool_offset}
 
@@ -129,7 +146,7 @@ def build_robot(rs: RobotSection, path: str | None) -> Robot:
     if rs.urdf is not None:
         if rs.flange_frame is None:
             raise problem_error("a URDF robot needs flange_frame (the link the tool is mounted on)", path,
-                        "robot.flange_frame")
+                                "robot.flange_frame")
         urdf = Path(rs.urdf)
         if not urdf.is_absolute() and path is not None:
             urdf = Path(path).parent / urdf
@@ -139,44 +156,67 @@ def build_robot(rs: RobotSection, path: str | None) -> Robot:
             raise fail(e, "robot.urdf") from None
     if rs.flange_frame is not None:
         raise problem_error("only used with urdf; a named robot has its own flange", path,
-                    "robot.flange_frame")
+                            "robot.flange_frame")
     name = rs.name or "lwr4p"
     if name not in ROBOTS:
         raise problem_error(f"unknown robot '{name}'; {did_you_mean(name, list(ROBOTS))}"
-                    f"allowed: {', '.join(ROBOTS)} (or give urdf and flange_frame)",
-                    path, "robot.name")
+                            f"allowed: {', '.join(ROBOTS)} (or give urdf and flange_frame)",
+                            path, "robot.name")
     try:
         return robot_by_name(name, rs.tool_length, **tool)
     except RobotError as e:
         raise fail(e, "robot.name") from None
 
 
-def build_limits(lim: LimitsSection, robot: Robot,
-            path: str | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``[limits]``: ordered position limits, positive (scaled) velocity limits, alpha > 0."""
+def build_limits(lim: LimitsSection, robot: Robot, dt: float,
+                 path: str | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``[limits]``: ordered position limits, (scaled) velocity limits, alpha.
+
+    The velocity limits times ``velocity_scale`` are positive and at most
+    ``MAX_JOINT_SPEED``; the gain satisfies 0 < alpha <= ``MAX_ALPHA_DT / dt``.
+    """
     nq = robot.nq
     q_min = robot.q_min.copy() if lim.q_min is None else per_joint_values(lim.q_min, nq, path, "limits.q_min")
     q_max = robot.q_max.copy() if lim.q_max is None else per_joint_values(lim.q_max, nq, path, "limits.q_max")
+    for name, q in (("q_min", q_min), ("q_max", q_max)):
+        given = getattr(lim, name) is not None
+        if given and not np.all(np.abs(q) <= MAX_JOINT_ANGLE):
+            j = int(np.argmax(~(np.abs(q) <= MAX_JOINT_ANGLE)))
+            raise problem_error(f"joint {j + 1} limit {q[j]:g} rad is beyond +-{MAX_JOINT_ANGLE:g} "
+                                "rad (leave the key out to keep the robot's limits)", path,
+                                f"limits.{name}")
     if np.any(q_max <= q_min):
         j = int(np.argmax(q_max <= q_min))
         raise problem_error(f"q_max must exceed q_min on every joint; joint {j + 1}: "
-                    f"q_min = {q_min[j]:.4f}, q_max = {q_max[j]:.4f} rad", path,
-                    "limits.q_max" if lim.q_max is not None else "limits.q_min")
+                            f"q_min = {q_min[j]:.4f}, q_max = {q_max[j]:.4f} rad", path,
+                            "limits.q_max" if lim.q_max is not None else "limits.q_min")
     qd_max = (robot.qd_max.copy() if lim.qd_max is None
               else per_joint_values(lim.qd_max, nq, path, "limits.qd_max"))
     if np.any(qd_max <= 0):
         raise problem_error("velocity limits must be positive rad/s", path, "limits.qd_max")
     if not lim.velocity_scale > 0:
         raise problem_error(f"must be a positive factor, got {lim.velocity_scale}", path,
-                    "limits.velocity_scale")
+                            "limits.velocity_scale")
     if not lim.alpha > 0:
         raise problem_error(f"must be a positive gain in 1/s, got {lim.alpha}", path, "limits.alpha")
-    qd_max = qd_max * lim.velocity_scale
-    if not np.all(qd_max <= MAX_JOINT_SPEED):
-        j = int(np.argmax(~(qd_max <= MAX_JOINT_SPEED)))
+    if lim.alpha * dt > MAX_ALPHA_DT:
+        raise problem_error(f"must satisfy alpha dt <= {MAX_ALPHA_DT:g} (at most "
+                            f"{MAX_ALPHA_DT / dt:g} 1/s at dt = {dt:g} s), or the position-limit "
+                            f"bound overshoots the limit within one tick; got {lim.alpha:g}",
+                            path, "limits.alpha")
+    # compared before multiplying: a huge velocity_scale would overflow to inf
+    fast = qd_max > MAX_JOINT_SPEED / lim.velocity_scale
+    if np.any(fast):
+        j = int(np.argmax(fast))
         fld = "limits.velocity_scale" if lim.qd_max is None else "limits.qd_max"
-        raise problem_error(f"joint {j + 1} velocity limit {qd_max[j]:.4g} rad/s exceeds "
-                    f"{MAX_JOINT_SPEED:g} rad/s", path, fld)
+        what = (f"{qd_max[j]:.4g} rad/s x velocity_scale {lim.velocity_scale:g}"
+                if lim.velocity_scale != 1.0 else f"{qd_max[j]:.4g} rad/s")
+        raise problem_error(f"joint {j + 1} velocity limit {what} exceeds "
+                            f"{MAX_JOINT_SPEED:g} rad/s", path, fld)
+    qd_max = qd_max * lim.velocity_scale
+    if not np.all(qd_max > 0):
+        raise problem_error(f"must leave every velocity limit positive, got {lim.velocity_scale:g}",
+                            path, "limits.velocity_scale")
     return q_min, q_max, qd_max
 
 
@@ -187,11 +227,14 @@ def build_start(pf: ProblemFile, q_min: np.ndarray, q_max: np.ndarray, nq: int,
     if np.any(q0 < q_min) or np.any(q0 > q_max):
         bad = int(np.argmax((q0 < q_min) | (q0 > q_max)))
         raise problem_error(f"joint {bad + 1} = {q0[bad]:.4f} rad is outside its limits "
-                    f"[{q_min[bad]:.4f}, {q_max[bad]:.4f}]", path, "start.q0")
+                            f"[{q_min[bad]:.4f}, {q_max[bad]:.4f}]", path, "start.q0")
     for key in ("q0_noise", "trocar_noise"):
         if getattr(pf.perturbation, key) < 0:
             raise problem_error(f"must be >= 0 (a standard deviation), got {getattr(pf.perturbation, key)}",
-                        path, f"perturbation.{key}")
+                                path, f"perturbation.{key}")
+    if pf.perturbation.q0_noise > MAX_JOINT_ANGLE:
+        raise problem_error(f"must be at most {MAX_JOINT_ANGLE:g} rad, got "
+                            f"{pf.perturbation.q0_noise:g}", path, "perturbation.q0_noise")
     return q0
 
 
@@ -210,7 +253,7 @@ def build_trocar(tr: TrocarSection, robot: Robot, tip0: np.ndarray, shaft0: np.n
         s = float(tr.distance_from_tip)  # type: ignore[arg-type]
         if not (0 < s < robot.tool_length):
             raise problem_error(f"must lie on the tool, strictly between 0 and tool_length = "
-                        f"{robot.tool_length} m, got {s}", path, "trocar.distance_from_tip")
+                                f"{robot.tool_length} m, got {s}", path, "trocar.distance_from_tip")
         axis = (tip0 - shaft0) / np.linalg.norm(tip0 - shaft0)
         r_rcm = tip0 - s * axis
     return r_rcm + np.asarray(tr.offset, dtype=float)
@@ -225,8 +268,8 @@ def check_periods(trajectory: Trajectory, dt: float, path: str | None) -> None:
     shortest = float(np.min(np.asarray(period, dtype=float)))
     if shortest < MIN_TICKS_PER_PERIOD * dt:
         raise problem_error(f"must span at least {MIN_TICKS_PER_PERIOD} control ticks "
-                    f"({MIN_TICKS_PER_PERIOD * dt:g} s at dt = {dt:g} s), got {shortest:g} s",
-                    path, "trajectory.period")
+                            f"({MIN_TICKS_PER_PERIOD * dt:g} s at dt = {dt:g} s), got {shortest:g} s",
+                            path, "trajectory.period")
 
 
 def perturb_start(pert: PerturbationSection, q0: np.ndarray, r_rcm: np.ndarray, q_min: np.ndarray,
@@ -248,13 +291,13 @@ def build_trajectory(tj: TrajectorySection, tip0: np.ndarray, path: str | None,
     """
     if tj.kind not in KINDS:
         raise problem_error(f"unknown kind '{tj.kind}'; {did_you_mean(tj.kind, KINDS)}"
-                    f"allowed: {', '.join(KINDS)}", path, "trajectory.kind")
+                            f"allowed: {', '.join(KINDS)}", path, "trajectory.kind")
     allowed = KIND_PARAMS[tj.kind]
     for key in sorted({k for ks in KIND_PARAMS.values() for k in ks}):
         if getattr(tj, key) is not None and key not in allowed:
             ok = ", ".join(allowed) if allowed else "none"
             raise problem_error(f"not a parameter of kind '{tj.kind}'; its parameters: {ok}", path,
-                        f"trajectory.{key}")
+                                f"trajectory.{key}")
     center = np.asarray(tj.center, dtype=float) if tj.center is not None else tip0.copy()
     center = center + np.asarray(tj.offset, dtype=float)
     if tj.kind == "recorded":
@@ -284,7 +327,7 @@ def build_trajectory(tj: TrajectorySection, tip0: np.ndarray, path: str | None,
         unit = abs(np.linalg.norm(u) - 1) <= 1e-3 and abs(np.linalg.norm(v) - 1) <= 1e-3
         if not unit or abs(u @ v) > 1e-3:
             raise problem_error("u and v must be orthonormal (unit length, u . v = 0) to within 1e-3",
-                        path, "trajectory.u" if "u" in params else "trajectory.v")
+                                path, "trajectory.u" if "u" in params else "trajectory.v")
     return Trajectory(tj.kind, center, params)
 
 
@@ -297,7 +340,7 @@ def _build_recorded(tj: TrajectorySection, center: np.ndarray, path: str | None,
     """
     if tj.file is None:
         raise problem_error("required for kind 'recorded': the samples file (CSV with header t,x,y,z "
-                    "or NPZ with t and xyz), relative to the problem file", path, "trajectory.file")
+                            "or NPZ with t and xyz), relative to the problem file", path, "trajectory.file")
     file = Path(tj.file).expanduser()
     if not file.is_absolute():
         file = (Path(path).parent if path is not None else Path.cwd()) / file
@@ -305,37 +348,37 @@ def _build_recorded(tj: TrajectorySection, center: np.ndarray, path: str | None,
     smoothing = tj.smoothing if tj.smoothing is not None else "interpolate"
     if smoothing not in SMOOTHINGS:
         raise problem_error(f"unknown smoothing '{smoothing}'; {did_you_mean(smoothing, SMOOTHINGS)}"
-                    f"allowed: {', '.join(SMOOTHINGS)}", path, "trajectory.smoothing")
+                            f"allowed: {', '.join(SMOOTHINGS)}", path, "trajectory.smoothing")
     if smoothing == "least_squares" and tj.knots is None:
         raise problem_error("least_squares needs knots = the knot spacing in seconds", path,
-                    "trajectory.knots")
+                            "trajectory.knots")
     if tj.knots is not None:
         if smoothing != "least_squares":
             raise problem_error("only used with smoothing = 'least_squares'", path, "trajectory.knots")
         if not tj.knots > 0:
             raise problem_error(f"must be a positive knot spacing in seconds, got {tj.knots}", path,
-                        "trajectory.knots")
+                                "trajectory.knots")
     scale = 1.0 if tj.scale is None else float(tj.scale)
     if not scale > 0:
         raise problem_error(f"must be a positive factor (file units to metres), got {tj.scale}", path,
-                    "trajectory.scale")
+                            "trajectory.scale")
     R = np.eye(3) if tj.rotation is None else np.asarray(tj.rotation, dtype=float)
     if (np.max(np.abs(R @ R.T - np.eye(3))) > ROTATION_TOL
             or abs(np.linalg.det(R) - 1.0) > ROTATION_TOL):
         raise problem_error(f"must be a rotation (R R^T = I and det R = +1 to within {ROTATION_TOL:g}); "
-                    f"det = {np.linalg.det(R):.6g}", path, "trajectory.rotation")
+                            f"det = {np.linalg.det(R):.6g}", path, "trajectory.rotation")
     placement = tj.placement if tj.placement is not None else "start"
     if placement not in PLACEMENTS:
         raise problem_error(f"unknown placement '{placement}'; allowed: {', '.join(PLACEMENTS)}", path,
-                    "trajectory.placement")
+                            "trajectory.placement")
     if placement == "absolute" and tj.center is not None:
         raise problem_error("not used with placement = 'absolute' (the samples place the path; move it "
-                    "with offset)", path, "trajectory.center")
+                            "with offset)", path, "trajectory.center")
     t, _ = read_samples(file, where=path)
     span = float(t[-1] - t[0])
     if duration is not None and duration > span + 1e-9:
         raise problem_error(f"{file}: the recording covers {span:.6g} s (t = {t[0]:.6g} .. {t[-1]:.6g}), "
-                    f"shorter than problem.duration = {duration:.6g} s", path, "trajectory.file")
+                            f"shorter than problem.duration = {duration:.6g} s", path, "trajectory.file")
     params: dict[str, Any] = {"file": str(file), "sha256": file_sha256(file),
                               "smoothing": smoothing, "scale": scale, "rotation": R.tolist(),
                               "placement": placement}
@@ -350,12 +393,16 @@ def _build_recorded(tj: TrajectorySection, center: np.ndarray, path: str | None,
     return Trajectory("recorded", center, params)
 
 
-def build_params(block: ParamsBlock, default: str, fld: str, path: str | None) -> Weights:
-    """``[params.qp]`` / ``[params.rnn]``: a known preset, non-negative overrides, h1 > 0."""
+def build_params(block: ParamsBlock, default: str, fld: str, dt: float, path: str | None) -> Weights:
+    """``[params.qp]`` / ``[params.rnn]``: a known preset and its overrides.
+
+    Each override is in [0, ``MAX_GAIN``] (beta > 0), h1 > 0, and the feedback gains
+    satisfy ``k dt < MAX_FEEDBACK_DT`` (:mod:`toolkit.problem.bounds` says why).
+    """
     name = block.preset if block.preset is not None else default
     if name not in PRESETS:
         raise problem_error(f"unknown preset '{name}'; {did_you_mean(name, list(PRESETS))}"
-                    f"allowed: {', '.join(PRESETS)}", path, f"{fld}.preset")
+                            f"allowed: {', '.join(PRESETS)}", path, f"{fld}.preset")
     over = {}
     for k in PARAM_KEYS:
         v = getattr(block, "lambda_" if k == "lambda" else k)
@@ -365,13 +412,22 @@ def build_params(block: ParamsBlock, default: str, fld: str, path: str | None) -
             raise problem_error(f"must be a positive gain, got {v}", path, f"{fld}.{k}")
         if v < 0:
             raise problem_error(f"must be a non-negative number, got {v}", path, f"{fld}.{k}")
+        if v > MAX_GAIN:
+            raise problem_error(f"must be at most {MAX_GAIN:g} (past it the tick QP cannot be "
+                                f"solved to its tolerance in double precision), got {v:g}",
+                                path, f"{fld}.{k}")
+        if k in ("k1", "k2") and v * dt >= MAX_FEEDBACK_DT:
+            raise problem_error(f"must satisfy {k} dt < {MAX_FEEDBACK_DT:g} (below "
+                                f"{MAX_FEEDBACK_DT / dt:g} 1/s at dt = {dt:g} s): the tracking "
+                                f"error e+ = (1 - {k} dt) e grows past it; got {v:g}",
+                                path, f"{fld}.{k}")
         over[k] = v
     if block.t3 is not None:
         over["t3"] = block.t3
     w = preset(name, **over)
     if not w.h1 > 0:
         raise problem_error(f"must be positive (the joint-velocity weight keeps the QP strictly convex), "
-                    f"got {w.h1}", path, f"{fld}.h1")
+                            f"got {w.h1}", path, f"{fld}.h1")
     return w
 
 
@@ -392,21 +448,21 @@ def build_dynamics(ds: DynamicsSection, dt: float, robot: Robot, path: str | Non
         v = getattr(ds, key)
         if v not in allowed:
             raise problem_error(f"unknown value '{v}'; {did_you_mean(v, list(allowed))}allowed: "
-                        f"{', '.join(allowed)}", path, f"dynamics.{key}")
+                                f"{', '.join(allowed)}", path, f"dynamics.{key}")
     n = dt / ds.physics_dt if ds.physics_dt > 0 else 0.0
     if not ds.physics_dt > 0 or ds.physics_dt > dt or abs(n - round(n)) > 1e-9 * max(1.0, n):
         raise problem_error(f"must be > 0 s and divide the control tick dt = {dt:g} s a whole number of "
-                    f"times, got {ds.physics_dt:g}", path, "dynamics.physics_dt")
+                            f"times, got {ds.physics_dt:g}", path, "dynamics.physics_dt")
 
     def nonneg(v: Any, key: str, n: int | None = None) -> Any:
-        if n is not None:
-            a = per_joint_values(v, n, path, key)
-            if np.any(a < 0):
-                raise problem_error("must be >= 0", path, key)
-            return tuple(float(x) for x in a)
-        if not v >= 0:
-            raise problem_error(f"must be >= 0, got {v:g}", path, key)
-        return float(v)
+        """``v`` (n values, or one) in [0, ``MAX_DYNAMICS_VALUE``]."""
+        a = per_joint_values(v, n, path, key) if n is not None else np.array([v], dtype=float)
+        if np.any(a < 0):
+            raise problem_error(f"must be >= 0, got {float(np.min(a)):g}", path, key)
+        if np.any(a > MAX_DYNAMICS_VALUE):
+            raise problem_error(f"must be at most {MAX_DYNAMICS_VALUE:g}, got {float(np.max(a)):g}",
+                                path, key)
+        return tuple(float(x) for x in a) if n is not None else float(a[0])
 
     d = DynamicsSettings()
     fv = default_friction_viscous(robot) if ds.friction_viscous is None else nonneg(
@@ -427,8 +483,8 @@ def build_dynamics(ds: DynamicsSection, dt: float, robot: Robot, path: str | Non
         missing = [k for k in ("K_N2", "K_D2") if k not in gains]
         if nq != n_table and missing:
             raise problem_error(f"this {nq}-joint arm needs its own per-joint {' and '.join(missing)} "
-                        f"({nq} values each; Table I's are for {n_table}-joint arms)", path,
-                        f"dynamics.gains.{missing[0]}")
+                                f"({nq} values each; Table I's are for {n_table}-joint arms)", path,
+                                f"dynamics.gains.{missing[0]}")
     db = ds.disturbances
     pre = "dynamics.disturbances."
     nonneg(db.incision_stiffness, pre + "incision_stiffness")
@@ -436,6 +492,10 @@ def build_dynamics(ds: DynamicsSection, dt: float, robot: Robot, path: str | Non
     nonneg(db.delay_ticks, pre + "delay_ticks")
     if not db.mass_scale > 0:
         raise problem_error(f"must be > 0, got {db.mass_scale:g}", path, pre + "mass_scale")
+    nonneg(db.mass_scale, pre + "mass_scale")
+    if not max(abs(f) for f in db.tip_force) <= MAX_DYNAMICS_VALUE:
+        raise problem_error(f"must be at most {MAX_DYNAMICS_VALUE:g} N per component, got "
+                            f"{max(abs(f) for f in db.tip_force):g}", path, pre + "tip_force")
 
     dist = Disturbances(float(db.incision_stiffness), (db.tip_force[0], db.tip_force[1], db.tip_force[2]),
                         float(db.sensor_noise), int(db.noise_seed), int(db.delay_ticks),

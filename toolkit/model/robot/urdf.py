@@ -41,6 +41,10 @@ from toolkit.model.robot.robot import (
     Robot,
 )
 
+#: Largest URDF file read [bytes]: the robots of example-robot-data are under 1 MB, so
+#: 32 MiB refuses only what is not a robot description (a 20 GB sparse file at once).
+MAX_URDF_BYTES = 32 * 2**20
+
 #: Pinocchio joint short names by rcmkit kind, and the fixed axis of the aligned ones.
 _REVOLUTE = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0),
              "JointModelRZ": (0.0, 0.0, 1.0), "JointModelRevoluteUnaligned": None}
@@ -61,6 +65,9 @@ def _xyz(v: Any, what: str) -> np.ndarray:
 def _unit_axis(v: Any, what: str) -> np.ndarray:
     """``v`` (3 finite numbers, not zero) normalised to unit length."""
     a = _xyz(v, what)
+    big = float(np.max(np.abs(a)))
+    if big > 1.0:  # normalise from the largest component first: no overflow at 1e308
+        a = a / big
     n = float(np.linalg.norm(a))
     if not n > 1e-9:
         raise RobotError(f"{what} must be a non-zero vector in the flange frame, got "
@@ -137,6 +144,40 @@ def _kind_and_axis(model: Any, j: int, path: Path) -> tuple[str, np.ndarray]:
                              f"lock = {{ {name} = {value:g} }} (m)", key="lock")
     raise RobotError(f"{path.name}: joint '{name}' on the chain is of type {kind}; only "
                      "revolute and continuous joints are supported (lock it)", key="lock")
+
+
+def check_plain_xml(path: Path) -> None:
+    """Refuse a URDF that declares XML entities (a ``<!DOCTYPE>`` with ``<!ENTITY>``).
+
+    Pinocchio's parser (urdfdom, TinyXML) leaves entities unexpanded while Python's XML
+    parser, which writes the dynamic regime's model (:meth:`DynamicsModel.write_urdf`),
+    expands internal ones and fails on external ones: the two regimes would read different
+    robots from one file. So both refuse it, and neither expands a billion laughs nor reads
+    an external file. Syntax errors are left to Pinocchio's parser (its message is kept).
+
+    Raises:
+        RobotError: the file declares an entity (or refers to an external one).
+    """
+    import xml.parsers.expat
+
+    class _Declared(Exception):
+        pass
+
+    def refuse(*_: Any) -> None:
+        raise _Declared
+
+    parser = xml.parsers.expat.ParserCreate()
+    parser.EntityDeclHandler = refuse
+    parser.ExternalEntityRefHandler = refuse  # type: ignore[assignment]
+    parser.SetParamEntityParsing(xml.parsers.expat.XML_PARAM_ENTITY_PARSING_NEVER)
+    try:
+        with open(path, "rb") as f:
+            parser.ParseFile(f)
+    except _Declared:
+        raise RobotError(f"{path.name} declares XML entities (<!DOCTYPE ... <!ENTITY ...>); "
+                         "rcmkit reads plain URDF only: write the values out") from None
+    except xml.parsers.expat.ExpatError:
+        return
 
 
 def _parse_urdf(path: Path) -> Any:
@@ -218,7 +259,8 @@ def load_robot(
     Raises:
         RobotError: (its ``key`` attribute names the argument at fault where one is, e.g.
             ``"lock"``, ``"tool_axis"``, ``"flange_frame"``) missing or malformed file (one
-            line with the parser's cause), unknown
+            line with the parser's cause), a file over :data:`MAX_URDF_BYTES` or declaring
+            XML entities (:func:`check_plain_xml`), unknown
             frame, unknown lock joint (the message lists the valid names), a lock value
             outside the joint's limits, fewer than 6 joints left on the chain, a prismatic
             or multi-DoF joint left on the chain, missing velocity limits, a bad tool frame
@@ -230,6 +272,13 @@ def load_robot(
     if not path.is_file():
         raise RobotError(f"URDF file not found: {path}")
     try:
+        sha = file_sha256(path, max_bytes=MAX_URDF_BYTES)
+    except ValueError as e:
+        raise RobotError(f"{path.name}: {e} for a URDF") from None
+    except OSError as e:
+        raise RobotError(f"cannot read URDF {path} ({e.strerror or e})") from None
+    check_plain_xml(path)
+    try:
         L = finite_number(tool_length, "a positive number of metres")
     except ValueError as e:
         raise RobotError(f"tool_length {e}", key="tool_length") from None
@@ -239,7 +288,6 @@ def load_robot(
     axis = _unit_axis(tool_axis, "tool_axis")
     offset = _xyz(tool_offset, "tool_offset")
     lock = dict(lock or {})
-    sha = file_sha256(path)
     full = _parse_urdf(path)
     if not full.existFrame(flange_frame):
         names = [f.name for f in full.frames if f.name != "universe"]
