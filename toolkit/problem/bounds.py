@@ -34,9 +34,9 @@ MAX_JOINT_ANGLE = 100.0
 #: Past it the tick QP cannot be solved to its tolerance: its cost terms scale with the
 #: largest weight W, so a double-precision solve resolves its KKT residual only to about
 #: 2.2e-16 W, which must stay below the default absolute tolerance 1e-9 (the
-#: ``high_accuracy`` profile of :mod:`toolkit.methods.qp.base`): W <= 1e6 gives 2.2e-10,
-#: 1e7 already 2.2e-9. Far past it the solvers iterate without end (h0 = 1e308 never
-#: returns from proxqp).
+#: ``high_accuracy`` profile of :mod:`toolkit.methods.qp.base`): W <= 1e6 gives 2.2e-10.
+#: Far past it the solvers lose the tolerance, then iterate without end (docs/DESIGN.md §3
+#: gives the measured statuses).
 MAX_GAIN = 1.0e6
 
 #: The position-limit gain alpha [1/s] satisfies ``alpha dt <= MAX_ALPHA_DT``: the bound
