@@ -188,8 +188,8 @@ class DynamicsModel:
         so a name such as ``../../x/evil`` or ``/etc/x`` cannot leave ``directory``), and the
         hash is of the content, so the same model is written once. An existing file of that
         name is kept only if it holds exactly this content; otherwise (truncated, edited) it
-        is replaced. The write is atomic (a temporary file renamed onto the name, so a
-        symlink there is replaced, never followed). The armature (no URDF element exists
+        is replaced. The write is atomic (a temporary file renamed onto the name); a
+        symlink of that name is removed, never followed. The armature (no URDF element exists
         for it) is stated in a comment at the top.
 
         Raises:
@@ -247,6 +247,8 @@ class DynamicsModel:
         except OSError:
             same = False
         if not same:
+            if path.is_symlink():  # a link planted in the model folder: drop it, never follow it
+                path.unlink()
             atomic_write_bytes(path, lambda f: f.write(text))
         return path
 
