@@ -146,6 +146,26 @@ def test_panda_links_are_its_urdf_meshes_placed_like_the_chain(tmp_path: Path):
     assert len(html.encode()) <= _size_bound(page, len(clips), mesh_bytes)
 
 
+def test_figures_a_run_lacks_are_dashes_and_a_broken_plan_no_ghost(tmp_path: Path):
+    run = _run(tmp_path / "a.npz", n=100, dynamic=True)
+    d = dict(np.load(run))
+    meta = json.loads(str(d.pop("meta")))
+    kin = Kinematics(load_problem("paper_sinusoid").robot)
+    sm = state_metrics(kin, d["q"], d["rcm_point"], d["tip_des"])
+    d.update({k: sm[k] for k in ("tracking_error", "rcm_error", "manipulability")})
+    d["rcm_error"][50:] = np.nan  # e.g. ticks after a failure
+    d["q_ref"][30] = np.nan
+    save_series(tmp_path / "b.npz", d, meta)
+    html = build_page([tmp_path / "b.npz"], fps=100)
+    m = re.search(r'<script id="rcmkit-data" type="application/json">(.*?)</script>', html, re.S)
+    data = json.loads(m.group(1), parse_constant=lambda c: pytest.fail(f"{c} in the page's JSON"))
+    rcm = data["runs"][0]["rcm_mm"]  # frames every 10 ms: states 0, 10, ..., 100
+    assert rcm[:5] == pytest.approx(list(d["rcm_error"][:50:10] * 1e3), rel=1e-5)
+    assert rcm[5:] == [None] * 6
+    assert data["runs"][0]["ghost"] is False
+    assert any("no planned arm" in n for n in data["geometry"])
+
+
 def test_view_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture):
     run = _run(tmp_path / "a.npz", n=20)
     with pytest.raises(ViewError, match="no such run file"):

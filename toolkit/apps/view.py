@@ -229,6 +229,7 @@ class RunView:
     mu: np.ndarray  # (F,)
     regime: str = "kinematic"
     meta: dict = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)  # shown under the legend
 
     @property
     def foot(self) -> np.ndarray:
@@ -266,14 +267,17 @@ def run_view(series: dict[str, np.ndarray], meta: dict, times: np.ndarray, label
              for k in ("tracking_error", "rcm_error", "manipulability")}
     else:
         m = state_metrics(Kinematics(robot), q[idx], r_rcm, tip_des)
-    q_ref = None
+    q_ref, notes = None, []
     if "q_ref" in series and np.shape(series["q_ref"]) == q.shape:
         q_ref = np.asarray(series["q_ref"], dtype=float)[idx]
+        if not np.all(np.isfinite(q_ref)):  # no pose to draw: no ghost, and a note says so
+            q_ref, notes = None, [f"{label}: q_ref is not finite at every frame, no planned arm"]
     shaft = np.array([joint_points(robot, qk)[1] for qk in q[idx]])
     return RunView(label=label, colour=colour, robot=robot, idx=idx, t=t[idx], q=q[idx],
                    q_ref=q_ref, tip=np.asarray(series["tip"], dtype=float)[idx], tip_des=tip_des,
                    shaft=shaft, rcm_point=r_rcm, tracking=m["tracking_error"], rcm=m["rcm_error"],
-                   mu=m["manipulability"], regime=str(meta.get("regime") or "kinematic"), meta=meta)
+                   mu=m["manipulability"], regime=str(meta.get("regime") or "kinematic"), meta=meta,
+                   notes=notes)
 
 
 def run_label(meta: dict, path: str | Path | None = None) -> str:
@@ -360,7 +364,8 @@ def _track(times: np.ndarray, T: np.ndarray) -> list[dict]:
 # ---------------------------------------------------------------------------- the scene
 def _rcm_gain(runs: list[RunView]) -> float:
     """Power of ten (>= 1) that draws the largest RCM error at most :data:`RCM_BAR_MAX_M` long."""
-    e = max(float(np.max(r.rcm)) for r in runs)
+    e = max((float(np.max(r.rcm[np.isfinite(r.rcm)])) for r in runs if np.isfinite(r.rcm).any()),
+            default=0.0)
     return 1.0 if e <= 0 else float(10.0 ** max(0, math.floor(math.log10(RCM_BAR_MAX_M / e))))
 
 
@@ -442,7 +447,7 @@ def scene(runs: list[RunView], times: np.ndarray, meshes: str = "visual") -> dic
                   "t": _round(r.t, 6), "tracking_mm": _round(r.tracking * 1e3, 5),
                   "rcm_mm": _round(r.rcm * 1e3, 6), "mu": _round(r.mu, 5)} for r in runs],
         "rcm_gain": gain,
-        "geometry": [arm.source for _, arm in geoms.values()],
+        "geometry": [arm.source for _, arm in geoms.values()] + [n for r in runs for n in r.notes],
         "look_at": [float(v) for v in runs[0].rcm_point],
         "bbox": [[float(v) for v in pts.min(axis=0)], [float(v) for v in pts.max(axis=0)]],
     }
@@ -454,8 +459,9 @@ def _translations(p: np.ndarray) -> np.ndarray:
     return T
 
 
-def _round(a: np.ndarray, digits: int) -> list[float]:
-    return [float(f"{v:.{digits}g}") for v in np.asarray(a, dtype=float)]
+def _round(a: np.ndarray, digits: int) -> list[float | None]:
+    """``digits`` significant digits; a figure that does not exist (NaN, inf) becomes None."""
+    return [float(f"{v:.{digits}g}") if math.isfinite(v) else None for v in np.asarray(a, dtype=float)]
 
 
 def _trocar(runs: list[RunView]) -> list[str]:

@@ -111,6 +111,8 @@ _JS = r"""
   }
   document.getElementById("geometry").textContent = "links: " + D.geometry.join("; ");
   const paths = D.runs.map((r, k) => viewer.scene_tree.find(["runs", String(k), "path", "<object>"]).object);
+  // A figure the run file does not have (NaN there, null here) shows as a dash.
+  const fmt = (v, scale, digits) => (v === null ? "\u2013" : (v * scale).toFixed(digits));
   let frame = -1;
   function show(k) {
     k = Math.max(0, Math.min(F - 1, k));
@@ -120,10 +122,10 @@ _JS = r"""
     clock.textContent = "t = " + times[k].toFixed(3) + " s / " + T.toFixed(3) + " s";
     D.runs.forEach((r, i) => {
       const c = cells[i];
-      c[0].textContent = "t " + r.t[k].toFixed(3) + " s";
-      c[1].textContent = "tracking " + r.tracking_mm[k].toFixed(3) + " mm";
-      c[2].textContent = "RCM " + (r.rcm_mm[k] * 1e3).toFixed(2) + " \u00b5m";
-      c[3].textContent = "\u03bc " + r.mu[k].toFixed(4);
+      c[0].textContent = "t " + fmt(r.t[k], 1, 3) + " s";
+      c[1].textContent = "tracking " + fmt(r.tracking_mm[k], 1, 3) + " mm";
+      c[2].textContent = "RCM " + fmt(r.rcm_mm[k], 1e3, 2) + " \u00b5m";
+      c[3].textContent = "\u03bc " + fmt(r.mu[k], 1, 4);
       paths[i].geometry.setDrawRange(0, k + 1);
     });
     viewer.set_dirty();
@@ -200,7 +202,7 @@ def meshcat_bundle() -> str:
 
 def render(data: dict[str, Any]) -> str:
     """The whole page: CSS, controls, meshcat's bundle, the scene data (JSON), the page script."""
-    payload = json.dumps(data, separators=(",", ":")).replace("<", "\\u003c")
+    payload = json.dumps(data, separators=(",", ":"), allow_nan=False).replace("<", "\\u003c")
     title = str(data.get("title", "rcmkit view")).replace("&", "&amp;").replace("<", "&lt;")
     bundle = meshcat_bundle().replace("</script", "<\\/script")
     return (f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
