@@ -527,3 +527,12 @@ def test_memory_error_while_running_exits_2(monkeypatch, capsys):
     monkeypatch.setattr(toolkit.sim.loop, "run", exhausted)
     rc = main(["run", "paper_sinusoid", "--duration", "0.01"])
     _one_line(rc, capsys.readouterr().err, "out of memory")
+
+
+def test_recorded_robot_pointing_at_a_huge_file_is_refused_by_its_size(tmp_path):
+    from toolkit.model.robot import lwr4p, robot_from_record
+
+    record = lwr4p().record()
+    record["urdf"] = str(_sparse(tmp_path / "swapped.urdf", 20 * 2**30))
+    with pytest.raises(RobotError, match="20480.0 MiB"):
+        robot_from_record(record)

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from toolkit.core.exceptions import ProblemError
-from toolkit.model.trajectories import Trajectory, file_sha256, fit_spline, knot_grid, read_samples
+from toolkit.core.files import file_sha256
+from toolkit.model.trajectories import Trajectory, fit_spline, knot_grid, read_samples
 from toolkit.problem import PROBLEMS_DIR, load_problem, problem_from_dict
 
 BASE = tomllib.loads((PROBLEMS_DIR / "paper_sinusoid.toml").read_text())

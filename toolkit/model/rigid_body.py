@@ -42,6 +42,7 @@ import numpy as np
 from toolkit.core.exceptions import DynamicsError
 from toolkit.core.files import safe_file_name
 from toolkit.core.runfile import atomic_write_bytes
+from toolkit.core.values import describe_value
 from toolkit.model.robot import Robot
 
 DEFAULT_TOOL_MASS = 0.3  # kg
@@ -172,7 +173,7 @@ class DynamicsModel:
         import pinocchio as pin
 
         if not (np.isfinite(mass_scale) and mass_scale > 0):
-            raise DynamicsError(f"mass_scale must be positive, got {mass_scale!r}")
+            raise DynamicsError(f"mass_scale must be positive, got {describe_value(mass_scale)}")
         m = pin.Model(self.model)
         for j in range(1, m.njoints):
             Y = m.inertias[j]
@@ -274,9 +275,9 @@ def build_dynamics_model(
     import pinocchio as pin
 
     if not (np.isfinite(tool_mass) and tool_mass >= 0):
-        raise DynamicsError(f"tool_mass must be >= 0 kg, got {tool_mass!r}")
+        raise DynamicsError(f"tool_mass must be >= 0 kg, got {describe_value(tool_mass)}")
     if not (np.isfinite(tool_radius) and tool_radius >= 0):
-        raise DynamicsError(f"tool_radius must be >= 0 m, got {tool_radius!r}")
+        raise DynamicsError(f"tool_radius must be >= 0 m, got {describe_value(tool_radius)}")
     check_dynamics_ready(robot)
     model = pin.Model(robot.pin_model)
     tau_max = effort_limits(robot)
@@ -285,7 +286,7 @@ def build_dynamics_model(
                     tuple(float(x) for x in robot.tool_offset))  # type: ignore[arg-type]
     if isinstance(armature, str):
         if armature != "default":
-            raise DynamicsError(f"armature must be values, 'default' or None, got {armature!r}")
+            raise DynamicsError(f"armature must be values, 'default' or None, got {describe_value(armature)}")
         armature = default_armature(robot)
     if tool.mass > 0:
         flange = pin.SE3(robot.flange_placement[:3, :3], robot.flange_placement[:3, 3])
@@ -294,7 +295,8 @@ def build_dynamics_model(
     if armature is not None:
         arm = np.asarray(armature, dtype=float)
         if arm.shape != (model.nv,) or not np.all(np.isfinite(arm)) or np.any(arm < 0):
-            raise DynamicsError(f"armature must be {model.nv} values >= 0 kg m^2, got {armature!r}")
+            raise DynamicsError(f"armature must be {model.nv} values >= 0 kg m^2, got "
+                                f"{describe_value(armature)}")
         model.armature[:] = arm
     return DynamicsModel(robot, model, tool, np.asarray(model.armature, dtype=float).copy(), tau_max)
 

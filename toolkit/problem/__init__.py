@@ -39,8 +39,15 @@ keeps working.
 from __future__ import annotations
 
 from toolkit.problem.bounds import (
+    MAX_ALPHA_DT,
     MAX_DT,
+    MAX_DYNAMICS_VALUE,
+    MAX_FEEDBACK_DT,
+    MAX_GAIN,
+    MAX_JOINT_ANGLE,
     MAX_JOINT_SPEED,
+    MAX_NAME_CHARS,
+    MAX_PROBLEM_FILE_BYTES,
     MAX_TICKS,
     MAX_TOOL_LENGTH,
     MIN_DT,
@@ -68,7 +75,9 @@ from toolkit.problem.schema import ProblemFile
 from toolkit.problem.sections import KIND_PARAMS, PLACEMENTS, ROTATION_TOL
 
 __all__ = [
-    "KIND_PARAMS", "MAX_DT", "MAX_JOINT_SPEED", "MAX_TICKS", "MAX_TOOL_LENGTH", "MIN_DT",
+    "KIND_PARAMS", "MAX_ALPHA_DT", "MAX_DT", "MAX_DYNAMICS_VALUE", "MAX_FEEDBACK_DT", "MAX_GAIN",
+    "MAX_JOINT_ANGLE", "MAX_JOINT_SPEED", "MAX_NAME_CHARS", "MAX_PROBLEM_FILE_BYTES", "MAX_TICKS",
+    "MAX_TOOL_LENGTH", "MIN_DT",
     "MIN_TICKS_PER_PERIOD", "MIN_TROCAR_TIP_DISTANCE", "PAPER_FORM_MIN_JOINTS", "PLACEMENTS",
     "PROBLEMS_DIR", "ROTATION_TOL", "RUN_BYTES_PER_TICK", "Problem", "ProblemFile",
     "apply_overrides", "arm_reach", "available_memory", "check_reachable", "limits_from_meta",

@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from toolkit.core.exceptions import DynamicsError, ProblemError
+from toolkit.core.values import describe_value
 from toolkit.model.rigid_body import DEFAULT_ARMATURE, DEFAULT_FRICTION_VISCOUS, DEFAULT_TOOL_MASS, GRAVITY
 
 
@@ -110,7 +111,8 @@ class PlantConfig:
         fv = tuple(float(f) for f in self.friction_viscous)
         nj = len(fv) if n is None else n
         if len(fv) != nj or not all(np.isfinite(f) and f >= 0 for f in fv):
-            raise DynamicsError(f"friction_viscous must be {nj} values >= 0, got {self.friction_viscous!r}")
+            raise DynamicsError(f"friction_viscous must be {nj} values >= 0, got "
+                                f"{describe_value(self.friction_viscous)}")
         return PlantConfig(self.control_dt, self.physics_dt, integ, bool(self.gravity), fv,
                            bool(self.saturate))
 
@@ -155,7 +157,8 @@ class Disturbances:
         """
         tf = tuple(float(f) for f in self.tip_force)
         if len(tf) != 3 or not all(np.isfinite(tf)):
-            raise DynamicsError(f"tip_force must be 3 finite numbers [N], got {self.tip_force!r}")
+            raise DynamicsError(f"tip_force must be 3 finite numbers [N], got "
+                                f"{describe_value(self.tip_force)}")
         if not (np.isfinite(self.incision_stiffness) and self.incision_stiffness >= 0):
             raise DynamicsError("incision_stiffness must be >= 0 N/m")
         if not (np.isfinite(self.sensor_noise) and self.sensor_noise >= 0):

@@ -17,7 +17,7 @@ from typing import Any
 from toolkit.core.exceptions import RobotError
 from toolkit.core.files import file_sha256
 from toolkit.model.robot.robot import DEFAULT_TOOL_AXIS, Robot
-from toolkit.model.robot.urdf import load_robot
+from toolkit.model.robot.urdf import MAX_URDF_BYTES, load_robot
 
 
 def robot_from_record(record: Mapping[str, Any]) -> Robot:
@@ -43,7 +43,12 @@ def robot_from_record(record: Mapping[str, Any]) -> Robot:
         if alt is None:
             raise RobotError(f"the recorded URDF {urdf} is not found (SHA-256 {sha[:12]}...)")
         urdf = alt
-    have = file_sha256(urdf)
+    try:
+        have = file_sha256(urdf, max_bytes=MAX_URDF_BYTES)
+    except ValueError as e:
+        raise RobotError(f"the recorded URDF {urdf}: {e} for a URDF") from None
+    except OSError as e:
+        raise RobotError(f"cannot read the recorded URDF {urdf} ({e.strerror or e})") from None
     if have != sha:
         raise RobotError(f"the URDF {urdf} changed since the run was recorded: SHA-256 "
                          f"{have[:12]}... != recorded {sha[:12]}...")
