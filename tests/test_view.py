@@ -146,6 +146,20 @@ def test_panda_links_are_its_urdf_meshes_placed_like_the_chain(tmp_path: Path):
     assert len(html.encode()) <= _size_bound(page, len(clips), mesh_bytes)
 
 
+@pytest.mark.slow
+def test_panda_visual_meshes_page_within_the_bound(tmp_path: Path):
+    robot = panda(0.2)
+    run = _run(tmp_path / "panda.npz", n=200, robot=robot, q0=(robot.q_min + robot.q_max) / 2)
+    arm = ArmGeometry(robot, "visual")
+    assert "visual geometry" in arm.source and all(p.kind == "mesh" for p in arm.parts)
+    html = build_page([run], fps=30, meshes="visual")
+    page = _data(html)
+    mesh_bytes = sum(p.vertices.nbytes + p.faces.nbytes for p in arm.parts)
+    assert mesh_bytes > 1_000_000  # the real visual meshes, not the coarse collision ones
+    clips = _decode(page["animation"])["animations"]
+    assert len(html.encode()) <= _size_bound(page, len(clips), mesh_bytes)
+
+
 def test_figures_a_run_lacks_are_dashes_and_a_broken_plan_no_ghost(tmp_path: Path):
     run = _run(tmp_path / "a.npz", n=100, dynamic=True)
     d = dict(np.load(run))

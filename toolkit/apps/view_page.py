@@ -171,7 +171,7 @@ _JS = r"""
   const lo = D.bbox[0], hi = D.bbox[1];
   const mid = lo.map((v, i) => (v + hi[i]) / 2);
   const size = Math.hypot(...hi.map((v, i) => v - lo[i]));
-  const camArm = () => look(mid, 1.4 * size + 0.2), camTrocar = () => look(D.look_at, 0.25);
+  const camArm = () => look(mid, 1.1 * size + 0.15), camTrocar = () => look(D.look_at, 0.25);
   document.getElementById("cam_arm").addEventListener("click", camArm);
   document.getElementById("cam_trocar").addEventListener("click", camTrocar);
   camArm();
