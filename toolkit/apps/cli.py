@@ -217,15 +217,10 @@ def _check_methods(names: list[str] | None) -> None:
 
 
 def safe_name(name: str) -> str:
-    """``name`` usable as one file name: letters, digits, ``-`` and ``_`` only.
+    """``name`` as one file name in the working directory (:func:`toolkit.core.files.safe_file_name`)."""
+    from toolkit.core.files import safe_file_name
 
-    Separators, dots (so ``..``), spaces and anything else become ``_``; the result is never
-    empty, never absolute and never leaves the working directory.
-    """
-    import re
-
-    out = re.sub(r"[^A-Za-z0-9_-]+", "_", name).strip("_")
-    return out[:100] or "problem"
+    return safe_file_name(name, "problem")
 
 
 def _names(csv_list: str | None) -> list[str] | None:
