@@ -15,9 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from toolkit.core.exceptions import RobotError
-from toolkit.core.files import file_sha256
 from toolkit.model.robot.robot import DEFAULT_TOOL_AXIS, Robot
-from toolkit.model.robot.urdf import MAX_URDF_BYTES, load_robot
+from toolkit.model.robot.urdf import load_robot, urdf_sha256
 
 
 def robot_from_record(record: Mapping[str, Any]) -> Robot:
@@ -39,16 +38,11 @@ def robot_from_record(record: Mapping[str, Any]) -> Robot:
     urdf = Path(str(record["urdf"]))
     sha = str(record["urdf_sha256"])
     if not urdf.is_file():
-        alt = next((p for p in _shipped_urdfs() if file_sha256(p) == sha), None)
+        alt = next((p for p in _shipped_urdfs() if urdf_sha256(p) == sha), None)
         if alt is None:
             raise RobotError(f"the recorded URDF {urdf} is not found (SHA-256 {sha[:12]}...)")
         urdf = alt
-    try:
-        have = file_sha256(urdf, max_bytes=MAX_URDF_BYTES)
-    except ValueError as e:
-        raise RobotError(f"the recorded URDF {urdf}: {e} for a URDF") from None
-    except OSError as e:
-        raise RobotError(f"cannot read the recorded URDF {urdf} ({e.strerror or e})") from None
+    have = urdf_sha256(urdf)
     if have != sha:
         raise RobotError(f"the URDF {urdf} changed since the run was recorded: SHA-256 "
                          f"{have[:12]}... != recorded {sha[:12]}...")

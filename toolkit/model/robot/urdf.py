@@ -146,6 +146,20 @@ def _kind_and_axis(model: Any, j: int, path: Path) -> tuple[str, np.ndarray]:
                      "revolute and continuous joints are supported (lock it)", key="lock")
 
 
+def urdf_sha256(path: Path) -> str:
+    """SHA-256 (hex) of a URDF file of at most :data:`MAX_URDF_BYTES`, hashed in chunks.
+
+    Raises:
+        RobotError: the file is larger, or cannot be read.
+    """
+    try:
+        return file_sha256(path, max_bytes=MAX_URDF_BYTES)
+    except ValueError as e:
+        raise RobotError(f"{path}: {e} for a URDF") from None
+    except OSError as e:
+        raise RobotError(f"cannot read URDF {path} ({e.strerror or e})") from None
+
+
 def check_plain_xml(path: Path) -> None:
     """Refuse a URDF that declares XML entities (a ``<!DOCTYPE>`` with ``<!ENTITY>``).
 
@@ -271,12 +285,7 @@ def load_robot(
     path = Path(os.path.abspath(urdf_path))
     if not path.is_file():
         raise RobotError(f"URDF file not found: {path}")
-    try:
-        sha = file_sha256(path, max_bytes=MAX_URDF_BYTES)
-    except ValueError as e:
-        raise RobotError(f"{path.name}: {e} for a URDF") from None
-    except OSError as e:
-        raise RobotError(f"cannot read URDF {path} ({e.strerror or e})") from None
+    sha = urdf_sha256(path)
     check_plain_xml(path)
     try:
         L = finite_number(tool_length, "a positive number of metres")
