@@ -159,17 +159,65 @@ def test_cli_regime_switches_the_regime(tmp_path, capsys):
     assert e.value.code == 2
 
 
-def test_measured_feedback_drifts_and_never_marks_out_of_limit_ticks_ok(dyn_problem):
-    # The documented instability of feedback = measured (the plan is not pulled back to the
-    # plant): the errors blow up within a few seconds, and no tick past the limits is "ok".
-    pr = dyn_problem.with_(duration=4.0)
-    pr = pr.with_(dynamics=pr.dynamics.with_(feedback="measured"))
-    res = run(pr, "vprnn", check_feasibility=False)
-    s = res.series
-    assert res.summary["tracking_error_max_m"] > 0.05
-    out = np.any((s["q"][1:] < pr.q_min - 1e-9) | (s["q"][1:] > pr.q_max + 1e-9), axis=1)
-    assert not np.isin(s["status"][out], ["ok", "optimal"]).any()
-    assert np.all(np.isfinite(s["q"]))
+#: [rad] joint-position sensor noise of the measured-feedback runs (the robustness study's)
+SENSOR_NOISE = 1e-4
+FEEDBACK_METHODS = ("vprnn", "proxqp-warm", "nullspace")
+MPC_XFAIL = pytest.mark.xfail(strict=True, reason="mpc-rti under measured feedback: inaccurate ticks and "
+                              "an RCM error over the bound (16 mm in 2 s), pending the well-posed NMPC")
+
+
+def _measured_run(dyn_problem, method, duration, noise):
+    pr = dyn_problem.with_(duration=duration)
+    pr = pr.with_(dynamics=pr.dynamics.with_(
+        feedback="measured", disturbances={"sensor_noise": noise, "noise_seed": 1}))
+    return pr, run(pr, method, check_feasibility=False)
+
+
+def _assert_measured_loop_bounded(pr, res):
+    """The anchored plan, a bounded loop and truthful statuses under measured feedback."""
+    from toolkit.methods.base import LIMIT_TOL, joint_box
+    from toolkit.model.metrics import HARD_LIMIT_TOL
+
+    s, ser = res.summary, res.series
+    assert not s["ended_early"] and s["saturated_ticks"] == 0
+    assert np.all(np.isfinite(ser["q"])) and np.all(np.isfinite(ser["tau"]))
+    # the law: the plan advances from the measured state the command was computed at
+    np.testing.assert_allclose(ser["q_ref"][1:], ser["q_measured"] + pr.dt * ser["qdot_ref"],
+                               rtol=0, atol=1e-12)
+    assert np.abs(ser["q_ref"] - ser["q"]).max() < 5e-3  # plan and plant stay together
+    assert s["tracking_error_max_after_1s_m"] < 0.035 and s["rcm_error_max_after_1s_m"] < 0.008
+    # truthful statuses: no success tick commands outside the box at the state the method saw,
+    # or leaves the plant beyond a position limit
+    for k in np.flatnonzero(np.isin(ser["status"], ["ok", "optimal"])):
+        lb, ub = joint_box(pr, ser["q_measured"][k])
+        x = ser["qdot_ref"][k]
+        assert np.all(x <= ub + LIMIT_TOL) and np.all(x >= lb - LIMIT_TOL), k
+    q = ser["q"][1:]
+    out = np.any((q < pr.q_min - HARD_LIMIT_TOL) | (q > pr.q_max + HARD_LIMIT_TOL), axis=1)
+    assert not np.isin(ser["status"][out], ["ok", "optimal"]).any()
+
+
+@pytest.mark.parametrize("noise", [0.0, SENSOR_NOISE])
+@pytest.mark.parametrize("method", [*FEEDBACK_METHODS,
+                                    pytest.param("mpc-rti", marks=[pytest.mark.slow, MPC_XFAIL])])
+def test_measured_feedback_short_run_is_bounded_and_every_tick_succeeds(dyn_problem, method, noise):
+    pr, res = _measured_run(dyn_problem, method, 2.0, noise)
+    _assert_measured_loop_bounded(pr, res)
+    assert set(res.series["status"]) <= {"ok", "optimal"}, res.summary["status_counts"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("noise", [0.0, SENSOR_NOISE])
+@pytest.mark.parametrize("method", [*FEEDBACK_METHODS, pytest.param("mpc-rti", marks=MPC_XFAIL)])
+def test_measured_feedback_stays_bounded_over_20s(dyn_problem, method, noise):
+    # The plan once integrated from itself while the method saw the sensor, and drifted away
+    # from the plant (VPRNN: 1.66 m tracking error within 5 s). Anchored to the measured state,
+    # the loop is bounded and does not grow: the last 5 s are no worse than the first.
+    pr, res = _measured_run(dyn_problem, method, 20.0, noise)
+    _assert_measured_loop_bounded(pr, res)
+    t, e = res.series["t"], res.series["tracking_error"]
+    early, late = e[(t >= 1.0) & (t < 5.0)].max(), e[t >= 15.0].max()
+    assert late <= 1.25 * early, (early, late)
 
 
 def test_a_diverging_plant_ends_cleanly(dyn_problem):

@@ -2,23 +2,32 @@
 
 Stored on :attr:`toolkit.problem.Problem.dynamics` (a frozen :class:`DynamicsSettings`) and
 recorded in every run's meta. Defaults: the kinematic regime; for the dynamic regime Table I's
-halved compliance gains (:class:`toolkit.core.params.Compliance`, on ``Problem.compliance``), the
+compliance gains (:class:`toolkit.core.params.Compliance`, on ``Problem.compliance``), the
 hierarchy controller with dynamically consistent projectors, 0.2 ms semi-implicit Euler physics
 sub-steps, gravity on (and compensated), the assumed viscous friction and armature of
 :mod:`toolkit.sim.dynamics.plant` / :mod:`toolkit.model.rigid_body`, a 0.3 kg tool, and every
 disturbance off.
 
-**Feedback policy** (``feedback``): what the online method sees each tick.
+**Feedback policy** (``feedback``): what a velocity method sees each tick, and where its plan
+``q_ref`` (the compliance controller's joint reference) advances from.
 
-* ``reference`` (default): its own commanded state ``q_ref`` (the integral of its q̇). This is
-  the paper's set-up as rcmkit reconstructs it: the online method plans on the commanded
-  state, its output is integrated and streamed as the reference of the robot's compliance
-  controller (over FRI), and the controller executes it. The plant's error with respect to
-  the plan is then the controller's, and it does not feed back into the plan.
-* ``measured``: the sensor's (noisy) q. The method's q̇ is still integrated into q_ref, so
-  q_ref and q drift apart with nothing pulling q_ref back to q; with the Table I gains this is
-  unstable on ``paper_sinusoid`` (VPRNN diverges after about 2 s), which the robustness study
-  and a test show. Kept as an option for that reason.
+* ``reference`` (default): the method sees its own plan ``q_ref(k)``, and
+  ``q_ref(k+1) = q_ref(k) + dt q̇_ref(k)``, ``q_ref(0) = q(0)``. This is the paper's set-up as
+  rcmkit reconstructs it: the online method plans on the commanded state, its output is
+  integrated and streamed as the reference of the robot's compliance controller (over FRI),
+  and the controller executes it. The plant's error with respect to the plan is then the
+  controller's, and it does not feed back into the plan.
+* ``measured``: the method sees the sensor's (noisy) ``q_meas(k)``, and the plan is anchored
+  to it: ``q_ref(k+1) = q_meas(k) + dt q̇_ref(k)``. The command q̇_ref(k) was computed at
+  q_meas(k), so the reference handed to the controller for the next tick is where that command
+  takes the measured state in one tick: the plan and the plant cannot drift apart, and the
+  method's own task feedback (k1, k2 on the measured tip and RCM errors) closes the loop on
+  the plant. The controller then tracks the command's velocity more than a position (its
+  position error is one tick's worth of velocity error). Integrating q_ref from itself while
+  the method sees q_meas, as before, lets the two drift apart with nothing pulling q_ref back;
+  that law is not offered.
+
+A torque method always sees the sensor's ``q_meas`` and the plant's velocity, and has no plan.
 
 **Model feed-forward** (``feedforward``): what the controller adds to its gravity compensation
 (:mod:`toolkit.sim.dynamics.controller` states the law and the measured sensitivity).
@@ -230,7 +239,8 @@ class DynamicsSettings:
     Attributes:
         regime: :class:`Regime` (a name is parsed): ``kinematic`` (q̇ integrated exactly) or
             ``dynamic`` (the rigid-body plant).
-        feedback: ``reference`` or ``measured`` (what the method sees).
+        feedback: ``reference`` or ``measured`` (what a velocity method sees, and what its plan
+            advances from: module docstring).
         mode: controller law, ``hierarchy`` or ``joint-impedance``.
         projector: null-space projectors of the hierarchy, ``dynamic`` or ``plain``.
         physics_dt: physics sub-step [s]; integrator: ``semi-implicit-euler`` or ``rk4``.

@@ -15,7 +15,9 @@ state (q_k, v_k):
    ``qdot_ref(-1) = qdot(0)`` (the reference starts from the plant's state, as
    ``q_ref(0) = q(0)``; zero at k = 0 for a method whose first command is the plant's initial
    velocity, e.g. VPRNN from rest); not stored, it follows from ``qdot_ref`` and ``qdot``; then
-   ``q_ref(k+1) = q_ref(k) + dt qdot_ref(k)``;
+   the plan advances from the state the method saw: ``q_ref(k+1) = q_ref(k) + dt qdot_ref(k)``
+   (feedback ``reference``) or ``q_meas(k) + dt qdot_ref(k)`` (feedback ``measured``,
+   :mod:`toolkit.problem.dynamics`);
 4. the plant applies ``tau_cmd(k - delay)`` (saturated) over the tick, by physics sub-steps
    (:class:`toolkit.sim.dynamics.plant.RigidBodyPhysics`, or the same tick compiled,
    :mod:`toolkit.sim.dynamics.compiled`).
@@ -252,7 +254,9 @@ class RigidBodyPlant:
                 tau_cmd = self._controller_torque(x)
             except (DynamicsError, np.linalg.LinAlgError, ValueError) as e:
                 return f"controller failed at tick {k}: {e}"
-            q_ref_next = self.q_ref + self.dt * x
+            # the plan advances from the state the command was computed at (problem.dynamics)
+            base = self._q_meas if self.feedback == "measured" else self.q_ref
+            q_ref_next = base + self.dt * x
         self.TAUC[k] = tau_cmd
         if self.dist.delay_ticks:
             self._pending.append(tau_cmd)
