@@ -16,6 +16,7 @@ from toolkit.model.rigid_body import DEFAULT_FRICTION_VISCOUS
 from toolkit.model.robot import lwr4p
 from toolkit.problem import load_problem, problem_from_dict
 from toolkit.sim.dynamics import Disturbances, PlantConfig, build_setup
+from toolkit.sim.dynamics.loop import FEEDFORWARD_ACCEL_MAX
 from toolkit.sim.loop import run
 
 SETTINGS = ("none", "rigid-body", "rigid-body+friction")
@@ -119,10 +120,24 @@ def test_default_law_is_the_gravity_law_unchanged(runs):
     assert np.array_equal(c.torque(q, v, q_ref, qd_ref, qdd_ref), old)  # qdd ignored under "none"
 
 
+def _fed_acceleration(qdot0, qd_ref, dt, a_max):
+    """The feed-forward's reference acceleration, written out from the law's statement:
+    qddot(k) = clip((qdot_ref(k) - qdot_ff(k-1)) / dt, +-a_max), qdot_ff(k) = qdot_ref(k)
+    where the jump was not clipped, qdot_ff(k-1) + dt qddot(k) where it was; qdot_ff(-1) = qdot(0)."""
+    out, prev = np.empty_like(qd_ref), np.array(qdot0, dtype=float)
+    for k, x in enumerate(qd_ref):
+        a = (x - prev) / dt
+        clipped = np.abs(x - prev) > a_max * dt
+        a = np.where(clipped, np.sign(a) * a_max, a)
+        prev = np.where(clipped, prev + a * dt, x)
+        out[k] = a
+    return out
+
+
 def test_the_loop_feeds_the_per_tick_jump_of_the_command(runs):
     # Recompute every tick's command of the rigid-body+friction run from its own stored series:
     # the "none" law at the stored state, plus M qdd_ref + C(q, qdot) qdot + F_v qdot_ref with
-    # qdd_ref = (qdot_ref(k) - qdot_ref(k-1)) / dt and qdot_ref(-1) = qdot(0).
+    # qdd_ref the per-tick jump of the command, rate-limited at FEEDFORWARD_ACCEL_MAX.
     res = runs["rigid-body+friction"]
     s = res.series
     pr = _short("none")
@@ -130,10 +145,17 @@ def test_the_loop_feeds_the_per_tick_jump_of_the_command(runs):
     c = setup.controller
     dt = pr.dt
     qd_ref = s["qdot_ref"]
-    qdd = np.diff(np.vstack([s["qdot"][:1], qd_ref]), axis=0) / dt
+    assert res.meta["dynamics"]["feedforward_accel_max"] == FEEDFORWARD_ACCEL_MAX
+    qdd = _fed_acceleration(s["qdot"][0], qd_ref, dt, FEEDFORWARD_ACCEL_MAX)
+    plain = np.diff(np.vstack([s["qdot"][:1], qd_ref]), axis=0) / dt
+    # VPRNN's start from rest is a step (its network converges within a few ticks): limited
+    # there, the plain per-tick jump once the command is smooth
+    assert np.abs(plain[1]).max() > 5 * FEEDFORWARD_ACCEL_MAX
+    np.testing.assert_allclose(np.abs(qdd[1]).max(), FEEDFORWARD_ACCEL_MAX)
+    np.testing.assert_array_equal(qdd[200:], plain[200:])
     fv = np.asarray(DEFAULT_FRICTION_VISCOUS)
     err = 0.0
-    for k in list(range(5)) + list(range(200, len(qd_ref), 97)):
+    for k in list(range(12)) + list(range(200, len(qd_ref), 97)):
         q, v = s["q"][k], s["qdot"][k]
         want = (c.torque(q, v, s["q_ref"][k], qd_ref[k]) + _M(c.model, q) @ qdd[k]
                 + _coriolis(c.model, q, v) + fv * qd_ref[k])
@@ -142,11 +164,15 @@ def test_the_loop_feeds_the_per_tick_jump_of_the_command(runs):
 
 
 def test_rigid_body_and_friction_feedforward_makes_the_plant_follow_the_plan(runs):
+    # After the start (whose step is fed forward at a bounded rate, so the plant lags its plan
+    # for a few tens of ms) the plant follows the plan.
     s = runs["rigid-body+friction"].summary
     ser = runs["rigid-body+friction"].series
     assert not s["ended_early"] and s["saturated_ticks"] == 0
-    assert s["tracking_error_max_m"] < 0.2e-3 and s["rcm_error_max_m"] < 0.2e-3
-    assert np.abs(ser["q"] - ser["q_ref"]).max() < 2e-3
+    assert s["tracking_error_max_after_1s_m"] < 0.05e-3 and s["rcm_error_max_after_1s_m"] < 0.1e-3
+    assert s["tracking_error_max_m"] < 1e-3 and s["rcm_error_max_m"] < 0.3e-3
+    after = ser["t"] > 1.0
+    assert np.abs(ser["q"] - ser["q_ref"])[after].max() < 2e-3
     base = runs["none"].series
     # Without the feed-forward the plant leaves the plan by far more (0.32 rad over 20 s).
     assert np.abs(base["q"] - base["q_ref"]).max() > 10 * np.abs(ser["q"] - ser["q_ref"]).max()
@@ -155,15 +181,39 @@ def test_rigid_body_and_friction_feedforward_makes_the_plant_follow_the_plan(run
 
 def test_a_first_command_away_from_rest_is_fed_forward_too():
     # nullspace's first command is far from the plant's initial rest (|qdot_ref(0)| ~ 0.6
-    # rad/s): with qdot_ref(-1) = qdot(0) that step is fed forward like every later one, and
-    # the plant follows this plan as closely as VPRNN's.
+    # rad/s): with qdot_ref(-1) = qdot(0) that step is fed forward (at the bounded rate), and
+    # the plant follows this plan as closely as VPRNN's once the start is over.
     pr = _short("rigid-body+friction")
     res = run(pr, "nullspace", check_feasibility=False)
     ser, s = res.series, res.summary
     assert np.abs(ser["qdot_ref"][0] - ser["qdot"][0]).max() > 0.3
     assert not s["ended_early"] and s["saturated_ticks"] == 0
-    assert np.abs(ser["q"] - ser["q_ref"]).max() < 2e-3
-    assert s["tracking_error_max_m"] < 0.2e-3 and s["rcm_error_max_m"] < 0.2e-3
+    after = ser["t"] > 1.0
+    assert np.abs(ser["q"] - ser["q_ref"])[after].max() < 2e-3
+    assert s["tracking_error_max_after_1s_m"] < 0.05e-3 and s["rcm_error_max_after_1s_m"] < 0.1e-3
+    # without the feed-forward of that step the plan is left far behind (0.12 rad over 20 s)
+    none = run(_short("none"), "nullspace", check_feasibility=False).series
+    assert np.abs(none["q"] - none["q_ref"])[none["t"] > 1.0].max() > 20 * np.abs(
+        ser["q"] - ser["q_ref"])[after].max()
+
+
+@pytest.mark.parametrize("feedforward", SETTINGS)
+def test_torques_stay_within_limits_from_the_first_tick(feedforward):
+    # The start of the shipped incision problem: a one-tick feed-forward of the start step
+    # commanded up to 0.97 of an effort limit in the first ticks (against 0.22 later).
+    from toolkit.model.rigid_body import effort_limits
+
+    pr = load_problem("paper_sinusoid_dynamic", {"problem.duration": 0.5,
+                                                 "dynamics.feedforward": feedforward})
+    tau_max = effort_limits(pr.robot)
+    for method in ("vprnn", "nullspace"):
+        res = run(pr, method, check_feasibility=False)
+        ser = res.series
+        ratio = np.abs(ser["tau_cmd"]) / tau_max
+        assert ratio.max() <= 1.0 and not ser["saturated"].any(), (method, ratio.max())
+        t = ser["t"][:-1]
+        start, later = ratio[t < 0.05].max(), ratio[t >= 0.05].max()
+        assert start <= 2.0 * later, (method, start, later)
 
 
 def test_rigid_body_feedforward_lowers_the_rcm_maximum(runs):

@@ -36,15 +36,17 @@ A torque method always sees the sensor's ``q_meas`` and the plant's velocity, an
   (bit for bit the law before the option existed).
 * ``rigid-body``: ``M(q) qdd_ref + C(q, qdot) qdot`` of the controller's model (scaled masses
   under model mismatch), the measured velocity in the Coriolis term, ``qdd_ref`` the per-tick
-  jump of the method's command over dt (``qdot_ref(-1) = qdot(0)``).
+  jump of the method's command over dt (``qdot_ref(-1) = qdot(0)``), limited to
+  :data:`toolkit.sim.dynamics.loop.FEEDFORWARD_ACCEL_MAX` per joint so that a start step is fed
+  forward over a few ticks rather than as a one-tick torque spike
+  (:mod:`toolkit.sim.dynamics.loop` states the law).
 * ``rigid-body+friction``: also ``F_v qdot_ref``, the assumed viscous friction
   (``friction_viscous``) times the reference velocity.
 
 Whether the paper's robot fed the reference's dynamics forward is not known (KUKA's FRI adds
 a model term f_dynamics whose content the paper does not give), so the default stays the
-stated law and the option measures the sensitivity: vprnn on ``paper_sinusoid`` (20 s, dynamic
-regime) reaches an RCM error of 17.1 mm with ``none``, 11.5 mm with ``rigid-body`` and 0.06 mm
-with ``rigid-body+friction``. Applies to both modes, unprojected; recorded in the run's meta
+stated law and the option measures the sensitivity (the figures are in docs/DYNAMICS.md).
+Applies to both modes, unprojected; recorded in the run's meta
 (``dynamics.feedforward`` and the controller's ``feedforward``, ``feedforward_law``,
 ``friction_viscous_assumed``); the run's ``tau`` stays the applied torque.
 """

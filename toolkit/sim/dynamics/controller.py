@@ -132,7 +132,9 @@ def _parse(enum: type[Enum], value: Any, what: str) -> Any:
             f"unknown {what} '{value}'; available: {', '.join(e.value for e in enum)}") from None
 
 
-_QDD = "qddot_ref(k) = (qdot_ref(k) - qdot_ref(k-1)) / dt, qdot_ref(-1) = qdot(0)"
+_QDD = ("qddot_ref(k) = clip((qdot_ref(k) - qdot_ff(k-1)) / dt, +-a_max), qdot_ff(k) = qdot_ff(k-1) "
+        "+ dt qddot_ref(k) (= qdot_ref(k) when not clipped), qdot_ff(-1) = qdot(0): the per-tick "
+        "jump of qdot_ref(k-1) -> qdot_ref(k), rate-limited at a start step")
 _FEEDFORWARD_LAW = {
     Feedforward.NONE: "g(q)",
     Feedforward.RIGID_BODY: "rnea(q, qdot, qddot_ref) = M(q) qddot_ref + C(q, qdot) qdot + g(q); " + _QDD,

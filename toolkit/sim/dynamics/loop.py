@@ -10,11 +10,15 @@ state (q_k, v_k):
    ``reference``, the default) or ``q_meas`` (feedback ``measured``); a **torque** method
    returns ``tau_cmd(k)`` from ``(q_meas, v_k)`` and step 3 is skipped;
 3. the controller computes ``tau_cmd(k)`` from (q_meas, v_k, q_ref(k), qdot_ref(k)) and, when
-   its feed-forward is on, ``qddot_ref(k) = (qdot_ref(k) - qdot_ref(k-1)) / dt``: the per-tick
-   jump of the piecewise-constant command, the discrete reference's own acceleration, with
-   ``qdot_ref(-1) = qdot(0)`` (the reference starts from the plant's state, as
-   ``q_ref(0) = q(0)``; zero at k = 0 for a method whose first command is the plant's initial
-   velocity, e.g. VPRNN from rest); not stored, it follows from ``qdot_ref`` and ``qdot``; then
+   its feed-forward is on, ``qddot_ref(k)``: the per-tick jump of the piecewise-constant
+   command, the discrete reference's own acceleration, ``(qdot_ref(k) - qdot_ff(k-1)) / dt``
+   with ``qdot_ff(-1) = qdot(0)`` (the reference starts from the plant's state, as
+   ``q_ref(0) = q(0)``), limited per joint to :data:`FEEDFORWARD_ACCEL_MAX`: a larger jump (the
+   start step of a method whose first commands are far from the plant's rest) is fed forward at
+   that rate over as many ticks as it takes (``qdot_ff`` catches up with ``qdot_ref``), so
+   that the first ticks' inertia torque does not spike; a smooth command's jump is below the
+   limit and fed as it is (``qdot_ff = qdot_ref``). Not stored: it follows from ``qdot_ref`` and
+   ``qdot(0)``; then
    the plan advances from the state the method saw: ``q_ref(k+1) = q_ref(k) + dt qdot_ref(k)``
    (feedback ``reference``) or ``q_meas(k) + dt qdot_ref(k)`` (feedback ``measured``,
    :mod:`toolkit.problem.dynamics`);
@@ -154,6 +158,16 @@ def build_setup(
     return DynamicSetup(plant, controller, nominal, urdf, disturbances)
 
 
+#: [rad/s^2] The largest per-joint reference acceleration the model feed-forward is given
+#: (:meth:`RigidBodyPlant._reference_acceleration`): a command step (a method starting away
+#: from the plant's rest velocity, in one tick or over a few as VPRNN's network converges) is
+#: fed forward at this rate instead of within one tick, where its inertia torque would spike.
+#: Chosen well above the acceleration of a smooth command (there the law is the plain
+#: per-tick jump, unchanged) and well below a one-tick start step (0.1-1 rad/s in 1 ms, i.e.
+#: 100-1000 rad/s^2); docs/DYNAMICS.md gives the measured trade-off.
+FEEDFORWARD_ACCEL_MAX = 50.0
+
+
 class RigidBodyPlant:
     """The rigid-body arm as the closed loop's plant (:class:`toolkit.sim.plant.Plant`; module docstring).
 
@@ -248,8 +262,7 @@ class RigidBodyPlant:
         else:
             self.QDR[k] = x
             if self._feedforward:
-                self._qdd_ref = (x - self._qd_prev) / self.dt
-                self._qd_prev = self.QDR[k]
+                self._qdd_ref = self._reference_acceleration(x)
             try:
                 tau_cmd = self._controller_torque(x)
             except (DynamicsError, np.linalg.LinAlgError, ValueError) as e:
@@ -275,6 +288,25 @@ class RigidBodyPlant:
         self.q_ref = q_ref_next
         self.TAU[k], self.SAT[k] = res.tau, res.saturated
         return None
+
+    def _reference_acceleration(self, qd_ref: np.ndarray) -> np.ndarray:
+        """The feed-forward's ``qddot_ref(k)``: the per-tick jump of the command, rate-limited.
+
+        ``d = qdot_ref(k) - qdot_ff(k-1)``; where ``|d| <= a_max dt`` (every tick of a smooth
+        command) ``qddot_ref = d / dt`` and ``qdot_ff(k) = qdot_ref(k)``, the plain per-tick
+        jump; where it is larger (a command step: the start from rest) the jump is fed forward
+        at ``a_max`` over as many ticks as it takes, ``qdot_ff(k) = qdot_ff(k-1) + clip(d)``.
+        ``qdot_ff(-1) = qdot(0)``; ``a_max`` is :data:`FEEDFORWARD_ACCEL_MAX`.
+        """
+        lim = FEEDFORWARD_ACCEL_MAX * self.dt
+        d = qd_ref - self._qd_prev
+        big = np.abs(d) > lim
+        if big.any():
+            d = np.clip(d, -lim, lim)
+            self._qd_prev = np.where(big, self._qd_prev + d, qd_ref)
+        else:
+            self._qd_prev = qd_ref.copy()
+        return d / self.dt
 
     def _controller_torque(self, qd_ref: np.ndarray) -> np.ndarray:
         """The compliance controller's torque for the velocity command ``qd_ref`` (finite, or raises)."""
@@ -314,6 +346,8 @@ class RigidBodyPlant:
         meta["stop_reason"] = stop_reason
         meta["method_feedback"] = "measured" if self.torque else self.feedback
         meta["backend"] = "pinocchio" if self.fast is None else "compiled"
+        if self._feedforward:
+            meta["feedforward_accel_max"] = FEEDFORWARD_ACCEL_MAX
         meta["wall_time_s"] = wall
         meta["cpu_time_s"] = cpu  # this process's CPU time in the loop (what other load does not add)
         meta["real_time_factor"] = (n * self.dt / wall) if wall > 0 else None
