@@ -253,3 +253,14 @@ def test_paper_sinusoid_dynamic_2s(method):
 def test_paper_sinusoid_dynamic_20s(method):
     s = _closed_loop(method, 20.0)
     assert s["tracking_error_max_m"] <= 5e-3 and s["rcm_error_max_m"] <= 15e-3, s
+
+
+def test_a_tsid_run_file_reintegrates(tmp_path):
+    from test_dynamics_regime import reintegration_error
+
+    pr = load_problem(DYN, {"problem.duration": 0.2})
+    res = run(pr, "tsid-qp")
+    path = tmp_path / "tsid.npz"
+    res.save(path)
+    assert res.meta["command_kind"] == "torque"
+    assert reintegration_error(path) < 1e-9

@@ -68,7 +68,7 @@ import numpy as np
 from toolkit.core.exceptions import OptionError, SolverNotFound
 from toolkit.methods.base import Method, Status, TickSolution, check_options
 from toolkit.methods.torque.base import TORQUE
-from toolkit.methods.torque.frames import rcm_rows, require_tangent, tip_rows
+from toolkit.methods.torque.frames import require_tangent, skew
 from toolkit.model.rigid_body import GRAVITY, build_dynamics_model
 from toolkit.model.robot import TOOL_BASE_FRAME, TOOL_TIP_FRAME
 from toolkit.problem import Problem
@@ -130,24 +130,31 @@ class TaskResidual(_ResidualBase):
     def calc(self, data: Any, x: np.ndarray, u: np.ndarray | None = None) -> None:
         """The residual ``(tip - target, e_rcm)`` (or ``e_rcm``) into ``data.r``."""
         pin, m, d = self._pin, self.pin_model, data.pin_data
-        pin.framesForwardKinematics(m, d, x[:self.nq_pin])
-        M = d.oMf[self.fid_shaft]
+        pin.forwardKinematics(m, d, x[:self.nq_pin])
+        M = pin.updateFramePlacement(m, d, self.fid_shaft)
         e = (self.axes @ M.rotation.T) @ (self.r_rcm - M.translation)
         if self.tip:
-            data.r[:3] = d.oMf[self.fid_tip].translation - self.target
+            data.r[:3] = pin.updateFramePlacement(m, d, self.fid_tip).translation - self.target
             data.r[3:] = e
         else:
             data.r[:] = e
 
     def calcDiff(self, data: Any, x: np.ndarray, u: np.ndarray | None = None) -> None:
-        """Rx[:, :nv] = (J_T; J_rcm)."""
+        """Rx[:, :nv] = (J_T; J_rcm), both from the shaft-start frame's Jacobian.
+
+        The tip is on the same body: ``J_T = J_v - [tip - p]_x J_w`` (world-aligned axes).
+        """
         pin, m, d = self._pin, self.pin_model, data.pin_data
         pin.computeJointJacobians(m, d, x[:self.nq_pin])
-        pin.updateFramePlacements(m, d)
+        M = pin.updateFramePlacement(m, d, self.fid_shaft)
+        J6 = pin.getFrameJacobian(m, d, self.fid_shaft, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        W = self.axes @ M.rotation.T
+        a = self.r_rcm - M.translation
         nv = self.nv_pin
-        Jr = rcm_rows(m, d, self.fid_shaft, self.r_rcm, self.axes)[1]
+        Jr = (W @ skew(a)) @ J6[3:] - W @ J6[:3]
         if self.tip:
-            data.Rx[:3, :nv] = tip_rows(m, d, self.fid_tip)[1]
+            tip = pin.updateFramePlacement(m, d, self.fid_tip).translation
+            data.Rx[:3, :nv] = J6[:3] - skew(tip - M.translation) @ J6[3:]
             data.Rx[3:, :nv] = Jr
         else:
             data.Rx[:, :nv] = Jr
