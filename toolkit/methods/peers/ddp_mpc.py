@@ -37,16 +37,16 @@ the elapsed time.
 
 **The tip and RCM residual is written in Python** (one 5-row
 ``crocoddyl.ResidualModelAbstract`` per node: tip position and the tangent RCM error, with
-their Jacobians, from the Pinocchio frame rows of :mod:`toolkit.methods.torque.frames` on
-its own ``pin.Data``). Crocoddyl's own frame residuals cannot be used with the pin 4.1 wheel
-installed beside crocoddyl 3.2.1: ``ResidualModelFrameTranslation`` segfaults at its first
-``calc`` (also on example-robot-data's panda) and ``ResidualModelControlGrav`` raises
-``MemoryError`` at construction, which is why the torque regularisation is about ``g(q0)``
-(the gravity torque at the measured state, one reference for the whole horizon) rather than
-``g(q_i)``. For the same reason the model's armature is given to Crocoddyl through
-``DifferentialActionModelFreeFwdDynamics.armature`` on a copy of the model with zero
-armature: with the armature in the Pinocchio model, Crocoddyl's ABA ignored it (a 13 rad/s²
-difference against ``pin.aba``); this way its accelerations and derivatives equal
+their Jacobians, by the formulas of :mod:`toolkit.methods.torque.frames` on Pinocchio's
+shaft-start frame, with its own ``pin.Data``). Crocoddyl's own frame residuals cannot be used
+with the pin 4.1 wheel installed beside crocoddyl 3.2.1: ``ResidualModelFrameTranslation``
+segfaults at its first ``calc`` (also on example-robot-data's panda) and
+``ResidualModelControlGrav`` raises ``MemoryError`` at construction, which is why the torque
+regularisation is about ``g(q0)`` (the gravity torque at the measured state, one reference for
+the whole horizon) rather than ``g(q_i)``. For the same reason the model's armature is given
+to Crocoddyl through ``DifferentialActionModelFreeFwdDynamics.armature`` on a copy of the
+model with zero armature: with the armature in the Pinocchio model, Crocoddyl's ABA ignored it
+(a 13 rad/s² difference against ``pin.aba``); this way its accelerations and derivatives equal
 Pinocchio's (``pin.computeABADerivatives``) to 1e-12 (the tests check both).
 
 **Status.** ``converged``: ``optimal`` when the solver reports convergence, ``inaccurate``
@@ -85,7 +85,7 @@ except ImportError:  # the extra rcmkit[peers]
 INSTALL_HINT = "pip install 'rcmkit[peers]' (crocoddyl>=3.2, mim-solvers>=0.3)"
 
 _DEFAULTS: dict[str, Any] = {
-    "N": 20, "stage_dt": 0.01, "mode": "converged", "solver": "box-fddp", "rcm": "cost",
+    "N": 10, "stage_dt": 0.01, "mode": "converged", "solver": "box-fddp", "rcm": "cost",
     "w_tip": 1e5, "w_rcm": 1e6, "w_v": 1.0, "w_u": 1e-3, "w_terminal": 10.0,
     "max_iter": 50, "tol": 1e-9, "replan": 1, "friction": True,
 }
@@ -167,7 +167,7 @@ class TaskResidual(_ResidualBase):
 class DdpMpc(Method):
     """Torque-level DDP MPC with Crocoddyl (module docstring).
 
-    Options: ``N`` (stages, default 20), ``stage_dt`` [s] (default 0.01, a multiple of dt),
+    Options: ``N`` (stages, default 10: a 0.1 s horizon), ``stage_dt`` [s] (default 0.01, a multiple of dt),
     ``mode`` (``converged`` / ``rti``), ``solver`` (``box-fddp`` / ``csqp``), ``rcm``
     (``cost`` / ``constraint``, the latter with ``csqp``), weights ``w_tip`` [1/m²],
     ``w_rcm`` [1/m²], ``w_v``, ``w_u``, ``w_terminal`` (factor on the task terms of the
