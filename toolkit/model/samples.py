@@ -14,9 +14,8 @@ Size limits (past one, the file is refused with one line before it is read furth
   wide rows and comments while refusing a 4 GB or a sparse 20 GB file at once;
 * :data:`MAX_SAMPLES` = 100 000 samples (100 s at 1 kHz): the cubic fit through every
   sample (:func:`toolkit.model.trajectories.fit_spline`) grows with the square of the
-  count (measured: 0.17 s for 10^4 samples, 5.9 s for 10^5 on the 2-core test machine,
-  so about 10 min for 10^6); a CSV is refused at its row past the limit, an NPZ by its
-  arrays' headers;
+  count (its measured times are in docs/DESIGN.md §3); a CSV is refused at its row past the
+  limit, an NPZ by its arrays' headers;
 * :data:`MAX_LINE_CHARS` = 131 072 characters per CSV line (the ``csv`` module's own field
   limit; a row of four numbers needs under 100);
 * an NPZ member is checked by its zip header (uncompressed size at most
