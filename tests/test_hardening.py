@@ -186,3 +186,228 @@ def test_daqp_direct_on_a_singular_start_runs_with_tick_statuses():
     ref = run(p, "qp-daqp")
     assert res.summary["status_counts"] == ref.summary["status_counts"]
     assert np.all(np.isfinite(res.series["q"]))
+
+
+# ---------------------------------------------------------------------------- statuses
+FAST_SINE = ["trajectory.amplitude=[0.15,0.15,0.0]", "trajectory.period=[0.5,0.5,0.5]"]
+
+
+@pytest.mark.parametrize("name", ["rnn-jin", "rnn-jin-rcm"])
+def test_rnn_jin_ok_is_backed_by_its_task_residual(name):
+    from toolkit.methods.neural.rnn_jin import RNN_OK_TOL
+    from toolkit.problem import load_problem
+    from toolkit.sim.loop import run
+
+    p = load_problem("paper_sinusoid", overrides=[*FAST_SINE, "problem.duration=0.4"])
+    eq: list[float] = []
+    res = run(p, name, on_tick=lambda k, s: eq.append(s.extras.get("eq_residual", np.nan)))
+    st = res.series["status"]
+    eq_a = np.asarray(eq)
+    assert np.median(eq_a) > 1e-2  # the attack: the network is far from its tasks
+    ok = st == "ok"
+    assert np.all(eq_a[ok] <= RNN_OK_TOL)
+    assert ok.sum() < 0.5 * len(st), res.summary["status_counts"]  # was 400/400 ok
+    # every "infeasible" agrees with the run's feasibility record (the RCM task's included)
+    if name == "rnn-jin-rcm":
+        assert not np.any(res.series["tick_feasible"][st == "infeasible"])
+
+
+def test_rnn_jin_in_a_box_around_the_start_is_not_ok():
+    from toolkit.problem import load_problem
+    from toolkit.sim.loop import run
+
+    q0 = np.asarray(BASE["start"]["q0"])
+    p = load_problem("paper_sinusoid", overrides=[
+        f"limits.q_min={(q0 - 1e-6).tolist()}", f"limits.q_max={(q0 + 1e-6).tolist()}",
+        "problem.duration=0.1"])
+    for name in ("rnn-jin", "rnn-jin-rcm"):
+        counts = run(p, name).summary["status_counts"]
+        assert "ok" not in counts, (name, counts)  # was {'ok': 100}
+
+
+def test_rnn_jin_bounds_its_substeps_and_marks_the_tick_timeout():
+    from toolkit.methods.registry import make_method
+    from toolkit.problem import load_problem
+
+    p = load_problem("paper_sinusoid", overrides=["params.rnn.h1=1e12", "problem.duration=0.01"])
+    m = make_method("rnn-jin", p)
+    m.reset(p.q0.copy())
+    m.step(0, 0.0, p.q0)
+    sol = m.step(1, p.dt, p.q0)  # would integrate ~1e12 RK4 sub-steps
+    assert sol.status.value == "timeout" and "sub-steps" in sol.extras["error"]
+    assert np.all(sol.x == 0)
+
+
+def test_infeasible_label_agrees_with_the_feasibility_record():
+    from toolkit.problem import load_problem
+    from toolkit.sim.loop import run
+
+    p = load_problem("paper_sinusoid", overrides=["params.qp.h0=1e12", "problem.duration=0.03"])
+    res = run(p, "proxqp-warm")  # ProxQP reported PRIMAL_INFEASIBLE on these badly scaled QPs
+    st, feas = res.series["status"], res.series["tick_feasible"]
+    assert feas.all()
+    assert not np.any(st == "infeasible"), res.summary["status_counts"]  # was 30/30 infeasible
+    assert set(st) <= {"failed", "timeout"}  # the solver's failure (now at its iteration cap)
+    # a truly infeasible start keeps its label, and the record agrees
+    q0 = np.asarray(BASE["start"]["q0"])
+    tight = load_problem("paper_sinusoid", overrides=[
+        f"limits.q_min={(q0 - 1e-6).tolist()}", f"limits.q_max={(q0 + 1e-6).tolist()}",
+        "problem.duration=0.02"])
+    res = run(tight, "proxqp-warm")
+    st, feas = res.series["status"], res.series["tick_feasible"]
+    assert np.any(st == "infeasible") and not np.any(feas[st == "infeasible"])
+
+
+def test_a_run_whose_ticks_all_fail_exits_3(tmp_path):
+    out = tmp_path / "run.npz"
+    r = cli("run", "paper_sinusoid", "-m", "proxqp-warm", "--set", "params.qp.h0=1e12",
+            "--duration", "0.02", "--out", str(out))
+    assert r.returncode == 3, r.stderr  # was 0 with {'infeasible': 20}
+    assert "failed" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert out.is_file()  # the evidence is still written
+    r = cli("run", "paper_sinusoid", "-m", "proxqp-warm", "--duration", "0.02")
+    assert r.returncode == 0, r.stderr
+
+
+def test_compare_and_sweep_rows_show_a_failing_method_as_failed(tmp_path):
+    from toolkit.apps.compare import compare
+    from toolkit.experiments.sweep import run_sweep
+    from toolkit.methods.base import Method
+    from toolkit.methods.registry import REGISTRY, register_method
+    from toolkit.problem import load_problem
+
+    class Raises(Method):
+        name = "raises-every-tick"
+
+        def _step(self, k, t, q):
+            raise RuntimeError(f"boom at tick {k}")
+
+    register_method("raises-every-tick", Raises)
+    try:
+        p = load_problem("paper_sinusoid", overrides=["problem.duration=0.02"])
+        rows = {r["method"]: r for r in compare(p, ["raises-every-tick", "proxqp-warm"])}
+        bad = rows["raises-every-tick"]
+        assert bad["status_counts"] == {"failed": 20} and bad["success_rate"] == 0.0
+        assert bad["run_status"] == "failed" and "failed on 20 of 20 ticks" in bad["error"]
+        assert rows["proxqp-warm"]["run_status"] == "ok"
+    finally:
+        REGISTRY.unregister("raises-every-tick")
+    rows = run_sweep([("a", {"f": True}), ("b", {"f": False})], _failing_task,
+                     cache_dir=tmp_path, jobs=1, progress=False)
+    assert [r.status for r in rows] == ["failed", "ok"] and all(r.ok for r in rows)
+    again = run_sweep([("a", {"f": True})], _failing_task, cache_dir=tmp_path, jobs=1,
+                      progress=False)
+    assert again[0].cached and again[0].status == "failed"
+
+
+def _failing_task(params: dict) -> dict:
+    return {"method_failed": bool(params["f"]), "success_rate": 0.0 if params["f"] else 1.0}
+
+
+# ---------------------------------------------------------------------------- compiled cache
+CACHE_PROBE = r"""
+import logging, sys
+import casadi as ca, numpy as np
+from toolkit.core import cache
+x = ca.SX.sym("x", 3)
+name = sys.argv[1]
+scale = float(sys.argv[2])
+f = ca.Function(name, [x], [ca.sin(x) * scale])
+g = cache.compiled(f)
+print(g is not f, float(np.asarray(g(np.array([1.0, 2.0, 3.0])))[0, 0]))
+"""
+
+
+def _probe(tmp_path: Path, name: str, scale: float) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "RCMKIT_CACHE": str(tmp_path / "cc"),
+           "RCMKIT_COMPILE": "1"}
+    return subprocess.run([sys.executable, "-c", CACHE_PROBE, name, str(scale)],
+                          capture_output=True, text=True, env=env, timeout=120)
+
+
+def test_compiled_cache_rebuilds_truncated_foreign_and_garbage_artefacts(tmp_path):
+    from toolkit.core.cache import compiler
+
+    if compiler() is None:
+        pytest.skip("no C compiler")
+    want = float(2.0 * np.sin(1.0))
+    r = _probe(tmp_path, "probe_fn", 2.0)
+    assert r.returncode == 0 and r.stdout.split() == ["True", repr(want)], r.stderr
+    assert r.stderr == ""
+    (so,) = (tmp_path / "cc").glob("probe_fn_*.so")
+    good = so.read_bytes()
+    r = _probe(tmp_path, "probe_fn", 5.0)  # another Function of the same name: its own key
+    (other,) = [p for p in (tmp_path / "cc").glob("probe_fn_*.so") if p != so]
+    attacks = {
+        "truncated": good[: len(good) // 3],  # a bus error when loaded blindly
+        "foreign": other.read_bytes(),  # another Function's library: silently wrong numbers
+        "garbage": b"\x7fELF" + os.urandom(4000),
+        "empty": b"",
+    }
+    for what, data in attacks.items():
+        so.write_bytes(data)
+        r = _probe(tmp_path, "probe_fn", 2.0)
+        assert r.returncode == 0, (what, r.returncode, r.stderr)
+        assert r.stdout.split() == ["True", repr(want)], (what, r.stdout)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and "rebuilding" in lines[0], (what, r.stderr)
+        assert so.read_bytes() == good or len(so.read_bytes()) > 1000
+        r = _probe(tmp_path, "probe_fn", 2.0)  # rebuilt once: quiet from then on
+        assert r.stderr == "" and r.stdout.split()[0] == "True", (what, r.stderr)
+    man = so.with_suffix(".json")
+    man.unlink()  # an artefact without its manifest cannot be verified: rebuilt
+    r = _probe(tmp_path, "probe_fn", 2.0)
+    assert "no manifest" in r.stderr and r.stdout.split() == ["True", repr(want)]
+    assert man.is_file()
+    (tmp_path / "cc" / ".build-999999999-x").mkdir()  # a killed build's folder
+    so.write_bytes(b"")
+    _probe(tmp_path, "probe_fn", 2.0)
+    assert not (tmp_path / "cc" / ".build-999999999-x").exists()
+
+
+# ---------------------------------------------------------------------------- time
+def _descendants(pid: int) -> set[int]:
+    out: set[int] = set()
+    todo = [pid]
+    while todo:
+        q = todo.pop()
+        try:
+            for t in os.listdir(f"/proc/{q}/task"):
+                for c in Path(f"/proc/{q}/task/{t}/children").read_text().split():
+                    out.add(int(c))
+                    todo.append(int(c))
+        except OSError:
+            pass
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs /proc")
+@pytest.mark.parametrize("sig,code", [("SIGTERM", 143), ("SIGINT", 130)])
+def test_signals_end_a_study_with_its_code_no_temporaries_no_children(tmp_path, sig, code):
+    import signal
+    import time
+
+    out = tmp_path / "D"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    p = subprocess.Popen([sys.executable, "-m", "toolkit", "study", "convergence", "--quick",
+                          "--out", str(out), "--jobs", "2"], env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(_descendants(p.pid)) < 2 and p.poll() is None:
+        time.sleep(0.2)  # until the workers run (or the study is over)
+    kids = _descendants(p.pid)
+    p.send_signal(getattr(signal, sig))
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == code, err[-2000:]
+    assert err.strip().splitlines()[-1] in ("rcmkit: terminated", "rcmkit: interrupted")
+    time.sleep(1.5)  # workers notice their parent is gone within WATCH_PERIOD_S
+    assert not [k for k in kids if _alive(k)]
+    left = [q for q in out.rglob("*") if q.name.endswith(".tmp") or ".build-" in q.name]
+    assert not left

@@ -366,10 +366,10 @@ def test_backend_error_is_failed_with_evidence():
         d = m.builder.reduced(states[0][1], states[0][0])
         assert np.all(s.x >= d.lb - 1e-12) and np.all(s.x <= d.ub + 1e-12)
         assert np.max(np.abs(d.A @ s.x - d.b)) <= 1e-7
-    for name in ("qp-clarabel", "cvxpy-clarabel"):  # stopped early: a point, uncertified
+    for name in ("qp-clarabel", "cvxpy-clarabel"):  # stopped at its iteration limit
         s = make_method(name, pr, solver_options={"max_iter": 0}).step(0, *states[0])
-        assert s.status == Status.INACCURATE, name
-        assert s.extras["reason"] == "solver did not certify the point"
+        assert s.status == Status.TIMEOUT, name
+        assert s.extras["reason"] == "solver stopped at its iteration or time limit"
         assert "MaxIterations" in s.extras["solver_status"] or "user_limit" in s.extras[
             "solver_status"]
 

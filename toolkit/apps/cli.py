@@ -1,8 +1,11 @@
 """Command-line interface ``rcmkit``.
 
 Exit codes: 0 success, 2 bad input (one-line message, no traceback), 1 internal error,
-130 interrupted, 141 (128 + SIGPIPE, the shell's convention) when the reader of stdout went
-away (``rcmkit run ... --json | head -c 10``): rcmkit then stops quietly, without a message.
+3 ran, but the method failed (``rcmkit run``: the run's success rate is below
+:data:`toolkit.methods.outcome.RUN_SUCCESS_MIN`, one line on stderr says why; the output is
+still written), 130 interrupted (SIGINT), 143 terminated (SIGTERM), 141 (128 + SIGPIPE, the
+shell's convention) when the reader of stdout went away (``rcmkit run ... --json | head -c
+10``): rcmkit then stops quietly, without a message.
 Every output path (``--out``, ``--csv``) is validated before any computation starts.
 Problem overrides (``--set KEY=VALUE``, ``--duration``, ``--rcm-form``) go through
 :func:`toolkit.problem.load_problem` and are validated exactly like the file's values.
@@ -24,6 +27,10 @@ from toolkit.experiments.study import STUDIES, jobs_arg
 
 if TYPE_CHECKING:
     from toolkit.problem import Problem
+
+
+#: Exit code of a command that ran but whose method failed (:mod:`toolkit.methods.outcome`).
+EXIT_METHOD_FAILED = 3
 
 
 def _positive_int(s: str) -> int:
@@ -264,6 +271,10 @@ def run_command(args: argparse.Namespace) -> int:
                   f"{s['saturated_ticks']}, incision force max {s['incision_force_max']:.3f} N "
                   f"rms {s['incision_force_rms']:.3f} N"
                   + (f"; ENDED EARLY: {s['end_reason']}" if s.get("ended_early") else ""))
+    if res.summary.get("method_failed"):
+        print(f"rcmkit: {res.summary['method']} failed on {res.summary['problem']}: "
+              f"{res.summary['failure']}", file=sys.stderr)
+        return EXIT_METHOD_FAILED
     return 0
 
 
@@ -503,19 +514,67 @@ def view_command(args: argparse.Namespace) -> int:
     return 0
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread like Ctrl-C so every cleanup path runs (exit 143)."""
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    import signal
+
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: a second TERM must not cut cleanup
+    raise Terminated()
+
+
+def _install_sigterm() -> None:
+    """Make SIGTERM end a command as SIGINT does (temporaries removed, children stopped)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _on_sigterm)
+
+
+def _fast_exit(code: int) -> None:
+    """Flush and leave at once (an interrupted command must end within a second).
+
+    The interpreter's teardown of the numerical libraries takes ~1 s on a busy machine.
+    Temporary files are gone already (removed by the blocks the interrupt unwound), local
+    worker processes exit when they see their parent gone (:mod:`toolkit.experiments.sweep`).
+    """
+    import logging
+    import os
+
+    logging.shutdown()
+    if "multiprocessing.util" in sys.modules:  # release the pools' semaphores (no leak report)
+        try:
+            sys.modules["multiprocessing.util"]._exit_function()
+        except Exception:  # noqa: BLE001, S110 - best effort: the resource tracker cleans up
+            pass
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``rcmkit`` console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    _install_sigterm()
     try:
         return int(args.handler(args) or 0)
     except RcmkitError as e:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         print(f"rcmkit: error: {msg}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("rcmkit: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:
+        code = 143 if isinstance(e, Terminated) else 130
+        print(f"rcmkit: {'terminated' if code == 143 else 'interrupted'}", file=sys.stderr)
+        if argv is None:  # the console script: every with-block has cleaned up by now
+            _fast_exit(code)
+        return code
     except BrokenPipeError:
         # The reader of stdout went away (``| head``): not an error of rcmkit. Point stdout at
         # /dev/null so the interpreter's final flush does not fail again, exit 141 quietly.

@@ -50,7 +50,8 @@ def compare(problem: Problem, methods: list[str] | None = None,
 
     Returns:
         Rows with the run summary fields plus ``run_status`` (``ok``, ``unknown``,
-        ``not_installed`` or ``failed``), ``wall_s`` and ``error`` (message or None).
+        ``not_installed`` or ``failed``: the method raised, or it ran but failed its ticks,
+        :mod:`toolkit.methods.outcome`), ``wall_s`` and ``error`` (message or None).
     """
     from toolkit.methods.registry import available_methods, make_method
     from toolkit.sim.loop import run
@@ -64,7 +65,10 @@ def compare(problem: Problem, methods: list[str] | None = None,
             m = make_method(name, problem, **(options or {}).get(name, {}))
             res = run(problem, m)
             row.update(res.summary)
-            row["run_status"] = "ok"
+            if res.summary.get("method_failed"):  # ran, but the method failed its ticks
+                row.update(run_status="failed", error=res.summary.get("failure"))
+            else:
+                row["run_status"] = "ok"
         except UnknownMethodError as e:
             row.update(run_status="unknown", error=str(e))
         except SolverNotFound as e:

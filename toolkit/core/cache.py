@@ -5,8 +5,15 @@ every call (~150-300 us for a whole tick). The fast path:
 
 1. generates C code for the Function (``casadi.CodeGenerator``), compiles it with the
    system C compiler into a shared library, and caches the library on disk keyed by a
-   hash of the Function's serialisation and the CasADi version (built once per machine);
-   where no compiler exists, or compilation fails, it falls back to the VM Function;
+   content key (a hash of the Function's serialisation, the CasADi version and the
+   compiler flags; built once per machine), with a manifest beside it (``<name>_<key>.json``:
+   key, CasADi version, flags, size, SHA-256). A library is loaded only from the very file
+   descriptor whose checksum verified against its manifest, so a truncated, corrupt, foreign
+   or unreadable artefact is never loaded (no crash inside it): it is rebuilt once, with one
+   warning line. Compilers run in their own process group, killed with rcmkit (SIGINT,
+   SIGTERM, and SIGKILL through ``PR_SET_PDEATHSIG``); a killed build's folder is removed by
+   the next build. Where no compiler exists, or compilation fails, it falls back to the VM
+   Function;
 2. calls it through CasADi's buffer API (``Function.buffer``) with preallocated,
    contiguous numpy input and output arrays, so a call allocates nothing and converts
    nothing; outputs are views reshaped (column-major, as CasADi stores them) once.
@@ -19,9 +26,12 @@ Tests hold the fast and clear paths to the same numbers (<= 1e-12).
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import os
 import shutil
+import signal
+import stat
 import subprocess
 import tempfile
 from pathlib import Path
@@ -71,14 +81,192 @@ def function_key(f: ca.Function, flags: str) -> str:
     return h.hexdigest()[:24]
 
 
+#: Schema of the manifest beside each compiled artefact.
+MANIFEST_SCHEMA = "rcmkit.compiled/1"
+#: Prefix of a build folder: ``.build-<pid>-<random>`` (a dead pid's folder is removed).
+BUILD_PREFIX = ".build-"
+
+
+def artefact_paths(name: str, key: str) -> tuple[Path, Path]:
+    """The shared library of Function ``name`` under content ``key`` and its manifest."""
+    d = cache_dir()
+    return d / f"{name}_{key}.so", d / f"{name}_{key}.json"
+
+
+def _sha256(fd: int) -> str:
+    h = hashlib.sha256()
+    os.lseek(fd, 0, os.SEEK_SET)
+    while True:
+        block = os.read(fd, 1 << 20)
+        if not block:
+            break
+        h.update(block)
+    return h.hexdigest()
+
+
+def _verified(name: str, key: str, flags: str) -> tuple[int | None, str]:
+    """An open descriptor of the artefact of (name, key) whose checksum is verified, or why not.
+
+    The manifest must name the same content key, CasADi version and compiler flags, and
+    the library's size and SHA-256 must be the manifest's. The descriptor is of the very
+    file that was hashed (opened once, without following links), so what is then loaded
+    is what was checked.
+    """
+    so, man = artefact_paths(name, key)
+    if not so.exists() and not so.is_symlink():
+        return None, "absent"
+    try:
+        rec = json.loads(man.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return None, "has no manifest"
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        return None, f"has an unreadable manifest ({type(e).__name__})"
+    want = {"schema": MANIFEST_SCHEMA, "name": name, "key": key, "casadi": ca.__version__,
+            "flags": flags}
+    if not isinstance(rec, dict) or any(rec.get(k) != v for k, v in want.items()):
+        return None, "has a manifest of another Function, CasADi version or flags"
+    try:
+        fd = os.open(so, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    except OSError as e:
+        return None, f"is unreadable ({e.strerror})"
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_size != rec.get("size") \
+                or _sha256(fd) != rec.get("sha256"):
+            os.close(fd)
+            return None, "fails its checksum (truncated, corrupt or foreign)"
+    except OSError as e:
+        os.close(fd)
+        return None, f"is unreadable ({e.strerror})"
+    return fd, ""
+
+
 def is_cached(f: ca.Function, flags: str = "-O1", key: str | None = None) -> bool:
-    """Whether :func:`compiled` would load ``f`` from the disk cache (no compilation)."""
+    """Whether :func:`compiled` would load ``f`` from the disk cache (no compilation).
+
+    True only for an artefact whose manifest and checksum verify.
+    """
     key = key or function_key(f, flags)
-    return key in _COMPILED or (cache_dir() / f"{f.name()}_{key}.so").is_file()
+    if key in _COMPILED:
+        return True
+    fd, _ = _verified(f.name(), key, flags)
+    if fd is None:
+        return False
+    os.close(fd)
+    return True
+
+
+def _clean_builds(d: Path) -> None:
+    """Remove build folders of compilations whose process is gone (killed mid-build)."""
+    from toolkit.core.runfile import pid_alive
+
+    for p in d.glob(f"{BUILD_PREFIX}*"):
+        try:
+            pid = int(p.name[len(BUILD_PREFIX):].split("-", 1)[0])
+        except ValueError:
+            continue
+        if p.is_dir() and not p.is_symlink() and not pid_alive(pid):
+            shutil.rmtree(p, ignore_errors=True)
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
+    """In the compiler's process: get SIGKILL when rcmkit dies (Linux ``PR_SET_PDEATHSIG``)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, 9)  # PR_SET_PDEATHSIG, SIGKILL
+    except Exception:  # noqa: BLE001, S110 - not Linux: the group is still killed on errors
+        pass
+
+
+def _run_compiler(cmd: list[str]) -> None:
+    """Run the compiler in its own process group; on any exception (SIGINT, SIGTERM) kill it all.
+
+    Raises:
+        subprocess.CalledProcessError: the compiler failed.
+    """
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,  # noqa: S603
+                            start_new_session=True, preexec_fn=_die_with_parent)  # noqa: PLW1509
+    try:
+        out, err = proc.communicate()
+    except BaseException:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except OSError:
+            pass
+        proc.wait()
+        raise
+    if proc.returncode != 0:
+        raise subprocess.CalledProcessError(proc.returncode, cmd, out, err)
+
+
+def _build(f: ca.Function, key: str, flags: str) -> None:
+    """Generate C for ``f``, compile it and install the library and its manifest atomically.
+
+    Raises:
+        OSError, subprocess.CalledProcessError: the build failed.
+    """
+    from toolkit.core.runfile import atomic_write_bytes
+
+    so, man = artefact_paths(f.name(), key)
+    d = so.parent
+    d.mkdir(parents=True, exist_ok=True)
+    _clean_builds(d)
+    with tempfile.TemporaryDirectory(dir=d, prefix=f"{BUILD_PREFIX}{os.getpid()}-") as tmp:
+        cname = f"{f.name()}_{key}.c"
+        cg = ca.CodeGenerator(cname, {"with_header": False})
+        cg.add(f)
+        cg.generate(tmp + os.sep)
+        tmp_so = Path(tmp) / (so.name + ".part")
+        _run_compiler([compiler() or "gcc", *flags.split(), "-fPIC", "-shared",
+                       str(Path(tmp) / cname), "-o", str(tmp_so), "-lm"])
+        fd = os.open(tmp_so, os.O_RDONLY)
+        try:
+            rec = {"schema": MANIFEST_SCHEMA, "name": f.name(), "key": key,
+                   "casadi": ca.__version__, "flags": flags, "compiler": compiler(),
+                   "size": os.fstat(fd).st_size, "sha256": _sha256(fd)}
+        finally:
+            os.close(fd)
+        if so.is_symlink():
+            so.unlink()
+        os.replace(tmp_so, so)  # atomic: concurrent builders never see a partial file
+        text = json.dumps(rec, indent=1) + "\n"
+        if man.is_symlink():
+            man.unlink()
+        atomic_write_bytes(man, lambda fo: fo.write(text.encode()))
+
+
+def _one_line(e: BaseException) -> str:
+    text = " ".join(str(e).split())
+    return f"{type(e).__name__}: {text}"[:160]
+
+
+def _load_verified(name: str, fd: int, so: Path) -> ca.Function:
+    """``ca.external`` of the library open as ``fd`` (the descriptor that was hashed).
+
+    CasADi takes a path ending in ``.so``: a private link ``<build folder>/lib.so`` to
+    ``/proc/self/fd/<fd>`` gives the dynamic loader that very file, not whatever ``so``
+    names by then. Without ``/proc`` the path is used.
+    """
+    proc = f"/proc/self/fd/{fd}"
+    if not os.path.exists(proc):
+        return ca.external(name, str(so))
+    tmp = tempfile.mkdtemp(dir=so.parent, prefix=f"{BUILD_PREFIX}{os.getpid()}-")
+    try:
+        link = Path(tmp) / "lib.so"
+        link.symlink_to(proc)
+        return ca.external(name, str(link))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def compiled(f: ca.Function, flags: str = "-O1", key: str | None = None) -> ca.Function:
     """A compiled equivalent of ``f`` (cached), or ``f`` itself if compilation is unavailable.
+
+    The cached library is loaded only after its manifest (content key, CasADi version,
+    compiler flags) and its SHA-256 verify (:func:`_verified`), from the descriptor that was
+    hashed; a corrupt, foreign, unverifiable or unreadable artefact is rebuilt once, with one
+    warning line, and if that fails too the CasADi VM is used (one more line).
 
     Args:
         f: the CasADi Function (SX or MX).
@@ -91,29 +279,28 @@ def compiled(f: ca.Function, flags: str = "-O1", key: str | None = None) -> ca.F
     key = key or function_key(f, flags)
     if key in _COMPILED:
         return _COMPILED[key]
-    d = cache_dir()
-    so = d / f"{f.name()}_{key}.so"
-    if not so.is_file():
+    name = f.name()
+    so, _ = artefact_paths(name, key)
+    fd, why = _verified(name, key, flags)
+    if fd is None:
+        if why != "absent":
+            log.warning("compiled cache: %s %s; rebuilding it", so.name, why)
         try:
-            d.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=d) as tmp:
-                cname = f"{f.name()}_{key}.c"
-                cg = ca.CodeGenerator(cname, {"with_header": False})
-                cg.add(f)
-                cg.generate(tmp + os.sep)
-                tmp_so = Path(tmp) / (so.name + ".part")
-                cmd = [compiler() or "gcc", *flags.split(), "-fPIC", "-shared",
-                       str(Path(tmp) / cname), "-o", str(tmp_so), "-lm"]
-                subprocess.run(cmd, check=True, capture_output=True)
-                os.replace(tmp_so, so)  # atomic: concurrent builders never see a partial file
+            _build(f, key, flags)
         except (OSError, subprocess.CalledProcessError) as e:
-            log.warning("compilation of %s failed (%s); using the CasADi VM", f.name(), e)
+            log.warning("compilation of %s failed (%s); using the CasADi VM", name, _one_line(e))
+            return f
+        fd, why = _verified(name, key, flags)
+        if fd is None:
+            log.warning("compiled cache: the rebuilt %s %s; using the CasADi VM", so.name, why)
             return f
     try:
-        fc = ca.external(f.name(), str(so))
-    except RuntimeError as e:
-        log.warning("loading %s failed (%s); using the CasADi VM", so, e)
+        fc = _load_verified(name, fd, so)
+    except (RuntimeError, OSError) as e:
+        log.warning("loading %s failed (%s); using the CasADi VM", so.name, _one_line(e))
         return f
+    finally:
+        os.close(fd)
     _COMPILED[key] = fc
     STATS["compiled_loads"] += 1
     return fc

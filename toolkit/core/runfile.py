@@ -32,7 +32,7 @@ RUN_KEYS = ("t", "q", "tip", "tip_des", "rcm_point")
 TMP_INFIX = ".rcmkit-"
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
     """Whether a process ``pid`` exists (a process of another user counts as alive)."""
     try:
         os.kill(pid, 0)
@@ -57,7 +57,7 @@ def stale_temporaries(folder: str | Path, recursive: bool = False) -> list[Path]
         m = re.search(re.escape(TMP_INFIX) + r"(\d+)\.", p.name)
         if m is None or p.is_symlink() or not p.is_file():
             continue
-        if not _pid_alive(int(m.group(1))):
+        if not pid_alive(int(m.group(1))):
             out.append(p)
     return out
 

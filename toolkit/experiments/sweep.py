@@ -85,7 +85,9 @@ class SweepRow:
         key: the task key.
         params: the task params (after a JSON round trip).
         result: what the function returned (JSON round trip), None on error.
-        status: ``ok`` or ``error``.
+        status: ``ok``; ``failed`` when the task ran and its result says the method failed
+            (``method_failed``, :mod:`toolkit.methods.outcome`: the figures exist and are
+            cached, tables show the run as failed); ``error`` when the task raised.
         error: one-line error message (None when ok).
         elapsed_s: wall time of the task [s] (when it was computed).
         cached: True when read from the cache rather than computed in this call.
@@ -105,10 +107,15 @@ class SweepRow:
     commit: str | None = None
     finished: str | None = None
 
+    def __post_init__(self) -> None:
+        if self.status == "ok" and isinstance(self.result, dict) \
+                and self.result.get("method_failed") is True:
+            self.status = "failed"
+
     @property
     def ok(self) -> bool:
-        """Whether the task succeeded."""
-        return self.status == "ok"
+        """Whether the task produced its result (``ok``, or ``failed``: its method failed)."""
+        return self.status in ("ok", "failed")
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -507,6 +514,8 @@ def _run_locked(task_list: list[Task], fn: Callable[[dict], Mapping[str, Any]], 
                     bar.update(1)
                     if not row.ok:
                         bar.write(f"{desc}: task {key} failed: {err}")
+                    elif row.status == "failed":
+                        bar.write(f"{desc}: task {key}: {(res or {}).get('failure')}")
     finally:
         if bar is not None:
             bar.close()

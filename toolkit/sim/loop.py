@@ -32,6 +32,7 @@ from toolkit.core.params import RcmForm
 from toolkit.core.provenance import machine, versions
 from toolkit.core.runfile import check_derived_file, copy_file_atomic, derived_path, save_series
 from toolkit.methods.base import CommandKind, Method, Status, TickSolution
+from toolkit.methods.outcome import run_outcome
 from toolkit.methods.registry import make_method
 from toolkit.model.kinematics import Kinematics
 from toolkit.model.metrics import limit_margins, state_metrics, summarize
@@ -185,6 +186,7 @@ def run(problem: Problem, method: Method | str, progress: bool = False,
     summary = summarize(series, problem.name, m.name, problem.dt, setup_s=setup_s,
                         deadline_us=problem.dt * 1e6 if deadline_us is None else deadline_us)
     summary["regime"] = str(regime)
+    summary.update(run_outcome(series["status"], series.get("tick_feasible")))
     stopped = stop_reason is not None
     summary["stopped_at_limit"] = meta["stopped_at_limit"] = stopped
     summary["stopped_at_tick"] = meta["stopped_at_tick"] = n - 1 if stopped else None

@@ -27,8 +27,18 @@ Integration: over each tick the QP data are held at the tick's values (the fresh
 tick instant t_k) and the network is integrated over the integrated gain ``G = beta dt`` by
 classical RK4 sub-steps of size ``h <= substep_factor / rho`` where rho bounds the
 Lipschitz constant of the right-hand side (Frobenius norms of P and A), so every sub-step
-is inside RK4's stability region. The returned q_dot is x at the tick instant. Status
-``ok``; the reduced QP's KKT residuals are filled with y_qp = -y and the implied box duals.
+is inside RK4's stability region, at most ``max_substeps`` of them (default 1000, 500 times
+the 2 sub-steps a tick of the shipped problems takes): a tick that would need more is not
+integrated and gets status ``timeout`` (q_dot = 0, the network state kept). The returned
+q_dot is x at the tick instant.
+
+**Status** (backed by the network's own task, as for every method): ``ok`` when the command
+meets the network's equality tasks, ``|A x - b|_inf <= ok_tol`` (default
+:data:`RNN_OK_TOL` = 1e-4 m/s, i.e. at most 0.1 um of task drift over a 1 ms tick) and lies
+in the box; otherwise ``infeasible`` when no q_dot in the box meets ``A x = b``
+(:func:`toolkit.tickqp.feasibility.is_feasible`), else ``inaccurate``. The network starts
+from x = 0, so its first ticks, before it has converged, are ``inaccurate``. The reduced
+QP's KKT residuals are filled with y_qp = -y and the implied box duals.
 """
 
 from __future__ import annotations
@@ -46,8 +56,14 @@ from toolkit.methods.base import Method, Status, TickSolution, check_options
 from toolkit.problem import Problem
 from toolkit.tickqp import ReducedQP, ReducedQPEvaluator
 
+#: [m/s] Default ``ok_tol``: the task residual |A x - b|_inf up to which a tick is ``ok``.
+RNN_OK_TOL = 1e-4
+#: Default ``max_substeps``: RK4 sub-steps a tick may take before it is a ``timeout``.
+RNN_MAX_SUBSTEPS = 1000
+
 _DEFAULTS = {"beta": None, "lam": None, "substep_factor": 2.0,
-             "kkt": True, "compile": True}
+             "kkt": True, "compile": True, "ok_tol": RNN_OK_TOL,
+             "max_substeps": RNN_MAX_SUBSTEPS}
 
 
 class ProjectionRNN(Method):
@@ -55,7 +71,8 @@ class ProjectionRNN(Method):
 
     Options: ``beta`` (default ``problem.rnn_params.beta``), ``lam`` (projection step,
     default ``problem.rnn_params.lam``), ``substep_factor``
-    (RK4 sub-step ``h = substep_factor / rho``, default 2), ``kkt``, ``compile``.
+    (RK4 sub-step ``h = substep_factor / rho``, default 2), ``kkt``, ``compile``, ``ok_tol``
+    (task residual of an ``ok`` tick [m/s]), ``max_substeps``.
     Extras: ``substeps``, ``fixed_point_residual`` ``|P_Omega(r) - x|_inf``, ``eq_residual``.
     """
 
@@ -75,6 +92,10 @@ class ProjectionRNN(Method):
         self.lam = float(lam if opts["lam"] is None else opts["lam"])
         if not (self.beta > 0 and self.lam > 0):
             raise OptionError("beta and lam must be positive")
+        self.ok_tol = float(opts["ok_tol"])
+        self.max_substeps = int(opts["max_substeps"])
+        if not (self.ok_tol > 0 and self.max_substeps >= 1):
+            raise OptionError("ok_tol must be positive and max_substeps at least 1")
         self.rcm_form = problem.rcm_form
         if self.with_rcm:
             w = rp.replace(h3=rp.h2 if rp.h3 is None else rp.h3,
@@ -117,7 +138,15 @@ class ProjectionRNN(Method):
             lam = self.lam
             rho = lam * nP + lam * nA + lam * nA * (1.0 + lam * nP) + lam * lam * nA * nA
             hmax = float(self.opts["substep_factor"]) / max(rho, 1e-12)
-            nsub = max(1, math.ceil(G / hmax))
+            need = G / hmax
+            if not need <= self.max_substeps:  # NaN too: a bound on every tick's work
+                self.t_prev = t
+                return TickSolution(x=np.zeros(self.nq), status=Status.TIMEOUT,
+                                    build_time=t1 - t0,
+                                    extras={"error": f"the network needs {need:.3g} RK4 "
+                                            f"sub-steps this tick (max_substeps "
+                                            f"{self.max_substeps})"})
+            nsub = max(1, math.ceil(need))
             h = G / nsub
             f = self._field
             for _ in range(nsub):
@@ -133,9 +162,17 @@ class ProjectionRNN(Method):
             return TickSolution(x=np.zeros(self.nq), status=Status.NAN,
                                 extras={"error": "network state not finite"})
         fx, _ = self._field(x, y, P, c, A, b, lb, ub)
-        extras = {"substeps": nsub, "fixed_point_residual": float(np.max(np.abs(fx))),
-                  "eq_residual": float(np.max(np.abs(A @ x - b)))}
-        sol = TickSolution(x=x.copy(), status=Status.OK, build_time=t1 - t0, solve_time=t2 - t1,
+        eq = float(np.max(np.abs(A @ x - b)))
+        extras: dict[str, Any] = {"substeps": nsub, "fixed_point_residual": float(np.max(np.abs(fx))),
+                                  "eq_residual": eq}
+        status = Status.OK
+        if not eq <= self.ok_tol:
+            status = Status.INACCURATE
+            extras["reason"] = f"task residual {eq:.3g} m/s above ok_tol {self.ok_tol:g}"
+            if _tasks_infeasible(A, b, lb, ub):
+                status = Status.INFEASIBLE
+                extras["reason"] = "tasks infeasible within the box"
+        sol = TickSolution(x=x.copy(), status=status, build_time=t1 - t0, solve_time=t2 - t1,
                            extras=extras)
         if self.opts["kkt"]:
             yq = -y
@@ -161,6 +198,9 @@ class ProjectionRNN(Method):
                            f"h <= {self.opts['substep_factor']} / rho",
             "enforces_limits": True,
             "kkt": "reduced QP (its own equalities) at x with y_qp = -y and implied box duals",
+            "status": f"ok when |A x - b|_inf <= ok_tol = {self.ok_tol:g} m/s; else infeasible "
+                      "when no q_dot in the box meets A x = b, else inaccurate",
+            "max_substeps": self.max_substeps,
         })
         return m
 
@@ -170,6 +210,16 @@ class ProjectionRNNRcm(ProjectionRNN):
 
     name = "rnn-jin-rcm"
     with_rcm = True
+
+
+def _tasks_infeasible(A: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> bool:
+    """Whether no q_dot in ``[lb, ub]`` meets ``A x = b`` (:mod:`toolkit.tickqp.feasibility`)."""
+    from toolkit.tickqp.feasibility import is_feasible
+
+    try:
+        return not is_feasible(A, b, lb, ub)
+    except Exception:  # noqa: BLE001 - no verdict: the tick stays inaccurate
+        return False
 
 
 def methods() -> dict[str, Callable[..., Method]]:

@@ -31,12 +31,15 @@ Status of a tick (the same rule for every QP family, :func:`classify`):
   factor is an option, ``optimal_factor=``);
 * ``inaccurate``: a finite point whose residuals exceed that, or that the solver did not
   certify (it is still the commanded ``x``);
-* ``infeasible``: the box is empty (lb > ub), the solver reports primal infeasibility, or
-  the solver failed (no point, a non-finite point, or an uncertified one) and
-  :func:`toolkit.tickqp.feasibility.is_feasible` finds no q_dot in the box meeting ``A x = b``: one
-  name for one situation whatever the backend says;
-* ``failed``: the solver raised or returned no point on a feasible tick; ``nan``: non-finite
-  input or output.
+* ``infeasible``: the box is empty (lb > ub), or the solver reports primal infeasibility or
+  failed (no point, a non-finite point, or an uncertified one) and
+  :func:`toolkit.tickqp.feasibility.is_feasible` finds no q_dot in the box meeting ``A x = b``
+  (the check the run's feasibility record makes): one name for one situation whatever the
+  backend says, and never on a tick that check finds feasible;
+* ``failed``: the solver raised, returned no point, or reported infeasibility, on a
+  feasible tick; ``nan``: non-finite input or output;
+* ``timeout``: the solver stopped at its iteration or time limit (:data:`SOLVER_LIMITS`,
+  ProxSuite's ``max_iter``) on a feasible tick (``infeasible`` when the check says so).
 * a command outside the box becomes ``outside_limits`` in :meth:`Method.step` (all methods).
 
 On ``failed``/``infeasible``/``nan`` the commanded ``x`` is a finite fallback: the
@@ -111,6 +114,37 @@ def solver_settings(solver: str, profile: str) -> dict[str, Any]:
         "qpswift": {"RELTOL": eps * math.sqrt(3.0)},
     }
     return dict(table.get(solver, {}))
+
+
+#: Bounds on every solver call (iterations, seconds), on top of the tolerance profile: each
+#: caps one call far above what a tick needs (ProxSuite: <= 17 inner iterations on the
+#: shipped problems) and well below a second, so a badly scaled QP (gains of 1e12 or more)
+#: ends with the solver's limit status, which makes the tick ``timeout``. Solvers without
+#: an entry stop on their own (quadprog's active set is finite; DAQP caps at 1000 iterations,
+#: PIQP at 250).
+SOLVER_LIMITS: dict[str, dict[str, Any]] = {
+    "proxqp": {"max_iter": 64},  # outer iterations (19 on near_singular; x 1500 inner at most)
+    "osqp": {"max_iter": 4000, "time_limit": 0.5},
+    "scs": {"max_iters": 20000, "time_limit_secs": 0.5},
+    "clarabel": {"max_iter": 200, "time_limit": 0.5},
+    "highs": {"time_limit": 0.5},
+    "piqp": {"max_iter": 250},
+    "daqp": {"iter_limit": 1000},
+}
+#: Words of a solver status that say the call stopped at its iteration or time limit.
+_LIMIT_WORDS = ("max_iter", "maxiter", "max iter", "maximum iter", "iteration limit",
+                "iter_limit", "time limit", "time_limit", "maxtime", "max_time", "user_limit")
+
+
+def solver_limits(solver: str) -> dict[str, Any]:
+    """The bounds :data:`SOLVER_LIMITS` puts on each call of ``solver`` (qpsolvers names)."""
+    return dict(SOLVER_LIMITS.get(solver, {}))
+
+
+def hit_limit(message: str) -> bool:
+    """Whether a solver's status text says it stopped at an iteration or time limit."""
+    t = message.lower()
+    return any(w in t for w in _LIMIT_WORDS)
 
 
 def check_profile(profile: str) -> str:
@@ -204,6 +238,27 @@ def _tasks_infeasible(data: ReducedQP, ev: dict[str, Any]) -> bool:
     return infeasible
 
 
+def _reported_infeasible(data: ReducedQP, ev: dict[str, Any], note: str = "") -> Status:
+    """The status of a tick whose solver reports infeasibility: believed only when checked.
+
+    ``infeasible`` when :func:`toolkit.tickqp.feasibility.is_feasible` finds no q_dot in the
+    box meeting ``A x = b`` (the run's feasibility record applies the same check); otherwise
+    the report is the solver's failure on a feasible tick (badly scaled data, an iteration
+    limit): ``failed``.
+    """
+    ev["reason"] = "solver reports infeasibility" + note
+    if _tasks_infeasible(data, ev):
+        return Status.INFEASIBLE
+    ev["reason"] = f"solver reports infeasibility{note}, but the tick is feasible"
+    return Status.FAILED
+
+
+def _limit_reached(data: ReducedQP, ev: dict[str, Any]) -> Status:
+    """A solver call that stopped at its bound: ``timeout``, or ``infeasible`` if checked so."""
+    ev["reason"] = "solver stopped at its iteration or time limit"
+    return Status.INFEASIBLE if _tasks_infeasible(data, ev) else Status.TIMEOUT
+
+
 def classify(data: ReducedQP, x: np.ndarray | None, y: np.ndarray | None,
              z_box: np.ndarray | None, eps: float, factor: float = OPTIMAL_FACTOR,
              certified: bool = True, message: str = "",
@@ -235,9 +290,10 @@ def classify(data: ReducedQP, x: np.ndarray | None, y: np.ndarray | None,
         if r is not None:
             pr, du, gap = r
             ev: dict[str, Any] = {"primal": pr, "dual": du, "gap": gap, "tol": tol}
+            if not certified and hit_limit(message):
+                return _limit_reached(data, ev), ev
             if not certified and _looks_infeasible(message):
-                ev["reason"] = "solver reports infeasibility"
-                return Status.INFEASIBLE, ev
+                return _reported_infeasible(data, ev), ev
             if certified and max(pr, du, gap) <= tol:
                 return Status.OPTIMAL, ev
             ev["reason"] = ("solver did not certify the point" if not certified
@@ -248,14 +304,16 @@ def classify(data: ReducedQP, x: np.ndarray | None, y: np.ndarray | None,
         ev["reason"] = "empty joint-limit box (lb > ub)"
         ev["box_overlap_min"] = float(np.min(data.ub - data.lb))
         return Status.INFEASIBLE, ev
+    if not certified and hit_limit(message):
+        return _limit_reached(data, ev), ev
     if x is None or np.shape(x) != data.lb.shape:
         ev["reason"] = "no point returned"
-        infeasible = _looks_infeasible(message) or _tasks_infeasible(data, ev)
-        return (Status.INFEASIBLE if infeasible else Status.FAILED), ev
+        if _looks_infeasible(message):
+            return _reported_infeasible(data, ev), ev
+        return (Status.INFEASIBLE if _tasks_infeasible(data, ev) else Status.FAILED), ev
     if not np.isfinite(x).all():
         if not certified and _looks_infeasible(message):  # e.g. SCS: NaN point + infeasible
-            ev["reason"] = "solver reports infeasibility (non-finite point)"
-            return Status.INFEASIBLE, ev
+            return _reported_infeasible(data, ev, " (non-finite point)"), ev
         ev["reason"] = "non-finite point"
         return (Status.INFEASIBLE if _tasks_infeasible(data, ev) else Status.NAN), ev
     yy = None if y is None or not np.isfinite(y).all() else np.asarray(y, dtype=float)
@@ -265,8 +323,7 @@ def classify(data: ReducedQP, x: np.ndarray | None, y: np.ndarray | None,
     if yy is None or zz is None:
         ev["duals_missing"] = True
     if not certified and _looks_infeasible(message):
-        ev["reason"] = "solver reports infeasibility"
-        return Status.INFEASIBLE, ev
+        return _reported_infeasible(data, ev), ev
     if certified and max(pr, du, gap) <= tol:
         return Status.OPTIMAL, ev
     if not certified and _tasks_infeasible(data, ev):

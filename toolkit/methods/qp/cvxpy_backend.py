@@ -44,6 +44,19 @@ CANDIDATES = ("CLARABEL", "OSQP", "PROXQP", "PIQP", "DAQP", "HIGHS", "SCS", "ECO
               "QPALM", "GUROBI", "MOSEK", "COPT", "XPRESS", "CPLEX")
 
 
+#: Bounds on every call through cvxpy (its interfaces pass these names to the solver): time
+#: limits, cvxpy's own iteration defaults kept (OSQP 10000), ProxQP's 10000 outer iterations
+#: capped as in :data:`toolkit.methods.qp.base.SOLVER_LIMITS`. ECOS, CVXOPT, PIQP and DAQP
+#: cap themselves (100, 100, 250, 1000 iterations).
+CVXPY_LIMITS: dict[str, dict[str, Any]] = {
+    "CLARABEL": {"time_limit": 0.5},
+    "OSQP": {"max_iter": 10000, "time_limit": 0.5},
+    "SCS": {"time_limit_secs": 0.5},
+    "PROXQP": {"max_iter": 64},
+    "HIGHS": {"time_limit": 0.5},
+}
+
+
 def cvxpy_settings(solver: str, profile: str) -> dict[str, Any]:
     """Cvxpy ``solve`` keyword arguments of ``solver`` for a tolerance profile.
 
@@ -104,6 +117,7 @@ class CvxpyMethod(QPMethod):
         self.solver = solver
         self.name = f"cvxpy-{solver.lower()}"  # type: ignore[misc]
         self.settings = cvxpy_settings(solver, self.tolerance)
+        self.settings.update(CVXPY_LIMITS.get(solver, {}))  # every call bounded
         self.settings.update(solver_options or {})
         n, m = self.n, self.m_eq
         self.x = cp.Variable(n, name="qdot")

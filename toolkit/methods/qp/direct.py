@@ -29,7 +29,7 @@ import casadi as ca
 import numpy as np
 
 from toolkit.methods.base import Method
-from toolkit.methods.qp.base import BackendResult, QPMethod, solver_settings
+from toolkit.methods.qp.base import BackendResult, QPMethod, solver_limits, solver_settings
 from toolkit.problem import Problem
 from toolkit.tickqp import ReducedQP
 
@@ -76,6 +76,7 @@ class DaqpDirect(QPMethod):
                          **options)
         self.warm_start = bool(warm_start)
         self.settings = solver_settings("daqp", self.tolerance)
+        self.settings.update(solver_limits("daqp"))
         self.settings.update(solver_options or {})
         self.sense = np.zeros(self.n + self.m_eq, dtype=np.intc)
         self.sense[self.n:] = DAQP_EQUALITY

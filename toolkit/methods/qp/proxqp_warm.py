@@ -34,13 +34,21 @@ try:
 except ImportError:  # pragma: no cover - proxsuite is a core dependency
     proxsuite = None
 
+#: Default outer and inner iteration caps of one solve (see :class:`ProxqpWarm`).
+MAX_ITER = 50
+MAX_ITER_IN = 50
+
 
 class ProxqpWarm(QPMethod):
     """Persistent warm-started ProxSuite dense QP (see module docstring).
 
     Options (beyond :class:`~toolkit.methods.qp.base.QPMethod`):
         eps_abs: absolute tolerance (default: the profile's, 1e-9 at high_accuracy).
-        max_iter: iteration cap (default ProxSuite's).
+        max_iter: outer iteration cap (default :data:`MAX_ITER` = 50).
+        max_iter_in: inner iteration cap per outer iteration (default :data:`MAX_ITER_IN` =
+            50): a solve makes at most ``max_iter * max_iter_in`` inner iterations (~20 ms
+            here; a tick of the shipped problems takes at most 17), and one that stops there
+            is a ``timeout`` tick.
         box_api: ``auto`` (default: use the dense box API when present), ``box`` or ``rows``.
         update_preconditioner: recompute the preconditioner at every update (default False).
         warm_start: ``True`` (default) warm start from the previous result, ``False``: cold
@@ -49,16 +57,19 @@ class ProxqpWarm(QPMethod):
 
     name = "proxqp-warm"
     family = "proxsuite"
-    extra_options = ("eps_abs", "max_iter", "box_api", "update_preconditioner", "warm_start")
+    extra_options = ("eps_abs", "max_iter", "max_iter_in", "box_api", "update_preconditioner",
+                     "warm_start")
 
     def __init__(self, problem: Problem, eps_abs: float | None = None,
-                 max_iter: int | None = None, box_api: str = "auto",
-                 update_preconditioner: bool = False, warm_start: bool = True, **options: Any):
+                 max_iter: int | None = None, max_iter_in: int | None = None,
+                 box_api: str = "auto", update_preconditioner: bool = False,
+                 warm_start: bool = True, **options: Any):
         if proxsuite is None:  # pragma: no cover
             from toolkit.core.exceptions import SolverNotFound
 
             raise SolverNotFound("proxqp-warm needs ProxSuite (pip install proxsuite)")
-        super().__init__(problem, eps_abs=eps_abs, max_iter=max_iter, box_api=box_api,
+        super().__init__(problem, eps_abs=eps_abs, max_iter=max_iter, max_iter_in=max_iter_in,
+                         box_api=box_api,
                          update_preconditioner=update_preconditioner, warm_start=warm_start,
                          **options)
         if box_api not in ("auto", "box", "rows"):
@@ -68,7 +79,10 @@ class ProxqpWarm(QPMethod):
             prof.update(eps_abs=float(eps_abs), eps_duality_gap_abs=float(eps_abs))
             self.eps = float(eps_abs)
         self.settings = prof
-        self.max_iter = max_iter
+        self.max_iter = MAX_ITER if max_iter is None else int(max_iter)
+        self.max_iter_in = MAX_ITER_IN if max_iter_in is None else int(max_iter_in)
+        if self.max_iter < 1 or self.max_iter_in < 1:
+            raise OptionError("max_iter and max_iter_in must be at least 1")
         self.box_api = box_api
         self.update_preconditioner = bool(update_preconditioner)
         self.warm_start = bool(warm_start)
@@ -99,8 +113,8 @@ class ProxqpWarm(QPMethod):
         s = qp.settings
         for k, v in self.settings.items():
             setattr(s, k, v)
-        if self.max_iter is not None:
-            s.max_iter = int(self.max_iter)
+        s.max_iter = self.max_iter
+        s.max_iter_in = self.max_iter_in
         s.verbose = False
         s.initial_guess = (proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
                            if self.warm_start else proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS)
@@ -147,7 +161,8 @@ class ProxqpWarm(QPMethod):
         m = self._base_meta()
         m.update({"solver": "proxqp (dense, persistent)",
                   "solver_version": getattr(proxsuite, "__version__", None),
-                  "settings": dict(self.settings, max_iter=self.max_iter),
+                  "settings": dict(self.settings, max_iter=self.max_iter,
+                                   max_iter_in=self.max_iter_in),
                   "box_handling": "dense box API" if self.use_box else f"{self.nq} inequality rows",
                   "initial_guess": ("WARM_START_WITH_PREVIOUS_RESULT" if self.warm_start
                                     else "NO_INITIAL_GUESS"),

@@ -2,7 +2,8 @@
 
 Each tick hands the reduced tick QP to ``qpsolvers.solve_problem`` (cold start unless
 ``warm_start=True``) with the settings of the run's tolerance profile
-(:func:`toolkit.methods.qp.base.solver_settings`, copied from qpbenchmark). This module only
+(:func:`toolkit.methods.qp.base.solver_settings`, copied from qpbenchmark) and the bounds
+on every call (:data:`toolkit.methods.qp.base.SOLVER_LIMITS`: iterations, seconds). This module only
 translates; the tick (build, status classification, residuals, fallback) is
 :class:`toolkit.methods.qp.base.QPMethod`'s.
 """
@@ -19,7 +20,7 @@ import qpsolvers
 import scipy.sparse as spa
 
 from toolkit.methods.base import Method
-from toolkit.methods.qp.base import BackendResult, QPMethod, solver_settings
+from toolkit.methods.qp.base import BackendResult, QPMethod, solver_limits, solver_settings
 from toolkit.problem import Problem
 from toolkit.tickqp import ReducedQP
 
@@ -47,6 +48,7 @@ class QpsolversMethod(QPMethod):
         self.solver = solver
         self.name = f"qp-{solver}"  # type: ignore[misc]
         self.settings = solver_settings(solver, self.tolerance)
+        self.settings.update(solver_limits(solver))  # every call bounded (SOLVER_LIMITS)
         self.settings.update(solver_options or {})
         self.warm_start = bool(warm_start)
         self.sparse = solver not in qpsolvers.dense_solvers
