@@ -229,11 +229,11 @@ def test_rnn_jin_bounds_its_substeps_and_marks_the_tick_timeout():
     from toolkit.methods.registry import make_method
     from toolkit.problem import load_problem
 
-    p = load_problem("paper_sinusoid", overrides=["params.rnn.h1=1e12", "problem.duration=0.01"])
-    m = make_method("rnn-jin", p)
+    p = load_problem("paper_sinusoid", overrides=["problem.duration=0.01"])
+    m = make_method("rnn-jin", p, beta=1e12)  # an integrated gain of 1e9 per tick
     m.reset(p.q0.copy())
     m.step(0, 0.0, p.q0)
-    sol = m.step(1, p.dt, p.q0)  # would integrate ~1e12 RK4 sub-steps
+    sol = m.step(1, p.dt, p.q0)  # would integrate ~1e9 RK4 sub-steps
     assert sol.status.value == "timeout" and "sub-steps" in sol.extras["error"]
     assert np.all(sol.x == 0)
 
@@ -242,12 +242,16 @@ def test_infeasible_label_agrees_with_the_feasibility_record():
     from toolkit.problem import load_problem
     from toolkit.sim.loop import run
 
-    p = load_problem("paper_sinusoid", overrides=["params.qp.h0=1e12", "problem.duration=0.03"])
-    res = run(p, "proxqp-warm")  # ProxQP reported PRIMAL_INFEASIBLE on these badly scaled QPs
-    st, feas = res.series["status"], res.series["tick_feasible"]
-    assert feas.all()
-    assert not np.any(st == "infeasible"), res.summary["status_counts"]  # was 30/30 infeasible
-    assert set(st) <= {"failed", "timeout"}  # the solver's failure (now at its iteration cap)
+    p = load_problem("paper_sinusoid", overrides=["problem.duration=0.005"])
+    p = p.with_(qp_params=p.qp_params.replace(h0=1e12))  # past what a problem file may set
+    # with ProxSuite's own iteration caps it reports PRIMAL_INFEASIBLE on these badly
+    # scaled QPs (after ~10000 iterations); rcmkit's caps stop it earlier (timeout)
+    for opts, allowed in (({"max_iter": 10000, "max_iter_in": 1500}, {"failed"}),
+                          ({}, {"timeout"})):
+        res = run(p, "proxqp-warm", **opts)
+        st, feas = res.series["status"], res.series["tick_feasible"]
+        assert feas.all()
+        assert set(st) == allowed, res.summary["status_counts"]  # was 5/5 infeasible
     # a truly infeasible start keeps its label, and the record agrees
     q0 = np.asarray(BASE["start"]["q0"])
     tight = load_problem("paper_sinusoid", overrides=[
@@ -260,13 +264,13 @@ def test_infeasible_label_agrees_with_the_feasibility_record():
 
 def test_a_run_whose_ticks_all_fail_exits_3(tmp_path):
     out = tmp_path / "run.npz"
-    r = cli("run", "paper_sinusoid", "-m", "proxqp-warm", "--set", "params.qp.h0=1e12",
-            "--duration", "0.02", "--out", str(out))
-    assert r.returncode == 3, r.stderr  # was 0 with {'infeasible': 20}
-    assert "failed" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    # vprnn ignores the joint-limit box: on this problem every command leaves it
+    r = cli("run", "infeasible_limits", "-m", "vprnn", "--duration", "0.02", "--out", str(out))
+    assert r.returncode == 3, r.stderr  # was 0 with {'ok': 1, 'outside_limits': 19}
+    assert "failed on 19 of 20 ticks" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert out.is_file()  # the evidence is still written
-    r = cli("run", "paper_sinusoid", "-m", "proxqp-warm", "--duration", "0.02")
-    assert r.returncode == 0, r.stderr
+    r = cli("run", "infeasible_limits", "-m", "proxqp-warm", "--duration", "0.02")
+    assert r.returncode == 0, r.stderr  # infeasible ticks the record agrees with: no failure
 
 
 def test_compare_and_sweep_rows_show_a_failing_method_as_failed(tmp_path):

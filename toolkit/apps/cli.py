@@ -514,55 +514,13 @@ def view_command(args: argparse.Namespace) -> int:
     return 0
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised in the main thread like Ctrl-C so every cleanup path runs (exit 143)."""
-
-
-def _on_sigterm(signum: int, frame: object) -> None:
-    import signal
-
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: a second TERM must not cut cleanup
-    raise Terminated()
-
-
-def _install_sigterm() -> None:
-    """Make SIGTERM end a command as SIGINT does (temporaries removed, children stopped)."""
-    import signal
-    import threading
-
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _on_sigterm)
-
-
-def _fast_exit(code: int) -> None:
-    """Flush and leave at once (an interrupted command must end within a second).
-
-    The interpreter's teardown of the numerical libraries takes ~1 s on a busy machine.
-    Temporary files are gone already (removed by the blocks the interrupt unwound), local
-    worker processes exit when they see their parent gone (:mod:`toolkit.experiments.sweep`).
-    """
-    import logging
-    import os
-
-    logging.shutdown()
-    if "multiprocessing.util" in sys.modules:  # release the pools' semaphores (no leak report)
-        try:
-            sys.modules["multiprocessing.util"]._exit_function()
-        except Exception:  # noqa: BLE001, S110 - best effort: the resource tracker cleans up
-            pass
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):
-            pass
-    os._exit(code)
-
-
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``rcmkit`` console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    _install_sigterm()
+    from toolkit.apps.interrupts import Terminated, fast_exit, install_sigterm
+
+    install_sigterm()
     try:
         return int(args.handler(args) or 0)
     except RcmkitError as e:
@@ -573,7 +531,7 @@ def main(argv: list[str] | None = None) -> int:
         code = 143 if isinstance(e, Terminated) else 130
         print(f"rcmkit: {'terminated' if code == 143 else 'interrupted'}", file=sys.stderr)
         if argv is None:  # the console script: every with-block has cleaned up by now
-            _fast_exit(code)
+            fast_exit(code)
         return code
     except BrokenPipeError:
         # The reader of stdout went away (``| head``): not an error of rcmkit. Point stdout at
