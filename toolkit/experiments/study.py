@@ -22,7 +22,7 @@ from toolkit.core.exceptions import StudyError
 from toolkit.core.resources import checkout_root, studies_dir
 
 STUDIES = ("paper", "solvers", "optimality", "convergence", "robustness", "horizon", "pareto",
-           "baselines", "frameworks")
+           "baselines", "frameworks", "scenarios")
 
 #: rnn-jin-rcm's RCM weights (Table I's RNN row gives no h3, k2), as dotted problem keys:
 #: the best setting of the ``baselines`` study's sensitivity sweep (its report is the
