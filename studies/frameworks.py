@@ -32,7 +32,16 @@ Verdicts (:mod:`toolkit.analysis.verdicts`), each over the problems as contexts:
 5. *"tsid-qp's median tick fits the 1 ms control tick"* (a bound on the measured times, on
    this machine, under its load).
 
-No uncertainty bands: these runs are deterministic (no noise, no sampled model errors).
+**Uncertainty bands** (:mod:`toolkit.experiments.uncertainty`): ``BAND_N`` seeded samples of the
+paper's open parameters on ``paper_sinusoid_dynamic`` (armature and friction ±50 %, controller
+masses ±10 %, incision 300-3000 N/m, sensor noise up to 1e-4 rad, 0-2 ticks of delay), for
+``BAND_METHODS``; each figure's median and 5-95 % band. The torque methods' model takes the
+sample's armature and friction (they feed the friction forward, as the compliance controller's
+``rigid-body+friction`` option assumes the plant's) and its mass scale (as the compliance
+controller's model does): so of the model errors only the masses are mismatched for them.
+``ddp-mpc-rti`` is left out of the bands for its cost per tick. Verdict 6: *"the torque level
+(best of tsid-qp, hqp) has a lower RCM error after 1 s than the velocity level (best of the
+others) in every sample"* (a bound per sample, resolution ``RES_M`` or 5 %).
 
 Run: ``rcmkit study frameworks`` (``--rerun`` recomputes, ``--quick`` for a smoke run).
 """
@@ -56,7 +65,15 @@ TORQUE = ("tsid-qp", "hqp", "ddp-mpc-rti")
 INCISION = 1000.0  # N/m, as paper_sinusoid_dynamic
 RES_M = 1e-5  # [m] resolution of the error comparisons (10 um), or 5 %
 QUICK = {"problems": ("paper_sinusoid_dynamic",), "duration": 0.15,
-         "velocity": ("proxqp-warm", "pink")}
+         "velocity": ("proxqp-warm", "pink"), "band_n": 2, "band_methods": ("proxqp-warm", "tsid-qp")}
+BAND_PROBLEM = "paper_sinusoid_dynamic"
+BAND_N = 10
+BAND_SEED = 25
+BAND_TOL = 0.10  # controller masses 1 +- 10 %
+BAND_METHODS = ("vprnn", "pink", "tsid-qp", "hqp")
+#: figures of the band table: the errors after 1 s (the whole run's when shorter), the others
+BAND_FIGURES = ("tracking_m", "rcm_m", "mu_mean", "incision_force_max_n", "tau_peak_nm",
+                "saturated_ticks")
 
 
 def tasks(quick: bool, extra: list[str]) -> list[tuple[str, dict]]:
@@ -77,6 +94,26 @@ def tasks(quick: bool, extra: list[str]) -> list[tuple[str, dict]]:
     return out
 
 
+def band_samples(quick: bool) -> list:
+    from toolkit.experiments.uncertainty import uncertainty_variants
+
+    return uncertainty_variants(QUICK["band_n"] if quick else BAND_N, BAND_TOL, seed=BAND_SEED,
+                                problem=BAND_PROBLEM, duration=QUICK["duration"] if quick else None,
+                                family="band")
+
+
+def band_tasks(quick: bool) -> list[tuple[str, dict]]:
+    methods = QUICK["band_methods"] if quick else BAND_METHODS
+    out = []
+    for smp in band_samples(quick):
+        v = smp.variant
+        for m in methods:
+            params = {"problem": v.problem, "method": m, "regime": "dynamic", "band": v.key,
+                      "settle_threshold": 1e-4, **v.changes}
+            out.append((f"band__{v.key}__{m}", params))
+    return out
+
+
 def _f(v):
     return None if v is None else float(v)
 
@@ -88,6 +125,8 @@ def table(rows: list) -> list[dict]:
         fam = "torque" if p["method"] in TORQUE else "velocity"
         rec: dict = {"problem": p["problem"], "regime": p["regime"], "method": p["method"],
                      "family": fam, "status": r.status}
+        if p.get("band"):
+            rec["sample"] = p["band"]
         if r.ok:
             s = r.result
             counts = s.get("status_counts") or {}
@@ -170,6 +209,40 @@ def verdicts(recs: list[dict]) -> dict[str, object]:
     return out
 
 
+def band_table(recs: list[dict]) -> list[dict]:
+    from toolkit.experiments.uncertainty import band
+
+    out = []
+    for m in dict.fromkeys(r["method"] for r in recs):
+        rs = [r for r in recs if r["method"] == m and r["status"] == "ok"]
+        row: dict = {"method": m, "samples": len(rs)}
+        for f in BAND_FIGURES:
+            vals = ([_err(r, f[:-2]) for r in rs] if f in ("tracking_m", "rcm_m")
+                    else [r.get(f) for r in rs])
+            b = band([None if v is None else float(v) for v in vals])
+            row.update({f"{f}_median": b["median"], f"{f}_p5": b["p5"], f"{f}_p95": b["p95"]})
+        out.append(row)
+    return out
+
+
+def band_verdict(recs: list[dict]):
+    checks, detail = [], {}
+    missing = [f"{r['sample']}/{r['method']}" for r in recs if r["status"] != "ok"]
+    for smp in dict.fromkeys(r["sample"] for r in recs):
+        rs = [r for r in recs if r["sample"] == smp and r["status"] == "ok"]
+        tq = [_err(r, "rcm") for r in rs if r["method"] in ("tsid-qp", "hqp")]
+        vel = [_err(r, "rcm") for r in rs if r["method"] not in TORQUE]
+        tq = [v for v in tq if v is not None]
+        vel = [v for v in vel if v is not None]
+        if not tq or not vel:
+            continue
+        t, v = min(tq), min(vel)
+        res = max(RES_M, 0.05 * v)
+        checks.append((smp, t < v - res))
+        detail[smp] = f"torque {t:.3g} m, velocity {v:.3g} m"
+    return verdict_bound(checks, missing, detail)
+
+
 def _figure(recs: list[dict], out) -> dict[str, str]:
     dyn = [r for r in recs if r["status"] == "ok" and r["regime"] == "dynamic"
            and r.get("rcm_max_m") is not None]
@@ -205,10 +278,16 @@ def main(argv: list[str] | None = None) -> int:
     out, cache = study_dirs("frameworks", args)
     extra = extra_methods(args, [*VELOCITY, *TORQUE])
     t0 = time.perf_counter()
-    rows = run_sweep(tasks(args.quick, extra), run_task, cache_dir=cache, jobs=args.jobs,
-                     scheduler=args.scheduler, rerun=args.rerun, desc="frameworks study")
-    recs = table(rows)
+    main_tasks = tasks(args.quick, extra)
+    rows = run_sweep(main_tasks + band_tasks(args.quick), run_task, cache_dir=cache,
+                     jobs=args.jobs, scheduler=args.scheduler, rerun=args.rerun,
+                     desc="frameworks study")
+    all_recs = table(rows)
+    recs = [r for r in all_recs if "sample" not in r]
+    brecs = [r for r in all_recs if "sample" in r]
     vs = verdicts(recs)
+    vs["torque level beats the velocity level on RCM error in every uncertainty sample"] = \
+        band_verdict(brecs)
     vtable = [{"claim": k, "verdict": v.verdict, "condition": v.condition, "evidence": v.evidence}
               for k, v in vs.items()]
     result = "\n".join(f"- **{k}**: {v.verdict}" + (f" ({v.condition})" if v.condition else "")
@@ -219,11 +298,16 @@ def main(argv: list[str] | None = None) -> int:
                 ("Tick times", _timing_lines(recs))]
     return finish_study(
         out, "frameworks", "Study: frameworks (velocity level, torque level, peers)", sections,
-        rows, elapsed, what="runs", tables={"frameworks": recs, "verdicts": vtable},
+        rows, elapsed, what="runs",
+        tables={"frameworks": recs, "verdicts": vtable, "bands": band_table(brecs),
+                "band_runs": brecs},
         figures=_figure(recs, out),
         params={"problems": list(QUICK["problems"] if args.quick else PROBLEMS),
                 "velocity": list(VELOCITY), "torque": list(TORQUE), "extra": extra,
                 "incision_stiffness": INCISION, "resolution_m": RES_M, "quick": args.quick,
+                "band": {"problem": BAND_PROBLEM, "n": QUICK["band_n"] if args.quick else BAND_N,
+                         "seed": BAND_SEED, "mass_tol": BAND_TOL,
+                         "methods": list(QUICK["band_methods"] if args.quick else BAND_METHODS)},
                 "duration_s": QUICK["duration"] if args.quick else "the problems' own"},
     )
 
