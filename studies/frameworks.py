@@ -11,7 +11,8 @@ Three families, one table:
   tick): their torque goes to the plant without the compliance controller, so they run in the
   dynamic regime only.
 
-Every shipped problem (``PROBLEMS``) runs in the dynamic regime (the problem's own
+Every shipped problem (``rcmkit list``: the scenarios where limits bind, a singular passage
+and little redundancy included) runs in the dynamic regime (the problem's own
 ``[dynamics]`` block, or the defaults, with the incision spring of ``paper_sinusoid_dynamic``,
 ``INCISION`` N/m, so every dynamic run reports an incision force) and, for the velocity
 family, in the kinematic regime. Per run: tracking and RCM error (max, and max after 1 s),
@@ -39,7 +40,12 @@ masses ±10 %, incision 300-3000 N/m, sensor noise up to 1e-4 rad, 0-2 ticks of 
 sample's armature and friction (they feed the friction forward, as the compliance controller's
 ``rigid-body+friction`` option assumes the plant's) and its mass scale (as the compliance
 controller's model does): so of the model errors only the masses are mismatched for them.
-``ddp-mpc-rti`` is left out of the bands for its cost per tick. Verdict 6: *"the torque level
+``ddp-mpc-rti`` is left out of the bands for its cost per tick.
+
+**A seeded family** (the ``scenarios`` study's ``random_paths``: random sinusoid amplitudes,
+periods, phases and a perturbed start and trocar, reachable draws only): ``FAMILY_N``
+samples of its duration, dynamic regime with the incision, for ``FAMILY_METHODS``. Verdict 7:
+the torque level's RCM error below the velocity level's in every sample (as 6). Verdict 6: *"the torque level
 (best of tsid-qp, hqp) has a lower RCM error after 1 s than the velocity level (best of the
 others) in every sample"* (a bound per sample, resolution ``RES_M`` or 5 %).
 
@@ -58,14 +64,21 @@ from toolkit.experiments.report import COLORS, new_figure, save_figure, style_ax
 from toolkit.experiments.study import finish_study, run_task, study_dirs, study_parser
 from toolkit.experiments.sweep import run_sweep
 
-PROBLEMS = ("paper_sinusoid_dynamic", "paper_sinusoid", "circle", "figure_eight", "butterfly",
-            "near_singular", "infeasible_limits", "random_start", "recorded_suture")
+
+def shipped_problems() -> tuple[str, ...]:
+    """Every shipped problem (the scenarios where limits bind included)."""
+    from toolkit.problem import list_problems
+
+    return tuple(list_problems())
 VELOCITY = ("vprnn", "proxqp-warm", "nullspace", "pink")
 TORQUE = ("tsid-qp", "hqp", "ddp-mpc-rti")
 INCISION = 1000.0  # N/m, as paper_sinusoid_dynamic
 RES_M = 1e-5  # [m] resolution of the error comparisons (10 um), or 5 %
 QUICK = {"problems": ("paper_sinusoid_dynamic",), "duration": 0.15,
          "velocity": ("proxqp-warm", "pink"), "band_n": 2, "band_methods": ("proxqp-warm", "tsid-qp")}
+FAMILY = "random_paths"  # the scenarios study's seeded family (paths x starts)
+FAMILY_N = 10
+FAMILY_METHODS = ("vprnn", "proxqp-warm", "tsid-qp", "hqp")
 BAND_PROBLEM = "paper_sinusoid_dynamic"
 BAND_N = 10
 BAND_SEED = 25
@@ -77,7 +90,7 @@ BAND_FIGURES = ("tracking_m", "rcm_m", "mu_mean", "incision_force_max_n", "tau_p
 
 
 def tasks(quick: bool, extra: list[str]) -> list[tuple[str, dict]]:
-    problems = QUICK["problems"] if quick else PROBLEMS
+    problems = QUICK["problems"] if quick else shipped_problems()
     dur = QUICK["duration"] if quick else None
     out = []
     for prob in problems:
@@ -209,6 +222,25 @@ def verdicts(recs: list[dict]) -> dict[str, object]:
     return out
 
 
+def family_tasks(quick: bool) -> list[tuple[str, dict]]:
+    """The seeded family's samples (from the scenarios study) x FAMILY_METHODS, dynamic regime."""
+    from toolkit.experiments.study import load_study
+
+    sc = load_study("scenarios")
+    n, dur = (1, QUICK["duration"]) if quick else (FAMILY_N, sc.FAMILY_DURATION)
+    samples, _ = sc.family_samples(FAMILY, n, dur)
+    methods = QUICK["band_methods"] if quick else FAMILY_METHODS
+    out = []
+    for i, smp in enumerate(samples):
+        for m in methods:
+            out.append((f"family__{FAMILY}-{i:03d}__{m}",
+                        {"problem": sc.FAMILIES[FAMILY], "method": m, "regime": "dynamic",
+                         "band": f"{FAMILY}-{i:03d}", "toml_changes": smp["toml_changes"],
+                         "dynamics": {"disturbances": {"incision_stiffness": INCISION}},
+                         "settle_threshold": 1e-4}))
+    return out
+
+
 def band_table(recs: list[dict]) -> list[dict]:
     from toolkit.experiments.uncertainty import band
 
@@ -279,15 +311,18 @@ def main(argv: list[str] | None = None) -> int:
     extra = extra_methods(args, [*VELOCITY, *TORQUE])
     t0 = time.perf_counter()
     main_tasks = tasks(args.quick, extra)
-    rows = run_sweep(main_tasks + band_tasks(args.quick), run_task, cache_dir=cache,
-                     jobs=args.jobs, scheduler=args.scheduler, rerun=args.rerun,
+    rows = run_sweep(main_tasks + band_tasks(args.quick) + family_tasks(args.quick), run_task,
+                     cache_dir=cache, jobs=args.jobs, scheduler=args.scheduler, rerun=args.rerun,
                      desc="frameworks study")
     all_recs = table(rows)
     recs = [r for r in all_recs if "sample" not in r]
-    brecs = [r for r in all_recs if "sample" in r]
+    brecs = [r for r in all_recs if "sample" in r and not r["sample"].startswith(FAMILY)]
+    frecs = [r for r in all_recs if "sample" in r and r["sample"].startswith(FAMILY)]
     vs = verdicts(recs)
     vs["torque level beats the velocity level on RCM error in every uncertainty sample"] = \
         band_verdict(brecs)
+    vs[f"torque level beats the velocity level on RCM error in every {FAMILY} sample"] = \
+        band_verdict(frecs)
     vtable = [{"claim": k, "verdict": v.verdict, "condition": v.condition, "evidence": v.evidence}
               for k, v in vs.items()]
     result = "\n".join(f"- **{k}**: {v.verdict}" + (f" ({v.condition})" if v.condition else "")
@@ -300,14 +335,16 @@ def main(argv: list[str] | None = None) -> int:
         out, "frameworks", "Study: frameworks (velocity level, torque level, peers)", sections,
         rows, elapsed, what="runs",
         tables={"frameworks": recs, "verdicts": vtable, "bands": band_table(brecs),
-                "band_runs": brecs},
+                "band_runs": brecs, "family": band_table(frecs), "family_runs": frecs},
         figures=_figure(recs, out),
-        params={"problems": list(QUICK["problems"] if args.quick else PROBLEMS),
+        params={"problems": list(QUICK["problems"] if args.quick else shipped_problems()),
                 "velocity": list(VELOCITY), "torque": list(TORQUE), "extra": extra,
                 "incision_stiffness": INCISION, "resolution_m": RES_M, "quick": args.quick,
                 "band": {"problem": BAND_PROBLEM, "n": QUICK["band_n"] if args.quick else BAND_N,
                          "seed": BAND_SEED, "mass_tol": BAND_TOL,
                          "methods": list(QUICK["band_methods"] if args.quick else BAND_METHODS)},
+                "family": {"name": FAMILY, "n": 1 if args.quick else FAMILY_N,
+                           "methods": list(QUICK["band_methods"] if args.quick else FAMILY_METHODS)},
                 "duration_s": QUICK["duration"] if args.quick else "the problems' own"},
     )
 
