@@ -9,7 +9,7 @@ from toolkit.analysis.gaps import optimality_gap
 from toolkit.core.exceptions import OptionError
 from toolkit.methods.mpc import Mpc, MpcRti, map_status
 from toolkit.methods.registry import Status, make_method
-from toolkit.problem import load_problem
+from toolkit.problem import list_problems, load_problem
 from toolkit.reference import trajectory_reference
 from toolkit.sim.loop import run
 
@@ -307,3 +307,48 @@ def test_buffered_tick_matches_the_plain_solver_call():
     got = (tick.primal_residual, tick.dual_residual, tick.duality_gap)
     assert np.allclose(got, res, rtol=1e-9, atol=1e-14), (got, res)
     assert tick.extras["return_status"] == str(m.solver.stats()["return_status"])
+
+
+# ---------------------------------------------------------------------------- well-posedness
+RTI_TOL = 1e-6  # MpcRti's default tol_pr = tol_du
+
+
+def _rti_run(name: str, regime: str, feedback: str, duration: float, compile: bool):
+    pr = load_problem(name, {"problem.duration": duration, "dynamics.regime": regime,
+                             "dynamics.feedback": feedback})
+    sols = []
+    r = run(pr, MpcRti(pr, compile=compile), on_tick=lambda k, s: sols.append(s),
+            check_feasibility=False)
+    return r, sols
+
+
+def _assert_well_posed(r, sols):
+    """No failed tick, no fallback, and every status told by the tick's own residuals."""
+    counts = r.summary["status_counts"]
+    assert set(counts) <= {"optimal", "inaccurate"}, counts
+    assert not r.summary.get("ended_early")
+    assert not [k for k, s in enumerate(sols) if "fallback" in s.extras]
+    for k, s in enumerate(sols):
+        # sqpmethod's own convergence test, on the residuals the tick reports
+        met = s.primal_residual <= RTI_TOL and s.dual_residual <= RTI_TOL
+        assert (s.status is Status.OPTIMAL) == met, (k, s.status, s.primal_residual, s.dual_residual)
+    for key in ("tracking_error", "rcm_error"):
+        assert np.all(np.isfinite(r.series[key]))
+
+
+@pytest.mark.parametrize("feedback", ["reference", "measured"])
+def test_rti_is_well_posed_on_the_dynamic_paper_problem(feedback):
+    # the short default version of the check over every shipped problem below
+    r, sols = _rti_run("paper_sinusoid_dynamic", "dynamic", feedback, 0.2, compile=False)
+    _assert_well_posed(r, sols)
+    assert r.summary["rcm_error_max_m"] < 0.01
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("feedback", ["reference", "measured"])
+@pytest.mark.parametrize("regime", ["kinematic", "dynamic"])
+@pytest.mark.parametrize("name", list_problems())
+def test_rti_is_well_posed_on_every_shipped_problem(name, regime, feedback):
+    # the first 5 s of every shipped problem, both regimes, both feedback modes
+    r, sols = _rti_run(name, regime, feedback, 5.0, compile=True)
+    _assert_well_posed(r, sols)
