@@ -175,24 +175,25 @@ _PINK_SLACK = pytest.mark.xfail(
     "faster null-space motion makes larger (tracking up to 1.3e-4 m against vprnn's 6e-5 m on "
     "paper_sinusoid); measured: its sum of mu exceeds the trajectory optimum by 6.5e-6 relative "
     "on 0.1 s (a constraint-slack effect, not a better optimum)")
+_MPC_SLACK = pytest.mark.xfail(
+    strict=False, reason="the NMPC's task errors contract at the tick gain instead of vanishing, "
+    "so a run that is off the path by its solver's inexactness keeps that slack for a while; "
+    "measured: mpc-rti (one SQP step per tick, tracking errors about 1.4e-6 m) exceeds the "
+    "trajectory optimum's sum of mu by 6e-8 relative on 0.1 s (a constraint-slack effect, not a "
+    "better optimum); the dead-beat form exceeded it by 8e-6 relative on 2 s")
 
 
 def _velocity_methods() -> list:
     """The velocity methods (the kinematic optimum bounds them; a torque method runs in the
-    dynamic regime), pink marked with its slack."""
-    return [pytest.param(m, marks=_PINK_SLACK) if m == "pink" else m
+    dynamic regime), pink and mpc-rti marked with their slack."""
+    marks = {"pink": _PINK_SLACK, "mpc-rti": _MPC_SLACK}
+    return [pytest.param(m, marks=marks[m]) if m in marks else m
             for m in available_methods("velocity")]
 
 
 @pytest.mark.parametrize("method", _velocity_methods())
 def test_trajectory_reference_beats_registered_methods_short(method):
     _check_registered(method, 0.1)
-
-
-_MPC_SLACK = pytest.mark.xfail(
-    strict=False, reason="mpc meets the tasks exactly only at its stage points (every 10 ms) and "
-    "within about 20-35 um between them; measured: its sum of mu exceeds the trajectory optimum by "
-    "8e-6 relative on 2 s (a constraint-slack effect, not a better optimum)")
 
 
 @pytest.mark.slow

@@ -98,8 +98,13 @@ next solve.
 **Status and residuals.** The solver's unified status maps to the toolkit's: success ->
 ``optimal``, limited (max iterations, acceptable level) -> ``inaccurate``, infeasible ->
 ``infeasible``, anything else -> ``failed``. An RTI tick is ``optimal`` only when the
-iterate after its one step already meets ``tol`` (``sqpmethod`` checks this), otherwise
-``inaccurate``. The KKT residuals of the (scaled) NLP at the returned point are recomputed
+iterate after its one step already meets ``tol`` (default 1e-6), otherwise ``inaccurate``:
+``sqpmethod``'s own test, ``primal <= tol_pr`` and ``dual <= tol_du`` on the primal and dual
+residuals below -- the very numbers the tick reports, so a tick's status and its residuals
+always agree (a test holds this on every tick). The tolerance is not loosened to make one
+SQP step look converged: where full-step SQP with the clipped Hessian converges slowly
+(near a singularity) further iterations still move the command, and ``inaccurate`` says
+so. The KKT residuals of the (scaled) NLP at the returned point are recomputed
 by the compiled post-solve call (CasADi's AD of the NLP's Lagrangian; :meth:`HorizonNLP.residuals`):
 primal = max(|g|_inf, bound violation), dual = ``|grad f + J_g' lam_g + lam_x|_inf``
 (stationarity), gap = complementarity ``max_i |lam_x,i| * slack_i`` (the constraints g are all

@@ -99,6 +99,7 @@ class Mpc(Method):
         self.solver_name = self._check_solver()
         self.t_build = time.perf_counter() - t0
         self.compile_cached: bool | None = None
+        self.tol: float | None = None  # the solver's tolerance, set when it is built
         self.solver: BufferedSolver | None = None
         self.plan: Plan | None = None  # the warm start of the next solve
         self._feasible: Plan | None = None  # the last feasible plan (the fallback's tail)
@@ -116,7 +117,7 @@ class Mpc(Method):
 
     def _build_solver(self) -> tuple[ca.Function, bool | None]:
         o, name = self.opts, self.solver_name
-        tol = 1e-8 if o["tol"] is None else float(o["tol"])
+        tol = self.tol = 1e-8 if o["tol"] is None else float(o["tol"])
         user = dict(o["solver_options"] or {})
         base = {"print_time": False, "error_on_fail": False}
         if name == "ipopt":
@@ -309,7 +310,8 @@ class Mpc(Method):
                   "qd_reg": self.nlp.qd_reg.tolist(),
                   "solver": self.solver_name, "t_build": self.t_build,
                   "compiled": self.nlp.compiled, "compile_cached": self.compile_cached,
-                  "rcm_form": "tangent", "enforces_limits": True})
+                  "rcm_form": "tangent", "enforces_limits": True, "tol": self.tol,
+                  "plan_primal_tol": PLAN_PRIMAL_TOL})
         return m
 
 
@@ -334,7 +336,7 @@ class MpcRti(Mpc):
 
     def _build_solver(self) -> tuple[ca.Function, bool | None]:
         o, qp = self.opts, self.qp_solver
-        tol = 1e-6 if o["tol"] is None else float(o["tol"])
+        tol = self.tol = 1e-6 if o["tol"] is None else float(o["tol"])
         qp_opts: dict[str, Any] = {"error_on_fail": True}
         if qp == "qrqp":
             qp_opts.update({"print_iter": False, "print_header": False})
