@@ -34,7 +34,11 @@ feasible. The contraction instead is the discrete form of the tick law (20),
 exactly; an NMPC and a tick QP with the same k then answer the same feedback and differ
 only where look-ahead matters. With ``e_0 = 0`` (a start on the path) the constraints are
 the reference's equalities, so a long horizon still approaches the trajectory optimum.
-``gains = 1/h`` with ``stage_dt = dt`` is the dead-beat form.
+``gains = 1/h`` with ``stage_dt = dt`` is the dead-beat form. Where even the contraction
+cannot hold (a path faster than the velocity limits allow: ``infeasible_limits``), the RTI's
+QP is relaxed by ``sqpmethod``'s elastic mode (an L1 penalty on the linearised constraints'
+violation, active only when the QP is infeasible): the tick commands the least-violation
+step and reports ``inaccurate`` with that violation as its primal residual.
 
 This is :class:`toolkit.reference.TrajectoryNLP`'s transcription
 (:mod:`toolkit.reference.transcription`): the same stage Functions (tip, tangent RCM error,
@@ -71,8 +75,9 @@ output buffers and returns the command (qd_0 clipped into Omega) and the KKT res
 * ``mpc-rti``: real-time iteration: one full-step SQP iteration per solve tick
   (CasADi ``sqpmethod``, ``max_iter = 1``, no line search, exact Lagrangian Hessian
   convexified block-wise by eigenvalue clipping) with the structure-exploiting QP solver
-  HPIPM (fallback qrqp), from the shifted previous plan. ``reset`` converges the first plan
-  (IPOPT, before t = 0), as RTI schemes do.
+  HPIPM (fallback qrqp), from the shifted previous plan, elastic mode on (see above; option
+  ``solver_options={"elastic_mode": False}`` turns it off, and a QP failure then raises and is
+  a failed solve). ``reset`` converges the first plan (IPOPT, before t = 0), as RTI schemes do.
 
 **Warm start (shift).** The previous plan, made at t_p, is interpolated at the new knots
 ``t + tau_i`` (piecewise linear in time, extrapolated past its end with its last velocity,
@@ -85,15 +90,14 @@ between, the command is the plan's velocity for the stage containing the elapsed
 the plan exactly), clipped into the current tick box Omega; such a tick reports the
 plan's status and no residuals (extras ``replanned = False``).
 
-**A failed solve** -- the solver reports infeasibility or failure, an SQP step's QP fails
-(raised: HPIPM runs with ``error_on_fail``), the iterate is not finite, or a converged-mode
-solve stops with its constraints violated by more than ``PLAN_PRIMAL_TOL`` (1e-6) -- is
-never followed. The tick commands the **last feasible plan's** velocity for the stage
-containing the elapsed time (its shifted tail, clipped into Omega; ``q_dot = 0`` clipped
-into Omega when no plan has been feasible yet), keeps the solver's status (``infeasible``,
-``failed`` or ``nan``: never a success) and says so in its extras (``fallback =
-"plan_tail"`` with ``plan_age_s``, or ``"hold"``); that plan stays the warm start of the
-next solve.
+**A failed solve** -- the solver reports infeasibility or failure, an SQP step's QP fails,
+the iterate is not finite, or a converged-mode solve stops with its constraints violated by
+more than ``PLAN_PRIMAL_TOL`` (1e-6) -- is never followed. The tick commands the
+**last feasible plan's** velocity for the stage containing the elapsed time (its shifted
+tail, clipped into Omega; ``q_dot = 0`` clipped into Omega when no plan has been feasible
+yet), keeps the solver's status (``infeasible``, ``failed`` or ``nan``: never a success) and
+says so in its extras (``fallback = "plan_tail"`` with ``plan_age_s``, or ``"hold"``); that
+plan stays the warm start of the next solve.
 
 **Status and residuals.** The solver's unified status maps to the toolkit's: success ->
 ``optimal``, limited (max iterations, acceptable level) -> ``inaccurate``, infeasible ->

@@ -36,7 +36,8 @@ class Plan:
         w, lam_g, lam_x: the NLP's primal point and multipliers (for the warm start);
             ``lam = [lam_x; lam_g]`` (lam_x and lam_g are views of it).
         status: the solve's :class:`Status`; return_status: the solver's own word.
-        p: the NLP parameters ``[t0; e_0]`` of the solve; primal: its primal residual.
+        p: the NLP parameters ``[t0; e_0]`` of the solve; primal: its primal residual;
+            primal_plan: that of its dynamics and bounds only (0 for a motion of the robot).
         tau: (N+1,) knot times after t0 [s] (``q[i]`` is planned for ``t0 + tau[i]``).
     """
 
@@ -52,6 +53,7 @@ class Plan:
     lam: np.ndarray | None = None
     p: np.ndarray | None = None
     primal: float = 0.0
+    primal_plan: float = 0.0
     tau: np.ndarray | None = None
 
     def stage_at(self, t: float) -> int:
@@ -179,13 +181,15 @@ class HorizonNLP:
         self._error: Any = None
 
     def _post_function(self) -> ca.Function:
-        """``(w, p, lam_g, lam_x, lbx, ubx) -> (x, clipped, primal, dual, compl)`` of one solve.
+        """``(w, p, lam_g, lam_x, lbx, ubx) -> (x, clipped, primal, dual, compl, plan)`` of one solve.
 
         ``x``: the command qd_0 clipped into [lbx, ubx] of qd_0 (the tick box Omega) and
         ``clipped`` how far (inf-norm); the KKT residuals of the scaled NLP with the
         Lagrangian gradient ``grad f + J_g' lam_g + lam_x`` by CasADi's AD of the NLP itself
         (CasADi's sign convention): primal = max(|g|_inf, bound violation), dual = its
-        inf-norm, compl = ``max_i |lam_x,i| * slack_i`` (slack to the bound lam_x,i pushes on).
+        inf-norm, compl = ``max_i |lam_x,i| * slack_i`` (slack to the bound lam_x,i pushes on);
+        ``plan`` = the primal residual of the dynamics rows and the bounds only (how far w is
+        from being a motion of the robot at all, whatever its tasks).
         """
         nw, ng, nq = self.nw, self.ng, self.problem.robot.nq
         w, p = self.w_sym, self.p_sym
@@ -198,11 +202,13 @@ class HorizonNLP:
         slack = ca.if_else(lx > 0, ub - w, w - lb)
         u0 = w[nq:2 * nq]
         x = ca.fmin(ca.fmax(u0, lb[nq:2 * nq]), ub[nq:2 * nq])
+        bound = ca.fmax(ca.mmax(ca.fmax(w - ub, 0)), ca.mmax(ca.fmax(lb - w, 0)))
+        dyn = ca.fmax(ca.mmax(ca.fabs(g[self.idyn.ravel().tolist()])), bound)
         outs = [x, ca.mmax(ca.fabs(x - u0)), primal, ca.mmax(ca.fabs(grad)),
-                ca.mmax(ca.fabs(lx) * ca.fabs(slack))]
+                ca.mmax(ca.fabs(lx) * ca.fabs(slack)), dyn]
         return ca.Function("mpc_post", [w, p, lg, lx, lb, ub], [ca.densify(o) for o in outs],
                            ["w", "p", "lam_g", "lam_x", "lbx", "ubx"],
-                           ["x", "clipped", "primal", "dual", "compl"])
+                           ["x", "clipped", "primal", "dual", "compl", "plan"])
 
     def errors_into(self, q: np.ndarray, t: float, p: np.ndarray) -> None:
         """Write the NLP parameters ``p = [t; e_0]`` at the measured (q, t) into ``p`` (6,).

@@ -46,10 +46,12 @@ PLAN_PRIMAL_TOL = 1e-6
 def usable(plan: Plan, rti: bool) -> bool:
     """Whether a solve's plan is followed.
 
-    RTI: the SQP step was taken (optimal or inaccurate) and is finite -- one step need not
-    be feasible yet, the next ones continue from it. Converged mode: also feasible (a solver
-    stopped at its iteration limit far from feasibility has failed). Anything else is a
-    failed solve: the tick commands the last feasible plan's tail.
+    The solver solved (optimal or inaccurate), finitely. RTI: its constraints need not hold
+    yet (one SQP step; the next ones continue from it; where they cannot hold, the elastic
+    QP's least-violation step, whose violation the tick reports). Converged mode: they must
+    hold to :data:`PLAN_PRIMAL_TOL` (a solver stopped at its iteration limit far from
+    feasibility has failed). Anything else is a failed solve: the tick commands the last
+    feasible plan's tail.
     """
     ok = plan.status in SOLVED and math.isfinite(plan.primal)
     return ok and (rti or plan.primal <= PLAN_PRIMAL_TOL)
@@ -199,7 +201,8 @@ class Mpc(Method):
         plan = Plan(t0=float(t), h=nlp.h, tau=nlp.tau, q=w[nlp.iq], qdot=w[nlp.iu], w=w,
                     lam_g=lam[nlp.nw:], lam_x=lam[:nlp.nw], status=status,
                     return_status=str(stats.get("return_status", "unknown")), lam=lam,
-                    p=s.p.copy(), primal=float(self._post_out["primal"]) if valid else math.nan)
+                    p=s.p.copy(), primal=float(self._post_out["primal"]) if valid else math.nan,
+                    primal_plan=float(self._post_out["plan"]) if valid else math.nan)
         return plan, stats, t_solve
 
     def _tail(self, t: float, q: np.ndarray) -> tuple[np.ndarray, int, float]:
@@ -236,7 +239,8 @@ class Mpc(Method):
             "replanned": True, "iterations": int(stats.get("iter_count", -1)),
             "return_status": plan.return_status,
             "unified_status": str(stats.get("unified_return_status", "")),
-            "solver": self.solver_name, "t_solve": t_solve, "clipped": float(o["clipped"])}
+            "solver": self.solver_name, "t_solve": t_solve, "clipped": float(o["clipped"]),
+            "plan_residual": plan.primal_plan}
         residuals = {"primal_residual": float(o["primal"]), "dual_residual": float(o["dual"]),
                      "duality_gap": float(o["compl"])}
         if usable(plan, self.rti):
@@ -337,7 +341,10 @@ class MpcRti(Mpc):
     def _build_solver(self) -> tuple[ca.Function, bool | None]:
         o, qp = self.opts, self.qp_solver
         tol = self.tol = 1e-6 if o["tol"] is None else float(o["tol"])
-        qp_opts: dict[str, Any] = {"error_on_fail": True}
+        elastic = bool((o["solver_options"] or {}).get("elastic_mode", True))
+        # elastic mode relaxes an infeasible QP (it needs error_on_fail off); without it, a QP
+        # failure raises and is a failed solve
+        qp_opts: dict[str, Any] = {"error_on_fail": not elastic}
         if qp == "qrqp":
             qp_opts.update({"print_iter": False, "print_header": False})
         elif qp == "osqp":
@@ -346,6 +353,7 @@ class MpcRti(Mpc):
             qp_opts["hpipm"] = {"warm_start": 0}
         sopts = {"print_time": False, "error_on_fail": False, "qpsol": qp, "qpsol_options": qp_opts,
                  "max_iter": 1, "max_iter_ls": 0, "hessian_approximation": "exact",
+                 "elastic_mode": elastic,
                  "convexify_strategy": "eigen-clip", "tol_pr": tol, "tol_du": tol,
                  "print_header": False, "print_iteration": False, "print_status": False,
                  **(o["solver_options"] or {})}
@@ -376,6 +384,7 @@ class MpcRti(Mpc):
                     qdot=w[self.nlp.iu].copy(), w=w, lam_g=lam[nw:], lam_x=lam[:nw], status=map_status(st),
                     return_status=str(st.get("return_status", "unknown")), lam=lam, p=p,
                     primal=self.nlp.residuals(w, p, lam[nw:], lam[:nw], lbx, ubx)[0])
+        plan.primal_plan = plan.primal  # an upper bound of its dynamics' and bounds' residual
         if usable(plan, rti=False):  # else the first tick starts from the projection guess
             self.plan = plan
             self._feasible = plan if feasible(plan) else None
