@@ -117,8 +117,10 @@ def test_task_errors_contract_at_the_tick_gains_from_an_off_target_start():
 @pytest.mark.parametrize("cls", [Mpc, MpcRti])
 def test_failed_solve_commands_the_last_feasible_plans_tail_and_says_so(cls):
     pr = _problem(duration=0.01)
-    m = cls(pr, N=3, compile=False, **({"solver": "ipopt", "solver_options": {"max_iter": 30}}
-                                        if cls is Mpc else {}))
+    # (RTI without its elastic QP: the infeasible QP then fails, as any QP failure would)
+    m = cls(pr, N=3, compile=False,
+            solver_options={"max_iter": 30} if cls is Mpc else {"elastic_mode": False},
+            **({"solver": "ipopt"} if cls is Mpc else {}))
     m.reset(pr.q0)
     q = pr.q0.copy()
     for k in range(3):
@@ -334,6 +336,17 @@ def _assert_well_posed(r, sols):
         assert (s.status is Status.OPTIMAL) == met, (k, s.status, s.primal_residual, s.dual_residual)
     for key in ("tracking_error", "rcm_error"):
         assert np.all(np.isfinite(r.series[key]))
+
+
+def test_rti_on_a_path_faster_than_the_velocity_limits_relaxes_and_says_inaccurate():
+    # infeasible_limits: no velocity within the (scaled) limits keeps the tip on the path, so
+    # the contraction cannot hold either; the elastic QP takes the least-violation step, and
+    # every tick reports inaccurate with that violation as its primal residual
+    r, sols = _rti_run("infeasible_limits", "kinematic", "reference", 0.05, compile=False)
+    _assert_well_posed(r, sols)
+    assert set(r.summary["status_counts"]) == {"inaccurate"}
+    assert min(s.primal_residual for s in sols) > 1e-4
+    assert r.summary["velocity_limit_violation_max_rad_s"] == 0.0
 
 
 @pytest.mark.parametrize("feedback", ["reference", "measured"])
