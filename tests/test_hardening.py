@@ -415,3 +415,67 @@ def test_signals_end_a_study_with_its_code_no_temporaries_no_children(tmp_path, 
     assert not [k for k in kids if _alive(k)]
     left = [q for q in out.rglob("*") if q.name.endswith(".tmp") or ".build-" in q.name]
     assert not left
+
+
+def test_tick_errors_stay_small_when_messages_quote_the_tick():
+    import json
+    import string
+
+    from toolkit.methods.base import Method
+    from toolkit.problem import load_problem
+    from toolkit.sim.loop import MAX_TICK_ERRORS, OTHER_ERRORS, run
+
+    class Numbered(Method):
+        name = "numbered-errors"
+
+        def _step(self, k, t, q):
+            raise RuntimeError(f"boom at tick {k}, t = {t:.6f} s, q0 = {q[0]:.3e}")
+
+    class Lettered(Method):
+        name = "lettered-errors"
+
+        def _step(self, k, t, q):
+            letters = string.ascii_letters
+            raise RuntimeError(f"boom {letters[k % 52]}{letters[(k // 52) % 52]}")
+
+    p = load_problem("paper_sinusoid", overrides=["problem.duration=1.5"])
+    res = run(p, Numbered(p), check_feasibility=False)
+    assert res.meta["tick_errors"] == {"RuntimeError: boom at tick #, t = # s, q0 = #": 0}
+    res = run(p, Lettered(p), check_feasibility=False)  # 1500 distinct texts
+    errs = res.meta["tick_errors"]
+    assert len(errs) == MAX_TICK_ERRORS + 1 and errs[OTHER_ERRORS] == 1500 - MAX_TICK_ERRORS
+    assert len(json.dumps(errs)) < 2000  # was 1500 entries, 100 kB of meta
+
+
+# ---------------------------------------------------------------------------- study cache
+def _series_task(params: dict) -> dict:
+    from toolkit.core.runfile import save_series
+
+    save_series(params["series_path"], {"t": np.arange(50000.0)}, {"n": 1})
+    return {"n": 1}
+
+
+def test_a_truncated_series_file_makes_its_row_recompute(tmp_path):
+    import json
+
+    from toolkit.experiments.sweep import run_sweep
+
+    series = tmp_path / "series" / "a.npz"
+    tasks = [("a", {"series_path": str(series)})]
+    (row,) = run_sweep(tasks, _series_task, cache_dir=tmp_path, jobs=1, progress=False)
+    rec = json.loads((tmp_path / "a.json").read_text())
+    assert rec["artefacts"]["series_path"]["size"] == series.stat().st_size
+    data = series.read_bytes()
+    series.write_bytes(data[: len(data) // 2])  # a truncated .npz: BadZipFile, exit 1 before
+    with pytest.warns(UserWarning, match="a.npz does not match its checksum"):
+        (row,) = run_sweep(tasks, _series_task, cache_dir=tmp_path, jobs=1, progress=False)
+    assert not row.cached and series.read_bytes() == data
+    (row,) = run_sweep(tasks, _series_task, cache_dir=tmp_path, jobs=1, progress=False)
+    assert row.cached
+    # a row written before checksums were stored: the archive's own CRC check
+    del rec["artefacts"]
+    (tmp_path / "a.json").write_text(json.dumps(rec))
+    series.write_bytes(data[:-5000] + b"\0" * 5000)
+    with pytest.warns(UserWarning, match="a.npz is"):
+        (row,) = run_sweep(tasks, _series_task, cache_dir=tmp_path, jobs=1, progress=False)
+    assert not row.cached

@@ -18,8 +18,10 @@ Where the tasks run:
 Every cache file has a fixed schema (checked on load): ``schema`` (:data:`SCHEMA`), ``key``,
 ``params``, ``params_sha`` (a file whose params no longer match its task is stale and
 recomputed), ``result``, ``elapsed_s``, ``finished`` (date), ``commit`` (the git commit of
-the code that computed it; optional, older files lack it), and the result keys the caller
-requires (``required=``). A task that raises, or returns a non-finite number, gets status
+the code that computed it; optional, older files lack it), ``artefacts`` (size and SHA-256
+of the time series file the task wrote, ``params["series_path"]``: a row whose file is
+missing, truncated or changed is recomputed; older rows get the archive's CRC check), and
+the result keys the caller requires (``required=``). A task that raises, or returns a non-finite number, gets status
 ``error`` with a one-line message; its row is returned but not cached, so a rerun retries it.
 Same task params -> same numbers: results are stored as exact JSON (float repr round-trips)
 and fresh results go through the same round trip, so cached and fresh rows are identical.
@@ -233,8 +235,65 @@ def _check_record(rec: Any, task: Task | None, required: Sequence[str]) -> str |
     return None
 
 
+#: Task params naming a file the task writes (its time series): checked with its row.
+ARTEFACT_PARAMS = ("series_path",)
+
+
+def _file_digest(path: Path) -> dict[str, Any]:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return {"sha256": h.hexdigest(), "size": path.stat().st_size}
+
+
+def _artefacts(params: dict) -> dict[str, dict[str, Any]]:
+    """Size and SHA-256 of each file the task's params say it wrote (that exists)."""
+    out = {}
+    for k in ARTEFACT_PARAMS:
+        v = params.get(k)
+        if isinstance(v, str) and v and Path(v).is_file():
+            out[k] = _file_digest(Path(v))
+    return out
+
+
+def _artefact_problem(rec: dict) -> str | None:
+    """Why a record's files are unusable (None if fine): missing, truncated, changed.
+
+    A record that stored the files' checksums is held to them; an older one without them
+    gets the archive's own check (every member's CRC, :meth:`zipfile.ZipFile.testzip`).
+    """
+    params = rec.get("params") if isinstance(rec.get("params"), dict) else {}
+    stored = rec.get("artefacts") if isinstance(rec.get("artefacts"), dict) else {}
+    for k in ARTEFACT_PARAMS:
+        v = params.get(k)
+        if not isinstance(v, str) or not v:
+            continue
+        p = Path(v)
+        if not p.is_file():
+            return f"its {k} {p} is missing"
+        try:
+            if k in stored:
+                if _file_digest(p) != stored[k]:
+                    return f"its {k} {p} does not match its checksum (truncated or changed)"
+            else:
+                import zipfile
+
+                with zipfile.ZipFile(p) as z:
+                    bad = z.testzip()
+                if bad is not None:
+                    return f"its {k} {p} is corrupt (member {bad})"
+        except Exception as e:  # noqa: BLE001 - OSError, BadZipFile, ...: not a usable file
+            return f"its {k} {p} is unreadable ({_one_line(e)})"
+    return None
+
+
 def read_cached(cache_dir: str | Path, task: Task, required: Sequence[str] = ()) -> SweepRow | None:
-    """The cached row of ``task``, or None when absent, unreadable or stale (with a warning)."""
+    """The cached row of ``task``, or None when absent, unreadable or stale (with a warning).
+
+    Stale includes a row whose time series file (:data:`ARTEFACT_PARAMS`) is missing,
+    truncated or changed since the row was written: the task is run again.
+    """
     p = cache_path(cache_dir, task.key)
     if not p.is_file():
         return None
@@ -243,7 +302,7 @@ def read_cached(cache_dir: str | Path, task: Task, required: Sequence[str] = ())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         warnings.warn(f"{p}: unreadable cache file ({_one_line(e)}); recomputing", stacklevel=2)
         return None
-    why = _check_record(rec, task, required)
+    why = _check_record(rec, task, required) or _artefact_problem(rec)
     if why is not None:
         warnings.warn(f"{p}: {why}; recomputing", stacklevel=2)
         return None
@@ -267,7 +326,8 @@ def load_rows(cache_dir: str | Path, required: Sequence[str] = ()) -> list[Sweep
             rec = json.loads(p.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError):
             continue
-        if _check_record(rec, None, required) is None and rec["key"] == p.stem:
+        if _check_record(rec, None, required) is None and rec["key"] == p.stem \
+                and _artefact_problem(rec) is None:
             rows.append(_cached_row(rec))
     return rows
 
@@ -282,6 +342,7 @@ def _write(cache_dir: Path, row: SweepRow) -> None:
         "elapsed_s": row.elapsed_s,
         "finished": row.finished or time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "commit": row.commit,
+        "artefacts": _artefacts(row.params),
     }
     data = (json.dumps(rec, allow_nan=False, sort_keys=True, indent=1) + "\n").encode()
     path = cache_path(cache_dir, row.key)

@@ -19,6 +19,7 @@ limit margins) and the per-tick records. The time series is written as an ``.npz
 from __future__ import annotations
 
 import math
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -231,6 +232,29 @@ def prepare(problem: Problem, m: Method, fb: Method | None) -> float:
     return time.perf_counter() - t0
 
 
+#: At most this many distinct messages in a run's ``tick_errors`` (the rest are counted).
+MAX_TICK_ERRORS = 20
+#: The ``tick_errors`` key counting the raising ticks whose message did not fit.
+OTHER_ERRORS = "(other messages: count)"
+
+
+def record_error(errors: dict[str, int], message: str, k: int) -> None:
+    """Note tick ``k``'s error in ``errors`` (message -> first tick), bounded in size.
+
+    Messages are one line of at most 200 characters with every number masked (``#``), so a
+    message that quotes its tick number or a value is one entry, not one per tick; past
+    :data:`MAX_TICK_ERRORS` messages, :data:`OTHER_ERRORS` counts the raising ticks instead.
+    """
+    key = re.sub(r"(?<![A-Za-z_\d])[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?", "#",
+                 " ".join(message.split()))[:200]
+    if key in errors:
+        return
+    if len(errors) - (OTHER_ERRORS in errors) < MAX_TICK_ERRORS:
+        errors[key] = k
+    else:
+        errors[OTHER_ERRORS] = errors.get(OTHER_ERRORS, 0) + 1
+
+
 class Ticker:
     """The method's tick as the loop calls it (``command(k, t, q, qdot) -> x``), and its record.
 
@@ -238,7 +262,8 @@ class Ticker:
     the command sent (``qdot``: the joint velocity for a velocity method, the torque for a
     torque method), ``status``, ``kkt`` (the residual of the method's own point when that is
     the command sent), ``tick_us`` and ``used_fb``; ``errors`` maps each distinct error message
-    of a tick that raised to the first tick it occurred at.
+    of a tick that raised to the first tick it occurred at (:func:`record_error`: numbers
+    masked, at most :data:`MAX_TICK_ERRORS` messages).
     """
 
     def __init__(self, problem: Problem, m: Method, fb: Method | None,
@@ -263,7 +288,7 @@ class Ticker:
         sol = self.m.step(k, tk, qk, vk)  # never raises; x is finite (Method.step)
         t1 = clock()
         if "traceback" in sol.extras:  # the method raised inside the tick
-            self.errors.setdefault(sol.extras["error"][:200], k)
+            record_error(self.errors, sol.extras["error"], k)
         x = sol.x
         if self.budget is not None and (t1 - t0) * 1e6 > self.budget:
             sol.status = Status.TIMEOUT
