@@ -479,3 +479,54 @@ def test_a_truncated_series_file_makes_its_row_recompute(tmp_path):
     with pytest.warns(UserWarning, match="a.npz is"):
         (row,) = run_sweep(tasks, _series_task, cache_dir=tmp_path, jobs=1, progress=False)
     assert not row.cached
+
+
+# ---------------------------------------------------------------------------- plugins
+def _misbehaving_site(tmp_path: Path) -> Path:
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "exitplug.py").write_text("import sys\nprint('EXITPLUG SAYS HELLO')\nsys.exit(3)\n")
+    (site / "printplug.py").write_text(
+        "import os\nprint('PRINTPLUG ON STDOUT')\nos.write(1, b'PRINTPLUG ON FD 1\\n')\n"
+        "def methods():\n    print('PRINTPLUG METHODS')\n    return {}\n")
+    (site / "raiseplug.py").write_text("raise RuntimeError('raiseplug is broken')\n")
+    for name, ep in (("exitplug", "exit-method = exitplug:Thing"),
+                     ("printplug", "printfam = printplug"),
+                     ("raiseplug", "raise-method = raiseplug:Thing")):
+        info = site / f"{name}-0.1.dist-info"
+        info.mkdir()
+        (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: 0.1\n")
+        (info / "entry_points.txt").write_text(f"[rcmkit.methods]\n{ep}\n")
+    return site
+
+
+def test_plugins_that_exit_print_or_raise_at_import_change_no_other_command(tmp_path):
+    import json
+
+    site = _misbehaving_site(tmp_path)
+    env = {"PYTHONPATH": f"{ROOT}{os.pathsep}{site}"}
+    r = cli("run", "paper_sinusoid", "--duration", "0.005", "--json", env=env)
+    assert r.returncode == 0, r.stderr  # was exit 3, silently
+    assert json.loads(r.stdout)["ticks"] == 5 and "PLUG" not in r.stdout + r.stderr  # not imported
+    r = cli("list", env=env)
+    assert r.returncode == 0, r.stderr
+    assert "PLUG" not in r.stdout and "vprnn" in r.stdout
+    assert "EXITPLUG SAYS HELLO" in r.stderr and "PRINTPLUG ON FD 1" in r.stderr
+    warn = [ln for ln in r.stderr.splitlines() if ln.startswith("rcmkit: warning: plugin")]
+    assert any("exitplug" in ln and "SystemExit(3)" in ln for ln in warn), r.stderr
+    assert any("raiseplug" in ln and "raiseplug is broken" in ln for ln in warn), r.stderr
+    r = cli("run", "paper_sinusoid", "-m", "exit-method", "--duration", "0.005", env=env)
+    assert r.returncode == 2 and r.stdout == ""  # the plugin's own output went to stderr
+    assert r.stderr.splitlines()[-1].startswith("rcmkit: error: plugin exitplug 0.1")
+
+
+# ---------------------------------------------------------------------------- messages
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+def test_stdout_on_a_full_device_is_one_line_not_an_internal_error():
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    for args in (["list"], ["run", "paper_sinusoid", "--duration", "0.003", "--json"]):
+        with open("/dev/full", "w") as full:
+            r = subprocess.run([sys.executable, "-m", "toolkit", *args], stdout=full,
+                               stderr=subprocess.PIPE, text=True, env=env, timeout=240)
+        assert r.returncode == 2, r.stderr  # was 1, "internal error: OSError ..."
+        assert r.stderr.strip() == "rcmkit: error: cannot write the output: No space left on device"

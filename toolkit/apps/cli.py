@@ -212,15 +212,15 @@ def _check_methods(names: list[str] | None) -> None:
     if names is None:
         return
     from toolkit.core.exceptions import UnknownMethodError, UsageError
-    from toolkit.methods.registry import available_methods
+    from toolkit.methods.registry import REGISTRY, available_methods
 
     if not names:
         raise UsageError("--methods lists no method")
-    avail = available_methods()
     for m in names:
-        # qp-<solver> / cvxpy-<SOLVER> of a solver missing here: a "not_installed" row
-        if m not in avail and not m.startswith(("qp-", "cvxpy-")):
-            raise UnknownMethodError(m, avail)
+        # qp-<solver> / cvxpy-<SOLVER> of a solver missing here: a "not_installed" row;
+        # a built-in name imports no plugin (REGISTRY looks plugins up only when needed)
+        if m not in REGISTRY and not m.startswith(("qp-", "cvxpy-")):
+            raise UnknownMethodError(m, available_methods())
 
 
 def safe_name(name: str) -> str:
@@ -414,16 +414,15 @@ def bench_command(args: argparse.Namespace) -> int:
     from toolkit.apps.bench import bench
     from toolkit.core.exceptions import UnknownMethodError
     from toolkit.core.runfile import atomic_write_bytes, check_output_file
-    from toolkit.methods.registry import available_methods
+    from toolkit.methods.registry import REGISTRY, available_methods
 
     if args.out is not None:
         check_output_file(args.out, "--out")
     methods = _names(args.methods)
     if methods is not None:
-        avail = available_methods()
         for m in methods:
-            if m not in avail:
-                raise UnknownMethodError(m, avail)
+            if m not in REGISTRY:
+                raise UnknownMethodError(m, available_methods())
     report = bench(ticks=args.ticks, methods=methods, progress=not args.json,
                    batched=not args.no_batched, reference=not args.no_reference,
                    dynamic=not args.no_dynamic)
@@ -514,6 +513,25 @@ def view_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _output_failed(e: BaseException) -> bool:
+    """Whether ``e`` is a write that the output's device refused (full, failing, read-only)."""
+    import errno
+
+    return isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG,
+                                                  errno.EIO, errno.EROFS)
+
+
+def _stdout_to_devnull() -> None:
+    """Point stdout at /dev/null, so the interpreter's final flush does not fail again."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``rcmkit`` console script."""
     parser = build_parser()
@@ -522,7 +540,9 @@ def main(argv: list[str] | None = None) -> int:
 
     install_sigterm()
     try:
-        return int(args.handler(args) or 0)
+        code = int(args.handler(args) or 0)
+        sys.stdout.flush()  # a stdout that cannot take the output fails here, not at exit
+        return code
     except RcmkitError as e:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         print(f"rcmkit: error: {msg}", file=sys.stderr)
@@ -536,18 +556,21 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:
         # The reader of stdout went away (``| head``): not an error of rcmkit. Point stdout at
         # /dev/null so the interpreter's final flush does not fail again, exit 141 quietly.
-        import os
-
-        try:
-            devnull = os.open(os.devnull, os.O_WRONLY)
-            os.dup2(devnull, sys.stdout.fileno())
-        except (OSError, ValueError):
-            pass
+        _stdout_to_devnull()
         return 141
+
     except MemoryError:  # Python's carries no message: say what ran out
         print("rcmkit: error: out of memory (an input is too large for this machine)", file=sys.stderr)
         return 2
     except Exception as e:  # internal error: exit 1, traceback only with --debug
+        if _output_failed(e):
+            # a full or failing device (stdout on /dev/full, a full disk under --out): the
+            # place given for the output cannot take it, as with an unwritable --out
+            _stdout_to_devnull()
+            assert isinstance(e, OSError)
+            where = f" {e.filename}" if e.filename else ""
+            print(f"rcmkit: error: cannot write the output{where}: {e.strerror}", file=sys.stderr)
+            return 2
         if args.debug:
             raise
         print(f"rcmkit: internal error: {type(e).__name__}: {e} (rerun with --debug for the traceback)",

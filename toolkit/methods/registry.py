@@ -11,7 +11,11 @@ Three sources, one :class:`MethodRegistry`:
   takes the entry point's name) or a family (a module, or an object, with ``methods()``).
 * **run time**: :func:`register_method` (scripts, notebooks; this process only).
 
-A broken plugin (its import fails, its ``methods()`` raises or returns no dict, a name
+Plugins are imported **lazily and in isolation**: only when a name that no built-in has is
+asked for, or every method is listed (``rcmkit list``, ``compare`` without ``--methods``);
+a plugin's output at import goes to stderr and its ``sys.exit`` is a failure of that plugin
+(:func:`_isolated`), so neither changes the exit code or stdout of a command. A broken
+plugin (its import fails or exits, its ``methods()`` raises or returns no dict, a name
 clashes with a built-in or an earlier plugin) does not break the others: it is kept as a
 :class:`PluginFailure`, shown by ``rcmkit list`` (on stderr) and raised by
 :func:`make_method` only when that plugin's method is asked for. The contract a method
@@ -127,6 +131,7 @@ class MethodRegistry:
         self.group = group
         self._entries: dict[str, MethodEntry] | None = None
         self._runtime: dict[str, MethodEntry] = {}
+        self._base: dict[str, MethodEntry] | None = None  # the built-ins alone
         self._failures: list[PluginFailure] = []
         self._missing: dict[str, str] = {}  # family module -> import error (backend missing)
         self._unavailable: dict[str, str] = {}  # method -> install hint (its library is missing)
@@ -135,10 +140,23 @@ class MethodRegistry:
     def reload(self) -> None:
         """Forget the loaded families and plugins; the next use reads them again."""
         self._entries = None
+        self._base = None
 
     def _load(self) -> dict[str, MethodEntry]:
+        """Every method: the built-ins, then the plugins (imported here, isolated)."""
         if self._entries is not None:
             return self._entries
+        entries = dict(self._load_base())
+        if self.group is not None:
+            self._load_plugins(entries)
+        entries.update(self._runtime)  # run-time registrations shadow (replace=True)
+        self._entries = entries
+        return entries
+
+    def _load_base(self) -> dict[str, MethodEntry]:
+        """The built-in families and the run-time registrations: no plugin is imported."""
+        if self._base is not None:
+            return {**self._base, **self._runtime}
         entries: dict[str, MethodEntry] = {}
         self._failures = []
         self._missing = {}
@@ -155,11 +173,15 @@ class MethodRegistry:
             # a family whose library is missing names its methods and the install hint
             for name, hint in getattr(mod, "unavailable", dict)().items():
                 self._unavailable[name] = hint
-        if self.group is not None:
-            self._load_plugins(entries)
-        entries.update(self._runtime)  # run-time registrations shadow (replace=True)
-        self._entries = entries
-        return entries
+        self._base = entries
+        return {**entries, **self._runtime}
+
+    def _lookup(self, name: str) -> MethodEntry | None:
+        """The entry of ``name``, importing the plugins only when no built-in has that name."""
+        if self._entries is not None:
+            return self._entries.get(name)
+        entry = self._load_base().get(name)
+        return entry if entry is not None else self._load().get(name)
 
     def _load_plugins(self, entries: dict[str, MethodEntry]) -> None:
         assert self.group is not None
@@ -168,7 +190,7 @@ class MethodRegistry:
         for ep in eps:
             origin = _dist_label(ep)
             try:
-                obj = ep.load()
+                obj = _isolated(ep.load)
             except Exception as e:  # noqa: BLE001 - a broken plugin must not break the others
                 self._failures.append(PluginFailure((ep.name,), origin, f"cannot load: {_one_line(e)}"))
                 continue
@@ -176,7 +198,7 @@ class MethodRegistry:
             if isinstance(obj, ModuleType) or (callable(getattr(obj, "methods", None))
                                                and not is_method_class):
                 try:
-                    found = obj.methods()
+                    found = _isolated(obj.methods)
                     if not isinstance(found, dict):
                         raise TypeError(f"methods() returned {type(found).__name__}, not a dict")
                 except Exception as e:  # noqa: BLE001
@@ -212,20 +234,27 @@ class MethodRegistry:
         return list(self._load())
 
     def failures(self, names: Iterable[str] | None = None) -> list[PluginFailure]:
-        """The plugins' failures (only those concerning ``names`` when given)."""
+        """The plugins' failures (only those concerning ``names`` when given).
+
+        For ``names`` that are all built-in (or registered at run time) no plugin is
+        imported, and the answer is empty: those methods use no plugin.
+        """
+        if names is not None:
+            wanted = set(names)
+            if wanted <= set(self._load_base()):
+                return []
         self._load()
         if names is None:
             return list(self._failures)
-        wanted = set(names)
         return [p for p in self._failures if wanted & set(p.names)]
 
     def unavailable(self) -> dict[str, str]:
         """Built-in methods whose library is missing here: name -> install hint."""
-        self._load()
+        self._load_base()
         return dict(self._unavailable)
 
     def __contains__(self, name: object) -> bool:
-        return name in self._load()
+        return isinstance(name, str) and self._lookup(name) is not None
 
     # ------------------------------------------------------------------ changes
     def register(self, name: str, factory: Factory, *, replace: bool = False) -> MethodEntry:
@@ -274,8 +303,8 @@ class MethodRegistry:
             PluginError: the plugin providing ``name`` is broken, its factory raised
                 (not an :class:`~toolkit.core.exceptions.RcmkitError`) or returned no Method.
         """
-        reg = self._load()
-        entry = reg.get(name)
+        entry = self._lookup(name)
+        reg = self._entries if self._entries is not None else self._load_base()
         if entry is None and name in self._unavailable:
             raise SolverNotFound(f"method '{name}' needs a library that is not installed here "
                                  f"({self._unavailable[name]})")
@@ -308,6 +337,46 @@ class MethodRegistry:
         if method.name != name:  # tables and run files name a method as it was asked for
             setattr(method, "name", name)  # noqa: B010 - an instance attribute over the ClassVar
         return method
+
+
+class PluginExit(Exception):  # noqa: N818 - it reports an exit, it is not one
+    """A plugin called ``sys.exit`` (or raised another ``BaseException``) while loading."""
+
+
+def _isolated(load: Callable[[], Any]) -> Any:
+    """``load()`` (a plugin's import or ``methods()``) kept from the command's exit and stdout.
+
+    Whatever it prints (through ``sys.stdout`` or file descriptor 1) goes to stderr, so a
+    command's stdout (``--json``) stays the command's; a ``sys.exit`` or any other
+    ``BaseException`` but ``KeyboardInterrupt`` becomes :class:`PluginExit`, a failure of
+    that plugin like an exception.
+    """
+    import contextlib
+    import os
+    import sys
+
+    saved = None
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+        os.dup2(2, 1)
+    except (OSError, ValueError, AttributeError):
+        saved = None
+    try:
+        with contextlib.redirect_stdout(sys.stderr):
+            return load()
+    except (KeyboardInterrupt, Exception):
+        raise
+    except BaseException as e:  # SystemExit, GeneratorExit, ...: the plugin's, not ours
+        code = getattr(e, "code", None)
+        raise PluginExit(f"{type(e).__name__}({code!r}) while loading" if code is not None
+                         else f"{type(e).__name__} while loading") from None
+    finally:
+        if saved is not None:
+            with contextlib.suppress(OSError, ValueError):
+                sys.stderr.flush()
+                os.dup2(saved, 1)
+            os.close(saved)
 
 
 #: The registry of this process (``rcmkit`` and every study use it).
