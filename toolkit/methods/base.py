@@ -102,7 +102,7 @@ class Status(str, Enum):
                              command is the method's fallback
     ``failed``       no      the method raised or returned no point, on a feasible tick
     ``nan``          no      non-finite input or output; the command is q_dot = 0
-    ``timeout``      no      exceeded the per-tick time budget (``simulate.run``)
+    ``timeout``      no      exceeded the per-tick time budget (:func:`toolkit.sim.loop.run`)
     ``not_installed`` no     backend missing
     ================ ======= ===============================================================
 
