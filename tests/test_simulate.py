@@ -164,3 +164,34 @@ def test_summary_reports_setup_tail_and_deadline_misses():
     assert s["deadline_misses"] == int(np.sum(tu > pr.dt * 1e6))
     r0 = run(pr, make_method("daqp-direct", pr), check_feasibility=False, deadline_us=0.0)
     assert r0.summary["deadline_misses"] == r0.summary["ticks"]  # every tick takes > 0 us
+
+
+def test_one_loop_drives_either_plant_and_stops_by_one_rule():
+    from toolkit.core.exceptions import ProblemError
+    from toolkit.problem.dynamics import Regime
+    from toolkit.sim.plant import KinematicPlant, drive, limit_stop
+
+    pr = base_problem().with_(duration=0.05)
+    # the kinematic plant integrates q_dot exactly, q(k+1) = q(k) + dt x(k)
+    x = np.linspace(-0.2, 0.3, pr.robot.nq)
+    plant = KinematicPlant(pr.dt, pr.robot.nq, pr.n_ticks)
+    plant.reset(pr.q0)
+    n, end, stop = drive(plant, lambda k, t, q, v: x, pr.times(), range(pr.n_ticks), limit_stop(pr))
+    assert (n, end, stop) == (pr.n_ticks, None, None)
+    want = pr.q0.copy()
+    for k in range(pr.n_ticks):
+        want = want + pr.dt * x
+        np.testing.assert_array_equal(plant.Q[k + 1], want)
+    # one stop rule on (q, v): a velocity over qd_max ends the run after that tick
+    fast = x.copy()
+    fast[3] = pr.qd_max[3] * 1.01
+    plant.reset(pr.q0)
+    n, end, stop = drive(plant, lambda k, t, q, v: fast if k == 7 else x, pr.times(),
+                         range(pr.n_ticks), limit_stop(pr))
+    assert n == 8 and end is None and stop.startswith("joint 4 velocity")
+    res = run(pr, "qp-daqp", stop_at_limit=True, check_feasibility=False)
+    assert res.meta["regime"] == "kinematic" and res.meta["command_kind"] == "velocity"
+    # the regime is an enum, parsed in one place, with a one-line error
+    assert pr.dynamics.regime is Regime.KINEMATIC and Regime.parse("dynamic") is Regime.DYNAMIC
+    with pytest.raises(ProblemError, match="unknown regime 'dynamc'; allowed: kinematic, dynamic"):
+        run(pr, "qp-daqp", regime="dynamc")
