@@ -14,7 +14,9 @@ Three families, one table:
 Every shipped problem (``rcmkit list``: the scenarios where limits bind, a singular passage
 and little redundancy included) runs in the dynamic regime (the problem's own
 ``[dynamics]`` block, or the defaults, with the incision spring of ``paper_sinusoid_dynamic``,
-``INCISION`` N/m, so every dynamic run reports an incision force) and, for the velocity
+``INCISION`` N/m, so every dynamic run reports an incision force; on ``little_redundancy``,
+whose LWR4+ has joint 3 locked, Table I's joint-level gains of the six joints it keeps) and,
+for the velocity
 family, in the kinematic regime. Per run: tracking and RCM error (max, and max after 1 s),
 μ (mean) and the manipulability of the tip restricted to the RCM's null space
 (``manipulability_rcm_mean``), incision force (max), torque peak and saturated ticks
@@ -89,6 +91,26 @@ BAND_FIGURES = ("tracking_m", "rcm_m", "mu_mean", "incision_force_max_n", "tau_p
                 "saturated_ticks")
 
 
+def gains_overrides(problem: str) -> dict:
+    """Table I's per-joint gains of the joints an arm with locked LWR4+ joints keeps.
+
+    The dynamic regime needs one K_N2, K_D2 per joint (Table I's are for 7 joints): for the
+    LWR4+ with a joint locked (``little_redundancy``), the entries of the joints it keeps;
+    {} for a 7-joint arm.
+    """
+    from toolkit.core.params import Compliance
+    from toolkit.problem import load_problem
+
+    pr = load_problem(problem)
+    if pr.robot.nq == 7:
+        return {}
+    full = load_problem("paper_sinusoid").robot.joint_names
+    keep = [full.index(j) for j in pr.robot.joint_names]
+    g = Compliance()
+    return {"dynamics.gains.K_N2": [g.K_N2[i] for i in keep],
+            "dynamics.gains.K_D2": [g.K_D2[i] for i in keep]}
+
+
 def tasks(quick: bool, extra: list[str]) -> list[tuple[str, dict]]:
     problems = QUICK["problems"] if quick else shipped_problems()
     dur = QUICK["duration"] if quick else None
@@ -103,6 +125,8 @@ def tasks(quick: bool, extra: list[str]) -> list[tuple[str, dict]]:
                     params["duration"] = dur
                 if regime == "dynamic":
                     params["dynamics"] = {"disturbances": {"incision_stiffness": INCISION}}
+                    if gains_overrides(prob):
+                        params["overrides"] = gains_overrides(prob)
                 out.append((f"{prob}__{regime}__{m}", params))
     return out
 
