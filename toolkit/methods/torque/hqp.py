@@ -31,9 +31,9 @@ point, which meets its bounds to the solver's tolerance only) is strictly feasib
 torque then exceeds the limits by at most twice that slack. ``reg`` (default 1e-9) makes
 levels 1 and 2 strictly convex (the achieved task value of a least-squares level is unique
 anyway; the term pulls each level's point towards small accelerations by O(reg)). The
-command is ``τ = M x_3 + h + F_v q̇``. Each level is a persistent ProxSuite (or DAQP) QP on
-preallocated buffers (:class:`toolkit.methods.torque.qp.DenseQP`), one per level and number
-of free dimensions.
+command is ``τ = M x_3 + h + F_v q̇``. Each level is a DAQP (default) or persistent ProxSuite
+QP on preallocated buffers (:class:`toolkit.methods.torque.qp.DenseQP`), one per level and
+number of free dimensions.
 
 **Status.** ``optimal`` when every level is certified by its solver with KKT residuals
 (recomputed from its buffers) within ``status_tol``; ``inaccurate`` when all are certified
@@ -65,13 +65,17 @@ ACTIVE_DUAL = 1e-9
 class Hqp(TaskSpaceID):
     """Strict-priority cascade tip > RCM > T3 (module docstring).
 
-    Options beyond :class:`~toolkit.methods.torque.base.TaskSpaceID`'s: ``reg`` (default 1e-9),
+    Options beyond :class:`~toolkit.methods.torque.base.TaskSpaceID`'s (whose ``solver`` here
+    defaults to ``daqp``): ``reg`` (default 1e-9),
     ``bound_slack`` (default 1e-7, in N m and rad/s²: how much levels 2 and 3 widen the torque
     and acceleration bounds so that the earlier level's point stays feasible).
     """
 
     name = "hqp"
-    extra_defaults = {"reg": 1e-9, "bound_slack": 1e-7}
+    # DAQP by default: ProxSuite's levels 2 and 3 (reg-sized curvature in some directions of z)
+    # hit its iteration cap on limit_velocity (18 of 1000 ticks, up to 177080 iterations) where
+    # DAQP solved every tick at a quarter of the time
+    extra_defaults = {"reg": 1e-9, "bound_slack": 1e-7, "solver": "daqp"}
 
     def __init__(self, problem: Problem, **options: Any):
         super().__init__(problem, **options)
