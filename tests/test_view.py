@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 import umsgpack
 
+from toolkit.apps.animate import arm_points
 from toolkit.apps.cli import main
-from toolkit.apps.view import ArmGeometry, ViewError, build_page, joint_points, run_label, write_page
+from toolkit.apps.view import ArmGeometry, ViewError, build_page, run_label, write_page
 from toolkit.apps.view_page import meshcat_bundle
 from toolkit.core.runfile import save_series
 from toolkit.model.kinematics import Kinematics
@@ -106,11 +107,11 @@ def test_page_structure_two_runs_and_a_ghost(tmp_path: Path):
     tip = _f32(clips["/runs/1/tip"]["tracks"][0]["values"]).reshape(F, 3)
     np.testing.assert_allclose(tip, d["tip"][idx], atol=1e-6)
     joint3 = _f32(clips[f"/runs/1/ghost/{robot.nq + 1 + 2}"]["tracks"][0]["values"]).reshape(F, 3)
-    np.testing.assert_allclose(joint3, [joint_points(robot, q)[0][3] for q in d["q_ref"][idx]], atol=1e-6)
+    np.testing.assert_allclose(joint3, [arm_points(robot, q)[0][3] for q in d["q_ref"][idx]], atol=1e-6)
     tool = {tr["name"]: _f32(tr["values"]).reshape(F, -1) for tr in clips["/runs/0/tool"]["tracks"]}
     np.testing.assert_allclose(tool[".scale"][:, 1], robot.tool_length, rtol=1e-6)
     plan = {tr["name"]: _f32(tr["values"]).reshape(F, -1) for tr in clips["/runs/1/ghost_tool"]["tracks"]}
-    mid = [joint_points(robot, q)[1].mean(axis=0) for q in d["q_ref"][idx]]  # planned shaft's middle
+    mid = [arm_points(robot, q)[1].mean(axis=0) for q in d["q_ref"][idx]]  # planned shaft's middle
     np.testing.assert_allclose(plan[".position"], mid, atol=1e-6)
     size = len(html.encode())
     bound = _size_bound(data, len(clips), 0)

@@ -43,8 +43,9 @@ from typing import Any
 
 import numpy as np
 
+from toolkit.apps.animate import arm_points
 from toolkit.core.exceptions import AnimateError, RobotError
-from toolkit.model.robot import TOOL_BASE_FRAME, TOOL_TIP_FRAME, Robot
+from toolkit.model.robot import Robot
 
 #: Okabe-Ito colours, one per run in order (colour-blind safe).
 PALETTE = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F0E442")
@@ -138,7 +139,7 @@ class ArmGeometry:
             pin.forwardKinematics(self._full, data, x)
             pin.updateGeometryPlacements(self._full, data, self._geom, gdata)
             return [gdata.oMg[i].homogeneous @ p.local for i, p in zip(self._keep, self.parts)]
-        pts = joint_points(self.robot, q)[0]
+        pts = arm_points(self.robot, q)[0]
         return list(_segment(pts[:-1], pts[1:])) + list(_translations(pts[1:-1]))
 
 
@@ -192,20 +193,6 @@ def _segment(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     T[..., :3, 3] = (a + b) / 2
     T[..., 3, 3] = 1.0
     return T
-
-
-def joint_points(robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World origin, joint origins and flange (n + 2, 3), and shaft start and tip (2, 3)."""
-    import pinocchio as pin
-
-    model = robot.pin_model
-    data = model.createData()
-    pin.framesForwardKinematics(model, data, robot.pin_configuration(q))
-    pts = [data.oMi[j].translation.copy() for j in range(model.njoints)]
-    pts.append(data.oMf[model.getFrameId(robot.flange_frame)].translation.copy())
-    shaft = np.array([data.oMf[model.getFrameId(TOOL_BASE_FRAME)].translation,
-                      data.oMf[model.getFrameId(TOOL_TIP_FRAME)].translation])
-    return np.array(pts), shaft
 
 
 # ---------------------------------------------------------------------------- one run
@@ -272,7 +259,7 @@ def run_view(series: dict[str, np.ndarray], meta: dict, times: np.ndarray, label
         q_ref = np.asarray(series["q_ref"], dtype=float)[idx]
         if not np.all(np.isfinite(q_ref)):  # no pose to draw: no ghost, and a note says so
             q_ref, notes = None, [f"{label}: q_ref is not finite at every frame, no planned arm"]
-    shaft = np.array([joint_points(robot, qk)[1] for qk in q[idx]])
+    shaft = np.array([arm_points(robot, qk)[1] for qk in q[idx]])
     return RunView(label=label, colour=colour, robot=robot, idx=idx, t=t[idx], q=q[idx],
                    q_ref=q_ref, tip=np.asarray(series["tip"], dtype=float)[idx], tip_des=tip_des,
                    shaft=shaft, rcm_point=r_rcm, tracking=m["tracking_error"], rcm=m["rcm_error"],
@@ -427,7 +414,7 @@ def scene(runs: list[RunView], times: np.ndarray, meshes: str = "visual") -> dic
                   "rcm_bar": _segment(np.broadcast_to(r.rcm_point, bar.shape), bar),
                   "tip": _translations(r.tip), "goal": _translations(r.tip_des)}
         if r.q_ref is not None:  # the planned tool beside the true one
-            plan = np.array([joint_points(r.robot, qk)[1] for qk in r.q_ref])
+            plan = np.array([arm_points(r.robot, qk)[1] for qk in r.q_ref])
             cmds.append(_set_object(f"/runs/{k}/ghost_tool/shape", mg.Cylinder(1.0, 0.004),
                                     _phong(_colour_int(r.colour, 0.2), 0.3)))
             moving["ghost_tool"] = _segment(plan[:, 0], plan[:, 1])
@@ -438,7 +425,7 @@ def scene(runs: list[RunView], times: np.ndarray, meshes: str = "visual") -> dic
     cmds.append(_set_property("/Grid", "visible", False))  # meshcat's 20 m floor grid: clutter here
     animation = _pack({"type": "set_animation", "animations": anims,
                        "options": {"play": False, "repetitions": 1, "clampWhenFinished": True}})
-    pts = np.vstack([np.vstack([joint_points(r.robot, r.q[j])[0] for j in (0, len(r.q) // 2, -1)])
+    pts = np.vstack([np.vstack([arm_points(r.robot, r.q[j])[0] for j in (0, len(r.q) // 2, -1)])
                      for r in runs] + [r.tip_des for r in runs])
     return {
         "commands": cmds, "clones": clones, "animation": animation,
