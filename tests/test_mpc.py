@@ -324,8 +324,12 @@ def _rti_run(name: str, regime: str, feedback: str, duration: float, compile: bo
     return r, sols
 
 
-def _assert_well_posed(r, sols):
-    """No failed tick, no fallback, and every status told by the tick's own residuals."""
+def _assert_no_failed_tick_and_honest_statuses(r, sols):
+    """No failed tick, no fallback, and every status told by the tick's own residuals.
+
+    (Not a bound on the errors: that the loop stays near the path is checked where it is
+    claimed, per problem.)
+    """
     counts = r.summary["status_counts"]
     assert set(counts) <= {"optimal", "inaccurate"}, counts
     assert not r.summary.get("ended_early")
@@ -343,17 +347,17 @@ def test_rti_on_a_path_faster_than_the_velocity_limits_relaxes_and_says_inaccura
     # the contraction cannot hold either; the elastic QP takes the least-violation step, and
     # every tick reports inaccurate with that violation as its primal residual
     r, sols = _rti_run("infeasible_limits", "kinematic", "reference", 0.05, compile=False)
-    _assert_well_posed(r, sols)
+    _assert_no_failed_tick_and_honest_statuses(r, sols)
     assert set(r.summary["status_counts"]) == {"inaccurate"}
     assert min(s.primal_residual for s in sols) > 1e-4
     assert r.summary["velocity_limit_violation_max_rad_s"] == 0.0
 
 
 @pytest.mark.parametrize("feedback", ["reference", "measured"])
-def test_rti_is_well_posed_on_the_dynamic_paper_problem(feedback):
+def test_rti_has_no_failed_tick_and_honest_statuses_on_the_dynamic_paper_problem(feedback):
     # the short default version of the check over every shipped problem below
     r, sols = _rti_run("paper_sinusoid_dynamic", "dynamic", feedback, 0.2, compile=False)
-    _assert_well_posed(r, sols)
+    _assert_no_failed_tick_and_honest_statuses(r, sols)
     assert r.summary["rcm_error_max_m"] < 0.01
 
 
@@ -361,7 +365,7 @@ def test_rti_is_well_posed_on_the_dynamic_paper_problem(feedback):
 @pytest.mark.parametrize("feedback", ["reference", "measured"])
 @pytest.mark.parametrize("regime", ["kinematic", "dynamic"])
 @pytest.mark.parametrize("name", list_problems())
-def test_rti_is_well_posed_on_every_shipped_problem(name, regime, feedback):
+def test_rti_has_no_failed_tick_and_honest_statuses_on_every_shipped_problem(name, regime, feedback):
     # the first 5 s of every shipped problem, both regimes, both feedback modes
     r, sols = _rti_run(name, regime, feedback, 5.0, compile=True)
-    _assert_well_posed(r, sols)
+    _assert_no_failed_tick_and_honest_statuses(r, sols)
