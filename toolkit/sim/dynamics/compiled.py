@@ -52,7 +52,7 @@ BACKEND_ENV = "RCMKIT_DYNAMICS"
 BACKENDS = ("compiled", "pinocchio")
 _OPTS = {"cse": True}
 #: Compiler flags of the tick (no ``-march=native``: a cache folder may be shared by machines).
-FLAGS = "-O2"
+FLAGS = "-O1"  # as fast as -O2 on this Function (measured), and compiles in about 2/3 the time
 
 
 def backend_default() -> str:
@@ -278,6 +278,7 @@ class CompiledTick:
         self.out = self.f.out
         self._params = (controller_values(controller), plant_values(plant))
         self._token = next(CompiledTick._serial)
+        self._qdd_zero, self._use = False, None
         self._q_last: np.ndarray | None = None
         self._f_last = np.zeros(3)
 
@@ -290,20 +291,27 @@ class CompiledTick:
         checked the new state is finite).
         """
         i = self._in
-        if CompiledTick._owner.get(id(self.f)) != self._token:
+        if CompiledTick._owner.get(id(self.f)) != self._token:  # another instance wrote the buffers
             i[8][:], i[9][:] = self._params
             CompiledTick._owner[id(self.f)] = self._token
+            self._qdd_zero, self._use = False, None
         i[0][:] = self.plant.q
         i[1][:] = self.plant.v
         i[2][:] = q_meas
         i[3][:] = q_ref
         i[4][:] = qdot_ref
-        i[5][:] = 0.0 if qddot_ref is None else qddot_ref
-        if tau_in is None:
-            i[7][...] = 0.0
-        else:
+        if qddot_ref is not None:
+            i[5][:] = qddot_ref
+            self._qdd_zero = False
+        elif not self._qdd_zero:
+            i[5][:] = 0.0
+            self._qdd_zero = True
+        use = tau_in is not None
+        if use:
             i[6][:] = tau_in
-            i[7][...] = 1.0
+        if use != self._use:
+            i[7][...] = 1.0 if use else 0.0
+            self._use = use
         return self.f.run()
 
     # ------------------------------------------------------------------ the loop's hook
