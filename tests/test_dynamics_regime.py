@@ -162,8 +162,8 @@ def test_cli_regime_switches_the_regime(tmp_path, capsys):
 #: [rad] joint-position sensor noise of the measured-feedback runs (the robustness study's)
 SENSOR_NOISE = 1e-4
 FEEDBACK_METHODS = ("vprnn", "proxqp-warm", "nullspace")
-MPC_XFAIL = pytest.mark.xfail(strict=True, reason="mpc-rti under measured feedback: inaccurate ticks and "
-                              "an RCM error over the bound (16 mm in 2 s), pending the well-posed NMPC")
+MPC_XFAIL = pytest.mark.xfail(strict=True, reason="mpc-rti under measured feedback: 1999 of 2000 ticks "
+                              "inaccurate in 2 s; over 20 s 17173 failed ticks and 0.44 m tracking error")
 
 
 def _measured_run(dyn_problem, method, duration, noise):
