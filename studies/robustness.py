@@ -45,12 +45,12 @@ from toolkit.experiments.study import (
     study_parser,
 )
 from toolkit.experiments.sweep import run_sweep
+from toolkit.model.metrics import HARD_LIMIT_TOL
 
 METHODS = ["vprnn", "vprnn-bounded", "znn", "gnn", "rnn-jin-rcm", "nullspace", "proxqp-warm",
            "qp-daqp"]
 SUCCESS_M = 1e-3
 OK_STATUSES = {"ok", "optimal"}
-LIMIT_TOL = 1e-6  # [rad], [rad/s]: joint limits are hard constraints
 
 
 def scenarios(quick: bool) -> list[dict]:
@@ -108,8 +108,8 @@ def _succeeded(res: dict) -> bool:
     if trk is None:
         trk, rcm = res["tracking_error_max_m"], res["rcm_error_max_m"]
     statuses_ok = set(res["status_counts"]) <= OK_STATUSES
-    limits_ok = (res["joint_limit_violation_max_rad"] <= LIMIT_TOL
-                 and res["velocity_limit_violation_max_rad_s"] <= LIMIT_TOL)
+    limits_ok = (res["joint_limit_violation_max_rad"] <= HARD_LIMIT_TOL
+                 and res["velocity_limit_violation_max_rad_s"] <= HARD_LIMIT_TOL)
     return bool(statuses_ok and limits_ok and trk <= SUCCESS_M and rcm <= SUCCESS_M)
 
 

@@ -7,9 +7,11 @@ the control law in full; this is rcmkit's reconstruction, after the task-hierarc
 controllers of the DLR/KUKA light-weight arms (Ott et al., "Cartesian impedance control of
 redundant robots", 2008; Khatib's operational-space projectors, 1987).
 
-**What is tracked.** The online method returns a joint velocity ``qdot_ref(k)`` from the
-measured configuration; the controller's joint reference is its integral
-``q_ref(k+1) = q_ref(k) + dt qdot_ref(k)``, ``q_ref(0) = q(0)``. The tip reference is the exact
+**What is tracked.** The online method returns a joint velocity ``qdot_ref(k)``; the
+controller's joint reference ``q_ref`` integrates it by the problem's feedback policy
+(:mod:`toolkit.problem.dynamics`: ``q_ref(k+1) = q_ref(k) + dt qdot_ref(k)`` with feedback
+``reference``, ``q_ref(k+1) = q_meas(k) + dt qdot_ref(k)`` with ``measured``; ``q_ref(0) =
+q(0)``). A torque method bypasses this controller: its torque goes to the plant. The tip reference is the exact
 forward kinematics of that reference: ``x_ref = f1(q_ref)``, ``xdot_ref = J_T(q_ref) qdot_ref``.
 The RCM reference is zero error (the trocar does not move).
 
@@ -64,9 +66,11 @@ reference's dynamics forward is unknown, so rcmkit offers it and reports the sen
   velocity.
 
 The term is added in joint space, unprojected (a joint-space feed-forward, as f_dynamics),
-after the hierarchy, with ``qdd_ref(k) = (qdot_ref(k) - qdot_ref(k-1)) / dt`` (the discrete
-reference's own acceleration, ``qdot_ref(-1) = qdot(0)``) and the measured velocity in the
-Coriolis term. What each term contributes, measured: docs/DYNAMICS.md.
+after the hierarchy, with ``qdd_ref(k)`` the discrete reference's own acceleration
+``(qdot_ref(k) - qdot_ref(k-1)) / dt`` (``qdot_ref(-1) = qdot(0)``), a jump beyond
+:data:`toolkit.sim.dynamics.loop.FEEDFORWARD_ACCEL_MAX` per joint fed at that rate over the
+following ticks (so a start step does not become a torque spike), and the measured velocity
+in the Coriolis term. What each term contributes, measured: docs/DYNAMICS.md.
 
 **Any serial arm.** Nothing in the law is specific to the LWR4+ but Table I's gains. The
 Cartesian gains (K_X, D_X, K_N, D_N) carry over to any arm as they are; the joint-level K_N2,
