@@ -11,7 +11,8 @@ redundant robots", 2008; Khatib's operational-space projectors, 1987).
 controller's joint reference ``q_ref`` integrates it by the problem's feedback policy
 (:mod:`toolkit.problem.dynamics`: ``q_ref(k+1) = q_ref(k) + dt qdot_ref(k)`` with feedback
 ``reference``, ``q_ref(k+1) = q_meas(k) + dt qdot_ref(k)`` with ``measured``; ``q_ref(0) =
-q(0)``). A torque method bypasses this controller: its torque goes to the plant. The tip reference is the exact
+q(0)``). A torque method bypasses this controller: its torque goes to the plant. The tip
+reference is the exact
 forward kinematics of that reference: ``x_ref = f1(q_ref)``, ``xdot_ref = J_T(q_ref) qdot_ref``.
 The RCM reference is zero error (the trocar does not move).
 
