@@ -404,6 +404,49 @@ def horizon_table(rows: list, series: dict, quick: bool) -> list[dict]:
     return out
 
 
+def lookahead_text(horizon: list[dict]) -> str:
+    """Per scenario: what the best NMPC buys over the tick QP in mu and accuracy."""
+    lines = []
+    for sc in dict.fromkeys(h["scenario"] for h in horizon):
+        sel = [h for h in horizon if h["scenario"] == sc and "gap_mean_pct" in h]
+        qp = next((h for h in sel if h["N"] is None), None)
+        if qp is None:
+            continue
+        line = (f"- **{sc}**: tick QP gap {qp['gap_mean_pct']:.3f} % (mean mu {qp['mu_mean']:.4f}, "
+                f"optimum {qp['mu_ref_mean']:.4f}), tracking / RCM after 1 s "
+                f"{qp['tracking_after_1s_max_m'] * 1e6:.1f} / {qp['rcm_after_1s_max_m'] * 1e6:.1f} um")
+        for mode in MODES:
+            pts = [h for h in sel if h["method"] == mode]
+            if not pts:
+                continue
+            b = min(pts, key=lambda h: h["gap_mean_pct"])
+            dmu = 100 * (b["mu_mean"] - qp["mu_mean"]) / qp["mu_mean"]
+            line += (f"; {mode} best at N = {b['N']}: gap {b['gap_mean_pct']:.3f} % "
+                     f"(mu {dmu:+.3f} % vs the tick QP), tracking / RCM "
+                     f"{b['tracking_after_1s_max_m'] * 1e6:.1f} / {b['rcm_after_1s_max_m'] * 1e6:.1f} um, "
+                     f"{b['bad_ticks']} bad ticks")
+        lines.append(line)
+    return "\n".join(lines) or "no horizon rows"
+
+
+def t3_text(scen: list[dict]) -> str:
+    """Per (scenario, regime, method): median mu and mu_rcm under t3 = mu and t3 = mu_rcm."""
+    lines = ["| scenario | regime | method | mu (t3=mu) | mu (t3=mu_rcm) | mu_rcm (t3=mu) | "
+             "mu_rcm (t3=mu_rcm) | mu_rcm change |", "|---|---|---|---|---|---|---|---|"]
+    for r in scen:
+        if r["t3"] != "mu" or r["method"] not in T3_METHODS or "mu_median" not in r:
+            continue
+        o = next((x for x in scen if x["t3"] == "mu_rcm" and "mu_median" in x and all(
+            x[k] == r[k] for k in ("scenario", "regime", "method"))), None)
+        if o is None:
+            continue
+        ch = 100 * (o["mu_rcm_median"] - r["mu_rcm_median"]) / r["mu_rcm_median"]
+        lines.append(f"| {r['scenario']} | {r['regime']} | {r['method']} | {r['mu_median']:.4f} | "
+                     f"{o['mu_median']:.4f} | {r['mu_rcm_median']:.5f} | {o['mu_rcm_median']:.5f} | "
+                     f"{ch:+.2f} % |")
+    return "\n".join(lines)
+
+
 # ---------------------------------------------------------------------------- verdicts
 def claims(scen: list[dict], horizon: list[dict], refs: list[dict], fam: list[dict],
            floors: dict) -> list[dict]:
@@ -580,9 +623,11 @@ def main(argv: list[str] | None = None) -> int:
                             f"(seed {FAMILY_SEED}); draws rejected by the reach check: "
                             + ", ".join(f"{k} {v}" for k, v in rejected.items())
                             + f". Monte Carlo wall time: {fam_wall:.1f} s."),
-        ("T3 objective", 'The NMPC (mpc, mpc-rti) and the offline optimum (toolkit.reference) '
-                         'maximise mu whatever [params.qp] t3 says; only the tick methods '
-                         '(proxqp-warm, nullspace here) read t3.'),
+        ("Where look-ahead buys accuracy or mu (kinematic, first "
+         f"{0.3 if args.quick else HORIZON_DURATION:g} s)", lookahead_text(horizon)),
+        ("T3 objective", t3_text(scen) + "\n\nThe NMPC (mpc, mpc-rti) and the offline optimum "
+                         "(toolkit.reference) maximise mu whatever [params.qp] t3 says; only the "
+                         "tick methods (proxqp-warm, nullspace here) read t3."),
     ]
     return finish_study(
         out, "scenarios", "Study: scenarios -- where the methods can differ", sections,
