@@ -11,7 +11,8 @@ construction and the methods tie. This study runs them where that no longer hold
   (2 cm outward to the stretched arm, sigma_min(J_T) 0.079 -> 0.014 m and back) and
   ``little_redundancy`` (joint 3 locked, tool at 30 deg: one free direction), beside the
   control ``paper_sinusoid`` (first 5 s) where nothing binds;
-* seeded random families (``--quick``: 2 samples), FAMILY_SAMPLES paths x starts each,
+* seeded random families (``--quick``: 2 samples), FAMILY_SAMPLES paths x starts each
+  (every method in the kinematic regime, FAMILY_DYN_METHODS in the dynamic one),
   FAMILY_DURATION long: sinusoid amplitudes (5-30 mm per axis, random sign), periods
   (4-10 s) and phases (0-2 pi) drawn from the seed, and a random start through
   ``[perturbation]`` (q0 + N(0, 0.01 rad), trocar + N(0, 2 mm)); every sample passes the
@@ -33,9 +34,9 @@ largest error, the smallest mu), the largest joint position and velocity limit
 violations, and success (0 or 1). For a family: the same over the samples, of each
 sample's largest error after 1 s, its mean mu and mu_rcm, its violations; success rate.
 
-**Success.** No tick failed or nan, no limit left by more than LIMIT_TOL, and the tracking
-and RCM errors after 1 s each within a multiple of the scenario's error floor. Kinematic
-regime: FLOOR_MULTIPLE x the zero-order-hold error floor along the scenario's trajectory
+**Success.** No tick failed, nan or timed out, no limit left by more than LIMIT_TOL, and
+the tracking and RCM errors after 1 s each within a multiple of the scenario's error
+floor. Kinematic regime: FLOOR_MULTIPLE x the zero-order-hold error floor along the scenario's trajectory
 optimum (:func:`toolkit.analysis.floors.reference_error_floors`, over the horizon
 window); a family sample: FLOOR_MULTIPLE x its path's discretisation floor
 (:func:`toolkit.analysis.floors.discretisation_error_floor`; no optimum per sample).
@@ -105,10 +106,13 @@ FAMILIES = {"random_paths": CONTROL, "random_paths_limited": "limit_position"}
 FAMILY_SAMPLES = 50
 FAMILY_DURATION = 3.0  # [s]
 FAMILY_SEED = 2024
+#: methods of the families in the dynamic regime (one per kind of law: neural, tick QP, NMPC),
+#: to keep the study's wall time at minutes; the kinematic regime runs every METHODS entry
+FAMILY_DYN_METHODS = ["vprnn", "proxqp-warm", "mpc-rti"]
 FLOOR_MULTIPLE = 10.0
 DYN_FLOOR_MULTIPLE = 2.0
 LIMIT_TOL = 1e-6  # [rad], [rad/s]
-BAD_STATUSES = {"failed", "nan", "error"}
+BAD_STATUSES = {"failed", "nan", "error", "timeout"}
 MU_REL_RES = 1e-3  # resolution of mu comparisons (relative)
 
 
@@ -235,7 +239,7 @@ def run_families(quick: bool, cache: Path, jobs: int, scheduler: str | None, rer
     for fam in families:
         samples, rejected[fam] = family_samples(fam, n, dur)
         for reg in [r for r in REGIMES if regime in (None, r)]:
-            for m in methods:
+            for m in methods if reg == "kinematic" or quick else FAMILY_DYN_METHODS:
                 mp = method_params(FAMILIES[fam], m)
                 vs = [Variant(f"{fam}-{i:03d}-{reg}", FAMILIES[fam],
                               {"duration": dur, "toml_changes": s["toml_changes"],
@@ -247,9 +251,12 @@ def run_families(quick: bool, cache: Path, jobs: int, scheduler: str | None, rer
                                      cache_dir=str(cache / "families"), rerun=rerun)
                 wall += res.wall_s
                 for i, row in enumerate(res.rows):
+                    rec = dict(row.result or {})
+                    if "success_rate" in rec:  # the run's share of counting ticks
+                        rec["tick_success_rate"] = rec.pop("success_rate")
                     recs.append({"family": fam, "sample": i, "method": m, "regime": reg,
                                  "floor_m": samples[i]["floor"], "status": row.status,
-                                 "error": row.error, **(row.result or {})})
+                                 "error": row.error, **rec})
     return recs, rejected, wall
 
 
