@@ -78,10 +78,11 @@ DYN = "__dynamic"  # key suffix of the dynamic-regime rows
 CONTROLLER_VARIANTS = [(0.0, "none"), (0.0, "rigid-body"), (0.0, "rigid-body+friction"),
                        (INCISION_N_M, "none"), (INCISION_N_M, "rigid-body")]
 VARIANT = "__controller_"  # key infix of the controller-assumption rows
-#: Uncertainty bands (toolkit.experiments.uncertainty): samples per method and mass family,
-#: on the paper's own experiment (with its incision), seeded.
+#: Uncertainty bands (toolkit.experiments.uncertainty): samples per method and mass family
+#: (two families: 100 samples per method in all), on the paper's own experiment (with its
+#: incision), seeded.
 BAND_PROBLEM = "paper_sinusoid_dynamic"
-BAND_SAMPLES = 100
+BAND_SAMPLES = 50
 BAND_SEED = 0
 NO_FLOORS = ZohErrorFloors(tracking=0.0, rcm=0.0)
 
@@ -692,6 +693,7 @@ def main(argv: list[str] | None = None) -> int:
             "settle_floor_multiple": SETTLE_FLOOR_MULTIPLE,
             "band_problem": BAND_PROBLEM,
             "band_samples_per_family_and_method": 4 if args.quick else BAND_SAMPLES,
+            "band_samples_per_method": (4 if args.quick else BAND_SAMPLES) * 2,
             "band_seed": BAND_SEED,
             "quick": args.quick,
         },

@@ -6,22 +6,27 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from toolkit.experiments.montecarlo import TIMING_FIELDS, Variant, run_montecarlo, sample_variants
+from toolkit.experiments.montecarlo import TIMING_FIELDS, Variant, run_montecarlo
+from toolkit.experiments.uncertainty import uncertainty_variants
+
+
+def _sample(seed: int) -> list[Variant]:
+    return [s.variant for s in uncertainty_variants(3, 0.1, seed=seed, duration=0.05)]
 
 
 @pytest.fixture(scope="module")
 def variants():
-    return sample_variants(3, seed=4, duration=0.05, sensor_noise=1e-4)
+    return _sample(4)
 
 
 def test_sampled_variants_are_seeded_and_differ(variants):
-    again = sample_variants(3, seed=4, duration=0.05, sensor_noise=1e-4)
+    again = _sample(4)
     assert again == variants
     scales = [v.changes["dynamics"]["disturbances"]["mass_scale"] for v in variants]
     assert len(set(scales)) == 3 and all(0.9 <= s <= 1.1 for s in scales)
     seeds = {v.changes["dynamics"]["disturbances"]["noise_seed"] for v in variants}
     assert len(seeds) == 3
-    assert sample_variants(3, seed=5, duration=0.05) != variants
+    assert _sample(5) != variants
 
 
 @pytest.fixture(scope="module")

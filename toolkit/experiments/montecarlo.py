@@ -20,9 +20,8 @@ one tick here so that those sharing the cache folder load it), and each process 
 Function once and reuses it for every run of that structure, whatever numbers (masses,
 friction, stiffness, gains, seeds) the variants change.
 
-:func:`sample_variants` draws a seeded family of model-uncertainty variants (controller mass
-scale, incision stiffness, friction scale, sensor-noise seed), the same family for the same
-seed in every process.
+:func:`toolkit.experiments.uncertainty.uncertainty_variants` draws seeded families of
+model-uncertainty variants, the same family for the same seed in every process.
 """
 
 from __future__ import annotations
@@ -37,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from toolkit.experiments.study import run_task
-from toolkit.experiments.sweep import SweepRow, run_sweep, task_seed
+from toolkit.experiments.sweep import SweepRow, run_sweep
 
 #: Summary fields that measure the machine, not the run (kept apart as ``timing``).
 TIMING_FIELDS = ("tick_us_median", "tick_us_p99", "tick_us_p999", "tick_us_max", "setup_s",
@@ -106,40 +105,6 @@ class MonteCarloResult:
 def task_key(variant: str, method: str) -> str:
     """The sweep key of a (variant, method) run."""
     return _KEY_BAD.sub("-", f"{variant}+{method}")
-
-
-def sample_variants(n: int, problem: str = "paper_sinusoid_dynamic", seed: int = 0,
-                    duration: float | None = None, mass_scale: tuple[float, float] = (0.9, 1.1),
-                    incision_stiffness: tuple[float, float] = (500.0, 1500.0),
-                    friction_scale: tuple[float, float] = (0.5, 1.5), sensor_noise: float = 0.0,
-                    friction_viscous: Sequence[float] | None = None) -> list[Variant]:
-    """``n`` seeded model-uncertainty variants of a dynamic-regime problem.
-
-    Each sample draws, uniformly in the given ranges, the controller's mass scale, the
-    incision stiffness [N/m] and a factor on the viscous friction (the problem's own, or
-    ``friction_viscous``); with ``sensor_noise`` > 0 [rad] each gets its own noise seed
-    (:func:`toolkit.experiments.sweep.task_seed` of its key). Same arguments -> same variants.
-    """
-    from toolkit.problem import load_problem
-
-    base = load_problem(problem)
-    fv0 = np.asarray(friction_viscous if friction_viscous is not None else base.dynamics.friction_viscous,
-                     dtype=float)
-    rng = np.random.default_rng(seed)
-    out = []
-    for i in range(n):
-        key = f"s{seed}-{i:04d}"
-        dist: dict[str, Any] = {"mass_scale": float(rng.uniform(*mass_scale)),
-                                "incision_stiffness": float(rng.uniform(*incision_stiffness))}
-        fv = (fv0 * rng.uniform(*friction_scale)).tolist()
-        if sensor_noise > 0:
-            dist.update(sensor_noise=float(sensor_noise), noise_seed=task_seed(key, seed))
-        changes: dict[str, Any] = {"dynamics": {"regime": "dynamic", "friction_viscous": fv,
-                                                "disturbances": dist}}
-        if duration is not None:
-            changes["duration"] = float(duration)
-        out.append(Variant(key, problem, changes))
-    return out
 
 
 def _params(v: Variant, method: str) -> dict:
