@@ -385,7 +385,7 @@ def bench_dynamic(duration: float = 20.0) -> dict[str, Any]:
     ``loop``: plant + controller alone (the method replaced by the stored VPRNN commands of a
     kinematic run) on the default backend (the compiled tick, :mod:`toolkit.sim.dynamics.compiled`);
     ``loop_pinocchio``: the same on the Pinocchio path; ``vprnn``: the whole closed loop with
-    VPRNN (``simulate.run``). Factor = simulated time / wall time of the loop (> 1: faster than
+    VPRNN (``toolkit.sim.loop.run``). Factor = simulated time / wall time of the loop (> 1: faster than
     real time); ``us_per_tick`` its wall time per control tick, ``cpu_us_per_tick`` and
     ``cpu_real_time_factor`` the same from the process's CPU time in the loop (what a loaded
     machine inflates least; the targets use wall time); ``run_wall_s`` the whole call

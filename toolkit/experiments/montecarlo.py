@@ -54,7 +54,7 @@ class Variant:
         changes: :func:`toolkit.experiments.study.run_task` parameters besides ``problem``
             and ``method``: ``duration``, ``dynamics`` (``DynamicsSettings.with_`` changes,
             ``disturbances`` as a dict), ``overrides``, ``toml_changes``, ``problem_changes``,
-            ``rcm_form``, ``options`` (keyword arguments of ``simulate.run``).
+            ``rcm_form``, ``options`` (keyword arguments of ``toolkit.sim.loop.run``).
     """
 
     key: str
