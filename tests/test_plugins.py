@@ -144,7 +144,8 @@ def test_broken_plugins_are_one_line_each_and_break_nothing_else(plugin_site):
     assert imp.line().startswith("plugin zbrokenplug 0.0.1 (entry point broken-import")
     assert "no methods today" in probs[("broken-family",)].line()
     clash = probs[("vprnn",)]
-    assert not clash.blocks and "clashes with the builtin method from toolkit.methods.neural.vprnn" in clash.line()
+    assert not clash.blocks
+    assert "clashes with the builtin method from toolkit.methods.neural.vprnn" in clash.line()
     assert "clashes with the plugin method from fakeplug 1.2.3" in probs[("fake-hold",)].line()
     for p in probs.values():
         assert "\n" not in p.line()

@@ -8,9 +8,8 @@ from pathlib import Path
 import pytest
 
 from toolkit import problem as problem_mod
-from toolkit.problem import checks
 from toolkit.core.exceptions import ProblemError, RcmkitError
-from toolkit.problem import apply_overrides, load_problem, parse_override, problem_from_dict
+from toolkit.problem import apply_overrides, checks, load_problem, parse_override, problem_from_dict
 
 BASE = load_problem("paper_sinusoid").source
 

@@ -247,4 +247,5 @@ def verdict_fraction(holds: Sequence[bool], values: Mapping[str, Sequence[float]
     cond = separating_condition(h, values or {})
     if cond is not None:
         return Verdict("conditional", cond, evidence)
-    return Verdict("not reproduced", "", evidence + "; no single sampled parameter separates holding from failing")
+    return Verdict("not reproduced", "",
+                   evidence + "; no single sampled parameter separates holding from failing")
