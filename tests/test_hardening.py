@@ -530,3 +530,30 @@ def test_stdout_on_a_full_device_is_one_line_not_an_internal_error():
                                stderr=subprocess.PIPE, text=True, env=env, timeout=240)
         assert r.returncode == 2, r.stderr  # was 1, "internal error: OSError ..."
         assert r.stderr.strip() == "rcmkit: error: cannot write the output: No space left on device"
+
+
+def test_relaxed_fallback_does_not_chatter_in_a_direction_the_tasks_do_not_see():
+    from toolkit.methods.qp.base import fallback_x
+    from toolkit.tickqp import ReducedQP
+    from toolkit.tickqp.feasibility import relaxed_velocity
+
+    rng = np.random.default_rng(0)
+    A0 = rng.normal(size=(5, 6))
+    lb, ub = -np.full(6, 3.14), np.full(6, 3.14)
+    b0 = 30 * rng.normal(size=5)  # far beyond the box: every tick is infeasible
+    plain, anchored, prev = [], [], None
+    for _ in range(200):
+        A = A0 + 1e-3 * rng.normal(size=A0.shape)
+        A[:, 5] = 1e-12 * rng.normal(size=5)  # joint 6 rolls the tool about its shaft
+        b = b0 + rng.normal(size=5)
+        plain.append(relaxed_velocity(A, b, lb, ub)[0])
+        x = fallback_x("relax", prev, lb, ub, ReducedQP(np.eye(6), np.zeros(6), A, b, lb, ub), n=6)
+        anchored.append(x)
+        prev = x
+    plain_a, anch = np.array(plain), np.array(anchored)
+    flips = lambda v: int(np.sum(np.diff(np.sign(v)) != 0))  # noqa: E731
+    assert flips(plain_a[:, 5]) > 50 and np.abs(plain_a[:, 5]).max() > 0.1  # the chattering
+    assert np.abs(anch[:, 5]).max() < 1e-4  # DAQP-tolerance drift, against +-3.14 before
+    # the joints the tasks do see get the same least-squares answer
+    res = [np.abs(A0 @ x - b0).max() for x in plain_a], [np.abs(A0 @ x - b0).max() for x in anch]
+    assert np.mean(res[1]) <= np.mean(res[0]) * (1 + 1e-3)
