@@ -557,3 +557,38 @@ def test_relaxed_fallback_does_not_chatter_in_a_direction_the_tasks_do_not_see()
     # the joints the tasks do see get the same least-squares answer
     res = [np.abs(A0 @ x - b0).max() for x in plain_a], [np.abs(A0 @ x - b0).max() for x in anch]
     assert np.mean(res[1]) <= np.mean(res[0]) * (1 + 1e-3)
+
+
+# ---------------------------------------------------------------------------- bounds, children
+@pytest.mark.parametrize("name", ["proxqp-warm", "qp-proxqp"])
+def test_solver_calls_on_absurd_gains_end_as_timeout_ticks(name):
+    from toolkit.problem import load_problem
+    from toolkit.sim.loop import run
+
+    p = load_problem("paper_sinusoid", overrides=["problem.duration=0.003"])
+    p = p.with_(qp_params=p.qp_params.replace(h0=1e308))  # past the file's limit on purpose
+    res = run(p, name, check_feasibility=False)  # ran for more than 300 s before
+    assert set(res.series["status"]) == {"timeout"}, res.summary["status_counts"]
+    assert np.all(res.series["qdot"] == 0)  # a timed-out command is discarded
+    assert res.summary["method_failed"]
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+def test_a_killed_compiling_process_leaves_no_compiler_behind(tmp_path):
+    import signal
+    import time
+
+    marker = tmp_path / "pid"
+    code = (f"import os, sys\nsys.path.insert(0, {str(ROOT)!r})\n"
+            "from toolkit.core.cache import _run_compiler\n"
+            f"_run_compiler(['sh', '-c', 'echo $$ > {marker}; exec sleep 60'])\n")
+    p = subprocess.Popen([sys.executable, "-c", code])
+    deadline = time.monotonic() + 60
+    while not (marker.exists() and marker.read_text().strip()) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    child = int(marker.read_text())
+    assert _alive(child)
+    p.send_signal(signal.SIGKILL)  # rcmkit killed mid-build: its compiler must not linger
+    p.wait(timeout=30)
+    time.sleep(0.5)
+    assert not _alive(child)
