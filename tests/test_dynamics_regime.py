@@ -162,8 +162,9 @@ def test_cli_regime_switches_the_regime(tmp_path, capsys):
 #: [rad] joint-position sensor noise of the measured-feedback runs (the robustness study's)
 SENSOR_NOISE = 1e-4
 FEEDBACK_METHODS = ("vprnn", "proxqp-warm", "nullspace")
-MPC_XFAIL = pytest.mark.xfail(strict=True, reason="mpc-rti under measured feedback: 1999 of 2000 ticks "
-                              "inaccurate in 2 s; over 20 s 17173 failed ticks and 0.44 m tracking error")
+MPC_XFAIL = pytest.mark.xfail(strict=True, reason="mpc-rti under measured feedback: no failed tick, but "
+                              "every RTI tick inaccurate (dual residual about 1e-4, above the 1e-6 "
+                              "tolerance its solver converges to), so not every tick succeeds")
 
 
 def _measured_run(dyn_problem, method, duration, noise):
@@ -232,7 +233,7 @@ def test_a_diverging_plant_ends_cleanly(dyn_problem):
 
 def test_vprnn_dynamic_regime_tracking_within_5mm_on_the_default_problem():
     # The paper claims 5 mm tracking and 15 mm RCM. With rcmkit's reconstruction of its
-    # controller (Table I's halved gains, no re-tuning) the tracking bound holds with margin;
+    # controller (Table I's gains, no re-tuning) the tracking bound holds with margin;
     # the RCM maximum measured on paper_sinusoid is about 17 mm (over 15 mm: see the report of
     # DYNAMICS.md), so only the bound that holds is asserted, with the RCM figure checked finite
     # and below the 20 mm it is known to stay within.
