@@ -277,7 +277,7 @@ def test_second_construction_loads_the_compiled_oracles_from_the_disk_cache(tmp_
     def no_compiler(*args, **kwargs):
         raise AssertionError(f"compiled again: {args}")
 
-    monkeypatch.setattr(fastpath.subprocess, "run", no_compiler)
+    monkeypatch.setattr(fastpath, "_run_compiler", no_compiler)
     second = Mpc(pr, N=1, solver="ipopt")
     second.prepare()
     assert second.compile_cached is True
