@@ -78,11 +78,14 @@ DYN = "__dynamic"  # key suffix of the dynamic-regime rows
 CONTROLLER_VARIANTS = [(0.0, "none"), (0.0, "rigid-body"), (0.0, "rigid-body+friction"),
                        (INCISION_N_M, "none"), (INCISION_N_M, "rigid-body")]
 VARIANT = "__controller_"  # key infix of the controller-assumption rows
-#: Uncertainty bands (toolkit.experiments.uncertainty): samples per method and mass family
-#: (two families: 100 samples per method in all), on the paper's own experiment (with its
-#: incision), seeded.
+#: Uncertainty bands (toolkit.experiments.uncertainty), on the paper's own experiment (with its
+#: incision), seeded: BAND_SAMPLES samples per method with the controller's masses within
+#: ±10 %; the ±5 % family is the subset of those samples within ±5 % (uniform on ±10 %
+#: restricted to ±5 % is uniform on ±5 %). The methods with the RCM task (rnn-jin has none:
+#: its RCM error is not bounded by design, as the single runs show).
 BAND_PROBLEM = "paper_sinusoid_dynamic"
-BAND_SAMPLES = 50
+BAND_SAMPLES = 100
+BAND_METHODS = ["vprnn", "rnn-jin-rcm", "nullspace", "proxqp-warm"]
 BAND_SEED = 0
 NO_FLOORS = ZohErrorFloors(tracking=0.0, rcm=0.0)
 
@@ -444,7 +447,8 @@ def band_text(table: list[dict]) -> str:
     ranges = "; ".join(f"{k} {lo:g}-{hi:g}" for k, (lo, hi) in PAPER_RANGES.items())
     return (head + "\n".join(lines) + "\n\nEach sample draws, uniformly and independently, what the "
             f"paper leaves open ({ranges}; toolkit.experiments.uncertainty) with the controller "
-            "model's masses in the family's range, and runs every method on the same samples "
+            "model's masses within ±10 % (the ±5 % rows are the subset of the same samples within "
+            "±5 %), and runs every method with the RCM task on the same samples "
             "(seeded, so the report regenerates bit for bit). A verdict is the fraction of samples "
             "that keep the bound: `reproduced` when all do, `refuted` when none do, `conditional` "
             "only when one sampled parameter separates holding from failing exactly (the "
@@ -462,16 +466,18 @@ def bands(args, cache: Path, out: Path) -> tuple[list[dict], list[dict], dict[st
     from toolkit.experiments.montecarlo import run_montecarlo
     from toolkit.experiments.uncertainty import MASS_FAMILIES, band, uncertainty_variants
 
-    n = 4 if args.quick else BAND_SAMPLES
+    n = 6 if args.quick else BAND_SAMPLES
     duration = 0.3 if args.quick else None
     table, claim_rows, figs, runs = [], [], {}, 0
+    widest = max(MASS_FAMILIES.values())
+    drawn = uncertainty_variants(n, widest, seed=BAND_SEED, problem=BAND_PROBLEM, duration=duration,
+                                 family=f"masses {widest:g}")
+    res = run_montecarlo([s.variant for s in drawn], BAND_METHODS, jobs=args.jobs,
+                         scheduler=args.scheduler, cache_dir=str(cache / "bands"),
+                         rerun=args.rerun, progress=True)
+    runs = len(res.rows)
     for family, tol in MASS_FAMILIES.items():
-        samples = uncertainty_variants(n, tol, seed=BAND_SEED, problem=BAND_PROBLEM,
-                                       duration=duration, family=family)
-        res = run_montecarlo([s.variant for s in samples], METHODS, jobs=args.jobs,
-                             scheduler=args.scheduler, cache_dir=str(cache / "bands"),
-                             rerun=args.rerun, progress=True)
-        runs += len(res.rows)
+        samples = [s for s in drawn if abs(s.values["mass_scale"] - 1.0) <= tol]
         by = {(r.variant, r.method): r for r in res.rows}
         values = {k: [s.values[k] for s in samples] for k in samples[0].values} if samples else {}
         per_bound: dict[str, list[bool]] = {}
@@ -479,7 +485,7 @@ def bands(args, cache: Path, out: Path) -> tuple[list[dict], list[dict], dict[st
         for j, (label, key, bound) in enumerate((("tracking", "tracking_error_max_m", TRACK_OK_M),
                                                  ("RCM", "rcm_error_max_m", RCM_OK_M))):
             data = []
-            for m in METHODS:
+            for m in BAND_METHODS:
                 rows_m = [by.get((s.variant.key, m)) for s in samples]
                 vals = [r.result[key] if r is not None and r.status == "ok" else None for r in rows_m]
                 data.append([v * 1e3 for v in vals if v is not None])
@@ -498,7 +504,7 @@ def bands(args, cache: Path, out: Path) -> tuple[list[dict], list[dict], dict[st
                             f"{label}_within_{bound * 1e3:g}mm": sum(holds) / max(len(holds), 1),
                             f"{label}_verdict": v.verdict + (f" ({v.condition})" if v.condition else "")})
             ax = axes[j]
-            ax.boxplot([d if d else [np.nan] for d in data], tick_labels=METHODS, whis=(5, 95))
+            ax.boxplot([d if d else [np.nan] for d in data], tick_labels=BAND_METHODS, whis=(5, 95))
             ax.axhline(bound * 1e3, color=COLORS[1], linestyle="--", label=f"paper: {bound * 1e3:g} mm")
             ax.tick_params(axis="x", rotation=30)
             style_axes(ax, "method", f"{label} error max [mm]", f"{label} ({family}, {len(samples)} samples)")
@@ -507,7 +513,7 @@ def bands(args, cache: Path, out: Path) -> tuple[list[dict], list[dict], dict[st
         for label, bound in (("tracking", TRACK_OK_M), ("RCM", RCM_OK_M)):
             v = verdict_fraction(per_bound.get(label, []), values)
             claim_rows.append({
-                "claim": f"All methods keep {label} errors within {bound * 1e3:g} mm "
+                "claim": f"All methods with the RCM task keep {label} errors within {bound * 1e3:g} mm "
                          f"(uncertainty band, {family})",
                 "verdict": v.verdict, "condition": v.condition,
                 "resolution": "a bound, per sample (max over the run)",
@@ -692,8 +698,8 @@ def main(argv: list[str] | None = None) -> int:
             "settle_threshold_m": SETTLE_M,
             "settle_floor_multiple": SETTLE_FLOOR_MULTIPLE,
             "band_problem": BAND_PROBLEM,
-            "band_samples_per_family_and_method": 4 if args.quick else BAND_SAMPLES,
-            "band_samples_per_method": (4 if args.quick else BAND_SAMPLES) * 2,
+            "band_samples_per_method": 6 if args.quick else BAND_SAMPLES,
+            "band_methods": BAND_METHODS,
             "band_seed": BAND_SEED,
             "quick": args.quick,
         },
