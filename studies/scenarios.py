@@ -12,7 +12,7 @@ construction and the methods tie. This study runs them where that no longer hold
   ``little_redundancy`` (joint 3 locked, tool at 30 deg: one free direction), beside the
   control ``paper_sinusoid`` (first 5 s) where nothing binds;
 * seeded random families (``--quick``: 2 samples), FAMILY_SAMPLES paths x starts each
-  (every method in the kinematic regime, FAMILY_DYN_METHODS in the dynamic one),
+  (FAMILY_METHODS in the kinematic regime, FAMILY_DYN_METHODS in the dynamic one),
   FAMILY_DURATION long: sinusoid amplitudes (5-30 mm per axis, random sign), periods
   (4-10 s) and phases (0-2 pi) drawn from the seed, and a random start through
   ``[perturbation]`` (q0 + N(0, 0.01 rad), trocar + N(0, 2 mm)); every sample passes the
@@ -106,9 +106,12 @@ FAMILIES = {"random_paths": CONTROL, "random_paths_limited": "limit_position"}
 FAMILY_SAMPLES = 50
 FAMILY_DURATION = 3.0  # [s]
 FAMILY_SEED = 2024
-#: methods of the families in the dynamic regime (one per kind of law: neural, tick QP, NMPC),
-#: to keep the study's wall time at minutes; the kinematic regime runs every METHODS entry
-FAMILY_DYN_METHODS = ["vprnn", "proxqp-warm", "mpc-rti"]
+#: methods of the families: the per-tick laws (box-unaware, box-aware neural, tick QP,
+#: task priority); rnn-jin-rcm and mpc-rti cost about 10x more per run (measured: 45-90 s
+#: per 5 s run against 1-10 s on this machine under load) and run on the shipped scenarios
+#: only, to keep the study's wall time at minutes
+FAMILY_METHODS = ["vprnn", "vprnn-bounded", "proxqp-warm", "nullspace"]
+FAMILY_DYN_METHODS = ["vprnn", "proxqp-warm"]
 FLOOR_MULTIPLE = 10.0
 DYN_FLOOR_MULTIPLE = 2.0
 LIMIT_TOL = 1e-6  # [rad], [rad/s]
@@ -232,7 +235,7 @@ def run_families(quick: bool, cache: Path, jobs: int, scheduler: str | None, rer
     n = 2 if quick else FAMILY_SAMPLES
     dur = 0.3 if quick else FAMILY_DURATION
     families = list(FAMILIES)[:1] if quick else list(FAMILIES)
-    methods = ["vprnn", "proxqp-warm"] if quick else METHODS
+    methods = ["vprnn", "proxqp-warm"] if quick else FAMILY_METHODS
     recs: list[dict] = []
     rejected: dict[str, int] = {}
     wall = 0.0
