@@ -505,8 +505,20 @@ def claims(scen: list[dict], horizon: list[dict], refs: list[dict], fam: list[di
             c = compare({"mpc N=50": nm[0]["mu_mean"], "tick QP": qp[0]["mu_mean"]}, "mpc N=50",
                         higher_better=True, rel_tol=MU_REL_RES, context=f"{sc}/mean mu")
             comps.append(c)
-    add("Look-ahead (mpc, N = 50) gives a higher mean mu than the tick QP in every scenario "
-        "(resolution 0.1 % of mu)", verdict_best([c for c in comps if c is not None]))
+    add("The NMPC (mpc, N = 50) gives a higher mean mu than the tick QP in every scenario "
+        "(resolution 0.1 % of mu; the NMPC maximises mu with no velocity penalty, the QP "
+        "weighs it by h0/h1 = 0.01)", verdict_best([c for c in comps if c is not None]))
+    # 3b. and the horizon itself: N = 50 against N = 1 (same objective, no look-ahead)
+    comps = []
+    for sc in dict.fromkeys(h["scenario"] for h in horizon):
+        v = {f"N={h['N']}": h["mu_mean"] for h in horizon
+             if h["scenario"] == sc and h["method"] == "mpc" and h["N"] in (1, max(HORIZONS))
+             and "mu_mean" in h}
+        if len(v) == 2:
+            comps.append(compare(v, f"N={max(HORIZONS)}", higher_better=True, rel_tol=MU_REL_RES,
+                                 context=f"{sc}/mean mu"))
+    add("Look-ahead buys mu: mpc with N = 50 gives a higher mean mu than mpc with N = 1 in "
+        "every scenario (resolution 0.1 %)", verdict_best([c for c in comps if c is not None]))
     # 4. t3 = mu_rcm raises mu_rcm over t3 = mu
     comps = []
     for m in T3_METHODS:
