@@ -94,6 +94,10 @@ HORIZON_DURATION = 3.0  # [s] the horizon comparison's window (from t = 0)
 HORIZONS = [1, 5, 10, 50]
 MODES = ["mpc", "mpc-rti"]
 GREEDY = "proxqp-warm"
+#: horizon rows left out, with the reason (measured): the converged NMPC at N = 50 on
+#: limit_velocity, whose path the velocity box cannot follow on part of the run, had not
+#: finished one 3 s run after 40 min (0.6 s of it: not in 5 min, fatrop max_iter 100)
+HORIZON_SKIP = {("limit_velocity", "mpc", 50): "converged mpc, N = 50: no run finished in 40 min"}
 REPLAN = 10
 GRID_DT = 0.01  # [s] the offline optimum's grid = the NMPC's stage
 INCISION_N_M = 1000.0  # [N/m]
@@ -183,6 +187,8 @@ def tasks(quick: bool, cache: Path, regime: str | None = None) -> list[tuple[str
     for prob in scen[:1] if quick else scen:
         for mode in MODES if not quick else ["mpc-rti"]:
             for N in HORIZONS if not quick else [1]:
+                if (prob, mode, N) in HORIZON_SKIP:
+                    continue
                 key = f"{prob}__{mode}__N{N}__horizon"
                 out.append((key, {"task": "run", "problem": prob, "method": mode, "duration": hdur,
                                   "options": {"check_feasibility": False, "N": N,
@@ -641,6 +647,8 @@ def main(argv: list[str] | None = None) -> int:
     fam_rows = [{k: v for k, v in r.items() if not isinstance(v, (dict, list))} for r in fam_recs]
     sections = [
         ("What this study does", __doc__.split("\n\n", 1)[1].strip()),
+        ("Horizon rows left out", "; ".join(f"{p} {m} N = {n}: {why}" for (p, m, n), why
+                                            in HORIZON_SKIP.items()) or "none"),
         ("Random families", f"Samples per family: {2 if args.quick else FAMILY_SAMPLES} "
                             f"(seed {FAMILY_SEED}); draws rejected by the reach check: "
                             + ", ".join(f"{k} {v}" for k, v in rejected.items())

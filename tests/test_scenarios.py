@@ -113,7 +113,10 @@ def test_study_rows_cover_scenarios_methods_regimes_t3_and_horizons(tmp_path: Pa
         assert f"{prob}__reference" in params
         for mode in sc.MODES:
             for N in sc.HORIZONS:
-                assert params[f"{prob}__{mode}__N{N}__horizon"]["options"]["N"] == N
+                key = f"{prob}__{mode}__N{N}__horizon"
+                assert (key in params) == ((prob, mode, N) not in sc.HORIZON_SKIP)
+                if key in params:
+                    assert params[key]["options"]["N"] == N
     assert set(sc.HORIZONS) >= {1, 5, 10, 50}
     # nullspace's k0 follows the T3 objective (mu_rcm is two orders of magnitude below mu)
     k_mu = sc.method_params("limit_position", "nullspace")["options"]["k0"]
