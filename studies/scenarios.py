@@ -38,8 +38,11 @@ sample's largest error after 1 s, its mean mu and mu_rcm, its violations; succes
 the tracking and RCM errors after 1 s each within a multiple of the scenario's error
 floor. Kinematic regime: FLOOR_MULTIPLE x the zero-order-hold error floor along the scenario's trajectory
 optimum (:func:`toolkit.analysis.floors.reference_error_floors`, over the horizon
-window); a family sample: FLOOR_MULTIPLE x its path's discretisation floor
-(:func:`toolkit.analysis.floors.discretisation_error_floor`; no optimum per sample).
+window); a family sample starts off its path (the random start), so its errors after 1 s
+still hold the start's decay at the rate k of the feedback (20): it succeeds when both
+errors settle within FLOOR_MULTIPLE x its path's discretisation floor
+(:func:`toolkit.analysis.floors.discretisation_error_floor`; no optimum per sample) and stay
+there to the end of the run (the run summary's settle times at that threshold).
 Dynamic regime (rcmkit has no closed-form floor for the compliance loop):
 DYN_FLOOR_MULTIPLE x the smallest error any of the study's methods reaches on that
 scenario (a family sample: on that sample) in that regime.
@@ -252,6 +255,7 @@ def run_families(quick: bool, cache: Path, jobs: int, scheduler: str | None, rer
                 mp = method_params(FAMILIES[fam], m)
                 vs = [Variant(f"{fam}-{i:03d}-{reg}", FAMILIES[fam],
                               {"duration": dur, "toml_changes": s["toml_changes"],
+                               "settle_threshold": FLOOR_MULTIPLE * s["floor"],
                                **{k: v for k, v in mp.items() if k != "options"},
                                "options": {k: v for k, v in mp["options"].items()
                                            if k != "check_feasibility"},
@@ -640,6 +644,11 @@ def main(argv: list[str] | None = None) -> int:
             r["limits_ok"] = _limits_ok(r)
     _success(fam_recs, lambda r: (r["floor_m"], r["floor_m"]),
              ("tracking_error_max_after_1s_m", "rcm_error_max_after_1s_m"), ("family", "sample"))
+    for r in fam_recs:  # kinematic samples: settled within the floor multiple (docstring)
+        if r["regime"] == "kinematic" and r["status"] == "ok":
+            r["success"] = bool(r.get("bad_ticks", 1) == 0 and r.get("limits_ok", False)
+                                and r.get("settle_time_tracking_s") is not None
+                                and r.get("settle_time_rcm_s") is not None)
     fam = family_summary(fam_recs)
     verdicts = claims(scen, horizon, refs, fam, floors)
     figs = _figures(out, scen, horizon, fam_recs)
