@@ -82,10 +82,7 @@ class GNN(_PaperNetwork):
         self.sigma_min_W: float | None = None
 
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
-        t0 = time.perf_counter()
-        d = self.tick(q, t)
-        W, rho2 = self._damped(d["W"])
-        l = d["l"]  # noqa: E741 - the paper's l
+        d, W, l, rho2, t_build = self._paper_data(q, t)  # noqa: E741 - the paper's l
         t1 = time.perf_counter()
         z = self.z
         if self.t_prev is not None and t > self.t_prev:
@@ -108,7 +105,7 @@ class GNN(_PaperNetwork):
         t2 = time.perf_counter()
         V2 = 0.5 * float(delta @ delta)
         extras = {"delta": delta, "delta_norm": math.sqrt(2.0 * V2), "V": V2, "rho2": rho2}
-        return self._finish(d, z, extras, t1 - t0, t2 - t1)
+        return self._finish(d, z, extras, t_build, t2 - t1)
 
     def meta(self) -> dict[str, Any]:
         """Gain and integration of the GNN."""

@@ -161,6 +161,13 @@ class _PaperNetwork(Method):
         rho2 = damping_rho2(W[l3, ps][:3, :3], self.damping_eps, self.damping_max)
         return damp_w(W, rho2, self.sl, self._h4), rho2
 
+    def _paper_data(self, q: np.ndarray, t: float) -> tuple[dict, np.ndarray, np.ndarray, float, float]:
+        """The tick's paper-form data at (q, t): ``(d, W damped, l, rho^2, build time [s])``."""
+        t0 = time.perf_counter()
+        d = self.tick(q, t)
+        W, rho2 = self._damped(d["W"])
+        return d, W, d["l"], rho2, time.perf_counter() - t0
+
     def _finish(self, d: dict[str, np.ndarray], z: np.ndarray, extras: dict[str, Any],
                 t_build: float, t_solve: float, status: Status = Status.OK) -> TickSolution:
         x = z[:self.nq].copy()
@@ -291,10 +298,7 @@ class VPRNN(_PaperNetwork):
 
     def _step_clear(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         """Clear path: the paper form's dense W z = l + delta with numpy."""
-        t0 = time.perf_counter()
-        d = self.tick(q, t)
-        W, rho2 = self._damped(d["W"])
-        l = d["l"]  # noqa: E741 - the paper's l
+        d, W, l, rho2, t_build = self._paper_data(q, t)  # noqa: E741 - the paper's l
         t1 = time.perf_counter()
         if self.delta is None or self.t_prev is None:
             delta = W @ self.z - l
@@ -308,7 +312,7 @@ class VPRNN(_PaperNetwork):
         V = 0.5 * float(delta @ delta)
         extras = {"delta": delta.copy(), "delta_norm": math.sqrt(2.0 * V), "V": V, "gain": G,
                   "solve_residual": float(np.linalg.norm(W @ z - l - delta)), "rho2": rho2}
-        return self._finish(d, z, extras, t1 - t0, t2 - t1)
+        return self._finish(d, z, extras, t_build, t2 - t1)
 
 
 class VPRNNEuler(_PaperNetwork):
