@@ -62,7 +62,7 @@ from toolkit.model.robot import Robot
 MU_EPS = 1e-6
 
 
-def _rot_axis(axis: np.ndarray, angle: ca.SX) -> ca.SX:
+def rot_axis(axis: np.ndarray, angle: ca.SX) -> ca.SX:
     """Rotation matrix (3, 3) about a fixed unit ``axis`` by a symbolic ``angle`` (Rodrigues)."""
     x, y, z = (float(a) for a in axis)
     c, s = ca.cos(angle), ca.sin(angle)
@@ -158,7 +158,7 @@ class Kinematics:
         T = ca.SX.eye(4)
         for i, link in enumerate(robot.chain):
             T = T @ ca.SX(link.placement)
-            T = T @ _homogeneous(_rot_axis(link.axis, self.q[i]), ca.SX.zeros(3, 1))
+            T = T @ _homogeneous(rot_axis(link.axis, self.q[i]), ca.SX.zeros(3, 1))
         T = T @ ca.SX(robot.flange_placement)
         self.T_flange = T
         self.R_flange = T[:3, :3]

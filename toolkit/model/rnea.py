@@ -42,6 +42,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from toolkit.model.kinematics import rot_axis
 from toolkit.model.rigid_body import GRAVITY, DynamicsModel
 
 Vec = ca.SX  # (3,) or (6,)
@@ -50,20 +51,6 @@ Vec = ca.SX  # (3,) or (6,)
 def _skew(p: np.ndarray | ca.SX) -> ca.SX:
     x, y, z = p[0], p[1], p[2]
     return ca.vertcat(ca.horzcat(0, -z, y), ca.horzcat(z, 0, -x), ca.horzcat(-y, x, 0))
-
-
-def _rot_axis(axis: np.ndarray, angle: ca.SX) -> ca.SX:
-    """Rotation (3, 3) about a constant unit ``axis`` by ``angle`` (Rodrigues; exact on basis axes)."""
-    x, y, z = (float(a) for a in axis)
-    c, s = ca.cos(angle), ca.sin(angle)
-    if (x, y, z) == (0.0, 0.0, 1.0):
-        return ca.vertcat(ca.horzcat(c, -s, 0), ca.horzcat(s, c, 0), ca.horzcat(0, 0, 1))
-    if (x, y, z) == (1.0, 0.0, 0.0):
-        return ca.vertcat(ca.horzcat(1, 0, 0), ca.horzcat(0, c, -s), ca.horzcat(0, s, c))
-    if (x, y, z) == (0.0, 1.0, 0.0):
-        return ca.vertcat(ca.horzcat(c, 0, s), ca.horzcat(0, 1, 0), ca.horzcat(-s, 0, c))
-    K = ca.DM(_skew(np.array([x, y, z])))
-    return ca.DM.eye(3) + s * K + (1 - c) * (K @ K)
 
 
 def _cross(a: ca.SX, b: ca.SX) -> ca.SX:
@@ -143,7 +130,7 @@ class RigidBodyTree:
         """``liMi`` (R (3, 3), p (3,)) of every joint at angles ``q``."""
         out = []
         for i, b in enumerate(self.bodies):
-            R = ca.DM(b.R0) @ _rot_axis(b.axis, q[i])
+            R = ca.DM(b.R0) @ rot_axis(b.axis, q[i])
             out.append((R, ca.DM(b.p0)))
         return out
 
