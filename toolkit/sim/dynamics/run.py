@@ -26,10 +26,13 @@ The integrated model is written into the user cache, ``dynamics/`` of
 the working directory or site-packages, and copied beside the run file by
 :meth:`toolkit.sim.loop.RunResult.save`.
 
-A tick whose plant state leaves the position limits by more than
+A tick whose plant state (the joint angles it reached, or the joint velocity the plant has at
+its end) leaves the position or velocity limits by more than
 :data:`toolkit.model.metrics.HARD_LIMIT_TOL` (the one hard-limit tolerance,
 :mod:`toolkit.sim.plant`) is never ``ok``/``optimal``: its status becomes ``outside_limits``
-(the name the command-box check of ``Method.step`` uses).
+(the name the command-box check of ``Method.step`` uses). A velocity method's command may
+sit inside the box while the arm under the compliance controller, or a torque method's arm,
+moves faster than the limit: the plant's velocity is what the robot's limits see.
 """
 
 from __future__ import annotations
@@ -120,7 +123,8 @@ def dynamic_series(series: dict[str, np.ndarray], run: DynamicRun, problem: Prob
         series["rcm_error_plan"] = plan["rcm_error"]
         series["manipulability_plan"] = plan["manipulability"]
     q = s["q"][1:]
-    out = np.any((q < problem.q_min - HARD_LIMIT_TOL) | (q > problem.q_max + HARD_LIMIT_TOL), axis=1)
+    out = np.any((q < problem.q_min - HARD_LIMIT_TOL) | (q > problem.q_max + HARD_LIMIT_TOL)
+                 | (np.abs(v) > problem.qd_max + HARD_LIMIT_TOL), axis=1)
     status = np.asarray(series["status"]).astype(object)
     for k in np.nonzero(out)[0]:
         if status[k] in ("ok", "optimal"):
