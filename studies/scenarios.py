@@ -56,7 +56,9 @@ the limit violations over the same window.
 
 **T3 objective.** proxqp-warm and nullspace run twice, ``[params.qp] t3 = "mu"`` and
 ``"mu_rcm"`` (the manipulability of J_T restricted to null(J_rcm)). The NMPC and the
-offline optimum ignore t3: they maximise mu.
+offline optimum follow t3 too (their stage objective,
+:func:`toolkit.reference.transcription.objective_for_t3`); the horizon comparison runs them
+with t3 = "mu".
 
 Run: ``rcmkit study scenarios`` (``--rerun`` recomputes, ``--quick`` for a smoke run,
 ``--regime kinematic|dynamic`` for one regime's runs only).
@@ -665,8 +667,8 @@ def main(argv: list[str] | None = None) -> int:
         ("Where look-ahead buys accuracy or mu (kinematic, first "
          f"{0.3 if args.quick else HORIZON_DURATION:g} s)", lookahead_text(horizon)),
         ("T3 objective", t3_text(scen) + "\n\nThe NMPC (mpc, mpc-rti) and the offline optimum "
-                         "(toolkit.reference) maximise mu whatever [params.qp] t3 says; only the "
-                         "tick methods (proxqp-warm, nullspace here) read t3."),
+                         "(toolkit.reference) maximise what [params.qp] t3 names too; the horizon "
+                         "comparison above runs them with t3 = mu, the paper's objective."),
     ]
     return finish_study(
         out, "scenarios", "Study: scenarios -- where the methods can differ", sections,

@@ -117,3 +117,62 @@ def test_t3_key_of_the_problem_file():
     with pytest.raises(ProblemError, match="params.qp.t3") as e:
         load_problem("circle", {"params.qp.t3": "logmu"})
     assert "\n" not in str(e.value)
+
+
+# ---------------------------------------------------------------- the optimum and the NMPC follow t3
+def test_stage_objective_mu_rcm_is_the_kinematic_mu_rcm():
+    """The NLP stage's ``mu_rcm`` objective is the metric the runs report (an independent path:
+    :func:`toolkit.model.metrics.state_metrics` feeds the trocar as an input, the stage bakes it in)."""
+    import numpy as np
+
+    from toolkit.model.kinematics import MU_EPS, Kinematics
+    from toolkit.model.metrics import state_metrics
+    from toolkit.problem import load_problem
+    from toolkit.reference.transcription import StageFunctions
+
+    pr = load_problem("circle")
+    q = pr.q0 + np.random.default_rng(3).normal(scale=0.2, size=(20, pr.robot.nq))
+    met = state_metrics(Kinematics(pr.robot), q, pr.r_rcm, np.zeros((20, 3)))
+    lin = StageFunctions(pr, "mu_rcm").phi
+    log = StageFunctions(pr, "logmu_rcm").phi
+    got = np.array([float(lin(qk)) for qk in q])
+    np.testing.assert_allclose(got, met["manipulability_rcm"], rtol=1e-12)
+    # log regularised as log mu is (MU_EPS)
+    np.testing.assert_allclose([float(log(qk)) for qk in q], 0.5 * np.log(got**2 + MU_EPS**2),
+                               rtol=1e-12)
+    assert np.all(got < met["manipulability"])  # P_r <= I
+
+
+def test_objective_follows_the_problems_t3():
+    """``reference`` (no --objective) and the NMPC (no objective option) maximise what T3 does."""
+    from toolkit.methods.registry import make_method
+    from toolkit.problem import load_problem
+    from toolkit.reference.transcription import objective_for_t3
+
+    pr = load_problem("circle").with_(duration=0.2)
+    rcm = pr.with_(qp_params=pr.qp_params.replace(t3="mu_rcm"))
+    assert objective_for_t3(pr) == "mu" and objective_for_t3(rcm, log=True) == "logmu_rcm"
+    assert make_method("mpc-rti", rcm, compile=False).nlp.objective == "mu_rcm"
+    assert make_method("mpc-rti", pr, compile=False).nlp.objective == "mu"
+    assert make_method("mpc-rti", rcm, compile=False, objective="logmu").nlp.objective == "logmu"
+
+
+def test_each_offline_optimum_wins_its_own_measure():
+    """The trajectory optimum with objective mu_rcm has the larger mean mu_rcm, the one with mu
+    the larger mean mu (both feasible to the NLP's tolerance): a wrong sign or a stage that
+    ignored the objective fails one of the two."""
+    import numpy as np
+
+    from toolkit.model.kinematics import Kinematics
+    from toolkit.model.metrics import state_metrics
+    from toolkit.problem import load_problem
+    from toolkit.reference.trajectory import TrajectoryNLP
+
+    pr = load_problem("circle").with_(duration=0.3)
+    a, b = (TrajectoryNLP(pr, 0.01, obj, compile=False).solve() for obj in ("mu", "mu_rcm"))
+    assert a.success and b.success, (a.status, b.status)
+    assert b.objective == "mu_rcm"
+    kin, z = Kinematics(pr.robot), np.zeros((len(a.t) - 1, 3))
+    ma, mb = (state_metrics(kin, r.q[1:], pr.r_rcm, z) for r in (a, b))
+    assert mb["manipulability_rcm"].mean() > ma["manipulability_rcm"].mean()
+    assert ma["manipulability"].mean() > mb["manipulability"].mean()

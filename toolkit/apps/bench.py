@@ -518,7 +518,7 @@ def benchmark_reference(problem: str | Problem = "paper_sinusoid",
     Args:
         problem: problem name, path or :class:`Problem`.
         grid_dt: grid step [s].
-        objective: ``mu`` or ``logmu``.
+        objective: ``mu``, ``logmu``, ``mu_rcm`` or ``logmu_rcm`` (``OBJECTIVES``).
         duration: override the problem's duration [s].
         threads: threads for the mapped stage evaluations.
 

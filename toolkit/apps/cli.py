@@ -111,7 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
     ref.add_argument("--out", "-o", required=True, help="output .npz file")
     ref.add_argument("--grid-dt", type=_positive_float, help="coarser time grid [s] (default: 0.01)")
     ref.add_argument("--duration", type=_positive_float, help="override the problem duration [s]")
-    ref.add_argument("--objective", choices=["mu", "logmu"], default="mu")
+    ref.add_argument("--objective", choices=["mu", "logmu", "mu_rcm", "logmu_rcm"], default=None,
+                     help="what the optimum maximises (default: the problem's [params.qp] t3, mu or mu_rcm)")
     ref.add_argument("--starts", type=_positive_int, default=8, help="pointwise multi-starts")
     ref.add_argument("--seed", type=int, default=0)
     ref.add_argument("--warm-start", help="run .npz file to warm-start from")
@@ -351,11 +352,12 @@ def reference_command(args: argparse.Namespace) -> int:
     from toolkit.core.exceptions import NLPError
     from toolkit.core.runfile import check_output_file
     from toolkit.reference import DEFAULT_GRID_DT, pointwise_reference, save_reference, trajectory_reference
+    from toolkit.reference.transcription import objective_for_t3
 
     check_output_file(args.out, "--out")
     problem = _problem(args)
     grid_dt = getattr(args, "grid_dt", None) or DEFAULT_GRID_DT
-    objective = getattr(args, "objective", "mu") or "mu"
+    objective = getattr(args, "objective", None) or objective_for_t3(problem)
     warm = getattr(args, "warm_start", None)
     if warm is not None and not Path(warm).is_file():
         raise NLPError(f"warm-start file not found: {warm}")

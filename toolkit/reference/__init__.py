@@ -46,7 +46,7 @@ from toolkit.reference.transcription import (
 )
 from toolkit.reference.warmstart import ik_warm_start, load_warm_start, resample_q
 
-Objective = Literal["mu", "logmu"]
+Objective = Literal["mu", "logmu", "mu_rcm", "logmu_rcm"]
 
 __all__ = [
     "DEFAULT_GRID_DT", "IPOPT_DEFAULTS", "N_EQ", "NQ", "OBJECTIVES", "SUCCESS", "Objective",

@@ -48,7 +48,7 @@ class PointwiseNLP:
 
     Args:
         problem: the scenario.
-        objective: ``mu`` or ``logmu``.
+        objective: ``mu``, ``logmu``, ``mu_rcm`` or ``logmu_rcm`` (``OBJECTIVES``).
         ipopt_options: overrides of the IPOPT options (default: IPOPT_DEFAULTS with
             ``max_iter`` 100).
         stages: reuse these stage Functions.
@@ -110,7 +110,7 @@ def pointwise_reference(problem: Problem, grid_dt: float | None = DEFAULT_GRID_D
     Args:
         problem: the scenario.
         grid_dt: grid step [s] (default 0.01 s; None: the problem's dt).
-        objective: ``mu`` or ``logmu``.
+        objective: ``mu``, ``logmu``, ``mu_rcm`` or ``logmu_rcm`` (``OBJECTIVES``).
         starts: starts per tick (>= 1).
         seed: RNG seed of the perturbations.
         base: base guess (see :func:`load_warm_start`); None: q0 repeated.

@@ -67,7 +67,7 @@ class TrajectoryNLP:
     Args:
         problem: the scenario (q_0 = problem.q0).
         grid_dt: grid step [s] (None: the problem's dt).
-        objective: ``mu`` or ``logmu``.
+        objective: ``mu``, ``logmu``, ``mu_rcm`` or ``logmu_rcm`` (``OBJECTIVES``).
         ipopt_options: overrides of :data:`IPOPT_DEFAULTS` (IPOPT option names).
         stages: reuse these stage Functions.
         threads: evaluate the mapped stage Functions (and their derivatives) on this many
@@ -211,7 +211,7 @@ def trajectory_reference(problem: Problem, grid_dt: float | None = DEFAULT_GRID_
     Args:
         problem: the scenario; q_0 = problem.q0.
         grid_dt: grid step [s] (default 0.01 s; None: the problem's dt).
-        objective: ``mu`` (default) or ``logmu``.
+        objective: ``mu`` (default), ``logmu``, ``mu_rcm`` or ``logmu_rcm``.
         warm_start: None (IK projection), a run/reference file path, a series mapping, a
             :class:`ReferenceResult` or an (N+1, 7) array.
         ipopt_options: IPOPT option overrides (e.g. ``{"max_iter": 50}``).

@@ -6,7 +6,10 @@ the receding-horizon NMPC (:mod:`toolkit.methods.mpc`) solve the same problem on
 
 * **the stage** (:class:`StageFunctions`, :func:`stage_function`): at a grid point with
   target ``X_d`` the equality residual ``[f1(q) - X_d; E_rcm^tangent(q)]`` (5,) and the
-  objective ``phi = mu`` or ``log mu``, ``mu = sqrt(det(J_T J_T^T))``. The RCM constraint
+  objective ``phi = mu`` or ``log mu``, ``mu = sqrt(det(J_T J_T^T))`` (or, for the T3
+  objective ``mu_rcm``, the manipulability left under the RCM constraint
+  :attr:`toolkit.model.kinematics.Kinematics.mu_rcm` and its log: :func:`objective_for_t3`
+  maps a problem's ``[params.qp] t3`` to the stage objective). The RCM constraint
   always uses the ``tangent`` form (2 components, full rank): the paper's 3-D form has the
   same zero set (the trocar on the shaft line) but a rank-2 Jacobian there (DESIGN §2.2),
   which breaks the constraint qualification the NLP solvers rely on;
@@ -37,7 +40,7 @@ from toolkit.core.params import RcmForm
 from toolkit.model.kinematics import Kinematics
 from toolkit.problem import Problem
 
-OBJECTIVES: tuple[str, ...] = ("mu", "logmu")
+OBJECTIVES: tuple[str, ...] = ("mu", "logmu", "mu_rcm", "logmu_rcm")
 #: IPOPT return statuses that count as converged.
 SUCCESS = frozenset({"Solve_Succeeded", "Solved_To_Acceptable_Level"})
 NQ = 7  # the paper's arms; every size follows the problem's robot (robot.nq joints)
@@ -85,13 +88,24 @@ def check_objective(objective: str) -> None:
         raise NLPError(f"unknown objective '{objective}'; allowed: {', '.join(OBJECTIVES)}")
 
 
+def objective_for_t3(problem: Problem, log: bool = False) -> str:
+    """The stage objective that maximises what the problem's T3 task maximises.
+
+    ``[params.qp] t3 = "mu"`` gives ``mu`` (``logmu`` with ``log``), ``"mu_rcm"`` gives
+    ``mu_rcm`` (``logmu_rcm``): the offline optimum and the NMPC then score the same
+    dexterity as the tick QP's T3 row.
+    """
+    base = "mu_rcm" if problem.qp_params.t3 == "mu_rcm" else "mu"
+    return ("log" + base) if log else base
+
+
 class StageFunctions:
     """Per-stage CasADi Functions of one problem (trocar fixed, target as an input).
 
     Attributes:
         eq: ``(q (n,), X_d (3,)) -> [tip - X_d; e_rcm_tangent]`` (5,).
         eq_jac: ``(q, X_d) -> (residual (5,), [J_T; J_rcm] (5, n))``.
-        phi: ``q -> mu`` or ``log mu`` (the objective of one stage).
+        phi: ``q -> mu``, ``log mu``, ``mu_rcm`` or ``log mu_rcm`` (the objective of one stage).
         mu: ``q -> mu``.
     """
 
@@ -108,7 +122,9 @@ class StageFunctions:
         self.eq_jac = ca.Function("stage_eq_jac", [k.q, xd], [res, ca.jacobian(res, k.q)],
                                   ["q", "X_d"], ["res", "A"])
         self.mu = ca.Function("stage_mu", [k.q], [k.mu], ["q"], ["mu"])
-        phi = k.mu if objective == "mu" else k.logmu
+        phi = {"mu": lambda: k.mu, "logmu": lambda: k.logmu,
+               "mu_rcm": lambda: ca.substitute(k.mu_rcm, k.r_rcm, r),
+               "logmu_rcm": lambda: ca.substitute(k.logmu_rcm, k.r_rcm, r)}[objective]()
         self.phi = ca.Function("stage_phi", [k.q], [phi], ["q"], ["phi"])
         self.grad_mu = ca.Function("stage_grad_mu", [k.q], [k.grad_mu], ["q"], ["grad_mu"])
         self._eq_jac_fast: Any = None

@@ -69,7 +69,7 @@ class HorizonNLP:
     Args:
         problem: the scenario.
         N: number of stages (>= 1); h: stage length [s].
-        objective: ``mu`` or ``logmu``.
+        objective: ``mu``, ``logmu``, ``mu_rcm`` or ``logmu_rcm`` (``OBJECTIVES``).
         compile: compile the residual Function (and, in the methods, the solvers' oracles).
         qd_reg: velocity regularisation weights (None: 1e-3 on the last joint).
         gains: ``(k1, k2)`` [1/s] of the task contraction; None: the problem's tick gains

@@ -18,7 +18,7 @@ from toolkit.methods.base import Method, Status, TickSolution, check_options
 from toolkit.methods.mpc.horizon import HorizonNLP, Plan
 from toolkit.methods.mpc.solver import BufferedSolver, map_status
 from toolkit.problem import Problem
-from toolkit.reference.transcription import IPOPT_DEFAULTS, compiled_nlpsol
+from toolkit.reference.transcription import IPOPT_DEFAULTS, compiled_nlpsol, objective_for_t3
 
 #: Stage length of the default horizon grid, as a multiple of the problem's tick dt.
 STAGE_FACTOR = 10
@@ -27,7 +27,7 @@ _DEFAULTS: dict[str, Any] = {
     "N": 10,  # stages
     "stage_dt": None,  # [s]; None: STAGE_FACTOR * problem.dt
     "replan": 1,  # solve every `replan` ticks, follow the plan in between
-    "objective": "mu",  # "mu" or "logmu", as the offline reference
+    "objective": None,  # mu, logmu, mu_rcm, logmu_rcm; None: the problem's T3 (mu or mu_rcm)
     "solver": None,  # mpc: "fatrop" | "ipopt" (None: fatrop if available); mpc-rti: QP solver
     "solver_options": None,  # dict passed to the solver (its own option names)
     "tol": None,  # mpc: solver tolerance (1e-8); mpc-rti: sqpmethod tol_pr/tol_du (1e-6)
@@ -66,7 +66,8 @@ class Mpc(Method):
     """Converged receding-horizon NMPC (see the module docstring).
 
     Options: ``N`` stages (10); ``stage_dt`` [s] (None: 10 dt); ``replan`` ticks between
-    solves (1); ``objective`` ``mu``/``logmu``; ``solver`` ``fatrop``/``ipopt`` (None:
+    solves (1); ``objective`` ``mu``/``logmu``/``mu_rcm``/``logmu_rcm`` (None: the
+    problem's T3 objective, ``[params.qp] t3``); ``solver`` ``fatrop``/``ipopt`` (None:
     fatrop if available); ``solver_options`` (the solver's own options); ``tol`` (1e-8);
     ``qd_reg`` (None: 1e-3 on the last joint); ``compile`` (True: the solvers' oracles and
     the residual Function compiled to C, cached on disk).
@@ -96,7 +97,8 @@ class Mpc(Method):
         if opts["solver_options"] is not None and not isinstance(opts["solver_options"], dict):
             raise OptionError("solver_options must be a dict")
         t0 = time.perf_counter()
-        self.nlp = HorizonNLP(problem, opts["N"], h, opts["objective"], bool(opts["compile"]),
+        objective = opts["objective"] if opts["objective"] is not None else objective_for_t3(problem)
+        self.nlp = HorizonNLP(problem, opts["N"], h, objective, bool(opts["compile"]),
                               opts["qd_reg"], opts["gains"], first_stage=self.replan * problem.dt)
         self.solver_name = self._check_solver()
         self.t_build = time.perf_counter() - t0
