@@ -70,3 +70,35 @@ def is_feasible(A: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.ndarray,
         if float(np.max(np.abs(A @ x - b))) <= tol:
             return True
     return relaxed_velocity(A, b, lb, ub)[1] <= tol
+
+
+#: Weight of the previous command in the anchored relaxation (:func:`proximal_relaxation`).
+RELAX_PROX = 1e-4
+
+
+def proximal_relaxation(A: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.ndarray,
+                        prev: np.ndarray | None, mu: float = RELAX_PROX) -> np.ndarray | None:
+    """The least-squares relaxation of ``A x = b`` in the box, anchored at the last command.
+
+    ``argmin_{lb <= x <= ub} |A x - b|^2 + mu |x - x_prev|^2`` (DAQP). The plain relaxation
+    (``mu`` -> 0) leaves directions the tasks barely see to the solver's tolerance and to
+    the sign of a small residual: on an infeasible stretch a joint that moves the tasks by a
+    millimetre per radian (a tool roll) is driven to ``+qd_max``, then ``-qd_max``, tick after
+    tick. The proximal term makes the command continuous in time: a direction the optimum
+    keeps is approached tick by tick (the fixed point is the relaxation itself), one whose
+    sign flips every tick is filtered out. None when the solve fails.
+    """
+    n = A.shape[1]
+    x0 = prev if prev is not None and prev.shape == (n,) and np.all(np.isfinite(prev)) \
+        else np.zeros(n)
+    lo, hi = np.minimum(lb, ub), np.maximum(lb, ub)
+    try:
+        import qpsolvers
+
+        x = qpsolvers.solve_qp(A.T @ A + mu * np.eye(n), -(A.T @ b + mu * x0), lb=lo, ub=hi,
+                               solver="daqp")
+    except Exception:  # noqa: BLE001 - the caller keeps its own command instead
+        return None
+    if x is None or not np.all(np.isfinite(x)):
+        return None
+    return np.clip(x, lo, hi)

@@ -42,6 +42,10 @@ Methods registered here:
   Inside Omega it returns exactly the VPRNN's q_dot. Clamps are never released,
   so the result can differ from the box-constrained QP optimum when a clamped joint's box
   multiplier has the wrong sign; the KKT residuals (with the implied box duals) show it.
+  On a tick whose tasks no q_dot in Omega meets, the command is the least-squares
+  relaxation anchored at the previous command, as the QP families' fallback (a joint the
+  tasks barely see, a tool roll, would otherwise be clamped at +-qd_max by the sign of a
+  rounding-level term, tick after tick: :mod:`toolkit.methods.neural.saturation`).
 
 W_dot and l_dot are the exact total derivatives of :class:`toolkit.tickqp.TickQPSymbols`
 (forward-mode AD; l_dot contains the path acceleration). With the ``paper`` RCM form W is
@@ -81,6 +85,7 @@ from toolkit.methods.neural.network import (
     phi,
     solve_w,
 )
+from toolkit.methods.neural.saturation import EQ_TOL, saturate_in_null_space
 from toolkit.problem import Problem
 from toolkit.tickqp import PaperFormEvaluator, ReducedQP
 
@@ -365,16 +370,28 @@ class VPRNNEuler(_PaperNetwork):
 class VPRNNBounded(VPRNN):
     """Exact VPRNN followed by the saturation-in-the-null-space correction (see module doc).
 
-    Extras as :class:`VPRNN` plus ``n_clamped`` and ``eq_residual`` (``|A x - b_eff|_inf`` of
-    the corrected q_dot). Status ``inaccurate`` when the clamped joints leave the equality tasks
-    unsatisfiable (``eq_residual`` > 1e-8).
+    Extras as :class:`VPRNN` plus ``n_clamped``, ``eq_residual`` (``|A x - b_eff|_inf`` of
+    the corrected q_dot) and ``relaxed`` (the tick was infeasible: the anchored relaxation was
+    commanded). Status ``inaccurate`` when the clamped joints leave the equality tasks
+    unsatisfiable (``eq_residual`` > :data:`~toolkit.methods.neural.saturation.EQ_TOL`).
     """
 
     name = "vprnn-bounded"
     extra_defaults = {"max_clamps": 7}
     _qpbuf: Any = None
+    _last_x: np.ndarray | None = None
+
+    def reset(self, q0: np.ndarray) -> None:
+        """As VPRNN; forget the last command (the anchor of the relaxation)."""
+        super().reset(q0)
+        self._last_x = None
 
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
+        sol = self._bounded_step(k, t, q)
+        self._last_x = sol.x.copy() if sol.x is not None else None
+        return sol
+
+    def _bounded_step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         sol = super()._step(k, t, q)
         if sol.status is not Status.OK:
             return sol
@@ -401,35 +418,12 @@ class VPRNNBounded(VPRNN):
         y_v = -np.concatenate([self.z[self.sl["lambda1"]], self.z[self.sl["lambda2"]]])
         c_eff = -(P @ x + A.T @ y_v)
         b_eff = A @ x
-        clamped = np.zeros(self.nq, dtype=bool)
-        xc = x.copy()
-        y = y_v.copy()
-        m_eq = A.shape[0]
-        for _ in range(int(self.opts["max_clamps"])):
-            viol = np.maximum(xc - ub, lb - xc)
-            viol[clamped] = -np.inf
-            j = int(np.argmax(viol))
-            if viol[j] <= tol:
-                break
-            clamped[j] = True
-            xc[j] = ub[j] if xc[j] > ub[j] else lb[j]
-            free = ~clamped
-            nf = int(free.sum())
-            if nf == 0:
-                break
-            Af = A[:, free]
-            rhs_b = b_eff - A[:, clamped] @ xc[clamped]
-            rhs_c = -(c_eff[free] + P[np.ix_(free, clamped)] @ xc[clamped])
-            K = np.block([[P[np.ix_(free, free)], Af.T], [Af, np.zeros((m_eq, m_eq))]])
-            sol_f = np.linalg.lstsq(K, np.concatenate([rhs_c, rhs_b]), rcond=None)[0]
-            xc[free] = sol_f[:nf]
-            y = sol_f[nf:]
-        xc = np.minimum(np.maximum(xc, lb), ub)
-        eq_res = float(np.max(np.abs(A @ xc - b_eff)))
+        xc, y, n_clamped, eq_res, relaxed = saturate_in_null_space(
+            P, c_eff, A, b_eff, lb, ub, x, y_v, int(self.opts["max_clamps"]), self._last_x)
         sol.x = xc
         sol.solve_time += time.perf_counter() - t0
-        sol.extras.update(n_clamped=int(clamped.sum()), eq_residual=eq_res)
-        if eq_res > 1e-8:
+        sol.extras.update(n_clamped=n_clamped, eq_residual=eq_res, relaxed=relaxed)
+        if eq_res > EQ_TOL:
             sol.status = Status.INACCURATE
         if self.opts["kkt"]:
             pr, du, gap, zb = ReducedQP(P, c, A, b, lb, ub).implied_residuals(xc, y)

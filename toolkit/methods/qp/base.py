@@ -166,7 +166,8 @@ def fallback_x(kind: str, prev: np.ndarray | None, lb: np.ndarray | None,
     ``relax`` (default): the least-squares relaxation of the equality tasks within the box
     (:func:`toolkit.tickqp.feasibility.relaxed_velocity`), the closest the arm can come to the task
     velocities without leaving its limits (where the tasks cannot be met, anchored at the
-    previous command so it does not chatter: :func:`proximal_relaxation`); ``zeros``: hold
+    previous command so it does not chatter:
+    :func:`toolkit.tickqp.feasibility.proximal_relaxation`); ``zeros``: hold
     still; ``hold``: the previous command clipped to the box. ``relax`` falls back to
     ``zeros`` when the tick has no finite QP data, and ``hold`` to ``zeros`` before the
     first command. ``n`` (the arm's joints) defaults to the size of ``lb``, then of ``prev``.
@@ -179,7 +180,11 @@ def fallback_x(kind: str, prev: np.ndarray | None, lb: np.ndarray | None,
         if n is None:
             raise ValueError("fallback_x needs the number of joints n")
     if kind == "relax" and data is not None and all(np.isfinite(v).all() for v in data):
-        from toolkit.tickqp.feasibility import FEASIBILITY_TOL, relaxed_velocity
+        from toolkit.tickqp.feasibility import (
+            FEASIBILITY_TOL,
+            proximal_relaxation,
+            relaxed_velocity,
+        )
 
         x, r = relaxed_velocity(data.A, data.b, data.lb, data.ub)
         if r > FEASIBILITY_TOL:  # the tasks cannot be met: the anchored relaxation
@@ -194,38 +199,6 @@ def fallback_x(kind: str, prev: np.ndarray | None, lb: np.ndarray | None,
             x = np.clip(x, lb, ub)
         return x
     return np.zeros(n)
-
-
-#: Weight of the previous command in the relaxed fallback (:func:`proximal_relaxation`).
-RELAX_PROX = 1e-4
-
-
-def proximal_relaxation(A: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.ndarray,
-                        prev: np.ndarray | None, mu: float = RELAX_PROX) -> np.ndarray | None:
-    """The least-squares relaxation of ``A x = b`` in the box, anchored at the last command.
-
-    ``argmin_{lb <= x <= ub} |A x - b|^2 + mu |x - x_prev|^2`` (DAQP). The plain relaxation
-    (``mu`` -> 0) leaves directions the tasks barely see to the solver's tolerance and to
-    the sign of a small residual: on an infeasible stretch a joint that moves the tasks by a
-    millimetre per radian (a tool roll) is driven to ``+qd_max``, then ``-qd_max``, tick after
-    tick. The proximal term makes the command continuous in time: a direction the optimum
-    keeps is approached tick by tick (the fixed point is the relaxation itself), one whose
-    sign flips every tick is filtered out. None when the solve fails.
-    """
-    n = A.shape[1]
-    x0 = prev if prev is not None and prev.shape == (n,) and np.all(np.isfinite(prev)) \
-        else np.zeros(n)
-    lo, hi = np.minimum(lb, ub), np.maximum(lb, ub)
-    try:
-        import qpsolvers
-
-        x = qpsolvers.solve_qp(A.T @ A + mu * np.eye(n), -(A.T @ b + mu * x0), lb=lo, ub=hi,
-                               solver="daqp")
-    except Exception:  # noqa: BLE001 - the plain relaxation is used instead
-        return None
-    if x is None or not np.all(np.isfinite(x)):
-        return None
-    return np.clip(x, lo, hi)
 
 
 def _finite_state(q: np.ndarray, t: float) -> bool:
