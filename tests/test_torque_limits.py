@@ -7,9 +7,10 @@ whose state left them must not carry ``ok``/``optimal``.
 
 * ``limit_velocity`` (every velocity limit x 0.22) binds from about 0.07 s to 0.65 s (the
   start's transient): 0.7 s covers it;
-* ``limit_position`` (q5 >= -0.25) binds from about 1.9 s on: the default test raises the
-  limit to -0.205 rad (q5 starts at -0.20 and falls), so that it binds within 0.5 s; the
-  shipped problem over its 5 s is a slow test.
+* ``limit_position`` (q5 >= -0.25) binds from about 1.9 s on; along the same path q5 first
+  rises from -0.20 rad to about -0.17 rad (0.75 s), so the default test puts an upper limit
+  q5 <= -0.19 rad, which binds within 0.1 s and over the 0.6 s run; the shipped problem over
+  its 5 s is a slow test.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from toolkit.problem import load_problem
 from toolkit.sim.loop import run
 
 SUCCESS = {"ok", "optimal"}
-LIFTED_Q5 = "[-2.96705973, -2.0943951, -2.96705973, -2.0943951, -0.205, -2.0943951, -2.96705973]"
+LOWERED_Q5_MAX = "[2.96705973, 2.0943951, 2.96705973, 2.0943951, -0.19, 2.0943951, 2.96705973]"
 
 
 def _dynamic(name: str, duration: float | None = None, **sets: str):
@@ -65,10 +66,10 @@ def test_velocity_limits_held_on_the_plant(method):
 
 @pytest.mark.parametrize("method", ["tsid-qp", "hqp"])
 def test_position_limit_held_on_the_plant(method):
-    """q5's lower limit binds within the run and the plant's q5 stays above it."""
-    pr = _dynamic("limit_position", 0.5, **{"limits.q_min": LIFTED_Q5})
+    """An upper limit on q5 binds within the run and the plant's q5 stays below it."""
+    pr = _dynamic("limit_position", 0.6, **{"limits.q_max": LOWERED_Q5_MAX})
     _, vel, pos, status = _check(pr, method)
-    assert np.sum(pos > -1e-4) > 50  # on the limit for a good part of the run
+    assert np.sum(pos > -1e-4) > 100  # on the limit for a good part of the run
     assert np.max(pos) <= HARD_LIMIT_TOL, np.max(pos)
     assert np.mean(np.isin(status, list(SUCCESS))) > 0.99
 

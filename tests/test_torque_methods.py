@@ -20,8 +20,11 @@ from toolkit.methods.torque.frames import FrameTasks
 from toolkit.methods.torque.hqp import Hqp
 from toolkit.methods.torque.tsid import TsidQP
 from toolkit.model.kinematics import Kinematics
+from toolkit.model.rigid_body import build_dynamics_model
 from toolkit.model.rnea import RigidBodyTree
 from toolkit.problem import load_problem
+from toolkit.problem.dynamics import Disturbances
+from toolkit.sim.dynamics.plant import RigidBodyPhysics
 from toolkit.sim.loop import run
 
 DYN = "paper_sinusoid_dynamic"
@@ -57,8 +60,42 @@ def _state(problem, seed=0, dq=0.05, dv=0.2):
     return problem.q0 + dq * rng.standard_normal(7), dv * rng.standard_normal(7)
 
 
-def independent_qp(m, rows, q, v, t, equality=False, box=True, level=None, fix=()):
-    """The method's QP rebuilt from independent data; returns (x, data dict)."""
+def plant_bounds(m, q, v, qdd, M, hh):
+    """The joint-limit bounds on q̈ of the module docstring of toolkit.methods.torque.base, with
+    the tick's drift from the plant's own integration (toolkit.sim.dynamics.plant, no
+    disturbances) of the torque ``M qdd + hh`` held over the tick from (q, v)."""
+    p = m.problem
+    d = p.dynamics
+    dyn = build_dynamics_model(p.robot, tool_mass=d.tool_mass, armature=tuple(d.armature))
+    phys = RigidBodyPhysics(dyn, d.plant_config(p.dt), Disturbances())
+    phys.reset(q, v)
+    phys.step(M @ qdd + hh)
+    dt, n_sub = p.dt, phys.n_sub
+    kappa = (n_sub + 1) / (2 * n_sub)  # semi-implicit Euler: q+ = q + dt v + kappa dt^2 qdd
+    dv = phys.v - v - dt * qdd
+    dq = phys.q - q - dt * v - kappa * dt * dt * qdd
+    keep = 1 - dt / m.T
+    lo_v = -p.qd_max - keep * np.maximum(0, -p.qd_max - v)
+    hi_v = p.qd_max + keep * np.maximum(0, v - p.qd_max)
+    lo_a = p.alpha * (p.q_min - q)
+    hi_a = p.alpha * (p.q_max - q)
+    # the tick-mean velocity: the alpha barrier (relaxed when v is beyond it) and the
+    # position limit itself (q+ within it, or (1 - dt/T) of the excess when q is beyond it)
+    lo_p = np.maximum(lo_a - keep * np.maximum(0, lo_a - v),
+                      (p.q_min - keep * np.maximum(0, p.q_min - q) - q) / dt)
+    hi_p = np.minimum(hi_a + keep * np.maximum(0, v - hi_a),
+                      (p.q_max + keep * np.maximum(0, q - p.q_max) - q) / dt)
+    w = v + dq / dt
+    lb = np.maximum((lo_v - v - dv) / dt, (lo_p - w) / (kappa * dt))
+    ub = np.minimum((hi_v - v - dv) / dt, (hi_p - w) / (kappa * dt))
+    return lb, ub
+
+
+def independent_qp(m, rows, q, v, t, equality=False, box=True, level=None, fix=(), qdd=None):
+    """The method's QP rebuilt from independent data; returns (x, data dict).
+
+    ``qdd``: the method's solution, where the bounds' drift is taken (zero if None).
+    """
     M, h, tip, J, Jdq, e, Jr, Jrdq, glm = rows(q, v)
     o = m.o
     X, Xd, Xdd = m.problem.trajectory.evaluate(t)
@@ -66,10 +103,7 @@ def independent_qp(m, rows, q, v, t, equality=False, box=True, level=None, fix=(
     b1 = Xdd + o["kd_tip"] * (Xd - J @ v) + o["kp_tip"] * (X - tip) - Jdq
     b2 = -o["kd_rcm"] * (Jr @ v) - o["kp_rcm"] * e - Jrdq
     b3 = o["kd_post"] * (m.k_mu * glm - v) + o["kp_post"] * (m.q_post - q)
-    p = m.problem
-    lbv = np.maximum(-p.qd_max, p.alpha * (p.q_min - q))
-    ubv = np.minimum(p.qd_max, p.alpha * (p.q_max - q))
-    lb, ub = (lbv - v) / m.T, (ubv - v) / m.T
+    lb, ub = plant_bounds(m, q, v, np.zeros(7) if qdd is None else qdd, M, hh)
     n = 7
     if level is None:  # tsid-qp's weighted QP
         w1, w2, w3 = m.w
@@ -114,8 +148,8 @@ def test_tsid_tick_is_its_qp_optimum(problem, casadi_rows, opts):
         sol = m.step(0, t, q, v)
         assert sol.status is Status.OPTIMAL, sol.extras
         assert max(sol.primal_residual, sol.dual_residual, sol.duality_gap) <= 1e-6
-        x_ref, d = independent_qp(m, casadi_rows, q, v, t, equality=eq)
         qdd = sol.extras["qdd"]
+        x_ref, d = independent_qp(m, casadi_rows, q, v, t, equality=eq, qdd=qdd)
         assert np.max(np.abs(qdd - x_ref)) <= 1e-6 * max(1.0, np.max(np.abs(x_ref)))
         # the command is the inverse-dynamics torque of that acceleration
         assert np.allclose(sol.x, d["M"] @ qdd + d["hh"], atol=1e-8)
@@ -153,11 +187,22 @@ def test_tsid_joint_limit_bound_binds(problem, casadi_rows):
     sol = m.step(0, 0.1, q, v)
     assert sol.status is Status.OPTIMAL, sol.extras
     qdd = sol.extras["qdd"]
-    ub = (problem.alpha * (problem.q_max[3] - q[3]) - v[3]) / m.T
-    assert qdd[3] <= ub + 1e-6 and qdd[3] >= ub - 1e-3 * abs(ub)  # on the bound
     assert sol.z_box[3] > 0
-    x_ref, _ = independent_qp(m, casadi_rows, q, v, 0.1)
+    x_ref, d = independent_qp(m, casadi_rows, q, v, 0.1, qdd=qdd)
     assert np.max(np.abs(qdd - x_ref)) <= 1e-6 * np.max(np.abs(x_ref))
+    assert abs(qdd[3] - d["ub"][3]) <= 1e-6 * abs(d["ub"][3])  # on the bound
+    # the plant, driven by the command for one tick: v[3] = 0.3 is above the barrier
+    # alpha (q_max - q) = 0.1, so the tick-mean velocity keeps (1 - dt / T) of that excess
+    dyn = build_dynamics_model(problem.robot, tool_mass=problem.dynamics.tool_mass,
+                               armature=tuple(problem.dynamics.armature))
+    phys = RigidBodyPhysics(dyn, problem.dynamics.plant_config(problem.dt), Disturbances())
+    phys.reset(q, v)
+    phys.step(sol.x)
+    bound = problem.alpha * (problem.q_max[3] - q[3])
+    mean_v = (phys.q[3] - q[3]) / problem.dt
+    allowed = bound + (1 - problem.dt / m.T) * (v[3] - bound)
+    assert abs(mean_v - allowed) <= 1e-8, (mean_v, allowed)
+    assert phys.q[3] < problem.q_max[3]
 
 
 def test_hqp_keeps_the_tip_optimum_when_lower_levels_conflict(problem, casadi_rows):
@@ -175,10 +220,10 @@ def test_hqp_keeps_the_tip_optimum_when_lower_levels_conflict(problem, casadi_ro
     sw = w.step(0, t, q, v)
     assert sh.status is Status.OPTIMAL, sh.extras
     # level 1 alone, independently: min |J x - b1|^2 s.t. the torque rows and the box
-    x1, d = independent_qp(h, casadi_rows, q, v, t, level=0)
+    qdd = sh.extras["qdd"]
+    x1, d = independent_qp(h, casadi_rows, q, v, t, level=0, qdd=qdd)
     r1 = np.linalg.norm(d["J"] @ x1 - d["b1"])
     assert r1 > 1.0  # the limits do forbid the tip's acceleration here (a conflict)
-    qdd = sh.extras["qdd"]
     assert abs(np.linalg.norm(d["J"] @ qdd - d["b1"]) - r1) <= 1e-6 * r1
     assert np.max(np.abs(d["J"] @ qdd - d["J"] @ x1)) <= 1e-6 * max(1.0, np.max(np.abs(d["J"] @ x1)))
     # the torque limits hold
@@ -201,11 +246,11 @@ def test_hqp_cascade_matches_an_independent_cascade(problem, casadi_rows):
     sol = m.step(0, t, q, v)
     assert sol.status is Status.OPTIMAL, sol.extras
     assert sol.extras["level_status"][1:] != ["no freedom left"] * 2
-    x1, d = independent_qp(m, casadi_rows, q, v, t, level=0)
-    x2, _ = independent_qp(m, casadi_rows, q, v, t, level=1, fix=[(d["J"], d["J"] @ x1)])
-    x3, _ = independent_qp(m, casadi_rows, q, v, t, level=2,
-                           fix=[(d["J"], d["J"] @ x1), (d["Jr"], d["Jr"] @ x2)])
     qdd = sol.extras["qdd"]
+    x1, d = independent_qp(m, casadi_rows, q, v, t, level=0, qdd=qdd)
+    x2, _ = independent_qp(m, casadi_rows, q, v, t, level=1, fix=[(d["J"], d["J"] @ x1)], qdd=qdd)
+    x3, _ = independent_qp(m, casadi_rows, q, v, t, level=2,
+                           fix=[(d["J"], d["J"] @ x1), (d["Jr"], d["Jr"] @ x2)], qdd=qdd)
     assert np.max(np.abs(qdd - x3)) <= 1e-6 * max(1.0, np.max(np.abs(x3)))
     # both tasks are met (compatible, limits inactive), up to the levels' reg = 1e-9 pull
     assert np.max(np.abs(d["J"] @ qdd - d["b1"])) <= 1e-5 * max(1.0, np.max(np.abs(d["b1"])))

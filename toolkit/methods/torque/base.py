@@ -26,16 +26,38 @@ rows on ``q̈``. The incision spring is not in the model: it acts as a disturban
   (``k_μ`` default ``h0 / h1`` of the problem's weights, the matched T3 gain of DESIGN §9;
   ``∇log μ`` by CasADi AD of the toolkit's kinematics), with an optional posture spring.
 
-**Bounds.** Joint positions and velocities become acceleration bounds through the toolkit's
-joint-limit box of the *next* velocity: ``q̇ + T q̈`` must lie in
-``[max(-q̇_max, α (q_min - q)), min(q̇_max, α (q_max - q))]``, i.e.
-``(lb_v - q̇) / T <= q̈ <= (ub_v - q̇) / T`` with ``T`` = ``limit_horizon``, default ``10 dt``.
-From inside the box any ``T >= dt`` keeps the next velocity inside (``q̇ + dt q̈`` moves a
-fraction ``dt / T`` of the way to the bound); a velocity already outside it (after a
-disturbance) is brought back within ``T`` instead of in one tick, which with ``T = dt`` asks
-for more torque than the limits give as soon as the excess is a few tenths of a rad/s (then
-the tick is infeasible and falls back). Torque limits: ``-m τ_max - h - F_v q̇ <= M q̈ <= m τ_max - h - F_v q̇``
-(``m`` = ``torque_margin``, τ_max the URDF effort).
+**Bounds.** Joint positions and velocities become bounds on ``q̈`` through a model of the
+tick (:meth:`TaskSpaceID.predict`): the torque ``τ(q̈)`` held over ``dt`` and integrated as the
+problem's plant integrates it (``physics_dt`` sub-steps of its integrator, the effort limits,
+the viscous friction ``F_v`` assumed), on the method's model, from the measured (q, q̇). It
+gives the next velocity and the tick-mean velocity ``w = (q⁺ - q) / dt`` as
+
+.. math::  \dot q^+ = \dot q + dt\, \ddot q + d_v, \qquad
+           w = \dot q + \kappa\, dt\, \ddot q + d_q / dt,
+
+``κ = (n_s + 1) / (2 n_s)`` for semi-implicit Euler with ``n_s`` sub-steps (1/2 for RK4) and the
+drifts ``d_v``, ``d_q`` what the held torque adds beyond a constant acceleration (the change of
+M, h and the friction over the tick), taken at a guess of ``q̈`` (the previous tick's) and
+retaken at the solution, with a new solve, while they move by more than :data:`DRIFT_TOL` at a
+solution on or near a bound (:meth:`TaskSpaceID.refine`, at most :data:`MAX_SOLVES` solves).
+The bounds, per joint, with ``ρ = 1 - dt / T`` (``T`` = ``limit_horizon``, default ``10 dt``):
+
+* the velocity limit on the next velocity: ``q̇⁺ <= q̇_max + ρ max(0, q̇ - q̇_max)`` (and the
+  mirror bound below): from inside the limit, the next velocity stays inside it; a velocity
+  already beyond it (after a disturbance) keeps at most ``ρ`` of its excess, so it is brought
+  back with the time constant ``T`` instead of in one tick, which would ask for more torque
+  than the limits give as soon as the excess is a few tenths of a rad/s;
+* the position limits on the tick-mean velocity: the toolkit's joint-limit barrier
+  ``w <= α (q_max - q)`` (relaxed as above when ``q̇`` is beyond it), and the limit itself,
+  ``q⁺ <= q_max`` (a state already beyond it keeps at most ``ρ`` of its excess). As in the
+  kinematic regime (q⁺ = q + dt q̇), the barrier gives ``q_max - q⁺ >= (1 - α dt)(q_max - q)``.
+
+A tick whose bounds cannot be met within the torque limits is infeasible (the status says
+so and the fallback acts); disturbances the model does not know (the incision spring, mass
+mismatch, sensor noise, delay) can still move the plant beyond a limit, which the run's
+statuses then record (:func:`toolkit.sim.dynamics.run.dynamic_series`). Torque limits:
+``-m τ_max - h - F_v q̇ <= M q̈ <= m τ_max - h - F_v q̇`` (``m`` = ``torque_margin``, τ_max
+the URDF effort).
 """
 
 from __future__ import annotations
@@ -50,8 +72,19 @@ from toolkit.methods.base import CommandKind, Method
 from toolkit.methods.torque.frames import FrameTasks, require_tangent
 from toolkit.model.rigid_body import GRAVITY, build_dynamics_model
 from toolkit.problem import Problem
+from toolkit.problem.dynamics import Integrator
 
 TORQUE = CommandKind.TORQUE
+#: [rad/s] Largest error of the tick model's drift at a solution on or near a joint-limit
+#: bound before the bounds are retaken there (:meth:`TaskSpaceID.refine`): 1 % of the
+#: hard-limit tolerance, so that a held bound stays held to it.
+DRIFT_TOL = 1e-8
+#: [rad/s] A solution whose next velocities are farther than this from every bound is not
+#: re-predicted (the drift's change over one tick is of order dt^2/2 |da/dq̇| |Δq̈|: 1e-2 rad/s
+#: would take a change of q̈ of hundreds of rad/s² between guess and solution).
+FAR_FROM_BOUNDS = 1e-2
+#: Most solves per tick (the first plus the refinements of :meth:`TaskSpaceID.refine`).
+MAX_SOLVES = 4
 
 #: Options every task-space inverse-dynamics method takes (see :class:`TaskSpaceID`).
 COMMON_DEFAULTS: dict[str, Any] = {
@@ -77,8 +110,9 @@ class TaskSpaceID(Method):
 
     Options (:data:`COMMON_DEFAULTS`): ``kp_tip`` [1/s²], ``kd_tip`` [1/s] (T1 PD),
     ``kp_rcm``, ``kd_rcm`` (T2 PD), ``kd_post`` [1/s], ``kp_post`` [1/s²] (T3), ``k_mu`` (T3
-    velocity gain, default h0/h1), ``limit_horizon`` [s] (default 10 dt), ``torque_margin``
-    (fraction of the effort limits, default 1), ``friction`` (feed the viscous friction
+    velocity gain, default h0/h1), ``limit_horizon`` [s] (>= dt, default 10 dt: the time
+    constant with which a state beyond a limit is brought back), ``torque_margin`` (fraction
+    of the effort limits, default 1), ``friction`` (feed the viscous friction
     forward, default True), ``solver`` (``proxqp`` or ``daqp``), ``eps`` (solver tolerance),
     ``status_tol`` (KKT residual of an ``optimal`` tick), ``max_iter``, ``compile`` (compile
     the CasADi reference Function).
@@ -106,6 +140,8 @@ class TaskSpaceID(Method):
         self.dt = float(problem.dt)
         self.T = 10.0 * self.dt if o["limit_horizon"] is None else _positive(
             "limit_horizon", o["limit_horizon"], zero=False)
+        if self.T < self.dt:
+            raise OptionError(f"limit_horizon must be >= dt ({self.dt:g} s), got {self.T:g}")
         margin = _positive("torque_margin", o["torque_margin"], zero=False)
         d = problem.dynamics
         dyn = build_dynamics_model(problem.robot, tool_mass=d.tool_mass, armature=tuple(d.armature))
@@ -115,11 +151,24 @@ class TaskSpaceID(Method):
         self.model.gravity = pin.Motion(np.array(GRAVITY if d.gravity else (0.0, 0.0, 0.0)),
                                         np.zeros(3))
         self.data = self.model.createData()
+        self._pdata = self.model.createData()
         self.frames = FrameTasks(self.model, problem.robot, problem.r_rcm)
         n = self.nq
         self.tau_lim = margin * np.asarray(self.dyn.tau_max, dtype=float)
         fv = np.asarray(d.friction_viscous, dtype=float)
         self.fv = fv if o["friction"] else np.zeros(n)
+        # the tick model of the limit bounds: the problem's plant integration of a held torque
+        pc = d.plant_config(problem.dt).validated(n)
+        self._fv_plant = fv
+        self._h, self._n_sub = float(pc.physics_dt), int(pc.substeps)
+        self._rk4 = pc.integrator is Integrator.RK4
+        self._kappa = 0.5 if self._rk4 else (self._n_sub + 1) / (2.0 * self._n_sub)
+        self._tau_sat = np.asarray(self.dyn.tau_max, dtype=float)
+        self._qdd_guess = np.zeros(n)
+        self.drift_v = np.zeros(n)
+        self.drift_q = np.zeros(n)
+        self._q = np.zeros(n)
+        self._v = np.zeros(n)
         self.q_post = np.asarray(problem.q0, dtype=float).copy()
         self._tril = np.tril_indices(n, -1)
         self._refs: Any = None
@@ -157,8 +206,9 @@ class TaskSpaceID(Method):
             self._refs = self._reference_function()
 
     def reset(self, q0: np.ndarray) -> None:
-        """The posture target is the start configuration."""
+        """The posture target is the start configuration; the drift guess starts at q̈ = 0."""
         self.q_post = np.asarray(q0, dtype=float).copy()
+        self._qdd_guess = np.zeros(self.nq)
 
     # ------------------------------------------------------------------ per tick
     def tick_data(self, t: float, q: np.ndarray, v: np.ndarray) -> None:
@@ -185,14 +235,90 @@ class TaskSpaceID(Method):
         self.b3[:] = o["kd_post"] * (self.k_mu * r["grad_logmu"] - v)
         if o["kp_post"]:
             self.b3 += o["kp_post"] * (self.q_post - q)
-        p = self.problem
-        a = float(p.alpha)
-        lbv = np.maximum(-p.qd_max, a * (p.q_min - q))
-        ubv = np.minimum(p.qd_max, a * (p.q_max - q))
-        self.lb[:] = (lbv - v) / self.T
-        self.ub[:] = (ubv - v) / self.T
         self.tl[:] = -self.tau_lim - self.hh
         self.tu[:] = self.tau_lim - self.hh
+        self._q[:] = q
+        self._v[:] = v
+        self.limit_bounds(self._qdd_guess)
+
+    # ------------------------------------------------------------------ limit bounds
+    def predict(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The model's state after one tick of the held torque ``tau`` from this tick's (q, q̇).
+
+        The plant's integration (module docstring): ``physics_dt`` sub-steps of the problem's
+        integrator, the torque clipped to the effort limits, the viscous friction assumed.
+        """
+        pin, model, data = self._pin, self.model, self._pdata
+        cfg, fv, h = self.dyn.configuration, self._fv_plant, self._h
+        tau = np.clip(tau, -self._tau_sat, self._tau_sat)
+        q, v = self._q.copy(), self._v.copy()
+
+        def acc(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+            return pin.aba(model, data, cfg(q), v, tau - fv * v)
+        for _ in range(self._n_sub):
+            if not self._rk4:
+                v = v + h * acc(q, v)
+                q = q + h * v
+                continue
+            k1q, k1v = v, acc(q, v)
+            k2q, k2v = v + 0.5 * h * k1v, acc(q + 0.5 * h * k1q, v + 0.5 * h * k1v)
+            k3q, k3v = v + 0.5 * h * k2v, acc(q + 0.5 * h * k2q, v + 0.5 * h * k2v)
+            k4q, k4v = v + h * k3v, acc(q + h * k3q, v + h * k3v)
+            q = q + (h / 6.0) * (k1q + 2 * k2q + 2 * k3q + k4q)
+            v = v + (h / 6.0) * (k1v + 2 * k2v + 2 * k3v + k4v)
+        return q, v
+
+    def limit_bounds(self, qdd0: np.ndarray) -> None:
+        """The joint-limit bounds on q̈ (``lb``, ``ub``) with the tick's drift taken at ``qdd0``."""
+        p, dt, q, v = self.problem, self.dt, self._q, self._v
+        qn, vn = self.predict(self.M @ qdd0 + self.hh)
+        self.drift_v[:] = vn - v - dt * qdd0
+        self.drift_q[:] = qn - q - dt * v - self._kappa * dt * dt * qdd0
+        keep = 1.0 - dt / self.T
+
+        def lower(bound: np.ndarray, now: np.ndarray) -> np.ndarray:
+            return bound - keep * np.maximum(0.0, bound - now)
+
+        def upper(bound: np.ndarray, now: np.ndarray) -> np.ndarray:
+            return bound + keep * np.maximum(0.0, now - bound)
+        vmax, a = p.qd_max, float(p.alpha)
+        lo_v, hi_v = lower(-vmax, v), upper(vmax, v)
+        # the tick-mean velocity: the alpha barrier, and the position limit itself
+        hi_p = np.minimum(upper(a * (p.q_max - q), v), (upper(p.q_max, q) - q) / dt)
+        lo_p = np.maximum(lower(a * (p.q_min - q), v), (lower(p.q_min, q) - q) / dt)
+        kdt = self._kappa * dt
+        wq = v + self.drift_q / dt
+        np.maximum((lo_v - v - self.drift_v) / dt, (lo_p - wq) / kdt, out=self.lb)
+        np.minimum((hi_v - v - self.drift_v) / dt, (hi_p - wq) / kdt, out=self.ub)
+
+    def refine(self, qdd: np.ndarray) -> bool:
+        """Re-take the drift at the solution ``qdd`` if the bounds' one was off where it matters.
+
+        The drift's change [rad/s] (the next velocity's, and the tick-mean velocity's) between
+        the guess and ``qdd`` is the error of the bounds at ``qdd``; when it exceeds
+        :data:`DRIFT_TOL` and ``qdd`` is within that error of a bound, the bounds are refilled
+        with the drift at ``qdd`` and True returned (solve again); else False. A solution
+        farther than :data:`FAR_FROM_BOUNDS` from every bound is not re-predicted.
+        """
+        dt = self.dt
+        margin = float(np.min(np.minimum(qdd - self.lb, self.ub - qdd))) * self._kappa * dt
+        if margin > FAR_FROM_BOUNDS:
+            return False
+        qn, vn = self.predict(self.M @ qdd + self.hh)
+        dv = vn - self._v - dt * qdd
+        dq = qn - self._q - dt * self._v - self._kappa * dt * dt * qdd
+        change = float(max(np.max(np.abs(dv - self.drift_v)), np.max(np.abs(dq - self.drift_q)) / dt))
+        if change <= DRIFT_TOL or margin > 2.0 * change:
+            return False
+        self.limit_bounds(qdd)
+        return True
+
+    def remember(self, qdd: np.ndarray | None) -> None:
+        """The next tick's drift guess: this tick's q̈ (zero without one)."""
+        if qdd is None:
+            self._qdd_guess[:] = 0.0
+        else:
+            self._qdd_guess[:] = qdd
 
     def torque(self, qdd: np.ndarray) -> np.ndarray:
         """``τ = M q̈ + h + F_v q̇`` of the current tick."""

@@ -53,7 +53,7 @@ import numpy as np
 
 from toolkit.core.exceptions import OptionError
 from toolkit.methods.base import Method, Status, TickSolution
-from toolkit.methods.torque.base import TaskSpaceID
+from toolkit.methods.torque.base import MAX_SOLVES, TaskSpaceID
 from toolkit.methods.torque.qp import DenseQP
 from toolkit.problem import Problem
 
@@ -169,16 +169,17 @@ class Hqp(TaskSpaceID):
             rows = [self.M[j] if j < n else self._eye[j - n] for j in act]
         return np.array(rows).reshape(-1, n)
 
-    def _step(self, k: int, t: float, q: np.ndarray, qdot: np.ndarray) -> TickSolution:  # type: ignore[override]
-        t0 = time.perf_counter()
-        q = np.asarray(q, dtype=float)
-        v = np.asarray(qdot, dtype=float)
-        self.tick_data(t, q, v)
-        build = time.perf_counter() - t0
+    def _cascade(self) -> tuple[list[np.ndarray], list[float], float, float, list[float],
+                                dict[str, Any], int | None, str]:
+        """The three levels on the tick's buffers.
+
+        Returns the points, the worst KKT residuals, solve and build times, the task
+        residuals, the extras, the first level not certified (None: all) and its message.
+        """
         points: list[np.ndarray] = []
         worst = [0.0, 0.0, 0.0]
-        solve = 0.0
-        level_res = []
+        solve = build = 0.0
+        level_res: list[float] = []
         extras: dict[str, Any] = {"level_status": [], "iterations": []}
         failed_at: int | None = None
         message = ""
@@ -209,6 +210,24 @@ class Hqp(TaskSpaceID):
                 fixed = np.vstack([fixed, rows[i]])
             points.append(x)
             level_res.append(float(np.linalg.norm(rows[i] @ x - targets[i])))
+        return points, worst, solve, build, level_res, extras, failed_at, message
+
+    def _step(self, k: int, t: float, q: np.ndarray, qdot: np.ndarray) -> TickSolution:  # type: ignore[override]
+        t0 = time.perf_counter()
+        q = np.asarray(q, dtype=float)
+        v = np.asarray(qdot, dtype=float)
+        self.tick_data(t, q, v)
+        build = time.perf_counter() - t0
+        solves, solve = 0, 0.0
+        while True:
+            points, worst, st, bt, level_res, extras, failed_at, message = self._cascade()
+            solves += 1
+            solve += st
+            build += bt
+            if failed_at is not None or solves >= MAX_SOLVES or not self.refine(points[-1]):
+                break
+        self.remember(points[-1] if points else None)
+        extras["solves"] = solves
         extras["level_residuals"] = level_res
         if failed_at is None:
             x = points[-1]

@@ -33,7 +33,7 @@ import numpy as np
 
 from toolkit.core.exceptions import OptionError
 from toolkit.methods.base import Method, Status, TickSolution
-from toolkit.methods.torque.base import TaskSpaceID
+from toolkit.methods.torque.base import MAX_SOLVES, TaskSpaceID
 from toolkit.methods.torque.qp import DenseQP, QPResult
 from toolkit.problem import Problem
 
@@ -105,7 +105,16 @@ class TsidQP(TaskSpaceID):
         self.fill(self.qp, self.equality, True)
         build = time.perf_counter() - t0
         r = self.qp.solve()
-        extras: dict[str, Any] = {"solver_status": r.message, "iterations": r.iterations}
+        solves, solve_time = 1, r.solve_time
+        while r.certified and solves < MAX_SOLVES and self.refine(r.x):
+            self.qp.lb[:] = self.lb
+            self.qp.ub[:] = self.ub
+            r = self.qp.solve()
+            solves += 1
+            solve_time += r.solve_time
+        self.remember(r.x if r.certified else None)
+        extras: dict[str, Any] = {"solver_status": r.message, "iterations": r.iterations,
+                                  "solves": solves}
         if r.certified:
             prim, dual, gap = self.qp.residuals(r)
             ok = max(prim, dual, gap) <= self.o["status_tol"]
@@ -113,12 +122,12 @@ class TsidQP(TaskSpaceID):
             extras["qdd"] = r.x
             return TickSolution(x=self.torque(r.x), status=Status.OPTIMAL if ok else Status.INACCURATE,
                                 y=r.y if len(r.y) else None, z_box=r.z_box, build_time=build,
-                                solve_time=r.solve_time, primal_residual=prim, dual_residual=dual,
+                                solve_time=solve_time, primal_residual=prim, dual_residual=dual,
                                 duality_gap=gap, extras=extras)
         status = Status.INFEASIBLE if r.message in _INFEASIBLE else Status.FAILED
         tau, how, st = self._fallback()
         extras["fallback"] = how
-        return TickSolution(x=tau, status=status, build_time=build, solve_time=r.solve_time + st,
+        return TickSolution(x=tau, status=status, build_time=build, solve_time=solve_time + st,
                             extras=extras)
 
     def _fallback(self) -> tuple[np.ndarray, str, float]:
