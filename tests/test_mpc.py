@@ -8,6 +8,7 @@ import pytest
 from toolkit.analysis.gaps import optimality_gap
 from toolkit.core.exceptions import OptionError
 from toolkit.methods.mpc import Mpc, MpcRti, map_status
+from toolkit.methods.mpc.method import DIVERGED_MULTIPLIER
 from toolkit.methods.registry import Status, make_method
 from toolkit.problem import list_problems, load_problem
 from toolkit.reference import trajectory_reference
@@ -335,6 +336,11 @@ def _assert_no_failed_tick_and_honest_statuses(r, sols):
     assert not r.summary.get("ended_early")
     assert not [k for k, s in enumerate(sols) if "fallback" in s.extras]
     for k, s in enumerate(sols):
+        if s.extras.get("qp_infeasible"):  # the step's QP had no solution: the violation only
+            assert s.status is Status.INACCURATE, (k, s.status)
+            assert s.dual_residual is None and s.duality_gap is None
+            assert np.isfinite(s.primal_residual)
+            continue
         # sqpmethod's own convergence test, on the residuals the tick reports
         met = s.primal_residual <= RTI_TOL and s.dual_residual <= RTI_TOL
         assert (s.status is Status.OPTIMAL) == met, (k, s.status, s.primal_residual, s.dual_residual)
@@ -351,6 +357,29 @@ def test_rti_on_a_path_faster_than_the_velocity_limits_relaxes_and_says_inaccura
     assert set(r.summary["status_counts"]) == {"inaccurate"}
     assert min(s.primal_residual for s in sols) > 1e-4
     assert r.summary["velocity_limit_violation_max_rad_s"] == 0.0
+
+
+def test_rti_step_without_a_qp_solution_reports_no_stationarity_at_diverged_multipliers():
+    # HPIPM stops on an infeasible QP with "min step" and multipliers of 1e11-1e17; their
+    # stationarity residual reached 1e8-1e12 per tick and was reported as the tick's KKT
+    # residual, and the multipliers were the next step's warm start (its exact Hessian)
+    pr = load_problem("infeasible_limits", {"problem.duration": 0.02})
+    m = MpcRti(pr, compile=False)
+    warm = []
+    sols = []
+
+    def tick(k, s):
+        sols.append(s)
+        warm.append(float(np.max(np.abs(m.plan.lam))) if m.plan is not None else 0.0)
+
+    r = run(pr, m, on_tick=tick, check_feasibility=False)
+    assert all(s.extras.get("qp_infeasible") for s in sols)
+    assert all(s.extras["multiplier_max"] > DIVERGED_MULTIPLIER for s in sols)  # the attack
+    assert max(warm) <= DIVERGED_MULTIPLIER  # never the next warm start
+    assert all(s.dual_residual is None and s.kkt_residual is None for s in sols)
+    assert all(1e-4 < s.primal_residual < 1.0 for s in sols)  # the violation, honestly
+    assert r.summary["kkt_residual_max"] is None
+    assert set(r.summary["status_counts"]) == {"inaccurate"}
 
 
 @pytest.mark.parametrize("feedback", ["reference", "measured"])

@@ -35,10 +35,19 @@ exactly; an NMPC and a tick QP with the same k then answer the same feedback and
 only where look-ahead matters. With ``e_0 = 0`` (a start on the path) the constraints are
 the reference's equalities, so a long horizon still approaches the trajectory optimum.
 ``gains = 1/h`` with ``stage_dt = dt`` is the dead-beat form. Where even the contraction
-cannot hold (a path faster than the velocity limits allow: ``infeasible_limits``), the RTI's
-QP is relaxed by ``sqpmethod``'s elastic mode (an L1 penalty on the linearised constraints'
-violation, active only when the QP is infeasible): the tick commands the least-violation
-step and reports ``inaccurate`` with that violation as its primal residual.
+cannot hold (a path faster than the velocity limits allow: ``infeasible_limits``), the RTI
+step's QP has no solution. ``sqpmethod``'s elastic mode (an L1 penalty on the linearised
+constraints' violation) is on, but it starts only when the QP solver reports infeasibility,
+and HPIPM does not: it stops with "min step" and returns its last interior-point iterate,
+whose multipliers diverge (1e11 to 1e17). The tick then commands that iterate's qd_0 (a
+plan-tail fallback instead drifts to 0.6 m from the path on such a stretch) and reports it
+as what it is: ``inaccurate`` with extras ``qp_infeasible``, its primal residual (the
+constraint violation), and no dual residual or gap (stationarity at such multipliers
+measures nothing: it reached 1e21); the multipliers are dropped, not warm-started into the
+next step's exact Hessian. Detected by the multipliers' size
+(:data:`~toolkit.methods.mpc.method.DIVERGED_MULTIPLIER`: the scaled NLP's are O(1)).
+The iterate's component along a direction the tasks barely see (a tool roll) is not
+determined by anything and can swing between the velocity bounds.
 
 This is :class:`toolkit.reference.TrajectoryNLP`'s transcription
 (:mod:`toolkit.reference.transcription`): the same stage Functions (tip, tangent RCM error,
@@ -112,7 +121,7 @@ so. The KKT residuals of the (scaled) NLP at the returned point are recomputed
 by the compiled post-solve call (CasADi's AD of the NLP's Lagrangian; :meth:`HorizonNLP.residuals`):
 primal = max(|g|_inf, bound violation), dual = ``|grad f + J_g' lam_g + lam_x|_inf``
 (stationarity), gap = complementarity ``max_i |lam_x,i| * slack_i`` (the constraints g are all
-equalities).
+equalities); on an RTI tick whose step's QP had no solution, the primal residual only.
 """
 
 from __future__ import annotations

@@ -39,6 +39,9 @@ class Plan:
         p: the NLP parameters ``[t0; e_0]`` of the solve; primal: its primal residual;
             primal_plan: that of its dynamics and bounds only (0 for a motion of the robot).
         tau: (N+1,) knot times after t0 [s] (``q[i]`` is planned for ``t0 + tau[i]``).
+        diverged: the step's QP returned multipliers beyond
+            :data:`toolkit.methods.mpc.method.DIVERGED_MULTIPLIER` (no solution: its
+            interior-point iterate); ``lam`` is then zero.
     """
 
     t0: float
@@ -55,6 +58,7 @@ class Plan:
     primal: float = 0.0
     primal_plan: float = 0.0
     tau: np.ndarray | None = None
+    diverged: bool = False
 
     def stage_at(self, t: float) -> int:
         """The stage containing time t (clamped to the plan's stages)."""

@@ -41,6 +41,12 @@ _DEFAULTS: dict[str, Any] = {
 SOLVED = frozenset({Status.OPTIMAL, Status.INACCURATE})
 #: [m, rad] A plan is feasible when its constraints (tasks, dynamics) hold to this.
 PLAN_PRIMAL_TOL = 1e-6
+#: Multipliers above this (inf-norm) are a QP step that had no solution. The NLP's objective
+#: is scaled to O(1) (``1 / (N |phi(q0)|)``), so the multipliers of a solved step are O(1);
+#: HPIPM does not report an infeasible QP as such (status "min step", so ``sqpmethod``'s
+#: elastic mode never starts) and returns its interior-point iterate, whose multipliers
+#: diverge (1e11 to 1e17 on ``infeasible_limits``).
+DIVERGED_MULTIPLIER = 1e6
 
 
 def usable(plan: Plan, rti: bool) -> bool:
@@ -73,7 +79,9 @@ class Mpc(Method):
     the residual Function compiled to C, cached on disk).
     Extras: ``replanned``, ``iterations``, ``return_status`` (the solver's own, as a string),
     ``unified_status`` (CasADi's), ``solver``, ``t_solve``,
-    ``clipped`` (how far qd_0 was clipped into Omega, inf-norm).
+    ``clipped`` (how far qd_0 was clipped into Omega, inf-norm); RTI, on a tick whose
+    step's QP had no solution (multipliers above :data:`DIVERGED_MULTIPLIER`):
+    ``qp_infeasible`` and ``multiplier_max``.
 
     The solvers are built (oracles compiled or loaded from the disk cache) by
     :meth:`prepare`, or at the first :meth:`reset` / tick without it; ``t_build`` and the
@@ -198,13 +206,21 @@ class Mpc(Method):
             status = Status.FAILED if status is Status.FAILED else Status.NAN
             s.x[:] = s.x0
             s.lam[:] = 0.0
+        lam_max = float(np.max(np.abs(s.lam))) if s.lam.size else 0.0
+        diverged = self.rti and valid and lam_max > DIVERGED_MULTIPLIER
+        if diverged and status is Status.OPTIMAL:
+            status = Status.INACCURATE
         self._post.run()  # the command and the residuals, from the solver's output buffers
+        if diverged:  # not multipliers of anything: neither reported nor a warm start
+            s.lam[:] = 0.0
         w, lam = s.x.copy(), s.lam.copy()
         plan = Plan(t0=float(t), h=nlp.h, tau=nlp.tau, q=w[nlp.iq], qdot=w[nlp.iu], w=w,
                     lam_g=lam[nlp.nw:], lam_x=lam[:nlp.nw], status=status,
                     return_status=str(stats.get("return_status", "unknown")), lam=lam,
                     p=s.p.copy(), primal=float(self._post_out["primal"]) if valid else math.nan,
-                    primal_plan=float(self._post_out["plan"]) if valid else math.nan)
+                    primal_plan=float(self._post_out["plan"]) if valid else math.nan,
+                    diverged=diverged)
+        stats = {**stats, "multiplier_max": lam_max}
         return plan, stats, t_solve
 
     def _tail(self, t: float, q: np.ndarray) -> tuple[np.ndarray, int, float]:
@@ -245,6 +261,9 @@ class Mpc(Method):
             "plan_residual": plan.primal_plan}
         residuals = {"primal_residual": float(o["primal"]), "dual_residual": float(o["dual"]),
                      "duality_gap": float(o["compl"])}
+        if plan.diverged:  # the step's QP had no solution: only the constraint violation
+            residuals = {"primal_residual": float(o["primal"])}
+            extras.update(qp_infeasible=True, multiplier_max=stats["multiplier_max"])
         if usable(plan, self.rti):
             self.plan, self._k_plan = plan, k
             if feasible(plan):
