@@ -87,6 +87,12 @@ def proximal_relaxation(A: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.nda
     tick. The proximal term makes the command continuous in time: a direction the optimum
     keeps is approached tick by tick (the fixed point is the relaxation itself), one whose
     sign flips every tick is filtered out. None when the solve fails.
+
+    A kept direction can still be a full-speed one: the tangent RCM rows see a roll about
+    the shaft through the rotation of their axes (``|E_rcm|`` per radian, a change of the
+    error's coordinates, not of its size), and where the tasks are far out of reach the
+    relaxation uses that roll up to ``qd_max``, smoothly (its sign follows the infeasible
+    stretch, not the tick).
     """
     n = A.shape[1]
     x0 = prev if prev is not None and prev.shape == (n,) and np.all(np.isfinite(prev)) \
