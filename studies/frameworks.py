@@ -42,14 +42,19 @@ masses ±10 %, incision 300-3000 N/m, sensor noise up to 1e-4 rad, 0-2 ticks of 
 sample's armature and friction (they feed the friction forward, as the compliance controller's
 ``rigid-body+friction`` option assumes the plant's) and its mass scale (as the compliance
 controller's model does): so of the model errors only the masses are mismatched for them.
-``ddp-mpc-rti`` is left out of the bands for its cost per tick.
+``ddp-mpc-rti`` is left out of the bands for its cost per tick. Verdict 6: *"the torque level
+(best of tsid-qp, hqp) has a lower RCM error after 1 s than the velocity level (best of the
+others) in every sample"*: per sample a comparison (win, tie or loss at the resolution
+``RES_M`` or 5 %, :func:`~toolkit.analysis.verdicts.compare`), judged as verdicts 1 and 2
+(:func:`~toolkit.analysis.verdicts.verdict_best`: a tie is not a loss).
 
 **A seeded family** (the ``scenarios`` study's ``random_paths``: random sinusoid amplitudes,
 periods, phases and a perturbed start and trocar, reachable draws only): ``FAMILY_N``
 samples of its duration, dynamic regime with the incision, for ``FAMILY_METHODS``. Verdict 7:
-the torque level's RCM error below the velocity level's in every sample (as 6). Verdict 6: *"the torque level
-(best of tsid-qp, hqp) has a lower RCM error after 1 s than the velocity level (best of the
-others) in every sample"* (a bound per sample, resolution ``RES_M`` or 5 %).
+the same claim as 6 over the family's samples.
+
+Each verdict lists as missing only the runs it would have used (a failed run of another
+regime or method does not weaken it).
 
 Run: ``rcmkit study frameworks`` (``--rerun`` recomputes, ``--quick`` for a smoke run).
 """
@@ -200,7 +205,9 @@ def verdicts(recs: list[dict]) -> dict[str, object]:
     ok = [r for r in recs if r["status"] == "ok" and not r.get("ended_early")]
     problems = sorted({r["problem"] for r in recs})
     out: dict[str, object] = {}
-    missing = [f"{r['problem']}/{r['regime']}/{r['method']}" for r in recs if r not in ok]
+    def missing(regime: str, methods: tuple[str, ...]) -> list[str]:
+        return [f"{r['problem']}/{r['regime']}/{r['method']}" for r in recs
+                if r not in ok and r["regime"] == regime and r["method"] in methods]
     for key, label in (("rcm", "RCM error"), ("tracking", "tracking error")):
         comps = []
         for prob in problems:
@@ -216,7 +223,8 @@ def verdicts(recs: list[dict]) -> dict[str, object]:
                         rel_tol=0.05, context=f"{prob}/{key}")
             if c is not None:
                 comps.append(c)
-        out[f"torque level beats the velocity level on {label} (dynamic)"] = verdict_best(comps, missing)
+        out[f"torque level beats the velocity level on {label} (dynamic)"] = verdict_best(
+            comps, missing("dynamic", (*VELOCITY, "tsid-qp", "hqp")))
     for key, label in (("tracking", "tracking error"), ("rcm", "RCM error")):
         comps = []
         for prob in problems:
@@ -228,21 +236,24 @@ def verdicts(recs: list[dict]) -> dict[str, object]:
                             context=f"{prob}/{key}")
                 if c is not None:
                     comps.append(c)
-        out[f"pink against proxqp-warm on {label} (kinematic)"] = verdict_best(comps, missing)
+        out[f"pink against proxqp-warm on {label} (kinematic)"] = verdict_best(
+            comps, missing("kinematic", ("pink", "proxqp-warm")))
     checks, detail = [], {}
     for r in ok:
         if r["method"] in TORQUE:
             ctx = f"{r['problem']}/{r['method']}"
             checks.append((ctx, (r["saturated_ticks"] or 0) == 0))
             detail[ctx] = f"{r['saturated_ticks']} saturated ticks"
-    out["torque-level methods stay within the torque limits"] = verdict_bound(checks, detail=detail)
+    out["torque-level methods stay within the torque limits"] = verdict_bound(
+        checks, missing("dynamic", TORQUE), detail=detail)
     checks, detail = [], {}
     for r in ok:
         if r["method"] == "tsid-qp" and r["tick_us_median"] is not None:
             ctx = r["problem"]
             checks.append((ctx, r["tick_us_median"] <= 1000.0))
             detail[ctx] = f"median {r['tick_us_median']:.0f} us"
-    out["tsid-qp's median tick fits the 1 ms tick (this machine)"] = verdict_bound(checks, detail=detail)
+    out["tsid-qp's median tick fits the 1 ms tick (this machine)"] = verdict_bound(
+        checks, missing("dynamic", ("tsid-qp",)), detail=detail)
     return out
 
 
@@ -282,21 +293,24 @@ def band_table(recs: list[dict]) -> list[dict]:
 
 
 def band_verdict(recs: list[dict]):
-    checks, detail = [], {}
+    """Per sample: the best torque-level RCM error against the best velocity-level one."""
+    comps = []
     missing = [f"{r['sample']}/{r['method']}" for r in recs if r["status"] != "ok"]
     for smp in dict.fromkeys(r["sample"] for r in recs):
         rs = [r for r in recs if r["sample"] == smp and r["status"] == "ok"]
-        tq = [_err(r, "rcm") for r in rs if r["method"] in ("tsid-qp", "hqp")]
-        vel = [_err(r, "rcm") for r in rs if r["method"] not in TORQUE]
-        tq = [v for v in tq if v is not None]
-        vel = [v for v in vel if v is not None]
+        tq = {r["method"]: _err(r, "rcm") for r in rs if r["method"] in ("tsid-qp", "hqp")}
+        vel = {r["method"]: _err(r, "rcm") for r in rs if r["method"] not in TORQUE}
+        tq = {m: v for m, v in tq.items() if v is not None}
+        vel = {m: v for m, v in vel.items() if v is not None}
         if not tq or not vel:
             continue
-        t, v = min(tq), min(vel)
-        res = max(RES_M, 0.05 * v)
-        checks.append((smp, t < v - res))
-        detail[smp] = f"torque {t:.3g} m, velocity {v:.3g} m"
-    return verdict_bound(checks, missing, detail)
+        best = min(tq, key=lambda m: tq[m])
+        subject = f"torque level ({best})"
+        c = compare({**vel, subject: tq[best]}, subject, higher_better=False, abs_tol=RES_M,
+                    rel_tol=0.05, context=smp)
+        if c is not None:
+            comps.append(c)
+    return verdict_best(comps, missing)
 
 
 def _figure(recs: list[dict], out) -> dict[str, str]:

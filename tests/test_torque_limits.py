@@ -89,3 +89,16 @@ def test_no_tick_that_left_the_velocity_limits_is_optimal():
     is not ``optimal``: the statuses of a run are held to the recorded plant state."""
     pr = _dynamic("limit_velocity", 0.7)
     _check(pr, "tsid-qp")
+
+
+def test_the_unmodelled_incision_is_estimated_and_what_is_left_is_flagged():
+    """The incision spring (1000 N/m) is not in the method's model: the tick model's error is
+    measured at the next tick and added to its drift. Without that estimate the plant left the
+    velocity limit by up to 2.4e-4 rad/s on 593 of these 700 ticks; with it the excess that
+    remains (a one-tick-old estimate of a force that changes) stays within 10x the hard-limit
+    tolerance, and the ticks that carry it are flagged."""
+    pr = _dynamic("limit_velocity", 0.7, **{"dynamics.disturbances.incision_stiffness": 1000.0})
+    _, vel, _, status = _check(pr, "tsid-qp")
+    assert np.sum(vel > -1e-3) > 50  # the limits bind
+    assert np.max(vel) <= 10 * HARD_LIMIT_TOL, np.max(vel)
+    assert np.sum(vel > HARD_LIMIT_TOL) < 0.2 * len(vel)

@@ -52,10 +52,14 @@ The bounds, per joint, with ``ρ = 1 - dt / T`` (``T`` = ``limit_horizon``, defa
   ``q⁺ <= q_max`` (a state already beyond it keeps at most ``ρ`` of its excess). As in the
   kinematic regime (q⁺ = q + dt q̇), the barrier gives ``q_max - q⁺ >= (1 - α dt)(q_max - q)``.
 
-A tick whose bounds cannot be met within the torque limits is infeasible (the status says
-so and the fallback acts); disturbances the model does not know (the incision spring, mass
-mismatch, sensor noise, delay) can still move the plant beyond a limit, which the run's
-statuses then record (:func:`toolkit.sim.dynamics.run.dynamic_series`). Torque limits:
+What the tick model missed on the previous tick (the measured velocity minus the one it
+expected from the torque it sent: the incision spring, a mass mismatch, a delay) is added to
+``d_v`` (and ``κ dt`` times it to ``d_q``), a one-tick-old estimate of an unmodelled
+generalised force (``dist_v``; only when the previous call was the tick just before). A tick
+whose bounds cannot be met within the torque limits is infeasible (the status says so and the
+fallback acts); what the estimate cannot follow (a disturbance that changes within a tick,
+sensor noise, a delay) can still move the plant beyond a limit, which the run's statuses then
+record (:func:`toolkit.sim.dynamics.run.dynamic_series`). Torque limits:
 ``-m τ_max - h - F_v q̇ <= M q̈ <= m τ_max - h - F_v q̇`` (``m`` = ``torque_margin``, τ_max
 the URDF effort).
 """
@@ -165,10 +169,13 @@ class TaskSpaceID(Method):
         self._kappa = 0.5 if self._rk4 else (self._n_sub + 1) / (2.0 * self._n_sub)
         self._tau_sat = np.asarray(self.dyn.tau_max, dtype=float)
         self._qdd_guess = np.zeros(n)
+        self.dist_v = np.zeros(n)
+        self._expect: tuple[float, np.ndarray] | None = None
         self.drift_v = np.zeros(n)
         self.drift_q = np.zeros(n)
         self._q = np.zeros(n)
         self._v = np.zeros(n)
+        self._t = 0.0
         self.q_post = np.asarray(problem.q0, dtype=float).copy()
         self._tril = np.tril_indices(n, -1)
         self._refs: Any = None
@@ -209,6 +216,8 @@ class TaskSpaceID(Method):
         """The posture target is the start configuration; the drift guess starts at q̈ = 0."""
         self.q_post = np.asarray(q0, dtype=float).copy()
         self._qdd_guess = np.zeros(self.nq)
+        self._expect = None
+        self.dist_v[:] = 0.0
 
     # ------------------------------------------------------------------ per tick
     def tick_data(self, t: float, q: np.ndarray, v: np.ndarray) -> None:
@@ -239,6 +248,13 @@ class TaskSpaceID(Method):
         self.tu[:] = self.tau_lim - self.hh
         self._q[:] = q
         self._v[:] = v
+        self._t = float(t)
+        # what the last tick's model missed (the tick just before this one only)
+        ex = self._expect
+        self.dist_v[:] = 0.0
+        if ex is not None and abs(t - ex[0]) <= 1e-9 * max(1.0, abs(t)):
+            self.dist_v[:] = v - ex[1]
+        self._expect = None
         self.limit_bounds(self._qdd_guess)
 
     # ------------------------------------------------------------------ limit bounds
@@ -272,8 +288,8 @@ class TaskSpaceID(Method):
         """The joint-limit bounds on q̈ (``lb``, ``ub``) with the tick's drift taken at ``qdd0``."""
         p, dt, q, v = self.problem, self.dt, self._q, self._v
         qn, vn = self.predict(self.M @ qdd0 + self.hh)
-        self.drift_v[:] = vn - v - dt * qdd0
-        self.drift_q[:] = qn - q - dt * v - self._kappa * dt * dt * qdd0
+        self.drift_v[:] = vn - v - dt * qdd0 + self.dist_v
+        self.drift_q[:] = qn - q - dt * v - self._kappa * dt * dt * qdd0 + self._kappa * dt * self.dist_v
         keep = 1.0 - dt / self.T
 
         def lower(bound: np.ndarray, now: np.ndarray) -> np.ndarray:
@@ -305,20 +321,26 @@ class TaskSpaceID(Method):
         if margin > FAR_FROM_BOUNDS:
             return False
         qn, vn = self.predict(self.M @ qdd + self.hh)
-        dv = vn - self._v - dt * qdd
-        dq = qn - self._q - dt * self._v - self._kappa * dt * dt * qdd
+        dv = vn - self._v - dt * qdd + self.dist_v
+        dq = qn - self._q - dt * self._v - self._kappa * dt * dt * qdd + self._kappa * dt * self.dist_v
         change = float(max(np.max(np.abs(dv - self.drift_v)), np.max(np.abs(dq - self.drift_q)) / dt))
         if change <= DRIFT_TOL or margin > 2.0 * change:
             return False
         self.limit_bounds(qdd)
         return True
 
-    def remember(self, qdd: np.ndarray | None) -> None:
-        """The next tick's drift guess: this tick's q̈ (zero without one)."""
+    def remember(self, qdd: np.ndarray | None, tau: np.ndarray) -> None:
+        """End of the tick: the next tick's drift guess and the velocity the model expects.
+
+        The guess is this tick's q̈ (zero without one); the expected velocity is the model's
+        next velocity under the command ``tau``, against which the next tick measures what
+        the model missed (``dist_v``).
+        """
         if qdd is None:
             self._qdd_guess[:] = 0.0
         else:
             self._qdd_guess[:] = qdd
+        self._expect = (self._t + self.dt, self.predict(tau)[1])
 
     def torque(self, qdd: np.ndarray) -> np.ndarray:
         """``τ = M q̈ + h + F_v q̇`` of the current tick."""

@@ -226,7 +226,6 @@ class Hqp(TaskSpaceID):
             build += bt
             if failed_at is not None or solves >= MAX_SOLVES or not self.refine(points[-1]):
                 break
-        self.remember(points[-1] if points else None)
         extras["solves"] = solves
         extras["level_residuals"] = level_res
         if failed_at is None:
@@ -234,14 +233,18 @@ class Hqp(TaskSpaceID):
             ok = max(worst) <= self.o["status_tol"]
             extras.update(self.task_extras(x))
             extras["qdd"] = x
-            return TickSolution(x=self.torque(x), status=Status.OPTIMAL if ok else Status.INACCURATE,
+            tau = self.torque(x)
+            self.remember(x, tau)
+            return TickSolution(x=tau, status=Status.OPTIMAL if ok else Status.INACCURATE,
                                 build_time=build, solve_time=solve, primal_residual=worst[0],
                                 dual_residual=worst[1], duality_gap=worst[2], extras=extras)
         status = Status.INFEASIBLE if message in _INFEASIBLE else Status.FAILED
         extras["failed_level"] = failed_at + 1
         if points:
             extras["fallback"] = f"level {failed_at} point (levels 1..{failed_at} held)"
-            return TickSolution(x=self.torque(points[-1]), status=status, build_time=build,
+            tau = self.torque(points[-1])
+            self.remember(points[-1], tau)
+            return TickSolution(x=tau, status=status, build_time=build,
                                 solve_time=solve, extras=extras)
         f = self.fallback
         np.multiply(1e-6, self._eye, out=f.H)
@@ -260,6 +263,7 @@ class Hqp(TaskSpaceID):
         else:
             extras["fallback"] = "h + F_v qdot clipped (fallback QP failed)"
             tau = self.hold_torque()
+        self.remember(None, tau)
         return TickSolution(x=tau, status=status, build_time=build, solve_time=solve, extras=extras)
 
     def meta(self) -> dict[str, Any]:

@@ -112,7 +112,6 @@ class TsidQP(TaskSpaceID):
             r = self.qp.solve()
             solves += 1
             solve_time += r.solve_time
-        self.remember(r.x if r.certified else None)
         extras: dict[str, Any] = {"solver_status": r.message, "iterations": r.iterations,
                                   "solves": solves}
         if r.certified:
@@ -120,13 +119,16 @@ class TsidQP(TaskSpaceID):
             ok = max(prim, dual, gap) <= self.o["status_tol"]
             extras.update(self.task_extras(r.x))
             extras["qdd"] = r.x
-            return TickSolution(x=self.torque(r.x), status=Status.OPTIMAL if ok else Status.INACCURATE,
+            tau = self.torque(r.x)
+            self.remember(r.x, tau)
+            return TickSolution(x=tau, status=Status.OPTIMAL if ok else Status.INACCURATE,
                                 y=r.y if len(r.y) else None, z_box=r.z_box, build_time=build,
                                 solve_time=solve_time, primal_residual=prim, dual_residual=dual,
                                 duality_gap=gap, extras=extras)
         status = Status.INFEASIBLE if r.message in _INFEASIBLE else Status.FAILED
         tau, how, st = self._fallback()
         extras["fallback"] = how
+        self.remember(None, tau)
         return TickSolution(x=tau, status=status, build_time=build, solve_time=solve_time + st,
                             extras=extras)
 
