@@ -6,11 +6,13 @@ bounds) are :mod:`toolkit.methods.torque.base`'s. The QP in ``x = q̈`` (n)::
     min  w_1/2 |J_T x - b_1|^2 + w_2/2 |J_rcm x - b_2|^2 + w_3/2 |x - b_3|^2
     s.t. J_rcm x = b_2                                   (rcm = "equality" only; then no w_2 term)
          -m τ_max - h - F_v q̇ <= M x <= m τ_max - h - F_v q̇   (torque limits)
-         (lb_v - q̇)/T <= x <= (ub_v - q̇)/T                  (joint position and velocity limits)
+         lb <= x <= ub          (joint limits on the next plant state: the base's tick model)
 
 i.e. ``H = w_1 J_T^T J_T + w_2 J_rcm^T J_rcm + w_3 I``, ``g = -(w_1 J_T^T b_1 + w_2 J_rcm^T b_2
-+ w_3 b_3)``, solved with ProxSuite (persistent, warm-started, box API) or DAQP on the
-preallocated buffers of :class:`toolkit.methods.torque.qp.DenseQP`. The command is
++ w_3 b_3)``; ``lb``, ``ub`` from :meth:`~toolkit.methods.torque.base.TaskSpaceID.limit_bounds`,
+their drift retaken at the solution while it moves (``extras["solves"]``); solved with
+ProxSuite (persistent, warm-started, box API) or DAQP on the preallocated buffers of
+:class:`toolkit.methods.torque.qp.DenseQP`. The command is
 ``τ = M x + h + F_v q̇``. The rows of ``M x`` make the torque limits exact: a certified
 solution never asks for more than ``m τ_max``.
 
