@@ -334,13 +334,14 @@ def _assert_no_failed_tick_and_honest_statuses(r, sols):
     counts = r.summary["status_counts"]
     assert set(counts) <= {"optimal", "inaccurate"}, counts
     assert not r.summary.get("ended_early")
-    assert not [k for k, s in enumerate(sols) if "fallback" in s.extras]
     for k, s in enumerate(sols):
-        if s.extras.get("qp_infeasible"):  # the step's QP had no solution: the violation only
+        if s.extras.get("qp_infeasible"):  # the step's QP had no solution: the relaxation
             assert s.status is Status.INACCURATE, (k, s.status)
+            assert s.extras["fallback"] == "relax"
             assert s.dual_residual is None and s.duality_gap is None
             assert np.isfinite(s.primal_residual)
             continue
+        assert "fallback" not in s.extras, k
         # sqpmethod's own convergence test, on the residuals the tick reports
         met = s.primal_residual <= RTI_TOL and s.dual_residual <= RTI_TOL
         assert (s.status is Status.OPTIMAL) == met, (k, s.status, s.primal_residual, s.dual_residual)
@@ -377,7 +378,16 @@ def test_rti_step_without_a_qp_solution_reports_no_stationarity_at_diverged_mult
     assert all(s.extras["multiplier_max"] > DIVERGED_MULTIPLIER for s in sols)  # the attack
     assert max(warm) <= DIVERGED_MULTIPLIER  # never the next warm start
     assert all(s.dual_residual is None and s.kkt_residual is None for s in sols)
-    assert all(1e-4 < s.primal_residual < 1.0 for s in sols)  # the violation, honestly
+    # the command is the tick's anchored relaxation; its task residual is the primal one
+    from toolkit.tickqp import ReducedQPEvaluator
+    from toolkit.tickqp.feasibility import FEASIBILITY_TOL
+
+    ev, q = ReducedQPEvaluator(pr, compile=False), r.series["q"]
+    for k, s in enumerate(sols):
+        _, _, A, b, lb, ub = ev.reduced_qp(q[k], r.series["t"][k])
+        assert np.all(s.x >= lb - 1e-12) and np.all(s.x <= ub + 1e-12)
+        assert s.primal_residual == pytest.approx(np.max(np.abs(A @ s.x - b)), rel=1e-9)
+        assert s.primal_residual > FEASIBILITY_TOL
     assert r.summary["kkt_residual_max"] is None
     assert set(r.summary["status_counts"]) == {"inaccurate"}
 

@@ -74,16 +74,19 @@ def _flips(v):
     return int(np.sum(np.diff(np.sign(v)) != 0))
 
 
-@pytest.mark.parametrize("name", ["vprnn-bounded", "daqp-direct"])
-def test_tool_roll_does_not_chatter_on_infeasible_ticks(tmp_path, name):
+@pytest.mark.parametrize("name, options", [("vprnn-bounded", {}), ("daqp-direct", {}),
+                                           ("mpc-rti", {"compile": False})])
+def test_tool_roll_does_not_chatter_on_infeasible_ticks(tmp_path, name, options):
     from toolkit.sim.loop import run
 
-    res = run(_problem(tmp_path, 0.4), name)
+    res = run(_problem(tmp_path, 0.4), name, **options)
     st, roll = res.series["status"], res.series["qdot"][:, -1]
-    bad = np.isin(st, ["infeasible", "inaccurate"])
+    bad = ~res.series["tick_feasible"]
     assert bad.sum() > 100, res.summary["status_counts"]  # the attack: infeasible stretches
-    assert not res.series["tick_feasible"][bad].any()
-    # 67 sign changes of the roll in 400 ticks before (vprnn-bounded: +-3.14 rad/s every
-    # tick); the path's two infeasible stretches need at most a few.
+    assert not np.isin(st[bad], ["ok", "optimal"]).any()
+    # before: 67 sign changes of the roll in 400 ticks (vprnn-bounded: +-3.14 rad/s every
+    # tick), mpc-rti's step iterates; the path's two infeasible stretches need a few.
     assert _flips(roll) <= 8, _flips(roll)
     assert np.abs(np.diff(roll)).max() < 3.0  # never +qd_max to -qd_max in one tick
+    kkt = res.series["kkt_residual"][bad]  # none at multipliers that belong to nothing
+    assert np.all(kkt[np.isfinite(kkt)] < 1.0)  # (mpc-rti: 1e8 to 1e21 before)

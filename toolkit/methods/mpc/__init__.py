@@ -39,15 +39,18 @@ cannot hold (a path faster than the velocity limits allow: ``infeasible_limits``
 step's QP has no solution. ``sqpmethod``'s elastic mode (an L1 penalty on the linearised
 constraints' violation) is on, but it starts only when the QP solver reports infeasibility,
 and HPIPM does not: it stops with "min step" and returns its last interior-point iterate,
-whose multipliers diverge (1e11 to 1e17). The tick then commands that iterate's qd_0 (a
-plan-tail fallback instead drifts to 0.6 m from the path on such a stretch) and reports it
-as what it is: ``inaccurate`` with extras ``qp_infeasible``, its primal residual (the
-constraint violation), and no dual residual or gap (stationarity at such multipliers
-measures nothing: it reached 1e21); the multipliers are dropped, not warm-started into the
-next step's exact Hessian. Detected by the multipliers' size
-(:data:`~toolkit.methods.mpc.method.DIVERGED_MULTIPLIER`: the scaled NLP's are O(1)).
-The iterate's component along a direction the tasks barely see (a tool roll) is not
-determined by anything and can swing between the velocity bounds.
+whose multipliers diverge (1e11 to 1e17). Detected by the multipliers' size
+(:data:`~toolkit.methods.mpc.method.DIVERGED_MULTIPLIER`: the scaled NLP's are O(1)), such
+a tick is ``inaccurate`` with extras ``qp_infeasible`` and ``fallback = "relax"``: it
+commands the tick QP's least-squares relaxation within Omega, anchored at the previous
+command (:func:`toolkit.tickqp.feasibility.proximal_relaxation`, the QP families' command
+on an infeasible tick), and reports that command's task residual as its primal residual,
+with no dual residual or gap (stationarity at such multipliers measures nothing: it
+reached 1e21). The iterate stays the next warm start, without its multipliers (they would
+enter the next step's exact Hessian). The iterate itself is not commanded: its component
+along a direction the tasks barely see (a tool roll) is determined by nothing and swung
+between the velocity bounds; the last feasible plan's tail (a failed solve's fallback)
+drifts from the path over a long infeasible stretch.
 
 This is :class:`toolkit.reference.TrajectoryNLP`'s transcription
 (:mod:`toolkit.reference.transcription`): the same stage Functions (tip, tangent RCM error,
@@ -121,7 +124,8 @@ so. The KKT residuals of the (scaled) NLP at the returned point are recomputed
 by the compiled post-solve call (CasADi's AD of the NLP's Lagrangian; :meth:`HorizonNLP.residuals`):
 primal = max(|g|_inf, bound violation), dual = ``|grad f + J_g' lam_g + lam_x|_inf``
 (stationarity), gap = complementarity ``max_i |lam_x,i| * slack_i`` (the constraints g are all
-equalities); on an RTI tick whose step's QP had no solution, the primal residual only.
+equalities); on an RTI tick whose step's QP had no solution, the relaxation's task residual
+only.
 """
 
 from __future__ import annotations

@@ -93,6 +93,8 @@ class Mpc(Method):
     name = "mpc"
     has_kkt = True
     rti = False
+    _qpbuf: Any = None  # the tick QP's data (the relaxation of a step without a QP solution)
+    _last_x: np.ndarray | None = None
 
     def __init__(self, problem: Problem, **options: Any):
         opts = check_options(self.name, options, _DEFAULTS)
@@ -174,6 +176,7 @@ class Mpc(Method):
         """Forget the plan; the next tick solves from the pointwise-feasible guess."""
         self.build()
         self.plan = self._feasible = None
+        self._last_x = None
         self._k_plan = -1
 
     def _warm(self, q: np.ndarray, t: float) -> None:
@@ -235,6 +238,29 @@ class Mpc(Method):
         return x, j, float(np.max(np.abs(x - raw)))
 
     def _step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
+        sol = self._plan_step(k, t, q)
+        self._last_x = sol.x.copy()
+        return sol
+
+    def _relaxed(self, q: np.ndarray, t: float) -> tuple[np.ndarray, float] | None:
+        """The tick QP's anchored relaxation at (q, t) and its task residual, or None.
+
+        :func:`toolkit.tickqp.feasibility.proximal_relaxation` of the tick's equality tasks
+        (the problem's gains) within Omega, anchored at the previous command: the QP
+        families' command on an infeasible tick.
+        """
+        from toolkit.tickqp import ReducedQPEvaluator
+        from toolkit.tickqp.feasibility import proximal_relaxation
+
+        if self._qpbuf is None:
+            self._qpbuf = ReducedQPEvaluator(self.problem, compile=bool(self.opts["compile"]))
+        _, _, A, b, lb, ub = self._qpbuf.reduced_qp(q, t)
+        if not all(np.all(np.isfinite(v)) for v in (A, b, lb, ub)):
+            return None
+        x = proximal_relaxation(A, b, lb, ub, self._last_x)
+        return None if x is None else (x, float(np.max(np.abs(A @ x - b))))
+
+    def _plan_step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         q = np.asarray(q, dtype=float)
         if not np.all(np.isfinite(q)):
             return TickSolution(x=np.zeros(self.nq), status=Status.NAN, extras={"error": "non-finite q"})
@@ -261,14 +287,21 @@ class Mpc(Method):
             "plan_residual": plan.primal_plan}
         residuals = {"primal_residual": float(o["primal"]), "dual_residual": float(o["dual"]),
                      "duality_gap": float(o["compl"])}
-        if plan.diverged:  # the step's QP had no solution: only the constraint violation
-            residuals = {"primal_residual": float(o["primal"])}
+        x = o["x"].copy()
+        if plan.diverged:  # the step's QP had no solution: its iterate is not a command
             extras.update(qp_infeasible=True, multiplier_max=stats["multiplier_max"])
+            relaxed = self._relaxed(q, t)
+            if relaxed is None:  # no tick data: the iterate, and the NLP's violation
+                residuals = {"primal_residual": float(o["primal"])}
+            else:
+                x, task = relaxed
+                residuals = {"primal_residual": task}
+                extras["fallback"] = "relax"
         if usable(plan, self.rti):
             self.plan, self._k_plan = plan, k
             if feasible(plan):
                 self._feasible = plan
-            return TickSolution(x=o["x"].copy(), status=plan.status, build_time=t1 - t0,
+            return TickSolution(x=x, status=plan.status, build_time=t1 - t0,
                                 solve_time=time.perf_counter() - t1, extras=extras, **residuals)
         # A failed solve: the last feasible plan's shifted tail is commanded, the solver's word
         # is kept (never a success), and that plan is the warm start of the next solve.

@@ -16,7 +16,8 @@ their axes, by ``|E_rcm|`` per radian) is asked for a huge velocity of either si
 clamped at ``+qd_max`` or ``-qd_max`` by the sign of a rounding-level term, tick after tick.
 There the command is instead the least-squares relaxation anchored at the previous command
 (:func:`toolkit.tickqp.feasibility.proximal_relaxation`, the QP families' fallback), which
-is continuous in time.
+is continuous in time; ``vprnn-bounded`` then reports its task residual as the primal
+residual and no dual residual or gap (no multipliers belong to it).
 """
 
 from __future__ import annotations

@@ -425,7 +425,10 @@ class VPRNNBounded(VPRNN):
         sol.extras.update(n_clamped=n_clamped, eq_residual=eq_res, relaxed=relaxed)
         if eq_res > EQ_TOL:
             sol.status = Status.INACCURATE
-        if self.opts["kkt"]:
+        if self.opts["kkt"] and relaxed:  # no multipliers belong to the relaxation
+            sol.primal_residual = float(np.max(np.abs(A @ xc - b)))
+            sol.y = sol.z_box = sol.dual_residual = sol.duality_gap = None
+        elif self.opts["kkt"]:
             pr, du, gap, zb = ReducedQP(P, c, A, b, lb, ub).implied_residuals(xc, y)
             sol.y, sol.z_box = y, zb
             sol.primal_residual, sol.dual_residual, sol.duality_gap = pr, du, gap
