@@ -102,3 +102,12 @@ def test_the_unmodelled_incision_is_estimated_and_what_is_left_is_flagged():
     assert np.sum(vel > -1e-3) > 50  # the limits bind
     assert np.max(vel) <= 10 * HARD_LIMIT_TOL, np.max(vel)
     assert np.sum(vel > HARD_LIMIT_TOL) < 0.2 * len(vel)
+
+
+def test_the_tick_model_follows_the_plants_integrator():
+    """With the plant integrated by RK4 (the tick model takes the problem's integrator), the
+    velocity limits hold as with semi-implicit Euler."""
+    pr = _dynamic("limit_velocity", 0.7, **{"dynamics.integrator": '"rk4"'})
+    _, vel, _, _ = _check(pr, "tsid-qp")
+    assert np.sum(vel > -1e-3) > 50
+    assert np.max(vel) <= HARD_LIMIT_TOL, np.max(vel)
