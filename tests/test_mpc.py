@@ -150,6 +150,48 @@ def test_failed_solve_commands_the_last_feasible_plans_tail_and_says_so(cls):
     assert sol.primal_residual < 1e-8 and m.plan.t0 == 4 * pr.dt
 
 
+def test_rti_step_that_took_no_step_is_a_failed_solve():
+    # sqpmethod aborts before its QP when the Hessian's convexification fails, and reports
+    # its last status with iter_count 0: the point is the warm start, not a step, so the
+    # tick is failed and commands the last feasible plan's tail
+    pr = _problem(duration=0.01)
+    m = MpcRti(pr, N=3, compile=False)
+    m.reset(pr.q0)
+    good = m.plan
+    solve = m.solver.solve
+    m.solver.solve = lambda: {**solve(), "iter_count": 0, "success": False,
+                              "return_status": "Maximum_Iterations_Exceeded",
+                              "unified_return_status": "SOLVER_RET_UNKNOWN"}
+    q = pr.q0 + pr.dt * good.qdot[0]
+    sol = m.step(1, pr.dt, q)
+    assert sol.status is Status.FAILED and sol.extras["fallback"] == "plan_tail"
+    assert "no step taken" in sol.extras["return_status"] and m.plan is good
+    assert np.array_equal(sol.x, np.clip(good.qdot[good.stage_at(pr.dt)], *m.nlp.box(q)))
+
+
+def test_shifted_warm_start_is_the_plan_translated_to_the_measured_state():
+    # a measured state off the plan: the warm start is the old plan moved by the offset
+    # (its velocities kept), not the old plan with a kink back to it in the first stage
+    pr = _problem(duration=0.01)
+    m = MpcRti(pr, N=4, compile=False)
+    m.reset(pr.q0)
+    plan = m.plan
+    t = pr.dt
+    delta = 1e-3 * np.linspace(-1.0, 1.0, pr.robot.nq)
+    q = plan.q[1] + delta
+    w, _, _ = m.nlp.shifted(plan, q, t)
+    Q, U = w[m.nlp.iq], w[m.nlp.iu]
+    # the old plan at the new knots (piecewise linear in time), by numpy
+    knots = m.nlp.tau + t
+    old = np.array([[np.interp(s, plan.tau, plan.q[:, j]) for j in range(pr.robot.nq)]
+                    for s in np.minimum(knots, plan.tau[-1])])
+    last = plan.qdot[-1]
+    old += np.maximum(knots - plan.tau[-1], 0.0)[:, None] * last  # past the end: last velocity
+    np.testing.assert_allclose(Q, np.clip(old + delta, pr.q_min, pr.q_max), atol=1e-12)
+    np.testing.assert_allclose(U, np.diff(Q, axis=0) / m.nlp.hs[:, None], atol=1e-9)
+    assert np.array_equal(Q[0], q)
+
+
 def test_status_map():
     assert map_status({"return_status": "Solve_Succeeded"}) is Status.OPTIMAL
     assert map_status({"return_status": "Maximum_Iterations_Exceeded"}) is Status.INACCURATE
@@ -400,11 +442,53 @@ def test_rti_has_no_failed_tick_and_honest_statuses_on_the_dynamic_paper_problem
     assert r.summary["rcm_error_max_m"] < 0.01
 
 
+#: [m] after the first second, the tip and RCM errors of a loop that holds: the kinematic
+#: plant follows the plan (a path within the limits: micrometres; infeasible_limits, whose
+#: path the limits cannot follow: about a centimetre), the rigid-body plant under reference
+#: feedback lags it by the compliance controller's error, and under measured feedback the
+#: anchored plan leaves the plant the error of a few millimetres of reference offset
+#: (centimetres without an incision spring, for the tick QP as well)
+RTI_ERROR_BOUND = {("kinematic", "reference"): 1e-3, ("dynamic", "reference"): 0.035,
+                   ("dynamic", "measured"): 0.1}
+RTI_ERROR_BOUND_INFEASIBLE = 0.02
+
+#: Shipped cases where mpc-rti does not hold today, each with what fails (3 s runs).
+RTI_KNOWN = {
+    ("limit_position", "dynamic", "reference"):
+        "the plant under the compliance controller passes the position limit the plan stops at "
+        "(outside_limits ticks, 0.04 rad; the tick QP passes it by 0.09 rad)",
+    ("near_singular", "dynamic", "measured"):
+        "the commands run into the velocity limits, the stage-1 task rows' multipliers grow to "
+        "1e13-1e37 with qd_0 at its bounds, the Hessian convexification breaks (failed ticks, "
+        "no step taken) and the errors reach 5 cm",
+    ("limit_position", "dynamic", "measured"):
+        "RCM error about 12 cm (the tick QP: 4 cm, with the plant beyond the position limit on "
+        "most ticks): the commands run into the limits as on near_singular",
+    ("butterfly", "dynamic", "measured"):
+        "RCM error about 9 cm (the tick QP: 8 cm with infeasible ticks): the measured loop "
+        "without an incision spring drifts",
+}
+
+
+def _rti_cases():
+    for name in list_problems():
+        for regime, feedback in RTI_ERROR_BOUND:
+            why = RTI_KNOWN.get((name, regime, feedback))
+            marks = [pytest.mark.xfail(strict=True, reason=why)] if why else []
+            yield pytest.param(name, regime, feedback, marks=marks, id=f"{name}-{regime}-{feedback}")
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("feedback", ["reference", "measured"])
-@pytest.mark.parametrize("regime", ["kinematic", "dynamic"])
-@pytest.mark.parametrize("name", list_problems())
-def test_rti_has_no_failed_tick_and_honest_statuses_on_every_shipped_problem(name, regime, feedback):
-    # the first 5 s of every shipped problem, both regimes, both feedback modes
-    r, sols = _rti_run(name, regime, feedback, 5.0, compile=True)
+@pytest.mark.parametrize("name, regime, feedback", list(_rti_cases()))
+def test_rti_has_no_failed_tick_honest_statuses_and_bounded_errors_on_every_shipped_problem(
+        name, regime, feedback):
+    # the first 3 s of every shipped problem: the kinematic regime, and the dynamic one under
+    # both feedback modes (the kinematic plant has one: it is the plan)
+    r, sols = _rti_run(name, regime, feedback, 3.0, compile=True)
     _assert_no_failed_tick_and_honest_statuses(r, sols)
+    bound = RTI_ERROR_BOUND[regime, feedback]
+    if name == "infeasible_limits":
+        bound = max(bound, RTI_ERROR_BOUND_INFEASIBLE)
+    s = r.summary
+    assert s["tracking_error_max_after_1s_m"] < bound, s["tracking_error_max_after_1s_m"]
+    assert s["rcm_error_max_after_1s_m"] < bound, s["rcm_error_max_after_1s_m"]

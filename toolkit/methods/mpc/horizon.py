@@ -291,6 +291,8 @@ class HorizonNLP:
         i0, i1, fr = _interp_weights(self.tau, knots, extrapolate=True)
         Qp = plan.q
         Q = Qp[i0] * (1 - fr) + Qp[i1] * fr  # linear; past the end: last velocity
+        # the plan translated to start at the measured q (its velocities kept), not bent there
+        Q += q - Q[0]
         # np.clip's semantics (max, then min), without its per-call overhead
         np.maximum(Q, pb.q_min, out=Q)
         np.minimum(Q, pb.q_max, out=Q)

@@ -47,6 +47,11 @@ PLAN_PRIMAL_TOL = 1e-6
 #: elastic mode never starts) and returns its interior-point iterate, whose multipliers
 #: diverge (1e11 to 1e17 on ``infeasible_limits``).
 DIVERGED_MULTIPLIER = 1e6
+#: Iterations of the eigenvalue decomposition that convexifies each Hessian block of an RTI
+#: step (``sqpmethod``'s ``max_iter_eig``; CasADi's default 50). A decomposition that runs out
+#: of iterations aborts the step before its QP (no step is taken, the tick is ``failed``);
+#: CasADi's default does on a few ticks of the shipped paths (``butterfly``).
+RTI_MAX_ITER_EIG = 1000
 
 
 def usable(plan: Plan, rti: bool) -> bool:
@@ -199,6 +204,12 @@ class Mpc(Method):
         try:
             stats = s.solve()
             status = map_status(stats)
+            if status is Status.INACCURATE and int(stats.get("iter_count", -1)) == 0:
+                # the solver stopped before its first step (an SQP step whose Hessian or QP
+                # could not be formed): its point is the warm start, not a solve
+                status = Status.FAILED
+                stats = {**stats, "return_status": f"no step taken ({stats.get('return_status')}, "
+                                                   f"{stats.get('unified_return_status')})"}
         except RuntimeError as e:  # the QP subproblem of an SQP step failed (error_on_fail)
             stats = {"return_status": f"QP failed: {str(e).splitlines()[0][:120]}"}
             status = Status.FAILED
@@ -408,7 +419,8 @@ class MpcRti(Mpc):
         sopts = {"print_time": False, "error_on_fail": False, "qpsol": qp, "qpsol_options": qp_opts,
                  "max_iter": 1, "max_iter_ls": 0, "hessian_approximation": "exact",
                  "elastic_mode": elastic,
-                 "convexify_strategy": "eigen-clip", "tol_pr": tol, "tol_du": tol,
+                 "convexify_strategy": "eigen-clip", "max_iter_eig": RTI_MAX_ITER_EIG,
+                 "tol_pr": tol, "tol_du": tol,
                  "print_header": False, "print_iteration": False, "print_status": False,
                  **(o["solver_options"] or {})}
         self._init_solver, init_cached = compiled_nlpsol(
