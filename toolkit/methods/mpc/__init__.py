@@ -92,9 +92,14 @@ output buffers and returns the command (qd_0 clipped into Omega) and the KKT res
   a failed solve). ``reset`` converges the first plan (IPOPT, before t = 0), as RTI schemes do.
 
 **Warm start (shift).** The previous plan, made at t_p, is interpolated at the new knots
-``t + tau_i`` (piecewise linear in time, extrapolated past its end with its last velocity,
-clipped to the limits), q_0 is replaced by the measured q and the controls are the state
-differences over the stage lengths; the multipliers are interpolated the same way (clamped).
+``t + tau_i`` (piecewise linear in time, extrapolated past its end with its last velocity),
+translated by ``q - q_0`` so that it starts at the measured q (its velocities kept), clipped
+to the limits, and the controls are the state differences over the stage lengths; the
+multipliers are interpolated the same way (clamped). Where the state is the plan's own (the
+kinematic plant, reference feedback) the translation is the clipping of qd_0 into Omega, about
+zero; under measured feedback it is the plant's offset from the plan, which a warm start that
+only replaced q_0 would have put into qd_0 as a jump of offset / h_0 (a one-tick first stage:
+1000 times the offset per second).
 
 **Replanning.** The NLP is solved every ``replan`` ticks (default 1: every tick). In
 between, the command is the plan's velocity for the stage containing the elapsed time
@@ -103,8 +108,10 @@ the plan exactly), clipped into the current tick box Omega; such a tick reports 
 plan's status and no residuals (extras ``replanned = False``).
 
 **A failed solve** -- the solver reports infeasibility or failure, an SQP step's QP fails,
-the iterate is not finite, or a converged-mode solve stops with its constraints violated by
-more than ``PLAN_PRIMAL_TOL`` (1e-6) -- is never followed. The tick commands the
+the iterate is not finite, the solver stopped before its first step (``iter_count`` 0
+without success: an RTI step whose Hessian convexification failed), or a converged-mode
+solve stops with its constraints violated by more than ``PLAN_PRIMAL_TOL`` (1e-6) -- is
+never followed. The tick commands the
 **last feasible plan's** velocity for the stage containing the elapsed time (its shifted
 tail, clipped into Omega; ``q_dot = 0`` clipped into Omega when no plan has been feasible
 yet), keeps the solver's status (``infeasible``, ``failed`` or ``nan``: never a success) and
