@@ -169,6 +169,28 @@ def test_rti_step_that_took_no_step_is_a_failed_solve():
     assert np.array_equal(sol.x, np.clip(good.qdot[good.stage_at(pr.dt)], *m.nlp.box(q)))
 
 
+def test_rti_tick_with_an_empty_box_is_infeasible_and_commands_the_relaxation():
+    # a measured state beyond a position limit by more than qd_max / alpha: Omega(q) is
+    # empty (no NLP can be posed); the tick says infeasible and commands the tick QP's
+    # relaxation within the repaired box, and the plan stays the next warm start
+    from toolkit.tickqp import ReducedQPEvaluator
+
+    pr = _problem(duration=0.01)
+    m = MpcRti(pr, N=3, compile=False)
+    m.reset(pr.q0)
+    good = m.plan
+    q = pr.q0.copy()
+    q[1] = pr.q_max[1] + 2.0 * pr.qd_max[1] / pr.alpha
+    lb, ub = m.nlp.box(q)
+    assert lb[1] > ub[1]
+    sol = m.step(1, pr.dt, q)
+    assert sol.status is Status.INFEASIBLE and sol.extras["fallback"] == "relax"
+    assert m.plan is good
+    assert np.all(sol.x >= np.minimum(lb, ub) - 1e-12) and np.all(sol.x <= np.maximum(lb, ub) + 1e-12)
+    _, _, A, b, _, _ = ReducedQPEvaluator(pr, compile=False).reduced_qp(q, pr.dt)
+    assert sol.primal_residual == pytest.approx(np.max(np.abs(A @ sol.x - b)), rel=1e-9)
+
+
 def test_shifted_warm_start_is_the_plan_translated_to_the_measured_state():
     # a measured state off the plan: the warm start is the old plan moved by the offset
     # (its velocities kept), not the old plan with a kink back to it in the first stage

@@ -118,6 +118,12 @@ yet), keeps the solver's status (``infeasible``, ``failed`` or ``nan``: never a 
 says so in its extras (``fallback = "plan_tail"`` with ``plan_age_s``, or ``"hold"``); that
 plan stays the warm start of the next solve.
 
+**An empty box.** Where the measured q lies beyond a position limit by more than
+``qd_max / alpha`` (the rigid-body plant overshooting a limit), Omega(q) is empty and no NLP
+is posed: the tick is ``infeasible`` and commands the tick QP's anchored relaxation within
+the repaired box ``[min(lb, ub), max(lb, ub)]``, as the QP families do, with its task
+residual; the plan stays the next warm start.
+
 **Status and residuals.** The solver's unified status maps to the toolkit's: success ->
 ``optimal``, limited (max iterations, acceptable level) -> ``inaccurate``, infeasible ->
 ``infeasible``, anything else -> ``failed``. An RTI tick is ``optimal`` only when the

@@ -271,6 +271,26 @@ class Mpc(Method):
         x = proximal_relaxation(A, b, lb, ub, self._last_x)
         return None if x is None else (x, float(np.max(np.abs(A @ x - b))))
 
+    def _empty_box(self, q: np.ndarray, t: float, lb: np.ndarray, ub: np.ndarray,
+                   build_time: float) -> TickSolution:
+        """A tick whose box Omega(q) is empty: ``infeasible``, the tick QP's relaxation.
+
+        No NLP is posed (its bounds on qd_0 would cross); the command is the anchored
+        least-squares relaxation within the repaired box ``[min(lb, ub), max(lb, ub)]`` (the QP
+        families' command on such a tick) with its task residual, and the plan stays the
+        warm start of the next solve.
+        """
+        extras: dict[str, Any] = {"replanned": False, "reason": "empty joint-limit box (lb > ub)"}
+        relaxed = self._relaxed(q, t)
+        if relaxed is None:
+            x, residuals = np.clip(np.zeros(self.nq), np.minimum(lb, ub), np.maximum(lb, ub)), {}
+            extras["fallback"] = "hold"
+        else:
+            x, residuals = relaxed[0], {"primal_residual": relaxed[1]}
+            extras["fallback"] = "relax"
+        return TickSolution(x=x, status=Status.INFEASIBLE, build_time=build_time, extras=extras,
+                            **residuals)
+
     def _plan_step(self, k: int, t: float, q: np.ndarray) -> TickSolution:
         q = np.asarray(q, dtype=float)
         if not np.all(np.isfinite(q)):
@@ -286,6 +306,9 @@ class Mpc(Method):
                                         "return_status": self.plan.return_status,
                                         "clipped": clipped})
         self.build()
+        lb, ub = nlp.box(q)
+        if np.any(lb > ub):  # q beyond a position limit by more than qd_max / alpha
+            return self._empty_box(q, t, lb, ub, time.perf_counter() - t0)
         self._warm(q, t)
         t1 = time.perf_counter()
         plan, stats, t_solve = self._solve(t)
