@@ -479,16 +479,10 @@ RTI_KNOWN = {
     ("limit_position", "dynamic", "reference"):
         "the plant under the compliance controller passes the position limit the plan stops at "
         "(outside_limits ticks, 0.04 rad; the tick QP passes it by 0.09 rad)",
-    ("near_singular", "dynamic", "measured"):
-        "the commands run into the velocity limits, the stage-1 task rows' multipliers grow to "
-        "1e13-1e37 with qd_0 at its bounds, the Hessian convexification breaks (failed ticks, "
-        "no step taken) and the errors reach 5 cm",
     ("limit_position", "dynamic", "measured"):
-        "RCM error about 12 cm (the tick QP: 4 cm, with the plant beyond the position limit on "
-        "most ticks): the commands run into the limits as on near_singular",
-    ("butterfly", "dynamic", "measured"):
-        "RCM error about 9 cm (the tick QP: 8 cm with infeasible ticks): the measured loop "
-        "without an incision spring drifts",
+        "the plant passes the position limit (by 0.36 rad; the tick QP's by 0.2 rad), the box "
+        "at the measured state is empty on hundreds of ticks (infeasible, relaxed) and the RCM "
+        "error reaches 8 cm",
 }
 
 
