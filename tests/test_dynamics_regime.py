@@ -163,8 +163,9 @@ def test_cli_regime_switches_the_regime(tmp_path, capsys):
 SENSOR_NOISE = 1e-4
 FEEDBACK_METHODS = ("vprnn", "proxqp-warm", "nullspace")
 MPC_XFAIL = pytest.mark.xfail(strict=True, reason="mpc-rti under measured feedback: no failed tick, but "
-                              "every RTI tick inaccurate (dual residual about 1e-4, above the 1e-6 "
-                              "tolerance its solver converges to), so not every tick succeeds")
+                              "every RTI tick inaccurate (one SQP step from a state the plant moved "
+                              "leaves a dual residual of 1e-5 to 1e-4, above the 1e-6 tolerance its "
+                              "solver converges to), so not every tick succeeds")
 
 
 def _measured_run(dyn_problem, method, duration, noise):
@@ -208,7 +209,7 @@ def test_measured_feedback_short_run_is_bounded_and_every_tick_succeeds(dyn_prob
 
 @pytest.mark.slow
 @pytest.mark.parametrize("noise", [0.0, SENSOR_NOISE])
-@pytest.mark.parametrize("method", [*FEEDBACK_METHODS, pytest.param("mpc-rti", marks=MPC_XFAIL)])
+@pytest.mark.parametrize("method", [*FEEDBACK_METHODS, "mpc-rti"])
 def test_measured_feedback_stays_bounded_over_20s(dyn_problem, method, noise):
     # The plan once integrated from itself while the method saw the sensor, and drifted away
     # from the plant (VPRNN: 1.66 m tracking error within 5 s). Anchored to the measured state,
