@@ -479,6 +479,9 @@ RTI_KNOWN = {
     ("limit_position", "dynamic", "reference"):
         "the plant under the compliance controller passes the position limit the plan stops at "
         "(outside_limits ticks, 0.04 rad; the tick QP passes it by 0.09 rad)",
+    ("limit_velocity", "dynamic", "reference"):
+        "the plant's velocity passes the limit the plan holds (outside_limits on 973 of 3000 "
+        "ticks, by up to 0.34 rad/s; the tick QP: 997 ticks, 0.43 rad/s)",
     ("limit_position", "dynamic", "measured"):
         "the plant passes the position limit (by 0.36 rad; the tick QP's by 0.2 rad), the box "
         "at the measured state is empty on hundreds of ticks (infeasible, relaxed) and the RCM "
