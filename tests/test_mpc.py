@@ -483,9 +483,9 @@ RTI_KNOWN = {
         "the plant's velocity passes the limit the plan holds (outside_limits on 973 of 3000 "
         "ticks, by up to 0.34 rad/s; the tick QP: 997 ticks, 0.43 rad/s)",
     ("limit_position", "dynamic", "measured"):
-        "the plant passes the position limit (by 0.36 rad; the tick QP's by 0.2 rad), the box "
-        "at the measured state is empty on hundreds of ticks (infeasible, relaxed) and the RCM "
-        "error reaches 8 cm",
+        "the plant passes the position limit (by 0.4 rad; the tick QP's by 0.2 rad), the box "
+        "at the measured state is empty on 607 of 3000 ticks (infeasible, relaxed) and the RCM "
+        "error reaches 7 cm",
 }
 
 
