@@ -53,8 +53,13 @@ periods, phases and a perturbed start and trocar, reachable draws only): ``FAMIL
 samples of its duration, dynamic regime with the incision, for ``FAMILY_METHODS``. Verdict 7:
 the same claim as 6 over the family's samples.
 
-Each verdict lists as missing only the runs it would have used (a failed run of another
-regime or method does not weaken it).
+**Failed runs.** A run whose method failed (``failed``: fewer than 90 % of its ticks count
+for the method, :mod:`toolkit.methods.outcome`) still has its figures, but its method did
+not do the job: in a "best" comparison it cannot be best. A context where one level's runs
+all failed and the other's did not is a loss for the level that failed; where both failed,
+no comparison is made and the evidence says so. The bounds on measured figures (saturated
+ticks, tick time) use every run that produced figures. Only a run that raised, or ended
+early, is *missing*, and each verdict lists as missing only the runs it would have used.
 
 Run: ``rcmkit study frameworks`` (``--rerun`` recomputes, ``--quick`` for a smoke run).
 """
@@ -66,7 +71,7 @@ import time
 
 import numpy as np
 
-from toolkit.analysis.verdicts import compare, verdict_best, verdict_bound
+from toolkit.analysis.verdicts import Comparison, Outcome, compare, verdict_best, verdict_bound
 from toolkit.experiments.report import COLORS, new_figure, save_figure, style_axes
 from toolkit.experiments.study import finish_study, run_task, study_dirs, study_parser
 from toolkit.experiments.sweep import run_sweep
@@ -201,45 +206,75 @@ def _err(rec: dict, key: str) -> float | None:
     return v if v is not None else rec.get(f"{key}_max_m")
 
 
+#: The torque-level methods the level comparisons take the best of.
+LEVEL = ("tsid-qp", "hqp")
+
+
+def level_comparison(rows: list[dict], key: str, subject_methods: tuple[str, ...],
+                     label: str, context: str) -> Comparison | None:
+    """One context of "the subject level beats the others": the best successful run of
+    ``subject_methods`` (named ``label (method)``) against every other successful run, on the
+    error ``key`` after 1 s (module docstring, *Failed runs*). None when no comparison can be
+    made (no run of one side, or every run of both sides failed)."""
+    good = {r["method"]: _err(r, key) for r in rows if r["status"] == "ok"}
+    good = {m: v for m, v in good.items() if v is not None and np.isfinite(v)}
+    failed = sorted({r["method"] for r in rows if r["status"] == "failed"} - set(good))
+    subj = {m: v for m, v in good.items() if m in subject_methods}
+    rivals = {m: v for m, v in good.items() if m not in subject_methods}
+    has_subj = any(r["method"] in subject_methods for r in rows)
+    has_rival = any(r["method"] not in subject_methods for r in rows)
+    if not (has_subj and has_rival):
+        return None
+    if subj and rivals:
+        best = min(subj, key=lambda m: subj[m])
+        name = f"{label} ({best})"
+        return compare({**rivals, name: subj[best]}, name, higher_better=False, abs_tol=RES_M,
+                       rel_tol=0.05, context=context)
+    if subj:  # every rival run failed: the subject level is the only one that did the job
+        best = min(subj, key=lambda m: subj[m])
+        return Comparison(f"{context} (every other run failed: {', '.join(failed)})",
+                          f"{label} ({best})", subj[best], f"{label} ({best})", subj[best],
+                          None, None, 0.0, Outcome.WIN)
+    if rivals:  # every subject run failed
+        best = min(rivals, key=lambda m: rivals[m])
+        return Comparison(context, f"{label} (every run failed)", float("nan"), best, rivals[best],
+                          None, None, 0.0, Outcome.LOSS)
+    return None
+
+
+def _measured(r: dict) -> bool:
+    """Whether a run produced its figures (ok, or its method failed) and ran to the end."""
+    return r["status"] in ("ok", "failed") and not r.get("ended_early")
+
+
 def verdicts(recs: list[dict]) -> dict[str, object]:
-    ok = [r for r in recs if r["status"] == "ok" and not r.get("ended_early")]
+    ran = [r for r in recs if _measured(r)]
     problems = sorted({r["problem"] for r in recs})
     out: dict[str, object] = {}
+
     def missing(regime: str, methods: tuple[str, ...]) -> list[str]:
         return [f"{r['problem']}/{r['regime']}/{r['method']}" for r in recs
-                if r not in ok and r["regime"] == regime and r["method"] in methods]
+                if not _measured(r) and r["regime"] == regime and r["method"] in methods]
+
+    def rows(prob: str, regime: str, methods: tuple[str, ...]) -> list[dict]:
+        return [r for r in ran if r["problem"] == prob and r["regime"] == regime
+                and r["method"] in methods]
+
     for key, label in (("rcm", "RCM error"), ("tracking", "tracking error")):
-        comps = []
-        for prob in problems:
-            dyn = [r for r in ok if r["problem"] == prob and r["regime"] == "dynamic"]
-            vals = {r["method"]: _err(r, key) for r in dyn if r["method"] in VELOCITY}
-            torque = {r["method"]: _err(r, key) for r in dyn if r["method"] in ("tsid-qp", "hqp")}
-            torque = {m: v for m, v in torque.items() if v is not None}
-            if not torque or not vals:
-                continue
-            best = min(torque, key=lambda m: torque[m])
-            vals["torque level (" + best + ")"] = torque[best]
-            c = compare(vals, "torque level (" + best + ")", higher_better=False, abs_tol=RES_M,
-                        rel_tol=0.05, context=f"{prob}/{key}")
-            if c is not None:
-                comps.append(c)
+        comps = [c for prob in problems
+                 if (c := level_comparison(rows(prob, "dynamic", (*VELOCITY, "tsid-qp", "hqp")),
+                                           key, ("tsid-qp", "hqp"), "torque level",
+                                           f"{prob}/{key}")) is not None]
         out[f"torque level beats the velocity level on {label} (dynamic)"] = verdict_best(
             comps, missing("dynamic", (*VELOCITY, "tsid-qp", "hqp")))
     for key, label in (("tracking", "tracking error"), ("rcm", "RCM error")):
-        comps = []
-        for prob in problems:
-            kin = {r["method"]: _err(r, key) for r in ok
-                   if r["problem"] == prob and r["regime"] == "kinematic"
-                   and r["method"] in ("pink", "proxqp-warm")}
-            if len(kin) == 2:
-                c = compare(kin, "pink", higher_better=False, abs_tol=RES_M, rel_tol=0.05,
-                            context=f"{prob}/{key}")
-                if c is not None:
-                    comps.append(c)
+        comps = [c for prob in problems
+                 if (c := level_comparison(rows(prob, "kinematic", ("pink", "proxqp-warm")), key,
+                                           ("pink",), "pink", f"{prob}/{key}")) is not None]
         out[f"pink against proxqp-warm on {label} (kinematic)"] = verdict_best(
             comps, missing("kinematic", ("pink", "proxqp-warm")))
     checks, detail = [], {}
-    for r in ok:
+    for r in ran:
         if r["method"] in TORQUE:
             ctx = f"{r['problem']}/{r['method']}"
             checks.append((ctx, (r["saturated_ticks"] or 0) == 0))
@@ -247,7 +282,7 @@ def verdicts(recs: list[dict]) -> dict[str, object]:
     out["torque-level methods stay within the torque limits"] = verdict_bound(
         checks, missing("dynamic", TORQUE), detail=detail)
     checks, detail = [], {}
-    for r in ok:
+    for r in ran:
         if r["method"] == "tsid-qp" and r["tick_us_median"] is not None:
             ctx = r["problem"]
             checks.append((ctx, r["tick_us_median"] <= 1000.0))
@@ -294,22 +329,12 @@ def band_table(recs: list[dict]) -> list[dict]:
 
 def band_verdict(recs: list[dict]):
     """Per sample: the best torque-level RCM error against the best velocity-level one."""
-    comps = []
-    missing = [f"{r['sample']}/{r['method']}" for r in recs if r["status"] != "ok"]
-    for smp in dict.fromkeys(r["sample"] for r in recs):
-        rs = [r for r in recs if r["sample"] == smp and r["status"] == "ok"]
-        tq = {r["method"]: _err(r, "rcm") for r in rs if r["method"] in ("tsid-qp", "hqp")}
-        vel = {r["method"]: _err(r, "rcm") for r in rs if r["method"] not in TORQUE}
-        tq = {m: v for m, v in tq.items() if v is not None}
-        vel = {m: v for m, v in vel.items() if v is not None}
-        if not tq or not vel:
-            continue
-        best = min(tq, key=lambda m: tq[m])
-        subject = f"torque level ({best})"
-        c = compare({**vel, subject: tq[best]}, subject, higher_better=False, abs_tol=RES_M,
-                    rel_tol=0.05, context=smp)
-        if c is not None:
-            comps.append(c)
+    missing = [f"{r['sample']}/{r['method']}" for r in recs if not _measured(r)]
+    ran = [r for r in recs if _measured(r)]
+    comps = [c for smp in dict.fromkeys(r["sample"] for r in recs)
+             if (c := level_comparison([r for r in ran if r["sample"] == smp
+                                        and (r["method"] not in TORQUE or r["method"] in LEVEL)],
+                                       "rcm", LEVEL, "torque level", smp)) is not None]
     return verdict_best(comps, missing)
 
 
