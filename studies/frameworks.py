@@ -225,15 +225,18 @@ def level_comparison(rows: list[dict], key: str, subject_methods: tuple[str, ...
     has_rival = any(r["method"] not in subject_methods for r in rows)
     if not (has_subj and has_rival):
         return None
+    def named(m: str) -> str:
+        return label if len(subject_methods) == 1 else f"{label} ({m})"
+
     if subj and rivals:
         best = min(subj, key=lambda m: subj[m])
-        name = f"{label} ({best})"
+        name = named(best)
         return compare({**rivals, name: subj[best]}, name, higher_better=False, abs_tol=RES_M,
                        rel_tol=0.05, context=context)
     if subj:  # every rival run failed: the subject level is the only one that did the job
         best = min(subj, key=lambda m: subj[m])
         return Comparison(f"{context} (every other run failed: {', '.join(failed)})",
-                          f"{label} ({best})", subj[best], f"{label} ({best})", subj[best],
+                          named(best), subj[best], named(best), subj[best],
                           None, None, 0.0, Outcome.WIN)
     if rivals:  # every subject run failed
         best = min(rivals, key=lambda m: rivals[m])
