@@ -400,9 +400,12 @@ def test_signals_end_a_study_with_its_code_no_temporaries_no_children(tmp_path, 
 
     out = tmp_path / "D"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    # SIGINT's default disposition in the child: a shell's background job (pytest under
+    # `cmd &`) inherits SIGINT ignored, and Python then leaves it ignored, as it should
     p = subprocess.Popen([sys.executable, "-m", "toolkit", "study", "convergence", "--quick",
                           "--out", str(out), "--jobs", "2"], env=env,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and len(_descendants(p.pid)) < 2 and p.poll() is None:
         time.sleep(0.2)  # until the workers run (or the study is over)
