@@ -170,7 +170,22 @@ def test_methods_on_other_arms(arm, method, monkeypatch):
 @pytest.mark.parametrize("method", [m for m in available_methods("velocity") if m not in FAST])
 def test_every_method_on_other_arms(arm, method, monkeypatch):
     monkeypatch.setenv("RCMKIT_COMPILE", "0")
+    if (arm, method) in KNOWN_DEVIATIONS:
+        with pytest.raises(AssertionError, match=KNOWN_DEVIATIONS[arm, method][0]):
+            check_run(arm, method)  # still fails as measured (strict): a fix shows up here
+        pytest.xfail(KNOWN_DEVIATIONS[arm, method][1])
     check_run(arm, method)
+
+
+#: (arm, method) -> (the check that fails, why), measured: each still fails, or the test fails.
+KNOWN_DEVIATIONS = {
+    ("tiago", "pink"): (
+        "tracking", "pink's ManipulabilityTask at its default cost drives Tiago's null space to "
+        "joint 5's velocity limit (1.95 rad/s; the tick QP stays below 0.22 rad/s), and a "
+        "first-order IK step at that speed misses the path by 1.5 um per tick, settling at "
+        "9.1e-5 m against the 1e-5 m bound; with manipulability_cost = 0 pink tracks to 1.1e-6 m, "
+        "as the QP does"),
+}
 
 
 def test_tick_qp_sizes_follow_the_arm():
