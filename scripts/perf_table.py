@@ -14,6 +14,7 @@ from pathlib import Path
 BOX = ["daqp-direct", "quadprog-direct", "proxqp-warm", "qp-daqp", "qp-quadprog", "qp-proxqp",
        "vprnn-bounded", "cvxpy-daqp", "cvxpy-proxqp"]
 UNBOXED = ["vprnn", "znn", "nullspace", "mpc-rti", "mpc"]
+TORQUE_AND_PEERS = ["tsid-qp", "hqp", "ddp-mpc-rti", "ddp-mpc", "pink"]
 
 
 def _floors(e: dict) -> str:
@@ -44,7 +45,7 @@ def main(path: str = "reports/bench/bench.json") -> int:
     out = [f"(one run, {b['machine']['date']}{at}, {b['ticks']} ticks of `{b['problem']}` per "
            "method)",
            "",
-           "| method | median [µs] | p99 [µs] | max [µs] | setup [s] | floors: QP data + solver [µs] "
+           "| method | median [µs] | p99 [µs] | max [µs] | setup [s] | timing floors: QP data + solver [µs] "
            "| overhead [µs] | solver inside the ticks [µs] |",
            "|---|---|---|---|---|---|---|---|",
            "| *enforcing the joint-limit box Ω:* | | | | | | | |"]
@@ -52,6 +53,9 @@ def main(path: str = "reports/bench/bench.json") -> int:
     out.append("| *unbounded (no box; the paper's dynamics), and the null-space and NMPC methods:* "
                "| | | | | | | |")
     out += [_row(k, m[k]) for k in UNBOXED if k in m]
+    out.append("| *torque level (dynamic regime; the tick without the plant's physics), and the peer "
+               "`pink`:* | | | | | | | |")
+    out += [_row(k, m[k]) for k in TORQUE_AND_PEERS if k in m]
     bat = b.get("batched", {}).get("vprnn", {})
     for key, label in (("1000", "one core"), ("openmp_1000", "OpenMP, 2 cores")):
         if "us_per_run_tick" in bat.get(key, {}):
@@ -63,7 +67,7 @@ def main(path: str = "reports/bench/bench.json") -> int:
                    f"{1 / ref['grid_dt']:g} Hz (IPOPT, {ref['iterations']} iterations, exact "
                    f"Hessian) | {ref['t_wall_total']:.2f} s | | | | | | |")
     fl = b["floor"]
-    out += ["", f"Floors: one fused kinematics call {fl['fused_kinematics_fast_us']:.2f} µs, one "
+    out += ["", f"Timing floors: one fused kinematics call {fl['fused_kinematics_fast_us']:.2f} µs, one "
             f"empty compiled call {fl['empty_call_fast_us']:.2f} µs (CasADi VM: "
             f"{fl['fused_kinematics_vm_us']:.1f} / {fl['empty_call_vm_us']:.1f} µs)."]
     dyn = b.get("dynamic", {}).get("vprnn", {})
