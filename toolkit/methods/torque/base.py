@@ -284,12 +284,25 @@ class TaskSpaceID(Method):
             v = v + (h / 6.0) * (k1v + 2 * k2v + 2 * k3v + k4v)
         return q, v
 
-    def limit_bounds(self, qdd0: np.ndarray) -> None:
-        """The joint-limit bounds on q̈ (``lb``, ``ub``) with the tick's drift taken at ``qdd0``."""
+    def drift(self, qdd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(d_v, d_q)`` at ``qdd``: the held torque's drift, plus the last tick's model error.
+
+        What ``τ(q̈)`` held over the tick adds beyond a constant acceleration (module docstring).
+        """
+        dt, kdt = self.dt, self._kappa * self.dt
+        qn, vn = self.predict(self.torque(qdd))
+        dv = vn - self._v - dt * qdd + self.dist_v
+        dq = qn - self._q - dt * self._v - kdt * dt * qdd + kdt * self.dist_v
+        return dv, dq
+
+    def limit_bounds(self, qdd0: np.ndarray,
+                     drift: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """The joint-limit bounds on q̈ (``lb``, ``ub``) with the tick's drift taken at ``qdd0``.
+
+        ``drift``: that drift (:meth:`drift`), when the caller has it already.
+        """
         p, dt, q, v = self.problem, self.dt, self._q, self._v
-        qn, vn = self.predict(self.M @ qdd0 + self.hh)
-        self.drift_v[:] = vn - v - dt * qdd0 + self.dist_v
-        self.drift_q[:] = qn - q - dt * v - self._kappa * dt * dt * qdd0 + self._kappa * dt * self.dist_v
+        self.drift_v[:], self.drift_q[:] = self.drift(qdd0) if drift is None else drift
         keep = 1.0 - dt / self.T
 
         def lower(bound: np.ndarray, now: np.ndarray) -> np.ndarray:
@@ -320,13 +333,11 @@ class TaskSpaceID(Method):
         margin = float(np.min(np.minimum(qdd - self.lb, self.ub - qdd))) * self._kappa * dt
         if margin > FAR_FROM_BOUNDS:
             return False
-        qn, vn = self.predict(self.M @ qdd + self.hh)
-        dv = vn - self._v - dt * qdd + self.dist_v
-        dq = qn - self._q - dt * self._v - self._kappa * dt * dt * qdd + self._kappa * dt * self.dist_v
+        dv, dq = self.drift(qdd)
         change = float(max(np.max(np.abs(dv - self.drift_v)), np.max(np.abs(dq - self.drift_q)) / dt))
         if change <= DRIFT_TOL or margin > 2.0 * change:
             return False
-        self.limit_bounds(qdd)
+        self.limit_bounds(qdd, (dv, dq))  # the drift just taken: no second prediction
         return True
 
     def remember(self, qdd: np.ndarray | None, tau: np.ndarray) -> None:
