@@ -1,8 +1,8 @@
 """Study `horizon`: what a finite look-ahead buys between the greedy tick QP and the optimum.
 
-The receding-horizon NMPC family (``mpc`` converged with fatrop, ``mpc-rti`` one SQP
-iteration with HPIPM; toolkit/methods/mpc/) is run for N in {1, 2, 5, 10, 20, 50}
-stages of 0.01 s (the offline reference's grid, so N = infinity is the trajectory
+The receding-horizon NMPC family (``mpc`` converged with IPOPT and the exact L1 penalty on
+its task slack, ``mpc-rti`` one SQP iteration with HPIPM; toolkit/methods/mpc/) is run for
+N in {1, 2, 5, 10, 20, 50} stages of 0.01 s (the offline reference's grid, so N = infinity is the trajectory
 reference of toolkit/reference/), on paper_sinusoid and circle, over the first DURATION
 seconds (2 s by default, to keep the study at a few minutes; `--quick`: 0.3 s and
 N in {1, 5}). The NLP is re-solved every 10 ticks (100 Hz, one solve per stage: the robot

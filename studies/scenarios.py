@@ -99,14 +99,8 @@ HORIZON_DURATION = 3.0  # [s] the horizon comparison's window (from t = 0)
 HORIZONS = [1, 5, 10, 50]
 MODES = ["mpc", "mpc-rti"]
 GREEDY = "proxqp-warm"
-#: horizon rows left out, with the reason (measured on this machine, quiet: 0.3 s of the run,
-#: 30 solves, took 147 s, every tick failed)
-HORIZON_SKIP = {("limit_velocity", "mpc", 50): (
-    "converged mpc, N = 50: infeasible from the first tick. Its 0.5 s horizon reaches the "
-    "stretch from t = 0.17 s where no motion within the scaled velocity limits holds the tasks "
-    "(the tick QP's first infeasible tick), and its task contractions are hard constraints: "
-    "every solve of a 0.3 s trial failed, about 5 s each, so the 3 s row would be about 25 min "
-    "of failed solves (N = 10 and 5 fail from t = 0.08 and 0.13 s, as their horizons reach it)")}
+#: horizon rows left out, with the reason (none: every horizon runs in every scenario)
+HORIZON_SKIP: dict[tuple[str, str, int], str] = {}
 REPLAN = 10
 GRID_DT = 0.01  # [s] the offline optimum's grid = the NMPC's stage
 INCISION_N_M = 1000.0  # [N/m]

@@ -56,10 +56,11 @@ def _check_plan(pr, plan, q_meas, t, first_stage=None):
     assert np.all(U[0] <= ub + 1e-9) and np.all(U[0] >= lb - 1e-9)  # command inside Omega
 
 
-@pytest.mark.parametrize("solver", ["ipopt", "fatrop"])
-def test_converged_plans_satisfy_their_constraints_and_report_the_solver_status(solver):
+@pytest.mark.parametrize(("solver", "slack"), [("ipopt", None), ("ipopt", 0), ("fatrop", 0)])
+def test_converged_plans_satisfy_their_constraints_and_report_the_solver_status(solver, slack):
+    # the default (soft tasks, IPOPT) and the hard contractions (IPOPT, fatrop)
     pr = _problem(duration=0.03)
-    m = Mpc(pr, N=4, solver=solver, compile=False)
+    m = Mpc(pr, N=4, solver=solver, compile=False, slack=slack)
     m.reset(pr.q0)
     q = pr.q0.copy()
     for k in range(pr.n_ticks):
@@ -80,7 +81,7 @@ def test_converged_plans_satisfy_their_constraints_and_report_the_solver_status(
 def test_unsolvable_tick_is_not_optimal_and_keeps_the_solver_status():
     # the velocity limit is far too small to keep the tip on the path for one stage
     pr = _problem().with_(qd_max=np.full(7, 1e-4))
-    m = Mpc(pr, N=3, solver="ipopt", compile=False, solver_options={"max_iter": 50})
+    m = Mpc(pr, N=3, solver="ipopt", compile=False, solver_options={"max_iter": 50}, slack=0)
     m.reset(pr.q0)
     sol = m.step(0, 0.0, pr.q0)
     assert sol.status in (Status.INFEASIBLE, Status.FAILED)
@@ -88,6 +89,35 @@ def test_unsolvable_tick_is_not_optimal_and_keeps_the_solver_status():
     assert sol.primal_residual is not None and sol.primal_residual > 1e-6
     assert sol.extras["fallback"] == "hold" and m.plan is None  # no usable plan yet
     assert np.all(np.abs(sol.x) <= 1e-4 + 1e-12)  # the command stays inside the box
+
+
+def test_soft_tasks_make_an_unsolvable_tick_infeasible_with_the_least_violation_plan():
+    # the same tick with the (default) L1 slack: the solve converges, the plan is followed,
+    # and the tick says its tasks do not hold, by how much
+    pr = _problem().with_(qd_max=np.full(7, 1e-4))
+    m = Mpc(pr, N=3, compile=False)
+    assert m.solver_name == "ipopt" and m.nlp.slack > 0
+    m.reset(pr.q0)
+    q, t = pr.q0, 0.0
+    sol = m.step(0, t, q)
+    assert sol.status is Status.INFEASIBLE and sol.extras["fallback"] == "slack"
+    assert m.plan is not None and m.plan.relaxed and m.plan.status is Status.OPTIMAL
+    assert np.all(np.abs(sol.x) <= 1e-4 + 1e-12)  # inside the box
+    assert np.array_equal(sol.x, np.clip(m.plan.qdot[0], *m.nlp.box(q)))
+    # the reported violation is the stage-1 task residual of the command, recomputed here
+    e1 = m.nlp.error_function(q + m.nlp.hs[0] * sol.x, t + m.nlp.tau[1]).full().ravel()
+    target = m.nlp.decay[:, 0] * m.nlp.parameters(q, t)[1:]
+    viol = float(np.max(np.abs(e1 - target)))
+    assert viol > 1e-6
+    assert sol.extras["task_violation"] == pytest.approx(viol, rel=1e-6, abs=1e-12)
+    assert sol.primal_residual == pytest.approx(viol, rel=1e-6, abs=1e-12)
+    # the slack meets the residual it relaxes: s+ - s- = e_1 - c_1 e_0 on every row
+    s = m.plan.w[m.nlp.isl[0]]
+    assert np.max(np.abs(s[:5] - s[5:] - (e1 - target))) <= 1e-8
+    # a following (non-replanning) tick carries the plan's word
+    m.replan = 2
+    tail = m.step(1, pr.dt, q + pr.dt * sol.x)
+    assert tail.extras["replanned"] is False and tail.status is Status.INFEASIBLE
 
 
 def test_task_errors_contract_at_the_tick_gains_from_an_off_target_start():
@@ -109,10 +139,15 @@ def test_task_errors_contract_at_the_tick_gains_from_an_off_target_start():
     # dead-beat (k = 1/h, the former hard stage equalities) is the same NLP with other gains:
     # removing the mm error within one 1 ms stage needs more than qd_max, so it has no solution
     m = Mpc(pr, N=4, stage_dt=pr.dt, solver="ipopt", compile=False, gains=1.0 / pr.dt,
-            solver_options={"max_iter": 50})
+            solver_options={"max_iter": 50}, slack=0)
     m.reset(pr.q0)
     sol = m.step(0, 0.0, pr.q0)
     assert not sol.found and sol.extras["fallback"] == "hold"
+    # with the task slack the same tick is solved, and says its tasks do not hold
+    m = Mpc(pr, N=4, stage_dt=pr.dt, solver="ipopt", compile=False, gains=1.0 / pr.dt)
+    m.reset(pr.q0)
+    sol = m.step(0, 0.0, pr.q0)
+    assert sol.status is Status.INFEASIBLE and sol.extras["task_violation"] > 1e-4
 
 
 @pytest.mark.parametrize("cls", [Mpc, MpcRti])
@@ -241,11 +276,25 @@ def test_gap_to_the_trajectory_optimum_shrinks_with_the_horizon():
 
 def test_rti_iterated_at_a_fixed_state_converges_to_the_converged_plan():
     pr = _problem(duration=0.06)
-    conv = Mpc(pr, N=6, solver="ipopt", compile=False)
+    conv = Mpc(pr, N=6, solver="ipopt", compile=False, slack=0)
     r = run(pr, conv, check_feasibility=False)
     q, t = r.series["q"][-1], float(r.series["t"][-1])  # a state on the path, 6 stages in
     ref = conv.solve_at(q, t)[-1]
     assert ref.status is Status.OPTIMAL
+    # the exact penalty: where the tasks can hold, the soft plan is the hard one
+    soft = Mpc(pr, N=6, solver="ipopt", compile=False)
+    soft.reset(q)
+    sp = soft.solve_at(q, t)[-1]
+    assert sp.status is Status.OPTIMAL and not sp.relaxed
+    assert np.max(sp.w[soft.nlp.isl]) <= 1e-8 and sp.violation_max <= 1e-8
+    # the same plan, to the flatness of mu along the path (as below), at the same objective
+    assert np.max(np.abs(sp.q - ref.q)) < 1e-4
+    import casadi as ca
+
+    f_hard = ca.Function("f", [conv.nlp.w_sym, conv.nlp.p_sym], [conv.nlp.nlp["f"]])
+    p_hard = conv.nlp.parameters(q, t)
+    assert abs(float(f_hard(conv.nlp.pack(sp.q, sp.qdot), p_hard))
+               - float(f_hard(ref.w, p_hard))) < 1e-8
     rti = MpcRti(pr, N=6, compile=False, tol=1e-10)  # iterate past the default 1e-6
     rti.reset(pr.q0)  # its plan was made at t = 0 from q0: the warm start is 0.06 s old
     plans = rti.solve_at(q, t, iterations=25)

@@ -8,21 +8,23 @@ knots ``tau_0 = 0``, ``tau_{i+1} = tau_i + h_i``::
     max_{q_1..q_N, qd_0..qd_{N-1}}  sum_{i=1..N} phi(q_i),     phi = mu or log mu
     s.t.  q_0 = q                                          (measured state, a bound)
           q_{i+1} = q_i + h_i qd_i                         i = 0..N-1
-          e_i = c_i e_0,  c_i = prod_{m<i} (1 - k h_m)     i = 1..N    (task contraction)
+          e_i = c_i e_0 + s+_i - s-_i,  s+_i, s-_i >= 0    i = 1..N    (task contraction)
           q_min <= q_i <= q_max                            i = 1..N
           -qd_max <= qd_i <= qd_max                        i = 0..N-1
           max(-qd_max, alpha (q_min - q)) <= qd_0 <= min(qd_max, alpha (q_max - q))
 
 with the task errors ``e_i = [f1(q_i) - X_d(t + tau_i); E_rcm^tangent(q_i)]`` (5,), ``e_0``
-those of the measured state, and ``k = k1`` on the tip rows, ``k2`` on the RCM rows: the
-tick's own feedback gains (``qp_params``; option ``gains``). Plus
+those of the measured state, ``c_i = prod_{m<i} (1 - k h_m)`` with ``k = k1`` on the tip rows,
+``k2`` on the RCM rows: the tick's own feedback gains (``qp_params``; option ``gains``), and
+the slack ``s+, s-`` (5,) of each stage's task rows, penalised by ``(rho / N) sum(s+ + s-)``
+in the scaled objective (option ``slack`` = rho; 0: no slack, hard contractions). Plus
 ``sum_i sum_j r_j qd_{i,j}^2 / N`` in the scaled objective, ``r = qd_reg`` (default 1e-3 on
 the last joint only, 0 elsewhere): for a straight tool the last joint (the roll about the
 shaft) moves neither the tip, nor the shaft line, nor mu, so without it q_n of the plan is not
 unique (a flat direction of the NLP -- the offline reference has it too); the term picks the
 slowest roll, leaves mu untouched, and lets the RTI's Newton steps converge.
 
-**Why a contraction, not slack.** The equalities ``e_i = 0`` from the first free state on
+**Why a contraction.** The equalities ``e_i = 0`` from the first free state on
 (the offline reference's) make the plan a dead-beat feedback with gain ``1/h_0`` on the
 errors -- 1000 s^-1 on a one-tick first stage, 100 s^-1 on a 10 ms one, against the tick
 QP's k1 = 5 s^-1 --, which a measured (noisy, lagging) state turns into velocity spikes and
@@ -34,9 +36,30 @@ feasible. The contraction instead is the discrete form of the tick law (20),
 exactly; an NMPC and a tick QP with the same k then answer the same feedback and differ
 only where look-ahead matters. With ``e_0 = 0`` (a start on the path) the constraints are
 the reference's equalities, so a long horizon still approaches the trajectory optimum.
-``gains = 1/h`` with ``stage_dt = dt`` is the dead-beat form. Where even the contraction
-cannot hold (a path faster than the velocity limits allow: ``infeasible_limits``), the RTI
-step's QP has no solution. ``sqpmethod``'s elastic mode (an L1 penalty on the linearised
+``gains = 1/h`` with ``stage_dt = dt`` is the dead-beat form.
+
+**Why slack on it (converged ``mpc``).** Where even the contraction cannot hold within the
+limits somewhere in the horizon (a stretch faster than the scaled velocity box allows:
+``limit_velocity`` from 0.17 s, ``infeasible_limits``), hard contractions make the whole NLP
+infeasible as soon as the horizon reaches the stretch -- long before the robot does, and
+the longer the horizon the earlier. The exact L1 penalty keeps the contraction as the target
+and makes it violable: for ``rho`` above the task multipliers (``N |lambda|`` is 1 to 2 on
+the shipped paths' plans; the default ``rho = 1e3``, :data:`~toolkit.methods.mpc.method.SLACK_PENALTY`)
+the soft NLP's solution is the hard one wherever the hard one exists (a test holds this),
+and elsewhere it is the plan of least weighted violation over the horizon, within the
+limits. A solve whose stage-1 slack (the command's own stage) exceeds ``PLAN_PRIMAL_TOL`` is
+followed, and its ticks are ``infeasible`` (extras ``fallback = "slack"``, ``task_violation``
+= the stage-1 contraction residual, reported as the primal residual, and ``plan_violation``
+over the plan), as the tick QP's relaxed ticks are; slack further ahead only is reported
+(``plan_violation``) and does not change the status: the command meets its own tick's
+tasks. The converged default uses IPOPT (fatrop stalls at its iteration limit with the
+slack, so ``solver = "fatrop"`` needs ``slack = 0``). ``mpc-rti`` keeps hard contractions by
+default (``slack = 0``; the option turns the slack on there too): the paragraph below is its
+handling of an infeasible step.
+
+Where the contraction cannot hold (a path faster than the velocity limits allow:
+``infeasible_limits``) and the tasks are hard (``mpc-rti``), the RTI step's QP has no
+solution. ``sqpmethod``'s elastic mode (an L1 penalty on the linearised
 constraints' violation) is on, but it starts only when the QP solver reports infeasibility,
 and HPIPM does not: it stops with "min step" and returns its last interior-point iterate,
 whose multipliers diverge (1e11 to 1e17). Detected by the multipliers' size
@@ -58,7 +81,8 @@ phi), position limits, velocity bound ``|q_{i+1} - q_i| <= qd_max h_i``, objecti
 ``1 / (N |phi(q0)|)`` and IPOPT settings. The last constraint puts the command qd_0
 inside the tick box Omega of the other methods (DESIGN §2.4). The command is ``qd_0``.
 
-**Variables** ``w = [q_0, qd_0, q_1, qd_1, ..., qd_{N-1}, q_N]`` (n + 2 n N) and constraints
+**Variables** ``w = [q_0, qd_0, q_1, qd_1, ..., qd_{N-1}, q_N]`` (n + 2 n N; with slack,
+``[s+_i; s-_i]`` follows each ``q_i``, i >= 1, as a control of that stage) and constraints
 ``g = [dyn_0, dyn_1, eq_1, ..., dyn_{N-1}, eq_{N-1}, eq_N]`` are ordered stage by stage, so
 fatrop and HPIPM detect the optimal-control structure automatically. The NLP parameters are
 ``p = [t; e_0]`` (the measured state's errors enter as data, so each constraint involves
@@ -82,8 +106,9 @@ output buffers and returns the command (qd_0 clipped into Omega) and the KKT res
 
 **Two solve modes.**
 
-* ``mpc``: converged, fatrop (default when this CasADi has it) or IPOPT, to tolerance
-  (1e-8), warm-started from the shifted previous plan (primal and multipliers).
+* ``mpc``: converged, IPOPT (with the task slack, the default) or fatrop (hard tasks,
+  ``slack = 0``: then the default when this CasADi has it), to tolerance (1e-8),
+  warm-started from the shifted previous plan (primal, slack and multipliers).
 * ``mpc-rti``: real-time iteration: one full-step SQP iteration per solve tick
   (CasADi ``sqpmethod``, ``max_iter = 1``, no line search, exact Lagrangian Hessian
   convexified block-wise by eigenvalue clipping) with the structure-exploiting QP solver

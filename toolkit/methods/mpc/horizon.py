@@ -42,6 +42,10 @@ class Plan:
         diverged: the step's QP returned multipliers beyond
             :data:`toolkit.methods.mpc.method.DIVERGED_MULTIPLIER` (no solution: its
             interior-point iterate); ``lam`` is then zero.
+        violation, violation_max: the task contraction's residual at stage 1 (the command's
+            own stage) and over the plan [m].
+        relaxed: a soft plan whose stage-1 slack is above the plan tolerance (the tasks of
+            the command's stage cannot hold within the limits over the horizon).
     """
 
     t0: float
@@ -59,6 +63,9 @@ class Plan:
     primal_plan: float = 0.0
     tau: np.ndarray | None = None
     diverged: bool = False
+    violation: float = 0.0
+    violation_max: float = 0.0
+    relaxed: bool = False
 
     def stage_at(self, t: float) -> int:
         """The stage containing time t (clamped to the plan's stages)."""
@@ -80,14 +87,19 @@ class HorizonNLP:
             (``qp_params.k1``, ``k2``; k2 = k1 when not given). ``k h = 1`` is dead-beat.
         first_stage: length of stage 0 [s], the time its command is held before the next
             solve (None: the tick dt); at most h.
+        slack: weight ``rho`` of the exact L1 penalty on the task rows' slack (None or 0:
+            hard task contractions). Each stage's task rows become ``e_i - c_i e_0 = s+_i -
+            s-_i`` with ``s+, s- >= 0``, and ``(rho / N) sum(s+ + s-)`` enters the scaled
+            objective.
 
     Raises:
-        OptionError: bad N, h, objective, qd_reg or gains.
+        OptionError: bad N, h, objective, qd_reg, gains or slack.
     """
 
     def __init__(self, problem: Problem, N: int, h: float, objective: str = "mu",
                  compile: bool = True, qd_reg: Any = None,
-                 gains: tuple[float, float] | None = None, first_stage: float | None = None):
+                 gains: tuple[float, float] | None = None, first_stage: float | None = None,
+                 slack: float | None = None):
         from toolkit.core.cache import compile_enabled
 
         if int(N) != N or int(N) < 1:
@@ -108,6 +120,12 @@ class HorizonNLP:
             raise OptionError(f"qd_reg must be a number or {nq} numbers, got {qd_reg!r}") from e
         if not (np.all(np.isfinite(reg)) and np.all(reg >= 0)):
             raise OptionError(f"qd_reg must be non-negative, got {qd_reg!r}")
+        rho = 0.0 if slack is None or slack is False else slack
+        if not (isinstance(rho, (int, float)) and not isinstance(rho, bool)
+                and math.isfinite(rho) and rho >= 0):
+            raise OptionError(f"slack must be a non-negative penalty weight or None, got {slack!r}")
+        #: the L1 penalty's weight (0: hard task contractions, no slack variables)
+        self.slack = float(rho)
         self.problem, self.N, self.h, self.objective = problem, int(N), float(h), objective
         self.qd_reg = reg
         #: (N,) stage lengths [s]: the time stage 0's command is held (default the tick dt), then h
@@ -131,30 +149,54 @@ class HorizonNLP:
         e0 = ca.MX.sym("e0", N_EQ)  # the task errors at the measured state
         Qs = [ca.MX.sym(f"q{i}", nq) for i in range(N + 1)]
         Us = [ca.MX.sym(f"qd{i}", nq) for i in range(N)]
+        soft = self.slack > 0
+        # the slack of stage i's task rows (i = 1..N): [s+; s-] (10,), beside q_i (a control of
+        # that stage for the structure detection: each constraint still involves one stage)
+        Ss = [ca.MX.sym(f"s{i}", 2 * N_EQ) for i in range(1, N + 1)] if soft else []
         Q = ca.horzcat(*Qs[1:])  # (n, N)
         times = tp + ca.DM(self.tau[1:]).T  # (1, N)
         res, phi = self.stage.map(N)(Q, times)  # (5, N), (1, N)
         res = res - ca.DM(self.decay) * ca.repmat(e0, 1, N)  # e_i - (1 - k h)^i e_0
-        w, g = [Qs[0]], []
+        rows = res
+        if soft:
+            S = ca.horzcat(*Ss)  # (10, N)
+            rows = res - S[:N_EQ, :] + S[N_EQ:, :]
+        w, g = [], []
+        iq, iu, isl, pos = [], [], [], 0
+        for i in range(N + 1):
+            w.append(Qs[i])
+            iq.append(np.arange(pos, pos + nq))
+            pos += nq
+            if i < N:
+                w.append(Us[i])
+                iu.append(np.arange(pos, pos + nq))
+                pos += nq
+            if soft and i > 0:
+                w.append(Ss[i - 1])
+                isl.append(np.arange(pos, pos + 2 * N_EQ))
+                pos += 2 * N_EQ
         for i in range(N):
-            w += [Us[i], Qs[i + 1]]
             g.append(Qs[i + 1] - Qs[i] - float(self.hs[i]) * Us[i])
             if i > 0:
-                g.append(res[:, i - 1])
-        g.append(res[:, N - 1])
+                g.append(rows[:, i - 1])
+        g.append(rows[:, N - 1])
         self.w_sym = ca.vertcat(*w)
         self.p_sym = ca.vertcat(tp, e0)
         self.n_p = 1 + N_EQ
+        #: (N,) each stage's task residual ``|e_i - c_i e_0|_inf`` (its slack's size when soft)
+        self.task_sym = ca.vertcat(*[ca.mmax(ca.fabs(res[:, i])) for i in range(N)])
         U = ca.horzcat(*Us)
         self.f_sym = (-ca.sum2(phi) / (N * self.scale)
                       + ca.sum2(ca.DM(reg).T @ (U * U)) / N)
+        if soft:
+            self.f_sym += self.slack / N * ca.sum1(ca.sum2(S))
         self.g_sym = ca.vertcat(*g)
         self.nlp = {"x": self.w_sym, "p": self.p_sym, "f": self.f_sym, "g": self.g_sym}
-        n2 = 2 * nq
-        self.nw, self.ng = nq + n2 * N, (nq + N_EQ) * N
+        self.nw, self.ng = pos, (nq + N_EQ) * N
         # index maps
-        self.iq = np.array([np.arange(n2 * i, n2 * i + nq) for i in range(N + 1)])  # (N+1, n)
-        self.iu = np.array([np.arange(n2 * i + nq, n2 * i + n2) for i in range(N)])  # (N, n)
+        self.iq, self.iu = np.array(iq), np.array(iu)  # (N+1, n), (N, n)
+        #: (N, 10) the slack [s+; s-] of stages 1..N (no columns when hard)
+        self.isl = np.array(isl, dtype=np.intp).reshape(N, 2 * N_EQ if soft else 0)
         idyn, ieq, pos = [], [], 0
         for i in range(N):
             idyn.append(np.arange(pos, pos + nq))
@@ -165,9 +207,11 @@ class HorizonNLP:
         ieq.append(np.arange(pos, pos + N_EQ))
         self.idyn, self.ieq = np.array(idyn), np.array(ieq)  # (N, n), (N, 5)
         # the multipliers lam = [lam_x; lam_g] by rows of the shift: the states' bound
-        # multipliers (N+1 rows), and per stage [controls' bounds, dynamics, tasks] (N rows)
+        # multipliers (N+1 rows), and per stage [controls' bounds, dynamics, tasks, the slack's
+        # bounds] (N rows; stage i's tasks and slack are those at its end, q_{i+1})
         self.lam_rows_q = self.iq  # (N+1, n)
-        self.lam_rows_u = np.hstack([self.iu, self.nw + self.idyn, self.nw + self.ieq])  # (N, 2n+5)
+        self.lam_rows_u = np.hstack([self.iu, self.nw + self.idyn, self.nw + self.ieq,
+                                     self.isl])  # (N, 2n+5 [+10])
         self._neg_qd_max = -np.asarray(problem.qd_max, dtype=float)
         # constant bounds; q_0 and qd_0 are set per tick
         pb = problem
@@ -177,6 +221,8 @@ class HorizonNLP:
         self.ubx[self.iq] = pb.q_max
         self.lbx[self.iu] = -pb.qd_max
         self.ubx[self.iu] = pb.qd_max
+        self.lbx[self.isl] = 0.0
+        self.ubx[self.isl] = np.inf
         self.post_function = self._post_function()
         self._post: Any = None
         qs, ts = ca.SX.sym("q", nq), ca.SX.sym("t")
@@ -185,7 +231,7 @@ class HorizonNLP:
         self._error: Any = None
 
     def _post_function(self) -> ca.Function:
-        """``(w, p, lam_g, lam_x, lbx, ubx) -> (x, clipped, primal, dual, compl, plan)`` of one solve.
+        """``(w, p, lam_g, lam_x, lbx, ubx) -> (x, clipped, primal, dual, compl, plan, task1, task)``.
 
         ``x``: the command qd_0 clipped into [lbx, ubx] of qd_0 (the tick box Omega) and
         ``clipped`` how far (inf-norm); the KKT residuals of the scaled NLP with the
@@ -193,7 +239,10 @@ class HorizonNLP:
         (CasADi's sign convention): primal = max(|g|_inf, bound violation), dual = its
         inf-norm, compl = ``max_i |lam_x,i| * slack_i`` (slack to the bound lam_x,i pushes on);
         ``plan`` = the primal residual of the dynamics rows and the bounds only (how far w is
-        from being a motion of the robot at all, whatever its tasks).
+        from being a motion of the robot at all, whatever its tasks); ``task1`` and ``task``:
+        the task contraction's residual ``|e_i - c_i e_0|_inf`` at stage 1 (the command's own
+        tick) and over all stages (with slack: how far the plan violates its tasks; hard:
+        part of ``primal``).
         """
         nw, ng, nq = self.nw, self.ng, self.problem.robot.nq
         w, p = self.w_sym, self.p_sym
@@ -203,16 +252,18 @@ class HorizonNLP:
         grad = ca.gradient(self.f_sym + ca.dot(lg, g), w) + lx
         primal = ca.fmax(ca.mmax(ca.fabs(g)),
                          ca.fmax(ca.mmax(ca.fmax(w - ub, 0)), ca.mmax(ca.fmax(lb - w, 0))))
-        slack = ca.if_else(lx > 0, ub - w, w - lb)
+        # distance to the bound lam_x pushes on (finite: a slack variable has no upper bound)
+        slack = ca.fmin(ca.if_else(lx > 0, ub - w, w - lb), 1e12)
         u0 = w[nq:2 * nq]
         x = ca.fmin(ca.fmax(u0, lb[nq:2 * nq]), ub[nq:2 * nq])
         bound = ca.fmax(ca.mmax(ca.fmax(w - ub, 0)), ca.mmax(ca.fmax(lb - w, 0)))
         dyn = ca.fmax(ca.mmax(ca.fabs(g[self.idyn.ravel().tolist()])), bound)
         outs = [x, ca.mmax(ca.fabs(x - u0)), primal, ca.mmax(ca.fabs(grad)),
-                ca.mmax(ca.fabs(lx) * ca.fabs(slack)), dyn]
+                ca.mmax(ca.fabs(lx) * ca.fabs(slack)), dyn, self.task_sym[0],
+                ca.mmax(self.task_sym)]
         return ca.Function("mpc_post", [w, p, lg, lx, lb, ub], [ca.densify(o) for o in outs],
                            ["w", "p", "lam_g", "lam_x", "lbx", "ubx"],
-                           ["x", "clipped", "primal", "dual", "compl", "plan"])
+                           ["x", "clipped", "primal", "dual", "compl", "plan", "task1", "task"])
 
     def errors_into(self, q: np.ndarray, t: float, p: np.ndarray) -> None:
         """Write the NLP parameters ``p = [t; e_0]`` at the measured (q, t) into ``p`` (6,).
@@ -256,8 +307,8 @@ class HorizonNLP:
         np.minimum(uu, pb.qd_max, out=uu)
 
     def pack(self, Q: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """The NLP point from states (N+1, n) and controls (N, n)."""
-        w = np.empty(self.nw)
+        """The NLP point from states (N+1, n) and controls (N, n) (slack 0)."""
+        w = np.zeros(self.nw)
         w[self.iq] = Q
         w[self.iu] = U
         return w
@@ -310,6 +361,9 @@ class HorizonNLP:
         for rows, at in ((self.lam_rows_q, self.tau), (self.lam_rows_u, self.tau[:-1])):
             j0, j1, f = _interp_weights(at, at + s)  # knots, and stages by their start
             lam[rows] = lp[rows[j0]] * (1 - f) + lp[rows[j1]] * f
+        if self.isl.size:  # the slack, as the stages' multipliers (the last j0, j1, f)
+            sl = self.isl
+            w[sl] = plan.w[sl[j0]] * (1 - f) + plan.w[sl[j1]] * f
 
     def shifted(self, plan: Plan, q: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Warm start (w, lam_g, lam_x) from ``plan`` shifted to time t with q_0 = q."""

@@ -33,8 +33,14 @@ _DEFAULTS: dict[str, Any] = {
     "tol": None,  # mpc: solver tolerance (1e-8); mpc-rti: sqpmethod tol_pr/tol_du (1e-6)
     "qd_reg": None,  # velocity regularisation weights (n,) or a float; None: 1e-3 on the last joint
     "gains": None,  # task contraction gains (k1, k2) [1/s] or one number; None: the tick's k1, k2
+    "slack": None,  # L1 penalty weight on the task rows' slack; 0: hard; None: the mode's default
     "compile": True,  # compile the solvers' oracles to C, cached on disk (needs a C compiler)
 }
+
+#: The converged NMPC's default weight of the exact L1 penalty on its task slack (scaled
+#: objective per metre of violation, per stage, times N): far above the task multipliers of
+#: the shipped problems' feasible plans, so where the tasks can hold the plan is the hard one.
+SLACK_PENALTY = 1e3
 
 
 #: Solve outcomes whose iterate is commanded (RTI: ``inaccurate`` is one SQP step).
@@ -79,12 +85,17 @@ class Mpc(Method):
     Options: ``N`` stages (10); ``stage_dt`` [s] (None: 10 dt); ``replan`` ticks between
     solves (1); ``objective`` ``mu``/``logmu``/``mu_rcm``/``logmu_rcm`` (None: the
     problem's T3 objective, ``[params.qp] t3``); ``solver`` ``fatrop``/``ipopt`` (None:
-    fatrop if available); ``solver_options`` (the solver's own options); ``tol`` (1e-8);
-    ``qd_reg`` (None: 1e-3 on the last joint); ``compile`` (True: the solvers' oracles and
-    the residual Function compiled to C, cached on disk).
+    IPOPT with the task slack, else fatrop if available); ``solver_options`` (the solver's
+    own options); ``tol`` (1e-8); ``qd_reg`` (None: 1e-3 on the last joint); ``slack``, the
+    weight of the exact L1 penalty on the task rows' slack (None: :data:`SLACK_PENALTY`;
+    0: hard task contractions); ``compile`` (True: the solvers' oracles and the residual
+    Function compiled to C, cached on disk).
     Extras: ``replanned``, ``iterations``, ``return_status`` (the solver's own, as a string),
     ``unified_status`` (CasADi's), ``solver``, ``t_solve``,
-    ``clipped`` (how far qd_0 was clipped into Omega, inf-norm); RTI, on a tick whose
+    ``clipped`` (how far qd_0 was clipped into Omega, inf-norm); with slack,
+    ``task_violation`` and ``plan_violation`` (the task contraction's residual at stage 1
+    and over the plan [m]) and, on a tick whose stage-1 slack is used, ``fallback =
+    "slack"`` (the tick is ``infeasible``); RTI, on a tick whose
     step's QP had no solution (multipliers above :data:`DIVERGED_MULTIPLIER`):
     ``qp_infeasible`` and ``multiplier_max``.
 
@@ -113,8 +124,12 @@ class Mpc(Method):
             raise OptionError("solver_options must be a dict")
         t0 = time.perf_counter()
         objective = opts["objective"] if opts["objective"] is not None else objective_for_t3(problem)
+        slack = opts["slack"]
+        if slack is None:
+            slack = 0.0 if self.rti else SLACK_PENALTY
         self.nlp = HorizonNLP(problem, opts["N"], h, objective, bool(opts["compile"]),
-                              opts["qd_reg"], opts["gains"], first_stage=self.replan * problem.dt)
+                              opts["qd_reg"], opts["gains"], first_stage=self.replan * problem.dt,
+                              slack=slack)
         self.solver_name = self._check_solver()
         self.t_build = time.perf_counter() - t0
         self.compile_cached: bool | None = None
@@ -127,11 +142,16 @@ class Mpc(Method):
     # -- solver construction
     def _check_solver(self) -> str:
         """The solver's name; raises OptionError if this CasADi build lacks it."""
-        name = self.opts["solver"] or ("fatrop" if ca.has_nlpsol("fatrop") else "ipopt")
+        # fatrop does not converge with the L1 slack (its iteration limit on the paper path)
+        default = "fatrop" if ca.has_nlpsol("fatrop") and not self.nlp.slack else "ipopt"
+        name = self.opts["solver"] or default
         if name not in ("fatrop", "ipopt"):
             raise OptionError(f"solver of method '{self.name}' must be 'fatrop' or 'ipopt', got {name!r}")
         if name == "fatrop" and not ca.has_nlpsol("fatrop"):
             raise OptionError("this CasADi build has no fatrop; use solver='ipopt'")
+        if name == "fatrop" and self.nlp.slack:
+            raise OptionError("fatrop does not converge with the task slack (it stalls at its "
+                              "iteration limit); use solver='ipopt', or slack=0 for hard tasks")
         return name
 
     def _build_solver(self) -> tuple[ca.Function, bool | None]:
@@ -228,12 +248,16 @@ class Mpc(Method):
         if diverged:  # not multipliers of anything: neither reported nor a warm start
             s.lam[:] = 0.0
         w, lam = s.x.copy(), s.lam.copy()
+        o = self._post_out
+        sl1 = w[nlp.isl[0]] if nlp.isl.size else w[:0]
+        relaxed = valid and sl1.size > 0 and float(np.max(sl1)) > PLAN_PRIMAL_TOL
         plan = Plan(t0=float(t), h=nlp.h, tau=nlp.tau, q=w[nlp.iq], qdot=w[nlp.iu], w=w,
                     lam_g=lam[nlp.nw:], lam_x=lam[:nlp.nw], status=status,
                     return_status=str(stats.get("return_status", "unknown")), lam=lam,
                     p=s.p.copy(), primal=float(self._post_out["primal"]) if valid else math.nan,
                     primal_plan=float(self._post_out["plan"]) if valid else math.nan,
-                    diverged=diverged)
+                    diverged=diverged, violation=float(o["task1"]) if valid else math.nan,
+                    violation_max=float(o["task"]) if valid else math.nan, relaxed=relaxed)
         stats = {**stats, "multiplier_max": lam_max}
         return plan, stats, t_solve
 
@@ -301,7 +325,8 @@ class Mpc(Method):
         if not due:
             assert self.plan is not None
             x, j, clipped = self._tail(t, q)
-            return TickSolution(x=x, status=self.plan.status, build_time=time.perf_counter() - t0,
+            status = Status.INFEASIBLE if self.plan.relaxed else self.plan.status
+            return TickSolution(x=x, status=status, build_time=time.perf_counter() - t0,
                                 extras={"replanned": False, "stage": j,
                                         "return_status": self.plan.return_status,
                                         "clipped": clipped})
@@ -331,11 +356,18 @@ class Mpc(Method):
                 x, task = relaxed
                 residuals = {"primal_residual": task}
                 extras["fallback"] = "relax"
+        if nlp.slack:
+            extras.update(task_violation=plan.violation, plan_violation=plan.violation_max)
         if usable(plan, self.rti):
             self.plan, self._k_plan = plan, k
             if feasible(plan):
                 self._feasible = plan
-            return TickSolution(x=x, status=plan.status, build_time=t1 - t0,
+            status = plan.status
+            if plan.relaxed:  # the least-violation plan: its stage-1 tasks do not hold
+                status = Status.INFEASIBLE
+                residuals["primal_residual"] = max(residuals["primal_residual"], plan.violation)
+                extras["fallback"] = "slack"
+            return TickSolution(x=x, status=status, build_time=t1 - t0,
                                 solve_time=time.perf_counter() - t1, extras=extras, **residuals)
         # A failed solve: the last feasible plan's shifted tail is commanded, the solver's word
         # is kept (never a success), and that plan is the warm start of the next solve.
@@ -399,7 +431,7 @@ class Mpc(Method):
                   "stage_dt": self.nlp.h, "first_stage_dt": float(self.nlp.hs[0]),
                   "horizon_s": float(self.nlp.tau[-1]), "gains": list(self.nlp.gains),
                   "replan": self.replan, "objective": self.nlp.objective,
-                  "qd_reg": self.nlp.qd_reg.tolist(),
+                  "qd_reg": self.nlp.qd_reg.tolist(), "slack": self.nlp.slack,
                   "solver": self.solver_name, "t_build": self.t_build,
                   "compiled": self.nlp.compiled, "compile_cached": self.compile_cached,
                   "rcm_form": "tangent", "enforces_limits": True, "tol": self.tol,
@@ -412,8 +444,9 @@ class MpcRti(Mpc):
     """Real-time-iteration NMPC: one SQP iteration per solve tick (see the module docstring).
 
     Options as :class:`Mpc`, except ``solver``: the QP solver of ``sqpmethod`` (None: hpipm
-    if available, else qrqp; also osqp, proxqp, qpoases), and ``tol`` (1e-6): the
-    ``tol_pr``/``tol_du`` an iterate must meet to be ``optimal``.
+    if available, else qrqp; also osqp, proxqp, qpoases), ``tol`` (1e-6): the
+    ``tol_pr``/``tol_du`` an iterate must meet to be ``optimal``, and ``slack`` (None: 0,
+    hard task contractions).
     """
 
     name = "mpc-rti"
