@@ -65,3 +65,32 @@ def test_dynamic_stop_at_limit_leaves_a_clean_run_alone(capsys):
                  "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
     assert s["regime"] == "dynamic" and s["stopped_at_limit"] is False and s["ticks"] == 50
+
+
+def test_an_inaccurate_tick_whose_plant_leaves_the_limits_reads_outside_limits():
+    # mpc-rti keeps its commands inside the tick box, and its plant, lagging behind the
+    # compliance controller, passes qd_max in the start transient (from about 50 ms). Every
+    # tick is made `inaccurate` here (as an RTI step or a neural law without its residual
+    # reports): the plant's limits are checked whatever the method said, as the box is.
+    from toolkit.methods.base import Status
+    from toolkit.methods.mpc import MpcRti
+
+    class Inaccurate(MpcRti):
+        name = "mpc-rti-inaccurate"
+
+        def _step(self, k, t, q):
+            sol = super()._step(k, t, q)
+            sol.status = Status.INACCURATE
+            return sol
+
+    pr = load_problem("paper_sinusoid_dynamic", {"problem.duration": 0.08})
+    res = run(pr, Inaccurate(pr, compile=False), check_feasibility=False)
+    q, v, status = res.series["q"], res.series["qdot"], res.series["status"]
+    out = (np.any(q[1:] < pr.q_min - HARD_LIMIT_TOL, axis=1)
+           | np.any(q[1:] > pr.q_max + HARD_LIMIT_TOL, axis=1)
+           | np.any(np.abs(v[1:]) > pr.qd_max + HARD_LIMIT_TOL, axis=1))
+    assert 0 < out.sum() < len(out)
+    assert set(status[out]) == {"outside_limits"}
+    assert set(status[~out]) == {"inaccurate"}
+    assert res.summary["status_counts"] == {"inaccurate": int((~out).sum()),
+                                            "outside_limits": int(out.sum())}

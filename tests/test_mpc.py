@@ -438,13 +438,14 @@ def _rti_run(name: str, regime: str, feedback: str, duration: float, compile: bo
     return r, sols
 
 
-def _assert_no_failed_tick_and_honest_statuses(r, sols):
+def _assert_no_failed_tick_and_honest_statuses(r, sols, statuses=None):
     """No failed tick, no fallback, and every status told by the tick's own residuals.
 
+    ``statuses``: the tick statuses of ``sols`` in the run (None: the run's whole count).
     (Not a bound on the errors: that the loop stays near the path is checked where it is
     claimed, per problem.)
     """
-    counts = r.summary["status_counts"]
+    counts = r.summary["status_counts"] if statuses is None else statuses
     assert set(counts) <= {"optimal", "inaccurate"}, counts
     assert not r.summary.get("ended_early")
     for k, s in enumerate(sols):
@@ -509,7 +510,9 @@ def test_rti_step_without_a_qp_solution_reports_no_stationarity_at_diverged_mult
 def test_rti_has_no_failed_tick_and_honest_statuses_on_the_dynamic_paper_problem(feedback):
     # the short default version of the check over every shipped problem below
     r, sols = _rti_run("paper_sinusoid_dynamic", "dynamic", feedback, 0.2, compile=False)
-    _assert_no_failed_tick_and_honest_statuses(r, sols)
+    out = _assert_honest_with_the_plant("paper_sinusoid_dynamic", "dynamic", feedback, 0.2, r, sols)
+    # under reference feedback the plant passes qd_max in the start transient, as measured
+    assert out.any() == (("paper_sinusoid_dynamic", "dynamic", feedback) in RTI_PLANT_PASSES)
     assert r.summary["rcm_error_max_m"] < 0.01
 
 
@@ -523,27 +526,77 @@ RTI_ERROR_BOUND = {("kinematic", "reference"): 1e-3, ("dynamic", "reference"): 0
                    ("dynamic", "measured"): 0.1}
 RTI_ERROR_BOUND_INFEASIBLE = 0.02
 
-#: Shipped cases where mpc-rti does not hold today, each with what fails (3 s runs).
-RTI_KNOWN = {
+#: Shipped cases where the plant under mpc-rti leaves its limits (3 s runs, measured), with
+#: how. Under reference feedback the plan's first moves toward the mu optimum run at the
+#: velocity limit and the plant, lagging behind the compliance controller, overshoots it.
+_START = ("the plant passes qd_max in the start transient: {n} ticks from t = {t} s, by up to "
+          "{v} rad/s (the plan's first moves run at the limit; the plant, lagging behind the "
+          "compliance controller, overshoots it)")
+RTI_PLANT_PASSES = {
+    ("butterfly", "dynamic", "reference"): _START.format(n=36, t=0.051, v=0.19),
+    ("circle", "dynamic", "reference"): _START.format(n=36, t=0.050, v=0.20),
+    ("figure_eight", "dynamic", "reference"): _START.format(n=35, t=0.052, v=0.18),
+    ("near_singular", "dynamic", "reference"): _START.format(n=20, t=0.033, v=0.13),
+    ("paper_sinusoid", "dynamic", "reference"): _START.format(n=35, t=0.053, v=0.17),
+    ("paper_sinusoid_dynamic", "dynamic", "reference"): _START.format(n=35, t=0.053, v=0.17),
+    ("random_start", "dynamic", "reference"): _START.format(n=37, t=0.056, v=0.17),
+    ("recorded_suture", "dynamic", "reference"): _START.format(n=36, t=0.051, v=0.19),
+    ("singular_passage", "dynamic", "reference"): _START.format(n=34, t=0.043, v=0.16),
+    ("infeasible_limits", "dynamic", "reference"):
+        "the plant's velocity passes the limits the plan holds on 2036 of 3000 ticks, by up to "
+        "0.076 rad/s (the path is faster than the limits allow)",
     ("limit_position", "dynamic", "reference"):
-        "the plant under the compliance controller passes the position limit the plan stops at "
-        "(outside_limits ticks, 0.04 rad; the tick QP passes it by 0.09 rad)",
+        "the plant passes the position limit the plan stops at, by 0.041 rad (392 ticks; the "
+        "tick QP passes it by 0.09 rad)",
     ("limit_velocity", "dynamic", "reference"):
-        "the plant's velocity passes the limit the plan holds (outside_limits on 973 of 3000 "
-        "ticks, by up to 0.34 rad/s; the tick QP: 997 ticks, 0.43 rad/s)",
+        "the plant's velocity passes the limit the plan holds on 1398 ticks, by up to 0.34 rad/s "
+        "(the tick QP's by 0.43 rad/s)",
     ("limit_position", "dynamic", "measured"):
-        "the plant passes the position limit (by 0.4 rad; the tick QP's by 0.2 rad), the box "
-        "at the measured state is empty on 607 of 3000 ticks (infeasible, relaxed) and the RCM "
-        "error reaches 7 cm",
+        "the plant passes the position limit by 0.42 rad (1592 ticks), and the box at the "
+        "measured state is empty on 607 (infeasible, relaxed)",
+    ("little_redundancy", "dynamic", "measured"):
+        "the plant passes a position limit by 1.2e-3 rad on 22 ticks from t = 1.19 s",
+    ("near_singular", "dynamic", "measured"):
+        "the plant's velocity passes the limits on 348 ticks from t = 0.51 s, by up to 2.4 rad/s",
 }
 
 
 def _rti_cases():
     for name in list_problems():
         for regime, feedback in RTI_ERROR_BOUND:
-            why = RTI_KNOWN.get((name, regime, feedback))
-            marks = [pytest.mark.xfail(strict=True, reason=why)] if why else []
-            yield pytest.param(name, regime, feedback, marks=marks, id=f"{name}-{regime}-{feedback}")
+            yield pytest.param(name, regime, feedback, id=f"{name}-{regime}-{feedback}")
+
+
+def _assert_honest_with_the_plant(name, regime, feedback, duration, r, sols) -> np.ndarray:
+    """Honest statuses: no failed or nan tick; ``outside_limits`` exactly where the plant left
+    its limits; ``infeasible`` only where the box at the state seen is empty; every other
+    tick as :func:`_assert_no_failed_tick_and_honest_statuses`. Returns the plant's (K,) mask.
+    """
+    pr = load_problem(name, {"problem.duration": duration, "dynamics.regime": regime,
+                             "dynamics.feedback": feedback})
+    status, out = np.asarray(r.series["status"]).astype(str), _plant_outside(pr, r)
+    assert not np.any(np.isin(status, ["failed", "nan"])), r.summary["status_counts"]
+    infeasible = status == "infeasible"
+    assert np.array_equal(status == "outside_limits", out & ~infeasible)
+    for k in np.flatnonzero(infeasible):
+        assert sols[k].status is Status.INFEASIBLE and sols[k].extras["fallback"] == "relax"
+        assert sols[k].extras["reason"].startswith("empty joint-limit box")
+    kept = ~(out | infeasible)
+    _assert_no_failed_tick_and_honest_statuses(r, [s for s, ok in zip(sols, kept) if ok],
+                                               statuses=set(status[kept]))
+    return out
+
+
+def _plant_outside(pr, r) -> np.ndarray:
+    """(K,) whether tick k's plant state (q[k+1], its velocity) leaves the limits (recomputed)."""
+    from toolkit.model.metrics import HARD_LIMIT_TOL
+
+    q = r.series["q"][1:]
+    out = np.any((q < pr.q_min - HARD_LIMIT_TOL) | (q > pr.q_max + HARD_LIMIT_TOL), axis=1)
+    v = r.series["qdot"]
+    if len(v) == len(r.series["q"]):  # the plant's own velocity (dynamic regime)
+        out |= np.any(np.abs(v[1:]) > pr.qd_max + HARD_LIMIT_TOL, axis=1)
+    return out
 
 
 @pytest.mark.slow
@@ -553,7 +606,11 @@ def test_rti_has_no_failed_tick_honest_statuses_and_bounded_errors_on_every_ship
     # the first 3 s of every shipped problem: the kinematic regime, and the dynamic one under
     # both feedback modes (the kinematic plant has one: it is the plan)
     r, sols = _rti_run(name, regime, feedback, 3.0, compile=True)
-    _assert_no_failed_tick_and_honest_statuses(r, sols)
+    out = _assert_honest_with_the_plant(name, regime, feedback, 3.0, r, sols)
+    # the plant keeps its limits: not on the known cases, where it still passes them as
+    # measured (strict: a fix shows up here)
+    assert out.any() == ((name, regime, feedback) in RTI_PLANT_PASSES), int(out.sum())
+    # the loop stays near the path, everywhere
     bound = RTI_ERROR_BOUND[regime, feedback]
     if name == "infeasible_limits":
         bound = max(bound, RTI_ERROR_BOUND_INFEASIBLE)

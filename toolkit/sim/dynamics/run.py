@@ -29,8 +29,10 @@ the working directory or site-packages, and copied beside the run file by
 A tick whose plant state (the joint angles it reached, or the joint velocity the plant has at
 its end) leaves the position or velocity limits by more than
 :data:`toolkit.model.metrics.HARD_LIMIT_TOL` (the one hard-limit tolerance,
-:mod:`toolkit.sim.plant`) is never ``ok``/``optimal``: its status becomes ``outside_limits``
-(the name the command-box check of ``Method.step`` uses). A velocity method's command may
+:mod:`toolkit.sim.plant`) is never ``ok``, ``optimal`` or ``inaccurate``: its status becomes
+``outside_limits`` (the name, and the statuses it replaces, of the command-box check of
+``Method.step``, :data:`toolkit.methods.base.LIMIT_CHECKED`; a tick already ``failed``,
+``infeasible`` or ``nan`` keeps that word). A velocity method's command may
 sit inside the box while the arm under the compliance controller, or a torque method's arm,
 moves faster than the limit: the plant's velocity is what the robot's limits see.
 """
@@ -42,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from toolkit.methods.base import LIMIT_CHECKED
 from toolkit.model.kinematics import Kinematics
 from toolkit.model.metrics import HARD_LIMIT_TOL, state_metrics
 from toolkit.problem import Problem
@@ -126,7 +129,8 @@ def dynamic_series(series: dict[str, np.ndarray], run: DynamicRun, problem: Prob
     out = np.any((q < problem.q_min - HARD_LIMIT_TOL) | (q > problem.q_max + HARD_LIMIT_TOL)
                  | (np.abs(v) > problem.qd_max + HARD_LIMIT_TOL), axis=1)
     status = np.asarray(series["status"]).astype(object)
+    checked = {str(s) for s in LIMIT_CHECKED}
     for k in np.nonzero(out)[0]:
-        if status[k] in ("ok", "optimal"):
+        if status[k] in checked:
             status[k] = "outside_limits"  # Status.OUTSIDE_LIMITS: one name for every limit case
     series["status"] = status.astype(str)
