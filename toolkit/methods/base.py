@@ -94,8 +94,10 @@ class Status(str, Enum):
                              ``optimal``/``ok``/``inaccurate``); still the command sent.
                              Torque methods: the torque exceeds the effort limits by
                              more than :data:`TORQUE_TOL` (the box does not apply).
-                             Dynamic regime: also a tick after which the plant's state is
-                             beyond a position limit (:mod:`toolkit.sim.dynamics.run`)
+                             Dynamic regime: also a tick after which the plant's joint
+                             angles or velocity are beyond the limits, whatever the method
+                             said among ok/optimal/inaccurate
+                             (:mod:`toolkit.sim.dynamics.run`)
     ``infeasible``   no      the tick's constraints cannot all hold (empty box, or no q_dot
                              in the box meets the equality tasks: checked with
                              :mod:`toolkit.tickqp.feasibility` whenever a QP solver fails); the
