@@ -342,9 +342,13 @@ def test_unknown_and_bad_options_rejected():
         make_method("mpc-rti", pr, max_iter=3)
     for bad in ({"N": 0}, {"N": 2.5}, {"stage_dt": -1.0}, {"replan": 0}, {"objective": "mean"},
                 {"solver": "snopt"}, {"solver_options": 3}, {"qd_reg": -1.0}, {"qd_reg": [1, 2]},
-                {"gains": 0.0}, {"gains": 200.0}, {"gains": [1, 2, 3]}, {"gains": "k"}):
+                {"gains": 0.0}, {"gains": 200.0}, {"gains": [1, 2, 3]}, {"gains": "k"},
+                {"slack": -1.0}, {"slack": "soft"}, {"slack": float("inf")}, {"slack": True}):
         with pytest.raises(OptionError):
             Mpc(pr, compile=False, **bad)
+    with pytest.raises(OptionError, match="fatrop does not converge with the task slack"):
+        Mpc(pr, compile=False, solver="fatrop")
+    assert Mpc(pr, compile=False, solver="fatrop", slack=0).solver_name == "fatrop"
     with pytest.raises(OptionError):
         MpcRti(pr, compile=False, solver="nosuchqp")
 
