@@ -621,3 +621,22 @@ def test_rti_has_no_failed_tick_honest_statuses_and_bounded_errors_on_every_ship
     s = r.summary
     assert s["tracking_error_max_after_1s_m"] < bound, s["tracking_error_max_after_1s_m"]
     assert s["rcm_error_max_after_1s_m"] < bound, s["rcm_error_max_after_1s_m"]
+
+
+def test_rti_with_task_slack_relaxes_in_its_qp_and_says_infeasible():
+    # mpc-rti with the option: the step's QP always has a solution (its slack), so HPIPM
+    # never diverges; ticks whose own stage needs the slack are `infeasible`, the others
+    # keep sqpmethod's word (limit_velocity, whose path the box cannot follow on stretches)
+    pr = load_problem("limit_velocity", {"problem.duration": 0.5})
+    sols = []
+    r = run(pr, MpcRti(pr, slack=1e3, compile=False), check_feasibility=False,
+            on_tick=lambda k, s: sols.append(s))
+    counts = r.summary["status_counts"]
+    assert set(counts) == {"optimal", "inaccurate", "infeasible"}, counts
+    assert not any(s.extras.get("qp_infeasible") for s in sols)
+    for s in sols:
+        relaxed = s.status is Status.INFEASIBLE
+        assert relaxed == (s.extras.get("fallback") == "slack")
+        if relaxed:
+            assert s.extras["task_violation"] > 1e-7 and s.primal_residual >= s.extras["task_violation"]
+    assert all(s.status is not Status.INFEASIBLE for s in sols[:150])  # the path is feasible there
