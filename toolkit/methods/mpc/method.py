@@ -39,7 +39,7 @@ _DEFAULTS: dict[str, Any] = {
 
 #: The converged NMPC's default weight of the exact L1 penalty on its task slack (scaled
 #: objective per metre of violation, per stage, times N): far above the task multipliers of
-#: the shipped problems' feasible plans, so where the tasks can hold the plan is the hard one.
+#: the paper path's plans (N |lambda| 1 to 2), so where the tasks can hold the plan is the hard one.
 SLACK_PENALTY = 1e3
 
 
