@@ -41,21 +41,22 @@ the reference's equalities, so a long horizon still approaches the trajectory op
 **Why slack on it (converged ``mpc``).** Where even the contraction cannot hold within the
 limits somewhere in the horizon (a stretch faster than the scaled velocity box allows:
 ``limit_velocity`` from 0.17 s, ``infeasible_limits``), hard contractions make the whole NLP
-infeasible as soon as the horizon reaches the stretch -- long before the robot does, and
-the longer the horizon the earlier. The exact L1 penalty keeps the contraction as the target
-and makes it violable: for ``rho`` above the task multipliers (``N |lambda|`` is 1 to 2 on
-the paper path's plans, measured; the default ``rho = 1e3``,
+infeasible as soon as the horizon reaches the stretch -- long before the robot does, and the
+longer the horizon the earlier. The exact L1 penalty keeps the contraction as the target and
+makes it violable: for ``rho`` above the task multipliers (``N |lambda|`` is 1 to 2 on the
+paper path's plans, measured; the default ``rho = 1e3``,
 :data:`~toolkit.methods.mpc.method.SLACK_PENALTY`) the soft NLP's solution is the hard one
-wherever the hard one exists (a test holds this), and elsewhere it is the plan of least weighted violation over the horizon, within the
-limits. A solve whose stage-1 slack (the command's own stage) exceeds ``PLAN_PRIMAL_TOL`` is
-followed, and its ticks are ``infeasible`` (extras ``fallback = "slack"``, ``task_violation``
-= the stage-1 contraction residual, reported as the primal residual, and ``plan_violation``
-over the plan), as the tick QP's relaxed ticks are; slack further ahead only is reported
-(``plan_violation``) and does not change the status: the command meets its own tick's
-tasks. The converged default uses IPOPT (fatrop stalls at its iteration limit with the
-slack, so ``solver = "fatrop"`` needs ``slack = 0``). ``mpc-rti`` keeps hard contractions by
-default (``slack = 0``; the option turns the slack on there too): the paragraph below is its
-handling of an infeasible step.
+wherever the hard one exists (a test holds this), and elsewhere it is the plan of least
+weighted violation over the horizon, within the limits. A solve whose stage-1 slack (the
+command's own stage) exceeds ``PLAN_PRIMAL_TOL`` is followed, and its ticks are
+``infeasible`` (extras ``fallback = "slack"``, ``task_violation`` = the stage-1 contraction
+residual, reported as the primal residual, and ``plan_violation`` over the plan), as the
+tick QP's relaxed ticks are; slack further ahead only is reported (``plan_violation``) and
+does not change the status: the command meets its own tick's tasks. The converged default
+uses IPOPT (fatrop stalls at its iteration limit with the slack, so ``solver = "fatrop"``
+needs ``slack = 0``). ``mpc-rti`` keeps hard contractions by default (``slack = 0``; the
+option turns the slack on there too): the paragraph below is its handling of an infeasible
+step.
 
 Where the contraction cannot hold (a path faster than the velocity limits allow:
 ``infeasible_limits``) and the tasks are hard (``mpc-rti``), the RTI step's QP has no
