@@ -281,7 +281,12 @@ def test_rti_iterated_at_a_fixed_state_converges_to_the_converged_plan():
     q, t = r.series["q"][-1], float(r.series["t"][-1])  # a state on the path, 6 stages in
     ref = conv.solve_at(q, t)[-1]
     assert ref.status is Status.OPTIMAL
-    # the exact penalty: where the tasks can hold, the soft plan is the hard one
+    # the exact penalty: where the tasks can hold, the soft plan is the hard one. Its weight
+    # is far above the hard plan's task multipliers (per stage, times N, as the penalty is)
+    from toolkit.methods.mpc.method import SLACK_PENALTY
+
+    lam_task = conv.nlp.N * float(np.max(np.abs(ref.lam_g[conv.nlp.ieq])))
+    assert 0.1 < lam_task < SLACK_PENALTY / 100, lam_task
     soft = Mpc(pr, N=6, solver="ipopt", compile=False)
     soft.reset(q)
     sp = soft.solve_at(q, t)[-1]

@@ -44,7 +44,7 @@ limits somewhere in the horizon (a stretch faster than the scaled velocity box a
 infeasible as soon as the horizon reaches the stretch -- long before the robot does, and the
 longer the horizon the earlier. The exact L1 penalty keeps the contraction as the target and
 makes it violable: for ``rho`` above the task multipliers (``N |lambda|`` is 1 to 2 on the
-paper path's plans, measured; the default ``rho = 1e3``,
+paper path's plans, as a test measures; the default ``rho = 1e3``,
 :data:`~toolkit.methods.mpc.method.SLACK_PENALTY`) the soft NLP's solution is the hard one
 wherever the hard one exists (a test holds this), and elsewhere it is the plan of least
 weighted violation over the horizon, within the limits. A solve whose stage-1 slack (the

@@ -67,6 +67,11 @@ class Plan:
     violation_max: float = 0.0
     relaxed: bool = False
 
+    @property
+    def tick_status(self) -> Status:
+        """The status of a tick commanded from this plan: ``infeasible`` when relaxed."""
+        return Status.INFEASIBLE if self.relaxed else self.status
+
     def stage_at(self, t: float) -> int:
         """The stage containing time t (clamped to the plan's stages)."""
         tau = self.tau if self.tau is not None else self.h * np.arange(self.qdot.shape[0] + 1)
@@ -358,11 +363,12 @@ class HorizonNLP:
         w[self.iq] = Q
         w[self.iu] = U
         lp = plan.lam if plan.lam is not None else np.concatenate([plan.lam_x, plan.lam_g])
-        for rows, at in ((self.lam_rows_q, self.tau), (self.lam_rows_u, self.tau[:-1])):
-            j0, j1, f = _interp_weights(at, at + s)  # knots, and stages by their start
+        stages = _interp_weights(self.tau[:-1], self.tau[:-1] + s)  # stages by their start
+        for rows, (j0, j1, f) in ((self.lam_rows_q, _interp_weights(self.tau, knots)),
+                                  (self.lam_rows_u, stages)):
             lam[rows] = lp[rows[j0]] * (1 - f) + lp[rows[j1]] * f
-        if self.isl.size:  # the slack, as the stages' multipliers (the last j0, j1, f)
-            sl = self.isl
+        if self.isl.size:  # the slack, shifted as its stage's multipliers are
+            (j0, j1, f), sl = stages, self.isl
             w[sl] = plan.w[sl[j0]] * (1 - f) + plan.w[sl[j1]] * f
 
     def shifted(self, plan: Plan, q: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -254,8 +254,8 @@ class Mpc(Method):
         plan = Plan(t0=float(t), h=nlp.h, tau=nlp.tau, q=w[nlp.iq], qdot=w[nlp.iu], w=w,
                     lam_g=lam[nlp.nw:], lam_x=lam[:nlp.nw], status=status,
                     return_status=str(stats.get("return_status", "unknown")), lam=lam,
-                    p=s.p.copy(), primal=float(self._post_out["primal"]) if valid else math.nan,
-                    primal_plan=float(self._post_out["plan"]) if valid else math.nan,
+                    p=s.p.copy(), primal=float(o["primal"]) if valid else math.nan,
+                    primal_plan=float(o["plan"]) if valid else math.nan,
                     diverged=diverged, violation=float(o["task1"]) if valid else math.nan,
                     violation_max=float(o["task"]) if valid else math.nan, relaxed=relaxed)
         stats = {**stats, "multiplier_max": lam_max}
@@ -325,8 +325,8 @@ class Mpc(Method):
         if not due:
             assert self.plan is not None
             x, j, clipped = self._tail(t, q)
-            status = Status.INFEASIBLE if self.plan.relaxed else self.plan.status
-            return TickSolution(x=x, status=status, build_time=time.perf_counter() - t0,
+            return TickSolution(x=x, status=self.plan.tick_status,
+                                build_time=time.perf_counter() - t0,
                                 extras={"replanned": False, "stage": j,
                                         "return_status": self.plan.return_status,
                                         "clipped": clipped})
@@ -362,12 +362,10 @@ class Mpc(Method):
             self.plan, self._k_plan = plan, k
             if feasible(plan):
                 self._feasible = plan
-            status = plan.status
             if plan.relaxed:  # the least-violation plan: its stage-1 tasks do not hold
-                status = Status.INFEASIBLE
                 residuals["primal_residual"] = max(residuals["primal_residual"], plan.violation)
                 extras["fallback"] = "slack"
-            return TickSolution(x=x, status=status, build_time=t1 - t0,
+            return TickSolution(x=x, status=plan.tick_status, build_time=t1 - t0,
                                 solve_time=time.perf_counter() - t1, extras=extras, **residuals)
         # A failed solve: the last feasible plan's shifted tail is commanded, the solver's word
         # is kept (never a success), and that plan is the warm start of the next solve.
